@@ -1,0 +1,18 @@
+// Embedding gather: out[i, :] = table[ids[i], :]. Ids are checked on the host before dispatch;
+// the clamp only keeps a bad id from reading outside the table.
+
+struct Params { n: u32, d: u32, vocab: u32, table_off: u32, ids_off: u32, out_off: u32, out_ld: u32, _p0: u32 }
+
+@group(0) @binding(0) var<storage, read> table: array<f32>;
+@group(0) @binding(1) var<storage, read> ids: array<u32>;
+@group(0) @binding(2) var<storage, read_write> out: array<f32>;
+@group(0) @binding(3) var<uniform> p: Params;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let c = gid.x;
+    let i = gid.y + gid.z * 65535u;
+    if (c >= p.d || i >= p.n) { return; }
+    let id = min(ids[p.ids_off + i], p.vocab - 1u);
+    out[p.out_off + i * p.out_ld + c] = table[p.table_off + id * p.d + c];
+}

@@ -1,0 +1,60 @@
+// LayerNorm and RMSNorm over the last dim, one workgroup per row, statistics in f32.
+// LayerNorm: two passes (mean, then mean of squared deviations; never E[x²]−E[x]²),
+// y = (x − mean)/sqrt(var + eps)·γ + β. RMSNorm (T5): y = x/sqrt(mean(x²) + eps)·γ.
+
+const WG: u32 = 64u;
+
+struct Params {
+    rows: u32, d: u32, x_off: u32, y_off: u32,
+    ldx: u32, ldy: u32, eps: f32, g_off: u32,
+    b_off: u32, _p0: u32, _p1: u32, _p2: u32,
+}
+
+@group(0) @binding(0) var<storage, read> x: array<f32>;
+@group(0) @binding(1) var<storage, read> gamma: array<f32>;
+@group(0) @binding(2) var<storage, read> beta: array<f32>;
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+@group(0) @binding(4) var<uniform> p: Params;
+
+override RMS: bool = false;
+
+var<workgroup> red: array<f32, WG>;
+
+fn reduce_sum(v: f32, lid: u32) -> f32 {
+    red[lid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if (lid < s) { red[lid] += red[lid + s]; }
+        workgroupBarrier();
+    }
+    let r = red[0];
+    workgroupBarrier();
+    return r;
+}
+
+@compute @workgroup_size(64)
+fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
+    let row = wg.x + wg.y * 65535u;
+    if (row >= p.rows) { return; } // uniform per workgroup
+    let lid = lid3.x;
+    let xo = p.x_off + row * p.ldx;
+    let yo = p.y_off + row * p.ldy;
+    let df = f32(p.d);
+    var mean = 0.0;
+    if (!RMS) {
+        var s = 0.0;
+        for (var i = lid; i < p.d; i += WG) { s += x[xo + i]; }
+        mean = reduce_sum(s, lid) / df;
+    }
+    var q = 0.0;
+    for (var i = lid; i < p.d; i += WG) {
+        let c = x[xo + i] - mean;
+        q += c * c;
+    }
+    let inv = 1.0 / sqrt(reduce_sum(q, lid) / df + p.eps);
+    for (var i = lid; i < p.d; i += WG) {
+        var v = (x[xo + i] - mean) * inv * gamma[p.g_off + i];
+        if (!RMS) { v += beta[p.b_off + i]; }
+        y[yo + i] = v;
+    }
+}

@@ -1,0 +1,25 @@
+// Arithmetic peak probe for benchmarks: independent vec4 FMA chains in registers, no memory
+// traffic but one store so the compiler keeps the work. FLOPs = 2·4·CHAINS·iters per invocation.
+
+const CHAINS: u32 = 8u;
+
+struct Params { iters: u32, _p0: u32, _p1: u32, _p2: u32 }
+
+@group(0) @binding(0) var<storage, read_write> out: array<vec4<f32>>;
+@group(0) @binding(1) var<uniform> p: Params;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let seed = f32(gid.x) * 1e-7;
+    var a: array<vec4<f32>, CHAINS>;
+    for (var c = 0u; c < CHAINS; c++) { a[c] = vec4<f32>(seed + f32(c) * 1e-3); }
+    let m = vec4<f32>(0.999999);
+    let k = vec4<f32>(1e-6);
+    for (var i = 0u; i < p.iters; i++) {
+        a[0] = a[0] * m + k; a[1] = a[1] * m + k; a[2] = a[2] * m + k; a[3] = a[3] * m + k;
+        a[4] = a[4] * m + k; a[5] = a[5] * m + k; a[6] = a[6] * m + k; a[7] = a[7] * m + k;
+    }
+    var s = vec4<f32>(0.0);
+    for (var c = 0u; c < CHAINS; c++) { s += a[c]; }
+    out[gid.x] = s;
+}

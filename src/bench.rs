@@ -1,0 +1,196 @@
+//! Kernel benchmarks (`moto bench kernels`, `cargo bench`): ms, GFLOP/s or GB/s, and the share
+//! of the adapter's arithmetic peak measured by an FMA probe on the same adapter.
+
+use crate::error::Result;
+use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
+use crate::ops::attention::{self, Attention};
+use crate::ops::matmul::{self, Epilogue, PackedWeight, WeightLayout};
+use crate::ops::norm;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// One benchmark result row.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Row {
+    pub kernel: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub m: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub k: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub n: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shape: Option<String>,
+    pub ms: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gflops: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gbps: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub peak_share: Option<f64>,
+    pub adapter: String,
+}
+
+/// Deterministic pseudo-random values in [-1, 1) (xorshift), so benchmarks need no RNG crate.
+pub fn random_vec(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+/// Median wall time (ms) of `runs` submissions of a graph that records `body` `reps` times,
+/// divided by `reps`; one warm-up run first (pipelines, JIT, pool).
+pub fn time_graph(gpu: &Arc<Gpu>, runs: usize, reps: usize, mut body: impl FnMut(&mut Graph) -> Result<()>) -> Result<f64> {
+    let mut once = |reps: usize| -> Result<f64> {
+        let mut g = gpu.graph();
+        for _ in 0..reps {
+            body(&mut g)?;
+        }
+        let t0 = Instant::now();
+        g.submit()?;
+        Ok(t0.elapsed().as_secs_f64() * 1e3 / reps as f64)
+    };
+    once(1)?;
+    let mut v: Vec<f64> = (0..runs.max(1)).map(|_| once(reps)).collect::<Result<_>>()?;
+    v.sort_by(|a, b| a.total_cmp(b));
+    Ok(v[v.len() / 2])
+}
+
+/// Picks repetitions so one timed submission takes roughly `target_ms`.
+fn reps_for(est_ms: f64, target_ms: f64) -> usize {
+    ((target_ms / est_ms.max(1e-3)).ceil() as usize).clamp(1, 200)
+}
+
+/// GFLOP/s of the FMA probe: the adapter's arithmetic ceiling for f32.
+pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
+    const SRC: &str = include_str!("../shaders/peak.wgsl");
+    const K: KernelDesc = KernelDesc { name: "peak", source: SRC, entry: "main", bindings: &[BindKind::ReadWrite] };
+    let threads = 64 * 256;
+    let iters = 4096u32;
+    let out = gpu.alloc(&[threads * 4], DType::F32)?;
+    let p = crate::ops::params(&[iters]);
+    let ms = time_graph(gpu, 3, 1, |g| g.dispatch(&K, &[], &[], &[Binding::T(&out)], &p, [256, 1, 1]))?;
+    Ok(2.0 * 4.0 * 8.0 * iters as f64 * threads as f64 / (ms * 1e6))
+}
+
+pub const MATMUL_SHAPES: &[(usize, usize, usize)] =
+    &[(197, 1024, 1024), (197, 1024, 4096), (197, 4096, 1024), (403, 768, 768), (233, 768, 3072), (1, 768, 768), (2048, 2048, 2048)];
+
+fn matmul_row(gpu: &Arc<Gpu>, m: usize, k: usize, n: usize, peak: f64, runs: usize) -> Result<Row> {
+    let x = gpu.upload_f32("x", &random_vec(m * k, 1), &[m, k])?;
+    let w = PackedWeight::new(gpu, "w", &random_vec(k * n, 2), k, n, WeightLayout::OutIn, Some(&random_vec(n, 3)))?;
+    let flops = 2.0 * m as f64 * k as f64 * n as f64;
+    let est = flops / 20e9 * 1e3;
+    let ms = time_graph(gpu, runs, reps_for(est, 300.0), |g| matmul::matmul(g, &x, &w, Epilogue::default()).map(drop))?;
+    let gflops = flops / (ms * 1e6);
+    Ok(Row {
+        kernel: "matmul".into(),
+        m: Some(m),
+        k: Some(k),
+        n: Some(n),
+        shape: None,
+        ms,
+        gflops: Some(gflops),
+        gbps: None,
+        peak_share: Some(gflops / peak),
+        adapter: gpu.adapter_name(),
+    })
+}
+
+fn layernorm_row(gpu: &Arc<Gpu>, rows: usize, d: usize, runs: usize) -> Result<Row> {
+    let x = gpu.upload_f32("x", &random_vec(rows * d, 4), &[rows, d])?;
+    let gamma = gpu.upload_f32("g", &random_vec(d, 5), &[d])?;
+    let beta = gpu.upload_f32("b", &random_vec(d, 6), &[d])?;
+    let ms = time_graph(gpu, runs, 50, |g| norm::layer_norm(g, &x, &gamma, &beta, 1e-12).map(drop))?;
+    let bytes = (rows * d * 4 * 2) as f64;
+    Ok(Row {
+        kernel: "layernorm".into(),
+        m: None,
+        k: None,
+        n: None,
+        shape: Some(format!("{rows}x{d}")),
+        ms,
+        gflops: None,
+        gbps: Some(bytes / (ms * 1e6)),
+        peak_share: None,
+        adapter: gpu.adapter_name(),
+    })
+}
+
+fn attention_row(gpu: &Arc<Gpu>, heads: usize, n: usize, d: usize, peak: f64, runs: usize) -> Result<Row> {
+    let w = heads * d;
+    let q: Tensor = gpu.upload_f32("q", &random_vec(n * w, 7), &[1, n, w])?;
+    let k = gpu.upload_f32("k", &random_vec(n * w, 8), &[1, n, w])?;
+    let v = gpu.upload_f32("v", &random_vec(n * w, 9), &[1, n, w])?;
+    let a = Attention::new(&q, &k, &v, 1, heads, 1.0 / (d as f32).sqrt());
+    let ms = time_graph(gpu, runs, 5, |g| attention::attention(g, &a).map(drop))?;
+    let flops = 4.0 * (n * n * d * heads) as f64;
+    let gflops = flops / (ms * 1e6);
+    Ok(Row {
+        kernel: "attention".into(),
+        m: None,
+        k: None,
+        n: None,
+        shape: Some(format!("heads {heads}, N {n}, d {d}")),
+        ms,
+        gflops: Some(gflops),
+        gbps: None,
+        peak_share: Some(gflops / peak),
+        adapter: gpu.adapter_name(),
+    })
+}
+
+/// The kernel table: FMA peak, matmul at the Moto shapes, LayerNorm, attention.
+/// `quick` drops the 2048³ matmul (for smoke runs).
+pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Result<Vec<Row>> {
+    let runs = 5;
+    let peak = peak_gflops(gpu)?;
+    let mut rows = vec![Row {
+        kernel: "fma_peak".into(),
+        m: None,
+        k: None,
+        n: None,
+        shape: None,
+        ms: 0.0,
+        gflops: Some(peak),
+        gbps: None,
+        peak_share: Some(1.0),
+        adapter: gpu.adapter_name(),
+    }];
+    on_row(&rows[0]);
+    for &(m, k, n) in MATMUL_SHAPES {
+        if quick && m == 2048 {
+            continue;
+        }
+        let r = matmul_row(gpu, m, k, n, peak, runs)?;
+        on_row(&r);
+        rows.push(r);
+    }
+    for r in [layernorm_row(gpu, 197, 1024, runs)?, attention_row(gpu, 16, 197, 64, peak, runs)?, attention_row(gpu, 12, 403, 64, peak, runs)?] {
+        on_row(&r);
+        rows.push(r);
+    }
+    Ok(rows)
+}
+
+/// A fixed-width text line for a row.
+pub fn format_row(r: &Row) -> String {
+    let what = match (r.m, r.k, r.n, &r.shape) {
+        (Some(m), Some(k), Some(n), _) => format!("{m}x{k}x{n}"),
+        (_, _, _, Some(s)) => s.clone(),
+        _ => String::new(),
+    };
+    let rate = match (r.gflops, r.gbps) {
+        (Some(g), _) => format!("{g:8.1} GFLOP/s"),
+        (_, Some(b)) => format!("{b:8.1} GB/s   "),
+        _ => String::new(),
+    };
+    let share = r.peak_share.map_or(String::new(), |s| format!("{:5.1}% of FMA peak", s * 100.0));
+    format!("{:<10} {:<24} {:>10.3} ms {rate}  {share}", r.kernel, what, r.ms)
+}

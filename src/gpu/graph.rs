@@ -1,0 +1,315 @@
+//! A [`Graph`] records the dispatches of a forward pass, then encodes them into one compute
+//! pass and submits once; only the tensors asked for with [`Graph::read`] come back.
+//!
+//! Kernel parameters of all dispatches live in one uniform arena uploaded at submit time,
+//! and every binding is a whole buffer (element offsets travel in the parameters), so recording
+//! a dispatch allocates nothing on the GPU.
+
+use super::pipeline::{Built, KernelDesc};
+use super::tensor::Tensor;
+use super::Gpu;
+use crate::error::{Error, Result};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// What a kernel binding is bound to.
+pub enum Binding<'a> {
+    T(&'a Tensor),
+    /// An optional input the kernel does not read in this specialization.
+    None,
+}
+
+struct Dispatch {
+    built: Arc<Built>,
+    buffers: Vec<wgpu::Buffer>,
+    params: Vec<u8>,
+    groups: [u32; 3],
+    label: &'static str,
+}
+
+/// Time of one recorded dispatch, from timestamp queries (or host timing without them).
+#[derive(Clone, Debug)]
+pub struct KernelTime {
+    pub label: &'static str,
+    pub ms: f64,
+}
+
+/// Handle to a readback requested with [`Graph::read`].
+#[derive(Clone, Copy, Debug)]
+pub struct ReadHandle(usize);
+
+/// Bytes read back by [`Graph::submit`].
+pub struct Outputs {
+    data: Vec<Vec<u8>>,
+}
+
+impl Outputs {
+    pub fn bytes(&self, h: ReadHandle) -> &[u8] {
+        &self.data[h.0]
+    }
+    pub fn f32(&self, h: ReadHandle) -> Vec<f32> {
+        bytemuck::pod_collect_to_vec(&self.data[h.0])
+    }
+    pub fn u32(&self, h: ReadHandle) -> Vec<u32> {
+        bytemuck::pod_collect_to_vec(&self.data[h.0])
+    }
+}
+
+pub struct Graph {
+    pub gpu: Arc<Gpu>,
+    dispatches: Vec<Dispatch>,
+    reads: Vec<Tensor>,
+    error: Option<Error>,
+}
+
+impl Graph {
+    pub(crate) fn new(gpu: Arc<Gpu>) -> Self {
+        Graph { gpu, dispatches: Vec::new(), reads: Vec::new(), error: None }
+    }
+
+    /// Number of dispatches recorded so far.
+    pub fn dispatch_count(&self) -> usize {
+        self.dispatches.len()
+    }
+
+    /// Records one dispatch of `kernel` (specialized by `consts` / `subst`) over `groups`
+    /// workgroups, with `bindings` in binding order and `params` as the uniform block.
+    /// Errors are kept and returned by `submit`, so model code can record without `?` noise.
+    #[allow(clippy::too_many_arguments)]
+    pub fn dispatch(
+        &mut self,
+        kernel: &KernelDesc,
+        consts: &[(&'static str, f64)],
+        subst: &[(String, String)],
+        bindings: &[Binding],
+        params: &[u8],
+        groups: [u32; 3],
+    ) -> Result<()> {
+        let r = self.try_dispatch(kernel, consts, subst, bindings, params, groups);
+        if let Err(e) = &r {
+            if self.error.is_none() {
+                self.error = Some(Error::Gpu(e.to_string()));
+            }
+        }
+        r
+    }
+
+    fn try_dispatch(
+        &mut self,
+        kernel: &KernelDesc,
+        consts: &[(&'static str, f64)],
+        subst: &[(String, String)],
+        bindings: &[Binding],
+        params: &[u8],
+        groups: [u32; 3],
+    ) -> Result<()> {
+        if bindings.len() != kernel.bindings.len() {
+            return Err(Error::Gpu(format!("kernel `{}` takes {} bindings, got {}", kernel.name, kernel.bindings.len(), bindings.len())));
+        }
+        let max = self.gpu.limits.max_compute_workgroups_per_dimension;
+        if groups.iter().any(|&g| g > max) {
+            return Err(Error::TooLarge {
+                name: format!("dispatch of `{}` ({groups:?} workgroups)", kernel.name),
+                bytes: *groups.iter().max().unwrap_or(&0) as u64,
+                limit: max as u64,
+            });
+        }
+        let built = self.gpu.pipeline(kernel, consts, subst)?;
+        let buffers = bindings
+            .iter()
+            .map(|b| match b {
+                Binding::T(t) => t.buffer().clone(),
+                Binding::None => self.gpu.dummy.clone(),
+            })
+            .collect();
+        if groups.contains(&0) {
+            return Ok(()); // empty problem: nothing to run
+        }
+        self.dispatches.push(Dispatch { built, buffers, params: params.to_vec(), groups, label: kernel.name });
+        Ok(())
+    }
+
+    /// Asks for `t` to be read back when the graph is submitted.
+    pub fn read(&mut self, t: &Tensor) -> ReadHandle {
+        self.reads.push(t.clone());
+        ReadHandle(self.reads.len() - 1)
+    }
+
+    fn arena(&self) -> (wgpu::Buffer, Vec<u64>) {
+        let align = self.gpu.limits.min_uniform_buffer_offset_alignment.max(16) as u64;
+        let mut bytes = Vec::new();
+        let mut offsets = Vec::with_capacity(self.dispatches.len());
+        for d in &self.dispatches {
+            offsets.push(bytes.len() as u64);
+            bytes.extend_from_slice(&d.params);
+            // Pad to a 16-byte multiple (the bound size), then to the next aligned offset.
+            let bound = (bytes.len() as u64).div_ceil(16) * 16;
+            bytes.resize(bound.div_ceil(align).max(1) as usize * align as usize, 0);
+        }
+        if bytes.is_empty() {
+            bytes.resize(16, 0);
+        }
+        let buf = self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("params"),
+            size: bytes.len() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        self.gpu.queue.write_buffer(&buf, 0, &bytes);
+        (buf, offsets)
+    }
+
+    fn bind_groups(&self, arena: &wgpu::Buffer, offsets: &[u64]) -> Vec<wgpu::BindGroup> {
+        self.dispatches
+            .iter()
+            .zip(offsets)
+            .map(|(d, &off)| {
+                let mut entries: Vec<wgpu::BindGroupEntry> = d
+                    .buffers
+                    .iter()
+                    .enumerate()
+                    .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.as_entire_binding() })
+                    .collect();
+                let size = (d.params.len() as u64).div_ceil(16).max(1) * 16;
+                entries.push(wgpu::BindGroupEntry {
+                    binding: d.buffers.len() as u32,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: arena, offset: off, size: wgpu::BufferSize::new(size) }),
+                });
+                self.gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(d.label), layout: &d.built.layout, entries: &entries })
+            })
+            .collect()
+    }
+
+    fn staging(&self, encoder: &mut wgpu::CommandEncoder) -> Vec<(wgpu::Buffer, u64)> {
+        self.reads
+            .iter()
+            .map(|t| {
+                let bytes = t.dtype.bytes(t.numel()).div_ceil(4) * 4;
+                let size = bytes.max(4);
+                let buf = self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("readback"),
+                    size,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                if bytes > 0 {
+                    encoder.copy_buffer_to_buffer(t.buffer(), t.dtype.bytes(t.offset), &buf, 0, bytes);
+                }
+                (buf, t.dtype.bytes(t.numel()))
+            })
+            .collect()
+    }
+
+    fn finish_reads(gpu: &Gpu, staged: Vec<(wgpu::Buffer, u64)>) -> Result<Outputs> {
+        let mut data = Vec::with_capacity(staged.len());
+        for (buf, _) in &staged {
+            buf.slice(..).map_async(wgpu::MapMode::Read, |_| {});
+        }
+        gpu.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::DeviceLost(e.to_string()))?;
+        gpu.check()?;
+        for (buf, len) in staged {
+            let view = buf.slice(..).get_mapped_range().map_err(|e| Error::Gpu(e.to_string()))?;
+            data.push(view[..len as usize].to_vec());
+        }
+        Ok(Outputs { data })
+    }
+
+    /// Encodes every recorded dispatch into one compute pass, submits once, waits, and returns
+    /// the requested readbacks.
+    pub fn submit(self) -> Result<Outputs> {
+        if let Some(e) = self.error {
+            return Err(e);
+        }
+        self.gpu.check()?;
+        let (arena, offsets) = self.arena();
+        let groups = self.bind_groups(&arena, &offsets);
+        let mut encoder = self.gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("forward") });
+        {
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("forward"), timestamp_writes: None });
+            for (d, bg) in self.dispatches.iter().zip(&groups) {
+                pass.set_pipeline(&d.built.pipeline);
+                pass.set_bind_group(0, bg, &[]);
+                pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
+            }
+        }
+        let staged = self.staging(&mut encoder);
+        self.gpu.queue.submit([encoder.finish()]);
+        Self::finish_reads(&self.gpu, staged)
+    }
+
+    /// Like [`Graph::submit`], but times every dispatch: with TIMESTAMP_QUERY each dispatch gets
+    /// a pass of its own with begin/end timestamps; without it each dispatch is submitted and
+    /// waited for separately and timed on the host (which includes submit overhead).
+    pub fn submit_profiled(self) -> Result<(Outputs, Vec<KernelTime>)> {
+        if let Some(e) = self.error {
+            return Err(e);
+        }
+        self.gpu.check()?;
+        let (arena, offsets) = self.arena();
+        let groups = self.bind_groups(&arena, &offsets);
+        let gpu = self.gpu.clone();
+        let mut times = Vec::with_capacity(self.dispatches.len());
+        if gpu.caps.timestamp {
+            const CHUNK: usize = 1024; // dispatches per query set (2 queries each)
+            let period = gpu.queue.get_timestamp_period() as f64;
+            for (ci, chunk) in self.dispatches.chunks(CHUNK).enumerate() {
+                let n = chunk.len() as u32;
+                let qs = gpu.device.create_query_set(&wgpu::QuerySetDescriptor { label: Some("profile"), ty: wgpu::QueryType::Timestamp, count: 2 * n });
+                let resolve = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("timestamps"),
+                    size: 16 * n as u64,
+                    usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+                    mapped_at_creation: false,
+                });
+                let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("profile") });
+                for (i, d) in chunk.iter().enumerate() {
+                    let i = i as u32;
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some(d.label),
+                        timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                            query_set: &qs,
+                            beginning_of_pass_write_index: Some(2 * i),
+                            end_of_pass_write_index: Some(2 * i + 1),
+                        }),
+                    });
+                    pass.set_pipeline(&d.built.pipeline);
+                    pass.set_bind_group(0, &groups[ci * CHUNK + i as usize], &[]);
+                    pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
+                }
+                encoder.resolve_query_set(&qs, 0..2 * n, &resolve, 0);
+                let read = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("timestamps-read"),
+                    size: 16 * n as u64,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                encoder.copy_buffer_to_buffer(&resolve, 0, &read, 0, 16 * n as u64);
+                gpu.queue.submit([encoder.finish()]);
+                let out = Self::finish_reads(&gpu, vec![(read, 16 * n as u64)])?;
+                let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(&out.data[0]);
+                for (i, d) in chunk.iter().enumerate() {
+                    let dt = ticks[2 * i + 1].saturating_sub(ticks[2 * i]) as f64 * period / 1e6;
+                    times.push(KernelTime { label: d.label, ms: dt });
+                }
+            }
+        } else {
+            for (d, bg) in self.dispatches.iter().zip(&groups) {
+                let t0 = Instant::now();
+                let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("profile") });
+                {
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(d.label), timestamp_writes: None });
+                    pass.set_pipeline(&d.built.pipeline);
+                    pass.set_bind_group(0, bg, &[]);
+                    pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
+                }
+                gpu.queue.submit([encoder.finish()]);
+                gpu.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::DeviceLost(e.to_string()))?;
+                times.push(KernelTime { label: d.label, ms: t0.elapsed().as_secs_f64() * 1e3 });
+            }
+        }
+        let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
+        let staged = self.staging(&mut encoder);
+        gpu.queue.submit([encoder.finish()]);
+        Ok((Self::finish_reads(&gpu, staged)?, times))
+    }
+}

@@ -1,0 +1,178 @@
+//! GPU runtime: adapter choice, device with the limits the models need, tensors, pipeline cache,
+//! and the [`Graph`] that records a whole forward pass into one submission.
+
+mod adapter;
+mod graph;
+mod pipeline;
+mod tensor;
+
+pub use adapter::{describe_adapter, list_adapters, AdapterSpec};
+pub use graph::{Binding, Graph, KernelTime};
+pub use pipeline::{BindKind, KernelDesc};
+pub use tensor::{DType, Tensor};
+
+use crate::error::{Error, Result};
+use pipeline::PipelineCache;
+use std::sync::{Arc, Mutex};
+use tensor::BufferPool;
+
+/// How to open the GPU. `adapter` is a spec like `vulkan`, `cpu`, `nvidia`, `vulkan:llvmpipe`
+/// (see [`AdapterSpec`]); `None` reads `MOTO_ADAPTER`, then prefers discrete > integrated > CPU.
+#[derive(Clone, Debug, Default)]
+pub struct GpuOptions {
+    pub adapter: Option<String>,
+    /// Turn optional features off (they are also switched off by `MOTO_NO_F16`, `MOTO_NO_SUBGROUP`,
+    /// `MOTO_NO_TIMESTAMP` set to anything but `0`).
+    pub no_f16: bool,
+    pub no_subgroup: bool,
+    pub no_timestamp: bool,
+}
+
+/// Optional adapter features in use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Caps {
+    pub f16: bool,
+    /// Subgroup size when SUBGROUP is on and the size is fixed (min == max), else `None`:
+    /// the broadcast matmul needs to know the size when the shader is built.
+    pub subgroup: Option<u32>,
+    pub timestamp: bool,
+}
+
+/// An open GPU device plus everything cached on it. Cheap to share behind an `Arc`.
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub caps: Caps,
+    pub(crate) pipelines: PipelineCache,
+    pub(crate) pool: Arc<BufferPool>,
+    /// Dummy buffer bound where a kernel's optional input is absent.
+    pub(crate) dummy: wgpu::Buffer,
+    error: Arc<Mutex<Option<String>>>,
+    lost: Arc<Mutex<Option<String>>>,
+    /// Test mode: every activation is a fresh buffer filled with NaN, so elements a kernel
+    /// fails to write show up as NaN instead of stale values from the pool.
+    pub(crate) poison: std::sync::atomic::AtomicBool,
+}
+
+fn env_off(name: &str) -> bool {
+    std::env::var(name).map(|v| v != "0" && !v.is_empty()).unwrap_or(false)
+}
+
+impl Gpu {
+    /// Opens the adapter chosen by `opts` (or `MOTO_ADAPTER`, or the best one present).
+    pub fn new(opts: &GpuOptions) -> Result<Arc<Gpu>> {
+        pollster::block_on(Self::new_async(opts))
+    }
+
+    async fn new_async(opts: &GpuOptions) -> Result<Arc<Gpu>> {
+        let spec_text = opts.adapter.clone().or_else(|| std::env::var("MOTO_ADAPTER").ok());
+        let spec = AdapterSpec::parse(spec_text.as_deref().unwrap_or(""))?;
+        let adapter = adapter::pick(&spec).await?;
+        let info = adapter.get_info();
+        let offered = adapter.features();
+        let mut features = wgpu::Features::empty();
+        let f16 = offered.contains(wgpu::Features::SHADER_F16) && !opts.no_f16 && !env_off("MOTO_NO_F16");
+        if f16 {
+            features |= wgpu::Features::SHADER_F16;
+        }
+        let sg_on = offered.contains(wgpu::Features::SUBGROUP) && !opts.no_subgroup && !env_off("MOTO_NO_SUBGROUP");
+        if sg_on {
+            features |= wgpu::Features::SUBGROUP;
+        }
+        let ts = offered.contains(wgpu::Features::TIMESTAMP_QUERY) && !opts.no_timestamp && !env_off("MOTO_NO_TIMESTAMP");
+        if ts {
+            features |= wgpu::Features::TIMESTAMP_QUERY;
+        }
+        // Ask for everything the adapter offers: MAE-L and GPT tensors need more than the
+        // WebGPU defaults (256 MiB buffers, 128 MiB bindings, 256 invocations).
+        let limits = adapter.limits();
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("moto"),
+                required_features: features,
+                required_limits: limits.clone(),
+                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                memory_hints: wgpu::MemoryHints::Performance,
+                trace: wgpu::Trace::Off,
+            })
+            .await
+            .map_err(|e| Error::Device(e.to_string()))?;
+        let subgroup = (sg_on && info.subgroup_min_size == info.subgroup_max_size && info.subgroup_min_size >= 4 && info.subgroup_min_size <= 64)
+            .then_some(info.subgroup_min_size);
+        let error = Arc::new(Mutex::new(None));
+        let lost = Arc::new(Mutex::new(None));
+        {
+            let error = error.clone();
+            device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+                let mut slot = error.lock().unwrap_or_else(|p| p.into_inner());
+                if slot.is_none() {
+                    *slot = Some(e.to_string());
+                }
+            }));
+            let lost = lost.clone();
+            device.set_device_lost_callback(move |reason, msg| {
+                if reason != wgpu::DeviceLostReason::Destroyed {
+                    *lost.lock().unwrap_or_else(|p| p.into_inner()) = Some(format!("{reason:?}: {msg}"));
+                }
+            });
+        }
+        let dummy = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("dummy"),
+            size: 256,
+            usage: wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        });
+        Ok(Arc::new(Gpu {
+            device,
+            queue,
+            info,
+            limits,
+            caps: Caps { f16, subgroup, timestamp: ts },
+            pipelines: PipelineCache::default(),
+            pool: Arc::new(BufferPool::default()),
+            dummy,
+            error,
+            lost,
+            poison: Default::default(),
+        }))
+    }
+
+    /// One line naming the adapter, for logs and benchmark tables.
+    pub fn adapter_name(&self) -> String {
+        format!("{} ({:?}, {:?})", self.info.name, self.info.backend, self.info.device_type)
+    }
+
+    /// Largest storage binding the device allows, in bytes.
+    pub fn max_binding(&self) -> u64 {
+        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+    }
+
+    /// Returns the first error the device reported since the last check (validation, out of
+    /// memory, device lost), so callers turn it into a `Result` instead of a panic.
+    pub fn check(&self) -> Result<()> {
+        if let Some(msg) = self.lost.lock().unwrap_or_else(|p| p.into_inner()).clone() {
+            return Err(Error::DeviceLost(msg));
+        }
+        if let Some(msg) = self.error.lock().unwrap_or_else(|p| p.into_inner()).take() {
+            return Err(Error::Gpu(msg));
+        }
+        Ok(())
+    }
+
+    /// Turns NaN-poisoned fresh activations on or off (for tests).
+    pub fn set_poison(&self, on: bool) {
+        self.poison.store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Starts recording a forward pass.
+    pub fn graph(self: &Arc<Self>) -> Graph {
+        Graph::new(self.clone())
+    }
+
+    /// Bytes currently held by the activation pool (free and in use).
+    pub fn pool_bytes(&self) -> u64 {
+        self.pool.total_bytes()
+    }
+}

@@ -1,0 +1,120 @@
+//! Compute pipelines, built once per (kernel, entry point, specialization) and cached.
+//! Shader sources are embedded at compile time; a specialization is a set of WGSL `override`
+//! constants plus optional source substitutions (e.g. the subgroup size, which must be a
+//! compile-time constant for `subgroupBroadcast`).
+
+use super::Gpu;
+use crate::error::{Error, Result};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+/// How a kernel binding is used. Bindings are numbered in order; the last is the uniform params.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BindKind {
+    Read,
+    ReadWrite,
+}
+
+/// A kernel: its WGSL source, entry point and storage bindings (a uniform params block is
+/// always bound right after them).
+#[derive(Clone, Copy, Debug)]
+pub struct KernelDesc {
+    pub name: &'static str,
+    pub source: &'static str,
+    pub entry: &'static str,
+    pub bindings: &'static [BindKind],
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+struct Key {
+    name: &'static str,
+    /// Address of the source text: generated sources of one kernel family get distinct keys.
+    src: usize,
+    entry: &'static str,
+    consts: Vec<(&'static str, u64)>,
+    subst: Vec<(String, String)>,
+}
+
+pub(crate) struct Built {
+    pub pipeline: wgpu::ComputePipeline,
+    pub layout: wgpu::BindGroupLayout,
+}
+
+#[derive(Default)]
+pub(crate) struct PipelineCache {
+    map: Mutex<HashMap<Key, Arc<Built>>>,
+}
+
+/// Applies source substitutions: each `(from, to)` replaces every occurrence of `from`.
+pub fn specialize_source(source: &str, subst: &[(String, String)]) -> String {
+    let mut s = source.to_string();
+    for (from, to) in subst {
+        s = s.replace(from.as_str(), to);
+    }
+    s
+}
+
+impl Gpu {
+    /// The pipeline for `k` with override constants `consts` and source substitutions `subst`.
+    pub(crate) fn pipeline(&self, k: &KernelDesc, consts: &[(&'static str, f64)], subst: &[(String, String)]) -> Result<Arc<Built>> {
+        let key = Key {
+            name: k.name,
+            src: k.source.as_ptr() as usize,
+            entry: k.entry,
+            consts: consts.iter().map(|(n, v)| (*n, v.to_bits())).collect(),
+            subst: subst.to_vec(),
+        };
+        if let Some(b) = self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).get(&key) {
+            return Ok(b.clone());
+        }
+        let src = specialize_source(k.source, subst);
+        let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(k.name),
+            source: wgpu::ShaderSource::Wgsl(src.into()),
+        });
+        let mut entries: Vec<wgpu::BindGroupLayoutEntry> = k
+            .bindings
+            .iter()
+            .enumerate()
+            .map(|(i, kind)| wgpu::BindGroupLayoutEntry {
+                binding: i as u32,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage { read_only: *kind == BindKind::Read },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            })
+            .collect();
+        entries.push(wgpu::BindGroupLayoutEntry {
+            binding: k.bindings.len() as u32,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Uniform, has_dynamic_offset: false, min_binding_size: None },
+            count: None,
+        });
+        let layout = self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(k.name), entries: &entries });
+        let pl = self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(k.name),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(k.name),
+            layout: Some(&pl),
+            module: &module,
+            entry_point: Some(k.entry),
+            compilation_options: wgpu::PipelineCompilationOptions { constants: consts, zero_initialize_workgroup_memory: false },
+            cache: None,
+        });
+        self.check().map_err(|e| Error::Gpu(format!("building kernel `{}::{}`: {e}", k.name, k.entry)))?;
+        let built = Arc::new(Built { pipeline, layout });
+        self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).insert(key, built.clone());
+        Ok(built)
+    }
+
+    /// Number of distinct pipelines built so far.
+    pub fn pipeline_count(&self) -> usize {
+        self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).len()
+    }
+}

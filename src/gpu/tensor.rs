@@ -1,0 +1,212 @@
+//! Tensors: a GPU buffer + shape + dtype. Activations come from a pool that hands buffers back
+//! when the last handle drops; weights and uploads get buffers of their own.
+
+use super::Gpu;
+use crate::error::{Error, Result};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+use wgpu::util::DeviceExt;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum DType {
+    F32,
+    /// f16 values packed two per u32 word (weights only).
+    F16,
+    U32,
+}
+
+impl DType {
+    pub fn bytes(self, n: usize) -> u64 {
+        match self {
+            DType::F32 | DType::U32 => 4 * n as u64,
+            DType::F16 => 2 * n as u64,
+        }
+    }
+}
+
+const USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
+    .union(wgpu::BufferUsages::COPY_SRC)
+    .union(wgpu::BufferUsages::COPY_DST);
+
+/// Buffers are at least 16 bytes and a multiple of 16, so vec4 views of any tensor are valid.
+fn padded(bytes: u64) -> u64 {
+    bytes.max(16).div_ceil(16) * 16
+}
+
+/// Size classes: powers of two up to 1 MiB, then 1 MiB steps, so buffers are reused across
+/// slightly different sequence lengths without wasting much.
+fn bucket(bytes: u64) -> u64 {
+    let b = padded(bytes);
+    if b <= 1 << 20 {
+        b.next_power_of_two()
+    } else {
+        b.div_ceil(1 << 20) << 20
+    }
+}
+
+#[derive(Default)]
+pub(crate) struct BufferPool {
+    free: Mutex<HashMap<u64, Vec<wgpu::Buffer>>>,
+    total: Mutex<u64>,
+}
+
+impl BufferPool {
+    fn take(&self, device: &wgpu::Device, bytes: u64) -> wgpu::Buffer {
+        let size = bucket(bytes);
+        if let Some(b) = self.free.lock().unwrap_or_else(|p| p.into_inner()).get_mut(&size).and_then(Vec::pop) {
+            return b;
+        }
+        *self.total.lock().unwrap_or_else(|p| p.into_inner()) += size;
+        device.create_buffer(&wgpu::BufferDescriptor { label: Some("activation"), size, usage: USAGE, mapped_at_creation: false })
+    }
+    fn give(&self, buf: wgpu::Buffer) {
+        self.free.lock().unwrap_or_else(|p| p.into_inner()).entry(buf.size()).or_default().push(buf);
+    }
+    pub(crate) fn total_bytes(&self) -> u64 {
+        *self.total.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// Owns one buffer; pooled ones go back to the pool on drop. Recorded graphs keep their own
+/// clones of the raw buffer, so a buffer handed out again later in the same graph is only
+/// written after every earlier dispatch that reads it (dispatches run in recording order).
+pub(crate) struct Storage {
+    pub(crate) buffer: wgpu::Buffer,
+    pool: Option<Arc<BufferPool>>,
+}
+
+impl Drop for Storage {
+    fn drop(&mut self) {
+        if let Some(pool) = &self.pool {
+            pool.give(self.buffer.clone());
+        }
+    }
+}
+
+/// A tensor on the GPU: row-major `shape`, `dtype`, starting `offset` elements into its buffer.
+#[derive(Clone)]
+pub struct Tensor {
+    pub(crate) storage: Arc<Storage>,
+    pub shape: Vec<usize>,
+    pub dtype: DType,
+    /// Element offset into the buffer (views share the buffer of their parent).
+    pub offset: usize,
+}
+
+impl std::fmt::Debug for Tensor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Tensor({:?}, {:?}, +{})", self.shape, self.dtype, self.offset)
+    }
+}
+
+impl Tensor {
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+    pub fn buffer(&self) -> &wgpu::Buffer {
+        &self.storage.buffer
+    }
+    /// Size of the last dimension (1 for a scalar).
+    pub fn cols(&self) -> usize {
+        self.shape.last().copied().unwrap_or(1)
+    }
+    /// Product of all but the last dimension.
+    pub fn rows(&self) -> usize {
+        self.numel() / self.cols().max(1)
+    }
+    /// Same data, new shape (same element count).
+    pub fn reshape(&self, shape: &[usize]) -> Result<Tensor> {
+        if shape.iter().product::<usize>() != self.numel() {
+            return Err(Error::shape(format!("cannot reshape {:?} to {shape:?}", self.shape)));
+        }
+        Ok(Tensor { shape: shape.to_vec(), ..self.clone() })
+    }
+    /// Rows `start..start+len` of a tensor viewed as (rows, cols), without a copy.
+    pub fn rows_view(&self, start: usize, len: usize) -> Result<Tensor> {
+        if start + len > self.rows() {
+            return Err(Error::shape(format!("rows {start}..{} out of {:?}", start + len, self.shape)));
+        }
+        Ok(Tensor { shape: vec![len, self.cols()], offset: self.offset + start * self.cols(), ..self.clone() })
+    }
+}
+
+impl Gpu {
+    /// A pooled activation tensor (contents undefined).
+    pub fn alloc(&self, shape: &[usize], dtype: DType) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        let bytes = dtype.bytes(n);
+        self.check_size("activation", bytes)?;
+        if self.poison.load(std::sync::atomic::Ordering::Relaxed) {
+            let size = padded(bytes);
+            let nan = vec![0x7fc0_0000u32; (size / 4) as usize];
+            let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some("poisoned"), contents: bytemuck::cast_slice(&nan), usage: USAGE });
+            return Ok(Tensor { storage: Arc::new(Storage { buffer, pool: None }), shape: shape.to_vec(), dtype, offset: 0 });
+        }
+        let buffer = self.pool.take(&self.device, bytes);
+        Ok(Tensor { storage: Arc::new(Storage { buffer, pool: Some(self.pool.clone()) }), shape: shape.to_vec(), dtype, offset: 0 })
+    }
+
+    pub(crate) fn check_size(&self, name: &str, bytes: u64) -> Result<()> {
+        let limit = self.max_binding();
+        if bytes > limit {
+            return Err(Error::TooLarge { name: name.to_string(), bytes, limit });
+        }
+        Ok(())
+    }
+
+    /// Uploads raw bytes into a buffer of its own (never pooled, so an upload made while a graph
+    /// is being recorded can't land in a buffer that graph also writes).
+    pub fn upload_bytes(&self, name: &str, bytes: &[u8], shape: &[usize], dtype: DType) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        if dtype.bytes(n) != bytes.len() as u64 {
+            return Err(Error::shape(format!("`{name}`: {} bytes for shape {shape:?} {dtype:?}", bytes.len())));
+        }
+        self.check_size(name, bytes.len() as u64)?;
+        let mut data = bytes.to_vec();
+        data.resize(padded(bytes.len() as u64) as usize, 0);
+        let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(name), contents: &data, usage: USAGE });
+        Ok(Tensor { storage: Arc::new(Storage { buffer, pool: None }), shape: shape.to_vec(), dtype, offset: 0 })
+    }
+
+    pub fn upload_f32(&self, name: &str, data: &[f32], shape: &[usize]) -> Result<Tensor> {
+        self.upload_bytes(name, bytemuck::cast_slice(data), shape, DType::F32)
+    }
+
+    pub fn upload_u32(&self, name: &str, data: &[u32], shape: &[usize]) -> Result<Tensor> {
+        self.upload_bytes(name, bytemuck::cast_slice(data), shape, DType::U32)
+    }
+
+    /// Reads a tensor back (one submit + wait). Inside a forward, prefer [`super::Graph::read`].
+    pub fn read_f32(self: &Arc<Self>, t: &Tensor) -> Result<Vec<f32>> {
+        let mut g = self.graph();
+        let h = g.read(t);
+        let out = g.submit()?;
+        Ok(out.f32(h))
+    }
+
+    pub fn read_u32(self: &Arc<Self>, t: &Tensor) -> Result<Vec<u32>> {
+        let mut g = self.graph();
+        let h = g.read(t);
+        let out = g.submit()?;
+        Ok(out.u32(h))
+    }
+
+    /// Fills a tensor with a constant bit pattern (tests fill outputs with NaN this way).
+    pub fn fill_bits(&self, t: &Tensor, word: u32) {
+        let n = (t.dtype.bytes(t.numel()) / 4) as usize;
+        let data = vec![word; n];
+        self.queue.write_buffer(t.buffer(), (t.offset * 4) as u64, bytemuck::cast_slice(&data));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn buckets_round_up() {
+        assert_eq!(bucket(1), 16);
+        assert_eq!(bucket(17), 32);
+        assert_eq!(bucket(1000), 1024);
+        assert_eq!(bucket((1 << 20) + 1), 2 << 20);
+    }
+}

@@ -1,0 +1,13 @@
+//! moto: the Moto robot-learning models (latent motion tokenizer, Moto-GPT, fine-tuned policy)
+//! on any GPU through hand-written WGSL compute shaders.
+//!
+//! Layers, each using only those below it: [`gpu`] runtime → [`ops`] kernels → nn blocks →
+//! models → pipelines → cli.
+
+pub mod bench;
+pub mod error;
+pub mod gpu;
+pub mod ops;
+
+pub use error::{Error, Result};
+pub use gpu::{Gpu, GpuOptions, Graph, Tensor};

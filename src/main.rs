@@ -1,0 +1,117 @@
+//! `moto` command line.
+
+use clap::{Parser, Subcommand};
+use moto::gpu::{describe_adapter, Gpu, GpuOptions};
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "moto", version, about = "Moto robot-learning models on any GPU (wgpu + WGSL)")]
+struct Cli {
+    /// Adapter to use: backend (vulkan, metal, dx12, gl), type (discrete, integrated, cpu) and/or a
+    /// name substring, joined by ':' (e.g. `vulkan:llvmpipe`). Default: the best one present.
+    #[arg(long, global = true, env = "MOTO_ADAPTER")]
+    adapter: Option<String>,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Print the adapter in use, every adapter present, limits and optional features.
+    Info,
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchWhat,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchWhat {
+    /// Matmul at the Moto shapes, LayerNorm, attention; ms, GFLOP/s and share of FMA peak.
+    Kernels {
+        /// One JSON object per line instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Skip the 2048³ matmul.
+        #[arg(long)]
+        quick: bool,
+    },
+}
+
+fn open(cli: &Cli) -> moto::Result<std::sync::Arc<Gpu>> {
+    let gpu = Gpu::new(&GpuOptions { adapter: cli.adapter.clone(), ..Default::default() })?;
+    eprintln!("adapter: {}", describe_adapter(&gpu.info));
+    Ok(gpu)
+}
+
+fn info(cli: &Cli) -> moto::Result<()> {
+    let all = pollster::block_on(moto::gpu::list_adapters());
+    println!("adapters present:");
+    for a in &all {
+        println!("  {}", describe_adapter(&a.get_info()));
+    }
+    let gpu = open(cli)?;
+    let i = &gpu.info;
+    println!("in use: {}", i.name);
+    println!("  backend      {:?}", i.backend);
+    println!("  device type  {:?}", i.device_type);
+    println!("  driver       {} {}", i.driver, i.driver_info);
+    println!("  subgroups    {}..{} lanes", i.subgroup_min_size, i.subgroup_max_size);
+    let l = &gpu.limits;
+    println!("limits:");
+    println!("  max_buffer_size                   {}", l.max_buffer_size);
+    println!("  max_storage_buffer_binding_size   {}", l.max_storage_buffer_binding_size);
+    println!("  max_storage_buffers_per_stage     {}", l.max_storage_buffers_per_shader_stage);
+    println!("  max_compute_workgroup_storage     {}", l.max_compute_workgroup_storage_size);
+    println!("  max_compute_invocations_per_wg    {}", l.max_compute_invocations_per_workgroup);
+    println!("  max_compute_workgroups_per_dim    {}", l.max_compute_workgroups_per_dimension);
+    let c = &gpu.caps;
+    println!("optional features in use (MOTO_NO_F16 / MOTO_NO_SUBGROUP / MOTO_NO_TIMESTAMP switch them off):");
+    println!("  SHADER_F16       {}", if c.f16 { "yes" } else { "no" });
+    println!(
+        "  SUBGROUP         {}",
+        match c.subgroup {
+            Some(s) => format!("yes (fixed size {s}: subgroup matmul)"),
+            None => "no (portable matmul)".into(),
+        }
+    );
+    println!("  TIMESTAMP_QUERY  {}", if c.timestamp { "yes" } else { "no" });
+    Ok(())
+}
+
+fn run(cli: &Cli) -> moto::Result<()> {
+    match &cli.cmd {
+        Cmd::Info => info(cli),
+        Cmd::Bench { what: BenchWhat::Kernels { json, quick } } => {
+            let gpu = open(cli)?;
+            if !json {
+                println!("kernel benchmarks on {}", gpu.adapter_name());
+            }
+            moto::bench::kernels(&gpu, *quick, |r| {
+                if *json {
+                    println!("{}", serde_json::to_string(r).unwrap_or_default());
+                } else {
+                    println!("{}", moto::bench::format_row(r));
+                }
+            })?;
+            Ok(())
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    // Mesa's window-system probing complains on headless machines without it; set before any
+    // thread exists.
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
+    }
+    let cli = Cli::parse();
+    match run(&cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,230 @@
+//! Fused multi-head attention (see shaders/attention.wgsl) and the T5 relative-position buckets.
+
+use super::{groups, params, u32_of};
+use crate::error::{Error, Result};
+use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
+
+const SOURCE: &str = include_str!("../../shaders/attention.wgsl");
+const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
+
+/// Source with the private head-dim arrays sized `maxd`.
+pub fn source(maxd: u32) -> String {
+    SOURCE.replace("const MAXD: u32 = 64u;", &format!("const MAXD: u32 = {maxd}u;"))
+}
+
+fn leaked(maxd: u32) -> &'static str {
+    use std::collections::HashMap;
+    use std::sync::{Mutex, OnceLock};
+    static CACHE: OnceLock<Mutex<HashMap<u32, &'static str>>> = OnceLock::new();
+    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+    *m.entry(maxd).or_insert_with(|| Box::leak(source(maxd).into_boxed_str()))
+}
+
+/// Rows of Q, K, V or O inside a tensor: element `off` (relative to the tensor's own offset),
+/// row stride `ld`, batch stride `bs`; head h reads channels h·d..h·d+d.
+#[derive(Clone, Copy, Debug)]
+pub struct View<'a> {
+    pub t: &'a Tensor,
+    pub off: usize,
+    pub ld: usize,
+    pub bs: usize,
+}
+
+impl<'a> View<'a> {
+    /// A contiguous (B, N, H·d) tensor.
+    pub fn of(t: &'a Tensor, n: usize) -> Self {
+        View { t, off: 0, ld: t.cols(), bs: n * t.cols() }
+    }
+}
+
+/// Mask buffer rows: (B?, Nq, Nk) with row stride `ld` and batch stride `bs` (0 = shared).
+#[derive(Clone, Copy, Debug)]
+pub enum Mask<'a> {
+    /// f32 values added to the scores (−inf or ≤ −1e4 block).
+    Additive { t: &'a Tensor, ld: usize, bs: usize },
+    /// u32, 0 = blocked, anything else = may attend.
+    Keep { t: &'a Tensor, ld: usize, bs: usize },
+}
+
+/// T5 relative-position bias: table (buckets, heads) followed by a bucket LUT for k − q.
+pub struct RelBias {
+    pub t: Tensor,
+    pub buckets: usize,
+    pub heads: usize,
+    /// LUT index of k − q = 0.
+    pub center: usize,
+}
+
+/// T5 `_relative_position_bucket` evaluated in f32 as torch does.
+pub fn t5_bucket(rel: i64, num_buckets: usize, max_distance: usize, bidirectional: bool) -> usize {
+    let mut nb = num_buckets as i64;
+    let mut bucket = 0i64;
+    let mut r = rel;
+    if bidirectional {
+        nb /= 2;
+        if r > 0 {
+            bucket += nb;
+        }
+        r = r.abs();
+    } else {
+        r = (-r).max(0);
+    }
+    let max_exact = nb / 2;
+    if r < max_exact {
+        return (bucket + r) as usize;
+    }
+    let ratio = (r as f32 / max_exact as f32).ln() / ((max_distance as f64 / max_exact as f64).ln() as f32) * (nb - max_exact) as f32;
+    let large = (max_exact + ratio as i64).min(nb - 1);
+    (bucket + large) as usize
+}
+
+impl RelBias {
+    /// Uploads `table` ((buckets, heads) row-major, i.e. `relative_attention_bias.weight`) with a
+    /// bucket LUT covering queries 0..nq and keys 0..nk.
+    pub fn t5(gpu: &Gpu, table: &[f32], buckets: usize, heads: usize, max_distance: usize, nq: usize, nk: usize, bidirectional: bool) -> Result<Self> {
+        if table.len() != buckets * heads {
+            return Err(Error::shape(format!("relative bias table has {} values, expected {buckets}x{heads}", table.len())));
+        }
+        let center = nq.saturating_sub(1);
+        let mut data = table.to_vec();
+        for idx in 0..(nq + nk).saturating_sub(1) {
+            let rel = idx as i64 - center as i64;
+            data.push(f32::from_bits(t5_bucket(rel, buckets, max_distance, bidirectional) as u32));
+        }
+        let n = data.len();
+        Ok(RelBias { t: gpu.upload_f32("t5.relative_bias", &data, &[n])?, buckets, heads, center })
+    }
+}
+
+pub struct Attention<'a> {
+    pub q: View<'a>,
+    pub k: View<'a>,
+    pub v: View<'a>,
+    pub nq: usize,
+    pub nk: usize,
+    pub heads: usize,
+    pub head_dim: usize,
+    pub batch: usize,
+    pub scale: f32,
+    /// Causal masking: query i sees key j iff j ≤ i + offset (offset = position of query 0).
+    pub causal: Option<i32>,
+    pub mask: Option<Mask<'a>>,
+    /// Key keep-vector (B, Nk) u32 with batch stride.
+    pub key_keep: Option<(&'a Tensor, usize)>,
+    pub rel: Option<&'a RelBias>,
+}
+
+impl<'a> Attention<'a> {
+    /// Plain attention over contiguous Q, K, V of shape (B, N, H·d).
+    pub fn new(q: &'a Tensor, k: &'a Tensor, v: &'a Tensor, batch: usize, heads: usize, scale: f32) -> Self {
+        let nq = q.rows() / batch.max(1);
+        let nk = k.rows() / batch.max(1);
+        Attention {
+            q: View::of(q, nq),
+            k: View::of(k, nk),
+            v: View::of(v, nk),
+            nq,
+            nk,
+            heads,
+            head_dim: q.cols() / heads.max(1),
+            batch,
+            scale,
+            causal: None,
+            mask: None,
+            key_keep: None,
+            rel: None,
+        }
+    }
+}
+
+/// Writes O (B, Nq, H·d) into `o` viewed by `ov`.
+pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
+    let d = a.head_dim;
+    if d == 0 || a.heads == 0 || a.nk == 0 {
+        return Err(Error::shape("attention: empty heads or keys"));
+    }
+    let maxd = if d <= 64 { 64 } else if d <= 128 { 128 } else if d <= 256 { 256 } else {
+        return Err(Error::shape(format!("attention: head dim {d} > 256 is not supported")));
+    };
+    let (mask_kind, mt, m_ld, m_bs) = match a.mask {
+        None => (0u32, None, 0, 0),
+        Some(Mask::Additive { t, ld, bs }) => (1, Some(t), ld, bs),
+        Some(Mask::Keep { t, ld, bs }) => (2, Some(t), ld, bs),
+    };
+    let words: Vec<u32> = vec![
+        u32_of(a.nq, "Nq")?,
+        u32_of(a.nk, "Nk")?,
+        d as u32,
+        a.heads as u32,
+        u32_of(a.q.t.offset + a.q.off, "offset")?,
+        a.q.ld as u32,
+        a.q.bs as u32,
+        u32_of(a.k.t.offset + a.k.off, "offset")?,
+        a.k.ld as u32,
+        a.k.bs as u32,
+        u32_of(a.v.t.offset + a.v.off, "offset")?,
+        a.v.ld as u32,
+        a.v.bs as u32,
+        u32_of(ov.t.offset + ov.off, "offset")?,
+        ov.ld as u32,
+        ov.bs as u32,
+        a.scale.to_bits(),
+        a.causal.unwrap_or(0) as u32,
+        mt.map_or(0, |t| t.offset as u32),
+        m_ld as u32,
+        m_bs as u32,
+        a.key_keep.map_or(0, |(t, _)| t.offset as u32),
+        a.key_keep.map_or(0, |(_, bs)| bs as u32),
+        a.rel.map_or(0, |r| r.buckets as u32),
+        a.rel.map_or(0, |r| (r.t.offset + r.buckets * r.heads) as u32),
+        a.rel.map_or(0, |r| r.center as u32),
+    ];
+    if let Some(r) = a.rel {
+        if r.heads != a.heads || a.nq > r.center + 1 || r.t.numel() < r.buckets * r.heads + r.center + a.nk {
+            return Err(Error::shape("attention: relative bias LUT does not cover these lengths"));
+        }
+    }
+    let consts: [(&'static str, f64); 4] = [
+        ("CAUSAL", a.causal.is_some() as u32 as f64),
+        ("MASK", mask_kind as f64),
+        ("PAD", a.key_keep.is_some() as u32 as f64),
+        ("REL", a.rel.is_some() as u32 as f64),
+    ];
+    let binds = [
+        Binding::T(a.q.t),
+        Binding::T(a.k.t),
+        Binding::T(a.v.t),
+        mt.map_or(Binding::None, Binding::T),
+        a.key_keep.map_or(Binding::None, |(t, _)| Binding::T(t)),
+        a.rel.map_or(Binding::None, |r| Binding::T(&r.t)),
+        Binding::T(ov.t),
+    ];
+    let kd = KernelDesc { name: "attention", source: leaked(maxd), entry: "main", bindings: BINDINGS };
+    g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, 64), a.heads as u32, a.batch as u32])
+}
+
+/// O (B, Nq, H·d) as a new tensor.
+pub fn attention(g: &mut Graph, a: &Attention) -> Result<Tensor> {
+    let width = a.heads * a.head_dim;
+    let o = g.gpu.alloc(&[a.batch, a.nq, width], DType::F32)?;
+    attention_into(g, a, View { t: &o, off: 0, ld: width, bs: a.nq * width })?;
+    Ok(o)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::t5_bucket;
+
+    #[test]
+    fn t5_buckets_match_torch_table() {
+        // (relative position, bucket) from torch, moto-architecture.md §5.2.
+        let table: &[(i64, usize)] = &[
+            (0, 0), (1, 17), (7, 23), (8, 24), (11, 24), (12, 25), (15, 25), (16, 26), (22, 26), (23, 27), (31, 27),
+            (32, 28), (45, 28), (46, 29), (63, 29), (64, 30), (-1, 1), (-7, 7), (-8, 8), (-11, 8), (-12, 9), (-15, 9),
+            (-16, 10), (-22, 10), (-23, 11), (-31, 11), (-32, 12), (-45, 12), (-46, 13), (-63, 13), (-64, 14),
+        ];
+        for &(r, b) in table {
+            assert_eq!(t5_bucket(r, 32, 128, true), b, "relative position {r}");
+        }
+    }
+}

@@ -1,0 +1,30 @@
+//! Embedding gather: ids → rows of a table.
+
+use super::{groups, params, u32_of};
+use crate::error::{Error, Result};
+use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
+
+pub const SOURCE: &str = include_str!("../../shaders/embed.wgsl");
+const KERNEL: KernelDesc = KernelDesc { name: "embed", source: SOURCE, entry: "main", bindings: &[BindKind::Read, BindKind::Read, BindKind::ReadWrite] };
+
+/// Checks host ids against the table size before anything is dispatched.
+pub fn check_ids(ids: &[u32], vocab: usize, what: &str) -> Result<()> {
+    if let Some((i, &bad)) = ids.iter().enumerate().find(|(_, &id)| id as usize >= vocab) {
+        return Err(Error::input(format!("{what}: id {bad} at position {i} is out of range (valid 0..{})", vocab.saturating_sub(1))));
+    }
+    Ok(())
+}
+
+/// out (n, d) = table[ids]. `ids` is a u32 tensor on the GPU (host ids: check with [`check_ids`]).
+pub fn gather(g: &mut Graph, table: &Tensor, ids: &Tensor) -> Result<Tensor> {
+    if table.shape.len() != 2 || ids.dtype != DType::U32 {
+        return Err(Error::shape(format!("gather: table {:?}, ids {:?}", table.shape, ids.shape)));
+    }
+    let (vocab, d) = (table.shape[0], table.shape[1]);
+    let n = ids.numel();
+    let out = g.gpu.alloc(&[n, d], DType::F32)?;
+    let words = [u32_of(n, "ids")?, d as u32, vocab as u32, table.offset as u32, ids.offset as u32, 0, d as u32];
+    let binds = [Binding::T(table), Binding::T(ids), Binding::T(&out)];
+    g.dispatch(&KERNEL, &[], &[], &binds, &params(&words), [groups(d, 64), n.min(65535) as u32, n.div_ceil(65535) as u32])?;
+    Ok(out)
+}

@@ -1,0 +1,259 @@
+//! Matmul with fused epilogue: Y = act(X·W + b) + R. Weights are packed once at load into
+//! (Kp, Np) row-major f32 (K, N rounded up to 4, zero padded), from either the PyTorch Linear
+//! layout (N, K) or the HF Conv1D layout (K, N), so one kernel serves both.
+
+use super::{groups, params, u32_of, COMMON};
+use crate::error::{Error, Result};
+use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
+
+const PORTABLE: &str = include_str!("../../shaders/matmul.wgsl");
+const SUBGROUP: &str = include_str!("../../shaders/matmul_sg.wgsl");
+const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
+
+/// Epilogue activation, applied after the bias and before the residual add.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Act {
+    None = 0,
+    /// Exact GELU, 0.5·x·(1 + erf(x/√2)) (HF "gelu").
+    Gelu = 1,
+    /// GELU, tanh approximation (HF "gelu_new").
+    GeluTanh = 2,
+    Relu = 3,
+    Tanh = 4,
+}
+
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Epilogue<'a> {
+    pub act: Option<Act>,
+    /// Added after the activation; same shape as Y.
+    pub residual: Option<&'a Tensor>,
+}
+
+/// Layout of a weight as stored in a checkpoint.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WeightLayout {
+    /// PyTorch `nn.Linear`: (out N, in K), y = x·Wᵀ.
+    OutIn,
+    /// HF `Conv1D`: (in K, out N), y = x·W.
+    InOut,
+}
+
+/// A weight packed for the matmul kernels: b is (Kp, Np) f32, bias (Np) f32.
+#[derive(Debug)]
+pub struct PackedWeight {
+    pub b: Tensor,
+    pub bias: Option<Tensor>,
+    pub k: usize,
+    pub n: usize,
+}
+
+fn pad4(n: usize) -> usize {
+    n.div_ceil(4) * 4
+}
+
+/// Packs `w` (shape given by `layout`, K inputs, N outputs) into (Kp, Np) on the host.
+pub fn pack_host(w: &[f32], k: usize, n: usize, layout: WeightLayout) -> Result<Vec<f32>> {
+    if w.len() != k * n {
+        return Err(Error::shape(format!("weight has {} values, expected {k}x{n}", w.len())));
+    }
+    let (kp, np) = (pad4(k), pad4(n));
+    let mut out = vec![0f32; kp * np];
+    for kk in 0..k {
+        for nn in 0..n {
+            out[kk * np + nn] = match layout {
+                WeightLayout::OutIn => w[nn * k + kk],
+                WeightLayout::InOut => w[kk * n + nn],
+            };
+        }
+    }
+    Ok(out)
+}
+
+impl PackedWeight {
+    /// Uploads a weight (K inputs, N outputs, in `layout`) and an optional bias (N).
+    pub fn new(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>) -> Result<Self> {
+        let packed = pack_host(w, k, n, layout)?;
+        let b = gpu.upload_f32(name, &packed, &[pad4(k), pad4(n)])?;
+        let bias = match bias {
+            Some(bv) => {
+                if bv.len() != n {
+                    return Err(Error::shape(format!("bias of `{name}` has {} values, expected {n}", bv.len())));
+                }
+                let mut p = bv.to_vec();
+                p.resize(pad4(n), 0.0);
+                Some(gpu.upload_f32(&format!("{name}.bias"), &p, &[pad4(n)])?)
+            }
+            None => None,
+        };
+        Ok(PackedWeight { b, bias, k, n })
+    }
+}
+
+/// Which kernel variant to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Variant {
+    /// Subgroup kernel when the adapter has a fixed subgroup size and M is not tiny.
+    Auto,
+    /// Portable kernel with TM rows per invocation (1, 2, 4 or 8).
+    Portable(u32),
+    Subgroup,
+}
+
+pub fn portable_source(tm: u32) -> String {
+    format!("{COMMON}\n{}", PORTABLE.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;")))
+}
+
+/// Rows of X each lane loads for subgroup size `sg` (TM = sg·rpl rows per subgroup).
+fn rows_per_lane(sg: u32) -> u32 {
+    (32 / sg).max(1)
+}
+
+pub fn subgroup_source(sg: u32) -> String {
+    let rpl = rows_per_lane(sg);
+    let load: String = (0..rpl).map(|i| format!("let a{i} = load_x(xb, my_row + {i}u, k4);\n        ")).collect();
+    let mut fma = String::new();
+    for j in 0..sg {
+        for i in 0..rpl {
+            let r = j * rpl + i;
+            fma.push_str(&format!(
+                "{{ let a = subgroupBroadcast(a{i}, {j}u); acc[{r}] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[{r}])))); }}\n        "
+            ));
+        }
+    }
+    let src = SUBGROUP
+        .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
+        .replace("const RPL: u32 = 4u;", &format!("const RPL: u32 = {rpl}u;"))
+        .replace("//@LOAD", &load)
+        .replace("//@FMA", &fma);
+    format!("{COMMON}\n{src}")
+}
+
+/// Full description of one matmul dispatch over `batch` independent problems.
+pub struct MatmulArgs<'a> {
+    pub x: &'a Tensor,
+    pub w: &'a PackedWeight,
+    pub y: &'a Tensor,
+    pub m: usize,
+    pub batch: usize,
+    /// Row stride of X and Y (elements); batch strides of X, B (in f32), Y.
+    pub ldx: usize,
+    pub ldy: usize,
+    pub sx: usize,
+    pub sb: usize,
+    pub sy: usize,
+    pub epi: Epilogue<'a>,
+    pub variant: Variant,
+}
+
+/// Records Y = act(X·W + b) + R for `args`.
+pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
+    let (k, n) = (a.w.k, a.w.n);
+    let np4 = pad4(n) / 4;
+    if a.sb % 4 != 0 || a.w.b.offset % 4 != 0 {
+        return Err(Error::shape("packed weight offsets must be multiples of 4"));
+    }
+    let sg = g.gpu.caps.subgroup;
+    let variant = match a.variant {
+        Variant::Auto => match sg {
+            Some(_) if a.m > 8 => Variant::Subgroup,
+            _ => Variant::Portable(match a.m {
+                0..=1 => 1,
+                2 => 2,
+                3..=4 => 4,
+                _ => 8,
+            }),
+        },
+        v => v,
+    };
+    let (ldr, r_off, sr) = match a.epi.residual {
+        Some(r) => (a.ldy, r.offset, a.sy),
+        None => (0, 0, 0),
+    };
+    let words = [
+        u32_of(a.m, "M")?,
+        u32_of(k, "K")?,
+        u32_of(n, "N")?,
+        u32_of(np4, "N/4")?,
+        u32_of(a.sx, "batch stride")?,
+        u32_of(a.sb / 4, "batch stride")?,
+        u32_of(a.sy, "batch stride")?,
+        u32_of(sr, "batch stride")?,
+        u32_of(a.x.offset, "offset")?,
+        u32_of(a.w.b.offset / 4, "offset")?,
+        u32_of(a.y.offset, "offset")?,
+        u32_of(r_off, "offset")?,
+        u32_of(a.ldx, "row stride")?,
+        u32_of(a.ldy, "row stride")?,
+        u32_of(ldr, "row stride")?,
+        a.w.bias.as_ref().map_or(0, |b| (b.offset / 4) as u32),
+    ];
+    let xvec = k % 4 == 0 && a.ldx % 4 == 0 && a.x.offset % 4 == 0 && (a.batch <= 1 || a.sx % 4 == 0);
+    let consts: [(&'static str, f64); 4] = [
+        ("ACT", a.epi.act.unwrap_or(Act::None) as u32 as f64),
+        ("HAS_BIAS", a.w.bias.is_some() as u32 as f64),
+        ("HAS_RES", a.epi.residual.is_some() as u32 as f64),
+        ("XVEC", xvec as u32 as f64),
+    ];
+    let bias = a.w.bias.as_ref().map_or(Binding::None, Binding::T);
+    let res = a.epi.residual.map_or(Binding::None, Binding::T);
+    let binds = [Binding::T(a.x), Binding::T(a.x), Binding::T(&a.w.b), bias, res, Binding::T(a.y)];
+    match variant {
+        Variant::Subgroup => {
+            let sg = sg.ok_or_else(|| Error::Gpu("subgroup matmul needs a fixed subgroup size".into()))?;
+            let tm = (sg * rows_per_lane(sg)) as usize;
+            let kd = KernelDesc { name: "matmul_sg", source: leak_source(sg), entry: "main", bindings: BINDINGS };
+            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm), a.batch as u32])
+        }
+        Variant::Portable(tm) => {
+            let kd = KernelDesc { name: "matmul", source: leak_portable(tm)?, entry: "main", bindings: BINDINGS };
+            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32])
+        }
+        Variant::Auto => unreachable!("resolved above"),
+    }
+}
+
+/// Generated sources live for the whole program (one per subgroup size / row tile), so the
+/// pipeline cache can hold `&'static str` like every other kernel.
+fn leak_source(sg: u32) -> &'static str {
+    use std::collections::HashMap;
+    use std::sync::{Mutex, OnceLock};
+    static CACHE: OnceLock<Mutex<HashMap<u32, &'static str>>> = OnceLock::new();
+    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+    *m.entry(sg).or_insert_with(|| Box::leak(subgroup_source(sg).into_boxed_str()))
+}
+
+fn leak_portable(tm: u32) -> Result<&'static str> {
+    use std::collections::HashMap;
+    use std::sync::{Mutex, OnceLock};
+    if ![1, 2, 4, 8].contains(&tm) {
+        return Err(Error::shape(format!("portable matmul row tile must be 1, 2, 4 or 8, got {tm}")));
+    }
+    static CACHE: OnceLock<Mutex<HashMap<u32, &'static str>>> = OnceLock::new();
+    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+    Ok(*m.entry(tm).or_insert_with(|| Box::leak(portable_source(tm).into_boxed_str())))
+}
+
+/// Y (.., N) = act(X (.., K)·W + b) + R, X contiguous; returns a new pooled tensor.
+pub fn matmul(g: &mut Graph, x: &Tensor, w: &PackedWeight, epi: Epilogue) -> Result<Tensor> {
+    matmul_variant(g, x, w, epi, Variant::Auto)
+}
+
+pub fn matmul_variant(g: &mut Graph, x: &Tensor, w: &PackedWeight, epi: Epilogue, variant: Variant) -> Result<Tensor> {
+    if x.dtype != DType::F32 || x.cols() != w.k {
+        return Err(Error::shape(format!("matmul: X {:?} does not match weight K = {}", x.shape, w.k)));
+    }
+    let m = x.rows();
+    let mut shape = x.shape.clone();
+    *shape.last_mut().unwrap_or(&mut 0) = w.n;
+    if shape.is_empty() {
+        shape = vec![w.n];
+    }
+    if let Some(r) = epi.residual {
+        if r.shape != shape {
+            return Err(Error::shape(format!("matmul: residual {:?} does not match output {shape:?}", r.shape)));
+        }
+    }
+    let y = g.gpu.alloc(&shape, DType::F32)?;
+    record(g, &MatmulArgs { x, w, y: &y, m, batch: 1, ldx: w.k, ldy: w.n, sx: 0, sb: 0, sy: 0, epi, variant })?;
+    Ok(y)
+}

@@ -1,0 +1,52 @@
+//! Kernels: one WGSL file per kernel family in `shaders/`, a thin dispatcher here that records it
+//! into a [`Graph`](crate::gpu::Graph), and a CPU reference (f64 accumulation) in [`reference`].
+
+pub mod attention;
+pub mod elementwise;
+pub mod embed;
+pub mod matmul;
+pub mod norm;
+pub mod patch;
+pub mod reference;
+pub mod resize;
+pub mod softmax;
+pub mod vq;
+
+pub use matmul::{matmul, Act, Epilogue, PackedWeight, WeightLayout};
+
+/// Shared WGSL helpers (erf, activations) prepended to kernels that use them.
+pub(crate) const COMMON: &str = include_str!("../../shaders/common.wgsl");
+
+/// Every shader source with the helpers it needs, for validation (tests/shaders.rs) and docs.
+pub fn all_shader_sources() -> Vec<(&'static str, String)> {
+    vec![
+        ("matmul.wgsl", matmul::portable_source(8)),
+        ("matmul_sg.wgsl", matmul::subgroup_source(8)),
+        ("matmul_sg.wgsl (subgroup 32)", matmul::subgroup_source(32)),
+        ("norm.wgsl", norm::SOURCE.to_string()),
+        ("attention.wgsl (head dim 128)", attention::source(128)),
+        ("attention.wgsl", attention::source(64)),
+        ("softmax.wgsl", softmax::SOURCE.to_string()),
+        ("embed.wgsl", embed::SOURCE.to_string()),
+        ("elementwise.wgsl", elementwise::SOURCE.to_string()),
+        ("copy.wgsl", elementwise::COPY_SOURCE.to_string()),
+        ("patch.wgsl", patch::SOURCE.to_string()),
+        ("vq.wgsl", vq::SOURCE.to_string()),
+    ]
+}
+
+/// Packs `u32` parameters into a uniform block (16-byte multiple).
+pub(crate) fn params(words: &[u32]) -> Vec<u8> {
+    let mut v: Vec<u32> = words.to_vec();
+    v.resize(words.len().div_ceil(4) * 4, 0);
+    bytemuck::cast_slice(&v).to_vec()
+}
+
+/// Workgroups needed to cover `n` items at `per` items each.
+pub(crate) fn groups(n: usize, per: usize) -> u32 {
+    n.div_ceil(per) as u32
+}
+
+pub(crate) fn u32_of(n: usize, what: &str) -> crate::Result<u32> {
+    u32::try_from(n).map_err(|_| crate::Error::shape(format!("{what} = {n} does not fit in u32")))
+}

@@ -1,0 +1,348 @@
+//! Every kernel against its CPU f64 reference on fresh random inputs of awkward sizes, with
+//! outputs NaN-poisoned before the dispatch (tests/common: `gpu()`).
+
+mod common;
+use common::*;
+use moto::gpu::DType;
+use moto::ops::attention::{self, Attention, Mask, RelBias, View};
+use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout};
+use moto::ops::{elementwise, embed, norm, patch, reference, softmax, vq};
+use moto::Error;
+
+const ACTS: [Act; 5] = [Act::None, Act::Gelu, Act::GeluTanh, Act::Relu, Act::Tanh];
+
+fn variants() -> Vec<Variant> {
+    let mut v = vec![Variant::Portable(1), Variant::Portable(2), Variant::Portable(4), Variant::Portable(8)];
+    if gpu().caps.subgroup.is_some() {
+        v.push(Variant::Subgroup);
+    }
+    v
+}
+
+#[test]
+fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
+    let gpu = gpu();
+    let shapes = [(1, 17, 5), (17, 33, 29), (197, 64, 71), (40, 130, 9), (3, 8, 4), (33, 1, 7)];
+    let mut seed = 0;
+    for &(m, k, n) in &shapes {
+        for layout in [WeightLayout::OutIn, WeightLayout::InOut] {
+            for (ai, &act) in ACTS.iter().enumerate() {
+                seed += 1;
+                let x = rand_vec(m * k, seed);
+                let w = rand_vec(k * n, seed + 100);
+                let b = rand_vec(n, seed + 200);
+                let r = rand_vec(m * n, seed + 300);
+                let with_bias = ai % 2 == 0;
+                let with_res = ai % 3 == 1;
+                let want = reference::matmul(&x, &w, with_bias.then_some(&b[..]), with_res.then_some(&r[..]), m, k, n, layout, act);
+                let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
+                let pw = PackedWeight::new(&gpu, "w", &w, k, n, layout, with_bias.then_some(&b[..])).unwrap();
+                let rt = gpu.upload_f32("r", &r, &[m, n]).unwrap();
+                for v in variants() {
+                    let mut g = gpu.graph();
+                    let epi = Epilogue { act: Some(act), residual: with_res.then_some(&rt) };
+                    let y = matmul::matmul_variant(&mut g, &xt, &pw, epi, v).unwrap();
+                    let h = g.read(&y);
+                    let got = g.submit().unwrap().f32(h);
+                    assert_close(&format!("matmul {m}x{k}x{n} {layout:?} {act:?} bias={with_bias} res={with_res} {v:?}"), &got, &want, 1e-5);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn matmul_batched_with_strides() {
+    let gpu = gpu();
+    let (batch, m, k, n) = (3, 19, 24, 13);
+    let x = rand_vec(batch * m * k, 7);
+    let ws: Vec<Vec<f32>> = (0..batch).map(|i| rand_vec(k * n, 70 + i as u64)).collect();
+    // Stack the packed weights of each batch element: (batch, Kp, Np).
+    let packed: Vec<f32> = ws.iter().flat_map(|w| matmul::pack_host(w, k, n, WeightLayout::OutIn).unwrap()).collect();
+    let (kp, np) = (24, 16);
+    let bt = gpu.upload_f32("b", &packed, &[batch * kp, np]).unwrap();
+    let pw = PackedWeight { b: bt, bias: None, k, n };
+    let xt = gpu.upload_f32("x", &x, &[batch * m, k]).unwrap();
+    for v in variants() {
+        let y = gpu.alloc(&[batch * m, n], DType::F32).unwrap();
+        let mut g = gpu.graph();
+        matmul::record(&mut g, &MatmulArgs { x: &xt, w: &pw, y: &y, m, batch, ldx: k, ldy: n, sx: m * k, sb: kp * np, sy: m * n, epi: Epilogue::default(), variant: v }).unwrap();
+        let h = g.read(&y);
+        let got = g.submit().unwrap().f32(h);
+        let want: Vec<f32> = (0..batch).flat_map(|i| reference::matmul(&x[i * m * k..(i + 1) * m * k], &ws[i], None, None, m, k, n, WeightLayout::OutIn, Act::None)).collect();
+        assert_close(&format!("batched matmul {v:?}"), &got, &want, 1e-5);
+    }
+}
+
+#[test]
+fn gelu_erf_is_accurate_to_1e7() {
+    let gpu = gpu();
+    let xs: Vec<f32> = (0..4001).map(|i| -10.0 + i as f32 * 0.005).collect();
+    let n = xs.len();
+    let xt = gpu.upload_f32("x", &xs, &[n, 1]).unwrap();
+    let one = PackedWeight::new(&gpu, "one", &[1.0], 1, 1, WeightLayout::OutIn, None).unwrap();
+    let mut g = gpu.graph();
+    let y = matmul::matmul(&mut g, &xt, &one, Epilogue { act: Some(Act::Gelu), residual: None }).unwrap();
+    let h = g.read(&y);
+    let got = g.submit().unwrap().f32(h);
+    let mut worst = 0f64;
+    for (&x, &yv) in xs.iter().zip(&got) {
+        let want = reference::activate(x as f64, Act::Gelu);
+        // erf error ≤ 1e-7 gives ≤ 0.5·|x|·1e-7 in GELU, plus f32 rounding of the result.
+        let tol = 0.5 * (x.abs() as f64) * 1e-7 + want.abs() * 2.4e-7 + 1e-12;
+        let err = (yv as f64 - want).abs();
+        worst = worst.max(err / tol);
+        assert!(err <= tol, "gelu({x}) = {yv}, want {want}");
+    }
+    eprintln!("gelu: worst error / tolerance = {worst:.3}");
+}
+
+#[test]
+fn layer_norm_and_rms_norm_match_reference() {
+    let gpu = gpu();
+    for &(rows, d, eps) in &[(7, 1000, 1e-12f32), (197, 37, 1e-5), (1, 3, 1e-6), (65, 64, 1e-12)] {
+        // Offset the values so a one-pass E[x²]−E[x]² variance would lose precision.
+        let x: Vec<f32> = rand_vec(rows * d, d as u64).iter().map(|v| v + 30.0).collect();
+        let gm: Vec<f32> = rand_vec(d, 1).iter().map(|v| 1.0 + 0.1 * v).collect();
+        let bt = rand_vec(d, 2);
+        let xt = gpu.upload_f32("x", &x, &[rows, d]).unwrap();
+        let gt = gpu.upload_f32("g", &gm, &[d]).unwrap();
+        let btt = gpu.upload_f32("b", &bt, &[d]).unwrap();
+        let mut g = gpu.graph();
+        let ln = norm::layer_norm(&mut g, &xt, &gt, &btt, eps).unwrap();
+        let rms = norm::rms_norm(&mut g, &xt, &gt, eps).unwrap();
+        let (h1, h2) = (g.read(&ln), g.read(&rms));
+        let out = g.submit().unwrap();
+        assert_close(&format!("layernorm {rows}x{d} eps {eps}"), &out.f32(h1), &reference::norm(&x, &gm, Some(&bt), d, eps as f64), 1e-5);
+        assert_close(&format!("rmsnorm {rows}x{d}"), &out.f32(h2), &reference::norm(&x, &gm, None, d, eps as f64), 1e-5);
+    }
+}
+
+#[test]
+fn softmax_log_softmax_and_argmax_first_index() {
+    let gpu = gpu();
+    for &(rows, n) in &[(5, 128), (3, 1), (9, 257)] {
+        let mut x: Vec<f32> = rand_vec(rows * n, n as u64).iter().map(|v| v * 8.0).collect();
+        if n > 2 {
+            // Row 0: an exact tie for the maximum at columns 1 and 2: the first must win.
+            x[1] = 50.0;
+            x[2] = 50.0;
+        }
+        let xt = gpu.upload_f32("x", &x, &[rows, n]).unwrap();
+        let mut g = gpu.graph();
+        let s = softmax::softmax(&mut g, &xt).unwrap();
+        let ls = softmax::log_softmax(&mut g, &xt).unwrap();
+        let am = softmax::argmax(&mut g, &xt).unwrap();
+        let (h1, h2, h3) = (g.read(&s), g.read(&ls), g.read(&am));
+        let out = g.submit().unwrap();
+        assert_close("softmax", &out.f32(h1), &reference::softmax(&x, n, false), 1e-5);
+        assert_close("log_softmax", &out.f32(h2), &reference::softmax(&x, n, true), 1e-5);
+        assert_eq!(out.u32(h3), reference::argmax(&x, n));
+        if n > 2 {
+            assert_eq!(out.u32(h3)[0], 1);
+        }
+    }
+}
+
+fn run_attention(a: &Attention) -> Vec<f32> {
+    let gpu = gpu();
+    let mut g = gpu.graph();
+    let o = attention::attention(&mut g, a).unwrap();
+    let h = g.read(&o);
+    g.submit().unwrap().f32(h)
+}
+
+#[test]
+fn attention_plain_causal_masks_and_batches() {
+    let gpu = gpu();
+    let (b, nq, nk, heads, d) = (2, 17, 33, 3, 20);
+    let w = heads * d;
+    let q = rand_vec(b * nq * w, 1);
+    let k = rand_vec(b * nk * w, 2);
+    let v = rand_vec(b * nk * w, 3);
+    let (qt, kt, vt) = (gpu.upload_f32("q", &q, &[b, nq, w]).unwrap(), gpu.upload_f32("k", &k, &[b, nk, w]).unwrap(), gpu.upload_f32("v", &v, &[b, nk, w]).unwrap());
+    let scale = 1.0 / (d as f32).sqrt();
+    let add: Vec<f32> = rand_vec(nq * nk, 4).iter().map(|&r| if r > 0.6 { -10000.0 } else { r }).collect();
+    let keep: Vec<u32> = rand_vec(nq * nk, 5).iter().enumerate().map(|(i, &r)| (i % nk == 0 || r > -0.3) as u32).collect();
+    let key_keep: Vec<u32> = (0..b * nk).map(|j| (j % 7 != 3) as u32).collect();
+    let addt = gpu.upload_f32("add", &add, &[nq, nk]).unwrap();
+    let keept = gpu.upload_u32("keep", &keep, &[nq, nk]).unwrap();
+    let kkt = gpu.upload_u32("kk", &key_keep, &[b, nk]).unwrap();
+    type Case<'a> = (&'a str, Option<i32>, Option<Mask<'a>>, bool);
+    let cases: Vec<Case> = vec![
+        ("plain", None, None, false),
+        ("causal offset 16", Some(16), None, false),
+        ("additive", None, Some(Mask::Additive { t: &addt, ld: nk, bs: 0 }), false),
+        ("keep + key padding + causal", Some(20), Some(Mask::Keep { t: &keept, ld: nk, bs: 0 }), true),
+    ];
+    for (name, causal, mask, pad) in cases {
+        let mut a = Attention::new(&qt, &kt, &vt, b, heads, scale);
+        a.causal = causal;
+        a.mask = mask;
+        a.key_keep = pad.then_some((&kkt, nk));
+        let got = run_attention(&a);
+        let mut want = Vec::new();
+        for bi in 0..b {
+            let mk = reference::AttnMasking {
+                causal: causal.map(|c| c as i64),
+                additive: matches!(mask, Some(Mask::Additive { .. })).then_some(&add[..]),
+                keep: matches!(mask, Some(Mask::Keep { .. })).then_some(&keep[..]),
+                key_keep: pad.then_some(&key_keep[bi * nk..(bi + 1) * nk]),
+                bias: None,
+            };
+            want.extend(reference::attention(&q[bi * nq * w..][..nq * w], &k[bi * nk * w..][..nk * w], &v[bi * nk * w..][..nk * w], nq, nk, heads, d, scale as f64, &mk));
+        }
+        assert_close(&format!("attention {name}"), &got, &want, 1e-5);
+    }
+}
+
+#[test]
+fn attention_reads_a_fused_qkv_projection_in_place() {
+    // (N, 3·H·d) rows [q | k | v], as a fused QKV matmul or GPT-2 c_attn writes them.
+    let gpu = gpu();
+    let (n, heads, d) = (23, 4, 14);
+    let w = heads * d;
+    let qkv = rand_vec(n * 3 * w, 11);
+    let t = gpu.upload_f32("qkv", &qkv, &[n, 3 * w]).unwrap();
+    let view = |off| View { t: &t, off, ld: 3 * w, bs: 0 };
+    let mut a = Attention::new(&t, &t, &t, 1, heads, 1.0);
+    a.q = view(0);
+    a.k = view(w);
+    a.v = view(2 * w);
+    a.nq = n;
+    a.nk = n;
+    a.head_dim = d;
+    a.causal = Some(0);
+    let got = run_attention(&a);
+    let split = |o: usize| -> Vec<f32> { (0..n).flat_map(|i| qkv[i * 3 * w + o..i * 3 * w + o + w].to_vec()).collect() };
+    let mk = reference::AttnMasking { causal: Some(0), additive: None, keep: None, key_keep: None, bias: None };
+    let want = reference::attention(&split(0), &split(w), &split(2 * w), n, n, heads, d, 1.0, &mk);
+    assert_close("attention on fused qkv", &got, &want, 1e-5);
+}
+
+#[test]
+fn attention_with_t5_relative_bias() {
+    let gpu = gpu();
+    let (n, heads, d, buckets) = (19, 4, 14, 32);
+    let w = heads * d;
+    let (q, k, v) = (rand_vec(n * w, 21), rand_vec(n * w, 22), rand_vec(n * w, 23));
+    let table = rand_vec(buckets * heads, 24);
+    let rel = RelBias::t5(&gpu, &table, buckets, heads, 128, n, n, true).unwrap();
+    let (qt, kt, vt) = (gpu.upload_f32("q", &q, &[1, n, w]).unwrap(), gpu.upload_f32("k", &k, &[1, n, w]).unwrap(), gpu.upload_f32("v", &v, &[1, n, w]).unwrap());
+    let mut a = Attention::new(&qt, &kt, &vt, 1, heads, 1.0);
+    a.rel = Some(&rel);
+    let got = run_attention(&a);
+    let bias = |h: usize, i: usize, j: usize| table[attention::t5_bucket(j as i64 - i as i64, buckets, 128, true) * heads + h];
+    let mk = reference::AttnMasking { causal: None, additive: None, keep: None, key_keep: None, bias: Some(&bias) };
+    assert_close("attention + T5 bias", &got, &reference::attention(&q, &k, &v, n, n, heads, d, 1.0, &mk), 1e-5);
+}
+
+#[test]
+fn embedding_gather_and_id_range_check() {
+    let gpu = gpu();
+    let (vocab, d) = (37, 21);
+    let table = rand_vec(vocab * d, 31);
+    let ids: Vec<u32> = vec![0, 36, 5, 5, 17];
+    embed::check_ids(&ids, vocab, "ids").unwrap();
+    let tt = gpu.upload_f32("t", &table, &[vocab, d]).unwrap();
+    let it = gpu.upload_u32("ids", &ids, &[ids.len()]).unwrap();
+    let mut g = gpu.graph();
+    let y = embed::gather(&mut g, &tt, &it).unwrap();
+    let h = g.read(&y);
+    let got = g.submit().unwrap().f32(h);
+    let want: Vec<f32> = ids.iter().flat_map(|&i| table[i as usize * d..(i as usize + 1) * d].to_vec()).collect();
+    assert_eq!(got, want);
+    let err = embed::check_ids(&[1, 37], vocab, "latent ids").unwrap_err();
+    assert!(matches!(err, Error::Input(_)) && err.to_string().contains("37"), "{err}");
+}
+
+#[test]
+fn elementwise_and_copies() {
+    let gpu = gpu();
+    let (r, c) = (13, 11);
+    let a = rand_vec(r * c, 41);
+    let row = rand_vec(c, 42);
+    let at = gpu.upload_f32("a", &a, &[r, c]).unwrap();
+    let rt = gpu.upload_f32("row", &row, &[c]).unwrap();
+    let mut g = gpu.graph();
+    let sum = elementwise::add(&mut g, &at, &rt).unwrap();
+    let sc = elementwise::scale(&mut g, &at, 0.125).unwrap();
+    let sl = elementwise::slice_rows(&mut g, &at, 3, 5).unwrap();
+    let cat = elementwise::concat_rows(&mut g, &[&sl, &at]).unwrap();
+    let x4 = at.reshape(&[1, r, c, 1]).unwrap();
+    let perm = elementwise::permute4(&mut g, &x4, [0, 2, 1, 3]).unwrap();
+    let hs: Vec<_> = [&sum, &sc, &sl, &cat, &perm].iter().map(|t| g.read(t)).collect();
+    let out = g.submit().unwrap();
+    let want_sum: Vec<f32> = a.iter().enumerate().map(|(i, v)| v + row[i % c]).collect();
+    assert_eq!(out.f32(hs[0]), want_sum);
+    assert_eq!(out.f32(hs[1]), a.iter().map(|v| v * 0.125).collect::<Vec<_>>());
+    assert_eq!(out.f32(hs[2]), a[3 * c..8 * c].to_vec());
+    assert_eq!(out.f32(hs[3]), [&a[3 * c..8 * c], &a[..]].concat());
+    let want_t: Vec<f32> = (0..c).flat_map(|j| (0..r).map(move |i| (i, j))).map(|(i, j)| a[i * c + j]).collect();
+    assert_eq!(out.f32(hs[4]), want_t);
+    assert!(elementwise::add(&mut gpu.graph(), &at, &gpu.upload_f32("bad", &[1.0; 3], &[3]).unwrap()).is_err());
+}
+
+#[test]
+fn im2col_and_pixel_shuffle_match_reference() {
+    let gpu = gpu();
+    let (b, c, h, w, p) = (2, 3, 48, 32, 16);
+    let img = rand_vec(b * c * h * w, 51);
+    let it = gpu.upload_f32("img", &img, &[b, c, h, w]).unwrap();
+    let (gh, gw, r, oc) = (3, 2, 4, 3);
+    let toks = rand_vec(b * gh * gw * oc * r * r, 52);
+    let tt = gpu.upload_f32("tok", &toks, &[b, gh * gw, oc * r * r]).unwrap();
+    let mut g = gpu.graph();
+    let cols = patch::im2col(&mut g, &it, p).unwrap();
+    let img2 = patch::pixel_shuffle(&mut g, &tt, b, oc, gh, gw, r).unwrap();
+    let (h1, h2) = (g.read(&cols), g.read(&img2));
+    let out = g.submit().unwrap();
+    assert_eq!(cols.shape, vec![b * (h / p) * (w / p), c * p * p]);
+    assert_eq!(out.f32(h1), reference::im2col(&img, b, c, h, w, p));
+    assert_eq!(out.f32(h2), reference::pixel_shuffle(&toks, b, oc, gh, gw, r));
+    assert!(patch::im2col(&mut gpu.graph(), &gpu.upload_f32("odd", &[0.0; 3 * 17 * 16], &[1, 3, 17, 16]).unwrap(), 16).is_err());
+}
+
+#[test]
+fn vq_nearest_code_with_ties_takes_the_first_index() {
+    let gpu = gpu();
+    let (m, d, c) = (19, 32, 128);
+    let z = rand_vec(m * d, 61);
+    let mut e: Vec<f32> = rand_vec(c * d, 62).iter().map(|v| v * 0.3).collect();
+    // Code 90 duplicates code 7, and row 0 of z sits exactly on it: the tie must give 7.
+    let code7 = e[7 * d..8 * d].to_vec();
+    e[90 * d..91 * d].copy_from_slice(&code7);
+    let mut z = z;
+    z[..d].copy_from_slice(&code7);
+    let zt = gpu.upload_f32("z", &z, &[m, d]).unwrap();
+    let et = gpu.upload_f32("e", &e, &[c, d]).unwrap();
+    let mut g = gpu.graph();
+    let out = vq::nearest(&mut g, &zt, &et, true).unwrap();
+    let (hi, hd, hc) = (g.read(&out.ids), g.read(out.dist.as_ref().unwrap()), g.read(&out.codes));
+    let res = g.submit().unwrap();
+    let (want_ids, want_dist) = reference::vq(&z, &e, d);
+    let ids = res.u32(hi);
+    assert_eq!(ids, want_ids);
+    assert_eq!(ids[0], 7);
+    // Distances are differences of O(10) sums: compare against the scale of the terms.
+    let scale = z.iter().chain(&e).map(|v| v * v).sum::<f32>() / m as f32;
+    let dist = res.f32(hd);
+    let worst = dist.iter().zip(&want_dist).map(|(a, b)| ((a - b) as f64).abs()).fold(0.0, f64::max) / scale as f64;
+    assert!(worst < 1e-5, "vq distances off by {worst:.3e} of the term scale");
+    let codes = res.f32(hc);
+    for (i, &id) in ids.iter().enumerate() {
+        assert_eq!(&codes[i * d..(i + 1) * d], &e[id as usize * d..(id as usize + 1) * d]);
+    }
+}
+
+#[test]
+fn oversized_tensors_are_refused_with_a_clear_error() {
+    let gpu = gpu();
+    let limit = gpu.max_binding();
+    let rows = (limit / 4 / 1024 + 1) as usize;
+    let err = gpu.alloc(&[rows, 1024], DType::F32).unwrap_err();
+    assert!(matches!(err, Error::TooLarge { .. }), "{err}");
+    assert!(err.to_string().contains(&limit.to_string()), "{err}");
+    let err = matmul::PackedWeight::new(&gpu, "w", &[0.0; 6], 2, 4, WeightLayout::OutIn, None).unwrap_err();
+    assert!(matches!(err, Error::Shape(_)), "{err}");
+}

@@ -1,0 +1,30 @@
+//! Every WGSL file in shaders/ parses and validates with naga (no adapter needed).
+
+use std::collections::BTreeSet;
+
+#[test]
+fn every_shader_parses_and_validates() {
+    let sources = moto::ops::all_shader_sources();
+    let mut seen = BTreeSet::new();
+    for (name, src) in &sources {
+        seen.insert(name.split(' ').next().unwrap_or(name).to_string());
+        let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{name}: {e:?}"));
+    }
+    // No kernel file may escape validation: common.wgsl is prepended to others; peak.wgsl is the
+    // benchmark probe and validated here too.
+    let peak = include_str!("../shaders/peak.wgsl");
+    let m = naga::front::wgsl::parse_str(peak).expect("peak.wgsl parses");
+    naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all()).validate(&m).expect("peak.wgsl validates");
+    seen.insert("peak.wgsl".into());
+    seen.insert("common.wgsl".into());
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let name = entry.unwrap().file_name().to_string_lossy().to_string();
+        if name.ends_with(".wgsl") {
+            assert!(seen.contains(&name), "shaders/{name} is not covered by the validation test");
+        }
+    }
+}
