@@ -1,3 +1,5 @@
+// (attention4.wgsl is this kernel for head dims that are multiples of 4: vec4 loads, and
+// q / acc unrolled into registers.)
 // Fused multi-head attention: O = softmax(Q·Kᵀ·scale + bias + mask)·V, one invocation per
 // (query row, head, batch), online softmax over the keys (flash style: running max, sum and
 // output rescaled when the max grows). Q, K, V, O are row views with their own offsets and row

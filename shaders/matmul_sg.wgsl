@@ -3,7 +3,8 @@
 // same TM = SG·RPL rows: each lane loads RPL rows of X (vec4 along K) and hands them to the
 // others with subgroupBroadcast, so per 4 k-steps a lane issues RPL + 4 loads for 16·TM FMAs.
 // subgroupBroadcast needs a constant lane, so the host generates the unrolled body for the
-// adapter's subgroup size (it must be fixed: min == max) at the @LOAD and @FMA markers.
+// adapter's subgroup size (it must be fixed: min == max) at the @LOAD, @FMA and @STORE markers;
+// constant indices everywhere keep `acc` in registers.
 
 const SG: u32 = 8u;  // subgroup size (host substitutes)
 const RPL: u32 = 4u; // rows loaded per lane (host substitutes)
@@ -29,8 +30,8 @@ override HAS_BIAS: bool = false;
 override HAS_RES: bool = false;
 override XVEC: bool = false;
 
-fn load_x(base: u32, row: u32, k4: u32) -> vec4<f32> {
-    if (row >= p.m) { return vec4<f32>(0.0); }
+fn load_x(base: u32, row_in: u32, k4: u32) -> vec4<f32> {
+    let row = min(row_in, p.m - 1u); // rows past M compute garbage that is never stored
     let o = base + row * p.ldx;
     if (XVEC) { return x4[o / 4u + k4]; }
     let k = k4 * 4u;
@@ -81,7 +82,5 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
         //@LOAD
         //@FMA
     }
-    for (var r = 0u; r < TM; r++) {
-        store(batch, row0 + r, col4, acc[r]);
-    }
+    //@STORE
 }

@@ -16,8 +16,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let m = vec4<f32>(0.999999);
     let k = vec4<f32>(1e-6);
     for (var i = 0u; i < p.iters; i++) {
-        a[0] = a[0] * m + k; a[1] = a[1] * m + k; a[2] = a[2] * m + k; a[3] = a[3] * m + k;
-        a[4] = a[4] * m + k; a[5] = a[5] * m + k; a[6] = a[6] * m + k; a[7] = a[7] * m + k;
+        a[0] = fma(a[0], m, k); a[1] = fma(a[1], m, k); a[2] = fma(a[2], m, k); a[3] = fma(a[3], m, k);
+        a[4] = fma(a[4], m, k); a[5] = fma(a[5], m, k); a[6] = fma(a[6], m, k); a[7] = fma(a[7], m, k);
     }
     var s = vec4<f32>(0.0);
     for (var c = 0u; c < CHAINS; c++) { s += a[c]; }

@@ -75,8 +75,12 @@ pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
     let iters = 4096u32;
     let out = gpu.alloc(&[threads * 4], DType::F32)?;
     let p = crate::ops::params(&[iters]);
-    let ms = time_graph(gpu, 3, 1, |g| g.dispatch(&K, &[], &[], &[Binding::T(&out)], &p, [256, 1, 1]))?;
-    Ok(2.0 * 4.0 * 8.0 * iters as f64 * threads as f64 / (ms * 1e6))
+    // Best of several runs: the ceiling is what the adapter can do on a quiet moment.
+    let mut best = f64::INFINITY;
+    for _ in 0..5 {
+        best = best.min(time_graph(gpu, 1, 1, |g| g.dispatch(&K, &[], &[], &[Binding::T(&out)], &p, [256, 1, 1]))?);
+    }
+    Ok(2.0 * 4.0 * 8.0 * iters as f64 * threads as f64 / (best * 1e6))
 }
 
 pub const MATMUL_SHAPES: &[(usize, usize, usize)] =

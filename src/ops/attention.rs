@@ -5,6 +5,7 @@ use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 
 const SOURCE: &str = include_str!("../../shaders/attention.wgsl");
+const SOURCE4: &str = include_str!("../../shaders/attention4.wgsl");
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 
 /// Source with the private head-dim arrays sized `maxd`.
@@ -12,12 +13,18 @@ pub fn source(maxd: u32) -> String {
     SOURCE.replace("const MAXD: u32 = 64u;", &format!("const MAXD: u32 = {maxd}u;"))
 }
 
-fn leaked(maxd: u32) -> &'static str {
+/// Source of the vec4 kernel for head dim 4·d4.
+pub fn source4(d4: u32) -> String {
+    SOURCE4.replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
+}
+
+/// Generated sources, one per (vec4?, size), kept for the program's life like embedded ones.
+fn leaked(vec4: bool, n: u32) -> &'static str {
     use std::collections::HashMap;
     use std::sync::{Mutex, OnceLock};
-    static CACHE: OnceLock<Mutex<HashMap<u32, &'static str>>> = OnceLock::new();
+    static CACHE: OnceLock<Mutex<HashMap<(bool, u32), &'static str>>> = OnceLock::new();
     let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    *m.entry(maxd).or_insert_with(|| Box::leak(source(maxd).into_boxed_str()))
+    *m.entry((vec4, n)).or_insert_with(|| Box::leak(if vec4 { source4(n) } else { source(n) }.into_boxed_str()))
 }
 
 /// Rows of Q, K, V or O inside a tensor: element `off` (relative to the tensor's own offset),
@@ -199,7 +206,15 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         a.rel.map_or(Binding::None, |r| Binding::T(&r.t)),
         Binding::T(ov.t),
     ];
-    let kd = KernelDesc { name: "attention", source: leaked(maxd), entry: "main", bindings: BINDINGS };
+    // vec4 path when the head dim and every row start are 16-byte aligned.
+    let aligned = [words[4], words[5], words[6], words[7], words[8], words[9], words[10], words[11], words[12], words[13], words[14], words[15]]
+        .iter()
+        .all(|w| w % 4 == 0);
+    let kd = if d % 4 == 0 && d <= 256 && aligned {
+        KernelDesc { name: "attention4", source: leaked(true, (d / 4) as u32), entry: "main", bindings: BINDINGS }
+    } else {
+        KernelDesc { name: "attention", source: leaked(false, maxd), entry: "main", bindings: BINDINGS }
+    };
     g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, 64), a.heads as u32, a.batch as u32])
 }
 

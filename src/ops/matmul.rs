@@ -103,13 +103,16 @@ pub fn portable_source(tm: u32) -> String {
     format!("{COMMON}\n{}", PORTABLE.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;")))
 }
 
-/// Rows of X each lane loads for subgroup size `sg` (TM = sg·rpl rows per subgroup).
-fn rows_per_lane(sg: u32) -> u32 {
-    (32 / sg).max(1)
+/// Row tile of the subgroup kernel for M rows: 64 rows per subgroup tile amortise the B loads
+/// best; 32 when 64 would pad M by over 10% more (M = 197: 224 vs 256 rows).
+pub fn row_tile(m: usize) -> u32 {
+    let pad = |t: usize| m.div_ceil(t) * t;
+    if pad(64) as f64 <= 1.1 * pad(32) as f64 { 64 } else { 32 }
 }
 
-pub fn subgroup_source(sg: u32) -> String {
-    let rpl = rows_per_lane(sg);
+/// Source of the subgroup kernel for subgroup size `sg` and `rpl` rows loaded per lane
+/// (row tile TM = sg·rpl).
+pub fn subgroup_source(sg: u32, rpl: u32) -> String {
     let load: String = (0..rpl).map(|i| format!("let a{i} = load_x(xb, my_row + {i}u, k4);\n        ")).collect();
     let mut fma = String::new();
     for j in 0..sg {
@@ -120,11 +123,13 @@ pub fn subgroup_source(sg: u32) -> String {
             ));
         }
     }
+    let store: String = (0..sg * rpl).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]);\n    ")).collect();
     let src = SUBGROUP
         .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
         .replace("const RPL: u32 = 4u;", &format!("const RPL: u32 = {rpl}u;"))
         .replace("//@LOAD", &load)
-        .replace("//@FMA", &fma);
+        .replace("//@FMA", &fma)
+        .replace("//@STORE", &store);
     format!("{COMMON}\n{src}")
 }
 
@@ -200,8 +205,9 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     match variant {
         Variant::Subgroup => {
             let sg = sg.ok_or_else(|| Error::Gpu("subgroup matmul needs a fixed subgroup size".into()))?;
-            let tm = (sg * rows_per_lane(sg)) as usize;
-            let kd = KernelDesc { name: "matmul_sg", source: leak_source(sg), entry: "main", bindings: BINDINGS };
+            let rpl = (row_tile(a.m) / sg).max(1);
+            let tm = (sg * rpl) as usize;
+            let kd = KernelDesc { name: "matmul_sg", source: leak_source(sg, rpl), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm), a.batch as u32])
         }
         Variant::Portable(tm) => {
@@ -214,12 +220,12 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
 
 /// Generated sources live for the whole program (one per subgroup size / row tile), so the
 /// pipeline cache can hold `&'static str` like every other kernel.
-fn leak_source(sg: u32) -> &'static str {
+fn leak_source(sg: u32, rpl: u32) -> &'static str {
     use std::collections::HashMap;
     use std::sync::{Mutex, OnceLock};
-    static CACHE: OnceLock<Mutex<HashMap<u32, &'static str>>> = OnceLock::new();
+    static CACHE: OnceLock<Mutex<HashMap<(u32, u32), &'static str>>> = OnceLock::new();
     let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    *m.entry(sg).or_insert_with(|| Box::leak(subgroup_source(sg).into_boxed_str()))
+    *m.entry((sg, rpl)).or_insert_with(|| Box::leak(subgroup_source(sg, rpl).into_boxed_str()))
 }
 
 fn leak_portable(tm: u32) -> Result<&'static str> {

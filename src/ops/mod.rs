@@ -21,10 +21,13 @@ pub(crate) const COMMON: &str = include_str!("../../shaders/common.wgsl");
 pub fn all_shader_sources() -> Vec<(&'static str, String)> {
     vec![
         ("matmul.wgsl", matmul::portable_source(8)),
-        ("matmul_sg.wgsl", matmul::subgroup_source(8)),
-        ("matmul_sg.wgsl (subgroup 32)", matmul::subgroup_source(32)),
+        ("matmul_sg.wgsl", matmul::subgroup_source(8, 4)),
+        ("matmul_sg.wgsl (subgroup 8, 64 rows)", matmul::subgroup_source(8, 8)),
+        ("matmul_sg.wgsl (subgroup 32)", matmul::subgroup_source(32, 1)),
         ("norm.wgsl", norm::SOURCE.to_string()),
         ("attention.wgsl (head dim 128)", attention::source(128)),
+        ("attention4.wgsl", attention::source4(16)),
+        ("attention4.wgsl (head dim 20)", attention::source4(5)),
         ("attention.wgsl", attention::source(64)),
         ("softmax.wgsl", softmax::SOURCE.to_string()),
         ("embed.wgsl", embed::SOURCE.to_string()),

@@ -1,0 +1,77 @@
+// Fused multi-head attention for head dims d = 4·D4 with 16-byte aligned rows: the same
+// semantics and parameters as attention.wgsl, but Q, K, V are read as vec4 and the query and
+// output accumulator live in D4 vec4 registers (D4 is substituted by the host, so every loop
+// over it unrolls).
+
+const D4: u32 = 16u; // head dim / 4 (host substitutes)
+
+struct Params {
+    nq: u32, nk: u32, d: u32, heads: u32,
+    q_off: u32, q_ld: u32, q_bs: u32, k_off: u32,
+    k_ld: u32, k_bs: u32, v_off: u32, v_ld: u32,
+    v_bs: u32, o_off: u32, o_ld: u32, o_bs: u32,
+    scale: f32, causal_off: i32, m_off: u32, m_ld: u32,
+    m_bs: u32, pad_off: u32, pad_bs: u32, rel_nb: u32,
+    rel_lut_off: u32, rel_center: i32, _p0: u32, _p1: u32,
+}
+
+@group(0) @binding(0) var<storage, read> q: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> k: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> v: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> mask: array<u32>;
+@group(0) @binding(4) var<storage, read> pad: array<u32>;
+@group(0) @binding(5) var<storage, read> rel: array<f32>;
+@group(0) @binding(6) var<storage, read_write> o: array<vec4<f32>>;
+@group(0) @binding(7) var<uniform> p: Params;
+
+override CAUSAL: bool = false;
+override MASK: u32 = 0u;
+override PAD: bool = false;
+override REL: bool = false;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    let h = gid.y;
+    let b = gid.z;
+    if (i >= p.nq) { return; }
+    // Offsets and strides are in f32 elements, all multiples of 4 here.
+    let qo = (p.q_off + b * p.q_bs + i * p.q_ld + h * p.d) / 4u;
+    var qv: array<vec4<f32>, D4>;
+    var acc: array<vec4<f32>, D4>;
+    for (var c = 0u; c < D4; c++) { qv[c] = q[qo + c] * p.scale; acc[c] = vec4<f32>(0.0); }
+    var mx = -3.0e38;
+    var l = 0.0;
+    var nk = p.nk;
+    if (CAUSAL) { nk = u32(clamp(i32(i) + p.causal_off + 1, 0, i32(p.nk))); }
+    let mrow = p.m_off + b * p.m_bs + i * p.m_ld;
+    for (var j = 0u; j < nk; j++) {
+        if (PAD) { if (pad[p.pad_off + b * p.pad_bs + j] == 0u) { continue; } }
+        var add = 0.0;
+        if (MASK == 2u) { if (mask[mrow + j] == 0u) { continue; } }
+        if (MASK == 1u) { add = bitcast<f32>(mask[mrow + j]); }
+        if (REL) {
+            let idx = i32(j) - i32(i) + p.rel_center;
+            let bucket = bitcast<u32>(rel[p.rel_lut_off + u32(idx)]);
+            add += rel[bucket * p.heads + h];
+        }
+        let ko = (p.k_off + b * p.k_bs + j * p.k_ld + h * p.d) / 4u;
+        var sv = vec4<f32>(0.0);
+        for (var c = 0u; c < D4; c++) { sv = fma(qv[c], k[ko + c], sv); }
+        let s = (sv.x + sv.y) + (sv.z + sv.w) + add;
+        if (s < -3.0e38) { continue; }
+        if (s > mx) {
+            let corr = exp(mx - s);
+            l *= corr;
+            for (var c = 0u; c < D4; c++) { acc[c] *= corr; }
+            mx = s;
+        }
+        let e = exp(s - mx);
+        l += e;
+        let vo = (p.v_off + b * p.v_bs + j * p.v_ld + h * p.d) / 4u;
+        for (var c = 0u; c < D4; c++) { acc[c] = fma(vec4<f32>(e), v[vo + c], acc[c]); }
+    }
+    let inv = select(0.0, 1.0 / l, l > 0.0);
+    let oo = (p.o_off + b * p.o_bs + i * p.o_ld + h * p.d) / 4u;
+    for (var c = 0u; c < D4; c++) { o[oo + c] = acc[c] * inv; }
+}
