@@ -5,6 +5,8 @@
 //! models → pipelines → cli.
 
 pub mod bench;
+pub mod checkpoint;
+pub mod config;
 pub mod error;
 pub mod gpu;
 pub mod ops;

@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 use moto::gpu::{describe_adapter, Gpu, GpuOptions};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
@@ -19,11 +20,40 @@ struct Cli {
 enum Cmd {
     /// Print the adapter in use, every adapter present, limits and optional features.
     Info,
+    /// Convert an official Moto checkpoint (+ the HF MAE and T5 folders) into a moto folder.
+    Convert {
+        /// Official checkpoint folder (config.yaml + pytorch_model.bin).
+        #[arg(long)]
+        official: PathBuf,
+        /// HF `facebook/vit-mae-large` folder.
+        #[arg(long)]
+        mae: PathBuf,
+        /// HF `t5-base` folder (Moto-GPT models).
+        #[arg(long)]
+        t5: Option<PathBuf>,
+        /// Output folder (written atomically).
+        #[arg(long)]
+        out: PathBuf,
+        /// Storage dtype of the weights.
+        #[arg(long, value_enum, default_value = "f32")]
+        dtype: DTypeArg,
+        /// Replace an existing output folder.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Kind, sizes, parameters per component, dtype and bytes of a converted or official folder.
+    Inspect { dir: PathBuf },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
         what: BenchWhat,
     },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum DTypeArg {
+    F32,
+    F16,
 }
 
 #[derive(Subcommand)]
@@ -83,6 +113,23 @@ fn info(cli: &Cli) -> moto::Result<()> {
 fn run(cli: &Cli) -> moto::Result<()> {
     match &cli.cmd {
         Cmd::Info => info(cli),
+        Cmd::Convert { official, mae, t5, out, dtype, force } => {
+            use moto::checkpoint::convert::{convert, ConvertOptions, StoreDType};
+            let dtype = match dtype {
+                DTypeArg::F32 => StoreDType::F32,
+                DTypeArg::F16 => StoreDType::F16,
+            };
+            let r = convert(&ConvertOptions { official: official.clone(), mae: mae.clone(), t5: t5.clone(), out: out.clone(), dtype, force: *force })?;
+            println!("converted {} ({}): {} tensors, {} parameters -> {}", official.display(), r.kind, r.tensors, r.params, out.display());
+            if !r.dropped.is_empty() {
+                println!("dropped {} causal-mask buffers (regenerated at run time)", r.dropped.len());
+            }
+            Ok(())
+        }
+        Cmd::Inspect { dir } => {
+            print!("{}", moto::checkpoint::inspect::inspect(dir)?);
+            Ok(())
+        }
         Cmd::Bench { what: BenchWhat::Kernels { json, quick } } => {
             let gpu = open(cli)?;
             if !json {

@@ -1,0 +1,143 @@
+//! Checkpoint files: reading the official PyTorch `.bin` (zip + restricted pickle) and HF
+//! safetensors, converting official folders, loading converted folders with key/shape checks.
+
+pub mod convert;
+pub mod inspect;
+pub mod keys;
+pub mod pickle;
+pub mod torch;
+pub mod yaml;
+
+use crate::error::{Error, Result};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Element type of a host tensor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HostDType {
+    F32,
+    F16,
+    BF16,
+    F64,
+    I64,
+    I32,
+    U8,
+    Bool,
+}
+
+impl HostDType {
+    pub fn size(self) -> usize {
+        match self {
+            Self::F64 | Self::I64 => 8,
+            Self::F32 | Self::I32 => 4,
+            Self::F16 | Self::BF16 => 2,
+            Self::U8 | Self::Bool => 1,
+        }
+    }
+    fn to_st(self) -> safetensors::Dtype {
+        match self {
+            Self::F32 => safetensors::Dtype::F32,
+            Self::F16 => safetensors::Dtype::F16,
+            Self::BF16 => safetensors::Dtype::BF16,
+            Self::F64 => safetensors::Dtype::F64,
+            Self::I64 => safetensors::Dtype::I64,
+            Self::I32 => safetensors::Dtype::I32,
+            Self::U8 => safetensors::Dtype::U8,
+            Self::Bool => safetensors::Dtype::BOOL,
+        }
+    }
+    fn from_st(d: safetensors::Dtype) -> Option<Self> {
+        Some(match d {
+            safetensors::Dtype::F32 => Self::F32,
+            safetensors::Dtype::F16 => Self::F16,
+            safetensors::Dtype::BF16 => Self::BF16,
+            safetensors::Dtype::F64 => Self::F64,
+            safetensors::Dtype::I64 => Self::I64,
+            safetensors::Dtype::I32 => Self::I32,
+            safetensors::Dtype::U8 => Self::U8,
+            safetensors::Dtype::BOOL => Self::Bool,
+            _ => return None,
+        })
+    }
+}
+
+/// A tensor in host memory, contiguous row-major, little-endian bytes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HostTensor {
+    pub dtype: HostDType,
+    pub shape: Vec<usize>,
+    pub data: Vec<u8>,
+}
+
+impl HostTensor {
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+    pub fn from_f32(shape: &[usize], v: &[f32]) -> Self {
+        HostTensor { dtype: HostDType::F32, shape: shape.to_vec(), data: bytemuck::cast_slice(v).to_vec() }
+    }
+    /// Values as f32 (f16 / bf16 / f64 converted), an error for integer tensors.
+    pub fn to_f32(&self) -> Result<Vec<f32>> {
+        Ok(match self.dtype {
+            HostDType::F32 => bytemuck::pod_collect_to_vec(&self.data),
+            HostDType::F16 => self.data.chunks_exact(2).map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
+            HostDType::BF16 => self.data.chunks_exact(2).map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
+            HostDType::F64 => self.data.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f32).collect(),
+            d => return Err(Error::shape(format!("tensor of {d:?} is not floating point"))),
+        })
+    }
+}
+
+/// Name → tensor, sorted by name.
+pub type TensorMap = BTreeMap<String, HostTensor>;
+
+/// Reads every tensor of a safetensors file.
+pub fn read_safetensors(path: &Path) -> Result<TensorMap> {
+    let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
+    parse_safetensors(&bytes).map_err(|msg| Error::file(path, msg))
+}
+
+pub fn parse_safetensors(bytes: &[u8]) -> std::result::Result<TensorMap, String> {
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| format!("not a valid safetensors file: {e}"))?;
+    let mut out = TensorMap::new();
+    for (name, view) in st.tensors() {
+        let dtype = HostDType::from_st(view.dtype()).ok_or_else(|| format!("tensor `{name}` has unsupported dtype {:?}", view.dtype()))?;
+        out.insert(name, HostTensor { dtype, shape: view.shape().to_vec(), data: view.data().to_vec() });
+    }
+    Ok(out)
+}
+
+/// Writes tensors (and string metadata) as safetensors.
+pub fn write_safetensors(path: &Path, tensors: &TensorMap, metadata: Option<std::collections::HashMap<String, String>>) -> Result<()> {
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .map(|(k, t)| safetensors::tensor::TensorView::new(t.dtype.to_st(), t.shape.clone(), &t.data).map(|v| (k.clone(), v)))
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|e| Error::file(path, format!("cannot serialise: {e}")))?;
+    let bytes = safetensors::tensor::serialize(views, &metadata).map_err(|e| Error::file(path, format!("cannot serialise: {e}")))?;
+    std::fs::write(path, bytes).map_err(|e| Error::Io { path: path.into(), source: e })
+}
+
+/// Reads a weights file by extension: `.safetensors`, or a torch zip checkpoint otherwise.
+pub fn read_weights(path: &Path) -> Result<TensorMap> {
+    if path.extension().is_some_and(|e| e == "safetensors") {
+        read_safetensors(path)
+    } else {
+        torch::read_torch(path)
+    }
+}
+
+/// Loads a converted folder: reads `config.json`, checks every key and shape of
+/// `model.safetensors` against it (all problems in one error) before anything reaches the GPU,
+/// and returns float tensors as f32 (an f16 folder is widened on load).
+pub fn load_converted(dir: &Path) -> Result<(crate::config::Converted, TensorMap)> {
+    let conv = crate::config::Converted::load(dir)?;
+    let tensors = read_safetensors(&dir.join("model.safetensors"))?;
+    keys::check(&format!("loading {}", dir.display()), &keys::expected(&conv), &tensors)?;
+    let mut out = TensorMap::new();
+    for (k, t) in tensors {
+        let v = t.to_f32().map_err(|_| Error::file(dir.join("model.safetensors"), format!("`{k}` has dtype {:?}, expected floating point", t.dtype)))?;
+        out.insert(k, HostTensor::from_f32(&t.shape, &v));
+    }
+    Ok((conv, out))
+}

@@ -1,0 +1,174 @@
+//! The engine's model configuration: every size and constant a converted folder needs, written
+//! by `moto convert` to `config.json` and read by the model loaders. Nothing is hard-coded
+//! elsewhere: the released sizes and the tiny fixtures differ only here.
+
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// A ViT-style encoder stack (HF `ViTLayer`: pre-norm, fused GELU MLP).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VitStack {
+    pub hidden: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub intermediate: usize,
+    pub eps: f64,
+    /// HF activation name ("gelu" = exact erf GELU).
+    pub act: String,
+}
+
+/// `facebook/vit-mae-large`'s encoder (ViTMAEModel with mask ratio 0, identity patch order).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MaeConfig {
+    pub vit: VitStack,
+    pub image_size: usize,
+    pub patch_size: usize,
+    pub channels: usize,
+}
+
+impl MaeConfig {
+    pub fn num_patches(&self) -> usize {
+        (self.image_size / self.patch_size).pow(2)
+    }
+}
+
+/// Image preprocessing: resize to size×size, then (x − mean)/std.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Preprocess {
+    pub size: usize,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MFormerConfig {
+    pub vit: VitStack,
+    pub query_num: usize,
+    pub input_hidden: usize,
+    /// Tokens per frame, CLS included.
+    pub num_patches: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DecoderConfig {
+    pub vit: VitStack,
+    pub query_num: usize,
+    pub image_size: usize,
+    pub patch_size: usize,
+    pub channels: usize,
+    pub encoder_stride: usize,
+    pub num_patches: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TokenizerConfig {
+    pub mae: MaeConfig,
+    pub m_former: MFormerConfig,
+    pub codebook_size: usize,
+    pub codebook_dim: usize,
+    pub decoder: DecoderConfig,
+    pub preprocess: Preprocess,
+}
+
+/// T5 encoder (`t5-base`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct T5Config {
+    pub d_model: usize,
+    pub d_kv: usize,
+    pub heads: usize,
+    pub d_ff: usize,
+    pub layers: usize,
+    pub vocab: usize,
+    pub buckets: usize,
+    pub max_distance: usize,
+    pub eps: f64,
+    pub feed_forward_proj: String,
+}
+
+/// The GPT-2 trunk (`trajectory_gpt2.GPT2Model`, no position embeddings).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Gpt2Config {
+    pub n_embd: usize,
+    pub n_layer: usize,
+    pub n_head: usize,
+    pub n_inner: usize,
+    pub eps: f64,
+    pub act: String,
+    pub n_positions: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MotoGptConfig {
+    pub gpt: Gpt2Config,
+    pub hidden_size: usize,
+    pub act_dim: usize,
+    pub sequence_length: usize,
+    pub chunk_size: usize,
+    pub per_latent_motion_len: usize,
+    pub codebook_size: usize,
+    pub latent_motion_pred: bool,
+    pub act_pred: bool,
+    pub img_feat_dim: usize,
+    pub patch_feat_dim: usize,
+    pub lang_feat_dim: usize,
+    pub mask_latent_motion_probability: f64,
+    pub pred_discrete_arm_action: bool,
+    pub mae: MaeConfig,
+    pub t5: T5Config,
+    pub preprocess: Preprocess,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Model {
+    LatentMotionTokenizer(TokenizerConfig),
+    MotoGpt(MotoGptConfig),
+}
+
+impl Model {
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Model::LatentMotionTokenizer(_) => "latent_motion_tokenizer",
+            Model::MotoGpt(c) if c.act_pred => "moto_gpt (fine-tuned, with action head)",
+            Model::MotoGpt(_) => "moto_gpt (pre-trained)",
+        }
+    }
+}
+
+/// Where each part of a converted model came from.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Sources {
+    pub official: String,
+    pub mae: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub t5: Option<String>,
+}
+
+/// `config.json` of a converted folder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Converted {
+    pub format_version: u32,
+    /// Storage dtype of floating-point weights in model.safetensors ("f32" or "f16").
+    pub dtype: String,
+    pub model: Model,
+    pub sources: Sources,
+    /// Key prefix of the frozen MAE encoder (and T5 encoder) inside model.safetensors.
+    pub mae_prefix: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub t5_prefix: Option<String>,
+}
+
+pub const FORMAT_VERSION: u32 = 1;
+
+impl Converted {
+    pub fn load(dir: &Path) -> Result<Converted> {
+        let path = dir.join("config.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::Io { path: path.clone(), source: e })?;
+        let c: Converted = serde_json::from_str(&text).map_err(|e| Error::file(&path, format!("not a moto config: {e}")))?;
+        if c.format_version != FORMAT_VERSION {
+            return Err(Error::file(&path, format!("format version {} is not supported (expected {FORMAT_VERSION}); convert again", c.format_version)));
+        }
+        Ok(c)
+    }
+}
