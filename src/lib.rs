@@ -9,6 +9,9 @@ pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod gpu;
+pub mod image;
+pub mod models;
+pub mod nn;
 pub mod ops;
 
 pub use error::{Error, Result};

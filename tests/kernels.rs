@@ -66,7 +66,7 @@ fn matmul_batched_with_strides() {
     for v in variants() {
         let y = gpu.alloc(&[batch * m, n], DType::F32).unwrap();
         let mut g = gpu.graph();
-        matmul::record(&mut g, &MatmulArgs { x: &xt, w: &pw, y: &y, m, batch, ldx: k, ldy: n, sx: m * k, sb: kp * np, sy: m * n, epi: Epilogue::default(), variant: v }).unwrap();
+        matmul::record(&mut g, &MatmulArgs { x: &xt, w: &pw, y: &y, m, batch, ldx: k, ldy: n, sx: m * k, sb: kp * np, sy: m * n, ldr: 0, sr: 0, epi: Epilogue::default(), variant: v }).unwrap();
         let h = g.read(&y);
         let got = g.submit().unwrap().f32(h);
         let want: Vec<f32> = (0..batch).flat_map(|i| reference::matmul(&x[i * m * k..(i + 1) * m * k], &ws[i], None, None, m, k, n, WeightLayout::OutIn, Act::None)).collect();

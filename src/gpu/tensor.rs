@@ -210,3 +210,11 @@ mod tests {
         assert_eq!(bucket((1 << 20) + 1), 2 << 20);
     }
 }
+
+impl Tensor {
+    /// The same buffer seen from `extra` elements further in, with a new shape (for writing
+    /// into a region of a larger tensor, e.g. rows 1.. of every sequence).
+    pub fn offset_view(&self, extra: usize, shape: &[usize]) -> Tensor {
+        Tensor { shape: shape.to_vec(), offset: self.offset + extra, ..self.clone() }
+    }
+}

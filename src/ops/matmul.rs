@@ -146,6 +146,9 @@ pub struct MatmulArgs<'a> {
     pub sx: usize,
     pub sb: usize,
     pub sy: usize,
+    /// Row and batch stride of the residual (batch stride 0 = one residual for every batch).
+    pub ldr: usize,
+    pub sr: usize,
     pub epi: Epilogue<'a>,
     pub variant: Variant,
 }
@@ -171,7 +174,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         v => v,
     };
     let (ldr, r_off, sr) = match a.epi.residual {
-        Some(r) => (a.ldy, r.offset, a.sy),
+        Some(r) => (a.ldr, r.offset, a.sr),
         None => (0, 0, 0),
     };
     let words = [
@@ -260,6 +263,6 @@ pub fn matmul_variant(g: &mut Graph, x: &Tensor, w: &PackedWeight, epi: Epilogue
         }
     }
     let y = g.gpu.alloc(&shape, DType::F32)?;
-    record(g, &MatmulArgs { x, w, y: &y, m, batch: 1, ldx: w.k, ldy: w.n, sx: 0, sb: 0, sy: 0, epi, variant })?;
+    record(g, &MatmulArgs { x, w, y: &y, m, batch: 1, ldx: w.k, ldy: w.n, sx: 0, sb: 0, sy: 0, ldr: w.n, sr: 0, epi, variant })?;
     Ok(y)
 }

@@ -59,3 +59,42 @@ pub fn fixture_f32(file: &str, key: &str) -> (Vec<f32>, Vec<usize>) {
     assert_eq!(t.dtype(), safetensors::Dtype::F32);
     (bytemuck::pod_collect_to_vec(t.data()), t.shape().to_vec())
 }
+
+/// Reads an integer (i64) or uint8 fixture tensor as i64.
+pub fn fixture_int(file: &str, key: &str) -> (Vec<i64>, Vec<usize>) {
+    let bytes = std::fs::read(fixtures().join(file)).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let t = st.tensor(key).unwrap_or_else(|_| panic!("{file}: no tensor {key}"));
+    let v = match t.dtype() {
+        safetensors::Dtype::I64 => bytemuck::pod_collect_to_vec(t.data()),
+        safetensors::Dtype::U8 => t.data().iter().map(|&b| b as i64).collect(),
+        d => panic!("{key}: dtype {d:?}"),
+    };
+    (v, t.shape().to_vec())
+}
+
+/// Converts an official fixture model once per test binary into a temporary folder.
+pub fn converted(model: &str) -> PathBuf {
+    use std::collections::HashMap;
+    use std::sync::Mutex;
+    static DIRS: OnceLock<Mutex<HashMap<String, PathBuf>>> = OnceLock::new();
+    static ROOT: OnceLock<tempfile::TempDir> = OnceLock::new();
+    let root = ROOT.get_or_init(|| tempfile::tempdir().unwrap()).path().to_path_buf();
+    let mut m = DIRS.get_or_init(Default::default).lock().unwrap();
+    m.entry(model.to_string())
+        .or_insert_with(|| {
+            let o = fixtures().join("official");
+            let out = root.join(model);
+            moto::checkpoint::convert::convert(&moto::checkpoint::convert::ConvertOptions {
+                official: o.join(model),
+                mae: o.join("vit-mae"),
+                t5: Some(o.join("t5")),
+                out: out.clone(),
+                dtype: moto::checkpoint::convert::StoreDType::F32,
+                force: false,
+            })
+            .unwrap();
+            out
+        })
+        .clone()
+}
