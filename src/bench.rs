@@ -198,3 +198,78 @@ pub fn format_row(r: &Row) -> String {
     let share = r.peak_share.map_or(String::new(), |s| format!("{:5.1}% of FMA peak", s * 100.0));
     format!("{:<10} {:<24} {:>10.3} ms {rate}  {share}", r.kernel, what, r.ms)
 }
+
+/// FLOPs of a ViT stack over `b` sequences of `n` tokens (matmuls + QKᵀ + PV).
+pub fn vit_flops(v: &crate::config::VitStack, b: usize, n: usize) -> f64 {
+    let (h, f) = (v.hidden as f64, v.intermediate as f64);
+    let n = n as f64;
+    v.layers as f64 * b as f64 * (2.0 * n * h * 4.0 * h + 4.0 * n * h * f + 4.0 * n * n * h)
+}
+
+/// One stage row: median ms of `runs` timed submissions after a warm-up, GFLOP/s, dispatches.
+pub fn stage_row(gpu: &Arc<Gpu>, stage: &str, flops: f64, runs: usize, mut body: impl FnMut(&mut Graph) -> Result<()>) -> Result<Row> {
+    let mut g = gpu.graph();
+    body(&mut g)?;
+    let dispatches = g.dispatch_count();
+    drop(g);
+    let ms = time_graph(gpu, runs, 1, &mut body)?;
+    Ok(Row {
+        kernel: stage.into(),
+        m: None,
+        k: None,
+        n: None,
+        shape: Some(format!("{dispatches} dispatches")),
+        ms,
+        gflops: Some(flops / (ms * 1e6)),
+        gbps: None,
+        peak_share: None,
+        adapter: gpu.adapter_name(),
+    })
+}
+
+/// `moto bench tokenizer`: MAE on one frame, M-Former + VQ on one pair, decode of one frame, at
+/// the released sizes with random weights.
+pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<Vec<Row>> {
+    use crate::config::{presets, Converted, Model, Sources, FORMAT_VERSION};
+    use crate::models::tokenizer::LatentMotionTokenizer;
+    use crate::ops::{matmul::Act, vq};
+    let cfg = presets::tokenizer();
+    let conv = Converted {
+        format_version: FORMAT_VERSION,
+        dtype: "f32".into(),
+        model: Model::LatentMotionTokenizer(cfg.clone()),
+        sources: Sources::default(),
+        mae_prefix: "image_encoder.".into(),
+        t5_prefix: None,
+    };
+    let m = LatentMotionTokenizer::from_weights(gpu, &conv, crate::checkpoint::random_weights(&conv, 1))?;
+    let s = cfg.mae.image_size;
+    let frame = gpu.upload_f32("frame", &random_vec(3 * s * s, 2), &[1, 3, s, s])?;
+    let pair = gpu.upload_f32("pair", &random_vec(2 * 3 * s * s, 3), &[2, 3, s, s])?;
+    let t = cfg.mae.num_patches() + 1;
+    let mae_flops = vit_flops(&cfg.mae.vit, 1, t) + 2.0 * (cfg.mae.num_patches() * 3 * cfg.mae.patch_size.pow(2) * cfg.mae.vit.hidden) as f64;
+    let mut rows = Vec::new();
+    let r = stage_row(gpu, "tokenizer.mae (1 frame)", mae_flops, runs, |g| m.image_encoder.forward(g, &frame).map(drop))?;
+    on_row(&r);
+    rows.push(r);
+    let mut g = gpu.graph();
+    let feats = m.image_encoder.forward(&mut g, &pair)?;
+    g.submit()?;
+    let mf = &cfg.m_former;
+    let mf_flops = vit_flops(&mf.vit, 1, m.m_former.seq_len()) + 2.0 * (2 * t * mf.input_hidden * mf.vit.hidden) as f64;
+    let r = stage_row(gpu, "tokenizer.m_former+vq (1 pair)", mf_flops, runs, |g| {
+        let o = m.m_former.forward(g, &feats, 2)?;
+        let z = m.vq_down_0.forward(g, &o.queries, Some(Act::Tanh), None)?;
+        let z = m.vq_down_2.forward(g, &z, None, None)?;
+        vq::nearest(g, &z, &m.codebook, false).map(drop)
+    })?;
+    on_row(&r);
+    rows.push(r);
+    let d = &cfg.decoder;
+    let codes = gpu.upload_f32("codes", &random_vec(d.query_num * cfg.codebook_dim, 4), &[d.query_num, cfg.codebook_dim])?;
+    let dec_flops = vit_flops(&d.vit, 1, d.num_patches) + 2.0 * (d.num_patches * d.vit.hidden * (3 * d.patch_size.pow(2) * 2) + d.query_num * d.vit.hidden * d.vit.hidden) as f64;
+    let r = stage_row(gpu, "tokenizer.decode (1 frame)", dec_flops, runs, |g| m.decoder.forward(g, &frame, &codes).map(drop))?;
+    on_row(&r);
+    rows.push(r);
+    Ok(rows)
+}

@@ -127,12 +127,12 @@ pub fn expand_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
                 return Err(Error::file(p, "no image files in this folder"));
             }
             out.extend(v);
+        } else if !p.exists() {
+            return Err(Error::file(p, "no such file"));
         } else if has_ext(p, VIDEO_EXT) {
             out.extend(video_frames(p)?);
-        } else if p.exists() {
-            out.push(p.clone());
         } else {
-            return Err(Error::file(p, "no such file"));
+            out.push(p.clone());
         }
     }
     Ok(out)

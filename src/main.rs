@@ -1,5 +1,7 @@
 //! `moto` command line.
 
+mod cli;
+
 use clap::{Parser, Subcommand};
 use moto::gpu::{describe_adapter, Gpu, GpuOptions};
 use std::path::PathBuf;
@@ -43,6 +45,58 @@ enum Cmd {
     },
     /// Kind, sizes, parameters per component, dtype and bytes of a converted or official folder.
     Inspect { dir: PathBuf },
+    /// Motion token ids of consecutive frame pairs (images, a folder of frames, or a video).
+    Tokenize {
+        #[arg(long)]
+        model: PathBuf,
+        /// Use every N-th frame.
+        #[arg(long, default_value_t = 1)]
+        stride: usize,
+        #[arg(long)]
+        json: bool,
+        /// Write the intermediate tensors (pixels, mae.last_hidden_state, m_former.*, vq_down,
+        /// vq.distances, ids) to this safetensors file.
+        #[arg(long)]
+        dump: Option<PathBuf>,
+        #[arg(long)]
+        quiet: bool,
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+    },
+    /// The next frame predicted from a frame and motion token ids.
+    Decode {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        frame: PathBuf,
+        /// Comma-separated ids, e.g. 3,17,0,5,99,12,7,64.
+        #[arg(long, allow_hyphen_values = true)]
+        ids: String,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        dump: Option<PathBuf>,
+    },
+    /// Video imitation: a demo's motion applied to a new first frame, as an animated GIF.
+    Imitate {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long, num_args = 1.., required = true)]
+        demo: Vec<PathBuf>,
+        #[arg(long)]
+        frame: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write every frame as PNG here.
+        #[arg(long)]
+        frames_dir: Option<PathBuf>,
+        #[arg(long, default_value_t = 1)]
+        stride: usize,
+        #[arg(long)]
+        dump: Option<PathBuf>,
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -58,6 +112,11 @@ enum DTypeArg {
 
 #[derive(Subcommand)]
 enum BenchWhat {
+    /// The tokenizer stages at the released sizes (random weights).
+    Tokenizer {
+        #[arg(long)]
+        json: bool,
+    },
     /// Matmul at the Moto shapes, LayerNorm, attention; ms, GFLOP/s and share of FMA peak.
     Kernels {
         /// One JSON object per line instead of a table.
@@ -126,8 +185,28 @@ fn run(cli: &Cli) -> moto::Result<()> {
             }
             Ok(())
         }
+        Cmd::Tokenize { model, stride, json, dump, quiet, inputs } => {
+            let gpu = open(cli)?;
+            cli::tokenizer::tokenize(&gpu, &cli::tokenizer::TokenizeArgs { model, stride: *stride, json: *json, inputs, dump: dump.as_deref(), quiet: *quiet })
+        }
+        Cmd::Decode { model, frame, ids, out, dump } => {
+            let gpu = open(cli)?;
+            cli::tokenizer::decode(&gpu, model, frame, ids, out, dump.as_deref())
+        }
+        Cmd::Imitate { model, demo, frame, out, frames_dir, stride, dump, quiet } => {
+            let gpu = open(cli)?;
+            cli::tokenizer::imitate(
+                &gpu,
+                &cli::tokenizer::ImitateArgs { model, demo, frame, out, frames_dir: frames_dir.as_deref(), stride: *stride, dump: dump.as_deref(), quiet: *quiet },
+            )
+        }
         Cmd::Inspect { dir } => {
             print!("{}", moto::checkpoint::inspect::inspect(dir)?);
+            Ok(())
+        }
+        Cmd::Bench { what: BenchWhat::Tokenizer { json } } => {
+            let gpu = open(cli)?;
+            moto::bench::tokenizer(&gpu, 5, |r| print_row(r, *json))?;
             Ok(())
         }
         Cmd::Bench { what: BenchWhat::Kernels { json, quick } } => {
@@ -144,6 +223,14 @@ fn run(cli: &Cli) -> moto::Result<()> {
             })?;
             Ok(())
         }
+    }
+}
+
+fn print_row(r: &moto::bench::Row, json: bool) {
+    if json {
+        println!("{}", serde_json::to_string(r).unwrap_or_default());
+    } else {
+        println!("{}", moto::bench::format_row(r));
     }
 }
 

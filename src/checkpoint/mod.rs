@@ -141,3 +141,21 @@ pub fn load_converted(dir: &Path) -> Result<(crate::config::Converted, TensorMap
     }
     Ok((conv, out))
 }
+
+/// Random weights for every key of `conv` (benchmarks at the released sizes): norm gains near
+/// 1, everything else uniform with variance ≈ 1/fan_in, as f32.
+pub fn random_weights(conv: &crate::config::Converted, seed: u64) -> TensorMap {
+    let mut out = TensorMap::new();
+    for (i, (name, shape)) in keys::expected(conv).into_iter().enumerate() {
+        let n: usize = shape.iter().product();
+        let fan_in = if shape.len() >= 2 { shape[1..].iter().product::<usize>() } else { 1 };
+        let scale = (3.0 / fan_in.max(1) as f32).sqrt();
+        let mut v = crate::bench::random_vec(n, seed.wrapping_add(i as u64));
+        let norm_gain = (name.contains("norm") || name.contains("ln_")) && name.ends_with("weight");
+        for x in &mut v {
+            *x = if norm_gain { 1.0 + 0.1 * *x } else { *x * scale };
+        }
+        out.insert(name, HostTensor::from_f32(&shape, &v));
+    }
+    out
+}

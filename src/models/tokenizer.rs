@@ -6,7 +6,7 @@ use super::decoder::Decoder;
 use super::m_former::MFormer;
 use super::mae::Mae;
 use crate::checkpoint::load_converted;
-use crate::config::{Model, TokenizerConfig};
+use crate::config::{Converted, Model, TokenizerConfig};
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, Tensor};
 use crate::nn::{Linear, Weights};
@@ -54,9 +54,17 @@ pub struct Encoded {
 impl LatentMotionTokenizer {
     pub fn load(gpu: &Arc<Gpu>, dir: &Path) -> Result<Self> {
         let (conv, tensors) = load_converted(dir)?;
-        let cfg = match conv.model {
-            Model::LatentMotionTokenizer(c) => c,
-            m => return Err(Error::file(dir, format!("this is a {} folder, not a latent motion tokenizer", m.kind()))),
+        if !matches!(conv.model, Model::LatentMotionTokenizer(_)) {
+            return Err(Error::file(dir, format!("this is a {} folder, not a latent motion tokenizer", conv.model.kind())));
+        }
+        Self::from_weights(gpu, &conv, tensors)
+    }
+
+    /// Builds the model from a config and checked host tensors (e.g. random weights).
+    pub fn from_weights(gpu: &Arc<Gpu>, conv: &Converted, tensors: crate::checkpoint::TensorMap) -> Result<Self> {
+        let cfg = match &conv.model {
+            Model::LatentMotionTokenizer(c) => c.clone(),
+            m => return Err(Error::input(format!("a {} config is not a latent motion tokenizer", m.kind()))),
         };
         let w = Weights::new(tensors);
         Ok(LatentMotionTokenizer {
@@ -101,6 +109,11 @@ impl LatentMotionTokenizer {
     /// Tokenizes consecutive pairs of `frames` (F ≥ 2 → F − 1 rows of ids). Every frame goes
     /// through the MAE once; long inputs run in windows that share their boundary frame.
     pub fn encode(&self, frames: &[Vec<f32>], dump: bool) -> Result<Encoded> {
+        self.encode_with_progress(frames, dump, &mut |_, _| {})
+    }
+
+    /// [`Self::encode`], calling `progress(pairs done, pairs total)` after every window.
+    pub fn encode_with_progress(&self, frames: &[Vec<f32>], dump: bool, progress: &mut dyn FnMut(usize, usize)) -> Result<Encoded> {
         if frames.len() < 2 {
             return Err(Error::input(format!("tokenizing needs at least two frames, got {}", frames.len())));
         }
@@ -122,6 +135,7 @@ impl LatentMotionTokenizer {
                 d.distances.extend(c.distances);
             }
             start = end - 1;
+            progress(ids.len(), frames.len() - 1);
         }
         Ok(Encoded { ids, dump: d })
     }

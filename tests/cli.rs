@@ -1,0 +1,88 @@
+//! The `moto` binary end to end on the fixture tokenizer: outputs, JSON shape, dumps, and
+//! errors that exit non-zero without writing anything.
+
+mod common;
+use common::*;
+use std::path::Path;
+use std::process::Command;
+
+fn moto(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_moto")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).output().unwrap();
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+}
+
+fn input(f: &str) -> String {
+    fixtures().join("inputs").join(format!("calvin_2786_2850_{f}.png")).display().to_string()
+}
+
+#[test]
+fn tokenize_decode_imitate_from_the_command_line() {
+    let model = converted("latent_motion_tokenizer").display().to_string();
+    let tmp = tempfile::tempdir().unwrap();
+    let inputs = fixtures().join("inputs").display().to_string();
+    let dump = tmp.path().join("dump.safetensors");
+    let (ok, out, err) = moto(&["tokenize", "--model", &model, "--json", "--dump", dump.to_str().unwrap(), &inputs]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let pairs = v["pairs"].as_array().unwrap();
+    assert_eq!(pairs.len(), 4);
+    let (want, _) = fixture_int("expected/tokenizer.safetensors", "calvin_2786_2850.pairs.indices");
+    let got: Vec<i64> = pairs.iter().flat_map(|p| p["ids"].as_array().unwrap().iter().map(|x| x.as_i64().unwrap())).collect();
+    assert_eq!(got, want);
+    assert!(pairs[0]["from"].as_str().unwrap().ends_with("f000.png") && pairs[0]["to"].as_str().unwrap().ends_with("f005.png"));
+    let d = moto::checkpoint::read_safetensors(&dump).unwrap();
+    for k in ["pixels", "mae.last_hidden_state", "m_former.last_hidden_state", "m_former.queries", "vq_down", "vq.distances", "ids"] {
+        assert!(d.contains_key(k), "dump lacks {k}");
+    }
+    // Plain output, with a stride: frames 0, 10, 20 → two pairs.
+    let (ok, out, _) = moto(&["tokenize", "--model", &model, "--stride", "2", &inputs]);
+    assert!(ok);
+    assert_eq!(out.lines().count(), 2);
+    assert_eq!(out.lines().next().unwrap().split(' ').count(), 8);
+
+    let png = tmp.path().join("next.png");
+    let ids = want[..8].iter().map(|v| v.to_string()).collect::<Vec<_>>().join(",");
+    let (ok, _, err) = moto(&["decode", "--model", &model, "--frame", &input("f000"), "--ids", &ids, "--out", png.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let got = moto::image::RgbImage::load(&png).unwrap();
+    let want_png = moto::image::RgbImage::load(&fixtures().join("expected/png/calvin_2786_2850_recons_k0.png")).unwrap();
+    assert!(got.data.iter().zip(&want_png.data).all(|(a, b)| (*a as i32 - *b as i32).abs() <= 1));
+
+    let gif = tmp.path().join("imitate.gif");
+    let frames = tmp.path().join("frames");
+    let (ok, _, err) = moto(&["imitate", "--model", &model, "--demo", &inputs, "--frame", &input("f005"), "--out", gif.to_str().unwrap(), "--frames-dir", frames.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(gif.exists());
+    assert_eq!(std::fs::read_dir(&frames).unwrap().count(), 5);
+}
+
+fn assert_fails(args: &[&str], needle: &str, not_written: &Path) {
+    let (ok, _, err) = moto(args);
+    assert!(!ok, "{args:?} should fail");
+    assert!(err.contains(needle), "stderr `{err}` should mention `{needle}`");
+    assert!(!not_written.exists(), "{} was written", not_written.display());
+}
+
+#[test]
+fn command_line_errors_exit_non_zero_and_write_nothing() {
+    let model = converted("latent_motion_tokenizer").display().to_string();
+    let gpt = converted("moto_gpt_pretrained").display().to_string();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out.png");
+    let o = out.to_str().unwrap();
+    let f0 = input("f000");
+    assert_fails(&["decode", "--model", &model, "--frame", &f0, "--ids", "1,2,3,4,5,6,7,128", "--out", o], "out of the codebook range", &out);
+    assert_fails(&["decode", "--model", &model, "--frame", &f0, "--ids", "1,2,3", "--out", o], "needs 8 ids", &out);
+    assert_fails(&["decode", "--model", &gpt, "--frame", &f0, "--ids", "1,2,3,4,5,6,7,8", "--out", o], "not a latent motion tokenizer", &out);
+    let bad = tmp.path().join("bad.png");
+    std::fs::write(&bad, b"not an image").unwrap();
+    assert_fails(&["decode", "--model", &model, "--frame", bad.to_str().unwrap(), "--ids", "1,2,3,4,5,6,7,8", "--out", o], "cannot read image", &out);
+    assert_fails(&["tokenize", "--model", &model, &f0], "at least two frames", &out);
+    // Frames of different sizes in one call.
+    let small = tmp.path().join("small.png");
+    moto::image::RgbImage { width: 20, height: 10, data: vec![9; 600] }.save_png(&small).unwrap();
+    assert_fails(&["tokenize", "--model", &model, &f0, small.to_str().unwrap()], "share a size", &out);
+    let gif = tmp.path().join("x.gif");
+    assert_fails(&["imitate", "--model", &model, "--demo", &f0, "--frame", &f0, "--out", gif.to_str().unwrap()], "at least two frames", &gif);
+    assert_fails(&["tokenize", "--model", tmp.path().to_str().unwrap(), &f0, &f0], "not a converted moto model folder", &out);
+}
