@@ -12,6 +12,7 @@ pub mod gpu;
 pub mod image;
 pub mod models;
 pub mod nn;
+pub mod pipelines;
 pub mod ops;
 
 pub use error::{Error, Result};

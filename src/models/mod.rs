@@ -4,6 +4,9 @@
 pub mod decoder;
 pub mod m_former;
 pub mod mae;
+pub mod moto_gpt;
+pub mod t5;
+pub mod text;
 pub mod tokenizer;
 
 use crate::error::Result;

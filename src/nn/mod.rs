@@ -50,20 +50,25 @@ impl Linear {
         Ok(Linear { w: PackedWeight::new(gpu, &format!("{prefix}.weight"), &wt.to_f32()?, k, n, layout, bias.as_deref())? })
     }
 
-    /// Several PyTorch Linears with the same input, fused into one (outputs concatenated).
+    /// Several PyTorch Linears with the same input, fused into one (outputs concatenated);
+    /// biases when all have them (T5's have none).
     pub fn load_fused(gpu: &Gpu, w: &Weights, prefixes: &[String]) -> Result<Self> {
         let mut wcat = Vec::new();
         let mut bcat = Vec::new();
         let mut k = 0;
         let mut n = 0;
+        let with_bias = prefixes.iter().all(|p| w.map.contains_key(&format!("{p}.bias")));
         for p in prefixes {
             let wt = w.get(&format!("{p}.weight"))?;
             k = wt.shape[1];
             n += wt.shape[0];
             wcat.extend(wt.to_f32()?);
-            bcat.extend(w.f32(&format!("{p}.bias"))?);
+            if with_bias {
+                bcat.extend(w.f32(&format!("{p}.bias"))?);
+            }
         }
-        Ok(Linear { w: PackedWeight::new(gpu, &prefixes.join("+"), &wcat, k, n, WeightLayout::OutIn, Some(&bcat))? })
+        let bias = with_bias.then_some(&bcat[..]);
+        Ok(Linear { w: PackedWeight::new(gpu, &prefixes.join("+"), &wcat, k, n, WeightLayout::OutIn, bias)? })
     }
 
     pub fn forward(&self, g: &mut Graph, x: &Tensor, act: Option<Act>, residual: Option<&Tensor>) -> Result<Tensor> {

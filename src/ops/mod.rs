@@ -5,6 +5,7 @@ pub mod attention;
 pub mod elementwise;
 pub mod embed;
 pub mod matmul;
+pub mod moto_mask;
 pub mod norm;
 pub mod patch;
 pub mod reference;
@@ -35,6 +36,7 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("copy.wgsl", elementwise::COPY_SOURCE.to_string()),
         ("patch.wgsl", patch::SOURCE.to_string()),
         ("vq.wgsl", vq::SOURCE.to_string()),
+        ("moto_mask.wgsl", moto_mask::SOURCE.to_string()),
     ]
 }
 

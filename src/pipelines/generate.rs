@@ -1,0 +1,384 @@
+//! Latent-motion decoding with Moto-GPT (greedy, deterministic beam search, sampling), with a
+//! prefix KV cache or the official full recompute, and the official generation loop.
+
+use crate::error::{Error, Result};
+use crate::gpu::{DType, Graph, Tensor};
+use crate::models::moto_gpt::{KvState, MotoGpt, Prepared};
+use crate::models::tokenizer::LatentMotionTokenizer;
+use crate::ops::elementwise::{copy_box, CopyBox};
+use crate::ops::{embed, softmax};
+use rand::Rng;
+use rand::SeedableRng;
+
+/// How to pick latent ids.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Decoding {
+    /// argmax of the softmax, first index on ties (the official default).
+    Greedy,
+    /// Deterministic beam search with log(softmax) scores.
+    Beam(usize),
+    /// Multinomial sampling (`beams` candidates without replacement, as the official
+    /// `sample=True` path), after temperature, top-k and top-p filtering. Reproducible for a
+    /// seed (not bit-identical to torch's RNG).
+    Sample { beams: usize, temperature: f32, top_k: usize, top_p: f32, seed: u64 },
+}
+
+/// The decoded ids of one step and, for greedy, the head logits of each of its slots.
+#[derive(Clone, Debug)]
+pub struct StepIds {
+    pub ids: Vec<u32>,
+    /// (per_latent_motion_len, C) logits of the greedy steps (empty for beam / sampling).
+    pub logits: Vec<f32>,
+}
+
+/// One forward over full sequences: latent logits of every step and raw action outputs.
+#[derive(Clone, Debug, Default)]
+pub struct FullOut {
+    /// (t, per_latent, C): slot g of step s scores id g of step s.
+    pub latent_logits: Vec<f32>,
+    /// (t·chunk, act_dim − 1) and (t·chunk, 1); empty for pre-trained models.
+    pub arm: Vec<f32>,
+    pub gripper: Vec<f32>,
+    /// With `dump`: stacked inputs (N, h), mask (N, N), last hidden state (N, h).
+    pub stacked: Vec<f32>,
+    pub mask: Vec<u32>,
+    pub hidden: Vec<f32>,
+}
+
+/// Teacher-forced forward of one sequence with `ids` (t·per_latent) in the latent slots.
+pub fn full_forward(m: &MotoGpt, p: &Prepared, ids: &[u32], dump: bool) -> Result<FullOut> {
+    let lay = p.layout;
+    let nl = m.cfg.per_latent_motion_len;
+    let idt = m.upload_ids(ids)?;
+    let mut g = m.gpu.graph();
+    let x = m.assemble(&mut g, p, &idt, 1, lay.n)?;
+    let kv = m.kv_state(&g, p, 1)?;
+    let hid = m.forward_rows(&mut g, p, &kv, &x, 0, lay.n)?;
+    let rows = m.pick_rows(&mut g, &hid, 1, lay.n, lay.pos(0, 0), nl, lay.n_tok, lay.steps)?;
+    let logits = m.latent_logits(&mut g, &rows)?;
+    let hl = g.read(&logits);
+    let act = if lay.chunk > 0 {
+        let rows = m.pick_rows(&mut g, &hid, 1, lay.n, lay.pos(0, lay.n_lat), lay.chunk, lay.n_tok, lay.steps)?;
+        let (arm, grip) = m.action_head(&mut g, &rows)?;
+        Some((g.read(&arm), g.read(&grip)))
+    } else {
+        None
+    };
+    let dumps = dump.then(|| (g.read(&x), g.read(&p.mask), g.read(&hid)));
+    let out = g.submit()?;
+    let mut r = FullOut { latent_logits: out.f32(hl), ..Default::default() };
+    if let Some((a, gr)) = act {
+        r.arm = out.f32(a);
+        r.gripper = out.f32(gr);
+    }
+    if let Some((x, mk, h)) = dumps {
+        r.stacked = out.f32(x);
+        r.mask = out.u32(mk);
+        r.hidden = out.f32(h);
+    }
+    Ok(r)
+}
+
+fn check_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize) -> Result<()> {
+    if s >= p.layout.steps || ids.len() != p.layout.steps * m.cfg.per_latent_motion_len {
+        return Err(Error::input(format!("decoding step {s} with {} ids for {} steps", ids.len(), p.layout.steps)));
+    }
+    Ok(())
+}
+
+/// Greedy ids of step `s` given `ids` (earlier steps filled; t·per_latent values), all on the
+/// GPU in one submission. `kv_cache`: one prefix pass then one incremental row per id; else the
+/// official flow, a full forward per id.
+pub fn greedy_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, kv_cache: bool) -> Result<StepIds> {
+    check_step(m, p, ids, s)?;
+    let lay = p.layout;
+    let nl = m.cfg.per_latent_motion_len;
+    let idt = m.upload_ids(ids)?;
+    let mut g = m.gpu.graph();
+    let mut logits = Vec::with_capacity(nl);
+    let out_ids = g.gpu.alloc(&[nl], DType::U32)?;
+    let p0 = lay.pos(s, 0) + 1;
+    let put_id = |g: &mut Graph, id: &Tensor, dst: &Tensor, at: usize| copy_box(g, id, dst, &CopyBox { n: [1, 1, 1, 1], src_strides: [0; 4], src_off: 0, dst_strides: [0; 4], dst_off: at });
+    if kv_cache {
+        let x = m.assemble(&mut g, p, &idt, 1, p0)?;
+        let kv = m.kv_state(&g, p, 1)?;
+        let hid = m.forward_rows(&mut g, p, &kv, &x, 0, p0)?;
+        let mut row = m.pick_rows(&mut g, &hid, 1, p0, p0 - 1, 1, 0, 1)?;
+        for j in 0..nl {
+            let l = m.latent_logits(&mut g, &row)?;
+            let id = softmax::argmax(&mut g, &l)?;
+            put_id(&mut g, &id, &out_ids, j)?;
+            logits.push(g.read(&l));
+            if j + 1 < nl {
+                let xe = embed::gather(&mut g, &m.ln_latent_table, &id)?;
+                row = m.forward_rows(&mut g, p, &kv, &xe, p0 + j, 1)?;
+            }
+        }
+    } else {
+        for j in 0..nl {
+            let x = m.assemble(&mut g, p, &idt, 1, lay.n)?;
+            let kv = m.kv_state(&g, p, 1)?;
+            let hid = m.forward_rows(&mut g, p, &kv, &x, 0, lay.n)?;
+            let row = m.pick_rows(&mut g, &hid, 1, lay.n, lay.pos(s, j), 1, 0, 1)?;
+            let l = m.latent_logits(&mut g, &row)?;
+            let id = softmax::argmax(&mut g, &l)?;
+            put_id(&mut g, &id, &out_ids, j)?;
+            put_id(&mut g, &id, &idt, s * nl + j)?;
+            logits.push(g.read(&l));
+        }
+    }
+    let hi = g.read(&out_ids);
+    let out = g.submit()?;
+    Ok(StepIds { ids: out.u32(hi), logits: logits.into_iter().flat_map(|h| out.f32(h)).collect() })
+}
+
+/// log(softmax(x)) in f32 as torch computes it (underflowing probabilities give −inf).
+fn log_probs(x: &[f32]) -> Vec<f32> {
+    let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let e: Vec<f32> = x.iter().map(|v| (v - m).exp()).collect();
+    let s: f32 = e.iter().sum();
+    e.iter().map(|v| (v / s).ln()).collect()
+}
+
+/// Official `top_k_top_p_filtering` on one row of logits (already divided by temperature).
+fn filter(logits: &mut [f32], top_k: usize, top_p: f32) {
+    if top_k > 0 && top_k < logits.len() {
+        let mut sorted = logits.to_vec();
+        sorted.sort_by(|a, b| b.total_cmp(a));
+        let kth = sorted[top_k - 1];
+        logits.iter_mut().filter(|v| **v < kth).for_each(|v| *v = f32::NEG_INFINITY);
+    }
+    if top_p < 1.0 {
+        let mut order: Vec<usize> = (0..logits.len()).collect();
+        order.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
+        let sorted: Vec<f32> = order.iter().map(|&i| logits[i]).collect();
+        let probs = log_probs(&sorted).iter().map(|v| v.exp()).collect::<Vec<_>>();
+        let mut cum = 0.0;
+        let mut remove = vec![false; sorted.len()];
+        for (i, p) in probs.iter().enumerate() {
+            cum += p;
+            remove[i] = cum > top_p;
+        }
+        // Shift right: always keep the first token above the threshold.
+        for i in (1..remove.len()).rev() {
+            remove[i] = remove[i - 1];
+        }
+        remove[0] = false;
+        for (i, &r) in remove.iter().enumerate() {
+            if r {
+                logits[order[i]] = f32::NEG_INFINITY;
+            }
+        }
+    }
+}
+
+/// `k` candidates from flattened scores: the k best (ties → lowest index), or k distinct draws
+/// proportional to exp(score) then sorted by score.
+fn select(scores: &[f32], k: usize, rng: Option<&mut rand_chacha::ChaCha8Rng>) -> Vec<(usize, f32)> {
+    let mut picked: Vec<(usize, f32)> = match rng {
+        None => {
+            let mut order: Vec<usize> = (0..scores.len()).collect();
+            order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
+            order.into_iter().take(k).map(|i| (i, scores[i])).collect()
+        }
+        Some(rng) => {
+            let mut w: Vec<f64> = scores.iter().map(|&s| (s as f64).exp()).collect();
+            let mut out = Vec::with_capacity(k);
+            for _ in 0..k {
+                let total: f64 = w.iter().sum();
+                if total <= 0.0 {
+                    break;
+                }
+                let mut r = rng.gen::<f64>() * total;
+                let mut pick = w.iter().rposition(|&x| x > 0.0).unwrap_or(0);
+                for (i, &x) in w.iter().enumerate() {
+                    if r < x {
+                        pick = i;
+                        break;
+                    }
+                    r -= x;
+                }
+                out.push((pick, scores[pick]));
+                w[pick] = 0.0;
+            }
+            out.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+            out
+        }
+    };
+    picked.truncate(k);
+    picked
+}
+
+/// Copies rows [0, rows) of each layer's QKV buffer from beam `from[k]` of `src` into beam k.
+fn reorder_kv(m: &MotoGpt, g: &mut Graph, src: &KvState, dst: &KvState, from: &[usize], n: usize, rows: usize) -> Result<()> {
+    let w = 3 * m.cfg.hidden_size;
+    for (s, d) in src.qkv.iter().zip(&dst.qkv) {
+        for (k, &f) in from.iter().enumerate() {
+            copy_box(g, s, d, &CopyBox { n: [1, 1, rows, w], src_strides: [0, 0, w, 1], src_off: f * n * w, dst_strides: [0, 0, w, 1], dst_off: k * n * w })?;
+        }
+    }
+    Ok(())
+}
+
+/// Beam search or sampling for step `s` (host picks candidates from read-back logits).
+pub fn search_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &Decoding, kv_cache: bool) -> Result<StepIds> {
+    check_step(m, p, ids, s)?;
+    let (k, sample) = match decoding {
+        Decoding::Greedy => return greedy_step(m, p, ids, s, kv_cache),
+        Decoding::Beam(k) => (*k, None),
+        Decoding::Sample { beams, temperature, top_k, top_p, seed } => (*beams, Some((*temperature, *top_k, *top_p, *seed))),
+    };
+    if k == 0 || k > m.cfg.codebook_size {
+        return Err(Error::input(format!("beam size {k} must be in 1..={}", m.cfg.codebook_size)));
+    }
+    if let Some((t, _, p, _)) = sample {
+        if !(t > 0.0) || !(p > 0.0 && p <= 1.0) {
+            return Err(Error::input("temperature must be > 0 and top-p in (0, 1]"));
+        }
+    }
+    let mut rng = sample.map(|(_, _, _, seed)| rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+    let lay = p.layout;
+    let (nl, c) = (m.cfg.per_latent_motion_len, m.cfg.codebook_size);
+    let per_seq = lay.steps * nl;
+    let prepare_logits = |row: &[f32]| -> Vec<f32> {
+        match sample {
+            Some((t, tk, tp, _)) => {
+                let mut l: Vec<f32> = row.iter().map(|v| v / t).collect();
+                filter(&mut l, tk, tp);
+                log_probs(&l)
+            }
+            None => log_probs(row),
+        }
+    };
+    // j = 0: one sequence (every beam is identical so far).
+    let idt = m.upload_ids(ids)?;
+    let p0 = lay.pos(s, 0) + 1;
+    let mut g = m.gpu.graph();
+    let kv1 = m.kv_state(&g, p, 1)?;
+    let (rows0, r0) = if kv_cache { (p0, p0) } else { (lay.n, lay.n) };
+    let x = m.assemble(&mut g, p, &idt, 1, rows0)?;
+    let hid = m.forward_rows(&mut g, p, &kv1, &x, 0, r0)?;
+    let row = m.pick_rows(&mut g, &hid, 1, r0, lay.pos(s, 0), 1, 0, 1)?;
+    let l = m.latent_logits(&mut g, &row)?;
+    let h = g.read(&l);
+    let out = g.submit()?;
+    let first = select(&prepare_logits(&out.f32(h)), k, rng.as_mut());
+    let kk = first.len();
+    let mut beam_ids: Vec<Vec<u32>> = first.iter().map(|&(i, _)| vec![i as u32]).collect();
+    let mut scores: Vec<f32> = first.iter().map(|&(_, sc)| sc).collect();
+    // Expand the prefix cache to every beam.
+    let mut kv = if kv_cache {
+        let mut g = m.gpu.graph();
+        let kvk = m.kv_state(&g, p, kk)?;
+        reorder_kv(m, &mut g, &kv1, &kvk, &vec![0; kk], lay.n, p0)?;
+        g.submit()?;
+        Some(kvk)
+    } else {
+        None
+    };
+    for j in 1..nl {
+        let mut g = m.gpu.graph();
+        let logits = if let Some(kvs) = &kv {
+            let toks: Vec<u32> = beam_ids.iter().map(|b| b[j - 1]).collect();
+            let tt = m.upload_ids(&toks)?;
+            let xe = embed::gather(&mut g, &m.ln_latent_table, &tt)?;
+            let hid = m.forward_rows(&mut g, p, kvs, &xe, p0 + j - 1, 1)?;
+            m.latent_logits(&mut g, &hid)?
+        } else {
+            let mut all = Vec::with_capacity(kk * per_seq);
+            for b in &beam_ids {
+                let mut seq = ids.to_vec();
+                seq[s * nl..s * nl + b.len()].copy_from_slice(b);
+                all.extend(seq);
+            }
+            let idt = m.upload_ids(&all)?;
+            let x = m.assemble(&mut g, p, &idt, kk, lay.n)?;
+            let kvs = m.kv_state(&g, p, kk)?;
+            let hid = m.forward_rows(&mut g, p, &kvs, &x, 0, lay.n)?;
+            let rows = m.pick_rows(&mut g, &hid, kk, lay.n, lay.pos(s, j), 1, 0, 1)?;
+            m.latent_logits(&mut g, &rows)?
+        };
+        let h = g.read(&logits);
+        let lv = g.submit()?.f32(h);
+        let mut flat = Vec::with_capacity(kk * c);
+        for (b, row) in lv.chunks(c).enumerate() {
+            flat.extend(prepare_logits(row).iter().map(|v| v + scores[b]));
+        }
+        let picked = select(&flat, kk, rng.as_mut());
+        let from: Vec<usize> = picked.iter().map(|&(i, _)| i / c).collect();
+        beam_ids = picked.iter().map(|&(i, _)| {
+            let mut b = beam_ids[i / c].clone();
+            b.push((i % c) as u32);
+            b
+        }).collect();
+        scores = picked.iter().map(|&(_, sc)| sc).collect();
+        if let Some(old) = &kv {
+            if j + 1 < nl {
+                let mut g = m.gpu.graph();
+                let new = m.kv_state(&g, p, kk)?;
+                reorder_kv(m, &mut g, old, &new, &from, lay.n, p0 + j)?;
+                g.submit()?;
+                kv = Some(new);
+            }
+        }
+    }
+    // best = argmax(beam_scores): beam 0 (sorted), lowest index on ties.
+    let best = (0..scores.len()).fold(0, |b, i| if scores[i] > scores[b] { i } else { b });
+    Ok(StepIds { ids: beam_ids.swap_remove(best), logits: Vec::new() })
+}
+
+/// Decodes step `s` with any strategy.
+pub fn decode_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &Decoding, kv_cache: bool) -> Result<StepIds> {
+    match decoding {
+        Decoding::Greedy => greedy_step(m, p, ids, s, kv_cache),
+        d => search_step(m, p, ids, s, d, kv_cache),
+    }
+}
+
+/// One generated frame.
+#[derive(Clone, Debug)]
+pub struct Generated {
+    pub ids: Vec<u8>,
+    /// Normalized (3, S, S), unclamped.
+    pub frame: Vec<f32>,
+}
+
+/// The official generation loop (latent_motion_generation.py): from `frame`, Moto-GPT decodes
+/// `sequence_length` steps per context, each decoded into the next frame by the tokenizer's
+/// decoder; the last predicted frame becomes the next context. Returns `n_frames` frames.
+pub fn generate(gpt: &MotoGpt, tok: &LatentMotionTokenizer, frame: &[f32], instruction: &str, n_frames: usize, decoding: &Decoding, kv_cache: bool, mut on_frame: impl FnMut(usize)) -> Result<Vec<Generated>> {
+    if tok.image_size() != gpt.image_size() || tok.cfg.codebook_size != gpt.cfg.codebook_size || tok.cfg.decoder.query_num != gpt.cfg.per_latent_motion_len {
+        return Err(Error::input("the tokenizer and the Moto-GPT do not fit each other (image size, codebook or tokens per step differ)"));
+    }
+    let t = gpt.cfg.sequence_length;
+    let nl = gpt.cfg.per_latent_motion_len;
+    let mut ids_buf = vec![0u32; t * nl];
+    let mut ctx = frame.to_vec();
+    let mut cond = frame.to_vec();
+    let mut out = Vec::with_capacity(n_frames);
+    let mut sample_seed = 0u64;
+    while out.len() < n_frames {
+        let p = gpt.prepare(&ctx, instruction, false)?;
+        for s in 0..t {
+            let d = match decoding {
+                Decoding::Sample { beams, temperature, top_k, top_p, seed } => {
+                    sample_seed += 1;
+                    Decoding::Sample { beams: *beams, temperature: *temperature, top_k: *top_k, top_p: *top_p, seed: seed.wrapping_mul(1_000_003).wrapping_add(sample_seed) }
+                }
+                d => d.clone(),
+            };
+            let step = decode_step(gpt, &p, &ids_buf, s, &d, kv_cache)?;
+            ids_buf[s * nl..(s + 1) * nl].copy_from_slice(&step.ids);
+            let ids: Vec<u8> = step.ids.iter().map(|&v| v as u8).collect();
+            let next = tok.decode(&[cond], std::slice::from_ref(&ids))?.remove(0);
+            cond = next.clone();
+            out.push(Generated { ids, frame: next });
+            on_frame(out.len());
+            if out.len() == n_frames {
+                break;
+            }
+        }
+        ctx = cond.clone();
+    }
+    Ok(out)
+}

@@ -1,0 +1,5 @@
+//! Pipelines over the models: latent decoding and trajectory generation, scoring, the policy.
+
+pub mod generate;
+pub mod policy;
+pub mod score;

@@ -1,0 +1,193 @@
+//! The fine-tuned policy, as the official evaluation wrapper runs it: one call per
+//! observation gives `test_chunk_size` actions (arm deltas + gripper), optionally averaged by
+//! the uniform temporal ensemble.
+
+use super::generate::{full_forward, greedy_step};
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::models::moto_gpt::MotoGpt;
+use std::path::Path;
+use std::sync::Arc;
+
+#[derive(Clone, Debug)]
+pub struct PolicyOptions {
+    /// Actions returned per call (test_chunk_size); `None` = all t·chunk predictions.
+    pub chunk: Option<usize>,
+    /// Mask-latent-motion probability at inference: 1 (official: one pass, no latent
+    /// decoding) or 0 (greedy latent decoding of every step first).
+    pub mlmp: u8,
+    /// Map the gripper to ±1 by sign (CALVIN); raw otherwise (RT-1 / SIMPLER).
+    pub binary_gripper: bool,
+    pub temporal_ensemble: bool,
+    pub kv_cache: bool,
+}
+
+impl Default for PolicyOptions {
+    fn default() -> Self {
+        PolicyOptions { chunk: None, mlmp: 1, binary_gripper: false, temporal_ensemble: false, kv_cache: true }
+    }
+}
+
+/// Everything one policy call computed.
+#[derive(Clone, Debug, Default)]
+pub struct StepOut {
+    /// (test_chunk, act_dim) actions as the wrapper returns them (or (1, act_dim) with the
+    /// temporal ensemble).
+    pub actions: Vec<Vec<f32>>,
+    /// Raw head outputs (t·chunk, act_dim − 1) and (t·chunk, 1).
+    pub arm: Vec<f32>,
+    pub gripper: Vec<f32>,
+    /// Latent ids decoded per step (MLMP 0), with the greedy logits.
+    pub latent_ids: Vec<Vec<u32>>,
+    pub latent_logits: Vec<Vec<f32>>,
+    /// The ensemble average in f64 (temporal ensemble only).
+    pub ensembled: Option<Vec<f64>>,
+}
+
+/// Uniform temporal ensemble state: every chunk's prediction for the current step, averaged.
+struct Ensemble {
+    k: usize,
+    dim: usize,
+    a: Vec<f64>,
+    m: Vec<bool>,
+}
+
+impl Ensemble {
+    fn new(k: usize, dim: usize) -> Self {
+        Ensemble { k, dim, a: vec![0.0; k * k * dim], m: vec![false; k * k] }
+    }
+    /// The wrapper's update, literally: A[1:] = A[:-1]; A[:, :-1] = A[:, 1:] (same for M);
+    /// M *= fliplr(triu(ones)) (row i keeps columns j ≤ K−1−i); A[0] = chunk, M[0] = true;
+    /// returns Σᵢ A[i,0]·M[i,0] / Σᵢ M[i,0].
+    fn push(&mut self, chunk: &[Vec<f32>]) -> Vec<f64> {
+        let (k, d) = (self.k, self.dim);
+        let at = |i: usize, j: usize| i * k + j;
+        for i in (1..k).rev() {
+            for j in 0..k {
+                self.m[at(i, j)] = self.m[at(i - 1, j)];
+                for c in 0..d {
+                    self.a[at(i, j) * d + c] = self.a[at(i - 1, j) * d + c];
+                }
+            }
+        }
+        for i in 0..k {
+            for j in 0..k.saturating_sub(1) {
+                self.m[at(i, j)] = self.m[at(i, j + 1)];
+                for c in 0..d {
+                    self.a[at(i, j) * d + c] = self.a[at(i, j + 1) * d + c];
+                }
+            }
+            for j in 0..k {
+                if j + i > k - 1 {
+                    self.m[at(i, j)] = false;
+                }
+            }
+        }
+        for (j, row) in chunk.iter().enumerate().take(k) {
+            for c in 0..d {
+                self.a[at(0, j) * d + c] = row[c] as f64;
+            }
+            self.m[at(0, j)] = true;
+        }
+        let mut out = vec![0f64; d];
+        let mut n = 0f64;
+        for i in 0..k {
+            if self.m[at(i, 0)] {
+                n += 1.0;
+                for c in 0..d {
+                    out[c] += self.a[at(i, 0) * d + c];
+                }
+            }
+        }
+        out.iter_mut().for_each(|v| *v /= n);
+        out
+    }
+}
+
+pub struct Policy {
+    pub gpt: MotoGpt,
+    pub opts: PolicyOptions,
+    ensemble: Option<Ensemble>,
+}
+
+impl Policy {
+    pub fn load(gpu: &Arc<Gpu>, dir: &Path, opts: PolicyOptions) -> Result<Self> {
+        Self::new(MotoGpt::load(gpu, dir)?, opts)
+    }
+
+    pub fn new(gpt: MotoGpt, opts: PolicyOptions) -> Result<Self> {
+        if !gpt.cfg.act_pred {
+            return Err(Error::input("this is a pre-trained Moto-GPT without action queries; the policy needs a fine-tuned checkpoint (moto_gpt_finetuned_on_*)"));
+        }
+        if opts.mlmp > 1 {
+            return Err(Error::input("--mlmp must be 0 or 1"));
+        }
+        let max = gpt.cfg.sequence_length * gpt.cfg.chunk_size;
+        let k = opts.chunk.unwrap_or(max);
+        if k == 0 || k > max {
+            return Err(Error::input(format!("--chunk must be in 1..={max} (sequence_length x chunk_size of this model)")));
+        }
+        let ensemble = opts.temporal_ensemble.then(|| Ensemble::new(k, gpt.cfg.act_dim));
+        Ok(Policy { gpt, opts, ensemble })
+    }
+
+    pub fn chunk(&self) -> usize {
+        self.opts.chunk.unwrap_or(self.gpt.cfg.sequence_length * self.gpt.cfg.chunk_size)
+    }
+
+    /// Starts a new episode (clears the temporal ensemble).
+    pub fn reset(&mut self) {
+        if let Some(e) = &mut self.ensemble {
+            *e = Ensemble::new(e.k, e.dim);
+        }
+    }
+
+    /// One policy call on a normalized (3, S, S) frame.
+    pub fn step(&mut self, frame: &[f32], instruction: &str) -> Result<StepOut> {
+        let g = &self.gpt;
+        let (t, nl) = (g.cfg.sequence_length, g.cfg.per_latent_motion_len);
+        let keep = self.opts.mlmp == 0;
+        let p = g.prepare(frame, instruction, keep)?;
+        let mut ids = vec![0u32; t * nl];
+        let mut out = StepOut::default();
+        if keep {
+            for s in 0..t {
+                let st = greedy_step(g, &p, &ids, s, self.opts.kv_cache)?;
+                ids[s * nl..(s + 1) * nl].copy_from_slice(&st.ids);
+                out.latent_ids.push(st.ids);
+                out.latent_logits.push(st.logits);
+            }
+        }
+        let f = full_forward(g, &p, &ids, false)?;
+        let arm_dim = g.cfg.act_dim - 1;
+        let k = self.chunk();
+        let mut chunk: Vec<Vec<f32>> = (0..k)
+            .map(|i| {
+                let mut a = f.arm[i * arm_dim..(i + 1) * arm_dim].to_vec();
+                a.push(f.gripper[i]);
+                a
+            })
+            .collect();
+        let binarize = |v: f32| if v > 0.0 { 1.0 } else { -1.0 };
+        if let Some(e) = &mut self.ensemble {
+            let mut avg = e.push(&chunk);
+            if self.opts.binary_gripper {
+                let last = avg.len() - 1;
+                avg[last] = if avg[last] > 0.0 { 1.0 } else { -1.0 };
+            }
+            out.actions = vec![avg.iter().map(|&v| v as f32).collect()];
+            out.ensembled = Some(avg);
+        } else {
+            if self.opts.binary_gripper {
+                for a in &mut chunk {
+                    let last = a.len() - 1;
+                    a[last] = binarize(a[last]);
+                }
+            }
+            out.actions = chunk;
+        }
+        out.arm = f.arm;
+        out.gripper = f.gripper;
+        Ok(out)
+    }
+}
