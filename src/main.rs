@@ -97,6 +97,82 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// Generate a latent-motion trajectory and its frames from a frame and an instruction.
+    Generate {
+        #[arg(long)]
+        gpt: PathBuf,
+        #[arg(long)]
+        tokenizer: PathBuf,
+        #[arg(long)]
+        frame: PathBuf,
+        #[arg(long)]
+        instruction: String,
+        /// Frames to generate.
+        #[arg(long, default_value_t = 8)]
+        frames: usize,
+        /// Deterministic beam search with K beams (default: greedy).
+        #[arg(long, conflicts_with = "sample")]
+        beam: Option<usize>,
+        /// Multinomial sampling (with --temperature, --top-k, --top-p, --seed).
+        #[arg(long)]
+        sample: bool,
+        #[arg(long, default_value_t = 1.0)]
+        temperature: f32,
+        #[arg(long, default_value_t = 0)]
+        top_k: usize,
+        #[arg(long, default_value_t = 1.0)]
+        top_p: f32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Re-run the whole GPT for every token, as the official code does.
+        #[arg(long)]
+        no_kv_cache: bool,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        json: bool,
+        #[arg(long)]
+        dump: Option<PathBuf>,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Teacher-forced log-likelihood of the motion in a frame sequence.
+    Score {
+        #[arg(long)]
+        gpt: PathBuf,
+        #[arg(long)]
+        tokenizer: PathBuf,
+        #[arg(long)]
+        instruction: String,
+        #[arg(long)]
+        json: bool,
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+    },
+    /// One policy step of a fine-tuned Moto-GPT: a chunk of 7-D actions.
+    Act {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        frame: PathBuf,
+        #[arg(long)]
+        instruction: String,
+        /// Actions per call (test_chunk_size: 5 for RT-1 / SIMPLER, 8 for CALVIN); default all.
+        #[arg(long)]
+        chunk: Option<usize>,
+        /// Mask-latent-motion probability: 1 = one pass (official), 0 = decode latents first.
+        #[arg(long, default_value_t = 1)]
+        mlmp: u8,
+        /// Gripper mapped to ±1 by sign (CALVIN).
+        #[arg(long)]
+        binary_gripper: bool,
+        #[arg(long)]
+        no_kv_cache: bool,
+        #[arg(long)]
+        json: bool,
+        #[arg(long)]
+        dump: Option<PathBuf>,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -199,6 +275,30 @@ fn run(cli: &Cli) -> moto::Result<()> {
                 &gpu,
                 &cli::tokenizer::ImitateArgs { model, demo, frame, out, frames_dir: frames_dir.as_deref(), stride: *stride, dump: dump.as_deref(), quiet: *quiet },
             )
+        }
+        Cmd::Generate { gpt, tokenizer, frame, instruction, frames, beam, sample, temperature, top_k, top_p, seed, no_kv_cache, out, json, dump, quiet } => {
+            use moto::pipelines::generate::Decoding;
+            let decoding = if *sample {
+                Decoding::Sample { beams: beam.unwrap_or(1), temperature: *temperature, top_k: *top_k, top_p: *top_p, seed: *seed }
+            } else if let Some(k) = beam {
+                Decoding::Beam(*k)
+            } else {
+                Decoding::Greedy
+            };
+            let gpu = open(cli)?;
+            cli::gpt::generate(
+                &gpu,
+                &cli::gpt::GenerateArgs { gpt, tokenizer, frame, instruction, frames: *frames, decoding, kv_cache: !no_kv_cache, out, json: *json, dump: dump.as_deref(), quiet: *quiet },
+            )
+        }
+        Cmd::Score { gpt, tokenizer, instruction, json, inputs } => {
+            let gpu = open(cli)?;
+            cli::gpt::score(&gpu, gpt, tokenizer, instruction, inputs, *json)
+        }
+        Cmd::Act { model, frame, instruction, chunk, mlmp, binary_gripper, no_kv_cache, json, dump } => {
+            let gpu = open(cli)?;
+            let opts = moto::pipelines::policy::PolicyOptions { chunk: *chunk, mlmp: *mlmp, binary_gripper: *binary_gripper, temporal_ensemble: false, kv_cache: !no_kv_cache };
+            cli::gpt::act(&gpu, &cli::gpt::ActArgs { model, frame, instruction, opts, json: *json, dump: dump.as_deref() })
         }
         Cmd::Inspect { dir } => {
             print!("{}", moto::checkpoint::inspect::inspect(dir)?);

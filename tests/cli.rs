@@ -86,3 +86,44 @@ fn command_line_errors_exit_non_zero_and_write_nothing() {
     assert_fails(&["imitate", "--model", &model, "--demo", &f0, "--frame", &f0, "--out", gif.to_str().unwrap()], "at least two frames", &gif);
     assert_fails(&["tokenize", "--model", tmp.path().to_str().unwrap(), &f0, &f0], "not a converted moto model folder", &out);
 }
+
+#[test]
+fn generate_score_act_from_the_command_line() {
+    let tok = converted("latent_motion_tokenizer").display().to_string();
+    let gpt = converted("moto_gpt_pretrained").display().to_string();
+    let calvin = converted("moto_gpt_finetuned_calvin").display().to_string();
+    let tmp = tempfile::tempdir().unwrap();
+    let gif = tmp.path().join("gen.gif");
+    let instr = "pick up the red block";
+    let (ok, out, err) = moto(&["generate", "--gpt", &gpt, "--tokenizer", &tok, "--frame", &input("f000"), "--instruction", instr, "--frames", "4", "--out", gif.to_str().unwrap(), "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let (want, _) = fixture_int("expected/generation.safetensors", "greedy.latent_motion_ids");
+    let got: Vec<i64> = v["ids"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_i64().unwrap())).collect();
+    assert_eq!(got, want);
+    assert!(v["timing_ms"]["generate"].as_f64().is_some() && gif.exists());
+
+    let inputs = fixtures().join("inputs").display().to_string();
+    let (ok, out, err) = moto(&["score", "--gpt", &gpt, "--tokenizer", &tok, "--instruction", instr, "--json", &inputs]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["ids"].as_array().unwrap().len(), 4);
+    assert_eq!(v["per_token"][0].as_array().unwrap().len(), 8);
+    let total: f64 = v["per_step"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).sum();
+    assert!((total - v["total"].as_f64().unwrap()).abs() < 1e-3);
+
+    let dump = tmp.path().join("act.safetensors");
+    let (ok, out, err) = moto(&["act", "--model", &calvin, "--frame", &input("f000"), "--instruction", instr, "--chunk", "8", "--binary-gripper", "--json", "--dump", dump.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let got: Vec<f32> = v["actions"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32)).collect();
+    assert_close("act --json", &got, &fixture_f32("expected/moto_gpt_finetuned_calvin.safetensors", "mlmp1.step_action").0, 1e-4);
+    let d = moto::checkpoint::read_safetensors(&dump).unwrap();
+    for k in ["t5.last_hidden_state", "stacked_inputs", "attention_mask", "gpt.last_hidden_state", "latent_logits", "actions"] {
+        assert!(d.contains_key(k), "act dump lacks {k}");
+    }
+    let (ok, _, err) = moto(&["act", "--model", &gpt, "--frame", &input("f000"), "--instruction", instr]);
+    assert!(!ok && err.contains("pre-trained"), "{err}");
+    let (ok, _, err) = moto(&["act", "--model", &calvin, "--frame", &input("f000"), "--instruction", ""]);
+    assert!(!ok && err.contains("empty"), "{err}");
+}

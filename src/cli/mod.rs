@@ -1,5 +1,6 @@
 //! Command implementations shared by the `moto` binary.
 
+pub mod gpt;
 pub mod tokenizer;
 
 use moto::checkpoint::{write_safetensors, HostDType, HostTensor, TensorMap};
@@ -31,6 +32,9 @@ impl Dump {
     pub fn i64(&mut self, name: &str, shape: &[usize], v: impl IntoIterator<Item = i64>) {
         let data: Vec<u8> = v.into_iter().flat_map(|x| x.to_le_bytes()).collect();
         self.map.insert(name.into(), HostTensor { dtype: HostDType::I64, shape: shape.to_vec(), data });
+    }
+    pub fn into_map(self) -> TensorMap {
+        self.map
     }
     pub fn write(&self, path: &Path) -> Result<()> {
         write_atomic(path, |tmp| write_safetensors(tmp, &self.map, None))

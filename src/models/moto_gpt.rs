@@ -223,6 +223,15 @@ impl MotoGpt {
         Ok((ids, lang))
     }
 
+    /// T5 last_hidden_state of an instruction (L, d_model), for dumps.
+    pub fn t5_output(&self, instruction: &str) -> Result<Vec<f32>> {
+        let ids = self.text.encode(instruction)?;
+        let mut g = self.gpu.graph();
+        let y = self.model_lang.forward(&mut g, &ids, &vec![1; ids.len()], 1, ids.len())?;
+        let h = g.read(&y);
+        Ok(g.submit()?.f32(h))
+    }
+
     /// y rows = x·W + b (+ the row `add` broadcast to every row).
     fn linear_rows(&self, g: &mut Graph, l: &Linear, x: &Tensor, y: &Tensor, m: usize, add: Option<&Tensor>) -> Result<()> {
         matmul::record(
