@@ -13,6 +13,7 @@ pub mod image;
 pub mod models;
 pub mod nn;
 pub mod pipelines;
+pub mod server;
 pub mod ops;
 
 pub use error::{Error, Result};

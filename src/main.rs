@@ -173,6 +173,32 @@ enum Cmd {
         #[arg(long)]
         dump: Option<PathBuf>,
     },
+    /// Serve a fine-tuned policy over the openpi websocket + msgpack protocol.
+    Serve {
+        #[arg(long)]
+        model: PathBuf,
+        /// Folder whose tokenizer.json replaces the model folder's.
+        #[arg(long)]
+        tokenizer: Option<PathBuf>,
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        /// Require `Authorization: Api-Key KEY` from clients.
+        #[arg(long, env = "MOTO_API_KEY")]
+        api_key: Option<String>,
+        #[arg(long, default_value_t = 32 << 20)]
+        max_message_bytes: usize,
+        #[arg(long)]
+        chunk: Option<usize>,
+        #[arg(long, default_value_t = 1)]
+        mlmp: u8,
+        #[arg(long)]
+        binary_gripper: bool,
+        /// Average every chunk's prediction for the current step (one action per request).
+        #[arg(long)]
+        temporal_ensemble: bool,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -299,6 +325,20 @@ fn run(cli: &Cli) -> moto::Result<()> {
             let gpu = open(cli)?;
             let opts = moto::pipelines::policy::PolicyOptions { chunk: *chunk, mlmp: *mlmp, binary_gripper: *binary_gripper, temporal_ensemble: false, kv_cache: !no_kv_cache };
             cli::gpt::act(&gpu, &cli::gpt::ActArgs { model, frame, instruction, opts, json: *json, dump: dump.as_deref() })
+        }
+        Cmd::Serve { model, tokenizer, host, port, api_key, max_message_bytes, chunk, mlmp, binary_gripper, temporal_ensemble } => {
+            let gpu = open(cli)?;
+            let gpt = match tokenizer {
+                Some(t) => moto::models::moto_gpt::MotoGpt::load_with_tokenizer(&gpu, model, t)?,
+                None => moto::models::moto_gpt::MotoGpt::load(&gpu, model)?,
+            };
+            let opts = moto::pipelines::policy::PolicyOptions { chunk: *chunk, mlmp: *mlmp, binary_gripper: *binary_gripper, temporal_ensemble: *temporal_ensemble, kv_cache: true };
+            let policy = moto::pipelines::policy::Policy::new(gpt, opts)?;
+            let sopts = moto::server::ServerOptions { host: host.clone(), port: *port, api_key: api_key.clone(), max_message_bytes: *max_message_bytes, ..Default::default() };
+            let running = moto::server::start(policy, sopts)?;
+            println!("serving {} on ws://{} (GET /healthz for health)", model.display(), running.addr);
+            let _ = running.thread.join();
+            Ok(())
         }
         Cmd::Inspect { dir } => {
             print!("{}", moto::checkpoint::inspect::inspect(dir)?);

@@ -115,6 +115,16 @@ impl MotoGpt {
         Self::from_weights(gpu, &conv, tensors, text)
     }
 
+    /// Like [`Self::load`] with the text tokenizer taken from another folder's tokenizer.json.
+    pub fn load_with_tokenizer(gpu: &Arc<Gpu>, dir: &Path, tokenizer_dir: &Path) -> Result<Self> {
+        let (conv, tensors) = load_converted(dir)?;
+        if !matches!(conv.model, Model::MotoGpt(_)) {
+            return Err(Error::file(dir, format!("this is a {} folder, not a Moto-GPT", conv.model.kind())));
+        }
+        let text = TextTokenizer::load(&tokenizer_dir.join("tokenizer.json"))?;
+        Self::from_weights(gpu, &conv, tensors, text)
+    }
+
     pub fn from_weights(gpu: &Arc<Gpu>, conv: &Converted, tensors: TensorMap, text: TextTokenizer) -> Result<Self> {
         let cfg = match &conv.model {
             Model::MotoGpt(c) => c.clone(),

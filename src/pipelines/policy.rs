@@ -104,10 +104,17 @@ impl Ensemble {
     }
 }
 
+/// Per-episode state: the temporal-ensemble buffers and the episode's instruction.
+#[derive(Default)]
+pub struct Episode {
+    ensemble: Option<Ensemble>,
+    instruction: Option<String>,
+}
+
 pub struct Policy {
     pub gpt: MotoGpt,
     pub opts: PolicyOptions,
-    ensemble: Option<Ensemble>,
+    episode: Episode,
 }
 
 impl Policy {
@@ -127,8 +134,7 @@ impl Policy {
         if k == 0 || k > max {
             return Err(Error::input(format!("--chunk must be in 1..={max} (sequence_length x chunk_size of this model)")));
         }
-        let ensemble = opts.temporal_ensemble.then(|| Ensemble::new(k, gpt.cfg.act_dim));
-        Ok(Policy { gpt, opts, ensemble })
+        Ok(Policy { gpt, opts, episode: Episode::default() })
     }
 
     pub fn chunk(&self) -> usize {
@@ -137,13 +143,26 @@ impl Policy {
 
     /// Starts a new episode (clears the temporal ensemble).
     pub fn reset(&mut self) {
-        if let Some(e) = &mut self.ensemble {
-            *e = Ensemble::new(e.k, e.dim);
-        }
+        self.episode = Episode::default();
     }
 
-    /// One policy call on a normalized (3, S, S) frame.
+    /// One policy call on a normalized (3, S, S) frame, in the policy's own episode.
     pub fn step(&mut self, frame: &[f32], instruction: &str) -> Result<StepOut> {
+        let mut ep = std::mem::take(&mut self.episode);
+        let r = self.step_in(&mut ep, frame, instruction);
+        self.episode = ep;
+        r
+    }
+
+    /// One policy call in episode `ep` (a server keeps one per client). A new instruction starts
+    /// a new episode.
+    pub fn step_in(&self, ep: &mut Episode, frame: &[f32], instruction: &str) -> Result<StepOut> {
+        if ep.instruction.as_deref() != Some(instruction) {
+            *ep = Episode { ensemble: None, instruction: Some(instruction.to_string()) };
+        }
+        if self.opts.temporal_ensemble && ep.ensemble.is_none() {
+            ep.ensemble = Some(Ensemble::new(self.chunk(), self.gpt.cfg.act_dim));
+        }
         let g = &self.gpt;
         let (t, nl) = (g.cfg.sequence_length, g.cfg.per_latent_motion_len);
         let keep = self.opts.mlmp == 0;
@@ -169,7 +188,7 @@ impl Policy {
             })
             .collect();
         let binarize = |v: f32| if v > 0.0 { 1.0 } else { -1.0 };
-        if let Some(e) = &mut self.ensemble {
+        if let Some(e) = &mut ep.ensemble {
             let mut avg = e.push(&chunk);
             if self.opts.binary_gripper {
                 let last = avg.len() - 1;
