@@ -20,6 +20,22 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Run every stage on a real sample clip with the shipped demo models.
+    Demo {
+        /// Output folder for the strips, GIF and summary.json.
+        #[arg(long, default_value = "moto-demo")]
+        out: PathBuf,
+        /// Folder with converted `latent_motion_tokenizer/`, `moto_gpt_pretrained/` (and
+        /// optionally `moto_gpt_finetuned/`) instead of the shipped demo models.
+        #[arg(long)]
+        model_dir: Option<PathBuf>,
+        /// Sample clip (see weights/samples/instructions.json).
+        #[arg(long)]
+        clip: Option<String>,
+        /// Frames of the clip to use.
+        #[arg(long, default_value_t = 9)]
+        frames: usize,
+    },
     /// Print the adapter in use, every adapter present, limits and optional features.
     Info,
     /// Convert an official Moto checkpoint (+ the HF MAE and T5 folders) into a moto folder.
@@ -274,6 +290,10 @@ fn info(cli: &Cli) -> moto::Result<()> {
 fn run(cli: &Cli) -> moto::Result<()> {
     match &cli.cmd {
         Cmd::Info => info(cli),
+        Cmd::Demo { out, model_dir, clip, frames } => {
+            let gpu = open(cli)?;
+            cli::demo::demo(&gpu, &cli::demo::DemoArgs { out, model_dir: model_dir.as_deref(), clip: clip.as_deref(), frames: *frames })
+        }
         Cmd::Convert { official, mae, t5, out, dtype, force } => {
             use moto::checkpoint::convert::{convert, ConvertOptions, StoreDType};
             let dtype = match dtype {

@@ -127,3 +127,23 @@ fn generate_score_act_from_the_command_line() {
     let (ok, _, err) = moto(&["act", "--model", &calvin, "--frame", &input("f000"), "--instruction", ""]);
     assert!(!ok && err.contains("empty"), "{err}");
 }
+
+#[test]
+fn demo_runs_every_stage_on_the_shipped_models() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("demo");
+    let (ok, stdout, err) = moto(&["demo", "--out", out.to_str().unwrap(), "--frames", "5"]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("wrote"), "{stdout}");
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["tokenizer_ids"].as_array().unwrap().len(), 4);
+    assert_eq!(summary["generated_ids"].as_array().unwrap().len(), 4);
+    assert!(summary["policy"]["note"].as_str().unwrap().contains("random weights"));
+    // The trained demo GPT finds the real order of the clip more plausible than a shuffled one.
+    assert!(summary["score"]["real_total"].as_f64().unwrap() > summary["score"]["shuffled_total"].as_f64().unwrap());
+    for k in ["strip", "gif"] {
+        assert!(std::path::Path::new(summary["outputs"][k].as_str().unwrap()).exists());
+    }
+    let strip = moto::image::RgbImage::load(std::path::Path::new(summary["outputs"]["strip"].as_str().unwrap())).unwrap();
+    assert_eq!((strip.width, strip.height), (5 * 192, 3 * 192));
+}

@@ -1,5 +1,6 @@
 //! Command implementations shared by the `moto` binary.
 
+pub mod demo;
 pub mod gpt;
 pub mod tokenizer;
 
