@@ -14,7 +14,7 @@ struct Params {
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> x4: array<vec4<f32>>; // same buffer as x (vec4 loads)
-@group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> b: array<vec4<f32>>; // B_DECL (f16 weights: array<vec2<u32>>)
 @group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read> res: array<f32>;
 @group(0) @binding(5) var<storage, read_write> y: array<f32>;
@@ -36,6 +36,11 @@ fn load_x(base: u32, row: u32, k4: u32) -> vec4<f32> {
     if (k + 2u < p.k) { v.z = x[o + k + 2u]; }
     if (k + 3u < p.k) { v.w = x[o + k + 3u]; }
     return v;
+}
+
+// One vec4 of B (4 columns of one row); the f16 variant unpacks two u32 words.
+fn load_b(i: u32) -> vec4<f32> {
+    return b[i]; // B_LOAD
 }
 
 fn store(batch: u32, row: u32, col4: u32, v_in: vec4<f32>) {
@@ -66,10 +71,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wg
     var acc: array<vec4<f32>, TM>;
     for (var k4 = 0u; k4 < kp4; k4++) {
         let bo = bb + k4 * 4u * p.np4 + c;
-        let b0 = b[bo];
-        let b1 = b[bo + p.np4];
-        let b2 = b[bo + 2u * p.np4];
-        let b3 = b[bo + 3u * p.np4];
+        let b0 = load_b(bo);
+        let b1 = load_b(bo + p.np4);
+        let b2 = load_b(bo + 2u * p.np4);
+        let b3 = load_b(bo + 3u * p.np4);
         for (var r = 0u; r < TM; r++) {
             let a = load_x(xb, row0 + r, k4);
             acc[r] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[r]))));

@@ -196,7 +196,7 @@ pub fn format_row(r: &Row) -> String {
         _ => String::new(),
     };
     let share = r.peak_share.map_or(String::new(), |s| format!("{:5.1}% of FMA peak", s * 100.0));
-    format!("{:<10} {:<24} {:>10.3} ms {rate}  {share}", r.kernel, what, r.ms)
+    format!("{:<34} {:<28} {:>10.3} ms {rate}  {share}", r.kernel, what, r.ms)
 }
 
 /// FLOPs of a ViT stack over `b` sequences of `n` tokens (matmuls + QKᵀ + PV).
@@ -271,5 +271,107 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> R
     let r = stage_row(gpu, "tokenizer.decode (1 frame)", dec_flops, runs, |g| m.decoder.forward(g, &frame, &codes).map(drop))?;
     on_row(&r);
     rows.push(r);
+    Ok(rows)
+}
+
+/// Median wall-clock ms of `runs` calls after one warm-up call.
+pub fn time_fn(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    let mut v = Vec::with_capacity(runs);
+    for _ in 0..runs.max(1) {
+        let t0 = Instant::now();
+        f()?;
+        v.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    Ok(v[v.len() / 2])
+}
+
+fn row(gpu: &Gpu, stage: &str, ms: f64, flops: Option<f64>, note: String) -> Row {
+    Row { kernel: stage.into(), m: None, k: None, n: None, shape: Some(note), ms, gflops: flops.map(|f| f / (ms * 1e6)), gbps: None, peak_share: None, adapter: gpu.adapter_name() }
+}
+
+/// GPT-trunk FLOPs for one pass over N tokens (moto-architecture.md §9).
+pub fn gpt_flops(c: &crate::config::MotoGptConfig, n: usize, lang: usize) -> f64 {
+    let g = &c.gpt;
+    let (e, f, n) = (g.n_embd as f64, g.n_inner as f64, n as f64);
+    let trunk = g.n_layer as f64 * (2.0 * n * e * 4.0 * e + 4.0 * n * e * f + 4.0 * n * n * e);
+    let embeds = 2.0 * (lang * c.lang_feat_dim * c.hidden_size + (c.mae.num_patches() + 1) * c.patch_feat_dim * c.hidden_size) as f64;
+    trunk + embeds
+}
+
+/// `moto bench gpt` / `moto bench policy`: T5, MAE, one GPT pass, a policy step (MLMP 1) and a
+/// greedy 2-step latent decode with and without the KV cache, at the released sizes with random
+/// weights (a 12-token instruction).
+pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<Vec<Row>> {
+    use crate::config::{presets, Converted, Model, Sources, FORMAT_VERSION};
+    use crate::models::moto_gpt::MotoGpt;
+    use crate::models::text::TextTokenizer;
+    use crate::pipelines::generate::{full_forward, greedy_step};
+    use crate::pipelines::policy::{Policy, PolicyOptions};
+    let tok_path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights/demo/moto_gpt_pretrained/tokenizer.json");
+    let mk = |act_pred: bool, chunk: usize| -> Result<MotoGpt> {
+        let conv = Converted {
+            format_version: FORMAT_VERSION,
+            dtype: "f32".into(),
+            model: Model::MotoGpt(presets::moto_gpt(act_pred, chunk)),
+            sources: Sources::default(),
+            mae_prefix: "model_vision.".into(),
+            t5_prefix: Some("model_lang.".into()),
+        };
+        MotoGpt::from_weights(gpu, &conv, crate::checkpoint::random_weights(&conv, 7), TextTokenizer::load(&tok_path)?)
+    };
+    // 11 words + </s> = 12 tokens with the shipped SentencePiece model's pieces.
+    let instruction = "pick up the red block and put it in the drawer";
+    let mut rows = Vec::new();
+    let mut emit = |r: Row, rows: &mut Vec<Row>| {
+        on_row(&r);
+        rows.push(r);
+    };
+    let policy = Policy::new(mk(true, 3)?, PolicyOptions { chunk: Some(5), ..Default::default() })?;
+    let m = &policy.gpt;
+    let s = m.image_size();
+    let frame = random_vec(3 * s * s, 11);
+    let ids = m.text.encode(instruction)?;
+    let l = ids.len();
+    let ones = vec![1u32; l];
+    let t5_flops = 2.0 * m.cfg.t5.layers as f64 * (l * m.cfg.t5.d_model * (4 * m.cfg.t5.heads * m.cfg.t5.d_kv + 2 * m.cfg.t5.d_ff)) as f64;
+    let ms = time_fn(runs, || {
+        let mut g = gpu.graph();
+        m.model_lang.forward(&mut g, &ids, &ones, 1, l)?;
+        g.submit().map(drop)
+    })?;
+    emit(row(gpu, "t5 (L tokens)", ms, Some(t5_flops), format!("L = {l}")), &mut rows);
+    let px = gpu.upload_f32("frame", &frame, &[1, 3, s, s])?;
+    let mae_flops = vit_flops(&m.cfg.mae.vit, 1, m.cfg.mae.num_patches() + 1) + 2.0 * (m.cfg.mae.num_patches() * 768 * m.cfg.mae.vit.hidden) as f64;
+    let ms = time_fn(runs, || {
+        let mut g = gpu.graph();
+        m.model_vision.forward(&mut g, &px)?;
+        g.submit().map(drop)
+    })?;
+    emit(row(gpu, "mae (1 frame)", ms, Some(mae_flops), String::new()), &mut rows);
+    let p = m.prepare(&frame, instruction, false)?;
+    let n = p.layout.n;
+    let zeros = vec![0u32; m.cfg.sequence_length * m.cfg.per_latent_motion_len];
+    let ms = time_fn(runs, || full_forward(m, &p, &zeros, false).map(drop))?;
+    emit(row(gpu, "gpt pass (RT-1 layout)", ms, Some(gpt_flops(&m.cfg, n, 0) - 2.0 * ((m.cfg.mae.num_patches() + 1) * m.cfg.patch_feat_dim * m.cfg.hidden_size) as f64), format!("N = {n}")), &mut rows);
+    let ms = time_fn(runs, || policy.step_in(&mut Default::default(), &frame, instruction).map(drop))?;
+    emit(row(gpu, "policy step (MLMP 1)", ms, Some(mae_flops + gpt_flops(&m.cfg, p.layout.n_cond + 6, l)), "T5 cached per instruction; latent slots left out".into()), &mut rows);
+    let pre = mk(false, 3)?;
+    let pp = pre.prepare(&frame, instruction, false)?;
+    let decode = |kv: bool| -> Result<f64> {
+        time_fn(runs.min(3), || {
+            let mut buf = zeros.clone();
+            for st in 0..pre.cfg.sequence_length {
+                let r = greedy_step(&pre, &pp, &buf, st, kv)?;
+                buf[st * 8..(st + 1) * 8].copy_from_slice(&r.ids);
+            }
+            Ok(())
+        })
+    };
+    let with = decode(true)?;
+    let without = decode(false)?;
+    emit(row(gpu, "greedy 2-step decode, KV cache", with, None, format!("{:.1}x faster than full recompute", without / with)), &mut rows);
+    emit(row(gpu, "greedy 2-step decode, no KV cache", without, Some(16.0 * gpt_flops(&pre.cfg, pp.layout.n, 0)), "16 full GPT passes (official flow)".into()), &mut rows);
     Ok(rows)
 }

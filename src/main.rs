@@ -215,10 +215,13 @@ enum Cmd {
         #[arg(long)]
         temporal_ensemble: bool,
     },
-    /// Benchmarks.
+    /// Benchmarks at the released sizes with random weights (all tables when no subcommand).
     Bench {
         #[command(subcommand)]
-        what: BenchWhat,
+        what: Option<BenchWhat>,
+        /// One JSON object per line.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -232,6 +235,16 @@ enum DTypeArg {
 enum BenchWhat {
     /// The tokenizer stages at the released sizes (random weights).
     Tokenizer {
+        #[arg(long)]
+        json: bool,
+    },
+    /// T5, MAE, a GPT pass, a policy step and greedy latent decoding with / without the KV cache.
+    Gpt {
+        #[arg(long)]
+        json: bool,
+    },
+    /// Same as `gpt`.
+    Policy {
         #[arg(long)]
         json: bool,
     },
@@ -354,6 +367,9 @@ fn run(cli: &Cli) -> moto::Result<()> {
             };
             let opts = moto::pipelines::policy::PolicyOptions { chunk: *chunk, mlmp: *mlmp, binary_gripper: *binary_gripper, temporal_ensemble: *temporal_ensemble, kv_cache: true };
             let policy = moto::pipelines::policy::Policy::new(gpt, opts)?;
+            let t = std::time::Instant::now();
+            policy.warm_up()?;
+            eprintln!("pipelines ready in {:.0} ms", t.elapsed().as_secs_f64() * 1e3);
             let sopts = moto::server::ServerOptions { host: host.clone(), port: *port, api_key: api_key.clone(), max_message_bytes: *max_message_bytes, ..Default::default() };
             let running = moto::server::start(policy, sopts)?;
             println!("serving {} on ws://{} (GET /healthz for health)", model.display(), running.addr);
@@ -364,12 +380,27 @@ fn run(cli: &Cli) -> moto::Result<()> {
             print!("{}", moto::checkpoint::inspect::inspect(dir)?);
             Ok(())
         }
-        Cmd::Bench { what: BenchWhat::Tokenizer { json } } => {
+        Cmd::Bench { what: None, json } => {
+            let gpu = open(cli)?;
+            if !json {
+                println!("moto bench on {}", gpu.adapter_name());
+            }
+            moto::bench::kernels(&gpu, false, |r| print_row(r, *json))?;
+            moto::bench::tokenizer(&gpu, 5, |r| print_row(r, *json))?;
+            moto::bench::gpt(&gpu, 5, |r| print_row(r, *json))?;
+            Ok(())
+        }
+        Cmd::Bench { what: Some(BenchWhat::Tokenizer { json }), .. } => {
             let gpu = open(cli)?;
             moto::bench::tokenizer(&gpu, 5, |r| print_row(r, *json))?;
             Ok(())
         }
-        Cmd::Bench { what: BenchWhat::Kernels { json, quick } } => {
+        Cmd::Bench { what: Some(BenchWhat::Gpt { json } | BenchWhat::Policy { json }), .. } => {
+            let gpu = open(cli)?;
+            moto::bench::gpt(&gpu, 5, |r| print_row(r, *json))?;
+            Ok(())
+        }
+        Cmd::Bench { what: Some(BenchWhat::Kernels { json, quick }), .. } => {
             let gpu = open(cli)?;
             if !json {
                 println!("kernel benchmarks on {}", gpu.adapter_name());

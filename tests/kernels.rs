@@ -346,3 +346,25 @@ fn oversized_tensors_are_refused_with_a_clear_error() {
     let err = matmul::PackedWeight::new(&gpu, "w", &[0.0; 6], 2, 4, WeightLayout::OutIn, None).unwrap_err();
     assert!(matches!(err, Error::Shape(_)), "{err}");
 }
+
+#[test]
+fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
+    let gpu = gpu();
+    for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30)] {
+        let x = rand_vec(m * k, 91);
+        let w = rand_vec(k * n, 92);
+        let b = rand_vec(n, 93);
+        let w16: Vec<f32> = w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
+        let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
+        let pw = PackedWeight::new_as(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true).unwrap();
+        for v in variants() {
+            let mut g = gpu.graph();
+            let y = matmul::matmul_variant(&mut g, &xt, &pw, Epilogue { act: Some(Act::Gelu), residual: None }, v).unwrap();
+            let h = g.read(&y);
+            let got = g.submit().unwrap().f32(h);
+            // Against the f16-rounded weights: only f32 accumulation differs.
+            assert_close(&format!("f16 matmul {m}x{k}x{n} {v:?}"), &got, &reference::matmul(&x, &w16, Some(&b), None, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-5);
+            assert_close("f16 vs f32 weights", &got, &reference::matmul(&x, &w, Some(&b), None, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-2);
+        }
+    }
+}

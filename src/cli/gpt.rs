@@ -60,6 +60,7 @@ pub fn generate(gpu: &Arc<Gpu>, a: &GenerateArgs) -> Result<()> {
     let t0 = Instant::now();
     let gpt = MotoGpt::load(gpu, a.gpt)?;
     let tok = LatentMotionTokenizer::load(gpu, a.tokenizer)?;
+    tok.warm_up()?;
     let load_ms = ms(t0);
     let first = RgbImage::load(a.frame)?.preprocess(&gpt.cfg.preprocess)?;
     let t1 = Instant::now();
@@ -126,6 +127,9 @@ pub fn act(gpu: &Arc<Gpu>, a: &ActArgs) -> Result<()> {
     let t0 = Instant::now();
     let mut pol = Policy::load(gpu, a.model, a.opts.clone())?;
     let load_ms = ms(t0);
+    let tw = Instant::now();
+    pol.warm_up()?;
+    let warm_ms = ms(tw);
     let frame = RgbImage::load(a.frame)?.preprocess(&pol.gpt.cfg.preprocess)?;
     let t1 = Instant::now();
     let first = pol.step(&frame, a.instruction)?;
@@ -146,12 +150,12 @@ pub fn act(gpu: &Arc<Gpu>, a: &ActArgs) -> Result<()> {
         write_atomic(p, |tmp| moto::checkpoint::write_safetensors(tmp, &all, None))?;
     }
     if a.json {
-        println!("{}", serde_json::json!({"actions": st.actions, "timing_ms": {"load": load_ms, "first_step": first_ms, "step": steady_ms}}));
+        println!("{}", serde_json::json!({"actions": st.actions, "timing_ms": {"load": load_ms, "warm_up": warm_ms, "first_step": first_ms, "step": steady_ms}}));
     } else {
         for row in &st.actions {
             println!("{}", row.iter().map(|v| format!("{v:+.5}")).collect::<Vec<_>>().join(" "));
         }
-        eprintln!("step {steady_ms} ms (first call {first_ms} ms, load {load_ms} ms)");
+        eprintln!("step {steady_ms} ms (first call {first_ms} ms; load {load_ms} ms + pipeline warm-up {warm_ms} ms)");
     }
     Ok(())
 }

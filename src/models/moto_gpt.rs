@@ -130,7 +130,7 @@ impl MotoGpt {
             Model::MotoGpt(c) => c.clone(),
             m => return Err(Error::input(format!("a {} config is not a Moto-GPT", m.kind()))),
         };
-        let w = Weights::new(tensors);
+        let w = Weights::for_model(tensors, conv, gpu);
         let hsz = cfg.hidden_size;
         let eps = cfg.gpt.eps;
         let embed_ln = Norm::layer_norm(gpu, &w, "embed_ln", 1e-5)?;
@@ -268,12 +268,31 @@ impl MotoGpt {
     /// Condition tokens for `frame` (normalized (3, S, S)) and `instruction`; `mlmp_keep`: the
     /// action queries see latent tokens (MLMP = 0).
     pub fn prepare(&self, frame: &[f32], instruction: &str, mlmp_keep: bool) -> Result<Prepared> {
+        self.prepare_layout(frame, instruction, mlmp_keep, false)
+    }
+
+    /// The MLMP = 1 policy sequence without latent slots: [cond | t × action queries]. With
+    /// MLMP = 1 no action query sees a latent token (and nobody sees an action query), so the
+    /// action outputs are those of the full sequence (moto-architecture.md §5.5 iii).
+    pub fn prepare_actions_only(&self, frame: &[f32], instruction: &str) -> Result<Prepared> {
+        if !self.cfg.act_pred {
+            return Err(Error::input("an actions-only pass needs a fine-tuned model"));
+        }
+        self.prepare_layout(frame, instruction, false, true)
+    }
+
+    fn prepare_layout(&self, frame: &[f32], instruction: &str, mlmp_keep: bool, actions_only: bool) -> Result<Prepared> {
         let s = self.image_size();
         if frame.len() != 3 * s * s {
             return Err(Error::input(format!("frame has {} values; the model takes 3x{s}x{s}", frame.len())));
         }
         let (ids, lang) = self.language(instruction)?;
-        let lay = self.layout(ids.len());
+        let mut lay = self.layout(ids.len());
+        if actions_only {
+            lay.n_lat = 0;
+            lay.n_tok = lay.chunk;
+            lay.n = lay.n_cond + lay.steps * lay.chunk;
+        }
         let hsz = self.cfg.hidden_size;
         let p = self.cfg.mae.num_patches();
         let pixels = self.gpu.upload_f32("frame", frame, &[1, 3, s, s])?;
@@ -301,24 +320,26 @@ impl MotoGpt {
     pub fn assemble(&self, g: &mut Graph, p: &Prepared, ids: &Tensor, batch: usize, rows: usize) -> Result<Tensor> {
         let lay = &p.layout;
         let hsz = self.cfg.hidden_size;
-        let nl = self.cfg.per_latent_motion_len;
-        if ids.numel() != batch * lay.steps * nl {
+        let nl = if lay.n_lat == 0 { 0 } else { self.cfg.per_latent_motion_len };
+        if nl > 0 && ids.numel() != batch * lay.steps * nl {
             return Err(Error::shape(format!("assemble: {} ids for {batch} x {} steps x {nl}", ids.numel(), lay.steps)));
         }
         let x = g.gpu.alloc(&[batch * rows, hsz], DType::F32)?;
         let cond_rows = rows.min(lay.n_cond);
         let bx = |n: [usize; 4], src_strides: [usize; 4], src_off: usize, dst_strides: [usize; 4], dst_off: usize| CopyBox { n, src_strides, src_off, dst_strides, dst_off };
         copy_box(g, &p.cond, &x, &bx([1, batch, cond_rows, hsz], [0, 0, hsz, 1], 0, [0, rows * hsz, hsz, 1], 0))?;
-        let lat = embed::gather(g, &self.ln_latent_table, ids)?; // (B·t·8, h)
+        let lat = if nl > 0 { Some(embed::gather(g, &self.ln_latent_table, ids)?) } else { None }; // (B·t·8, h)
         for s in 0..lay.steps {
             let base = lay.pos(s, 0);
             if base >= rows {
                 break;
             }
-            copy_box(g, &self.ln_latent_query, &x, &bx([1, batch, 1, hsz], [0, 0, 0, 1], 0, [0, rows * hsz, hsz, 1], base * hsz))?;
-            let n_ids = (rows - base - 1).min(nl);
-            if n_ids > 0 {
-                copy_box(g, &lat, &x, &bx([1, batch, n_ids, hsz], [0, lay.steps * nl * hsz, hsz, 1], s * nl * hsz, [0, rows * hsz, hsz, 1], (base + 1) * hsz))?;
+            if let Some(lat) = &lat {
+                copy_box(g, &self.ln_latent_query, &x, &bx([1, batch, 1, hsz], [0, 0, 0, 1], 0, [0, rows * hsz, hsz, 1], base * hsz))?;
+                let n_ids = (rows - base - 1).min(nl);
+                if n_ids > 0 {
+                    copy_box(g, lat, &x, &bx([1, batch, n_ids, hsz], [0, lay.steps * nl * hsz, hsz, 1], s * nl * hsz, [0, rows * hsz, hsz, 1], (base + 1) * hsz))?;
+                }
             }
             if let Some(aq) = &self.ln_action_queries {
                 let start = base + lay.n_lat;

@@ -66,7 +66,7 @@ impl LatentMotionTokenizer {
             Model::LatentMotionTokenizer(c) => c.clone(),
             m => return Err(Error::input(format!("a {} config is not a latent motion tokenizer", m.kind()))),
         };
-        let w = Weights::new(tensors);
+        let w = Weights::for_model(tensors, conv, gpu);
         Ok(LatentMotionTokenizer {
             image_encoder: Mae::load(gpu, &w, &conv.mae_prefix, &cfg.mae)?,
             m_former: MFormer::load(gpu, &w, &cfg.m_former)?,
@@ -77,6 +77,13 @@ impl LatentMotionTokenizer {
             gpu: gpu.clone(),
             cfg,
         })
+    }
+
+    /// Tokenizes and decodes blank frames once so every pipeline is compiled before real work.
+    pub fn warm_up(&self) -> Result<()> {
+        let blank = vec![0.0; self.frame_len()];
+        let ids = self.tokenize(&[blank.clone(), blank.clone()])?;
+        self.decode(&[blank], &ids).map(drop)
     }
 
     pub fn image_size(&self) -> usize {

@@ -12,11 +12,20 @@ use crate::ops::norm;
 /// Host weights of one model, taken by name as the blocks load.
 pub struct Weights {
     map: TensorMap,
+    /// Pack matmul weights as f16 (f32 accumulation).
+    pub f16: bool,
 }
 
 impl Weights {
     pub fn new(map: TensorMap) -> Self {
-        Weights { map }
+        Weights { map, f16: false }
+    }
+
+    /// Weights of a converted folder: f16 matmul weights when the folder stores f16, the adapter
+    /// has SHADER_F16 and `MOTO_FORCE_F32` is not set; f32 otherwise.
+    pub fn for_model(map: TensorMap, conv: &crate::config::Converted, gpu: &Gpu) -> Self {
+        let force_f32 = std::env::var("MOTO_FORCE_F32").is_ok_and(|v| v != "0" && !v.is_empty());
+        Weights { map, f16: conv.dtype == "f16" && gpu.caps.f16 && !force_f32 }
     }
     pub fn get(&self, name: &str) -> Result<&HostTensor> {
         self.map.get(name).ok_or_else(|| Error::input(format!("weight `{name}` is missing")))
@@ -47,7 +56,7 @@ impl Linear {
         };
         let bias_name = format!("{prefix}.bias");
         let bias = if w.map.contains_key(&bias_name) { Some(w.f32(&bias_name)?) } else { None };
-        Ok(Linear { w: PackedWeight::new(gpu, &format!("{prefix}.weight"), &wt.to_f32()?, k, n, layout, bias.as_deref())? })
+        Ok(Linear { w: PackedWeight::new_as(gpu, &format!("{prefix}.weight"), &wt.to_f32()?, k, n, layout, bias.as_deref(), w.f16)? })
     }
 
     /// Several PyTorch Linears with the same input, fused into one (outputs concatenated);
@@ -68,7 +77,7 @@ impl Linear {
             }
         }
         let bias = with_bias.then_some(&bcat[..]);
-        Ok(Linear { w: PackedWeight::new(gpu, &prefixes.join("+"), &wcat, k, n, WeightLayout::OutIn, bias)? })
+        Ok(Linear { w: PackedWeight::new_as(gpu, &prefixes.join("+"), &wcat, k, n, WeightLayout::OutIn, bias, w.f16)? })
     }
 
     pub fn forward(&self, g: &mut Graph, x: &Tensor, act: Option<Act>, residual: Option<&Tensor>) -> Result<Tensor> {

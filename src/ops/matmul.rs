@@ -38,13 +38,21 @@ pub enum WeightLayout {
     InOut,
 }
 
-/// A weight packed for the matmul kernels: b is (Kp, Np) f32, bias (Np) f32.
+/// A weight packed for the matmul kernels: b is (Kp, Np) f32, or f16 pairs in u32 words
+/// (half the memory; the kernel widens to f32 and accumulates in f32); bias (Np) f32.
 #[derive(Debug)]
 pub struct PackedWeight {
     pub b: Tensor,
     pub bias: Option<Tensor>,
     pub k: usize,
     pub n: usize,
+    pub f16: bool,
+}
+
+/// Turns f32 kernel text into the f16-weight variant.
+fn f16_variant(src: &str) -> String {
+    src.replace("var<storage, read> b: array<vec4<f32>>; // B_DECL", "var<storage, read> b: array<vec2<u32>>; // B_DECL")
+        .replace("return b[i]; // B_LOAD", "let w = b[i]; return vec4<f32>(unpack2x16float(w.x), unpack2x16float(w.y)); // B_LOAD")
 }
 
 fn pad4(n: usize) -> usize {
@@ -72,8 +80,19 @@ pub fn pack_host(w: &[f32], k: usize, n: usize, layout: WeightLayout) -> Result<
 impl PackedWeight {
     /// Uploads a weight (K inputs, N outputs, in `layout`) and an optional bias (N).
     pub fn new(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>) -> Result<Self> {
+        Self::new_as(gpu, name, w, k, n, layout, bias, false)
+    }
+
+    /// [`Self::new`], storing the weight as f16 when `f16`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new_as(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool) -> Result<Self> {
         let packed = pack_host(w, k, n, layout)?;
-        let b = gpu.upload_f32(name, &packed, &[pad4(k), pad4(n)])?;
+        let b = if f16 {
+            let h: Vec<half::f16> = packed.iter().map(|&v| half::f16::from_f32(v)).collect();
+            gpu.upload_bytes(name, bytemuck::cast_slice(&h), &[pad4(k), pad4(n)], DType::F16)?
+        } else {
+            gpu.upload_f32(name, &packed, &[pad4(k), pad4(n)])?
+        };
         let bias = match bias {
             Some(bv) => {
                 if bv.len() != n {
@@ -85,7 +104,7 @@ impl PackedWeight {
             }
             None => None,
         };
-        Ok(PackedWeight { b, bias, k, n })
+        Ok(PackedWeight { b, bias, k, n, f16 })
     }
 }
 
@@ -99,8 +118,9 @@ pub enum Variant {
     Subgroup,
 }
 
-pub fn portable_source(tm: u32) -> String {
-    format!("{COMMON}\n{}", PORTABLE.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;")))
+pub fn portable_source(tm: u32, f16: bool) -> String {
+    let s = PORTABLE.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;"));
+    format!("{COMMON}\n{}", if f16 { f16_variant(&s) } else { s })
 }
 
 /// Row tile of the subgroup kernel for M rows: 64 rows per subgroup tile amortise the B loads
@@ -112,7 +132,7 @@ pub fn row_tile(m: usize) -> u32 {
 
 /// Source of the subgroup kernel for subgroup size `sg` and `rpl` rows loaded per lane
 /// (row tile TM = sg·rpl).
-pub fn subgroup_source(sg: u32, rpl: u32) -> String {
+pub fn subgroup_source(sg: u32, rpl: u32, f16: bool) -> String {
     let load: String = (0..rpl).map(|i| format!("let a{i} = load_x(xb, my_row + {i}u, k4);\n        ")).collect();
     let mut fma = String::new();
     for j in 0..sg {
@@ -130,7 +150,7 @@ pub fn subgroup_source(sg: u32, rpl: u32) -> String {
         .replace("//@LOAD", &load)
         .replace("//@FMA", &fma)
         .replace("//@STORE", &store);
-    format!("{COMMON}\n{src}")
+    format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
 }
 
 /// Full description of one matmul dispatch over `batch` independent problems.
@@ -210,11 +230,11 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             let sg = sg.ok_or_else(|| Error::Gpu("subgroup matmul needs a fixed subgroup size".into()))?;
             let rpl = (row_tile(a.m) / sg).max(1);
             let tm = (sg * rpl) as usize;
-            let kd = KernelDesc { name: "matmul_sg", source: leak_source(sg, rpl), entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "matmul_sg", source: leak_source(sg, rpl, a.w.f16), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm), a.batch as u32])
         }
         Variant::Portable(tm) => {
-            let kd = KernelDesc { name: "matmul", source: leak_portable(tm)?, entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "matmul", source: leak_portable(tm, a.w.f16)?, entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32])
         }
         Variant::Auto => unreachable!("resolved above"),
@@ -223,23 +243,23 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
 
 /// Generated sources live for the whole program (one per subgroup size / row tile), so the
 /// pipeline cache can hold `&'static str` like every other kernel.
-fn leak_source(sg: u32, rpl: u32) -> &'static str {
+fn leak_source(sg: u32, rpl: u32, f16: bool) -> &'static str {
     use std::collections::HashMap;
     use std::sync::{Mutex, OnceLock};
-    static CACHE: OnceLock<Mutex<HashMap<(u32, u32), &'static str>>> = OnceLock::new();
+    static CACHE: OnceLock<Mutex<HashMap<(u32, u32, bool), &'static str>>> = OnceLock::new();
     let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    *m.entry((sg, rpl)).or_insert_with(|| Box::leak(subgroup_source(sg, rpl).into_boxed_str()))
+    *m.entry((sg, rpl, f16)).or_insert_with(|| Box::leak(subgroup_source(sg, rpl, f16).into_boxed_str()))
 }
 
-fn leak_portable(tm: u32) -> Result<&'static str> {
+fn leak_portable(tm: u32, f16: bool) -> Result<&'static str> {
     use std::collections::HashMap;
     use std::sync::{Mutex, OnceLock};
     if ![1, 2, 4, 8].contains(&tm) {
         return Err(Error::shape(format!("portable matmul row tile must be 1, 2, 4 or 8, got {tm}")));
     }
-    static CACHE: OnceLock<Mutex<HashMap<u32, &'static str>>> = OnceLock::new();
+    static CACHE: OnceLock<Mutex<HashMap<(u32, bool), &'static str>>> = OnceLock::new();
     let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    Ok(*m.entry(tm).or_insert_with(|| Box::leak(portable_source(tm).into_boxed_str())))
+    Ok(*m.entry((tm, f16)).or_insert_with(|| Box::leak(portable_source(tm, f16).into_boxed_str())))
 }
 
 /// Y (.., N) = act(X (.., K)·W + b) + R, X contiguous; returns a new pooled tensor.

@@ -21,10 +21,11 @@ pub(crate) const COMMON: &str = include_str!("../../shaders/common.wgsl");
 /// Every shader source with the helpers it needs, for validation (tests/shaders.rs) and docs.
 pub fn all_shader_sources() -> Vec<(&'static str, String)> {
     vec![
-        ("matmul.wgsl", matmul::portable_source(8)),
-        ("matmul_sg.wgsl", matmul::subgroup_source(8, 4)),
-        ("matmul_sg.wgsl (subgroup 8, 64 rows)", matmul::subgroup_source(8, 8)),
-        ("matmul_sg.wgsl (subgroup 32)", matmul::subgroup_source(32, 1)),
+        ("matmul.wgsl", matmul::portable_source(8, false)),
+        ("matmul.wgsl (f16 weights)", matmul::portable_source(1, true)),
+        ("matmul_sg.wgsl", matmul::subgroup_source(8, 4, false)),
+        ("matmul_sg.wgsl (subgroup 8, 64 rows, f16 weights)", matmul::subgroup_source(8, 8, true)),
+        ("matmul_sg.wgsl (subgroup 32)", matmul::subgroup_source(32, 1, false)),
         ("norm.wgsl", norm::SOURCE.to_string()),
         ("attention.wgsl (head dim 128)", attention::source(128)),
         ("attention4.wgsl", attention::source4(16)),

@@ -54,9 +54,13 @@ pub fn full_forward(m: &MotoGpt, p: &Prepared, ids: &[u32], dump: bool) -> Resul
     let x = m.assemble(&mut g, p, &idt, 1, lay.n)?;
     let kv = m.kv_state(&g, p, 1)?;
     let hid = m.forward_rows(&mut g, p, &kv, &x, 0, lay.n)?;
-    let rows = m.pick_rows(&mut g, &hid, 1, lay.n, lay.pos(0, 0), nl, lay.n_tok, lay.steps)?;
-    let logits = m.latent_logits(&mut g, &rows)?;
-    let hl = g.read(&logits);
+    let hl = if lay.n_lat > 0 {
+        let rows = m.pick_rows(&mut g, &hid, 1, lay.n, lay.pos(0, 0), nl, lay.n_tok, lay.steps)?;
+        let logits = m.latent_logits(&mut g, &rows)?;
+        Some(g.read(&logits))
+    } else {
+        None
+    };
     let act = if lay.chunk > 0 {
         let rows = m.pick_rows(&mut g, &hid, 1, lay.n, lay.pos(0, lay.n_lat), lay.chunk, lay.n_tok, lay.steps)?;
         let (arm, grip) = m.action_head(&mut g, &rows)?;
@@ -66,7 +70,7 @@ pub fn full_forward(m: &MotoGpt, p: &Prepared, ids: &[u32], dump: bool) -> Resul
     };
     let dumps = dump.then(|| (g.read(&x), g.read(&p.mask), g.read(&hid)));
     let out = g.submit()?;
-    let mut r = FullOut { latent_logits: out.f32(hl), ..Default::default() };
+    let mut r = FullOut { latent_logits: hl.map(|h| out.f32(h)).unwrap_or_default(), ..Default::default() };
     if let Some((a, gr)) = act {
         r.arm = out.f32(a);
         r.gripper = out.f32(gr);

@@ -141,6 +141,13 @@ impl Policy {
         self.opts.chunk.unwrap_or(self.gpt.cfg.sequence_length * self.gpt.cfg.chunk_size)
     }
 
+    /// Runs one throwaway step so every pipeline of the step is built and compiled (the driver
+    /// compiles a kernel at its first dispatch: lavapipe takes up to a second per kernel).
+    pub fn warm_up(&self) -> Result<()> {
+        let s = self.gpt.image_size();
+        self.step_in(&mut Episode::default(), &vec![0.0; 3 * s * s], "warm up").map(drop)
+    }
+
     /// Starts a new episode (clears the temporal ensemble).
     pub fn reset(&mut self) {
         self.episode = Episode::default();
@@ -166,7 +173,8 @@ impl Policy {
         let g = &self.gpt;
         let (t, nl) = (g.cfg.sequence_length, g.cfg.per_latent_motion_len);
         let keep = self.opts.mlmp == 0;
-        let p = g.prepare(frame, instruction, keep)?;
+        // MLMP 1: the action outputs do not depend on latent tokens, so they are left out.
+        let p = if keep { g.prepare(frame, instruction, true)? } else { g.prepare_actions_only(frame, instruction)? };
         let mut ids = vec![0u32; t * nl];
         let mut out = StepOut::default();
         if keep {
@@ -177,7 +185,7 @@ impl Policy {
                 out.latent_logits.push(st.logits);
             }
         }
-        let f = full_forward(g, &p, &ids, false)?;
+        let f = full_forward(g, &p, if keep { &ids } else { &[] }, false)?;
         let arm_dim = g.cfg.act_dim - 1;
         let k = self.chunk();
         let mut chunk: Vec<Vec<f32>> = (0..k)
