@@ -61,7 +61,7 @@ fn matmul_batched_with_strides() {
     let packed: Vec<f32> = ws.iter().flat_map(|w| matmul::pack_host(w, k, n, WeightLayout::OutIn).unwrap()).collect();
     let (kp, np) = (24, 16);
     let bt = gpu.upload_f32("b", &packed, &[batch * kp, np]).unwrap();
-    let pw = PackedWeight { b: bt, bias: None, k, n };
+    let pw = PackedWeight { b: bt, bias: None, k, n, f16: false };
     let xt = gpu.upload_f32("x", &x, &[batch * m, k]).unwrap();
     for v in variants() {
         let y = gpu.alloc(&[batch * m, n], DType::F32).unwrap();
