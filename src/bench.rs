@@ -28,7 +28,43 @@ pub struct Row {
     pub gbps: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub peak_share: Option<f64>,
+    /// Dispatches recorded for one run of a stage.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dispatches: Option<usize>,
+    /// Share of the stage's GPU time spent in matmul kernels (timestamp queries).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub matmul_share: Option<f64>,
+    /// GPU memory held (weights and inputs + activation pool) and peak host RSS, MiB.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gpu_mib: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rss_mib: Option<f64>,
     pub adapter: String,
+}
+
+/// Peak resident set size of this process in MiB (Linux), if known.
+pub fn peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn gpu_mib(gpu: &Gpu) -> f64 {
+    (gpu.uploaded_bytes() + gpu.pool_bytes()) as f64 / (1 << 20) as f64
+}
+
+/// Share of GPU time in matmul kernels for one profiled run of `body`.
+fn matmul_share(gpu: &Arc<Gpu>, body: &mut impl FnMut(&mut Graph) -> Result<()>) -> Result<Option<f64>> {
+    if !gpu.caps.timestamp {
+        return Ok(None);
+    }
+    let mut g = gpu.graph();
+    body(&mut g)?;
+    let (_, times) = g.submit_profiled()?;
+    let total: f64 = times.iter().map(|t| t.ms).sum();
+    let mm: f64 = times.iter().filter(|t| t.label.starts_with("matmul")).map(|t| t.ms).sum();
+    Ok((total > 0.0).then(|| mm / total))
 }
 
 /// Deterministic pseudo-random values in [-1, 1) (xorshift), so benchmarks need no RNG crate.
@@ -103,6 +139,10 @@ fn matmul_row(gpu: &Arc<Gpu>, m: usize, k: usize, n: usize, peak: f64, runs: usi
         gflops: Some(gflops),
         gbps: None,
         peak_share: Some(gflops / peak),
+        dispatches: None,
+        matmul_share: None,
+        gpu_mib: None,
+        rss_mib: None,
         adapter: gpu.adapter_name(),
     })
 }
@@ -123,6 +163,10 @@ fn layernorm_row(gpu: &Arc<Gpu>, rows: usize, d: usize, runs: usize) -> Result<R
         gflops: None,
         gbps: Some(bytes / (ms * 1e6)),
         peak_share: None,
+        dispatches: None,
+        matmul_share: None,
+        gpu_mib: None,
+        rss_mib: None,
         adapter: gpu.adapter_name(),
     })
 }
@@ -146,6 +190,10 @@ fn attention_row(gpu: &Arc<Gpu>, heads: usize, n: usize, d: usize, peak: f64, ru
         gflops: Some(gflops),
         gbps: None,
         peak_share: Some(gflops / peak),
+        dispatches: None,
+        matmul_share: None,
+        gpu_mib: None,
+        rss_mib: None,
         adapter: gpu.adapter_name(),
     })
 }
@@ -165,6 +213,10 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
         gflops: Some(peak),
         gbps: None,
         peak_share: Some(1.0),
+        dispatches: None,
+        matmul_share: None,
+        gpu_mib: None,
+        rss_mib: None,
         adapter: gpu.adapter_name(),
     }];
     on_row(&rows[0]);
@@ -195,8 +247,17 @@ pub fn format_row(r: &Row) -> String {
         (_, Some(b)) => format!("{b:8.1} GB/s   "),
         _ => String::new(),
     };
-    let share = r.peak_share.map_or(String::new(), |s| format!("{:5.1}% of FMA peak", s * 100.0));
-    format!("{:<34} {:<28} {:>10.3} ms {rate}  {share}", r.kernel, what, r.ms)
+    let mut extra = r.peak_share.map_or(String::new(), |s| format!("{:5.1}% of FMA peak", s * 100.0));
+    if let Some(d) = r.dispatches {
+        extra.push_str(&format!(" {d:4} dispatches"));
+    }
+    if let Some(s) = r.matmul_share {
+        extra.push_str(&format!(" {:4.0}% in matmul", s * 100.0));
+    }
+    if let (Some(g), Some(h)) = (r.gpu_mib, r.rss_mib) {
+        extra.push_str(&format!(" gpu {g:.0} MiB, rss {h:.0} MiB"));
+    }
+    format!("{:<34} {:<20} {:>10.1} ms {rate} {extra}", r.kernel, what, r.ms)
 }
 
 /// FLOPs of a ViT stack over `b` sequences of `n` tokens (matmuls + QKᵀ + PV).
@@ -213,16 +274,21 @@ pub fn stage_row(gpu: &Arc<Gpu>, stage: &str, flops: f64, runs: usize, mut body:
     let dispatches = g.dispatch_count();
     drop(g);
     let ms = time_graph(gpu, runs, 1, &mut body)?;
+    let share = matmul_share(gpu, &mut body)?;
     Ok(Row {
         kernel: stage.into(),
         m: None,
         k: None,
         n: None,
-        shape: Some(format!("{dispatches} dispatches")),
+        shape: None,
         ms,
         gflops: Some(flops / (ms * 1e6)),
         gbps: None,
         peak_share: None,
+        dispatches: Some(dispatches),
+        matmul_share: share,
+        gpu_mib: Some(gpu_mib(gpu)),
+        rss_mib: peak_rss_mib(),
         adapter: gpu.adapter_name(),
     })
 }
@@ -288,7 +354,22 @@ pub fn time_fn(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
 }
 
 fn row(gpu: &Gpu, stage: &str, ms: f64, flops: Option<f64>, note: String) -> Row {
-    Row { kernel: stage.into(), m: None, k: None, n: None, shape: Some(note), ms, gflops: flops.map(|f| f / (ms * 1e6)), gbps: None, peak_share: None, adapter: gpu.adapter_name() }
+    Row {
+        kernel: stage.into(),
+        m: None,
+        k: None,
+        n: None,
+        shape: Some(note),
+        ms,
+        gflops: flops.map(|f| f / (ms * 1e6)),
+        gbps: None,
+        peak_share: None,
+        dispatches: None,
+        matmul_share: None,
+        gpu_mib: Some(gpu_mib(gpu)),
+        rss_mib: peak_rss_mib(),
+        adapter: gpu.adapter_name(),
+    }
 }
 
 /// GPT-trunk FLOPs for one pass over N tokens (moto-architecture.md §9).
@@ -321,7 +402,6 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<
         };
         MotoGpt::from_weights(gpu, &conv, crate::checkpoint::random_weights(&conv, 7), TextTokenizer::load(&tok_path)?)
     };
-    // 11 words + </s> = 12 tokens with the shipped SentencePiece model's pieces.
     let instruction = "pick up the red block and put it in the drawer";
     let mut rows = Vec::new();
     let mut emit = |r: Row, rows: &mut Vec<Row>| {

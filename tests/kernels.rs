@@ -22,7 +22,7 @@ fn variants() -> Vec<Variant> {
 #[test]
 fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
     let gpu = gpu();
-    let shapes = [(1, 17, 5), (17, 33, 29), (197, 64, 71), (40, 130, 9), (3, 8, 4), (33, 1, 7)];
+    let shapes = [(1, 17, 5), (17, 33, 29), (197, 64, 71), (40, 130, 9), (3, 8, 4), (33, 1, 7), (56, 12, 13), (130, 24, 20), (250, 8, 9)];
     let mut seed = 0;
     for &(m, k, n) in &shapes {
         for layout in [WeightLayout::OutIn, WeightLayout::InOut] {
@@ -367,4 +367,29 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
             assert_close("f16 vs f32 weights", &got, &reference::matmul(&x, &w, Some(&b), None, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-2);
         }
     }
+}
+
+#[test]
+fn profiled_submission_times_every_dispatch_and_returns_the_same_outputs() {
+    let gpu = gpu();
+    let x = rand_vec(33 * 40, 101);
+    let xt = gpu.upload_f32("x", &x, &[33, 40]).unwrap();
+    let w = PackedWeight::new(&gpu, "w", &rand_vec(40 * 24, 102), 40, 24, WeightLayout::OutIn, None).unwrap();
+    let record = |g: &mut moto::Graph| {
+        let y = matmul::matmul(g, &xt, &w, Epilogue::default()).unwrap();
+        softmax::softmax(g, &y).unwrap()
+    };
+    let mut g = gpu.graph();
+    let y = record(&mut g);
+    let h = g.read(&y);
+    let plain = g.submit().unwrap().f32(h);
+    let mut g = gpu.graph();
+    let y = record(&mut g);
+    let h = g.read(&y);
+    let n = g.dispatch_count();
+    let (out, times) = g.submit_profiled().unwrap();
+    assert_eq!(out.f32(h), plain);
+    assert_eq!(times.len(), n);
+    assert!(times[0].label.starts_with("matmul") && times[1].label == "softmax", "{times:?}");
+    assert!(times.iter().all(|t| t.ms >= 0.0 && t.ms.is_finite()));
 }

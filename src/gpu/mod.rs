@@ -54,6 +54,8 @@ pub struct Gpu {
     /// Test mode: every activation is a fresh buffer filled with NaN, so elements a kernel
     /// fails to write show up as NaN instead of stale values from the pool.
     pub(crate) poison: std::sync::atomic::AtomicBool,
+    /// Bytes of tensors uploaded with buffers of their own (weights, inputs).
+    pub(crate) uploaded: std::sync::atomic::AtomicU64,
 }
 
 fn env_off(name: &str) -> bool {
@@ -136,6 +138,7 @@ impl Gpu {
             error,
             lost,
             poison: Default::default(),
+            uploaded: Default::default(),
         }))
     }
 
@@ -171,8 +174,14 @@ impl Gpu {
         Graph::new(self.clone())
     }
 
-    /// Bytes currently held by the activation pool (free and in use).
+    /// Bytes currently held by the activation pool (free and in use; the pool only grows, so
+    /// this is also its peak).
     pub fn pool_bytes(&self) -> u64 {
         self.pool.total_bytes()
+    }
+
+    /// Bytes ever uploaded into buffers of their own (weights and inputs).
+    pub fn uploaded_bytes(&self) -> u64 {
+        self.uploaded.load(std::sync::atomic::Ordering::Relaxed)
     }
 }

@@ -164,6 +164,7 @@ impl Gpu {
         self.check_size(name, bytes.len() as u64)?;
         let mut data = bytes.to_vec();
         data.resize(padded(bytes.len() as u64) as usize, 0);
+        self.uploaded.fetch_add(data.len() as u64, std::sync::atomic::Ordering::Relaxed);
         let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(name), contents: &data, usage: USAGE });
         Ok(Tensor { storage: Arc::new(Storage { buffer, pool: None }), shape: shape.to_vec(), dtype, offset: 0 })
     }

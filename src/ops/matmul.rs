@@ -123,11 +123,22 @@ pub fn portable_source(tm: u32, f16: bool) -> String {
     format!("{COMMON}\n{}", if f16 { f16_variant(&s) } else { s })
 }
 
-/// Row tile of the subgroup kernel for M rows: 64 rows per subgroup tile amortise the B loads
-/// best; 32 when 64 would pad M by over 10% more (M = 197: 224 vs 256 rows).
-pub fn row_tile(m: usize) -> u32 {
-    let pad = |t: usize| m.div_ceil(t) * t;
-    if pad(64) as f64 <= 1.1 * pad(32) as f64 { 64 } else { 32 }
+/// Rows loaded per lane (row tile TM = sg·rpl) of the subgroup kernel for M rows: a larger
+/// tile amortises the B loads over more rows (cost per row ≈ 1 + 8/TM, fitted on lavapipe:
+/// TM 64 runs about 1.13x faster per row than TM 32), padding M up to a multiple of TM wastes
+/// rows. M = 197 → TM 40 (200 rows) instead of 32 (224) or 64 (256).
+pub fn rows_per_lane(m: usize, sg: u32) -> u32 {
+    let lo = (32 / sg).max(1);
+    let hi = (64 / sg).max(lo);
+    (lo..=hi)
+        .min_by(|&a, &b| {
+            let cost = |r: u32| {
+                let tm = (sg * r) as f64;
+                (m as f64 / tm).ceil() * tm * (1.0 + 8.0 / tm)
+            };
+            cost(a).total_cmp(&cost(b)).then(b.cmp(&a))
+        })
+        .unwrap_or(lo)
 }
 
 /// Source of the subgroup kernel for subgroup size `sg` and `rpl` rows loaded per lane
@@ -228,7 +239,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     match variant {
         Variant::Subgroup => {
             let sg = sg.ok_or_else(|| Error::Gpu("subgroup matmul needs a fixed subgroup size".into()))?;
-            let rpl = (row_tile(a.m) / sg).max(1);
+            let rpl = rows_per_lane(a.m, sg);
             let tm = (sg * rpl) as usize;
             let kd = KernelDesc { name: "matmul_sg", source: leak_source(sg, rpl, a.w.f16), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm), a.batch as u32])
