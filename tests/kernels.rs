@@ -4,7 +4,7 @@
 mod common;
 use common::*;
 use moto::gpu::DType;
-use moto::ops::attention::{self, Attention, Mask, RelBias, View};
+use moto::ops::attention::{self, AttnKernel, Attention, Mask, RelBias, View};
 use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout};
 use moto::ops::{elementwise, embed, norm, patch, reference, softmax, vq};
 use moto::Error;
@@ -144,12 +144,29 @@ fn softmax_log_softmax_and_argmax_first_index() {
     }
 }
 
-fn run_attention(a: &Attention) -> Vec<f32> {
+/// Runs `a` with every kernel that applies and checks they agree; returns the first result.
+fn run_attention(a: &mut Attention) -> Vec<f32> {
     let gpu = gpu();
-    let mut g = gpu.graph();
-    let o = attention::attention(&mut g, a).unwrap();
-    let h = g.read(&o);
-    g.submit().unwrap().f32(h)
+    let mut kernels = vec![AttnKernel::Scalar];
+    if a.head_dim % 4 == 0 {
+        kernels.push(AttnKernel::Vec4);
+        if gpu.caps.subgroup.is_some() {
+            kernels.push(AttnKernel::Subgroup);
+        }
+    }
+    let mut results: Vec<Vec<f32>> = Vec::new();
+    for k in kernels {
+        a.kernel = k;
+        let mut g = gpu.graph();
+        let o = attention::attention(&mut g, a).unwrap();
+        let h = g.read(&o);
+        let r = g.submit().unwrap().f32(h);
+        if let Some(first) = results.first() {
+            assert_close(&format!("attention kernel {k:?} vs scalar"), &r, first, 1e-5);
+        }
+        results.push(r);
+    }
+    results.swap_remove(0)
 }
 
 #[test]
@@ -180,7 +197,7 @@ fn attention_plain_causal_masks_and_batches() {
         a.causal = causal;
         a.mask = mask;
         a.key_keep = pad.then_some((&kkt, nk));
-        let got = run_attention(&a);
+        let got = run_attention(&mut a);
         let mut want = Vec::new();
         for bi in 0..b {
             let mk = reference::AttnMasking {
@@ -200,7 +217,7 @@ fn attention_plain_causal_masks_and_batches() {
 fn attention_reads_a_fused_qkv_projection_in_place() {
     // (N, 3·H·d) rows [q | k | v], as a fused QKV matmul or GPT-2 c_attn writes them.
     let gpu = gpu();
-    let (n, heads, d) = (23, 4, 14);
+    let (n, heads, d) = (23, 4, 16);
     let w = heads * d;
     let qkv = rand_vec(n * 3 * w, 11);
     let t = gpu.upload_f32("qkv", &qkv, &[n, 3 * w]).unwrap();
@@ -213,7 +230,7 @@ fn attention_reads_a_fused_qkv_projection_in_place() {
     a.nk = n;
     a.head_dim = d;
     a.causal = Some(0);
-    let got = run_attention(&a);
+    let got = run_attention(&mut a);
     let split = |o: usize| -> Vec<f32> { (0..n).flat_map(|i| qkv[i * 3 * w + o..i * 3 * w + o + w].to_vec()).collect() };
     let mk = reference::AttnMasking { causal: Some(0), additive: None, keep: None, key_keep: None, bias: None };
     let want = reference::attention(&split(0), &split(w), &split(2 * w), n, n, heads, d, 1.0, &mk);
@@ -222,8 +239,14 @@ fn attention_reads_a_fused_qkv_projection_in_place() {
 
 #[test]
 fn attention_with_t5_relative_bias() {
+    for d in [14, 16] {
+        t5_bias_case(d);
+    }
+}
+
+fn t5_bias_case(d: usize) {
     let gpu = gpu();
-    let (n, heads, d, buckets) = (19, 4, 14, 32);
+    let (n, heads, buckets) = (19, 4, 32);
     let w = heads * d;
     let (q, k, v) = (rand_vec(n * w, 21), rand_vec(n * w, 22), rand_vec(n * w, 23));
     let table = rand_vec(buckets * heads, 24);
@@ -231,7 +254,7 @@ fn attention_with_t5_relative_bias() {
     let (qt, kt, vt) = (gpu.upload_f32("q", &q, &[1, n, w]).unwrap(), gpu.upload_f32("k", &k, &[1, n, w]).unwrap(), gpu.upload_f32("v", &v, &[1, n, w]).unwrap());
     let mut a = Attention::new(&qt, &kt, &vt, 1, heads, 1.0);
     a.rel = Some(&rel);
-    let got = run_attention(&a);
+    let got = run_attention(&mut a);
     let bias = |h: usize, i: usize, j: usize| table[attention::t5_bucket(j as i64 - i as i64, buckets, 128, true) * heads + h];
     let mk = reference::AttnMasking { causal: None, additive: None, keep: None, key_keep: None, bias: Some(&bias) };
     assert_close("attention + T5 bias", &got, &reference::attention(&q, &k, &v, n, n, heads, d, 1.0, &mk), 1e-5);

@@ -6,6 +6,33 @@ use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 
 const SOURCE: &str = include_str!("../../shaders/attention.wgsl");
 const SOURCE4: &str = include_str!("../../shaders/attention4.wgsl");
+const SOURCE_SG: &str = include_str!("../../shaders/attention_sg.wgsl");
+
+/// Source of the subgroup kernel for subgroup size `sg` and head dim 4·d4 (unrolled bodies).
+pub fn source_sg(sg: u32, d4: u32) -> String {
+    let kr = d4.div_ceil(sg);
+    let load = |name: &str, f: &str, base: &str| -> String {
+        (0..kr).map(|r| format!("let {name}{r} = {f}({base}, lane + {}u);\n        ", r * sg)).collect()
+    };
+    let dot: String = (0..d4).map(|c| format!("sv = fma(qv[{c}], subgroupBroadcast(kr{}, {}u), sv);\n        ", c / sg, c % sg)).collect();
+    let acc: String = (0..d4).map(|c| format!("acc[{c}] = fma(vec4<f32>(e), subgroupBroadcast(vr{}, {}u), acc[{c}] * corr);\n        ", c / sg, c % sg)).collect();
+    SOURCE_SG
+        .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
+        .replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
+        .replace("const KR: u32 = 2u;", &format!("const KR: u32 = {kr}u;"))
+        .replace("//@KLOAD", &load("kr", "chunk_k", "kb"))
+        .replace("//@VLOAD", &load("vr", "chunk_v", "vb"))
+        .replace("//@DOT", &dot)
+        .replace("//@ACC", &acc)
+}
+
+fn leaked_sg(sg: u32, d4: u32) -> &'static str {
+    use std::collections::HashMap;
+    use std::sync::{Mutex, OnceLock};
+    static CACHE: OnceLock<Mutex<HashMap<(u32, u32), &'static str>>> = OnceLock::new();
+    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+    *m.entry((sg, d4)).or_insert_with(|| Box::leak(source_sg(sg, d4).into_boxed_str()))
+}
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 
 /// Source with the private head-dim arrays sized `maxd`.
@@ -103,7 +130,20 @@ impl RelBias {
     }
 }
 
+/// Which attention kernel runs (tests pin each; `Auto` picks the fastest that applies).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AttnKernel {
+    Auto,
+    /// Scalar loads, any head dim.
+    Scalar,
+    /// vec4 loads, head dim a multiple of 4 with aligned rows.
+    Vec4,
+    /// vec4 + subgroup broadcast of K/V rows (fixed subgroup size).
+    Subgroup,
+}
+
 pub struct Attention<'a> {
+    pub kernel: AttnKernel,
     pub q: View<'a>,
     pub k: View<'a>,
     pub v: View<'a>,
@@ -127,6 +167,7 @@ impl<'a> Attention<'a> {
         let nq = q.rows() / batch.max(1);
         let nk = k.rows() / batch.max(1);
         Attention {
+            kernel: AttnKernel::Auto,
             q: View::of(q, nq),
             k: View::of(k, nk),
             v: View::of(v, nk),
@@ -210,10 +251,21 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     let aligned = [words[4], words[5], words[6], words[7], words[8], words[9], words[10], words[11], words[12], words[13], words[14], words[15]]
         .iter()
         .all(|w| w % 4 == 0);
-    let kd = if d % 4 == 0 && d <= 256 && aligned {
-        KernelDesc { name: "attention4", source: leaked(true, (d / 4) as u32), entry: "main", bindings: BINDINGS }
-    } else {
-        KernelDesc { name: "attention", source: leaked(false, maxd), entry: "main", bindings: BINDINGS }
+    let vec_ok = d % 4 == 0 && d <= 256 && aligned;
+    let kernel = match (a.kernel, g.gpu.caps.subgroup) {
+        (AttnKernel::Auto, Some(_)) if vec_ok => AttnKernel::Subgroup,
+        (AttnKernel::Auto, _) if vec_ok => AttnKernel::Vec4,
+        (AttnKernel::Auto, _) => AttnKernel::Scalar,
+        (k, _) => k,
+    };
+    let kd = match kernel {
+        AttnKernel::Subgroup => {
+            let sg = g.gpu.caps.subgroup.filter(|_| vec_ok).ok_or_else(|| Error::shape("subgroup attention needs a fixed subgroup size and aligned vec4 rows"))?;
+            KernelDesc { name: "attention_sg", source: leaked_sg(sg, (d / 4) as u32), entry: "main", bindings: BINDINGS }
+        }
+        AttnKernel::Vec4 if vec_ok => KernelDesc { name: "attention4", source: leaked(true, (d / 4) as u32), entry: "main", bindings: BINDINGS },
+        AttnKernel::Vec4 => return Err(Error::shape("vec4 attention needs a head dim that is a multiple of 4 and aligned rows")),
+        _ => KernelDesc { name: "attention", source: leaked(false, maxd), entry: "main", bindings: BINDINGS },
     };
     g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, 64), a.heads as u32, a.batch as u32])
 }

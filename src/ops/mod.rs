@@ -30,6 +30,8 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("attention.wgsl (head dim 128)", attention::source(128)),
         ("attention4.wgsl", attention::source4(16)),
         ("attention4.wgsl (head dim 20)", attention::source4(5)),
+        ("attention_sg.wgsl", attention::source_sg(8, 16)),
+        ("attention_sg.wgsl (subgroup 32, head dim 20)", attention::source_sg(32, 5)),
         ("attention.wgsl", attention::source(64)),
         ("softmax.wgsl", softmax::SOURCE.to_string()),
         ("embed.wgsl", embed::SOURCE.to_string()),
