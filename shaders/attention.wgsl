@@ -12,15 +12,6 @@
 
 const MAXD: u32 = 64u; // largest head dim (host substitutes)
 
-struct Params {
-    nq: u32, nk: u32, d: u32, heads: u32,
-    q_off: u32, q_ld: u32, q_bs: u32, k_off: u32,
-    k_ld: u32, k_bs: u32, v_off: u32, v_ld: u32,
-    v_bs: u32, o_off: u32, o_ld: u32, o_bs: u32,
-    scale: f32, causal_off: i32, m_off: u32, m_ld: u32,
-    m_bs: u32, pad_off: u32, pad_bs: u32, rel_nb: u32,
-    rel_lut_off: u32, rel_center: i32, _p0: u32, _p1: u32,
-}
 
 @group(0) @binding(0) var<storage, read> q: array<f32>;
 @group(0) @binding(1) var<storage, read> k: array<f32>;
@@ -31,10 +22,6 @@ struct Params {
 @group(0) @binding(6) var<storage, read_write> o: array<f32>;
 @group(0) @binding(7) var<uniform> p: Params;
 
-override CAUSAL: bool = false;
-override MASK: u32 = 0u; // 0 none, 1 additive f32, 2 keep u32
-override PAD: bool = false;
-override REL: bool = false;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {

@@ -5,15 +5,6 @@
 
 const D4: u32 = 16u; // head dim / 4 (host substitutes)
 
-struct Params {
-    nq: u32, nk: u32, d: u32, heads: u32,
-    q_off: u32, q_ld: u32, q_bs: u32, k_off: u32,
-    k_ld: u32, k_bs: u32, v_off: u32, v_ld: u32,
-    v_bs: u32, o_off: u32, o_ld: u32, o_bs: u32,
-    scale: f32, causal_off: i32, m_off: u32, m_ld: u32,
-    m_bs: u32, pad_off: u32, pad_bs: u32, rel_nb: u32,
-    rel_lut_off: u32, rel_center: i32, _p0: u32, _p1: u32,
-}
 
 @group(0) @binding(0) var<storage, read> q: array<vec4<f32>>;
 @group(0) @binding(1) var<storage, read> k: array<vec4<f32>>;
@@ -24,10 +15,6 @@ struct Params {
 @group(0) @binding(6) var<storage, read_write> o: array<vec4<f32>>;
 @group(0) @binding(7) var<uniform> p: Params;
 
-override CAUSAL: bool = false;
-override MASK: u32 = 0u;
-override PAD: bool = false;
-override REL: bool = false;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {

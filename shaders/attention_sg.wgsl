@@ -10,15 +10,6 @@ const SG: u32 = 8u;  // subgroup size (host substitutes)
 const D4: u32 = 16u; // head dim / 4 (host substitutes)
 const KR: u32 = 2u;  // vec4 chunks each lane loads per row = ceil(D4 / SG) (host substitutes)
 
-struct Params {
-    nq: u32, nk: u32, d: u32, heads: u32,
-    q_off: u32, q_ld: u32, q_bs: u32, k_off: u32,
-    k_ld: u32, k_bs: u32, v_off: u32, v_ld: u32,
-    v_bs: u32, o_off: u32, o_ld: u32, o_bs: u32,
-    scale: f32, causal_off: i32, m_off: u32, m_ld: u32,
-    m_bs: u32, pad_off: u32, pad_bs: u32, rel_nb: u32,
-    rel_lut_off: u32, rel_center: i32, _p0: u32, _p1: u32,
-}
 
 @group(0) @binding(0) var<storage, read> q: array<vec4<f32>>;
 @group(0) @binding(1) var<storage, read> k: array<vec4<f32>>;
@@ -29,10 +20,6 @@ struct Params {
 @group(0) @binding(6) var<storage, read_write> o: array<vec4<f32>>;
 @group(0) @binding(7) var<uniform> p: Params;
 
-override CAUSAL: bool = false;
-override MASK: u32 = 0u;
-override PAD: bool = false;
-override REL: bool = false;
 
 // Chunk c of a row starting at vec4 index `base` (zero past the head dim).
 fn chunk_k(base: u32, c: u32) -> vec4<f32> {

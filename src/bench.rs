@@ -10,7 +10,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 /// One benchmark result row.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct Row {
     pub kernel: String,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -40,6 +40,13 @@ pub struct Row {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub rss_mib: Option<f64>,
     pub adapter: String,
+}
+
+impl Row {
+    /// A row for `kernel` on `gpu`'s adapter, every measurement empty.
+    pub fn on(gpu: &Gpu, kernel: &str) -> Row {
+        Row { kernel: kernel.into(), adapter: gpu.adapter_name(), ..Default::default() }
+    }
 }
 
 /// Peak resident set size of this process in MiB (Linux), if known.
@@ -134,16 +141,10 @@ fn matmul_row(gpu: &Arc<Gpu>, m: usize, k: usize, n: usize, peak: f64, runs: usi
         m: Some(m),
         k: Some(k),
         n: Some(n),
-        shape: None,
         ms,
         gflops: Some(gflops),
-        gbps: None,
         peak_share: Some(gflops / peak),
-        dispatches: None,
-        matmul_share: None,
-        gpu_mib: None,
-        rss_mib: None,
-        adapter: gpu.adapter_name(),
+        ..Row::on(gpu, "")
     })
 }
 
@@ -155,19 +156,10 @@ fn layernorm_row(gpu: &Arc<Gpu>, rows: usize, d: usize, runs: usize) -> Result<R
     let bytes = (rows * d * 4 * 2) as f64;
     Ok(Row {
         kernel: "layernorm".into(),
-        m: None,
-        k: None,
-        n: None,
         shape: Some(format!("{rows}x{d}")),
         ms,
-        gflops: None,
         gbps: Some(bytes / (ms * 1e6)),
-        peak_share: None,
-        dispatches: None,
-        matmul_share: None,
-        gpu_mib: None,
-        rss_mib: None,
-        adapter: gpu.adapter_name(),
+        ..Row::on(gpu, "")
     })
 }
 
@@ -182,19 +174,11 @@ fn attention_row(gpu: &Arc<Gpu>, heads: usize, n: usize, d: usize, peak: f64, ru
     let gflops = flops / (ms * 1e6);
     Ok(Row {
         kernel: "attention".into(),
-        m: None,
-        k: None,
-        n: None,
         shape: Some(format!("heads {heads}, N {n}, d {d}")),
         ms,
         gflops: Some(gflops),
-        gbps: None,
         peak_share: Some(gflops / peak),
-        dispatches: None,
-        matmul_share: None,
-        gpu_mib: None,
-        rss_mib: None,
-        adapter: gpu.adapter_name(),
+        ..Row::on(gpu, "")
     })
 }
 
@@ -205,19 +189,10 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
     let peak = peak_gflops(gpu)?;
     let mut rows = vec![Row {
         kernel: "fma_peak".into(),
-        m: None,
-        k: None,
-        n: None,
-        shape: None,
         ms: 0.0,
         gflops: Some(peak),
-        gbps: None,
         peak_share: Some(1.0),
-        dispatches: None,
-        matmul_share: None,
-        gpu_mib: None,
-        rss_mib: None,
-        adapter: gpu.adapter_name(),
+        ..Row::on(gpu, "")
     }];
     on_row(&rows[0]);
     for &(m, k, n) in MATMUL_SHAPES {
@@ -277,19 +252,13 @@ pub fn stage_row(gpu: &Arc<Gpu>, stage: &str, flops: f64, runs: usize, mut body:
     let share = matmul_share(gpu, &mut body)?;
     Ok(Row {
         kernel: stage.into(),
-        m: None,
-        k: None,
-        n: None,
-        shape: None,
         ms,
         gflops: Some(flops / (ms * 1e6)),
-        gbps: None,
-        peak_share: None,
         dispatches: Some(dispatches),
         matmul_share: share,
         gpu_mib: Some(gpu_mib(gpu)),
         rss_mib: peak_rss_mib(),
-        adapter: gpu.adapter_name(),
+        ..Row::on(gpu, "")
     })
 }
 
@@ -356,19 +325,12 @@ pub fn time_fn(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
 fn row(gpu: &Gpu, stage: &str, ms: f64, flops: Option<f64>, note: String) -> Row {
     Row {
         kernel: stage.into(),
-        m: None,
-        k: None,
-        n: None,
         shape: Some(note),
         ms,
         gflops: flops.map(|f| f / (ms * 1e6)),
-        gbps: None,
-        peak_share: None,
-        dispatches: None,
-        matmul_share: None,
         gpu_mib: Some(gpu_mib(gpu)),
         rss_mib: peak_rss_mib(),
-        adapter: gpu.adapter_name(),
+        ..Row::on(gpu, "")
     }
 }
 

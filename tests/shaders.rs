@@ -20,6 +20,8 @@ fn every_shader_parses_and_validates() {
     naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all()).validate(&m).expect("peak.wgsl validates");
     seen.insert("peak.wgsl".into());
     seen.insert("common.wgsl".into());
+    seen.insert("matmul_common.wgsl".into());
+    seen.insert("attention_common.wgsl".into());
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
     for entry in std::fs::read_dir(dir).unwrap() {
         let name = entry.unwrap().file_name().to_string_lossy().to_string();

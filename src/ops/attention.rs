@@ -4,6 +4,7 @@ use super::{groups, params, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 
+const ATTN_COMMON: &str = include_str!("../../shaders/attention_common.wgsl");
 const SOURCE: &str = include_str!("../../shaders/attention.wgsl");
 const SOURCE4: &str = include_str!("../../shaders/attention4.wgsl");
 const SOURCE_SG: &str = include_str!("../../shaders/attention_sg.wgsl");
@@ -16,7 +17,7 @@ pub fn source_sg(sg: u32, d4: u32) -> String {
     };
     let dot: String = (0..d4).map(|c| format!("sv = fma(qv[{c}], subgroupBroadcast(kr{}, {}u), sv);\n        ", c / sg, c % sg)).collect();
     let acc: String = (0..d4).map(|c| format!("acc[{c}] = fma(vec4<f32>(e), subgroupBroadcast(vr{}, {}u), acc[{c}] * corr);\n        ", c / sg, c % sg)).collect();
-    SOURCE_SG
+    format!("{ATTN_COMMON}\n{SOURCE_SG}")
         .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
         .replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
         .replace("const KR: u32 = 2u;", &format!("const KR: u32 = {kr}u;"))
@@ -37,12 +38,12 @@ const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, 
 
 /// Source with the private head-dim arrays sized `maxd`.
 pub fn source(maxd: u32) -> String {
-    SOURCE.replace("const MAXD: u32 = 64u;", &format!("const MAXD: u32 = {maxd}u;"))
+    format!("{ATTN_COMMON}\n{}", SOURCE.replace("const MAXD: u32 = 64u;", &format!("const MAXD: u32 = {maxd}u;")))
 }
 
 /// Source of the vec4 kernel for head dim 4·d4.
 pub fn source4(d4: u32) -> String {
-    SOURCE4.replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
+    format!("{ATTN_COMMON}\n{}", SOURCE4.replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;")))
 }
 
 /// Generated sources, one per (vec4?, size), kept for the program's life like embedded ones.

@@ -6,6 +6,7 @@ use super::{groups, params, u32_of, COMMON};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 
+const MATMUL_COMMON: &str = include_str!("../../shaders/matmul_common.wgsl");
 const PORTABLE: &str = include_str!("../../shaders/matmul.wgsl");
 const SUBGROUP: &str = include_str!("../../shaders/matmul_sg.wgsl");
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
@@ -119,7 +120,7 @@ pub enum Variant {
 }
 
 pub fn portable_source(tm: u32, f16: bool) -> String {
-    let s = PORTABLE.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;"));
+    let s = format!("{MATMUL_COMMON}\n{}", PORTABLE.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;")));
     format!("{COMMON}\n{}", if f16 { f16_variant(&s) } else { s })
 }
 
@@ -155,7 +156,7 @@ pub fn subgroup_source(sg: u32, rpl: u32, f16: bool) -> String {
         }
     }
     let store: String = (0..sg * rpl).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]);\n    ")).collect();
-    let src = SUBGROUP
+    let src = format!("{MATMUL_COMMON}\n{SUBGROUP}")
         .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
         .replace("const RPL: u32 = 4u;", &format!("const RPL: u32 = {rpl}u;"))
         .replace("//@LOAD", &load)
