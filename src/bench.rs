@@ -350,7 +350,7 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<
     use crate::config::{presets, Converted, Model, Sources, FORMAT_VERSION};
     use crate::models::moto_gpt::MotoGpt;
     use crate::models::text::TextTokenizer;
-    use crate::pipelines::generate::{full_forward, greedy_step};
+    use crate::pipelines::generate::{full_forward, greedy_steps};
     use crate::pipelines::policy::{Policy, PolicyOptions};
     let tok_path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights/demo/moto_gpt_pretrained/tokenizer.json");
     let mk = |act_pred: bool, chunk: usize| -> Result<MotoGpt> {
@@ -402,14 +402,7 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<
     let pre = mk(false, 3)?;
     let pp = pre.prepare(&frame, instruction, false)?;
     let decode = |kv: bool| -> Result<f64> {
-        time_fn(runs.min(3), || {
-            let mut buf = zeros.clone();
-            for st in 0..pre.cfg.sequence_length {
-                let r = greedy_step(&pre, &pp, &buf, st, kv)?;
-                buf[st * 8..(st + 1) * 8].copy_from_slice(&r.ids);
-            }
-            Ok(())
-        })
+        time_fn(runs.min(3), || greedy_steps(&pre, &pp, &zeros, 0..pre.cfg.sequence_length, kv).map(drop))
     };
     let with = decode(true)?;
     let without = decode(false)?;

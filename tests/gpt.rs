@@ -91,6 +91,12 @@ fn greedy_and_beam_ids_match_and_kv_cache_equals_full_recompute() {
             assert_close(&format!("greedy logits step {s} kv {kv}"), &st.logits, &fixture_f32(ex, &format!("greedy.buffer_len{}.step_logits", s + 1)).0, 1e-4);
             ids[s * 8..(s + 1) * 8].copy_from_slice(&st.ids);
         }
+        // Both steps in one submission (the KV cache carried from step 1 into step 2).
+        let both = generate::greedy_steps(&m, &p, &[0; 16], 0..2, kv).unwrap();
+        for (s, st) in both.iter().enumerate() {
+            assert_eq!(st.ids, ids_of(ex, &format!("greedy.buffer_len{}.latent_motion_id_preds", s + 1)), "greedy_steps step {s}, kv {kv}");
+            assert_close("greedy_steps logits", &st.logits, &fixture_f32(ex, &format!("greedy.buffer_len{}.step_logits", s + 1)).0, 1e-4);
+        }
         let mut ids = vec![0u32; 16];
         for s in 0..2 {
             let st = generate::decode_step(&m, &p, &ids, s, &Decoding::Beam(3), kv).unwrap();

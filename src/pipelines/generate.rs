@@ -94,46 +94,79 @@ fn check_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize) -> Result<()> {
 /// GPU in one submission. `kv_cache`: one prefix pass then one incremental row per id; else the
 /// official flow, a full forward per id.
 pub fn greedy_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, kv_cache: bool) -> Result<StepIds> {
-    check_step(m, p, ids, s)?;
+    Ok(greedy_steps(m, p, ids, s..s + 1, kv_cache)?.swap_remove(0))
+}
+
+/// Greedy ids of `steps` in order (each conditioned on the ones before), in one submission.
+/// With the KV cache the prefix is computed once: after a step's last id, only the rows up to
+/// the next latent query are added (its last latent token, its action queries, the query).
+pub fn greedy_steps(m: &MotoGpt, p: &Prepared, ids: &[u32], steps: std::ops::Range<usize>, kv_cache: bool) -> Result<Vec<StepIds>> {
+    if steps.is_empty() {
+        return Ok(Vec::new());
+    }
+    check_step(m, p, ids, steps.end - 1)?;
     let lay = p.layout;
     let nl = m.cfg.per_latent_motion_len;
+    let hsz = m.cfg.hidden_size;
     let idt = m.upload_ids(ids)?;
     let mut g = m.gpu.graph();
-    let mut logits = Vec::with_capacity(nl);
-    let out_ids = g.gpu.alloc(&[nl], DType::U32)?;
-    let p0 = lay.pos(s, 0) + 1;
+    let mut logits = Vec::with_capacity(steps.len() * nl);
+    let out_ids = g.gpu.alloc(&[lay.steps * nl], DType::U32)?;
     let put_id = |g: &mut Graph, id: &Tensor, dst: &Tensor, at: usize| copy_box(g, id, dst, &CopyBox { n: [1, 1, 1, 1], src_strides: [0; 4], src_off: 0, dst_strides: [0; 4], dst_off: at });
     if kv_cache {
+        let p0 = lay.pos(steps.start, 0) + 1;
         let x = m.assemble(&mut g, p, &idt, 1, p0)?;
         let kv = m.kv_state(&g, p, 1)?;
         let hid = m.forward_rows(&mut g, p, &kv, &x, 0, p0)?;
         let mut row = m.pick_rows(&mut g, &hid, 1, p0, p0 - 1, 1, 0, 1)?;
-        for j in 0..nl {
-            let l = m.latent_logits(&mut g, &row)?;
-            let id = softmax::argmax(&mut g, &l)?;
-            put_id(&mut g, &id, &out_ids, j)?;
-            logits.push(g.read(&l));
-            if j + 1 < nl {
-                let xe = embed::gather(&mut g, &m.ln_latent_table, &id)?;
-                row = m.forward_rows(&mut g, p, &kv, &xe, p0 + j, 1)?;
+        for s in steps.clone() {
+            let mut last = None;
+            for j in 0..nl {
+                let l = m.latent_logits(&mut g, &row)?;
+                let id = softmax::argmax(&mut g, &l)?;
+                put_id(&mut g, &id, &out_ids, s * nl + j)?;
+                logits.push(g.read(&l));
+                if j + 1 < nl {
+                    let xe = embed::gather(&mut g, &m.ln_latent_table, &id)?;
+                    row = m.forward_rows(&mut g, p, &kv, &xe, lay.pos(s, j + 1), 1)?;
+                }
+                last = Some(id);
+            }
+            if s + 1 < steps.end {
+                // Rows pos(s, nl) ..= pos(s+1, 0): the last latent token, action queries, next query.
+                let r = lay.n_tok - nl + 1;
+                let x = g.gpu.alloc(&[r, hsz], DType::F32)?;
+                let last = embed::gather(&mut g, &m.ln_latent_table, last.as_ref().unwrap_or(&out_ids))?;
+                copy_box(&mut g, &last, &x, &CopyBox { n: [1, 1, 1, hsz], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: 0 })?;
+                if let Some(aq) = &m.ln_action_queries {
+                    copy_box(&mut g, aq, &x, &CopyBox { n: [1, 1, lay.chunk, hsz], src_strides: [0, 0, hsz, 1], src_off: s * lay.chunk * hsz, dst_strides: [0, 0, hsz, 1], dst_off: hsz })?;
+                }
+                copy_box(&mut g, &m.ln_latent_query, &x, &CopyBox { n: [1, 1, 1, hsz], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: (r - 1) * hsz })?;
+                let hid = m.forward_rows(&mut g, p, &kv, &x, lay.pos(s, nl), r)?;
+                row = m.pick_rows(&mut g, &hid, 1, r, r - 1, 1, 0, 1)?;
             }
         }
     } else {
-        for j in 0..nl {
-            let x = m.assemble(&mut g, p, &idt, 1, lay.n)?;
-            let kv = m.kv_state(&g, p, 1)?;
-            let hid = m.forward_rows(&mut g, p, &kv, &x, 0, lay.n)?;
-            let row = m.pick_rows(&mut g, &hid, 1, lay.n, lay.pos(s, j), 1, 0, 1)?;
-            let l = m.latent_logits(&mut g, &row)?;
-            let id = softmax::argmax(&mut g, &l)?;
-            put_id(&mut g, &id, &out_ids, j)?;
-            put_id(&mut g, &id, &idt, s * nl + j)?;
-            logits.push(g.read(&l));
+        for s in steps.clone() {
+            for j in 0..nl {
+                let x = m.assemble(&mut g, p, &idt, 1, lay.n)?;
+                let kv = m.kv_state(&g, p, 1)?;
+                let hid = m.forward_rows(&mut g, p, &kv, &x, 0, lay.n)?;
+                let row = m.pick_rows(&mut g, &hid, 1, lay.n, lay.pos(s, j), 1, 0, 1)?;
+                let l = m.latent_logits(&mut g, &row)?;
+                let id = softmax::argmax(&mut g, &l)?;
+                put_id(&mut g, &id, &out_ids, s * nl + j)?;
+                put_id(&mut g, &id, &idt, s * nl + j)?;
+                logits.push(g.read(&l));
+            }
         }
     }
     let hi = g.read(&out_ids);
     let out = g.submit()?;
-    Ok(StepIds { ids: out.u32(hi), logits: logits.into_iter().flat_map(|h| out.f32(h)).collect() })
+    let all = out.u32(hi);
+    let c = m.cfg.codebook_size;
+    let flat: Vec<f32> = logits.into_iter().flat_map(|h| out.f32(h)).collect();
+    Ok(steps.enumerate().map(|(k, s)| StepIds { ids: all[s * nl..(s + 1) * nl].to_vec(), logits: flat[k * nl * c..(k + 1) * nl * c].to_vec() }).collect())
 }
 
 /// log(softmax(x)) in f32 as torch computes it (underflowing probabilities give −inf).
@@ -363,6 +396,7 @@ pub fn generate(gpt: &MotoGpt, tok: &LatentMotionTokenizer, frame: &[f32], instr
     let mut sample_seed = 0u64;
     while out.len() < n_frames {
         let p = gpt.prepare(&ctx, instruction, false)?;
+        let greedy = if *decoding == Decoding::Greedy { greedy_steps(gpt, &p, &ids_buf, 0..t, kv_cache)? } else { Vec::new() };
         for s in 0..t {
             let d = match decoding {
                 Decoding::Sample { beams, temperature, top_k, top_p, seed } => {
@@ -371,7 +405,10 @@ pub fn generate(gpt: &MotoGpt, tok: &LatentMotionTokenizer, frame: &[f32], instr
                 }
                 d => d.clone(),
             };
-            let step = decode_step(gpt, &p, &ids_buf, s, &d, kv_cache)?;
+            let step = match greedy.get(s) {
+                Some(st) => st.clone(),
+                None => decode_step(gpt, &p, &ids_buf, s, &d, kv_cache)?,
+            };
             ids_buf[s * nl..(s + 1) * nl].copy_from_slice(&step.ids);
             let ids: Vec<u8> = step.ids.iter().map(|&v| v as u8).collect();
             let next = tok.decode(&[cond], std::slice::from_ref(&ids))?.remove(0);

@@ -2,7 +2,7 @@
 //! observation gives `test_chunk_size` actions (arm deltas + gripper), optionally averaged by
 //! the uniform temporal ensemble.
 
-use super::generate::{full_forward, greedy_step};
+use super::generate::{full_forward, greedy_steps};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::models::moto_gpt::MotoGpt;
@@ -178,8 +178,7 @@ impl Policy {
         let mut ids = vec![0u32; t * nl];
         let mut out = StepOut::default();
         if keep {
-            for s in 0..t {
-                let st = greedy_step(g, &p, &ids, s, self.opts.kv_cache)?;
+            for (s, st) in greedy_steps(g, &p, &ids.clone(), 0..t, self.opts.kv_cache)?.into_iter().enumerate() {
                 ids[s * nl..(s + 1) * nl].copy_from_slice(&st.ids);
                 out.latent_ids.push(st.ids);
                 out.latent_logits.push(st.logits);
