@@ -129,15 +129,15 @@ pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
 pub const MATMUL_SHAPES: &[(usize, usize, usize)] =
     &[(197, 1024, 1024), (197, 1024, 4096), (197, 4096, 1024), (403, 768, 768), (233, 768, 3072), (1, 768, 768), (2048, 2048, 2048)];
 
-fn matmul_row(gpu: &Arc<Gpu>, m: usize, k: usize, n: usize, peak: f64, runs: usize) -> Result<Row> {
+fn matmul_row(gpu: &Arc<Gpu>, m: usize, k: usize, n: usize, peak: f64, runs: usize, f16: bool) -> Result<Row> {
     let x = gpu.upload_f32("x", &random_vec(m * k, 1), &[m, k])?;
-    let w = PackedWeight::new(gpu, "w", &random_vec(k * n, 2), k, n, WeightLayout::OutIn, Some(&random_vec(n, 3)))?;
+    let w = PackedWeight::new_as(gpu, "w", &random_vec(k * n, 2), k, n, WeightLayout::OutIn, Some(&random_vec(n, 3)), f16)?;
     let flops = 2.0 * m as f64 * k as f64 * n as f64;
     let est = flops / 20e9 * 1e3;
     let ms = time_graph(gpu, runs, reps_for(est, 300.0), |g| matmul::matmul(g, &x, &w, Epilogue::default()).map(drop))?;
     let gflops = flops / (ms * 1e6);
     Ok(Row {
-        kernel: "matmul".into(),
+        kernel: if f16 { "matmul (f16 weights)".into() } else { "matmul".into() },
         m: Some(m),
         k: Some(k),
         n: Some(n),
@@ -199,7 +199,15 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
         if quick && m == 2048 {
             continue;
         }
-        let r = matmul_row(gpu, m, k, n, peak, runs)?;
+        let r = matmul_row(gpu, m, k, n, peak, runs, false)?;
+        on_row(&r);
+        rows.push(r);
+    }
+    for &(m, k, n) in &[(197, 1024, 1024), (2048, 2048, 2048)] {
+        if quick && m == 2048 {
+            continue;
+        }
+        let r = matmul_row(gpu, m, k, n, peak, runs, true)?;
         on_row(&r);
         rows.push(r);
     }

@@ -147,3 +147,15 @@ fn demo_runs_every_stage_on_the_shipped_models() {
     let strip = moto::image::RgbImage::load(std::path::Path::new(summary["outputs"]["strip"].as_str().unwrap())).unwrap();
     assert_eq!((strip.width, strip.height), (5 * 192, 3 * 192));
 }
+
+#[test]
+fn video_inputs_need_ffmpeg_or_fail_clearly() {
+    let model = converted("latent_motion_tokenizer").display().to_string();
+    let tmp = tempfile::tempdir().unwrap();
+    let video = tmp.path().join("clip.mp4");
+    std::fs::write(&video, b"not really a video").unwrap();
+    let (ok, _, err) = moto(&["tokenize", "--model", &model, video.to_str().unwrap()]);
+    assert!(!ok);
+    // Without ffmpeg on PATH the error says so; with it, ffmpeg rejects the file.
+    assert!(err.contains("ffmpeg"), "{err}");
+}
