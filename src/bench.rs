@@ -61,6 +61,24 @@ fn gpu_mib(gpu: &Gpu) -> f64 {
     (gpu.uploaded_bytes() + gpu.pool_bytes()) as f64 / (1 << 20) as f64
 }
 
+/// Per-kernel totals of a profiled submission, largest first (printed with MOTO_PROFILE=1).
+pub fn profile_table(times: &[crate::gpu::KernelTime]) -> String {
+    let mut by: std::collections::BTreeMap<&str, (usize, f64)> = Default::default();
+    for t in times {
+        let e = by.entry(t.label).or_default();
+        e.0 += 1;
+        e.1 += t.ms;
+    }
+    let total: f64 = times.iter().map(|t| t.ms).sum();
+    let mut v: Vec<_> = by.into_iter().collect();
+    v.sort_by(|a, b| b.1 .1.total_cmp(&a.1 .1));
+    let mut s = format!("  {:<16} {:>6} {:>10} {:>6}\n", "kernel", "calls", "ms", "share");
+    for (k, (n, ms)) in v {
+        s.push_str(&format!("  {k:<16} {n:>6} {ms:>10.2} {:>5.1}%\n", 100.0 * ms / total.max(1e-12)));
+    }
+    s
+}
+
 /// Share of GPU time in matmul kernels for one profiled run of `body`.
 fn matmul_share(gpu: &Arc<Gpu>, body: &mut impl FnMut(&mut Graph) -> Result<()>) -> Result<Option<f64>> {
     if !gpu.caps.timestamp {
@@ -69,6 +87,9 @@ fn matmul_share(gpu: &Arc<Gpu>, body: &mut impl FnMut(&mut Graph) -> Result<()>)
     let mut g = gpu.graph();
     body(&mut g)?;
     let (_, times) = g.submit_profiled()?;
+    if std::env::var("MOTO_PROFILE").is_ok_and(|v| v == "1") {
+        eprint!("{}", profile_table(&times));
+    }
     let total: f64 = times.iter().map(|t| t.ms).sum();
     let mm: f64 = times.iter().filter(|t| t.label.starts_with("matmul")).map(|t| t.ms).sum();
     Ok((total > 0.0).then(|| mm / total))
