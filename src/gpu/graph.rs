@@ -220,6 +220,7 @@ impl Graph {
         if let Some(e) = self.error {
             return Err(e);
         }
+        self.gpu.submissions.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         self.gpu.check()?;
         let (arena, offsets) = self.arena();
         let groups = self.bind_groups(&arena, &offsets);

@@ -7,7 +7,7 @@ mod pipeline;
 mod tensor;
 
 pub use adapter::{describe_adapter, list_adapters, AdapterSpec};
-pub use graph::{Binding, Graph, KernelTime};
+pub use graph::{Binding, Graph, KernelTime, Outputs, ReadHandle};
 pub use pipeline::{BindKind, KernelDesc};
 pub use tensor::{DType, Tensor};
 
@@ -56,6 +56,8 @@ pub struct Gpu {
     pub(crate) poison: std::sync::atomic::AtomicBool,
     /// Bytes of tensors uploaded with buffers of their own (weights, inputs).
     pub(crate) uploaded: std::sync::atomic::AtomicU64,
+    /// Graph submissions so far (tests check that a forward is one submission).
+    pub(crate) submissions: std::sync::atomic::AtomicU64,
 }
 
 fn env_off(name: &str) -> bool {
@@ -139,6 +141,7 @@ impl Gpu {
             lost,
             poison: Default::default(),
             uploaded: Default::default(),
+            submissions: Default::default(),
         }))
     }
 
@@ -178,6 +181,11 @@ impl Gpu {
     /// this is also its peak).
     pub fn pool_bytes(&self) -> u64 {
         self.pool.total_bytes()
+    }
+
+    /// Graph submissions so far.
+    pub fn submissions(&self) -> u64 {
+        self.submissions.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Bytes ever uploaded into buffers of their own (weights and inputs).

@@ -268,7 +268,10 @@ impl MotoGpt {
     /// Condition tokens for `frame` (normalized (3, S, S)) and `instruction`; `mlmp_keep`: the
     /// action queries see latent tokens (MLMP = 0).
     pub fn prepare(&self, frame: &[f32], instruction: &str, mlmp_keep: bool) -> Result<Prepared> {
-        self.prepare_layout(frame, instruction, mlmp_keep, false)
+        let mut g = self.gpu.graph();
+        let p = self.prepare_in(&mut g, frame, instruction, mlmp_keep, false)?;
+        g.submit()?;
+        Ok(p)
     }
 
     /// The MLMP = 1 policy sequence without latent slots: [cond | t × action queries]. With
@@ -278,10 +281,18 @@ impl MotoGpt {
         if !self.cfg.act_pred {
             return Err(Error::input("an actions-only pass needs a fine-tuned model"));
         }
-        self.prepare_layout(frame, instruction, false, true)
+        let mut g = self.gpu.graph();
+        let p = self.prepare_in(&mut g, frame, instruction, false, true)?;
+        g.submit()?;
+        Ok(p)
     }
 
-    fn prepare_layout(&self, frame: &[f32], instruction: &str, mlmp_keep: bool, actions_only: bool) -> Result<Prepared> {
+    /// Records the condition tokens and mask into `g` (the caller submits), so a whole policy
+    /// step is one submission. `actions_only`: the latent-free MLMP 1 layout.
+    pub fn prepare_in(&self, g: &mut Graph, frame: &[f32], instruction: &str, mlmp_keep: bool, actions_only: bool) -> Result<Prepared> {
+        if actions_only && !self.cfg.act_pred {
+            return Err(Error::input("an actions-only pass needs a fine-tuned model"));
+        }
         let s = self.image_size();
         if frame.len() != 3 * s * s {
             return Err(Error::input(format!("frame has {} values; the model takes 3x{s}x{s}", frame.len())));
@@ -297,21 +308,19 @@ impl MotoGpt {
         let p = self.cfg.mae.num_patches();
         let pixels = self.gpu.upload_f32("frame", frame, &[1, 3, s, s])?;
         let keep = self.gpu.upload_u32("lang_keep", &vec![1; ids.len()], &[ids.len()])?;
-        let mut g = self.gpu.graph();
-        let feats = self.model_vision.forward(&mut g, &pixels)?; // (1+P, in): CLS, patches
+        let feats = self.model_vision.forward(g, &pixels)?; // (1+P, in): CLS, patches
         let raw = g.gpu.alloc(&[lay.n_cond, hsz], DType::F32)?;
-        copy_box(&mut g, &lang, &raw, &CopyBox { n: [1, 1, ids.len(), hsz], src_strides: [0, 0, hsz, 1], src_off: 0, dst_strides: [0, 0, hsz, 1], dst_off: 0 })?;
+        copy_box(g, &lang, &raw, &CopyBox { n: [1, 1, ids.len(), hsz], src_strides: [0, 0, hsz, 1], src_off: 0, dst_strides: [0, 0, hsz, 1], dst_off: 0 })?;
         let patches = feats.rows_view(1, p)?;
-        self.linear_rows(&mut g, &self.embed_patch, &patches, &raw.offset_view(ids.len() * hsz, &[p, hsz]), p, Some(&self.embed_condition))?;
+        self.linear_rows(g, &self.embed_patch, &patches, &raw.offset_view(ids.len() * hsz, &[p, hsz]), p, Some(&self.embed_condition))?;
         let cls = feats.rows_view(0, 1)?;
-        self.linear_rows(&mut g, &self.embed_img, &cls, &raw.offset_view((ids.len() + p) * hsz, &[1, hsz]), 1, Some(&self.embed_condition))?;
-        let cond = self.embed_ln.forward(&mut g, &raw)?;
+        self.linear_rows(g, &self.embed_img, &cls, &raw.offset_view((ids.len() + p) * hsz, &[1, hsz]), 1, Some(&self.embed_condition))?;
+        let cond = self.embed_ln.forward(g, &raw)?;
         let mask = moto_mask(
-            &mut g,
+            g,
             &MaskSpec { n: lay.n, lang: lay.lang, n_cond: lay.n_cond, n_tok: lay.n_tok, n_lat: lay.n_lat, finetuned: self.cfg.act_pred && self.cfg.latent_motion_pred, keep_latent: mlmp_keep },
             &keep,
         )?;
-        g.submit()?;
         Ok(Prepared { layout: lay, cond, mask, lang_ids: ids, mlmp_keep })
     }
 

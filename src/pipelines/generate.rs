@@ -2,7 +2,7 @@
 //! prefix KV cache or the official full recompute, and the official generation loop.
 
 use crate::error::{Error, Result};
-use crate::gpu::{DType, Graph, Tensor};
+use crate::gpu::{DType, Graph, Outputs, ReadHandle, Tensor};
 use crate::models::moto_gpt::{KvState, MotoGpt, Prepared};
 use crate::models::tokenizer::LatentMotionTokenizer;
 use crate::ops::elementwise::{copy_box, CopyBox};
@@ -45,42 +45,61 @@ pub struct FullOut {
     pub hidden: Vec<f32>,
 }
 
-/// Teacher-forced forward of one sequence with `ids` (t·per_latent) in the latent slots.
-pub fn full_forward(m: &MotoGpt, p: &Prepared, ids: &[u32], dump: bool) -> Result<FullOut> {
+/// Readbacks of a recorded [`full_forward_in`].
+pub struct FullHandles {
+    logits: Option<ReadHandle>,
+    act: Option<(ReadHandle, ReadHandle)>,
+    dumps: Option<(ReadHandle, ReadHandle, ReadHandle)>,
+}
+
+impl FullHandles {
+    pub fn collect(&self, out: &Outputs) -> FullOut {
+        let mut r = FullOut { latent_logits: self.logits.map(|h| out.f32(h)).unwrap_or_default(), ..Default::default() };
+        if let Some((a, gr)) = self.act {
+            r.arm = out.f32(a);
+            r.gripper = out.f32(gr);
+        }
+        if let Some((x, mk, h)) = self.dumps {
+            r.stacked = out.f32(x);
+            r.mask = out.u32(mk);
+            r.hidden = out.f32(h);
+        }
+        r
+    }
+}
+
+/// Records a teacher-forced forward of one sequence with `ids` ((t·per_latent) u32 on the GPU)
+/// in the latent slots into `g`.
+pub fn full_forward_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, dump: bool) -> Result<FullHandles> {
     let lay = p.layout;
     let nl = m.cfg.per_latent_motion_len;
-    let idt = m.upload_ids(ids)?;
-    let mut g = m.gpu.graph();
-    let x = m.assemble(&mut g, p, &idt, 1, lay.n)?;
-    let kv = m.kv_state(&g, p, 1)?;
-    let hid = m.forward_rows(&mut g, p, &kv, &x, 0, lay.n)?;
-    let hl = if lay.n_lat > 0 {
-        let rows = m.pick_rows(&mut g, &hid, 1, lay.n, lay.pos(0, 0), nl, lay.n_tok, lay.steps)?;
-        let logits = m.latent_logits(&mut g, &rows)?;
-        Some(g.read(&logits))
+    let x = m.assemble(g, p, idt, 1, lay.n)?;
+    let kv = m.kv_state(g, p, 1)?;
+    let hid = m.forward_rows(g, p, &kv, &x, 0, lay.n)?;
+    let logits = if lay.n_lat > 0 {
+        let rows = m.pick_rows(g, &hid, 1, lay.n, lay.pos(0, 0), nl, lay.n_tok, lay.steps)?;
+        let l = m.latent_logits(g, &rows)?;
+        Some(g.read(&l))
     } else {
         None
     };
     let act = if lay.chunk > 0 {
-        let rows = m.pick_rows(&mut g, &hid, 1, lay.n, lay.pos(0, lay.n_lat), lay.chunk, lay.n_tok, lay.steps)?;
-        let (arm, grip) = m.action_head(&mut g, &rows)?;
+        let rows = m.pick_rows(g, &hid, 1, lay.n, lay.pos(0, lay.n_lat), lay.chunk, lay.n_tok, lay.steps)?;
+        let (arm, grip) = m.action_head(g, &rows)?;
         Some((g.read(&arm), g.read(&grip)))
     } else {
         None
     };
     let dumps = dump.then(|| (g.read(&x), g.read(&p.mask), g.read(&hid)));
-    let out = g.submit()?;
-    let mut r = FullOut { latent_logits: hl.map(|h| out.f32(h)).unwrap_or_default(), ..Default::default() };
-    if let Some((a, gr)) = act {
-        r.arm = out.f32(a);
-        r.gripper = out.f32(gr);
-    }
-    if let Some((x, mk, h)) = dumps {
-        r.stacked = out.f32(x);
-        r.mask = out.u32(mk);
-        r.hidden = out.f32(h);
-    }
-    Ok(r)
+    Ok(FullHandles { logits, act, dumps })
+}
+
+/// Teacher-forced forward of one sequence with `ids` (t·per_latent) in the latent slots.
+pub fn full_forward(m: &MotoGpt, p: &Prepared, ids: &[u32], dump: bool) -> Result<FullOut> {
+    let idt = m.upload_ids(ids)?;
+    let mut g = m.gpu.graph();
+    let h = full_forward_in(m, &mut g, p, &idt, dump)?;
+    Ok(h.collect(&g.submit()?))
 }
 
 fn check_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize) -> Result<()> {
@@ -105,30 +124,53 @@ pub fn greedy_steps(m: &MotoGpt, p: &Prepared, ids: &[u32], steps: std::ops::Ran
         return Ok(Vec::new());
     }
     check_step(m, p, ids, steps.end - 1)?;
+    let idt = m.upload_ids(ids)?;
+    let mut g = m.gpu.graph();
+    let (out_ids, logits) = greedy_steps_in(m, &mut g, p, &idt, steps.clone(), kv_cache)?;
+    let hi = g.read(&out_ids);
+    let out = g.submit()?;
+    Ok(collect_steps(m, &out, hi, &logits, steps))
+}
+
+/// Per-step ids and logits from the readbacks of [`greedy_steps_in`].
+pub fn collect_steps(m: &MotoGpt, out: &Outputs, ids: ReadHandle, logits: &[ReadHandle], steps: std::ops::Range<usize>) -> Vec<StepIds> {
+    let nl = m.cfg.per_latent_motion_len;
+    let c = m.cfg.codebook_size;
+    let all = out.u32(ids);
+    let flat: Vec<f32> = logits.iter().flat_map(|&h| out.f32(h)).collect();
+    steps.enumerate().map(|(k, s)| StepIds { ids: all[s * nl..(s + 1) * nl].to_vec(), logits: flat[k * nl * c..(k + 1) * nl * c].to_vec() }).collect()
+}
+
+/// Records greedy decoding of `steps` into `g`; `idt` holds the ids of earlier steps. Returns
+/// the full (t·per_latent) ids with `steps` filled, on the GPU, and the logits readbacks.
+pub fn greedy_steps_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, steps: std::ops::Range<usize>, kv_cache: bool) -> Result<(Tensor, Vec<ReadHandle>)> {
     let lay = p.layout;
     let nl = m.cfg.per_latent_motion_len;
     let hsz = m.cfg.hidden_size;
-    let idt = m.upload_ids(ids)?;
-    let mut g = m.gpu.graph();
+    if steps.end > lay.steps || lay.n_lat == 0 || idt.numel() != lay.steps * nl {
+        return Err(Error::input(format!("greedy decoding of steps {steps:?} in a layout of {} steps", lay.steps)));
+    }
     let mut logits = Vec::with_capacity(steps.len() * nl);
     let out_ids = g.gpu.alloc(&[lay.steps * nl], DType::U32)?;
+    copy_box(g, idt, &out_ids, &CopyBox { n: [1, 1, 1, lay.steps * nl], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: 0 })?;
+    let idt = &out_ids;
     let put_id = |g: &mut Graph, id: &Tensor, dst: &Tensor, at: usize| copy_box(g, id, dst, &CopyBox { n: [1, 1, 1, 1], src_strides: [0; 4], src_off: 0, dst_strides: [0; 4], dst_off: at });
     if kv_cache {
         let p0 = lay.pos(steps.start, 0) + 1;
-        let x = m.assemble(&mut g, p, &idt, 1, p0)?;
-        let kv = m.kv_state(&g, p, 1)?;
-        let hid = m.forward_rows(&mut g, p, &kv, &x, 0, p0)?;
-        let mut row = m.pick_rows(&mut g, &hid, 1, p0, p0 - 1, 1, 0, 1)?;
+        let x = m.assemble(g, p, &idt, 1, p0)?;
+        let kv = m.kv_state(g, p, 1)?;
+        let hid = m.forward_rows(g, p, &kv, &x, 0, p0)?;
+        let mut row = m.pick_rows(g, &hid, 1, p0, p0 - 1, 1, 0, 1)?;
         for s in steps.clone() {
             let mut last = None;
             for j in 0..nl {
-                let l = m.latent_logits(&mut g, &row)?;
-                let id = softmax::argmax(&mut g, &l)?;
-                put_id(&mut g, &id, &out_ids, s * nl + j)?;
+                let l = m.latent_logits(g, &row)?;
+                let id = softmax::argmax(g, &l)?;
+                put_id(g, &id, &out_ids, s * nl + j)?;
                 logits.push(g.read(&l));
                 if j + 1 < nl {
-                    let xe = embed::gather(&mut g, &m.ln_latent_table, &id)?;
-                    row = m.forward_rows(&mut g, p, &kv, &xe, lay.pos(s, j + 1), 1)?;
+                    let xe = embed::gather(g, &m.ln_latent_table, &id)?;
+                    row = m.forward_rows(g, p, &kv, &xe, lay.pos(s, j + 1), 1)?;
                 }
                 last = Some(id);
             }
@@ -136,37 +178,31 @@ pub fn greedy_steps(m: &MotoGpt, p: &Prepared, ids: &[u32], steps: std::ops::Ran
                 // Rows pos(s, nl) ..= pos(s+1, 0): the last latent token, action queries, next query.
                 let r = lay.n_tok - nl + 1;
                 let x = g.gpu.alloc(&[r, hsz], DType::F32)?;
-                let last = embed::gather(&mut g, &m.ln_latent_table, last.as_ref().unwrap_or(&out_ids))?;
-                copy_box(&mut g, &last, &x, &CopyBox { n: [1, 1, 1, hsz], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: 0 })?;
+                let last = embed::gather(g, &m.ln_latent_table, last.as_ref().unwrap_or(&out_ids))?;
+                copy_box(g, &last, &x, &CopyBox { n: [1, 1, 1, hsz], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: 0 })?;
                 if let Some(aq) = &m.ln_action_queries {
-                    copy_box(&mut g, aq, &x, &CopyBox { n: [1, 1, lay.chunk, hsz], src_strides: [0, 0, hsz, 1], src_off: s * lay.chunk * hsz, dst_strides: [0, 0, hsz, 1], dst_off: hsz })?;
+                    copy_box(g, aq, &x, &CopyBox { n: [1, 1, lay.chunk, hsz], src_strides: [0, 0, hsz, 1], src_off: s * lay.chunk * hsz, dst_strides: [0, 0, hsz, 1], dst_off: hsz })?;
                 }
-                copy_box(&mut g, &m.ln_latent_query, &x, &CopyBox { n: [1, 1, 1, hsz], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: (r - 1) * hsz })?;
-                let hid = m.forward_rows(&mut g, p, &kv, &x, lay.pos(s, nl), r)?;
-                row = m.pick_rows(&mut g, &hid, 1, r, r - 1, 1, 0, 1)?;
+                copy_box(g, &m.ln_latent_query, &x, &CopyBox { n: [1, 1, 1, hsz], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: (r - 1) * hsz })?;
+                let hid = m.forward_rows(g, p, &kv, &x, lay.pos(s, nl), r)?;
+                row = m.pick_rows(g, &hid, 1, r, r - 1, 1, 0, 1)?;
             }
         }
     } else {
         for s in steps.clone() {
             for j in 0..nl {
-                let x = m.assemble(&mut g, p, &idt, 1, lay.n)?;
-                let kv = m.kv_state(&g, p, 1)?;
-                let hid = m.forward_rows(&mut g, p, &kv, &x, 0, lay.n)?;
-                let row = m.pick_rows(&mut g, &hid, 1, lay.n, lay.pos(s, j), 1, 0, 1)?;
-                let l = m.latent_logits(&mut g, &row)?;
-                let id = softmax::argmax(&mut g, &l)?;
-                put_id(&mut g, &id, &out_ids, s * nl + j)?;
-                put_id(&mut g, &id, &idt, s * nl + j)?;
+                let x = m.assemble(g, p, &idt, 1, lay.n)?;
+                let kv = m.kv_state(g, p, 1)?;
+                let hid = m.forward_rows(g, p, &kv, &x, 0, lay.n)?;
+                let row = m.pick_rows(g, &hid, 1, lay.n, lay.pos(s, j), 1, 0, 1)?;
+                let l = m.latent_logits(g, &row)?;
+                let id = softmax::argmax(g, &l)?;
+                put_id(g, &id, &out_ids, s * nl + j)?;
                 logits.push(g.read(&l));
             }
         }
     }
-    let hi = g.read(&out_ids);
-    let out = g.submit()?;
-    let all = out.u32(hi);
-    let c = m.cfg.codebook_size;
-    let flat: Vec<f32> = logits.into_iter().flat_map(|h| out.f32(h)).collect();
-    Ok(steps.enumerate().map(|(k, s)| StepIds { ids: all[s * nl..(s + 1) * nl].to_vec(), logits: flat[k * nl * c..(k + 1) * nl * c].to_vec() }).collect())
+    Ok((out_ids, logits))
 }
 
 /// log(softmax(x)) in f32 as torch computes it (underflowing probabilities give −inf).

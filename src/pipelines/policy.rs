@@ -2,7 +2,7 @@
 //! observation gives `test_chunk_size` actions (arm deltas + gripper), optionally averaged by
 //! the uniform temporal ensemble.
 
-use super::generate::{full_forward, greedy_steps};
+use super::generate::{collect_steps, full_forward_in, greedy_steps_in};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::models::moto_gpt::MotoGpt;
@@ -173,18 +173,25 @@ impl Policy {
         let g = &self.gpt;
         let (t, nl) = (g.cfg.sequence_length, g.cfg.per_latent_motion_len);
         let keep = self.opts.mlmp == 0;
-        // MLMP 1: the action outputs do not depend on latent tokens, so they are left out.
-        let p = if keep { g.prepare(frame, instruction, true)? } else { g.prepare_actions_only(frame, instruction)? };
-        let mut ids = vec![0u32; t * nl];
+        // One submission for the whole step: MAE and condition tokens, (MLMP 0) greedy latent
+        // decoding of every step on the GPU, the forward whose action outputs are used.
+        // MLMP 1 leaves the latent slots out: the action outputs do not depend on them.
+        let zeros = g.upload_ids(&vec![0u32; t * nl])?;
+        let mut gr = g.gpu.graph();
+        let p = g.prepare_in(&mut gr, frame, instruction, keep, !keep)?;
         let mut out = StepOut::default();
-        if keep {
-            for (s, st) in greedy_steps(g, &p, &ids.clone(), 0..t, self.opts.kv_cache)?.into_iter().enumerate() {
-                ids[s * nl..(s + 1) * nl].copy_from_slice(&st.ids);
+        let decoded = if keep { Some(greedy_steps_in(g, &mut gr, &p, &zeros, 0..t, self.opts.kv_cache)?) } else { None };
+        let ids = decoded.as_ref().map_or(&zeros, |(ids, _)| ids);
+        let fh = full_forward_in(g, &mut gr, &p, ids, false)?;
+        let hid = decoded.as_ref().map(|(ids, _)| gr.read(ids));
+        let res = gr.submit()?;
+        if let (Some(h), Some((_, logits))) = (hid, &decoded) {
+            for st in collect_steps(g, &res, h, logits, 0..t) {
                 out.latent_ids.push(st.ids);
                 out.latent_logits.push(st.logits);
             }
         }
-        let f = full_forward(g, &p, if keep { &ids } else { &[] }, false)?;
+        let f = fh.collect(&res);
         let arm_dim = g.cfg.act_dim - 1;
         let k = self.chunk();
         let mut chunk: Vec<Vec<f32>> = (0..k)

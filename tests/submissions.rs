@@ -1,0 +1,40 @@
+//! A forward is one submission: tokenizing a clip, decoding frames, a policy step (MLMP 1 and 0,
+//! latent decoding included) and greedy decoding of both steps each submit once.
+//! (Its own test binary: the submission counter is per device and tests run in parallel.)
+
+mod common;
+use common::*;
+use moto::models::moto_gpt::MotoGpt;
+use moto::models::tokenizer::LatentMotionTokenizer;
+use moto::pipelines::generate;
+use moto::pipelines::policy::{Policy, PolicyOptions};
+
+fn count(f: impl FnOnce()) -> u64 {
+    let g = gpu();
+    let before = g.submissions();
+    f();
+    g.submissions() - before
+}
+
+#[test]
+fn forwards_are_single_submissions() {
+    let gpu = gpu();
+    let tok = LatentMotionTokenizer::load(&gpu, &converted("latent_motion_tokenizer")).unwrap();
+    let s = tok.image_size();
+    let frames: Vec<Vec<f32>> = (0..4).map(|i| rand_vec(3 * s * s, i)).collect();
+    let ids = tok.tokenize(&frames).unwrap();
+    assert_eq!(count(|| drop(tok.tokenize(&frames).unwrap())), 1, "tokenize");
+    assert_eq!(count(|| drop(tok.decode(&frames[..3], &ids).unwrap())), 1, "decode");
+    for mlmp in [1u8, 0] {
+        let pol = Policy::new(MotoGpt::load(&gpu, &converted("moto_gpt_finetuned_rt1")).unwrap(), PolicyOptions { mlmp, ..Default::default() }).unwrap();
+        pol.warm_up().unwrap();
+        let mut ep = Default::default();
+        pol.step_in(&mut ep, &frames[0], "pick up the red block").unwrap(); // fills the T5 cache
+        assert_eq!(count(|| drop(pol.step_in(&mut ep, &frames[1], "pick up the red block").unwrap())), 1, "policy step MLMP {mlmp}");
+    }
+    let gpt = MotoGpt::load(&gpu, &converted("moto_gpt_pretrained")).unwrap();
+    let p = gpt.prepare(&frames[0], "pick up the red block", false).unwrap();
+    for kv in [true, false] {
+        assert_eq!(count(|| drop(generate::greedy_steps(&gpt, &p, &[0; 16], 0..2, kv).unwrap())), 1, "greedy decoding, kv {kv}");
+    }
+}
