@@ -4,7 +4,7 @@
 mod common;
 use common::*;
 use moto::gpu::DType;
-use moto::ops::attention::{self, AttnKernel, Attention, Mask, RelBias, View};
+use moto::ops::attention::{self, AttnKernel, Attention, Mask, RelBias};
 use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout};
 use moto::ops::{elementwise, embed, norm, patch, reference, softmax, vq};
 use moto::Error;
@@ -221,14 +221,7 @@ fn attention_reads_a_fused_qkv_projection_in_place() {
     let w = heads * d;
     let qkv = rand_vec(n * 3 * w, 11);
     let t = gpu.upload_f32("qkv", &qkv, &[n, 3 * w]).unwrap();
-    let view = |off| View { t: &t, off, ld: 3 * w, bs: 0 };
-    let mut a = Attention::new(&t, &t, &t, 1, heads, 1.0);
-    a.q = view(0);
-    a.k = view(w);
-    a.v = view(2 * w);
-    a.nq = n;
-    a.nk = n;
-    a.head_dim = d;
+    let mut a = Attention::fused_qkv(&t, 1, n, heads, d, 1.0);
     a.causal = Some(0);
     let got = run_attention(&mut a);
     let split = |o: usize| -> Vec<f32> { (0..n).flat_map(|i| qkv[i * 3 * w + o..i * 3 * w + o + w].to_vec()).collect() };

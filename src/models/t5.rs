@@ -5,7 +5,7 @@ use crate::config::T5Config;
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, Graph, Tensor};
 use crate::nn::{Linear, Norm, Weights};
-use crate::ops::attention::{self, Attention, RelBias, View};
+use crate::ops::attention::{self, Attention, RelBias};
 use crate::ops::embed;
 use crate::ops::matmul::{Act, WeightLayout};
 use std::sync::Arc;
@@ -71,14 +71,7 @@ impl T5Encoder {
         for b in &self.blocks {
             let a = b.layer_norm_0.forward(g, &x)?;
             let qkv = b.qkv.forward(g, &a, None, None)?;
-            let view = |off| View { t: &qkv, off, ld: 3 * inner, bs: len * 3 * inner };
-            let mut att = Attention::new(&qkv, &qkv, &qkv, batch, c.heads, 1.0);
-            att.q = view(0);
-            att.k = view(inner);
-            att.v = view(2 * inner);
-            att.nq = len;
-            att.nk = len;
-            att.head_dim = c.d_kv;
+            let mut att = Attention::fused_qkv(&qkv, batch, len, c.heads, c.d_kv, 1.0);
             att.key_keep = Some((&keep, len));
             att.rel = Some(&rel);
             let ctx = attention::attention(g, &att)?.reshape(&[batch * len, inner])?;

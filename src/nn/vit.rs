@@ -5,7 +5,7 @@ use super::{act_of, Linear, Norm, Weights};
 use crate::config::VitStack;
 use crate::error::Result;
 use crate::gpu::{Gpu, Graph, Tensor};
-use crate::ops::attention::{self, Attention, View};
+use crate::ops::attention::{self, Attention};
 use crate::ops::matmul::{Act, WeightLayout};
 
 pub struct VitLayer {
@@ -53,14 +53,7 @@ impl VitEncoder {
         for l in &self.layers {
             let a = l.layernorm_before.forward(g, &x)?;
             let qkv = l.qkv.forward(g, &a, None, None)?;
-            let view = |off| View { t: &qkv, off, ld: 3 * h, bs: n * 3 * h };
-            let mut att = Attention::new(&qkv, &qkv, &qkv, batch, self.heads, scale);
-            att.q = view(0);
-            att.k = view(h);
-            att.v = view(2 * h);
-            att.nq = n;
-            att.nk = n;
-            att.head_dim = d;
+            let att = Attention::fused_qkv(&qkv, batch, n, self.heads, d, scale);
             let ctx = attention::attention(g, &att)?.reshape(&[batch * n, h])?;
             let hid = l.attention_output.forward(g, &ctx, None, Some(&x))?;
             let b = l.layernorm_after.forward(g, &hid)?;

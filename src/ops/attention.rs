@@ -186,6 +186,16 @@ impl<'a> Attention<'a> {
     }
 }
 
+impl<'a> Attention<'a> {
+    /// Self-attention over a fused projection `qkv` (B·N, 3·H·d) whose rows are [q | k | v],
+    /// read in place (as a fused QKV matmul or GPT-2's c_attn writes them).
+    pub fn fused_qkv(qkv: &'a Tensor, batch: usize, n: usize, heads: usize, head_dim: usize, scale: f32) -> Self {
+        let w = heads * head_dim;
+        let view = |off| View { t: qkv, off, ld: 3 * w, bs: n * 3 * w };
+        Attention { q: view(0), k: view(w), v: view(2 * w), nq: n, nk: n, head_dim, ..Attention::new(qkv, qkv, qkv, batch, heads, scale) }
+    }
+}
+
 /// Writes O (B, Nq, H·d) into `o` viewed by `ov`.
 pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     let d = a.head_dim;
