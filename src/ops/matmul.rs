@@ -124,13 +124,23 @@ pub fn portable_source(tm: u32, f16: bool) -> String {
     format!("{COMMON}\n{}", if f16 { f16_variant(&s) } else { s })
 }
 
+/// Largest row tile by device type: CPU adapters (lavapipe) keep accumulators in cached stack
+/// memory and gain from tiles up to 64 rows; on GPUs a lane's accumulators are registers, so
+/// tiles stay at 32 rows (32 vec4 = 128 registers per lane).
+pub fn max_tile_rows(device: wgpu::DeviceType) -> u32 {
+    match device {
+        wgpu::DeviceType::Cpu => 64,
+        _ => 32,
+    }
+}
+
 /// Rows loaded per lane (row tile TM = sg·rpl) of the subgroup kernel for M rows: a larger
 /// tile amortises the B loads over more rows (cost per row ≈ 1 + 8/TM, fitted on lavapipe:
 /// TM 64 runs about 1.13x faster per row than TM 32), padding M up to a multiple of TM wastes
 /// rows. M = 197 → TM 40 (200 rows) instead of 32 (224) or 64 (256).
-pub fn rows_per_lane(m: usize, sg: u32) -> u32 {
+pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
     let lo = (32 / sg).max(1);
-    let hi = (64 / sg).max(lo);
+    let hi = (max_rows / sg).max(lo);
     (lo..=hi)
         .min_by(|&a, &b| {
             let cost = |r: u32| {
@@ -240,7 +250,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     match variant {
         Variant::Subgroup => {
             let sg = sg.ok_or_else(|| Error::Gpu("subgroup matmul needs a fixed subgroup size".into()))?;
-            let rpl = rows_per_lane(a.m, sg);
+            let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.info.device_type));
             let tm = (sg * rpl) as usize;
             let kd = KernelDesc { name: "matmul_sg", source: leak_source(sg, rpl, a.w.f16), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm), a.batch as u32])
@@ -297,4 +307,19 @@ pub fn matmul_variant(g: &mut Graph, x: &Tensor, w: &PackedWeight, epi: Epilogue
     let y = g.gpu.alloc(&shape, DType::F32)?;
     record(g, &MatmulArgs { x, w, y: &y, m, batch: 1, ldx: w.k, ldy: w.n, sx: 0, sb: 0, sy: 0, ldr: w.n, sr: 0, epi, variant })?;
     Ok(y)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn row_tiles_follow_the_padding_cost_model() {
+        let cpu = max_tile_rows(wgpu::DeviceType::Cpu);
+        assert_eq!(rows_per_lane(197, 8, cpu), 5); // 40-row tiles: 200 rows instead of 224 / 256
+        assert_eq!(rows_per_lane(2048, 8, cpu), 8);
+        assert_eq!(rows_per_lane(56, 8, cpu), 7);
+        assert_eq!(rows_per_lane(197, 32, max_tile_rows(wgpu::DeviceType::DiscreteGpu)), 1);
+        assert_eq!(rows_per_lane(197, 64, cpu), 1);
+    }
 }
