@@ -15,6 +15,7 @@ fn variants() -> Vec<Variant> {
     let mut v = vec![Variant::Portable(1), Variant::Portable(2), Variant::Portable(4), Variant::Portable(8)];
     if gpu().caps.subgroup.is_some() {
         v.push(Variant::Subgroup);
+        v.push(Variant::Subgroup2);
     }
     v
 }
@@ -39,6 +40,10 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                 let pw = PackedWeight::new(&gpu, "w", &w, k, n, layout, with_bias.then_some(&b[..])).unwrap();
                 let rt = gpu.upload_f32("r", &r, &[m, n]).unwrap();
                 for v in variants() {
+                    // The two-column-group kernel is large to compile: a subset of epilogues covers it.
+                    if v == Variant::Subgroup2 && (ai > 1 || layout == WeightLayout::InOut) {
+                        continue;
+                    }
                     let mut g = gpu.graph();
                     let epi = Epilogue { act: Some(act), residual: with_res.then_some(&rt) };
                     let y = matmul::matmul_variant(&mut g, &xt, &pw, epi, v).unwrap();

@@ -9,6 +9,7 @@ use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 const MATMUL_COMMON: &str = include_str!("../../shaders/matmul_common.wgsl");
 const PORTABLE: &str = include_str!("../../shaders/matmul.wgsl");
 const SUBGROUP: &str = include_str!("../../shaders/matmul_sg.wgsl");
+const SUBGROUP2: &str = include_str!("../../shaders/matmul_sg2.wgsl");
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 
 /// Epilogue activation, applied after the bias and before the residual add.
@@ -116,7 +117,10 @@ pub enum Variant {
     Auto,
     /// Portable kernel with TM rows per invocation (1, 2, 4 or 8).
     Portable(u32),
+    /// Subgroup kernel, column groups per lane chosen by shape.
     Subgroup,
+    /// Subgroup kernel with two column groups per lane (matmul_sg2), whatever the shape.
+    Subgroup2,
 }
 
 pub fn portable_source(tm: u32, f16: bool) -> String {
@@ -173,6 +177,44 @@ pub fn subgroup_source(sg: u32, rpl: u32, f16: bool) -> String {
         .replace("//@FMA", &fma)
         .replace("//@STORE", &store);
     format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
+}
+
+/// Whether two column groups per lane pay off for N/4 = `np4` vec4 columns: they cut the
+/// broadcasts and X loads per FMA (about 1.2x on lavapipe) but a workgroup then covers 128
+/// vec4 columns, so N = 768 (192) would pad by a third.
+pub fn two_column_groups(np4: usize) -> bool {
+    let padded = |w: usize| np4.div_ceil(w) * w;
+    padded(128) as f64 * 0.82 < padded(64) as f64
+}
+
+/// Source of the two-column-group subgroup kernel (matmul_sg2.wgsl).
+pub fn subgroup2_source(sg: u32, rpl: u32, f16: bool) -> String {
+    let load: String = (0..rpl).map(|i| format!("let a{i} = load_x(xb, my_row + {i}u, k4);\n        ")).collect();
+    let mut fma = String::new();
+    for j in 0..sg {
+        for i in 0..rpl {
+            let r = j * rpl + i;
+            fma.push_str(&format!(
+                "{{ let a = subgroupBroadcast(a{i}, {j}u); acc[{r}] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[{r}])))); acc2[{r}] = fma(vec4<f32>(a.x), e0, fma(vec4<f32>(a.y), e1, fma(vec4<f32>(a.z), e2, fma(vec4<f32>(a.w), e3, acc2[{r}])))); }}\n        "
+            ));
+        }
+    }
+    let store: String = (0..sg * rpl).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]); store(batch, row0 + {r}u, col4b, acc2[{r}]);\n    ")).collect();
+    let src = format!("{MATMUL_COMMON}\n{SUBGROUP2}")
+        .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
+        .replace("const RPL: u32 = 4u;", &format!("const RPL: u32 = {rpl}u;"))
+        .replace("//@LOAD", &load)
+        .replace("//@FMA", &fma)
+        .replace("//@STORE", &store);
+    format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
+}
+
+fn leak_source2(sg: u32, rpl: u32, f16: bool) -> &'static str {
+    use std::collections::HashMap;
+    use std::sync::{Mutex, OnceLock};
+    static CACHE: OnceLock<Mutex<HashMap<(u32, u32, bool), &'static str>>> = OnceLock::new();
+    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+    *m.entry((sg, rpl, f16)).or_insert_with(|| Box::leak(subgroup2_source(sg, rpl, f16).into_boxed_str()))
 }
 
 /// Full description of one matmul dispatch over `batch` independent problems.
@@ -248,10 +290,15 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     let res = a.epi.residual.map_or(Binding::None, Binding::T);
     let binds = [Binding::T(a.x), Binding::T(a.x), Binding::T(&a.w.b), bias, res, Binding::T(a.y)];
     match variant {
-        Variant::Subgroup => {
+        Variant::Subgroup | Variant::Subgroup2 => {
             let sg = sg.ok_or_else(|| Error::Gpu("subgroup matmul needs a fixed subgroup size".into()))?;
             let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.info.device_type));
             let tm = (sg * rpl) as usize;
+            let allow2 = std::env::var("MOTO_MM_NO_SG2").is_err();
+            if variant == Variant::Subgroup2 || (allow2 && two_column_groups(np4)) {
+                let kd = KernelDesc { name: "matmul_sg2", source: leak_source2(sg, rpl, a.w.f16), entry: "main", bindings: BINDINGS };
+                return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 128), groups(a.m, tm), a.batch as u32]);
+            }
             let kd = KernelDesc { name: "matmul_sg", source: leak_source(sg, rpl, a.w.f16), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm), a.batch as u32])
         }

@@ -26,6 +26,8 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("matmul_sg.wgsl", matmul::subgroup_source(8, 4, false)),
         ("matmul_sg.wgsl (subgroup 8, 64 rows, f16 weights)", matmul::subgroup_source(8, 8, true)),
         ("matmul_sg.wgsl (subgroup 32)", matmul::subgroup_source(32, 1, false)),
+        ("matmul_sg2.wgsl", matmul::subgroup2_source(8, 5, false)),
+        ("matmul_sg2.wgsl (subgroup 32, f16 weights)", matmul::subgroup2_source(32, 1, true)),
         ("norm.wgsl", norm::SOURCE.to_string()),
         ("attention.wgsl (head dim 128)", attention::source(128)),
         ("attention4.wgsl", attention::source4(16)),
