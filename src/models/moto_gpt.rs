@@ -99,12 +99,6 @@ pub struct MotoGpt {
     lang_cache: Mutex<HashMap<String, (Vec<u32>, Tensor)>>,
 }
 
-/// Rows selected from a forward, and what to compute on them.
-pub struct ForwardOut {
-    /// last_hidden_state (B·N, h).
-    pub hidden: Tensor,
-}
-
 impl MotoGpt {
     pub fn load(gpu: &Arc<Gpu>, dir: &Path) -> Result<Self> {
         let (conv, tensors) = load_converted(dir)?;
