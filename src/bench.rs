@@ -379,7 +379,7 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<
     use crate::config::{presets, Converted, Model, Sources, FORMAT_VERSION};
     use crate::models::moto_gpt::MotoGpt;
     use crate::models::text::TextTokenizer;
-    use crate::pipelines::generate::{full_forward, greedy_steps};
+    use crate::pipelines::generate::{decode_step, full_forward, greedy_steps, Decoding};
     use crate::pipelines::policy::{Policy, PolicyOptions};
     let tok_path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights/demo/moto_gpt_pretrained/tokenizer.json");
     let mk = |act_pred: bool, chunk: usize| -> Result<MotoGpt> {
@@ -399,10 +399,18 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<
         on_row(&r);
         rows.push(r);
     };
+    let t0 = Instant::now();
     let policy = Policy::new(mk(true, 3)?, PolicyOptions { chunk: Some(5), ..Default::default() })?;
+    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let m = &policy.gpt;
     let s = m.image_size();
     let frame = random_vec(3 * s * s, 11);
+    emit(row(gpu, "policy load (random weights, upload + pack)", load_ms, None, String::new()), &mut rows);
+    // First call: every pipeline of the step is built (in parallel) and compiled by the driver.
+    let t0 = Instant::now();
+    policy.step_in(&mut Default::default(), &frame, instruction)?;
+    let pipelines = gpu.pipeline_count();
+    emit(row(gpu, "policy first step (pipelines built + compiled)", t0.elapsed().as_secs_f64() * 1e3, None, format!("{pipelines} pipelines")), &mut rows);
     let ids = m.text.encode(instruction)?;
     let l = ids.len();
     let ones = vec![1u32; l];
@@ -433,6 +441,8 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<
     let decode = |kv: bool| -> Result<f64> {
         time_fn(runs.min(3), || greedy_steps(&pre, &pp, &zeros, 0..pre.cfg.sequence_length, kv).map(drop))
     };
+    let beam = time_fn(runs.min(3), || decode_step(&pre, &pp, &zeros, 0, &Decoding::Beam(5), true).map(drop))?;
+    emit(row(gpu, "beam-5 step, KV cache", beam, None, "selection on the GPU, one submission".into()), &mut rows);
     let with = decode(true)?;
     let without = decode(false)?;
     emit(row(gpu, "greedy 2-step decode, KV cache", with, None, format!("{:.1}x faster than full recompute", without / with)), &mut rows);

@@ -166,6 +166,7 @@ fn handle(mut stream: TcpStream, conn: u64, jobs: mpsc::Sender<Job>, opts: Arc<S
             Ok(_) => continue,
             Err(tungstenite::Error::Capacity(e)) => {
                 fail(&mut ws, CloseCode::Size, format!("message too large: {e} (limit {} bytes, --max-message-bytes)", opts.max_message_bytes));
+                drain_unread(ws.get_mut());
                 break;
             }
             Err(e) => {
@@ -287,4 +288,22 @@ pub fn start(policy: Policy, opts: ServerOptions) -> Result<Running> {
         }
     });
     Ok(Running { addr, thread })
+}
+
+/// Reads and discards what the client is still sending (the rest of an oversized message) for
+/// up to 5 s, so closing the socket does not reset the connection before the client has read
+/// the error frame (closing with unread data makes the kernel send a reset).
+fn drain_unread(stream: &mut TcpStream) {
+    use std::io::Read;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    let _ = stream.set_read_timeout(Some(std::time::Duration::from_millis(200)));
+    let mut buf = vec![0u8; 64 << 10];
+    while std::time::Instant::now() < deadline {
+        match stream.read(&mut buf) {
+            Ok(0) => break,
+            Ok(_) => continue,
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut | std::io::ErrorKind::Interrupted) => continue,
+            Err(_) => break,
+        }
+    }
 }

@@ -6,7 +6,7 @@ use common::*;
 use moto::gpu::DType;
 use moto::ops::attention::{self, AttnKernel, Attention, Mask, RelBias};
 use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout};
-use moto::ops::{elementwise, embed, norm, patch, reference, softmax, vq};
+use moto::ops::{beam, elementwise, embed, norm, patch, reference, softmax, vq};
 use moto::Error;
 
 const ACTS: [Act; 5] = [Act::None, Act::Gelu, Act::GeluTanh, Act::Relu, Act::Tanh];
@@ -105,7 +105,7 @@ fn gelu_erf_is_accurate_to_1e7() {
 #[test]
 fn layer_norm_and_rms_norm_match_reference() {
     let gpu = gpu();
-    for &(rows, d, eps) in &[(7, 1000, 1e-12f32), (197, 37, 1e-5), (1, 3, 1e-6), (65, 64, 1e-12)] {
+    for &(rows, d, eps) in &[(7, 1000, 1e-12f32), (197, 37, 1e-5), (1, 3, 1e-6), (65, 64, 1e-12), (9, 5, 1e-5)] {
         // Offset the values so a one-pass E[x²]−E[x]² variance would lose precision.
         let x: Vec<f32> = rand_vec(rows * d, d as u64).iter().map(|v| v + 30.0).collect();
         let gm: Vec<f32> = rand_vec(d, 1).iter().map(|v| 1.0 + 0.1 * v).collect();
@@ -113,13 +113,16 @@ fn layer_norm_and_rms_norm_match_reference() {
         let xt = gpu.upload_f32("x", &x, &[rows, d]).unwrap();
         let gt = gpu.upload_f32("g", &gm, &[d]).unwrap();
         let btt = gpu.upload_f32("b", &bt, &[d]).unwrap();
-        let mut g = gpu.graph();
-        let ln = norm::layer_norm(&mut g, &xt, &gt, &btt, eps).unwrap();
-        let rms = norm::rms_norm(&mut g, &xt, &gt, eps).unwrap();
-        let (h1, h2) = (g.read(&ln), g.read(&rms));
-        let out = g.submit().unwrap();
-        assert_close(&format!("layernorm {rows}x{d} eps {eps}"), &out.f32(h1), &reference::norm(&x, &gm, Some(&bt), d, eps as f64), 1e-5);
-        assert_close(&format!("rmsnorm {rows}x{d}"), &out.f32(h2), &reference::norm(&x, &gm, None, d, eps as f64), 1e-5);
+        // Auto is the subgroup kernel (one row per subgroup) where the subgroup size is fixed.
+        for kernel in [norm::NormKernel::Auto, norm::NormKernel::Workgroup] {
+            let mut g = gpu.graph();
+            let ln = norm::record(&mut g, &xt, &gt, Some(&btt), eps, false, kernel).unwrap();
+            let rms = norm::record(&mut g, &xt, &gt, None, eps, true, kernel).unwrap();
+            let (h1, h2) = (g.read(&ln), g.read(&rms));
+            let out = g.submit().unwrap();
+            assert_close(&format!("layernorm {rows}x{d} eps {eps} {kernel:?}"), &out.f32(h1), &reference::norm(&x, &gm, Some(&bt), d, eps as f64), 1e-5);
+            assert_close(&format!("rmsnorm {rows}x{d} {kernel:?}"), &out.f32(h2), &reference::norm(&x, &gm, None, d, eps as f64), 1e-5);
+        }
     }
 }
 
@@ -371,7 +374,8 @@ fn oversized_tensors_are_refused_with_a_clear_error() {
 #[test]
 fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     let gpu = gpu();
-    for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30)] {
+    // N = 30 and 29 pad to Np % 8 == 0: the 8-columns-per-lane f16 kernel (matmul_sg_h8) on CPU adapters.
+    for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030)] {
         let x = rand_vec(m * k, 91);
         let w = rand_vec(k * n, 92);
         let b = rand_vec(n, 93);
@@ -413,4 +417,123 @@ fn profiled_submission_times_every_dispatch_and_returns_the_same_outputs() {
     assert_eq!(times.len(), n);
     assert!(times[0].label.starts_with("matmul") && times[1].label == "softmax", "{times:?}");
     assert!(times.iter().all(|t| t.ms >= 0.0 && t.ms.is_finite()));
+}
+
+fn run_beam(rows: usize, c: usize, k: usize, hist_len: usize, pos: usize, logits: &[f32], scores: &[f32], hist: &[u32], pick: beam::Pick) -> (Vec<f32>, Vec<u32>, Vec<u32>, Vec<u32>) {
+    let gpu = gpu();
+    let lt = gpu.upload_f32("logits", logits, &[rows, c]).unwrap();
+    let st = gpu.upload_f32("scores", scores, &[rows]).unwrap();
+    let ht = gpu.upload_u32("hist", hist, &[rows, hist_len]).unwrap();
+    let mut g = gpu.graph();
+    let b = beam::select(&mut g, &lt, &st, &ht, pos, k, pick).unwrap();
+    let h = [g.read(&b.hist), g.read(&b.tok), g.read(&b.parent)];
+    let hs = g.read(&b.scores);
+    let out = g.submit().unwrap();
+    (out.f32(hs), out.u32(h[0]), out.u32(h[1]), out.u32(h[2]))
+}
+
+#[test]
+fn beam_select_matches_the_reference_top_k_with_histories() {
+    for &(rows, c, k, seed) in &[(1, 37, 5, 1), (3, 50, 3, 2), (7, 129, 7, 3), (2, 5, 10, 4)] {
+        let hist_len = 6;
+        let pos = 4;
+        let logits: Vec<f32> = rand_vec(rows * c, seed).iter().map(|v| v * 6.0).collect();
+        let scores: Vec<f32> = rand_vec(rows, seed + 10).iter().map(|v| v - 3.0).collect();
+        let hist: Vec<u32> = (0..rows * hist_len).map(|i| (i * 7 % c) as u32).collect();
+        let (sc, hs, tok, par) = run_beam(rows, c, k, hist_len, pos, &logits, &scores, &hist, beam::Pick::Best);
+        let want = reference::top_candidates(&reference::beam_candidates(&logits, &scores, c), k);
+        for (b, &(i, v)) in want.iter().enumerate() {
+            assert_eq!((tok[b] as usize, par[b] as usize), (i % c, i / c), "beam {b} of rows {rows} C {c}");
+            assert!((sc[b] - v).abs() <= 1e-5 * v.abs().max(1.0), "score {} vs {v}", sc[b]);
+            let mut h = hist[(i / c) * hist_len..(i / c + 1) * hist_len].to_vec();
+            h[pos] = (i % c) as u32;
+            assert_eq!(&hs[b * hist_len..(b + 1) * hist_len], &h[..]);
+        }
+    }
+    // Ties: equal logits keep the lowest flat index first.
+    let (_, _, tok, par) = run_beam(2, 4, 5, 1, 0, &[1.0; 8], &[0.0, 0.0], &[0, 0], beam::Pick::Best);
+    assert_eq!((tok, par), (vec![0, 1, 2, 3, 0], vec![0, 0, 0, 0, 1]));
+}
+
+#[test]
+fn beam_sampling_draws_from_the_filtered_distribution() {
+    let (rows, c, k) = (3, 40, 6);
+    let logits: Vec<f32> = rand_vec(rows * c, 21).iter().map(|v| v * 4.0).collect();
+    let scores = [-0.5, -1.0, -2.0];
+    let (temperature, top_k, top_p) = (0.7, 9, 0.8);
+    // The allowed flat candidates and their scores, from the reference filter.
+    let filtered: Vec<f32> = logits
+        .chunks(c)
+        .flat_map(|row| {
+            let mut l: Vec<f32> = row.iter().map(|v| v / temperature).collect();
+            reference::top_k_top_p_filter(&mut l, top_k, top_p);
+            l
+        })
+        .collect();
+    let cand = reference::beam_candidates(&filtered, &scores, c);
+    let allowed = cand.iter().filter(|v| v.is_finite()).count();
+    assert!(allowed >= k, "the case must leave at least k candidates");
+    let pick = |seed| beam::Pick::Sample { temperature, top_k, top_p, seed, stream: 0 };
+    let mut seen = std::collections::HashSet::new();
+    for seed in 0..6 {
+        let (sc, _, tok, par) = run_beam(rows, c, k, 1, 0, &logits, &scores, &[0; 3], pick(seed));
+        let flat: Vec<usize> = tok.iter().zip(&par).map(|(&t, &p)| p as usize * c + t as usize).collect();
+        for (b, &i) in flat.iter().enumerate() {
+            assert!(cand[i].is_finite(), "seed {seed}: drew filtered-out candidate {i}");
+            assert!((sc[b] - cand[i]).abs() <= 1e-5 * cand[i].abs().max(1.0), "seed {seed}: score {} vs {}", sc[b], cand[i]);
+            if b > 0 {
+                assert!(sc[b - 1] >= sc[b], "seed {seed}: picks not sorted by score");
+            }
+        }
+        let distinct: std::collections::HashSet<_> = flat.iter().collect();
+        assert_eq!(distinct.len(), k, "seed {seed}: draws must be without replacement");
+        seen.insert(flat);
+        let again = run_beam(rows, c, k, 1, 0, &logits, &scores, &[0; 3], pick(seed));
+        assert_eq!(again.2, tok, "seed {seed}: same seed, same draws");
+    }
+    assert!(seen.len() > 1, "different seeds should draw differently");
+}
+
+#[test]
+fn beam_sampling_frequencies_follow_the_probabilities() {
+    // One row, 4 ids: draw 1 of them under 2000 seeds (temperature 0.5) and compare the frequencies with softmax.
+    let logits = [0.0f32, 1.0, -0.5, 0.6];
+    let scaled: Vec<f32> = logits.iter().map(|v| v / 0.5).collect();
+    let probs: Vec<f32> = reference::log_softmax_f32(&scaled).iter().map(|v| v.exp()).collect();
+    let gpu = gpu();
+    let lt = gpu.upload_f32("logits", &logits, &[1, 4]).unwrap();
+    let st = gpu.upload_f32("scores", &[0.0], &[1]).unwrap();
+    let ht = gpu.upload_u32("hist", &[0], &[1, 1]).unwrap();
+    let mut g = gpu.graph();
+    let n = 2000;
+    let handles: Vec<_> = (0..n)
+        .map(|seed| {
+            let b = beam::select(&mut g, &lt, &st, &ht, 0, 1, beam::Pick::Sample { temperature: 0.5, top_k: 0, top_p: 1.0, seed, stream: 3 }).unwrap();
+            g.read(&b.tok)
+        })
+        .collect();
+    let out = g.submit().unwrap();
+    let mut counts = [0usize; 4];
+    for h in handles {
+        counts[out.u32(h)[0] as usize] += 1;
+    }
+    for (i, &cnt) in counts.iter().enumerate() {
+        let f = cnt as f32 / n as f32;
+        // 3.5 standard deviations of a binomial frequency (the seeds are fixed: no flakes).
+        let tol = 3.5 * (probs[i] * (1.0 - probs[i]) / n as f32).sqrt();
+        assert!((f - probs[i]).abs() <= tol, "id {i}: frequency {f} vs probability {} (counts {counts:?})", probs[i]);
+    }
+}
+
+#[test]
+fn beam_select_rejects_bad_sizes() {
+    let gpu = gpu();
+    let lt = gpu.upload_f32("logits", &[0.0; 8], &[2, 4]).unwrap();
+    let st = gpu.upload_f32("scores", &[0.0; 2], &[2]).unwrap();
+    let ht = gpu.upload_u32("hist", &[0; 2], &[2, 1]).unwrap();
+    let mut g = gpu.graph();
+    assert!(matches!(beam::select(&mut g, &lt, &st, &ht, 0, 9, beam::Pick::Best), Err(Error::Input(_))));
+    assert!(matches!(beam::select(&mut g, &lt, &st, &ht, 1, 2, beam::Pick::Best), Err(Error::Shape(_))));
+    let bad_t = beam::Pick::Sample { temperature: 0.0, top_k: 0, top_p: 1.0, seed: 0, stream: 0 };
+    assert!(matches!(beam::select(&mut g, &lt, &st, &ht, 0, 2, bad_t), Err(Error::Input(_))));
 }

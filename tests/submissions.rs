@@ -1,12 +1,13 @@
 //! A forward is one submission: tokenizing a clip, decoding frames, a policy step (MLMP 1 and 0,
-//! latent decoding included) and greedy decoding of both steps each submit once.
+//! latent decoding included), greedy decoding of both steps and a beam-search or sampling step
+//! each submit once.
 //! (Its own test binary: the submission counter is per device and tests run in parallel.)
 
 mod common;
 use common::*;
 use moto::models::moto_gpt::MotoGpt;
 use moto::models::tokenizer::LatentMotionTokenizer;
-use moto::pipelines::generate;
+use moto::pipelines::generate::{self, Decoding};
 use moto::pipelines::policy::{Policy, PolicyOptions};
 
 fn count(f: impl FnOnce()) -> u64 {
@@ -36,5 +37,10 @@ fn forwards_are_single_submissions() {
     let p = gpt.prepare(&frames[0], "pick up the red block", false).unwrap();
     for kv in [true, false] {
         assert_eq!(count(|| drop(generate::greedy_steps(&gpt, &p, &[0; 16], 0..2, kv).unwrap())), 1, "greedy decoding, kv {kv}");
+        // Beam search and sampling pick candidates on the GPU: one submission per step too.
+        let sample = Decoding::Sample { beams: 2, temperature: 1.0, top_k: 5, top_p: 0.9, seed: 1 };
+        for d in [Decoding::Beam(3), sample] {
+            assert_eq!(count(|| drop(generate::decode_step(&gpt, &p, &[0; 16], 0, &d, kv).unwrap())), 1, "{d:?}, kv {kv}");
+        }
     }
 }

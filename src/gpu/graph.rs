@@ -20,11 +20,45 @@ pub enum Binding<'a> {
 }
 
 struct Dispatch {
-    built: Arc<Built>,
+    built: Slot,
     buffers: Vec<wgpu::Buffer>,
     params: Vec<u8>,
     groups: [u32; 3],
     label: &'static str,
+}
+
+/// A dispatch's pipeline: cached already, or one of the graph's pending kernels (built in
+/// parallel at submit, so a model's first forward compiles its kernels on every core).
+enum Slot {
+    Ready(Arc<Built>),
+    Pending(usize),
+}
+
+/// Threads that build new pipelines: `MOTO_PIPELINE_THREADS`, else one per core.
+fn pipeline_threads() -> usize {
+    std::env::var("MOTO_PIPELINE_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .max(1)
+}
+
+/// A kernel specialization first seen by this graph.
+struct PendingKernel {
+    kernel: KernelDesc,
+    consts: Vec<(&'static str, f64)>,
+    subst: Vec<(String, String)>,
+}
+
+impl PendingKernel {
+    fn same(&self, k: &KernelDesc, consts: &[(&'static str, f64)], subst: &[(String, String)]) -> bool {
+        self.kernel.name == k.name
+            && std::ptr::eq(self.kernel.source, k.source)
+            && self.kernel.entry == k.entry
+            && self.consts.len() == consts.len()
+            && self.consts.iter().zip(consts).all(|(a, b)| a.0 == b.0 && a.1.to_bits() == b.1.to_bits())
+            && self.subst == subst
+    }
 }
 
 /// Time of one recorded dispatch, from timestamp queries (or host timing without them).
@@ -58,13 +92,14 @@ impl Outputs {
 pub struct Graph {
     pub gpu: Arc<Gpu>,
     dispatches: Vec<Dispatch>,
+    pending: Vec<PendingKernel>,
     reads: Vec<Tensor>,
     error: Option<Error>,
 }
 
 impl Graph {
     pub(crate) fn new(gpu: Arc<Gpu>) -> Self {
-        Graph { gpu, dispatches: Vec::new(), reads: Vec::new(), error: None }
+        Graph { gpu, dispatches: Vec::new(), pending: Vec::new(), reads: Vec::new(), error: None }
     }
 
     /// Number of dispatches recorded so far.
@@ -114,7 +149,16 @@ impl Graph {
                 limit: max as u64,
             });
         }
-        let built = self.gpu.pipeline(kernel, consts, subst)?;
+        let built = match self.gpu.cached_pipeline(kernel, consts, subst) {
+            Some(b) => Slot::Ready(b),
+            None => Slot::Pending(match self.pending.iter().position(|p| p.same(kernel, consts, subst)) {
+                Some(i) => i,
+                None => {
+                    self.pending.push(PendingKernel { kernel: *kernel, consts: consts.to_vec(), subst: subst.to_vec() });
+                    self.pending.len() - 1
+                }
+            }),
+        };
         let buffers = bindings
             .iter()
             .map(|b| match b {
@@ -133,6 +177,39 @@ impl Graph {
     pub fn read(&mut self, t: &Tensor) -> ReadHandle {
         self.reads.push(t.clone());
         ReadHandle(self.reads.len() - 1)
+    }
+
+    /// Builds the pending kernels, on up to one thread per core (wgpu devices are shareable;
+    /// naga translation and the driver's compile run in parallel), and resolves every dispatch.
+    fn resolve(&mut self) -> Result<Vec<Arc<Built>>> {
+        let pending = std::mem::take(&mut self.pending);
+        let built: Vec<Result<Arc<Built>>> = if pending.len() <= 1 {
+            pending.iter().map(|p| self.gpu.pipeline(&p.kernel, &p.consts, &p.subst)).collect()
+        } else {
+            let threads = pipeline_threads().min(pending.len());
+            let gpu = &self.gpu;
+            let mut out: Vec<Option<Result<Arc<Built>>>> = (0..pending.len()).map(|_| None).collect();
+            std::thread::scope(|sc| {
+                let chunk = pending.len().div_ceil(threads);
+                for (ps, os) in pending.chunks(chunk).zip(out.chunks_mut(chunk)) {
+                    sc.spawn(move || {
+                        for (p, o) in ps.iter().zip(os.iter_mut()) {
+                            *o = Some(gpu.pipeline(&p.kernel, &p.consts, &p.subst));
+                        }
+                    });
+                }
+            });
+            out.into_iter().map(|o| o.unwrap_or_else(|| Err(Error::Gpu("pipeline build thread panicked".into())))).collect()
+        };
+        let built = built.into_iter().collect::<Result<Vec<_>>>()?;
+        Ok(self
+            .dispatches
+            .iter()
+            .map(|d| match &d.built {
+                Slot::Ready(b) => b.clone(),
+                Slot::Pending(i) => built[*i].clone(),
+            })
+            .collect())
     }
 
     fn arena(&self) -> (wgpu::Buffer, Vec<u64>) {
@@ -159,11 +236,12 @@ impl Graph {
         (buf, offsets)
     }
 
-    fn bind_groups(&self, arena: &wgpu::Buffer, offsets: &[u64]) -> Vec<wgpu::BindGroup> {
+    fn bind_groups(&self, built: &[Arc<Built>], arena: &wgpu::Buffer, offsets: &[u64]) -> Vec<wgpu::BindGroup> {
         self.dispatches
             .iter()
+            .zip(built)
             .zip(offsets)
-            .map(|(d, &off)| {
+            .map(|((d, b), &off)| {
                 let mut entries: Vec<wgpu::BindGroupEntry> = d
                     .buffers
                     .iter()
@@ -175,7 +253,7 @@ impl Graph {
                     binding: d.buffers.len() as u32,
                     resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: arena, offset: off, size: wgpu::BufferSize::new(size) }),
                 });
-                self.gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(d.label), layout: &d.built.layout, entries: &entries })
+                self.gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(d.label), layout: &b.layout, entries: &entries })
             })
             .collect()
     }
@@ -216,19 +294,20 @@ impl Graph {
 
     /// Encodes every recorded dispatch into one compute pass, submits once, waits, and returns
     /// the requested readbacks.
-    pub fn submit(self) -> Result<Outputs> {
-        if let Some(e) = self.error {
+    pub fn submit(mut self) -> Result<Outputs> {
+        if let Some(e) = self.error.take() {
             return Err(e);
         }
         self.gpu.submissions.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         self.gpu.check()?;
+        let built = self.resolve()?;
         let (arena, offsets) = self.arena();
-        let groups = self.bind_groups(&arena, &offsets);
+        let groups = self.bind_groups(&built, &arena, &offsets);
         let mut encoder = self.gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("forward") });
         {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("forward"), timestamp_writes: None });
-            for (d, bg) in self.dispatches.iter().zip(&groups) {
-                pass.set_pipeline(&d.built.pipeline);
+            for ((d, b), bg) in self.dispatches.iter().zip(&built).zip(&groups) {
+                pass.set_pipeline(&b.pipeline);
                 pass.set_bind_group(0, bg, &[]);
                 pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
             }
@@ -241,13 +320,14 @@ impl Graph {
     /// Like [`Graph::submit`], but times every dispatch: with TIMESTAMP_QUERY each dispatch gets
     /// a pass of its own with begin/end timestamps; without it each dispatch is submitted and
     /// waited for separately and timed on the host (which includes submit overhead).
-    pub fn submit_profiled(self) -> Result<(Outputs, Vec<KernelTime>)> {
-        if let Some(e) = self.error {
+    pub fn submit_profiled(mut self) -> Result<(Outputs, Vec<KernelTime>)> {
+        if let Some(e) = self.error.take() {
             return Err(e);
         }
         self.gpu.check()?;
+        let built = self.resolve()?;
         let (arena, offsets) = self.arena();
-        let groups = self.bind_groups(&arena, &offsets);
+        let groups = self.bind_groups(&built, &arena, &offsets);
         let gpu = self.gpu.clone();
         let mut times = Vec::with_capacity(self.dispatches.len());
         if gpu.caps.timestamp {
@@ -273,7 +353,7 @@ impl Graph {
                             end_of_pass_write_index: Some(2 * i + 1),
                         }),
                     });
-                    pass.set_pipeline(&d.built.pipeline);
+                    pass.set_pipeline(&built[ci * CHUNK + i as usize].pipeline);
                     pass.set_bind_group(0, &groups[ci * CHUNK + i as usize], &[]);
                     pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
                 }
@@ -294,12 +374,12 @@ impl Graph {
                 }
             }
         } else {
-            for (d, bg) in self.dispatches.iter().zip(&groups) {
+            for ((d, b), bg) in self.dispatches.iter().zip(&built).zip(&groups) {
                 let t0 = Instant::now();
                 let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("profile") });
                 {
                     let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(d.label), timestamp_writes: None });
-                    pass.set_pipeline(&d.built.pipeline);
+                    pass.set_pipeline(&b.pipeline);
                     pass.set_bind_group(0, bg, &[]);
                     pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
                 }

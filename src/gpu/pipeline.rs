@@ -35,6 +35,18 @@ struct Key {
     subst: Vec<(String, String)>,
 }
 
+impl Key {
+    fn of(k: &KernelDesc, consts: &[(&'static str, f64)], subst: &[(String, String)]) -> Key {
+        Key {
+            name: k.name,
+            src: k.source.as_ptr() as usize,
+            entry: k.entry,
+            consts: consts.iter().map(|(n, v)| (*n, v.to_bits())).collect(),
+            subst: subst.to_vec(),
+        }
+    }
+}
+
 pub(crate) struct Built {
     pub pipeline: wgpu::ComputePipeline,
     pub layout: wgpu::BindGroupLayout,
@@ -55,15 +67,14 @@ pub fn specialize_source(source: &str, subst: &[(String, String)]) -> String {
 }
 
 impl Gpu {
+    /// The pipeline for `k` if it was built already.
+    pub(crate) fn cached_pipeline(&self, k: &KernelDesc, consts: &[(&'static str, f64)], subst: &[(String, String)]) -> Option<Arc<Built>> {
+        self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).get(&Key::of(k, consts, subst)).cloned()
+    }
+
     /// The pipeline for `k` with override constants `consts` and source substitutions `subst`.
     pub(crate) fn pipeline(&self, k: &KernelDesc, consts: &[(&'static str, f64)], subst: &[(String, String)]) -> Result<Arc<Built>> {
-        let key = Key {
-            name: k.name,
-            src: k.source.as_ptr() as usize,
-            entry: k.entry,
-            consts: consts.iter().map(|(n, v)| (*n, v.to_bits())).collect(),
-            subst: subst.to_vec(),
-        };
+        let key = Key::of(k, consts, subst);
         if let Some(b) = self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).get(&key) {
             return Ok(b.clone());
         }

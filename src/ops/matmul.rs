@@ -10,6 +10,7 @@ const MATMUL_COMMON: &str = include_str!("../../shaders/matmul_common.wgsl");
 const PORTABLE: &str = include_str!("../../shaders/matmul.wgsl");
 const SUBGROUP: &str = include_str!("../../shaders/matmul_sg.wgsl");
 const SUBGROUP2: &str = include_str!("../../shaders/matmul_sg2.wgsl");
+const SUBGROUP_H8: &str = include_str!("../../shaders/matmul_sg_h8.wgsl");
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 
 /// Epilogue activation, applied after the bias and before the residual add.
@@ -187,8 +188,9 @@ pub fn two_column_groups(np4: usize) -> bool {
     padded(128) as f64 * 0.82 < padded(64) as f64
 }
 
-/// Source of the two-column-group subgroup kernel (matmul_sg2.wgsl).
-pub fn subgroup2_source(sg: u32, rpl: u32, f16: bool) -> String {
+/// Unrolled load, FMA and store bodies shared by the two-column-group kernels (matmul_sg2.wgsl,
+/// matmul_sg_h8.wgsl): `acc` holds columns `col4`, `acc2` columns `col4b`.
+fn two_group_bodies(sg: u32, rpl: u32) -> (String, String, String) {
     let load: String = (0..rpl).map(|i| format!("let a{i} = load_x(xb, my_row + {i}u, k4);\n        ")).collect();
     let mut fma = String::new();
     for j in 0..sg {
@@ -200,13 +202,46 @@ pub fn subgroup2_source(sg: u32, rpl: u32, f16: bool) -> String {
         }
     }
     let store: String = (0..sg * rpl).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]); store(batch, row0 + {r}u, col4b, acc2[{r}]);\n    ")).collect();
-    let src = format!("{MATMUL_COMMON}\n{SUBGROUP2}")
-        .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
+    (load, fma, store)
+}
+
+fn fill_generated(src: &str, sg: u32, rpl: u32) -> String {
+    let (load, fma, store) = two_group_bodies(sg, rpl);
+    src.replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
         .replace("const RPL: u32 = 4u;", &format!("const RPL: u32 = {rpl}u;"))
         .replace("//@LOAD", &load)
         .replace("//@FMA", &fma)
-        .replace("//@STORE", &store);
+        .replace("//@STORE", &store)
+}
+
+/// Source of the two-column-group subgroup kernel (matmul_sg2.wgsl).
+pub fn subgroup2_source(sg: u32, rpl: u32, f16: bool) -> String {
+    let src = fill_generated(&format!("{MATMUL_COMMON}\n{SUBGROUP2}"), sg, rpl);
     format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
+}
+
+/// Source of the f16-weight kernel with 8 columns per lane (matmul_sg_h8.wgsl) for workgroups
+/// of `wg` invocations.
+pub fn subgroup_h8_source(sg: u32, rpl: u32, wg: u32) -> String {
+    let common = MATMUL_COMMON
+        .replace("var<storage, read> b: array<vec4<f32>>; // B_DECL", "var<storage, read> b: array<vec4<u32>>; // B_DECL")
+        .replace("return b[i]; // B_LOAD", "return vec4<f32>(f32(i)); // B_LOAD: unused, the kernel loads B itself");
+    let src = fill_generated(&format!("{common}\n{SUBGROUP_H8}"), sg, rpl).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+    format!("{COMMON}\n{src}")
+}
+
+/// Whether the f16 kernel with 8 columns per lane can read this weight: Np % 8 == 0 and the
+/// weight and its batch stride start on 16-byte boundaries (both counted in vec4 columns).
+fn h8_fits(w: &PackedWeight, np4: usize, sb4: usize) -> bool {
+    w.f16 && np4 % 2 == 0 && (w.b.offset / 4) % 2 == 0 && sb4 % 2 == 0
+}
+
+fn leak_source_h8(sg: u32, rpl: u32, wg: u32) -> &'static str {
+    use std::collections::HashMap;
+    use std::sync::{Mutex, OnceLock};
+    static CACHE: OnceLock<Mutex<HashMap<(u32, u32, u32), &'static str>>> = OnceLock::new();
+    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+    *m.entry((sg, rpl, wg)).or_insert_with(|| Box::leak(subgroup_h8_source(sg, rpl, wg).into_boxed_str()))
 }
 
 fn leak_source2(sg: u32, rpl: u32, f16: bool) -> &'static str {
@@ -294,8 +329,19 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             let sg = sg.ok_or_else(|| Error::Gpu("subgroup matmul needs a fixed subgroup size".into()))?;
             let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.info.device_type));
             let tm = (sg * rpl) as usize;
-            let allow2 = std::env::var("MOTO_MM_NO_SG2").is_err();
-            if variant == Variant::Subgroup2 || (allow2 && two_column_groups(np4)) {
+            // Two column groups double the accumulators per lane: lavapipe keeps them in cached
+            // stack memory, a GPU in registers (2·32 rows of vec4 would spill).
+            let wide_ok = g.gpu.info.device_type == wgpu::DeviceType::Cpu;
+            let allow2 = std::env::var("MOTO_MM_NO_SG2").is_err() && wide_ok;
+            let two = variant == Variant::Subgroup2 || (allow2 && two_column_groups(np4));
+            if wide_ok && h8_fits(a.w, np4, a.sb / 4) && std::env::var("MOTO_MM_NO_H8").is_err() {
+                // One workgroup covers 2·wg vec4 columns: 128 where two groups pay off, else 64
+                // (N = 768 would pad by a third), never less than one subgroup.
+                let wg = (if two { 64 } else { 32 }).max(sg);
+                let kd = KernelDesc { name: "matmul_sg_h8", source: leak_source_h8(sg, rpl, wg), entry: "main", bindings: BINDINGS };
+                return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
+            }
+            if two {
                 let kd = KernelDesc { name: "matmul_sg2", source: leak_source2(sg, rpl, a.w.f16), entry: "main", bindings: BINDINGS };
                 return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 128), groups(a.m, tm), a.batch as u32]);
             }

@@ -2,6 +2,7 @@
 //! into a [`Graph`](crate::gpu::Graph), and a CPU reference (f64 accumulation) in [`reference`].
 
 pub mod attention;
+pub mod beam;
 pub mod elementwise;
 pub mod embed;
 pub mod matmul;
@@ -28,7 +29,10 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("matmul_sg.wgsl (subgroup 32)", matmul::subgroup_source(32, 1, false)),
         ("matmul_sg2.wgsl", matmul::subgroup2_source(8, 5, false)),
         ("matmul_sg2.wgsl (subgroup 32, f16 weights)", matmul::subgroup2_source(32, 1, true)),
+        ("matmul_sg_h8.wgsl", matmul::subgroup_h8_source(8, 5, 64)),
+        ("matmul_sg_h8.wgsl (subgroup 32)", matmul::subgroup_h8_source(32, 1, 32)),
         ("norm.wgsl", norm::SOURCE.to_string()),
+        ("norm_sg.wgsl", norm::SOURCE_SG.to_string()),
         ("attention.wgsl (head dim 128)", attention::source(128)),
         ("attention4.wgsl", attention::source4(16)),
         ("attention4.wgsl (head dim 20)", attention::source4(5)),
@@ -36,6 +40,7 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("attention_sg.wgsl (subgroup 32, head dim 20)", attention::source_sg(32, 5)),
         ("attention.wgsl", attention::source(64)),
         ("softmax.wgsl", softmax::SOURCE.to_string()),
+        ("beam.wgsl", beam::SOURCE.to_string()),
         ("embed.wgsl", embed::SOURCE.to_string()),
         ("elementwise.wgsl", elementwise::SOURCE.to_string()),
         ("copy.wgsl", elementwise::COPY_SOURCE.to_string()),

@@ -5,12 +5,19 @@ use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
 pub const SOURCE: &str = include_str!("../../shaders/norm.wgsl");
-const KERNEL: KernelDesc = KernelDesc {
-    name: "norm",
-    source: SOURCE,
-    entry: "main",
-    bindings: &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite],
-};
+pub const SOURCE_SG: &str = include_str!("../../shaders/norm_sg.wgsl");
+const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
+const KERNEL: KernelDesc = KernelDesc { name: "norm", source: SOURCE, entry: "main", bindings: BINDINGS };
+const KERNEL_SG: KernelDesc = KernelDesc { name: "norm_sg", source: SOURCE_SG, entry: "main", bindings: BINDINGS };
+
+/// Which norm kernel to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NormKernel {
+    /// One row per subgroup where the subgroup size is fixed, else one row per workgroup.
+    Auto,
+    /// One row per workgroup, reduced in workgroup memory (any adapter).
+    Workgroup,
+}
 
 /// Workgroups for one-workgroup-per-row kernels: rows beyond 65535 spill into y.
 pub(crate) fn row_groups(rows: usize) -> [u32; 3] {
@@ -18,7 +25,8 @@ pub(crate) fn row_groups(rows: usize) -> [u32; 3] {
     [x, rows.div_ceil(65535) as u32, 1]
 }
 
-fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, eps: f32, rms: bool) -> Result<Tensor> {
+/// Records LayerNorm (RMSNorm with `rms`) of `x` with the chosen kernel.
+pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, eps: f32, rms: bool, kernel: NormKernel) -> Result<Tensor> {
     let d = x.cols();
     if gamma.numel() != d || beta.is_some_and(|b| b.numel() != d) || x.dtype != DType::F32 {
         return Err(Error::shape(format!("norm: input {:?} vs weight {:?}", x.shape, gamma.shape)));
@@ -37,16 +45,23 @@ fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, eps:
         beta.map_or(0, |b| b.offset as u32),
     ];
     let binds = [Binding::T(x), Binding::T(gamma), beta.map_or(Binding::None, Binding::T), Binding::T(&y)];
-    g.dispatch(&KERNEL, &[("RMS", rms as u32 as f64)], &[], &binds, &params(&words), row_groups(rows))?;
+    let consts = [("RMS", rms as u32 as f64)];
+    match (kernel, g.gpu.caps.subgroup) {
+        (NormKernel::Auto, Some(sg)) if sg <= 64 => {
+            let per = (64 / sg) as usize;
+            g.dispatch(&KERNEL_SG, &consts, &[], &binds, &params(&words), row_groups(rows.div_ceil(per)))?
+        }
+        _ => g.dispatch(&KERNEL, &consts, &[], &binds, &params(&words), row_groups(rows))?,
+    }
     Ok(y)
 }
 
 /// y = (x − mean)/sqrt(var + eps)·γ + β per row.
 pub fn layer_norm(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f32) -> Result<Tensor> {
-    record(g, x, gamma, Some(beta), eps, false)
+    record(g, x, gamma, Some(beta), eps, false, NormKernel::Auto)
 }
 
 /// y = x/sqrt(mean(x²) + eps)·γ per row (T5LayerNorm).
 pub fn rms_norm(g: &mut Graph, x: &Tensor, gamma: &Tensor, eps: f32) -> Result<Tensor> {
-    record(g, x, gamma, None, eps, true)
+    record(g, x, gamma, None, eps, true, NormKernel::Auto)
 }

@@ -209,3 +209,48 @@ pub fn pixel_shuffle(y: &[f32], b: usize, c: usize, gh: usize, gw: usize, r: usi
     }
     out
 }
+
+/// log(softmax(x)) in f32 as torch computes it (underflowing probabilities give −inf).
+pub fn log_softmax_f32(x: &[f32]) -> Vec<f32> {
+    let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let e: Vec<f32> = x.iter().map(|v| (v - m).exp()).collect();
+    let s: f32 = e.iter().sum();
+    e.iter().map(|v| (v / s).ln()).collect()
+}
+
+/// The official `top_k_top_p_filtering` on one row of logits (already divided by the
+/// temperature): removed values become −inf.
+pub fn top_k_top_p_filter(logits: &mut [f32], top_k: usize, top_p: f32) {
+    if top_k > 0 && top_k < logits.len() {
+        let mut sorted = logits.to_vec();
+        sorted.sort_by(|a, b| b.total_cmp(a));
+        let kth = sorted[top_k - 1];
+        logits.iter_mut().filter(|v| **v < kth).for_each(|v| *v = f32::NEG_INFINITY);
+    }
+    if top_p < 1.0 {
+        let mut order: Vec<usize> = (0..logits.len()).collect();
+        order.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
+        let sorted: Vec<f32> = order.iter().map(|&i| logits[i]).collect();
+        let probs: Vec<f32> = log_softmax_f32(&sorted).iter().map(|v| v.exp()).collect();
+        // Mass strictly before each sorted value (the official mask shifted right by one).
+        let mut before = 0.0;
+        for (r, &i) in order.iter().enumerate() {
+            if r > 0 && before > top_p {
+                logits[i] = f32::NEG_INFINITY;
+            }
+            before += probs[r];
+        }
+    }
+}
+
+/// Flat beam candidates: row b of `logits` (rows, C) as log_softmax + scores[b].
+pub fn beam_candidates(logits: &[f32], scores: &[f32], c: usize) -> Vec<f32> {
+    logits.chunks(c).zip(scores).flat_map(|(row, &sc)| log_softmax_f32(row).into_iter().map(move |v| v + sc)).collect()
+}
+
+/// The `k` best flat candidates, best first, lowest index on ties (the official beam top-k).
+pub fn top_candidates(cand: &[f32], k: usize) -> Vec<(usize, f32)> {
+    let mut order: Vec<usize> = (0..cand.len()).collect();
+    order.sort_by(|&a, &b| cand[b].total_cmp(&cand[a]).then(a.cmp(&b)));
+    order.into_iter().take(k).map(|i| (i, cand[i])).collect()
+}

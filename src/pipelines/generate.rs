@@ -6,9 +6,7 @@ use crate::gpu::{DType, Graph, Outputs, ReadHandle, Tensor};
 use crate::models::moto_gpt::{KvState, MotoGpt, Prepared};
 use crate::models::tokenizer::LatentMotionTokenizer;
 use crate::ops::elementwise::{copy_box, CopyBox};
-use crate::ops::{embed, softmax};
-use rand::Rng;
-use rand::SeedableRng;
+use crate::ops::{beam, embed, softmax};
 
 /// How to pick latent ids.
 #[derive(Clone, Debug, PartialEq)]
@@ -19,7 +17,7 @@ pub enum Decoding {
     Beam(usize),
     /// Multinomial sampling (`beams` candidates without replacement, as the official
     /// `sample=True` path), after temperature, top-k and top-p filtering. Reproducible for a
-    /// seed (not bit-identical to torch's RNG).
+    /// seed (a counter-based hash on the GPU, not torch's RNG).
     Sample { beams: usize, temperature: f32, top_k: usize, top_p: f32, seed: u64 },
 }
 
@@ -205,95 +203,24 @@ pub fn greedy_steps_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, s
     Ok((out_ids, logits))
 }
 
-/// log(softmax(x)) in f32 as torch computes it (underflowing probabilities give −inf).
-fn log_probs(x: &[f32]) -> Vec<f32> {
-    let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let e: Vec<f32> = x.iter().map(|v| (v - m).exp()).collect();
-    let s: f32 = e.iter().sum();
-    e.iter().map(|v| (v / s).ln()).collect()
+/// KV state of `src` reordered to the beams' parents: beam b gets the whole cache of beam
+/// `parent[b]` (one gather per layer, on the GPU).
+fn reorder_kv(g: &mut Graph, src: &KvState, parent: &Tensor, n: usize) -> Result<KvState> {
+    let k = parent.numel();
+    let qkv = src
+        .qkv
+        .iter()
+        .map(|t| {
+            let w = t.cols();
+            let table = t.reshape(&[src.batch, n * w])?;
+            embed::gather(g, &table, parent)?.reshape(&[k * n, w])
+        })
+        .collect::<Result<_>>()?;
+    Ok(KvState { qkv, batch: k })
 }
 
-/// Official `top_k_top_p_filtering` on one row of logits (already divided by temperature).
-fn filter(logits: &mut [f32], top_k: usize, top_p: f32) {
-    if top_k > 0 && top_k < logits.len() {
-        let mut sorted = logits.to_vec();
-        sorted.sort_by(|a, b| b.total_cmp(a));
-        let kth = sorted[top_k - 1];
-        logits.iter_mut().filter(|v| **v < kth).for_each(|v| *v = f32::NEG_INFINITY);
-    }
-    if top_p < 1.0 {
-        let mut order: Vec<usize> = (0..logits.len()).collect();
-        order.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
-        let sorted: Vec<f32> = order.iter().map(|&i| logits[i]).collect();
-        let probs = log_probs(&sorted).iter().map(|v| v.exp()).collect::<Vec<_>>();
-        let mut cum = 0.0;
-        let mut remove = vec![false; sorted.len()];
-        for (i, p) in probs.iter().enumerate() {
-            cum += p;
-            remove[i] = cum > top_p;
-        }
-        // Shift right: always keep the first token above the threshold.
-        for i in (1..remove.len()).rev() {
-            remove[i] = remove[i - 1];
-        }
-        remove[0] = false;
-        for (i, &r) in remove.iter().enumerate() {
-            if r {
-                logits[order[i]] = f32::NEG_INFINITY;
-            }
-        }
-    }
-}
-
-/// `k` candidates from flattened scores: the k best (ties → lowest index), or k distinct draws
-/// proportional to exp(score) then sorted by score.
-fn select(scores: &[f32], k: usize, rng: Option<&mut rand_chacha::ChaCha8Rng>) -> Vec<(usize, f32)> {
-    let mut picked: Vec<(usize, f32)> = match rng {
-        None => {
-            let mut order: Vec<usize> = (0..scores.len()).collect();
-            order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
-            order.into_iter().take(k).map(|i| (i, scores[i])).collect()
-        }
-        Some(rng) => {
-            let mut w: Vec<f64> = scores.iter().map(|&s| (s as f64).exp()).collect();
-            let mut out = Vec::with_capacity(k);
-            for _ in 0..k {
-                let total: f64 = w.iter().sum();
-                if total <= 0.0 {
-                    break;
-                }
-                let mut r = rng.gen::<f64>() * total;
-                let mut pick = w.iter().rposition(|&x| x > 0.0).unwrap_or(0);
-                for (i, &x) in w.iter().enumerate() {
-                    if r < x {
-                        pick = i;
-                        break;
-                    }
-                    r -= x;
-                }
-                out.push((pick, scores[pick]));
-                w[pick] = 0.0;
-            }
-            out.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-            out
-        }
-    };
-    picked.truncate(k);
-    picked
-}
-
-/// Copies rows [0, rows) of each layer's QKV buffer from beam `from[k]` of `src` into beam k.
-fn reorder_kv(m: &MotoGpt, g: &mut Graph, src: &KvState, dst: &KvState, from: &[usize], n: usize, rows: usize) -> Result<()> {
-    let w = 3 * m.cfg.hidden_size;
-    for (s, d) in src.qkv.iter().zip(&dst.qkv) {
-        for (k, &f) in from.iter().enumerate() {
-            copy_box(g, s, d, &CopyBox { n: [1, 1, rows, w], src_strides: [0, 0, w, 1], src_off: f * n * w, dst_strides: [0, 0, w, 1], dst_off: k * n * w })?;
-        }
-    }
-    Ok(())
-}
-
-/// Beam search or sampling for step `s` (host picks candidates from read-back logits).
+/// Beam search or sampling for step `s`: every position's candidate selection runs on the GPU
+/// (ops::beam), the KV cache follows the beams, and the whole step is one submission.
 pub fn search_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &Decoding, kv_cache: bool) -> Result<StepIds> {
     check_step(m, p, ids, s)?;
     let (k, sample) = match decoding {
@@ -301,103 +228,58 @@ pub fn search_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &
         Decoding::Beam(k) => (*k, None),
         Decoding::Sample { beams, temperature, top_k, top_p, seed } => (*beams, Some((*temperature, *top_k, *top_p, *seed))),
     };
-    if k == 0 || k > m.cfg.codebook_size {
-        return Err(Error::input(format!("beam size {k} must be in 1..={}", m.cfg.codebook_size)));
-    }
-    if let Some((t, _, p, _)) = sample {
-        if !(t > 0.0) || !(p > 0.0 && p <= 1.0) {
-            return Err(Error::input("temperature must be > 0 and top-p in (0, 1]"));
-        }
-    }
-    let mut rng = sample.map(|(_, _, _, seed)| rand_chacha::ChaCha8Rng::seed_from_u64(seed));
     let lay = p.layout;
     let (nl, c) = (m.cfg.per_latent_motion_len, m.cfg.codebook_size);
-    let per_seq = lay.steps * nl;
-    let prepare_logits = |row: &[f32]| -> Vec<f32> {
-        match sample {
-            Some((t, tk, tp, _)) => {
-                let mut l: Vec<f32> = row.iter().map(|v| v / t).collect();
-                filter(&mut l, tk, tp);
-                log_probs(&l)
-            }
-            None => log_probs(row),
-        }
-    };
-    // j = 0: one sequence (every beam is identical so far).
-    let idt = m.upload_ids(ids)?;
-    let p0 = lay.pos(s, 0) + 1;
-    let mut g = m.gpu.graph();
-    let kv1 = m.kv_state(&g, p, 1)?;
-    let (rows0, r0) = if kv_cache { (p0, p0) } else { (lay.n, lay.n) };
-    let x = m.assemble(&mut g, p, &idt, 1, rows0)?;
-    let hid = m.forward_rows(&mut g, p, &kv1, &x, 0, r0)?;
-    let row = m.pick_rows(&mut g, &hid, 1, r0, lay.pos(s, 0), 1, 0, 1)?;
-    let l = m.latent_logits(&mut g, &row)?;
-    let h = g.read(&l);
-    let out = g.submit()?;
-    let first = select(&prepare_logits(&out.f32(h)), k, rng.as_mut());
-    let kk = first.len();
-    let mut beam_ids: Vec<Vec<u32>> = first.iter().map(|&(i, _)| vec![i as u32]).collect();
-    let mut scores: Vec<f32> = first.iter().map(|&(_, sc)| sc).collect();
-    // Expand the prefix cache to every beam.
-    let mut kv = if kv_cache {
-        let mut g = m.gpu.graph();
-        let kvk = m.kv_state(&g, p, kk)?;
-        reorder_kv(m, &mut g, &kv1, &kvk, &vec![0; kk], lay.n, p0)?;
-        g.submit()?;
-        Some(kvk)
-    } else {
-        None
-    };
-    for j in 1..nl {
-        let mut g = m.gpu.graph();
-        let logits = if let Some(kvs) = &kv {
-            let toks: Vec<u32> = beam_ids.iter().map(|b| b[j - 1]).collect();
-            let tt = m.upload_ids(&toks)?;
-            let xe = embed::gather(&mut g, &m.ln_latent_table, &tt)?;
-            let hid = m.forward_rows(&mut g, p, kvs, &xe, p0 + j - 1, 1)?;
-            m.latent_logits(&mut g, &hid)?
-        } else {
-            let mut all = Vec::with_capacity(kk * per_seq);
-            for b in &beam_ids {
-                let mut seq = ids.to_vec();
-                seq[s * nl..s * nl + b.len()].copy_from_slice(b);
-                all.extend(seq);
-            }
-            let idt = m.upload_ids(&all)?;
-            let x = m.assemble(&mut g, p, &idt, kk, lay.n)?;
-            let kvs = m.kv_state(&g, p, kk)?;
-            let hid = m.forward_rows(&mut g, p, &kvs, &x, 0, lay.n)?;
-            let rows = m.pick_rows(&mut g, &hid, kk, lay.n, lay.pos(s, j), 1, 0, 1)?;
-            m.latent_logits(&mut g, &rows)?
-        };
-        let h = g.read(&logits);
-        let lv = g.submit()?.f32(h);
-        let mut flat = Vec::with_capacity(kk * c);
-        for (b, row) in lv.chunks(c).enumerate() {
-            flat.extend(prepare_logits(row).iter().map(|v| v + scores[b]));
-        }
-        let picked = select(&flat, kk, rng.as_mut());
-        let from: Vec<usize> = picked.iter().map(|&(i, _)| i / c).collect();
-        beam_ids = picked.iter().map(|&(i, _)| {
-            let mut b = beam_ids[i / c].clone();
-            b.push((i % c) as u32);
-            b
-        }).collect();
-        scores = picked.iter().map(|&(_, sc)| sc).collect();
-        if let Some(old) = &kv {
-            if j + 1 < nl {
-                let mut g = m.gpu.graph();
-                let new = m.kv_state(&g, p, kk)?;
-                reorder_kv(m, &mut g, old, &new, &from, lay.n, p0 + j)?;
-                g.submit()?;
-                kv = Some(new);
-            }
-        }
+    if k == 0 || k > c.min(beam::MAX_BEAMS) {
+        return Err(Error::input(format!("beam size {k} must be in 1..={}", c.min(beam::MAX_BEAMS))));
     }
+    let pick = |j: usize| match sample {
+        None => beam::Pick::Best,
+        Some((temperature, top_k, top_p, seed)) => beam::Pick::Sample { temperature, top_k, top_p, seed, stream: (s * nl + j) as u32 },
+    };
+    let idt = m.upload_ids(ids)?;
+    let mut g = m.gpu.graph();
+    // Position 0: one sequence (every beam is identical so far).
+    let p0 = lay.pos(s, 0) + 1;
+    let kv1 = m.kv_state(&g, p, 1)?;
+    let rows0 = if kv_cache { p0 } else { lay.n };
+    let x = m.assemble(&mut g, p, &idt, 1, rows0)?;
+    let hid = m.forward_rows(&mut g, p, &kv1, &x, 0, rows0)?;
+    let row = m.pick_rows(&mut g, &hid, 1, rows0, lay.pos(s, 0), 1, 0, 1)?;
+    let l = m.latent_logits(&mut g, &row)?;
+    let zero = m.gpu.upload_f32("beam_scores", &[0.0], &[1])?;
+    let empty = m.gpu.upload_u32("beam_hist", &vec![0; nl], &[1, nl])?;
+    let mut beams = beam::select(&mut g, &l, &zero, &empty, 0, k, pick(0))?;
+    let mut kv = kv1;
+    // Without the cache: every beam's full sequence, its history written into step s.
+    let per_seq = lay.steps * nl;
+    let seqs = if kv_cache { None } else { Some(m.upload_ids(&ids.repeat(k))?) };
+    for j in 1..nl {
+        let logits = match &seqs {
+            None => {
+                kv = reorder_kv(&mut g, &kv, &beams.parent, lay.n)?;
+                let xe = embed::gather(&mut g, &m.ln_latent_table, &beams.tok)?;
+                let hid = m.forward_rows(&mut g, p, &kv, &xe, p0 + j - 1, 1)?;
+                m.latent_logits(&mut g, &hid)?
+            }
+            Some(seqs) => {
+                let bx = CopyBox { n: [1, 1, k, j], src_strides: [0, 0, nl, 1], src_off: 0, dst_strides: [0, 0, per_seq, 1], dst_off: s * nl };
+                copy_box(&mut g, &beams.hist, seqs, &bx)?;
+                let x = m.assemble(&mut g, p, seqs, k, lay.n)?;
+                let kvs = m.kv_state(&g, p, k)?;
+                let hid = m.forward_rows(&mut g, p, &kvs, &x, 0, lay.n)?;
+                let rows = m.pick_rows(&mut g, &hid, k, lay.n, lay.pos(s, j), 1, 0, 1)?;
+                m.latent_logits(&mut g, &rows)?
+            }
+        };
+        beams = beam::select(&mut g, &logits, &beams.scores, &beams.hist, j, k, pick(j))?;
+    }
+    let (hh, hs) = (g.read(&beams.hist), g.read(&beams.scores));
+    let out = g.submit()?;
+    let (hist, scores) = (out.u32(hh), out.f32(hs));
     // best = argmax(beam_scores): beam 0 (sorted), lowest index on ties.
     let best = (0..scores.len()).fold(0, |b, i| if scores[i] > scores[b] { i } else { b });
-    Ok(StepIds { ids: beam_ids.swap_remove(best), logits: Vec::new() })
+    Ok(StepIds { ids: hist[best * nl..(best + 1) * nl].to_vec(), logits: Vec::new() })
 }
 
 /// Decodes step `s` with any strategy.
