@@ -8,6 +8,10 @@ struct Params {
     sx: u32, sb: u32, sy: u32, sr: u32,      // batch strides (elements; sb in vec4)
     x_off: u32, b_off: u32, y_off: u32, r_off: u32,
     ldx: u32, ldy: u32, ldr: u32, bias_off: u32,
+    // The epilogue is a runtime choice, not a specialization: it runs once per output, and
+    // every override combination would be one more pipeline for the driver to compile
+    // (lavapipe: seconds per unrolled subgroup kernel).
+    act: u32, has_bias: u32, has_res: u32, _p0: u32,
 }
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
@@ -18,9 +22,6 @@ struct Params {
 @group(0) @binding(5) var<storage, read_write> y: array<f32>;
 @group(0) @binding(6) var<uniform> p: Params;
 
-override ACT: u32 = 0u;
-override HAS_BIAS: bool = false;
-override HAS_RES: bool = false;
 override XVEC: bool = false; // X rows start 16-byte aligned and K % 4 == 0
 
 fn load_x(base: u32, row_in: u32, k4: u32) -> vec4<f32> {
@@ -44,14 +45,14 @@ fn load_b(i: u32) -> vec4<f32> {
 fn store(batch: u32, row: u32, col4: u32, v_in: vec4<f32>) {
     if (row >= p.m || col4 >= p.np4) { return; }
     var v = v_in;
-    if (HAS_BIAS) { v += bias[p.bias_off + col4]; }
+    if (p.has_bias != 0u) { v += bias[p.bias_off + col4]; }
     let yo = p.y_off + batch * p.sy + row * p.ldy;
     let ro = p.r_off + batch * p.sr + row * p.ldr;
     for (var i = 0u; i < 4u; i++) {
         let c = col4 * 4u + i;
         if (c < p.n) {
-            var o = activate(v[i], ACT);
-            if (HAS_RES) { o += res[ro + c]; }
+            var o = activate(v[i], p.act);
+            if (p.has_res != 0u) { o += res[ro + c]; }
             y[yo + c] = o;
         }
     }

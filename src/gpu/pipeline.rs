@@ -79,6 +79,9 @@ impl Gpu {
             return Ok(b.clone());
         }
         let src = specialize_source(k.source, subst);
+        if std::env::var_os("MOTO_LOG_PIPELINES").is_some() {
+            eprintln!("[moto] building pipeline `{}` {consts:?} ({} bytes of WGSL)", k.name, src.len());
+        }
         let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some(k.name),
             source: wgpu::ShaderSource::Wgsl(src.into()),

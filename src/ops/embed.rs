@@ -20,11 +20,19 @@ pub fn gather(g: &mut Graph, table: &Tensor, ids: &Tensor) -> Result<Tensor> {
     if table.shape.len() != 2 || ids.dtype != DType::U32 {
         return Err(Error::shape(format!("gather: table {:?}, ids {:?}", table.shape, ids.shape)));
     }
+    let out = g.gpu.alloc(&[ids.numel(), table.shape[1]], DType::F32)?;
+    gather_into(g, table, ids, &out)?;
+    Ok(out)
+}
+
+/// [`gather`] into an existing (n, d) tensor (e.g. to ping-pong between two KV caches).
+pub fn gather_into(g: &mut Graph, table: &Tensor, ids: &Tensor, out: &Tensor) -> Result<()> {
     let (vocab, d) = (table.shape[0], table.shape[1]);
     let n = ids.numel();
-    let out = g.gpu.alloc(&[n, d], DType::F32)?;
+    if table.shape.len() != 2 || ids.dtype != DType::U32 || out.numel() != n * d || out.offset != 0 {
+        return Err(Error::shape(format!("gather: table {:?}, ids {:?} into {:?}", table.shape, ids.shape, out.shape)));
+    }
     let words = [u32_of(n, "ids")?, d as u32, vocab as u32, table.offset as u32, ids.offset as u32, 0, d as u32];
-    let binds = [Binding::T(table), Binding::T(ids), Binding::T(&out)];
-    g.dispatch(&KERNEL, &[], &[], &binds, &params(&words), [groups(d, 64), n.min(65535) as u32, n.div_ceil(65535) as u32])?;
-    Ok(out)
+    let binds = [Binding::T(table), Binding::T(ids), Binding::T(out)];
+    g.dispatch(&KERNEL, &[], &[], &binds, &params(&words), [groups(d, 64), n.min(65535) as u32, n.div_ceil(65535) as u32])
 }

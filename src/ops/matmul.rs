@@ -313,14 +313,13 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         u32_of(a.ldy, "row stride")?,
         u32_of(ldr, "row stride")?,
         a.w.bias.as_ref().map_or(0, |b| (b.offset / 4) as u32),
+        a.epi.act.unwrap_or(Act::None) as u32,
+        a.w.bias.is_some() as u32,
+        a.epi.residual.is_some() as u32,
     ];
     let xvec = k % 4 == 0 && a.ldx % 4 == 0 && a.x.offset % 4 == 0 && (a.batch <= 1 || a.sx % 4 == 0);
-    let consts: [(&'static str, f64); 4] = [
-        ("ACT", a.epi.act.unwrap_or(Act::None) as u32 as f64),
-        ("HAS_BIAS", a.w.bias.is_some() as u32 as f64),
-        ("HAS_RES", a.epi.residual.is_some() as u32 as f64),
-        ("XVEC", xvec as u32 as f64),
-    ];
+    // X loads sit in the inner loop: their form stays a specialization.
+    let consts: [(&'static str, f64); 1] = [("XVEC", xvec as u32 as f64)];
     let bias = a.w.bias.as_ref().map_or(Binding::None, Binding::T);
     let res = a.epi.residual.map_or(Binding::None, Binding::T);
     let binds = [Binding::T(a.x), Binding::T(a.x), Binding::T(&a.w.b), bias, res, Binding::T(a.y)];

@@ -203,20 +203,14 @@ pub fn greedy_steps_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, s
     Ok((out_ids, logits))
 }
 
-/// KV state of `src` reordered to the beams' parents: beam b gets the whole cache of beam
-/// `parent[b]` (one gather per layer, on the GPU).
-fn reorder_kv(g: &mut Graph, src: &KvState, parent: &Tensor, n: usize) -> Result<KvState> {
-    let k = parent.numel();
-    let qkv = src
-        .qkv
-        .iter()
-        .map(|t| {
-            let w = t.cols();
-            let table = t.reshape(&[src.batch, n * w])?;
-            embed::gather(g, &table, parent)?.reshape(&[k * n, w])
-        })
-        .collect::<Result<_>>()?;
-    Ok(KvState { qkv, batch: k })
+/// Reorders the KV cache `src` into `dst` by the beams' parents: beam b gets the whole cache of
+/// beam `parent[b]` (one gather per layer, on the GPU).
+fn reorder_kv(g: &mut Graph, src: &KvState, dst: &KvState, parent: &Tensor, n: usize) -> Result<()> {
+    for (s, d) in src.qkv.iter().zip(&dst.qkv) {
+        let w = s.cols();
+        embed::gather_into(g, &s.reshape(&[src.batch, n * w])?, parent, d)?;
+    }
+    Ok(())
 }
 
 /// Beam search or sampling for step `s`: every position's candidate selection runs on the GPU
@@ -250,24 +244,34 @@ pub fn search_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &
     let zero = m.gpu.upload_f32("beam_scores", &[0.0], &[1])?;
     let empty = m.gpu.upload_u32("beam_hist", &vec![0; nl], &[1, nl])?;
     let mut beams = beam::select(&mut g, &l, &zero, &empty, 0, k, pick(0))?;
-    let mut kv = kv1;
-    // Without the cache: every beam's full sequence, its history written into step s.
+    enum Mode {
+        /// The cache follows the beams, alternating between two buffers (a gather cannot run
+        /// in place).
+        Cache { cur: KvState, next: KvState },
+        /// Full recompute: every beam's whole sequence (its history written into step s) and
+        /// one scratch cache reused by every position.
+        Full { seqs: Tensor, scratch: KvState },
+    }
+    let mut mode = if kv_cache {
+        Mode::Cache { cur: m.kv_state(&g, p, k)?, next: m.kv_state(&g, p, k)? }
+    } else {
+        Mode::Full { seqs: m.upload_ids(&ids.repeat(k))?, scratch: m.kv_state(&g, p, k)? }
+    };
     let per_seq = lay.steps * nl;
-    let seqs = if kv_cache { None } else { Some(m.upload_ids(&ids.repeat(k))?) };
     for j in 1..nl {
-        let logits = match &seqs {
-            None => {
-                kv = reorder_kv(&mut g, &kv, &beams.parent, lay.n)?;
+        let logits = match &mut mode {
+            Mode::Cache { cur, next } => {
+                reorder_kv(&mut g, if j == 1 { &kv1 } else { &*cur }, next, &beams.parent, lay.n)?;
+                std::mem::swap(cur, next);
                 let xe = embed::gather(&mut g, &m.ln_latent_table, &beams.tok)?;
-                let hid = m.forward_rows(&mut g, p, &kv, &xe, p0 + j - 1, 1)?;
+                let hid = m.forward_rows(&mut g, p, cur, &xe, p0 + j - 1, 1)?;
                 m.latent_logits(&mut g, &hid)?
             }
-            Some(seqs) => {
+            Mode::Full { seqs, scratch } => {
                 let bx = CopyBox { n: [1, 1, k, j], src_strides: [0, 0, nl, 1], src_off: 0, dst_strides: [0, 0, per_seq, 1], dst_off: s * nl };
                 copy_box(&mut g, &beams.hist, seqs, &bx)?;
                 let x = m.assemble(&mut g, p, seqs, k, lay.n)?;
-                let kvs = m.kv_state(&g, p, k)?;
-                let hid = m.forward_rows(&mut g, p, &kvs, &x, 0, lay.n)?;
+                let hid = m.forward_rows(&mut g, p, scratch, &x, 0, lay.n)?;
                 let rows = m.pick_rows(&mut g, &hid, k, lay.n, lay.pos(s, j), 1, 0, 1)?;
                 m.latent_logits(&mut g, &rows)?
             }
