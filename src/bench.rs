@@ -405,7 +405,7 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<
     let m = &policy.gpt;
     let s = m.image_size();
     let frame = random_vec(3 * s * s, 11);
-    emit(row(gpu, "policy load (random weights, upload + pack)", load_ms, None, String::new()), &mut rows);
+    emit(row(gpu, "policy build (random host weights: generate, pack, upload)", load_ms, None, String::new()), &mut rows);
     // First call: every pipeline of the step is built (in parallel) and compiled by the driver.
     let t0 = Instant::now();
     policy.step_in(&mut Default::default(), &frame, instruction)?;
