@@ -1,22 +1,9 @@
 // LayerNorm and RMSNorm over the last dim, one workgroup per row, statistics in f32.
 // LayerNorm: two passes (mean, then mean of squared deviations; never E[x²]−E[x]²),
 // y = (x − mean)/sqrt(var + eps)·γ + β. RMSNorm (T5): y = x/sqrt(mean(x²) + eps)·γ.
+// The host prepends norm_common.wgsl (parameters, bindings).
 
 const WG: u32 = 64u;
-
-struct Params {
-    rows: u32, d: u32, x_off: u32, y_off: u32,
-    ldx: u32, ldy: u32, eps: f32, g_off: u32,
-    b_off: u32, _p0: u32, _p1: u32, _p2: u32,
-}
-
-@group(0) @binding(0) var<storage, read> x: array<f32>;
-@group(0) @binding(1) var<storage, read> gamma: array<f32>;
-@group(0) @binding(2) var<storage, read> beta: array<f32>;
-@group(0) @binding(3) var<storage, read_write> y: array<f32>;
-@group(0) @binding(4) var<uniform> p: Params;
-
-override RMS: bool = false;
 
 var<workgroup> red: array<f32, WG>;
 

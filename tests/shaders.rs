@@ -13,7 +13,7 @@ fn every_shader_parses_and_validates() {
             .validate(&module)
             .unwrap_or_else(|e| panic!("{name}: {e:?}"));
     }
-    // No kernel file may escape validation: common.wgsl is prepended to others; peak.wgsl is the
+    // No kernel file may escape validation: the *common.wgsl files are prepended to others; peak.wgsl is the
     // benchmark probe and validated here too.
     let peak = include_str!("../shaders/peak.wgsl");
     let m = naga::front::wgsl::parse_str(peak).expect("peak.wgsl parses");
@@ -22,6 +22,7 @@ fn every_shader_parses_and_validates() {
     seen.insert("common.wgsl".into());
     seen.insert("matmul_common.wgsl".into());
     seen.insert("attention_common.wgsl".into());
+    seen.insert("norm_common.wgsl".into());
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
     for entry in std::fs::read_dir(dir).unwrap() {
         let name = entry.unwrap().file_name().to_string_lossy().to_string();

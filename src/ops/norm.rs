@@ -4,8 +4,8 @@ use super::{params, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
-pub const SOURCE: &str = include_str!("../../shaders/norm.wgsl");
-pub const SOURCE_SG: &str = include_str!("../../shaders/norm_sg.wgsl");
+pub const SOURCE: &str = concat!(include_str!("../../shaders/norm_common.wgsl"), include_str!("../../shaders/norm.wgsl"));
+pub const SOURCE_SG: &str = concat!(include_str!("../../shaders/norm_common.wgsl"), include_str!("../../shaders/norm_sg.wgsl"));
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 const KERNEL: KernelDesc = KernelDesc { name: "norm", source: SOURCE, entry: "main", bindings: BINDINGS };
 const KERNEL_SG: KernelDesc = KernelDesc { name: "norm_sg", source: SOURCE_SG, entry: "main", bindings: BINDINGS };
