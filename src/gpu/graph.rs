@@ -5,7 +5,7 @@
 //! and every binding is a whole buffer (element offsets travel in the parameters), so recording
 //! a dispatch allocates nothing on the GPU.
 
-use super::pipeline::{Built, KernelDesc};
+use super::pipeline::{Built, KernelDesc, Key};
 use super::tensor::Tensor;
 use super::Gpu;
 use crate::error::{Error, Result};
@@ -45,20 +45,10 @@ fn pipeline_threads() -> usize {
 
 /// A kernel specialization first seen by this graph.
 struct PendingKernel {
+    key: Key,
     kernel: KernelDesc,
     consts: Vec<(&'static str, f64)>,
     subst: Vec<(String, String)>,
-}
-
-impl PendingKernel {
-    fn same(&self, k: &KernelDesc, consts: &[(&'static str, f64)], subst: &[(String, String)]) -> bool {
-        self.kernel.name == k.name
-            && std::ptr::eq(self.kernel.source, k.source)
-            && self.kernel.entry == k.entry
-            && self.consts.len() == consts.len()
-            && self.consts.iter().zip(consts).all(|(a, b)| a.0 == b.0 && a.1.to_bits() == b.1.to_bits())
-            && self.subst == subst
-    }
 }
 
 /// Time of one recorded dispatch, from timestamp queries (or host timing without them).
@@ -151,13 +141,16 @@ impl Graph {
         }
         let built = match self.gpu.cached_pipeline(kernel, consts, subst) {
             Some(b) => Slot::Ready(b),
-            None => Slot::Pending(match self.pending.iter().position(|p| p.same(kernel, consts, subst)) {
-                Some(i) => i,
-                None => {
-                    self.pending.push(PendingKernel { kernel: *kernel, consts: consts.to_vec(), subst: subst.to_vec() });
-                    self.pending.len() - 1
-                }
-            }),
+            None => {
+                let key = Key::of(kernel, consts, subst);
+                Slot::Pending(match self.pending.iter().position(|p| p.key == key) {
+                    Some(i) => i,
+                    None => {
+                        self.pending.push(PendingKernel { key, kernel: *kernel, consts: consts.to_vec(), subst: subst.to_vec() });
+                        self.pending.len() - 1
+                    }
+                })
+            }
         };
         let buffers = bindings
             .iter()

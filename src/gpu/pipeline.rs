@@ -25,8 +25,9 @@ pub struct KernelDesc {
     pub bindings: &'static [BindKind],
 }
 
+/// Identity of a built pipeline: kernel, source text, entry point and specialization.
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
-struct Key {
+pub(crate) struct Key {
     name: &'static str,
     /// Address of the source text: generated sources of one kernel family get distinct keys.
     src: usize,
@@ -36,7 +37,7 @@ struct Key {
 }
 
 impl Key {
-    fn of(k: &KernelDesc, consts: &[(&'static str, f64)], subst: &[(String, String)]) -> Key {
+    pub(crate) fn of(k: &KernelDesc, consts: &[(&'static str, f64)], subst: &[(String, String)]) -> Key {
         Key {
             name: k.name,
             src: k.source.as_ptr() as usize,
