@@ -28,20 +28,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3
     let yo = p.y_off + row * p.ldy;
     let df = f32(p.d);
     var mean = 0.0;
-    if (!RMS) {
-        var s = 0.0;
-        for (var i = lid; i < p.d; i += WG) { s += x[xo + i]; }
-        mean = reduce_sum(s, lid) / df;
-    }
-    var q = 0.0;
-    for (var i = lid; i < p.d; i += WG) {
-        let c = x[xo + i] - mean;
-        q += c * c;
-    }
-    let inv = 1.0 / sqrt(reduce_sum(q, lid) / df + p.eps);
-    for (var i = lid; i < p.d; i += WG) {
-        var v = (x[xo + i] - mean) * inv * gamma[p.g_off + i];
-        if (!RMS) { v += beta[p.b_off + i]; }
-        y[yo + i] = v;
-    }
+    if (!RMS) { mean = reduce_sum(partial_sum(xo, lid, WG), lid) / df; }
+    let inv = 1.0 / sqrt(reduce_sum(partial_sq_dev(xo, mean, lid, WG), lid) / df + p.eps);
+    write_row(xo, yo, mean, inv, lid, WG);
 }

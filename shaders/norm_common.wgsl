@@ -1,4 +1,5 @@
-// Shared by norm.wgsl and norm_sg.wgsl (prepended by the host): parameters and bindings.
+// Shared by norm.wgsl and norm_sg.wgsl (prepended by the host): parameters, bindings and the
+// per-invocation passes over a row (the kernels differ only in how they reduce).
 
 struct Params {
     rows: u32, d: u32, x_off: u32, y_off: u32,
@@ -13,3 +14,27 @@ struct Params {
 @group(0) @binding(4) var<uniform> p: Params;
 
 override RMS: bool = false;
+
+// The row's elements first, first + stride, ...: one invocation's share of each pass.
+fn partial_sum(xo: u32, first: u32, stride: u32) -> f32 {
+    var s = 0.0;
+    for (var i = first; i < p.d; i += stride) { s += x[xo + i]; }
+    return s;
+}
+
+fn partial_sq_dev(xo: u32, mean: f32, first: u32, stride: u32) -> f32 {
+    var q = 0.0;
+    for (var i = first; i < p.d; i += stride) {
+        let c = x[xo + i] - mean;
+        q += c * c;
+    }
+    return q;
+}
+
+fn write_row(xo: u32, yo: u32, mean: f32, inv: f32, first: u32, stride: u32) {
+    for (var i = first; i < p.d; i += stride) {
+        var v = (x[xo + i] - mean) * inv * gamma[p.g_off + i];
+        if (!RMS) { v += beta[p.b_off + i]; }
+        y[yo + i] = v;
+    }
+}

@@ -16,20 +16,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     let yo = p.y_off + row * p.ldy;
     let df = f32(p.d);
     var mean = 0.0;
-    if (!RMS) {
-        var s = 0.0;
-        for (var i = lane; i < p.d; i += sg) { s += x[xo + i]; }
-        mean = subgroupAdd(s) / df;
-    }
-    var q = 0.0;
-    for (var i = lane; i < p.d; i += sg) {
-        let c = x[xo + i] - mean;
-        q += c * c;
-    }
-    let inv = 1.0 / sqrt(subgroupAdd(q) / df + p.eps);
-    for (var i = lane; i < p.d; i += sg) {
-        var v = (x[xo + i] - mean) * inv * gamma[p.g_off + i];
-        if (!RMS) { v += beta[p.b_off + i]; }
-        y[yo + i] = v;
-    }
+    if (!RMS) { mean = subgroupAdd(partial_sum(xo, lane, sg)) / df; }
+    let inv = 1.0 / sqrt(subgroupAdd(partial_sq_dev(xo, mean, lane, sg)) / df + p.eps);
+    write_row(xo, yo, mean, inv, lane, sg);
 }

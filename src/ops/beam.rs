@@ -55,6 +55,11 @@ pub fn select(g: &mut Graph, logits: &Tensor, scores: &Tensor, hist: &Tensor, po
     if scores.numel() != rows || hist.rows() != rows || hist.dtype != DType::U32 || pos >= hist_len {
         return Err(Error::shape(format!("beam select: logits {:?}, scores {:?}, hist {:?}, slot {pos}", logits.shape, scores.shape, hist.shape)));
     }
+    for t in [logits, scores, hist] {
+        if t.offset != 0 {
+            return Err(Error::shape("beam select reads whole tensors (offset 0)"));
+        }
+    }
     if k == 0 || k > MAX_BEAMS || k > rows * c {
         return Err(Error::input(format!("beam size {k} must be in 1..={}", MAX_BEAMS.min(rows * c))));
     }
@@ -74,11 +79,6 @@ pub fn select(g: &mut Graph, logits: &Tensor, scores: &Tensor, hist: &Tensor, po
         tok: g.gpu.alloc(&[k], DType::U32)?,
         parent: g.gpu.alloc(&[k], DType::U32)?,
     };
-    for t in [logits, scores, hist] {
-        if t.offset != 0 {
-            return Err(Error::shape("beam select reads whole tensors (offset 0)"));
-        }
-    }
     let words = [
         u32_of(rows, "beams")?,
         u32_of(c, "codebook")?,

@@ -236,21 +236,7 @@ fn h8_fits(w: &PackedWeight, np4: usize, sb4: usize) -> bool {
     w.f16 && np4 % 2 == 0 && (w.b.offset / 4) % 2 == 0 && sb4 % 2 == 0
 }
 
-fn leak_source_h8(sg: u32, rpl: u32, wg: u32) -> &'static str {
-    use std::collections::HashMap;
-    use std::sync::{Mutex, OnceLock};
-    static CACHE: OnceLock<Mutex<HashMap<(u32, u32, u32), &'static str>>> = OnceLock::new();
-    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    *m.entry((sg, rpl, wg)).or_insert_with(|| Box::leak(subgroup_h8_source(sg, rpl, wg).into_boxed_str()))
-}
 
-fn leak_source2(sg: u32, rpl: u32, f16: bool) -> &'static str {
-    use std::collections::HashMap;
-    use std::sync::{Mutex, OnceLock};
-    static CACHE: OnceLock<Mutex<HashMap<(u32, u32, bool), &'static str>>> = OnceLock::new();
-    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    *m.entry((sg, rpl, f16)).or_insert_with(|| Box::leak(subgroup2_source(sg, rpl, f16).into_boxed_str()))
-}
 
 /// Full description of one matmul dispatch over `batch` independent problems.
 pub struct MatmulArgs<'a> {
@@ -337,43 +323,36 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                 // One workgroup covers 2·wg vec4 columns: 128 where two groups pay off, else 64
                 // (N = 768 would pad by a third), never less than one subgroup.
                 let wg = (if two { 64 } else { 32 }).max(sg);
-                let kd = KernelDesc { name: "matmul_sg_h8", source: leak_source_h8(sg, rpl, wg), entry: "main", bindings: BINDINGS };
+                let kd = KernelDesc { name: "matmul_sg_h8", source: leaked(format!("h8/{sg}/{rpl}/{wg}"), || subgroup_h8_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS };
                 return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
             }
             if two {
-                let kd = KernelDesc { name: "matmul_sg2", source: leak_source2(sg, rpl, a.w.f16), entry: "main", bindings: BINDINGS };
+                let kd = KernelDesc { name: "matmul_sg2", source: leaked(format!("sg2/{sg}/{rpl}/{}", a.w.f16), || subgroup2_source(sg, rpl, a.w.f16)), entry: "main", bindings: BINDINGS };
                 return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 128), groups(a.m, tm), a.batch as u32]);
             }
-            let kd = KernelDesc { name: "matmul_sg", source: leak_source(sg, rpl, a.w.f16), entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "matmul_sg", source: leaked(format!("sg/{sg}/{rpl}/{}", a.w.f16), || subgroup_source(sg, rpl, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm), a.batch as u32])
         }
         Variant::Portable(tm) => {
-            let kd = KernelDesc { name: "matmul", source: leak_portable(tm, a.w.f16)?, entry: "main", bindings: BINDINGS };
+            if ![1, 2, 4, 8].contains(&tm) {
+                return Err(Error::shape(format!("portable matmul row tile must be 1, 2, 4 or 8, got {tm}")));
+            }
+            let kd = KernelDesc { name: "matmul", source: leaked(format!("portable/{tm}/{}", a.w.f16), || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32])
         }
         Variant::Auto => unreachable!("resolved above"),
     }
 }
 
-/// Generated sources live for the whole program (one per subgroup size / row tile), so the
-/// pipeline cache can hold `&'static str` like every other kernel.
-fn leak_source(sg: u32, rpl: u32, f16: bool) -> &'static str {
-    use std::collections::HashMap;
-    use std::sync::{Mutex, OnceLock};
-    static CACHE: OnceLock<Mutex<HashMap<(u32, u32, bool), &'static str>>> = OnceLock::new();
-    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    *m.entry((sg, rpl, f16)).or_insert_with(|| Box::leak(subgroup_source(sg, rpl, f16).into_boxed_str()))
-}
 
-fn leak_portable(tm: u32, f16: bool) -> Result<&'static str> {
+/// Generated sources live for the whole program (one per variant, subgroup size and row tile),
+/// so the pipeline cache can hold `&'static str` like every other kernel.
+fn leaked(key: String, make: impl FnOnce() -> String) -> &'static str {
     use std::collections::HashMap;
     use std::sync::{Mutex, OnceLock};
-    if ![1, 2, 4, 8].contains(&tm) {
-        return Err(Error::shape(format!("portable matmul row tile must be 1, 2, 4 or 8, got {tm}")));
-    }
-    static CACHE: OnceLock<Mutex<HashMap<(u32, bool), &'static str>>> = OnceLock::new();
+    static CACHE: OnceLock<Mutex<HashMap<String, &'static str>>> = OnceLock::new();
     let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    Ok(*m.entry((tm, f16)).or_insert_with(|| Box::leak(portable_source(tm, f16).into_boxed_str())))
+    m.entry(key).or_insert_with(|| Box::leak(make().into_boxed_str()))
 }
 
 /// Y (.., N) = act(X (.., K)·W + b) + R, X contiguous; returns a new pooled tensor.
