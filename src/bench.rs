@@ -31,9 +31,18 @@ pub struct Row {
     /// Dispatches recorded for one run of a stage.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub dispatches: Option<usize>,
+    /// Graph submissions of one run of a stage.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub submissions: Option<u64>,
     /// Share of the stage's GPU time spent in matmul kernels (timestamp queries).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub matmul_share: Option<f64>,
+    /// The stage's main matmul shape (its FFN up-projection, the most FLOPs of any matmul) and
+    /// the stage's GFLOP/s as a share of the engine's matmul GFLOP/s there, in the same run.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub main_matmul: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vs_matmul: Option<f64>,
     /// GPU memory held (weights and inputs + activation pool) and peak host RSS, MiB.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gpu_mib: Option<f64>,
@@ -79,6 +88,17 @@ pub fn profile_table(times: &[crate::gpu::KernelTime]) -> String {
     s
 }
 
+/// Share of GPU time in matmul kernels among profiled kernel `times` (the per-kernel table is
+/// printed with MOTO_PROFILE=1).
+fn share_of(times: &[crate::gpu::KernelTime]) -> Option<f64> {
+    if std::env::var("MOTO_PROFILE").is_ok_and(|v| v == "1") {
+        eprint!("{}", profile_table(times));
+    }
+    let total: f64 = times.iter().map(|t| t.ms).sum();
+    let mm: f64 = times.iter().filter(|t| t.label.starts_with("matmul")).map(|t| t.ms).sum();
+    (total > 0.0).then(|| mm / total)
+}
+
 /// Share of GPU time in matmul kernels for one profiled run of `body`.
 fn matmul_share(gpu: &Arc<Gpu>, body: &mut impl FnMut(&mut Graph) -> Result<()>) -> Result<Option<f64>> {
     if !gpu.caps.timestamp {
@@ -87,12 +107,47 @@ fn matmul_share(gpu: &Arc<Gpu>, body: &mut impl FnMut(&mut Graph) -> Result<()>)
     let mut g = gpu.graph();
     body(&mut g)?;
     let (_, times) = g.submit_profiled()?;
-    if std::env::var("MOTO_PROFILE").is_ok_and(|v| v == "1") {
-        eprint!("{}", profile_table(&times));
+    Ok(share_of(&times))
+}
+
+/// What one call of `f` (a forward that submits its own graphs) costs in dispatches and
+/// submissions, and the share of its GPU time in matmul (one more, profiled call).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Census {
+    pub dispatches: usize,
+    pub submissions: u64,
+    pub matmul_share: Option<f64>,
+}
+
+pub fn census(gpu: &Gpu, mut f: impl FnMut() -> Result<()>) -> Result<Census> {
+    let (d0, s0) = (gpu.dispatched(), gpu.submissions());
+    f()?;
+    let (dispatches, submissions) = ((gpu.dispatched() - d0) as usize, gpu.submissions() - s0);
+    let matmul_share = if gpu.caps.timestamp { share_of(&gpu.profiled(f)?.1) } else { None };
+    Ok(Census { dispatches, submissions, matmul_share })
+}
+
+/// Engine matmul GFLOP/s at (M, K, N) with random f32 weights, measured once per shape and run.
+#[derive(Default)]
+pub struct MainMatmul(std::collections::HashMap<(usize, usize, usize), f64>);
+
+impl MainMatmul {
+    pub fn gflops(&mut self, gpu: &Arc<Gpu>, m: usize, k: usize, n: usize) -> Result<f64> {
+        if let Some(&g) = self.0.get(&(m, k, n)) {
+            return Ok(g);
+        }
+        let g = matmul_row(gpu, m, k, n, 1.0, 3, false)?.gflops.unwrap_or(0.0);
+        self.0.insert((m, k, n), g);
+        Ok(g)
     }
-    let total: f64 = times.iter().map(|t| t.ms).sum();
-    let mm: f64 = times.iter().filter(|t| t.label.starts_with("matmul")).map(|t| t.ms).sum();
-    Ok((total > 0.0).then(|| mm / total))
+
+    /// Sets `r.main_matmul` / `r.vs_matmul` for a stage whose main matmul is (M, K, N).
+    pub fn compare(&mut self, gpu: &Arc<Gpu>, r: &mut Row, (m, k, n): (usize, usize, usize)) -> Result<()> {
+        let mm = self.gflops(gpu, m, k, n)?;
+        r.main_matmul = Some(format!("{m}x{k}x{n}"));
+        r.vs_matmul = r.gflops.filter(|_| mm > 0.0).map(|g| g / mm);
+        Ok(())
+    }
 }
 
 /// Deterministic pseudo-random values in [-1, 1) (xorshift), so benchmarks need no RNG crate.
@@ -255,8 +310,14 @@ pub fn format_row(r: &Row) -> String {
     if let Some(d) = r.dispatches {
         extra.push_str(&format!(" {d:4} dispatches"));
     }
+    if let Some(s) = r.submissions.filter(|&s| s != 1) {
+        extra.push_str(&format!(" ({s} submissions)"));
+    }
     if let Some(s) = r.matmul_share {
         extra.push_str(&format!(" {:4.0}% in matmul", s * 100.0));
+    }
+    if let (Some(v), Some(shape)) = (r.vs_matmul, &r.main_matmul) {
+        extra.push_str(&format!(" {:4.0}% of matmul {shape}", v * 100.0));
     }
     if let (Some(g), Some(h)) = (r.gpu_mib, r.rss_mib) {
         extra.push_str(&format!(" gpu {g:.0} MiB, rss {h:.0} MiB"));
@@ -284,6 +345,7 @@ pub fn stage_row(gpu: &Arc<Gpu>, stage: &str, flops: f64, runs: usize, mut body:
         ms,
         gflops: Some(flops / (ms * 1e6)),
         dispatches: Some(dispatches),
+        submissions: Some(1),
         matmul_share: share,
         gpu_mib: Some(gpu_mib(gpu)),
         rss_mib: peak_rss_mib(),
@@ -313,7 +375,9 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> R
     let t = cfg.mae.num_patches() + 1;
     let mae_flops = vit_flops(&cfg.mae.vit, 1, t) + 2.0 * (cfg.mae.num_patches() * 3 * cfg.mae.patch_size.pow(2) * cfg.mae.vit.hidden) as f64;
     let mut rows = Vec::new();
-    let r = stage_row(gpu, "tokenizer.mae (1 frame)", mae_flops, runs, |g| m.image_encoder.forward(g, &frame).map(drop))?;
+    let mut mm = MainMatmul::default();
+    let mut r = stage_row(gpu, "tokenizer.mae (1 frame)", mae_flops, runs, |g| m.image_encoder.forward(g, &frame).map(drop))?;
+    mm.compare(gpu, &mut r, (t, cfg.mae.vit.hidden, cfg.mae.vit.intermediate))?;
     on_row(&r);
     rows.push(r);
     let mut g = gpu.graph();
@@ -321,18 +385,20 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> R
     g.submit()?;
     let mf = &cfg.m_former;
     let mf_flops = vit_flops(&mf.vit, 1, m.m_former.seq_len()) + 2.0 * (2 * t * mf.input_hidden * mf.vit.hidden) as f64;
-    let r = stage_row(gpu, "tokenizer.m_former+vq (1 pair)", mf_flops, runs, |g| {
+    let mut r = stage_row(gpu, "tokenizer.m_former+vq (1 pair)", mf_flops, runs, |g| {
         let o = m.m_former.forward(g, &feats, 2)?;
         let z = m.vq_down_0.forward(g, &o.queries, Some(Act::Tanh), None)?;
         let z = m.vq_down_2.forward(g, &z, None, None)?;
         vq::nearest(g, &z, &m.codebook, false).map(drop)
     })?;
+    mm.compare(gpu, &mut r, (m.m_former.seq_len(), mf.vit.hidden, mf.vit.intermediate))?;
     on_row(&r);
     rows.push(r);
     let d = &cfg.decoder;
     let codes = gpu.upload_f32("codes", &random_vec(d.query_num * cfg.codebook_dim, 4), &[d.query_num, cfg.codebook_dim])?;
     let dec_flops = vit_flops(&d.vit, 1, d.num_patches) + 2.0 * (d.num_patches * d.vit.hidden * (3 * d.patch_size.pow(2) * 2) + d.query_num * d.vit.hidden * d.vit.hidden) as f64;
-    let r = stage_row(gpu, "tokenizer.decode (1 frame)", dec_flops, runs, |g| m.decoder.forward(g, &frame, &codes).map(drop))?;
+    let mut r = stage_row(gpu, "tokenizer.decode (1 frame)", dec_flops, runs, |g| m.decoder.forward(g, &frame, &codes).map(drop))?;
+    mm.compare(gpu, &mut r, (d.num_patches, d.vit.hidden, d.vit.intermediate))?;
     on_row(&r);
     rows.push(r);
     Ok(rows)
@@ -349,6 +415,13 @@ pub fn time_fn(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     }
     v.sort_by(|a, b| a.total_cmp(b));
     Ok(v[v.len() / 2])
+}
+
+impl Row {
+    /// Adds what a [`census`] of the stage found.
+    fn with(self, c: Census) -> Row {
+        Row { dispatches: Some(c.dispatches), submissions: Some(c.submissions), matmul_share: c.matmul_share, ..self }
+    }
 }
 
 fn row(gpu: &Gpu, stage: &str, ms: f64, flops: Option<f64>, note: String) -> Row {
@@ -415,37 +488,54 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<
     let l = ids.len();
     let ones = vec![1u32; l];
     let t5_flops = 2.0 * m.cfg.t5.layers as f64 * (l * m.cfg.t5.d_model * (4 * m.cfg.t5.heads * m.cfg.t5.d_kv + 2 * m.cfg.t5.d_ff)) as f64;
-    let ms = time_fn(runs, || {
+    let mut mm = MainMatmul::default();
+    let t5 = || {
         let mut g = gpu.graph();
         m.model_lang.forward(&mut g, &ids, &ones, 1, l)?;
         g.submit().map(drop)
-    })?;
-    emit(row(gpu, "t5 (L tokens)", ms, Some(t5_flops), format!("L = {l}")), &mut rows);
+    };
+    let ms = time_fn(runs, t5)?;
+    let mut r = row(gpu, "t5 (L tokens)", ms, Some(t5_flops), format!("L = {l}")).with(census(gpu, t5)?);
+    mm.compare(gpu, &mut r, (l, m.cfg.t5.d_model, m.cfg.t5.d_ff))?;
+    emit(r, &mut rows);
     let px = gpu.upload_f32("frame", &frame, &[1, 3, s, s])?;
     let mae_flops = vit_flops(&m.cfg.mae.vit, 1, m.cfg.mae.num_patches() + 1) + 2.0 * (m.cfg.mae.num_patches() * 768 * m.cfg.mae.vit.hidden) as f64;
-    let ms = time_fn(runs, || {
+    let mae = || {
         let mut g = gpu.graph();
         m.model_vision.forward(&mut g, &px)?;
         g.submit().map(drop)
-    })?;
-    emit(row(gpu, "mae (1 frame)", ms, Some(mae_flops), String::new()), &mut rows);
+    };
+    let ms = time_fn(runs, mae)?;
+    let mae_main = (m.cfg.mae.num_patches() + 1, m.cfg.mae.vit.hidden, m.cfg.mae.vit.intermediate);
+    let mut r = row(gpu, "mae (1 frame)", ms, Some(mae_flops), String::new()).with(census(gpu, mae)?);
+    mm.compare(gpu, &mut r, mae_main)?;
+    emit(r, &mut rows);
     let p = m.prepare(&frame, instruction, false)?;
     let n = p.layout.n;
     let zeros = vec![0u32; m.cfg.sequence_length * m.cfg.per_latent_motion_len];
-    let ms = time_fn(runs, || full_forward(m, &p, &zeros, false).map(drop))?;
-    emit(row(gpu, "gpt pass (RT-1 layout)", ms, Some(gpt_flops(&m.cfg, n, 0) - 2.0 * ((m.cfg.mae.num_patches() + 1) * m.cfg.patch_feat_dim * m.cfg.hidden_size) as f64), format!("N = {n}")), &mut rows);
-    let ms = time_fn(runs, || policy.step_in(&mut Default::default(), &frame, instruction).map(drop))?;
-    emit(row(gpu, "policy step (MLMP 1)", ms, Some(mae_flops + gpt_flops(&m.cfg, p.layout.n_cond + 6, l)), "T5 cached per instruction; latent slots left out".into()), &mut rows);
+    let pass = || full_forward(m, &p, &zeros, false).map(drop);
+    let ms = time_fn(runs, pass)?;
+    let flops = gpt_flops(&m.cfg, n, 0) - 2.0 * ((m.cfg.mae.num_patches() + 1) * m.cfg.patch_feat_dim * m.cfg.hidden_size) as f64;
+    let mut r = row(gpu, "gpt pass (RT-1 layout)", ms, Some(flops), format!("N = {n}")).with(census(gpu, pass)?);
+    mm.compare(gpu, &mut r, (n, m.cfg.gpt.n_embd, m.cfg.gpt.n_inner))?;
+    emit(r, &mut rows);
+    let step = || policy.step_in(&mut Default::default(), &frame, instruction).map(drop);
+    let ms = time_fn(runs, step)?;
+    let mut r = row(gpu, "policy step (MLMP 1)", ms, Some(mae_flops + gpt_flops(&m.cfg, p.layout.n_cond + 6, l)), "T5 cached per instruction; latent slots left out".into()).with(census(gpu, step)?);
+    mm.compare(gpu, &mut r, mae_main)?;
+    emit(r, &mut rows);
     let pre = mk(false, 3)?;
     let pp = pre.prepare(&frame, instruction, false)?;
     let decode = |kv: bool| -> Result<f64> {
         time_fn(runs.min(3), || greedy_steps(&pre, &pp, &zeros, 0..pre.cfg.sequence_length, kv).map(drop))
     };
-    let beam = time_fn(runs.min(3), || decode_step(&pre, &pp, &zeros, 0, &Decoding::Beam(5), true).map(drop))?;
-    emit(row(gpu, "beam-5 step, KV cache", beam, None, "selection on the GPU, one submission".into()), &mut rows);
+    let beam_step = || decode_step(&pre, &pp, &zeros, 0, &Decoding::Beam(5), true).map(drop);
+    let beam = time_fn(runs.min(3), beam_step)?;
+    emit(row(gpu, "beam-5 step, KV cache", beam, None, "selection on the GPU".into()).with(census(gpu, beam_step)?), &mut rows);
     let with = decode(true)?;
     let without = decode(false)?;
-    emit(row(gpu, "greedy 2-step decode, KV cache", with, None, format!("{:.1}x faster than full recompute", without / with)), &mut rows);
+    let c = census(gpu, || greedy_steps(&pre, &pp, &zeros, 0..pre.cfg.sequence_length, true).map(drop))?;
+    emit(row(gpu, "greedy 2-step decode, KV cache", with, None, format!("{:.1}x faster than full recompute", without / with)).with(c), &mut rows);
     emit(row(gpu, "greedy 2-step decode, no KV cache", without, Some(16.0 * gpt_flops(&pre.cfg, pp.layout.n, 0)), "16 full GPT passes (official flow)".into()), &mut rows);
     Ok(rows)
 }

@@ -159,7 +159,7 @@ fn run_attention(a: &mut Attention) -> Vec<f32> {
     if a.head_dim % 4 == 0 {
         kernels.push(AttnKernel::Vec4);
         if gpu.caps.subgroup.is_some() {
-            kernels.push(AttnKernel::Subgroup);
+            kernels.extend([AttnKernel::SubgroupQueries(1), AttnKernel::SubgroupQueries(2), AttnKernel::SubgroupQueries(4)]);
         }
     }
     let mut results: Vec<Vec<f32>> = Vec::new();
@@ -218,6 +218,24 @@ fn attention_plain_causal_masks_and_batches() {
             want.extend(reference::attention(&q[bi * nq * w..][..nq * w], &k[bi * nk * w..][..nk * w], &v[bi * nk * w..][..nk * w], nq, nk, heads, d, scale as f64, &mk));
         }
         assert_close(&format!("attention {name}"), &got, &want, 1e-5);
+    }
+}
+
+#[test]
+fn attention_over_several_query_workgroups() {
+    // 300 queries span several workgroups at every queries-per-lane setting (64, 128, 256 per
+    // workgroup), so the workgroup-uniform causal key bound and the slot indexing are exercised.
+    let gpu = gpu();
+    for (nq, nk, heads, d, causal) in [(300usize, 300usize, 2usize, 8usize, Some(0)), (150, 37, 3, 36, None), (70, 90, 1, 64, Some(20))] {
+        let w = heads * d;
+        let (q, k, v) = (rand_vec(nq * w, 31), rand_vec(nk * w, 32), rand_vec(nk * w, 33));
+        let (qt, kt, vt) = (gpu.upload_f32("q", &q, &[1, nq, w]).unwrap(), gpu.upload_f32("k", &k, &[1, nk, w]).unwrap(), gpu.upload_f32("v", &v, &[1, nk, w]).unwrap());
+        let mut a = Attention::new(&qt, &kt, &vt, 1, heads, 0.3);
+        a.causal = causal;
+        let got = run_attention(&mut a);
+        let mk = reference::AttnMasking { causal: causal.map(|c| c as i64), additive: None, keep: None, key_keep: None, bias: None };
+        let want = reference::attention(&q, &k, &v, nq, nk, heads, d, 0.3, &mk);
+        assert_close(&format!("attention nq {nq} nk {nk} d {d}"), &got, &want, 1e-5);
     }
 }
 

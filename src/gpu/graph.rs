@@ -292,6 +292,15 @@ impl Graph {
             return Err(e);
         }
         self.gpu.submissions.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.gpu.dispatched.fetch_add(self.dispatches.len() as u64, std::sync::atomic::Ordering::Relaxed);
+        if self.gpu.profile.lock().unwrap_or_else(|p| p.into_inner()).is_some() {
+            let gpu = self.gpu.clone();
+            let (out, times) = self.submit_profiled()?;
+            if let Some(v) = gpu.profile.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
+                v.extend(times);
+            }
+            return Ok(out);
+        }
         self.gpu.check()?;
         let built = self.resolve()?;
         let (arena, offsets) = self.arena();

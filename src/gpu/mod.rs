@@ -58,6 +58,11 @@ pub struct Gpu {
     pub(crate) uploaded: std::sync::atomic::AtomicU64,
     /// Graph submissions so far (tests check that a forward is one submission).
     pub(crate) submissions: std::sync::atomic::AtomicU64,
+    /// Dispatches submitted so far (benchmarks report dispatches per forward).
+    pub(crate) dispatched: std::sync::atomic::AtomicU64,
+    /// While `Some`, every graph submission is profiled and its kernel times collected here
+    /// (benchmarks use it for forwards that submit from inside a pipeline).
+    pub(crate) profile: Mutex<Option<Vec<graph::KernelTime>>>,
 }
 
 fn env_off(name: &str) -> bool {
@@ -142,6 +147,8 @@ impl Gpu {
             poison: Default::default(),
             uploaded: Default::default(),
             submissions: Default::default(),
+            dispatched: Default::default(),
+            profile: Mutex::new(None),
         }))
     }
 
@@ -186,6 +193,20 @@ impl Gpu {
     /// Graph submissions so far.
     pub fn submissions(&self) -> u64 {
         self.submissions.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Dispatches submitted so far.
+    pub fn dispatched(&self) -> u64 {
+        self.dispatched.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Runs `f` with every graph submission profiled (timestamp queries, one pass per dispatch)
+    /// and returns its result with the kernel times of all its submissions.
+    pub fn profiled<R>(&self, f: impl FnOnce() -> Result<R>) -> Result<(R, Vec<KernelTime>)> {
+        *self.profile.lock().unwrap_or_else(|p| p.into_inner()) = Some(Vec::new());
+        let r = f();
+        let times = self.profile.lock().unwrap_or_else(|p| p.into_inner()).take().unwrap_or_default();
+        Ok((r?, times))
     }
 
     /// Bytes ever uploaded into buffers of their own (weights and inputs).

@@ -9,30 +9,82 @@ const SOURCE: &str = include_str!("../../shaders/attention.wgsl");
 const SOURCE4: &str = include_str!("../../shaders/attention4.wgsl");
 const SOURCE_SG: &str = include_str!("../../shaders/attention_sg.wgsl");
 
-/// Source of the subgroup kernel for subgroup size `sg` and head dim 4·d4 (unrolled bodies).
-pub fn source_sg(sg: u32, d4: u32) -> String {
+/// Source of the subgroup kernel for subgroup size `sg`, head dim 4·d4 and `qpl` queries per
+/// lane (unrolled bodies; slot t of a lane holds `q{t}`, `acc{t}`, `mx{t}`, `l{t}`).
+pub fn source_sg(sg: u32, d4: u32, qpl: u32) -> String {
     let kr = d4.div_ceil(sg);
+    let ts = 0..qpl;
     let load = |name: &str, f: &str, base: &str| -> String {
         (0..kr).map(|r| format!("let {name}{r} = {f}({base}, lane + {}u);\n        ", r * sg)).collect()
     };
-    let dot: String = (0..d4).map(|c| format!("sv = fma(qv[{c}], subgroupBroadcast(kr{}, {}u), sv);\n        ", c / sg, c % sg)).collect();
-    let acc: String = (0..d4).map(|c| format!("acc[{c}] = fma(vec4<f32>(e), subgroupBroadcast(vr{}, {}u), acc[{c}] * corr);\n        ", c / sg, c % sg)).collect();
+    let init: String = ts
+        .clone()
+        .map(|t| {
+            format!(
+                "let i{t} = first + {}u;\n    let live{t} = i{t} < p.nq;\n    let c{t} = min(i{t}, p.nq - 1u);\n    \
+                 let qo{t} = (p.q_off + b * p.q_bs + c{t} * p.q_ld + h * p.d) / 4u;\n    \
+                 var q{t}: array<vec4<f32>, D4>;\n    var acc{t}: array<vec4<f32>, D4>;\n    \
+                 for (var c = 0u; c < D4; c++) {{ q{t}[c] = q[qo{t} + c] * p.scale; acc{t}[c] = vec4<f32>(0.0); }}\n    \
+                 var mx{t} = -3.0e38;\n    var l{t} = 0.0;\n    ",
+                t * sg
+            )
+        })
+        .collect();
+    let mut dot: String = ts.clone().map(|t| format!("var sv{t} = vec4<f32>(0.0);\n        ")).collect();
+    for c in 0..d4 {
+        dot.push_str(&format!("{{ let kc = subgroupBroadcast(kr{}, {}u); ", c / sg, c % sg));
+        for t in ts.clone() {
+            dot.push_str(&format!("sv{t} = fma(q{t}[{c}], kc, sv{t}); "));
+        }
+        dot.push_str("}\n        ");
+    }
+    let softmax: String = ts
+        .clone()
+        .map(|t| {
+            format!(
+                "var corr{t} = 1.0; var e{t} = 0.0;\n        {{ let x = key_term(c{t}, j, h, b, live{t}); \
+                 let s = (sv{t}.x + sv{t}.y) + (sv{t}.z + sv{t}.w) + x.y; let valid = x.x > 0.5 && s >= -3.0e38; \
+                 let m_new = select(mx{t}, max(mx{t}, s), valid); corr{t} = exp(mx{t} - m_new); \
+                 e{t} = select(0.0, exp(s - m_new), valid); l{t} = l{t} * corr{t} + e{t}; mx{t} = m_new; }}\n        "
+            )
+        })
+        .collect();
+    let mut acc = String::new();
+    for c in 0..d4 {
+        acc.push_str(&format!("{{ let vc = subgroupBroadcast(vr{}, {}u); ", c / sg, c % sg));
+        for t in ts.clone() {
+            acc.push_str(&format!("acc{t}[{c}] = fma(vec4<f32>(e{t}), vc, acc{t}[{c}] * corr{t}); "));
+        }
+        acc.push_str("}\n        ");
+    }
+    let store: String = ts
+        .map(|t| {
+            format!(
+                "if (live{t}) {{ let inv = select(0.0, 1.0 / l{t}, l{t} > 0.0); let oo = (p.o_off + b * p.o_bs + i{t} * p.o_ld + h * p.d) / 4u; \
+                 for (var c = 0u; c < D4; c++) {{ o[oo + c] = acc{t}[c] * inv; }} }}\n    "
+            )
+        })
+        .collect();
     format!("{ATTN_COMMON}\n{SOURCE_SG}")
         .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
         .replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
         .replace("const KR: u32 = 2u;", &format!("const KR: u32 = {kr}u;"))
+        .replace("const QPL: u32 = 1u;", &format!("const QPL: u32 = {qpl}u;"))
+        .replace("//@INIT", &init)
         .replace("//@KLOAD", &load("kr", "chunk_k", "kb"))
         .replace("//@VLOAD", &load("vr", "chunk_v", "vb"))
         .replace("//@DOT", &dot)
+        .replace("//@SOFTMAX", &softmax)
         .replace("//@ACC", &acc)
+        .replace("//@STORE", &store)
 }
 
-fn leaked_sg(sg: u32, d4: u32) -> &'static str {
+fn leaked_sg(sg: u32, d4: u32, qpl: u32) -> &'static str {
     use std::collections::HashMap;
     use std::sync::{Mutex, OnceLock};
-    static CACHE: OnceLock<Mutex<HashMap<(u32, u32), &'static str>>> = OnceLock::new();
+    static CACHE: OnceLock<Mutex<HashMap<(u32, u32, u32), &'static str>>> = OnceLock::new();
     let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    *m.entry((sg, d4)).or_insert_with(|| Box::leak(source_sg(sg, d4).into_boxed_str()))
+    *m.entry((sg, d4, qpl)).or_insert_with(|| Box::leak(source_sg(sg, d4, qpl).into_boxed_str()))
 }
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 
@@ -139,8 +191,11 @@ pub enum AttnKernel {
     Scalar,
     /// vec4 loads, head dim a multiple of 4 with aligned rows.
     Vec4,
-    /// vec4 + subgroup broadcast of K/V rows (fixed subgroup size).
+    /// vec4 + subgroup broadcast of K/V rows (fixed subgroup size), queries per lane chosen
+    /// by shape.
     Subgroup,
+    /// [`AttnKernel::Subgroup`] with this many queries per lane (1, 2 or 4).
+    SubgroupQueries(u32),
 }
 
 pub struct Attention<'a> {
@@ -270,15 +325,38 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         (k, _) => k,
     };
     let kd = match kernel {
-        AttnKernel::Subgroup => {
+        AttnKernel::Subgroup | AttnKernel::SubgroupQueries(_) => {
             let sg = g.gpu.caps.subgroup.filter(|_| vec_ok).ok_or_else(|| Error::shape("subgroup attention needs a fixed subgroup size and aligned vec4 rows"))?;
-            KernelDesc { name: "attention_sg", source: leaked_sg(sg, (d / 4) as u32), entry: "main", bindings: BINDINGS }
+            let qpl = match kernel {
+                AttnKernel::SubgroupQueries(n) if [1, 2, 4].contains(&n) => n,
+                AttnKernel::SubgroupQueries(n) => return Err(Error::shape(format!("subgroup attention runs 1, 2 or 4 queries per lane, got {n}"))),
+                _ => queries_per_lane(a.nq, g.gpu.info.device_type),
+            };
+            let kd = KernelDesc { name: "attention_sg", source: leaked_sg(sg, (d / 4) as u32, qpl), entry: "main", bindings: BINDINGS };
+            return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, 64 * qpl as usize), a.heads as u32, a.batch as u32]);
         }
         AttnKernel::Vec4 if vec_ok => KernelDesc { name: "attention4", source: leaked(true, (d / 4) as u32), entry: "main", bindings: BINDINGS },
         AttnKernel::Vec4 => return Err(Error::shape("vec4 attention needs a head dim that is a multiple of 4 and aligned rows")),
         _ => KernelDesc { name: "attention", source: leaked(false, maxd), entry: "main", bindings: BINDINGS },
     };
     g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, 64), a.heads as u32, a.batch as u32])
+}
+
+/// Queries per lane of the subgroup kernel for `nq` queries on a `device`. On CPU adapters
+/// (lavapipe) each broadcast K/V chunk costs about as much as the FMAs of one query it feeds,
+/// so a workgroup's cost grows as 1 + QPL while it covers 64·QPL queries: the choice minimises
+/// ⌈nq / 64·QPL⌉·(1 + QPL) (197 or 403 queries → 4, 100 → 2, ≤ 64 → 1; 4 measured 1.7x faster
+/// than 1 at 197 and 403 queries). GPUs keep one query per lane: its 2·D4 vec4 registers are
+/// already many. `MOTO_ATTN_QPL=1|2|4` overrides the choice (for A/B runs).
+pub fn queries_per_lane(nq: usize, device: wgpu::DeviceType) -> u32 {
+    if let Some(n) = std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse::<u32>().ok()).filter(|n| [1, 2, 4].contains(n)) {
+        return n;
+    }
+    if device != wgpu::DeviceType::Cpu {
+        return 1;
+    }
+    let cost = |q: u32| nq.div_ceil(64 * q as usize) * (1 + q as usize);
+    [1u32, 2, 4].into_iter().min_by_key(|&q| (cost(q), q)).unwrap_or(1)
 }
 
 /// O (B, Nq, H·d) as a new tensor.
@@ -291,7 +369,14 @@ pub fn attention(g: &mut Graph, a: &Attention) -> Result<Tensor> {
 
 #[cfg(test)]
 mod tests {
-    use super::t5_bucket;
+    use super::{queries_per_lane, t5_bucket};
+
+    #[test]
+    fn queries_per_lane_follow_the_cost_model() {
+        let cpu = wgpu::DeviceType::Cpu;
+        assert_eq!([1, 50, 64, 100, 197, 403].map(|n| queries_per_lane(n, cpu)), [1, 1, 1, 2, 4, 4]);
+        assert_eq!(queries_per_lane(403, wgpu::DeviceType::DiscreteGpu), 1);
+    }
 
     #[test]
     fn t5_buckets_match_torch_table() {
