@@ -12,6 +12,7 @@ const SG: u32 = 8u;  // subgroup size (host substitutes)
 const D4: u32 = 16u; // head dim / 4 (host substitutes)
 const KR: u32 = 2u;  // vec4 chunks each lane loads per row = ceil(D4 / SG) (host substitutes)
 const QPL: u32 = 1u; // queries per lane (host substitutes)
+const WG: u32 = 64u; // invocations per workgroup: 64, or one subgroup for a few queries (host substitutes)
 
 
 @group(0) @binding(0) var<storage, read> q: array<vec4<f32>>;
@@ -50,7 +51,7 @@ fn key_term(i: u32, j: u32, h: u32, b: u32, live: bool) -> vec2<f32> {
     return vec2<f32>(select(0.0, 1.0, valid), add);
 }
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>,
         @builtin(subgroup_invocation_id) lane: u32,
         @builtin(subgroup_id) sgid: u32,
@@ -62,7 +63,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     // Keys some lane of the workgroup may see: a bound uniform over the workgroup.
     var nk_all = p.nk;
     if (CAUSAL) {
-        nk_all = u32(clamp(i32(wg.x * 64u * QPL + 64u * QPL - 1u) + p.causal_off + 1, 0, i32(p.nk)));
+        nk_all = u32(clamp(i32((wg.x + 1u) * WG * QPL - 1u) + p.causal_off + 1, 0, i32(p.nk)));
     }
     for (var j = 0u; j < nk_all; j++) {
         let kb = (p.k_off + b * p.k_bs + j * p.k_ld + h * p.d) / 4u;

@@ -1,7 +1,8 @@
-// Embedding gather: out[i, :] = table[ids[i], :]. Ids are checked on the host before dispatch;
-// the clamp only keeps a bad id from reading outside the table.
+// Embedding gather: out[i, :] = table[ids[i], :], or a window of d columns of every row (rows
+// of length table_ld / out_ld; the offsets include the window start). Ids are checked on the
+// host before dispatch; the clamp only keeps a bad id from reading outside the table.
 
-struct Params { n: u32, d: u32, vocab: u32, table_off: u32, ids_off: u32, out_off: u32, out_ld: u32, _p0: u32 }
+struct Params { n: u32, d: u32, vocab: u32, table_off: u32, ids_off: u32, out_off: u32, out_ld: u32, table_ld: u32 }
 
 @group(0) @binding(0) var<storage, read> table: array<f32>;
 @group(0) @binding(1) var<storage, read> ids: array<u32>;
@@ -14,5 +15,5 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let i = gid.y + gid.z * 65535u;
     if (c >= p.d || i >= p.n) { return; }
     let id = min(ids[p.ids_off + i], p.vocab - 1u);
-    out[p.out_off + i * p.out_ld + c] = table[p.table_off + id * p.d + c];
+    out[p.out_off + i * p.out_ld + c] = table[p.table_off + id * p.table_ld + c];
 }

@@ -224,9 +224,10 @@ fn attention_plain_causal_masks_and_batches() {
 #[test]
 fn attention_over_several_query_workgroups() {
     // 300 queries span several workgroups at every queries-per-lane setting (64, 128, 256 per
-    // workgroup), so the workgroup-uniform causal key bound and the slot indexing are exercised.
+    // workgroup), so the workgroup-uniform causal key bound and the slot indexing are exercised;
+    // 1 and 5 queries (decoding) run in one-subgroup workgroups.
     let gpu = gpu();
-    for (nq, nk, heads, d, causal) in [(300usize, 300usize, 2usize, 8usize, Some(0)), (150, 37, 3, 36, None), (70, 90, 1, 64, Some(20))] {
+    for (nq, nk, heads, d, causal) in [(300usize, 300usize, 2usize, 8usize, Some(0)), (150, 37, 3, 36, None), (70, 90, 1, 64, Some(20)), (1, 90, 2, 64, Some(89)), (5, 40, 3, 16, Some(35))] {
         let w = heads * d;
         let (q, k, v) = (rand_vec(nq * w, 31), rand_vec(nk * w, 32), rand_vec(nk * w, 33));
         let (qt, kt, vt) = (gpu.upload_f32("q", &q, &[1, nq, w]).unwrap(), gpu.upload_f32("k", &k, &[1, nk, w]).unwrap(), gpu.upload_f32("v", &v, &[1, nk, w]).unwrap());
@@ -296,6 +297,20 @@ fn embedding_gather_and_id_range_check() {
     assert_eq!(got, want);
     let err = embed::check_ids(&[1, 37], vocab, "latent ids").unwrap_err();
     assert!(matches!(err, Error::Input(_)) && err.to_string().contains("37"), "{err}");
+    // A window of columns 4..13: those follow the ids, the rest of `out` keeps its values.
+    let base = rand_vec(ids.len() * d, 32);
+    let out = gpu.upload_f32("out", &base, &[ids.len(), d]).unwrap();
+    let mut g = gpu.graph();
+    embed::gather_window_into(&mut g, &tt, &it, &out, 4..13).unwrap();
+    let h = g.read(&out);
+    let got = g.submit().unwrap().f32(h);
+    let mut want = base.clone();
+    for (r, &i) in ids.iter().enumerate() {
+        want[r * d + 4..r * d + 13].copy_from_slice(&table[i as usize * d + 4..i as usize * d + 13]);
+    }
+    assert_eq!(got, want);
+    let mut g = gpu.graph();
+    assert!(embed::gather_window_into(&mut g, &tt, &it, &out, 4..22).is_err(), "a window past the row is refused");
 }
 
 #[test]

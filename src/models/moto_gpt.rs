@@ -378,9 +378,12 @@ impl MotoGpt {
             let a = blk.ln_1.forward(g, &x)?;
             let w = &blk.c_attn.w;
             let rows = qkv.offset_view(start * 3 * hsz, &[r * b, 3 * hsz]);
+            // One new row per sequence (decoding): the B rows are one matmul whose output rows
+            // stride by a whole sequence, so the weight is read once rather than once per beam.
+            let (m, batch, ldy) = if r == 1 { (b, 1, n * 3 * hsz) } else { (r, b, 3 * hsz) };
             matmul::record(
                 g,
-                &MatmulArgs { x: &a, w, y: &rows, m: r, batch: b, ldx: hsz, ldy: 3 * hsz, sx: r * hsz, sb: 0, sy: n * 3 * hsz, ldr: 0, sr: 0, epi: Epilogue::default(), variant: Variant::Auto },
+                &MatmulArgs { x: &a, w, y: &rows, m, batch, ldx: hsz, ldy, sx: r * hsz, sb: 0, sy: n * 3 * hsz, ldr: 0, sr: 0, epi: Epilogue::default(), variant: Variant::Auto },
             )?;
             let view = |off: usize| View { t: qkv, off, ld: 3 * hsz, bs: n * 3 * hsz };
             let mut att = Attention::new(qkv, qkv, qkv, b, heads, 1.0 / (d as f32).sqrt());

@@ -9,9 +9,10 @@ const SOURCE: &str = include_str!("../../shaders/attention.wgsl");
 const SOURCE4: &str = include_str!("../../shaders/attention4.wgsl");
 const SOURCE_SG: &str = include_str!("../../shaders/attention_sg.wgsl");
 
-/// Source of the subgroup kernel for subgroup size `sg`, head dim 4·d4 and `qpl` queries per
-/// lane (unrolled bodies; slot t of a lane holds `q{t}`, `acc{t}`, `mx{t}`, `l{t}`).
-pub fn source_sg(sg: u32, d4: u32, qpl: u32) -> String {
+/// Source of the subgroup kernel for subgroup size `sg`, head dim 4·d4, `qpl` queries per
+/// lane and workgroups of `wg` invocations (unrolled bodies; slot t of a lane holds `q{t}`,
+/// `acc{t}`, `mx{t}`, `l{t}`).
+pub fn source_sg(sg: u32, d4: u32, qpl: u32, wg: u32) -> String {
     let kr = d4.div_ceil(sg);
     let ts = 0..qpl;
     let load = |name: &str, f: &str, base: &str| -> String {
@@ -70,6 +71,7 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32) -> String {
         .replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
         .replace("const KR: u32 = 2u;", &format!("const KR: u32 = {kr}u;"))
         .replace("const QPL: u32 = 1u;", &format!("const QPL: u32 = {qpl}u;"))
+        .replace("const WG: u32 = 64u;", &format!("const WG: u32 = {wg}u;"))
         .replace("//@INIT", &init)
         .replace("//@KLOAD", &load("kr", "chunk_k", "kb"))
         .replace("//@VLOAD", &load("vr", "chunk_v", "vb"))
@@ -79,12 +81,12 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32) -> String {
         .replace("//@STORE", &store)
 }
 
-fn leaked_sg(sg: u32, d4: u32, qpl: u32) -> &'static str {
+fn leaked_sg(sg: u32, d4: u32, qpl: u32, wg: u32) -> &'static str {
     use std::collections::HashMap;
     use std::sync::{Mutex, OnceLock};
-    static CACHE: OnceLock<Mutex<HashMap<(u32, u32, u32), &'static str>>> = OnceLock::new();
+    static CACHE: OnceLock<Mutex<HashMap<(u32, u32, u32, u32), &'static str>>> = OnceLock::new();
     let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    *m.entry((sg, d4, qpl)).or_insert_with(|| Box::leak(source_sg(sg, d4, qpl).into_boxed_str()))
+    *m.entry((sg, d4, qpl, wg)).or_insert_with(|| Box::leak(source_sg(sg, d4, qpl, wg).into_boxed_str()))
 }
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 
@@ -332,8 +334,11 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
                 AttnKernel::SubgroupQueries(n) => return Err(Error::shape(format!("subgroup attention runs 1, 2 or 4 queries per lane, got {n}"))),
                 _ => queries_per_lane(a.nq, g.gpu.info.device_type),
             };
-            let kd = KernelDesc { name: "attention_sg", source: leaked_sg(sg, (d / 4) as u32, qpl), entry: "main", bindings: BINDINGS };
-            return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, 64 * qpl as usize), a.heads as u32, a.batch as u32]);
+            // A few queries (decoding: one per sequence) get a workgroup of one subgroup, not 64
+            // lanes that would mostly walk the keys for nothing.
+            let wg = if a.nq <= (sg * qpl) as usize && sg < 64 { sg } else { 64 };
+            let kd = KernelDesc { name: "attention_sg", source: leaked_sg(sg, (d / 4) as u32, qpl, wg), entry: "main", bindings: BINDINGS };
+            return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, (wg * qpl) as usize), a.heads as u32, a.batch as u32]);
         }
         AttnKernel::Vec4 if vec_ok => KernelDesc { name: "attention4", source: leaked(true, (d / 4) as u32), entry: "main", bindings: BINDINGS },
         AttnKernel::Vec4 => return Err(Error::shape("vec4 attention needs a head dim that is a multiple of 4 and aligned rows")),

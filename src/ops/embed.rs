@@ -27,12 +27,22 @@ pub fn gather(g: &mut Graph, table: &Tensor, ids: &Tensor) -> Result<Tensor> {
 
 /// [`gather`] into an existing (n, d) tensor (e.g. to ping-pong between two KV caches).
 pub fn gather_into(g: &mut Graph, table: &Tensor, ids: &Tensor, out: &Tensor) -> Result<()> {
-    let (vocab, d) = (table.shape[0], table.shape[1]);
+    let d = table.shape.get(1).copied().unwrap_or(0);
+    gather_window_into(g, table, ids, out, 0..d)
+}
+
+/// out[i, cols] = table[ids[i], cols] for a (vocab, d) table and an (n, d) output; the other
+/// columns of `out` are left as they are (the beams' own KV rows after a prefix they share).
+pub fn gather_window_into(g: &mut Graph, table: &Tensor, ids: &Tensor, out: &Tensor, cols: std::ops::Range<usize>) -> Result<()> {
     let n = ids.numel();
-    if table.shape.len() != 2 || ids.dtype != DType::U32 || out.numel() != n * d || out.offset != 0 {
-        return Err(Error::shape(format!("gather: table {:?}, ids {:?} into {:?}", table.shape, ids.shape, out.shape)));
+    if table.shape.len() != 2 || ids.dtype != DType::U32 || out.offset != 0 || out.numel() != n * table.shape[1] || cols.start > cols.end || cols.end > table.shape[1] {
+        return Err(Error::shape(format!("gather: table {:?}, ids {:?} into {:?}, columns {cols:?}", table.shape, ids.shape, out.shape)));
     }
-    let words = [u32_of(n, "ids")?, d as u32, vocab as u32, table.offset as u32, ids.offset as u32, 0, d as u32];
+    let (vocab, d) = (table.shape[0], table.shape[1]);
+    if cols.is_empty() || n == 0 {
+        return Ok(());
+    }
+    let words = [u32_of(n, "ids")?, u32_of(cols.len(), "columns")?, vocab as u32, u32_of(table.offset + cols.start, "offset")?, ids.offset as u32, cols.start as u32, d as u32, d as u32];
     let binds = [Binding::T(table), Binding::T(ids), Binding::T(out)];
-    g.dispatch(&KERNEL, &[], &[], &binds, &params(&words), [groups(d, 64), n.min(65535) as u32, n.div_ceil(65535) as u32])
+    g.dispatch(&KERNEL, &[], &[], &binds, &params(&words), [groups(cols.len(), 64), n.min(65535) as u32, n.div_ceil(65535) as u32])
 }

@@ -203,12 +203,12 @@ pub fn greedy_steps_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, s
     Ok((out_ids, logits))
 }
 
-/// Reorders the KV cache `src` into `dst` by the beams' parents: beam b gets the whole cache of
-/// beam `parent[b]` (one gather per layer, on the GPU).
-fn reorder_kv(g: &mut Graph, src: &KvState, dst: &KvState, parent: &Tensor, n: usize) -> Result<()> {
+/// Reorders rows `rows` of the KV cache `src` into `dst` by the beams' parents: beam b gets
+/// those rows of beam `parent[b]` (one gather per layer, on the GPU); other rows of `dst` stay.
+fn reorder_kv(g: &mut Graph, src: &KvState, dst: &KvState, parent: &Tensor, n: usize, rows: std::ops::Range<usize>) -> Result<()> {
     for (s, d) in src.qkv.iter().zip(&dst.qkv) {
         let w = s.cols();
-        embed::gather_into(g, &s.reshape(&[src.batch, n * w])?, parent, d)?;
+        embed::gather_window_into(g, &s.reshape(&[src.batch, n * w])?, parent, d, rows.start * w..rows.end * w)?;
     }
     Ok(())
 }
@@ -261,8 +261,15 @@ pub fn search_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &
     for j in 1..nl {
         let logits = match &mut mode {
             Mode::Cache { cur, next } => {
-                reorder_kv(&mut g, if j == 1 { &kv1 } else { &*cur }, next, &beams.parent, lay.n)?;
-                std::mem::swap(cur, next);
+                // Rows before p0 are the prefix every beam shares: copied into both buffers
+                // once, after that only the beams' own rows p0.. follow their parents.
+                if j == 1 {
+                    reorder_kv(&mut g, &kv1, cur, &beams.parent, lay.n, 0..p0)?;
+                    reorder_kv(&mut g, &kv1, next, &beams.parent, lay.n, 0..p0)?;
+                } else {
+                    reorder_kv(&mut g, cur, next, &beams.parent, lay.n, p0..p0 + j - 1)?;
+                    std::mem::swap(cur, next);
+                }
                 let xe = embed::gather(&mut g, &m.ln_latent_table, &beams.tok)?;
                 let hid = m.forward_rows(&mut g, p, cur, &xe, p0 + j - 1, 1)?;
                 m.latent_logits(&mut g, &hid)?
