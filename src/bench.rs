@@ -524,6 +524,12 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<
     let mut r = row(gpu, "policy step (MLMP 1)", ms, Some(mae_flops + gpt_flops(&m.cfg, p.layout.n_cond + 6, l)), "T5 cached per instruction; latent slots left out".into()).with(census(gpu, step)?);
     mm.compare(gpu, &mut r, mae_main)?;
     emit(r, &mut rows);
+    let mut policy = policy;
+    policy.opts.mlmp = 0;
+    let step0 = || policy.step_in(&mut Default::default(), &frame, instruction).map(drop);
+    let ms = time_fn(runs.min(3), step0)?;
+    emit(row(gpu, "policy step (MLMP 0: greedy latents, KV cache)", ms, None, "actions from the decoding rows".into()).with(census(gpu, step0)?), &mut rows);
+    drop(policy);
     let pre = mk(false, 3)?;
     let pp = pre.prepare(&frame, instruction, false)?;
     let decode = |kv: bool| -> Result<f64> {

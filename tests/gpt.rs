@@ -150,6 +150,13 @@ fn policy_case(model: &str, test_chunk: usize, binary: bool) {
             }
             assert_close("arm MLMP 0", &st.arm, &fixture_f32(&ex, "mlmp0.arm_action_preds").0, 1e-4);
             assert_close("gripper MLMP 0", &st.gripper, &fixture_f32(&ex, "mlmp0.gripper_action_preds").0, 1e-4);
+            // The KV-cache step reads the action rows decoding computed; the official flow
+            // (full recompute, then a full pass) must give the same ids and actions.
+            let mut full = Policy::new(MotoGpt::load(&gpu(), &converted(model)).unwrap(), PolicyOptions { chunk: Some(test_chunk), mlmp, binary_gripper: binary, kv_cache: false, ..Default::default() }).unwrap();
+            let sf = full.step(&fr, INSTR).unwrap();
+            assert_eq!(sf.latent_ids, st.latent_ids, "{model} MLMP 0 ids, KV cache vs full recompute");
+            assert_close("MLMP 0 arm, decoding rows vs full pass", &st.arm, &sf.arm, 1e-5);
+            assert_close("MLMP 0 gripper, decoding rows vs full pass", &st.gripper, &sf.gripper, 1e-5);
             let p0 = m.prepare(&fr, INSTR, true).unwrap();
             let o0 = generate::full_forward(&m, &p0, &[0; 16], true).unwrap();
             assert_eq!(o0.mask, ids_of(&ex, "mlmp0.stacked_attention_mask"), "{model} mask MLMP 0");

@@ -142,7 +142,29 @@ pub fn collect_steps(m: &MotoGpt, out: &Outputs, ids: ReadHandle, logits: &[Read
 /// Records greedy decoding of `steps` into `g`; `idt` holds the ids of earlier steps. Returns
 /// the full (t·per_latent) ids with `steps` filled, on the GPU, and the logits readbacks.
 pub fn greedy_steps_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, steps: std::ops::Range<usize>, kv_cache: bool) -> Result<(Tensor, Vec<ReadHandle>)> {
+    greedy_decode_in(m, g, p, idt, steps, kv_cache, false).map(|d| (d.ids, d.logits))
+}
+
+/// What [`greedy_decode_in`] recorded.
+pub struct Decoded {
+    /// (t·per_latent) ids with the decoded steps filled, on the GPU.
+    pub ids: Tensor,
+    /// Logits readbacks, one per decoded id.
+    pub logits: Vec<ReadHandle>,
+    /// With `actions`: the hidden states of every step's action queries, (t·chunk, h), in the
+    /// sequence the decoded ids make.
+    pub action_rows: Option<Tensor>,
+}
+
+/// [`greedy_steps_in`]; with `actions` (KV cache, every step decoded) it also keeps the action
+/// query rows that decoding computes on the way and adds the last step's, so a fine-tuned
+/// policy needs no second pass over the sequence: every row's keys and values are already in
+/// the cache, and no row attends to an action query, so these rows are those of a full pass.
+pub fn greedy_decode_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, steps: std::ops::Range<usize>, kv_cache: bool, actions: bool) -> Result<Decoded> {
     let lay = p.layout;
+    if actions && (!kv_cache || lay.chunk == 0 || m.ln_action_queries.is_none() || steps != (0..lay.steps)) {
+        return Err(Error::input("action rows from decoding need the KV cache, a fine-tuned model and every step decoded"));
+    }
     let nl = m.cfg.per_latent_motion_len;
     let hsz = m.cfg.hidden_size;
     if steps.end > lay.steps || lay.n_lat == 0 || idt.numel() != lay.steps * nl {
@@ -153,6 +175,7 @@ pub fn greedy_steps_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, s
     copy_box(g, idt, &out_ids, &CopyBox { n: [1, 1, 1, lay.steps * nl], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: 0 })?;
     let idt = &out_ids;
     let put_id = |g: &mut Graph, id: &Tensor, dst: &Tensor, at: usize| copy_box(g, id, dst, &CopyBox { n: [1, 1, 1, 1], src_strides: [0; 4], src_off: 0, dst_strides: [0; 4], dst_off: at });
+    let action_rows = if actions { Some(g.gpu.alloc(&[lay.steps * lay.chunk, hsz], DType::F32)?) } else { None };
     if kv_cache {
         let p0 = lay.pos(steps.start, 0) + 1;
         let x = m.assemble(g, p, &idt, 1, p0)?;
@@ -172,18 +195,27 @@ pub fn greedy_steps_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, s
                 }
                 last = Some(id);
             }
-            if s + 1 < steps.end {
-                // Rows pos(s, nl) ..= pos(s+1, 0): the last latent token, action queries, next query.
-                let r = lay.n_tok - nl + 1;
+            if s + 1 < steps.end || action_rows.is_some() {
+                // Rows pos(s, nl) ..= pos(s+1, 0): the last latent token, action queries, next
+                // query (none after the last step).
+                let next = s + 1 < steps.end;
+                let r = lay.n_tok - nl + next as usize;
                 let x = g.gpu.alloc(&[r, hsz], DType::F32)?;
                 let last = embed::gather(g, &m.ln_latent_table, last.as_ref().unwrap_or(&out_ids))?;
                 copy_box(g, &last, &x, &CopyBox { n: [1, 1, 1, hsz], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: 0 })?;
                 if let Some(aq) = &m.ln_action_queries {
                     copy_box(g, aq, &x, &CopyBox { n: [1, 1, lay.chunk, hsz], src_strides: [0, 0, hsz, 1], src_off: s * lay.chunk * hsz, dst_strides: [0, 0, hsz, 1], dst_off: hsz })?;
                 }
-                copy_box(g, &m.ln_latent_query, &x, &CopyBox { n: [1, 1, 1, hsz], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: (r - 1) * hsz })?;
+                if next {
+                    copy_box(g, &m.ln_latent_query, &x, &CopyBox { n: [1, 1, 1, hsz], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: (r - 1) * hsz })?;
+                }
                 let hid = m.forward_rows(g, p, &kv, &x, lay.pos(s, nl), r)?;
-                row = m.pick_rows(g, &hid, 1, r, r - 1, 1, 0, 1)?;
+                if let Some(a) = &action_rows {
+                    copy_box(g, &hid, a, &CopyBox { n: [1, 1, lay.chunk, hsz], src_strides: [0, 0, hsz, 1], src_off: hsz, dst_strides: [0, 0, hsz, 1], dst_off: s * lay.chunk * hsz })?;
+                }
+                if next {
+                    row = m.pick_rows(g, &hid, 1, r, r - 1, 1, 0, 1)?;
+                }
             }
         }
     } else {
@@ -200,7 +232,7 @@ pub fn greedy_steps_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, s
             }
         }
     }
-    Ok((out_ids, logits))
+    Ok(Decoded { ids: out_ids, logits, action_rows })
 }
 
 /// Reorders rows `rows` of the KV cache `src` into `dst` by the beams' parents: beam b gets

@@ -2,7 +2,7 @@
 //! observation gives `test_chunk_size` actions (arm deltas + gripper), optionally averaged by
 //! the uniform temporal ensemble.
 
-use super::generate::{collect_steps, full_forward_in, greedy_steps_in};
+use super::generate::{collect_steps, full_forward_in, greedy_decode_in, FullHandles, FullOut};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::models::moto_gpt::MotoGpt;
@@ -104,6 +104,12 @@ impl Ensemble {
     }
 }
 
+/// Where a step's action outputs come from: the action rows decoding computed, or a full pass.
+enum Actions {
+    Rows(crate::gpu::ReadHandle, crate::gpu::ReadHandle),
+    Full(FullHandles),
+}
+
 /// Per-episode state: the temporal-ensemble buffers and the episode's instruction.
 #[derive(Default)]
 pub struct Episode {
@@ -180,18 +186,28 @@ impl Policy {
         let mut gr = g.gpu.graph();
         let p = g.prepare_in(&mut gr, frame, instruction, keep, !keep)?;
         let mut out = StepOut::default();
-        let decoded = if keep { Some(greedy_steps_in(g, &mut gr, &p, &zeros, 0..t, self.opts.kv_cache)?) } else { None };
-        let ids = decoded.as_ref().map_or(&zeros, |(ids, _)| ids);
-        let fh = full_forward_in(g, &mut gr, &p, ids, false)?;
-        let hid = decoded.as_ref().map(|(ids, _)| gr.read(ids));
+        // With the KV cache, decoding computes every action query row on the way (see
+        // greedy_decode_in): the action head reads those, no second pass over the sequence.
+        let decoded = if keep { Some(greedy_decode_in(g, &mut gr, &p, &zeros, 0..t, self.opts.kv_cache, self.opts.kv_cache)?) } else { None };
+        let actions = match decoded.as_ref().and_then(|d| d.action_rows.as_ref()) {
+            Some(rows) => {
+                let (arm, grip) = g.action_head(&mut gr, rows)?;
+                Actions::Rows(gr.read(&arm), gr.read(&grip))
+            }
+            None => Actions::Full(full_forward_in(g, &mut gr, &p, decoded.as_ref().map_or(&zeros, |d| &d.ids), false)?),
+        };
+        let hid = decoded.as_ref().map(|d| gr.read(&d.ids));
         let res = gr.submit()?;
-        if let (Some(h), Some((_, logits))) = (hid, &decoded) {
-            for st in collect_steps(g, &res, h, logits, 0..t) {
+        if let (Some(h), Some(d)) = (hid, &decoded) {
+            for st in collect_steps(g, &res, h, &d.logits, 0..t) {
                 out.latent_ids.push(st.ids);
                 out.latent_logits.push(st.logits);
             }
         }
-        let f = fh.collect(&res);
+        let f = match actions {
+            Actions::Rows(arm, grip) => FullOut { arm: res.f32(arm), gripper: res.f32(grip), ..Default::default() },
+            Actions::Full(fh) => fh.collect(&res),
+        };
         let arm_dim = g.cfg.act_dim - 1;
         let k = self.chunk();
         let mut chunk: Vec<Vec<f32>> = (0..k)
