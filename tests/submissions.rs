@@ -1,7 +1,7 @@
 //! A forward is one submission: tokenizing a clip, decoding frames, a policy step (MLMP 1 and 0,
 //! latent decoding included), greedy decoding of both steps and a beam-search or sampling step
 //! each submit once.
-//! (Its own test binary: the submission counter is per device and tests run in parallel.)
+//! (Its own test binary: the submission counter is per device; the tests here take turns.)
 
 mod common;
 use common::*;
@@ -9,6 +9,9 @@ use moto::models::moto_gpt::MotoGpt;
 use moto::models::tokenizer::LatentMotionTokenizer;
 use moto::pipelines::generate::{self, Decoding};
 use moto::pipelines::policy::{Policy, PolicyOptions};
+
+/// The counters and the profiling switch are per device: one test at a time.
+static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn count(f: impl FnOnce()) -> u64 {
     let g = gpu();
@@ -19,6 +22,7 @@ fn count(f: impl FnOnce()) -> u64 {
 
 #[test]
 fn forwards_are_single_submissions() {
+    let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
     let gpu = gpu();
     let tok = LatentMotionTokenizer::load(&gpu, &converted("latent_motion_tokenizer")).unwrap();
     let s = tok.image_size();
@@ -43,4 +47,34 @@ fn forwards_are_single_submissions() {
             assert_eq!(count(|| drop(generate::decode_step(&gpt, &p, &[0; 16], 0, &d, kv).unwrap())), 1, "{d:?}, kv {kv}");
         }
     }
+}
+
+#[test]
+fn census_counts_dispatches_and_profiles_submissions_made_inside_a_pipeline() {
+    // What `moto bench` reports per stage: dispatches over one call, and kernel times of every
+    // submission the call makes while `Gpu::profiled` is on, with unchanged outputs.
+    let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    let gpu = gpu();
+    let gpt = MotoGpt::load(&gpu, &converted("moto_gpt_pretrained")).unwrap();
+    let frame = rand_vec(3 * gpt.image_size() * gpt.image_size(), 5);
+    let p = gpt.prepare(&frame, "pick up the red block", false).unwrap();
+    let mut g = gpu.graph();
+    let idt = gpt.upload_ids(&[0; 16]).unwrap();
+    generate::greedy_steps_in(&gpt, &mut g, &p, &idt, 0..2, true).unwrap();
+    let recorded = g.dispatch_count() as u64;
+    drop(g);
+    let plain = generate::greedy_steps(&gpt, &p, &[0; 16], 0..2, true).unwrap();
+    let before = gpu.dispatched();
+    let (profiled, times) = gpu.profiled(|| generate::greedy_steps(&gpt, &p, &[0; 16], 0..2, true)).unwrap();
+    assert_eq!(gpu.dispatched() - before, recorded, "dispatches of one greedy decode");
+    assert_eq!(times.len() as u64, recorded, "one kernel time per dispatch");
+    assert!(times.iter().all(|t| t.ms >= 0.0 && t.ms.is_finite()));
+    assert!(times.iter().any(|t| t.label.starts_with("matmul")));
+    for (a, b) in plain.iter().zip(&profiled) {
+        assert_eq!(a.ids, b.ids);
+        assert_eq!(a.logits, b.logits);
+    }
+    // Profiling is off again afterwards: a plain call records no times anywhere.
+    let (_, none) = gpu.profiled(|| Ok(())).unwrap();
+    assert!(none.is_empty());
 }

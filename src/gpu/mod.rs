@@ -201,7 +201,8 @@ impl Gpu {
     }
 
     /// Runs `f` with every graph submission profiled (timestamp queries, one pass per dispatch)
-    /// and returns its result with the kernel times of all its submissions.
+    /// and returns its result with the kernel times of all its submissions. The switch is per
+    /// device: submissions from other threads meanwhile are profiled (and counted) too.
     pub fn profiled<R>(&self, f: impl FnOnce() -> Result<R>) -> Result<(R, Vec<KernelTime>)> {
         *self.profile.lock().unwrap_or_else(|p| p.into_inner()) = Some(Vec::new());
         let r = f();
