@@ -1,6 +1,6 @@
 //! Fused multi-head attention (see shaders/attention.wgsl) and the T5 relative-position buckets.
 
-use super::{groups, params, u32_of};
+use super::{generated, groups, params, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 
@@ -81,13 +81,6 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, wg: u32) -> String {
         .replace("//@STORE", &store)
 }
 
-fn leaked_sg(sg: u32, d4: u32, qpl: u32, wg: u32) -> &'static str {
-    use std::collections::HashMap;
-    use std::sync::{Mutex, OnceLock};
-    static CACHE: OnceLock<Mutex<HashMap<(u32, u32, u32, u32), &'static str>>> = OnceLock::new();
-    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    *m.entry((sg, d4, qpl, wg)).or_insert_with(|| Box::leak(source_sg(sg, d4, qpl, wg).into_boxed_str()))
-}
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 
 /// Source with the private head-dim arrays sized `maxd`.
@@ -98,15 +91,6 @@ pub fn source(maxd: u32) -> String {
 /// Source of the vec4 kernel for head dim 4·d4.
 pub fn source4(d4: u32) -> String {
     format!("{ATTN_COMMON}\n{}", SOURCE4.replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;")))
-}
-
-/// Generated sources, one per (vec4?, size), kept for the program's life like embedded ones.
-fn leaked(vec4: bool, n: u32) -> &'static str {
-    use std::collections::HashMap;
-    use std::sync::{Mutex, OnceLock};
-    static CACHE: OnceLock<Mutex<HashMap<(bool, u32), &'static str>>> = OnceLock::new();
-    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    *m.entry((vec4, n)).or_insert_with(|| Box::leak(if vec4 { source4(n) } else { source(n) }.into_boxed_str()))
 }
 
 /// Rows of Q, K, V or O inside a tensor: element `off` (relative to the tensor's own offset),
@@ -337,12 +321,12 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             // A few queries (decoding: one per sequence) get a workgroup of one subgroup, not 64
             // lanes that would mostly walk the keys for nothing.
             let wg = if a.nq <= (sg * qpl) as usize && sg < 64 { sg } else { 64 };
-            let kd = KernelDesc { name: "attention_sg", source: leaked_sg(sg, (d / 4) as u32, qpl, wg), entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "attention_sg", source: generated(format!("attention_sg/{sg}/{d}/{qpl}/{wg}"), || source_sg(sg, (d / 4) as u32, qpl, wg)), entry: "main", bindings: BINDINGS };
             return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, (wg * qpl) as usize), a.heads as u32, a.batch as u32]);
         }
-        AttnKernel::Vec4 if vec_ok => KernelDesc { name: "attention4", source: leaked(true, (d / 4) as u32), entry: "main", bindings: BINDINGS },
+        AttnKernel::Vec4 if vec_ok => KernelDesc { name: "attention4", source: generated(format!("attention4/{d}"), || source4((d / 4) as u32)), entry: "main", bindings: BINDINGS },
         AttnKernel::Vec4 => return Err(Error::shape("vec4 attention needs a head dim that is a multiple of 4 and aligned rows")),
-        _ => KernelDesc { name: "attention", source: leaked(false, maxd), entry: "main", bindings: BINDINGS },
+        _ => KernelDesc { name: "attention", source: generated(format!("attention/{maxd}"), || source(maxd)), entry: "main", bindings: BINDINGS },
     };
     g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, 64), a.heads as u32, a.batch as u32])
 }

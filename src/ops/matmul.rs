@@ -2,7 +2,7 @@
 //! (Kp, Np) row-major f32 (K, N rounded up to 4, zero padded), from either the PyTorch Linear
 //! layout (N, K) or the HF Conv1D layout (K, N), so one kernel serves both.
 
-use super::{groups, params, u32_of, COMMON};
+use super::{generated, groups, params, u32_of, COMMON};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 
@@ -323,37 +323,27 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                 // One workgroup covers 2·wg vec4 columns: 128 where two groups pay off, else 64
                 // (N = 768 would pad by a third), never less than one subgroup.
                 let wg = (if two { 64 } else { 32 }).max(sg);
-                let kd = KernelDesc { name: "matmul_sg_h8", source: leaked(format!("h8/{sg}/{rpl}/{wg}"), || subgroup_h8_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS };
+                let kd = KernelDesc { name: "matmul_sg_h8", source: generated(format!("h8/{sg}/{rpl}/{wg}"), || subgroup_h8_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS };
                 return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
             }
             if two {
-                let kd = KernelDesc { name: "matmul_sg2", source: leaked(format!("sg2/{sg}/{rpl}/{}", a.w.f16), || subgroup2_source(sg, rpl, a.w.f16)), entry: "main", bindings: BINDINGS };
+                let kd = KernelDesc { name: "matmul_sg2", source: generated(format!("sg2/{sg}/{rpl}/{}", a.w.f16), || subgroup2_source(sg, rpl, a.w.f16)), entry: "main", bindings: BINDINGS };
                 return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 128), groups(a.m, tm), a.batch as u32]);
             }
-            let kd = KernelDesc { name: "matmul_sg", source: leaked(format!("sg/{sg}/{rpl}/{}", a.w.f16), || subgroup_source(sg, rpl, a.w.f16)), entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "matmul_sg", source: generated(format!("sg/{sg}/{rpl}/{}", a.w.f16), || subgroup_source(sg, rpl, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm), a.batch as u32])
         }
         Variant::Portable(tm) => {
             if ![1, 2, 4, 8].contains(&tm) {
                 return Err(Error::shape(format!("portable matmul row tile must be 1, 2, 4 or 8, got {tm}")));
             }
-            let kd = KernelDesc { name: "matmul", source: leaked(format!("portable/{tm}/{}", a.w.f16), || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "matmul", source: generated(format!("portable/{tm}/{}", a.w.f16), || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32])
         }
         Variant::Auto => unreachable!("resolved above"),
     }
 }
 
-
-/// Generated sources live for the whole program (one per variant, subgroup size and row tile),
-/// so the pipeline cache can hold `&'static str` like every other kernel.
-fn leaked(key: String, make: impl FnOnce() -> String) -> &'static str {
-    use std::collections::HashMap;
-    use std::sync::{Mutex, OnceLock};
-    static CACHE: OnceLock<Mutex<HashMap<String, &'static str>>> = OnceLock::new();
-    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    m.entry(key).or_insert_with(|| Box::leak(make().into_boxed_str()))
-}
 
 /// Y (.., N) = act(X (.., K)·W + b) + R, X contiguous; returns a new pooled tensor.
 pub fn matmul(g: &mut Graph, x: &Tensor, w: &PackedWeight, epi: Epilogue) -> Result<Tensor> {

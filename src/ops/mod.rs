@@ -19,6 +19,17 @@ pub use matmul::{matmul, Act, Epilogue, PackedWeight, WeightLayout};
 /// Shared WGSL helpers (erf, activations) prepended to kernels that use them.
 pub(crate) const COMMON: &str = include_str!("../../shaders/common.wgsl");
 
+/// A generated kernel source (one per kernel variant, subgroup size, tile, ...), built once and
+/// kept for the whole program, so the pipeline cache can hold `&'static str` like every
+/// embedded kernel. `key` names the variant.
+pub(crate) fn generated(key: String, make: impl FnOnce() -> String) -> &'static str {
+    use std::collections::HashMap;
+    use std::sync::{Mutex, OnceLock};
+    static CACHE: OnceLock<Mutex<HashMap<String, &'static str>>> = OnceLock::new();
+    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+    m.entry(key).or_insert_with(|| Box::leak(make().into_boxed_str()))
+}
+
 /// Every shader source with the helpers it needs, for validation (tests/shaders.rs) and docs.
 pub fn all_shader_sources() -> Vec<(&'static str, String)> {
     vec![
