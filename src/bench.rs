@@ -56,6 +56,11 @@ impl Row {
     pub fn on(gpu: &Gpu, kernel: &str) -> Row {
         Row { kernel: kernel.into(), adapter: gpu.adapter_name(), ..Default::default() }
     }
+
+    /// Adds what a [`census`] of the stage found.
+    fn with(self, c: Census) -> Row {
+        Row { dispatches: Some(c.dispatches), submissions: Some(c.submissions), matmul_share: c.matmul_share, ..self }
+    }
 }
 
 /// Peak resident set size of this process in MiB (Linux), if known.
@@ -415,13 +420,6 @@ pub fn time_fn(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     }
     v.sort_by(|a, b| a.total_cmp(b));
     Ok(v[v.len() / 2])
-}
-
-impl Row {
-    /// Adds what a [`census`] of the stage found.
-    fn with(self, c: Census) -> Row {
-        Row { dispatches: Some(c.dispatches), submissions: Some(c.submissions), matmul_share: c.matmul_share, ..self }
-    }
 }
 
 fn row(gpu: &Gpu, stage: &str, ms: f64, flops: Option<f64>, note: String) -> Row {
