@@ -31,14 +31,17 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, wg: u32) -> String {
             )
         })
         .collect();
+    // For every chunk c of a K or V row: broadcast it from its lane once, then update each query.
+    let per_chunk = |regs: &str, update: &dyn Fn(u32, u32) -> String| -> String {
+        (0..d4)
+            .map(|c| {
+                let each: String = (0..qpl).map(|t| update(t, c)).collect();
+                format!("{{ let ch = subgroupBroadcast({regs}{}, {}u); {each}}}\n        ", c / sg, c % sg)
+            })
+            .collect()
+    };
     let mut dot: String = ts.clone().map(|t| format!("var sv{t} = vec4<f32>(0.0);\n        ")).collect();
-    for c in 0..d4 {
-        dot.push_str(&format!("{{ let kc = subgroupBroadcast(kr{}, {}u); ", c / sg, c % sg));
-        for t in ts.clone() {
-            dot.push_str(&format!("sv{t} = fma(q{t}[{c}], kc, sv{t}); "));
-        }
-        dot.push_str("}\n        ");
-    }
+    dot.push_str(&per_chunk("kr", &|t, c| format!("sv{t} = fma(q{t}[{c}], ch, sv{t}); ")));
     let softmax: String = ts
         .clone()
         .map(|t| {
@@ -50,14 +53,7 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, wg: u32) -> String {
             )
         })
         .collect();
-    let mut acc = String::new();
-    for c in 0..d4 {
-        acc.push_str(&format!("{{ let vc = subgroupBroadcast(vr{}, {}u); ", c / sg, c % sg));
-        for t in ts.clone() {
-            acc.push_str(&format!("acc{t}[{c}] = fma(vec4<f32>(e{t}), vc, acc{t}[{c}] * corr{t}); "));
-        }
-        acc.push_str("}\n        ");
-    }
+    let acc = per_chunk("vr", &|t, c| format!("acc{t}[{c}] = fma(vec4<f32>(e{t}), ch, acc{t}[{c}] * corr{t}); "));
     let store: String = ts
         .map(|t| {
             format!(
