@@ -1,9 +1,11 @@
 // Portable matmul (no subgroups): Y (M,N) = act(X (M,K) · B (K,N) + bias) + R, batched.
 // B is packed at load as (Kp, Np) row-major vec4 rows, Kp/Np = K/N rounded up to 4, zero padded,
 // so PyTorch Linear (N,K) and HF Conv1D (K,N) weights share one kernel. Each invocation owns
-// TM rows x 4 columns: TM vec4 loads of X and 4 of B feed 16·TM FMAs.
+// TM rows x 4 columns: TM vec4 loads of X and 4 of B feed 16·TM FMAs. The host unrolls the row
+// loop at @FMA and @STORE (constant indices keep `acc` out of indexed memory; lavapipe ran the
+// rolled loop 1.2–1.35x slower at 5 rows).
 
-const TM: u32 = 8u; // rows per invocation (the host substitutes 1, 2, 4 or 8)
+const TM: u32 = 8u; // rows per invocation (the host substitutes 1 to 8)
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wg: vec3<u32>) {
@@ -21,12 +23,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wg
         let b1 = load_b(bo + p.np4);
         let b2 = load_b(bo + 2u * p.np4);
         let b3 = load_b(bo + 3u * p.np4);
-        for (var r = 0u; r < TM; r++) {
-            let a = load_x(xb, row0 + r, k4);
-            acc[r] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[r]))));
-        }
+        //@FMA
     }
-    for (var r = 0u; r < TM; r++) {
-        store(batch, row0 + r, col4, acc[r]);
-    }
+    //@STORE
 }

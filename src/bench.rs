@@ -196,7 +196,7 @@ pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
     const SRC: &str = include_str!("../shaders/peak.wgsl");
     const K: KernelDesc = KernelDesc { name: "peak", source: SRC, entry: "main", bindings: &[BindKind::ReadWrite] };
     let threads = 64 * 256;
-    let iters = 4096u32;
+    let iters = 1024u32; // × DEPTH 8 FMAs per chain and trip
     let out = gpu.alloc(&[threads * 4], DType::F32)?;
     let p = crate::ops::params(&[iters]);
     // Best of several runs: the ceiling is what the adapter can do on a quiet moment.
@@ -204,11 +204,11 @@ pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
     for _ in 0..5 {
         best = best.min(time_graph(gpu, 1, 1, |g| g.dispatch(&K, &[], &[], &[Binding::T(&out)], &p, [256, 1, 1]))?);
     }
-    Ok(2.0 * 4.0 * 8.0 * iters as f64 * threads as f64 / (best * 1e6))
+    Ok(2.0 * 4.0 * 8.0 * 8.0 * iters as f64 * threads as f64 / (best * 1e6))
 }
 
 pub const MATMUL_SHAPES: &[(usize, usize, usize)] =
-    &[(197, 1024, 1024), (197, 1024, 4096), (197, 4096, 1024), (403, 768, 768), (233, 768, 3072), (1, 768, 768), (2048, 2048, 2048)];
+    &[(197, 1024, 1024), (197, 1024, 4096), (197, 4096, 1024), (403, 768, 768), (233, 768, 3072), (1, 768, 768), (5, 768, 3072), (2048, 2048, 2048)];
 
 fn matmul_row(gpu: &Arc<Gpu>, m: usize, k: usize, n: usize, peak: f64, runs: usize, f16: bool) -> Result<Row> {
     let x = gpu.upload_f32("x", &random_vec(m * k, 1), &[m, k])?;
@@ -284,7 +284,7 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
         on_row(&r);
         rows.push(r);
     }
-    for &(m, k, n) in &[(197, 1024, 1024), (2048, 2048, 2048)] {
+    for &(m, k, n) in &[(197, 1024, 1024), (5, 768, 3072), (2048, 2048, 2048)] {
         if quick && m == 2048 {
             continue;
         }

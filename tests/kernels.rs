@@ -12,7 +12,7 @@ use moto::Error;
 const ACTS: [Act; 5] = [Act::None, Act::Gelu, Act::GeluTanh, Act::Relu, Act::Tanh];
 
 fn variants() -> Vec<Variant> {
-    let mut v = vec![Variant::Portable(1), Variant::Portable(2), Variant::Portable(4), Variant::Portable(8)];
+    let mut v = vec![Variant::Portable(1), Variant::Portable(2), Variant::Portable(5), Variant::Portable(8)];
     if gpu().caps.subgroup.is_some() {
         v.push(Variant::Subgroup);
         v.push(Variant::Subgroup2);

@@ -116,7 +116,7 @@ impl PackedWeight {
 pub enum Variant {
     /// Subgroup kernel when the adapter has a fixed subgroup size and M is not tiny.
     Auto,
-    /// Portable kernel with TM rows per invocation (1, 2, 4 or 8).
+    /// Portable kernel with TM rows per invocation (1 to 8).
     Portable(u32),
     /// Subgroup kernel, column groups per lane chosen by shape.
     Subgroup,
@@ -124,8 +124,13 @@ pub enum Variant {
     Subgroup2,
 }
 
+/// Source of the portable kernel with `tm` rows per invocation, its row loop unrolled.
 pub fn portable_source(tm: u32, f16: bool) -> String {
-    let s = format!("{MATMUL_COMMON}\n{}", PORTABLE.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;")));
+    let fma: String = (0..tm)
+        .map(|r| format!("{{ let a = load_x(xb, row0 + {r}u, k4); acc[{r}] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[{r}])))); }}\n        "))
+        .collect();
+    let store: String = (0..tm).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]);\n    ")).collect();
+    let s = format!("{MATMUL_COMMON}\n{}", PORTABLE.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;")).replace("//@FMA", &fma).replace("//@STORE", &store));
     format!("{COMMON}\n{}", if f16 { f16_variant(&s) } else { s })
 }
 
@@ -160,23 +165,7 @@ pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
 /// Source of the subgroup kernel for subgroup size `sg` and `rpl` rows loaded per lane
 /// (row tile TM = sg·rpl).
 pub fn subgroup_source(sg: u32, rpl: u32, f16: bool) -> String {
-    let load: String = (0..rpl).map(|i| format!("let a{i} = load_x(xb, my_row + {i}u, k4);\n        ")).collect();
-    let mut fma = String::new();
-    for j in 0..sg {
-        for i in 0..rpl {
-            let r = j * rpl + i;
-            fma.push_str(&format!(
-                "{{ let a = subgroupBroadcast(a{i}, {j}u); acc[{r}] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[{r}])))); }}\n        "
-            ));
-        }
-    }
-    let store: String = (0..sg * rpl).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]);\n    ")).collect();
-    let src = format!("{MATMUL_COMMON}\n{SUBGROUP}")
-        .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
-        .replace("const RPL: u32 = 4u;", &format!("const RPL: u32 = {rpl}u;"))
-        .replace("//@LOAD", &load)
-        .replace("//@FMA", &fma)
-        .replace("//@STORE", &store);
+    let src = fill_generated(&format!("{MATMUL_COMMON}\n{SUBGROUP}"), sg, rpl, 1);
     format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
 }
 
@@ -188,25 +177,36 @@ pub fn two_column_groups(np4: usize) -> bool {
     padded(128) as f64 * 0.82 < padded(64) as f64
 }
 
-/// Unrolled load, FMA and store bodies shared by the two-column-group kernels (matmul_sg2.wgsl,
-/// matmul_sg_h8.wgsl): `acc` holds columns `col4`, `acc2` columns `col4b`.
-fn two_group_bodies(sg: u32, rpl: u32) -> (String, String, String) {
+/// Accumulator, B value and output column names of column group g in the subgroup kernels.
+const ACC: [&str; 2] = ["acc", "acc2"];
+const BVAL: [&str; 2] = ["b", "e"];
+const COL: [&str; 2] = ["col4", "col4b"];
+
+/// Unrolled load, FMA and store bodies of the subgroup kernels with `groups` column groups per
+/// lane (matmul_sg 1, matmul_sg2 and matmul_sg_h8 2): lane j's X rows reach
+/// every lane by subgroupBroadcast and feed each group's 4-FMA chain.
+fn group_bodies(sg: u32, rpl: u32, groups: usize) -> (String, String, String) {
     let load: String = (0..rpl).map(|i| format!("let a{i} = load_x(xb, my_row + {i}u, k4);\n        ")).collect();
     let mut fma = String::new();
     for j in 0..sg {
         for i in 0..rpl {
             let r = j * rpl + i;
-            fma.push_str(&format!(
-                "{{ let a = subgroupBroadcast(a{i}, {j}u); acc[{r}] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[{r}])))); acc2[{r}] = fma(vec4<f32>(a.x), e0, fma(vec4<f32>(a.y), e1, fma(vec4<f32>(a.z), e2, fma(vec4<f32>(a.w), e3, acc2[{r}])))); }}\n        "
-            ));
+            fma.push_str(&format!("{{ let a = subgroupBroadcast(a{i}, {j}u);"));
+            for g in 0..groups {
+                let (acc, b) = (ACC[g], BVAL[g]);
+                fma.push_str(&format!(" {acc}[{r}] = fma(vec4<f32>(a.x), {b}0, fma(vec4<f32>(a.y), {b}1, fma(vec4<f32>(a.z), {b}2, fma(vec4<f32>(a.w), {b}3, {acc}[{r}]))));"));
+            }
+            fma.push_str(" }\n        ");
         }
     }
-    let store: String = (0..sg * rpl).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]); store(batch, row0 + {r}u, col4b, acc2[{r}]);\n    ")).collect();
+    let store: String = (0..sg * rpl)
+        .map(|r| (0..groups).map(|g| format!("store(batch, row0 + {r}u, {}, {}[{r}]); ", COL[g], ACC[g])).collect::<String>() + "\n    ")
+        .collect();
     (load, fma, store)
 }
 
-fn fill_generated(src: &str, sg: u32, rpl: u32) -> String {
-    let (load, fma, store) = two_group_bodies(sg, rpl);
+fn fill_generated(src: &str, sg: u32, rpl: u32, groups: usize) -> String {
+    let (load, fma, store) = group_bodies(sg, rpl, groups);
     src.replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
         .replace("const RPL: u32 = 4u;", &format!("const RPL: u32 = {rpl}u;"))
         .replace("//@LOAD", &load)
@@ -216,7 +216,7 @@ fn fill_generated(src: &str, sg: u32, rpl: u32) -> String {
 
 /// Source of the two-column-group subgroup kernel (matmul_sg2.wgsl).
 pub fn subgroup2_source(sg: u32, rpl: u32, f16: bool) -> String {
-    let src = fill_generated(&format!("{MATMUL_COMMON}\n{SUBGROUP2}"), sg, rpl);
+    let src = fill_generated(&format!("{MATMUL_COMMON}\n{SUBGROUP2}"), sg, rpl, 2);
     format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
 }
 
@@ -226,7 +226,7 @@ pub fn subgroup_h8_source(sg: u32, rpl: u32, wg: u32) -> String {
     let common = MATMUL_COMMON
         .replace("var<storage, read> b: array<vec4<f32>>; // B_DECL", "var<storage, read> b: array<vec4<u32>>; // B_DECL")
         .replace("return b[i]; // B_LOAD", "return vec4<f32>(f32(i)); // B_LOAD: unused, the kernel loads B itself");
-    let src = fill_generated(&format!("{common}\n{SUBGROUP_H8}"), sg, rpl).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+    let src = fill_generated(&format!("{common}\n{SUBGROUP_H8}"), sg, rpl, 2).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
     format!("{COMMON}\n{src}")
 }
 
@@ -269,12 +269,9 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     let variant = match a.variant {
         Variant::Auto => match sg {
             Some(_) if a.m > 8 => Variant::Subgroup,
-            _ => Variant::Portable(match a.m {
-                0..=1 => 1,
-                2 => 2,
-                3..=4 => 4,
-                _ => 8,
-            }),
+            // One row tile of exactly M rows: every padded row costs its X loads and FMAs
+            // (M = 5 beams: TM 5 ran 1.25–1.4x faster than TM 8 on lavapipe).
+            _ => Variant::Portable(a.m.clamp(1, 8) as u32),
         },
         v => v,
     };
@@ -334,8 +331,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm), a.batch as u32])
         }
         Variant::Portable(tm) => {
-            if ![1, 2, 4, 8].contains(&tm) {
-                return Err(Error::shape(format!("portable matmul row tile must be 1, 2, 4 or 8, got {tm}")));
+            if !(1..=8).contains(&tm) {
+                return Err(Error::shape(format!("portable matmul row tile must be 1 to 8, got {tm}")));
             }
             let kd = KernelDesc { name: "matmul", source: generated(format!("portable/{tm}/{}", a.w.f16), || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32])
