@@ -147,11 +147,11 @@ pub fn max_tile_rows(device: wgpu::DeviceType) -> u32 {
 /// Rows loaded per lane (row tile TM = sg·rpl) of the subgroup kernel for M rows: a larger
 /// tile amortises the B loads over more rows (cost per row ≈ 1 + 8/TM, fitted on lavapipe:
 /// TM 64 runs about 1.13x faster per row than TM 32), padding M up to a multiple of TM wastes
-/// rows. M = 197 → TM 40 (200 rows) instead of 32 (224) or 64 (256).
+/// rows. M = 197 → TM 40 (200 rows) instead of 32 (224) or 64 (256); M = 16 (T5 tokens) → TM 16
+/// (at 9–16 rows 1.2–1.8x faster than a 32-row tile).
 pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
-    let lo = (32 / sg).max(1);
-    let hi = (max_rows / sg).max(lo);
-    (lo..=hi)
+    let hi = (max_rows / sg).max(1);
+    (1..=hi)
         .min_by(|&a, &b| {
             let cost = |r: u32| {
                 let tm = (sg * r) as f64;
@@ -159,7 +159,7 @@ pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
             };
             cost(a).total_cmp(&cost(b)).then(b.cmp(&a))
         })
-        .unwrap_or(lo)
+        .unwrap_or(1)
 }
 
 /// Source of the subgroup kernel for subgroup size `sg` and `rpl` rows loaded per lane
@@ -377,6 +377,8 @@ mod tests {
         assert_eq!(rows_per_lane(197, 8, cpu), 5); // 40-row tiles: 200 rows instead of 224 / 256
         assert_eq!(rows_per_lane(2048, 8, cpu), 8);
         assert_eq!(rows_per_lane(56, 8, cpu), 7);
+        assert_eq!(rows_per_lane(16, 8, cpu), 2);
+        assert_eq!(rows_per_lane(9, 8, cpu), 2);
         assert_eq!(rows_per_lane(197, 32, max_tile_rows(wgpu::DeviceType::DiscreteGpu)), 1);
         assert_eq!(rows_per_lane(197, 64, cpu), 1);
     }
