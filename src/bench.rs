@@ -49,6 +49,9 @@ pub struct Row {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub rss_mib: Option<f64>,
     pub adapter: String,
+    /// Per-kernel GPU-time table of the profiled run (with MOTO_PROFILE=1), printed under the row.
+    #[serde(skip)]
+    pub profile: Option<String>,
 }
 
 impl Row {
@@ -59,7 +62,7 @@ impl Row {
 
     /// Adds what a [`census`] of the stage found.
     fn with(self, c: Census) -> Row {
-        Row { dispatches: Some(c.dispatches), submissions: Some(c.submissions), matmul_share: c.matmul_share, ..self }
+        Row { dispatches: Some(c.dispatches), submissions: Some(c.submissions), matmul_share: c.matmul_share, profile: c.profile, ..self }
     }
 }
 
@@ -93,21 +96,19 @@ pub fn profile_table(times: &[crate::gpu::KernelTime]) -> String {
     s
 }
 
-/// Share of GPU time in matmul kernels among profiled kernel `times` (the per-kernel table is
-/// printed with MOTO_PROFILE=1).
-fn share_of(times: &[crate::gpu::KernelTime]) -> Option<f64> {
-    if std::env::var("MOTO_PROFILE").is_ok_and(|v| v == "1") {
-        eprint!("{}", profile_table(times));
-    }
+/// Share of GPU time in matmul kernels among profiled kernel `times`, and their per-kernel table
+/// when MOTO_PROFILE=1.
+fn share_of(times: &[crate::gpu::KernelTime]) -> (Option<f64>, Option<String>) {
+    let table = std::env::var("MOTO_PROFILE").is_ok_and(|v| v == "1").then(|| profile_table(times));
     let total: f64 = times.iter().map(|t| t.ms).sum();
     let mm: f64 = times.iter().filter(|t| t.label.starts_with("matmul")).map(|t| t.ms).sum();
-    (total > 0.0).then(|| mm / total)
+    ((total > 0.0).then(|| mm / total), table)
 }
 
-/// Share of GPU time in matmul kernels for one profiled run of `body`.
-fn matmul_share(gpu: &Arc<Gpu>, body: &mut impl FnMut(&mut Graph) -> Result<()>) -> Result<Option<f64>> {
+/// [`share_of`] for one profiled run of `body`.
+fn matmul_share(gpu: &Arc<Gpu>, body: &mut impl FnMut(&mut Graph) -> Result<()>) -> Result<(Option<f64>, Option<String>)> {
     if !gpu.caps.timestamp {
-        return Ok(None);
+        return Ok((None, None));
     }
     let mut g = gpu.graph();
     body(&mut g)?;
@@ -117,19 +118,20 @@ fn matmul_share(gpu: &Arc<Gpu>, body: &mut impl FnMut(&mut Graph) -> Result<()>)
 
 /// What one call of `f` (a forward that submits its own graphs) costs in dispatches and
 /// submissions, and the share of its GPU time in matmul (one more, profiled call).
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub struct Census {
     pub dispatches: usize,
     pub submissions: u64,
     pub matmul_share: Option<f64>,
+    pub profile: Option<String>,
 }
 
 pub fn census(gpu: &Gpu, mut f: impl FnMut() -> Result<()>) -> Result<Census> {
     let (d0, s0) = (gpu.dispatched(), gpu.submissions());
     f()?;
     let (dispatches, submissions) = ((gpu.dispatched() - d0) as usize, gpu.submissions() - s0);
-    let matmul_share = if gpu.caps.timestamp { share_of(&gpu.profiled(f)?.1) } else { None };
-    Ok(Census { dispatches, submissions, matmul_share })
+    let (matmul_share, profile) = if gpu.caps.timestamp { share_of(&gpu.profiled(f)?.1) } else { (None, None) };
+    Ok(Census { dispatches, submissions, matmul_share, profile })
 }
 
 /// Engine matmul GFLOP/s at (M, K, N) with random f32 weights, measured once per shape and run.
@@ -327,7 +329,11 @@ pub fn format_row(r: &Row) -> String {
     if let (Some(g), Some(h)) = (r.gpu_mib, r.rss_mib) {
         extra.push_str(&format!(" gpu {g:.0} MiB, rss {h:.0} MiB"));
     }
-    format!("{:<34} {:<20} {:>10.1} ms {rate} {extra}", r.kernel, what, r.ms)
+    let line = format!("{:<34} {:<20} {:>10.1} ms {rate} {extra}", r.kernel, what, r.ms);
+    match &r.profile {
+        Some(t) => format!("{line}\n{}", t.trim_end()),
+        None => line,
+    }
 }
 
 /// FLOPs of a ViT stack over `b` sequences of `n` tokens (matmuls + QKᵀ + PV).
@@ -344,7 +350,7 @@ pub fn stage_row(gpu: &Arc<Gpu>, stage: &str, flops: f64, runs: usize, mut body:
     let dispatches = g.dispatch_count();
     drop(g);
     let ms = time_graph(gpu, runs, 1, &mut body)?;
-    let share = matmul_share(gpu, &mut body)?;
+    let (share, profile) = matmul_share(gpu, &mut body)?;
     Ok(Row {
         kernel: stage.into(),
         ms,
@@ -352,6 +358,7 @@ pub fn stage_row(gpu: &Arc<Gpu>, stage: &str, flops: f64, runs: usize, mut body:
         dispatches: Some(dispatches),
         submissions: Some(1),
         matmul_share: share,
+        profile,
         gpu_mib: Some(gpu_mib(gpu)),
         rss_mib: peak_rss_mib(),
         ..Row::on(gpu, "")
