@@ -198,7 +198,7 @@ pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
     const SRC: &str = include_str!("../shaders/peak.wgsl");
     const K: KernelDesc = KernelDesc { name: "peak", source: SRC, entry: "main", bindings: &[BindKind::ReadWrite] };
     let threads = 64 * 256;
-    let iters = 1024u32; // × DEPTH 8 FMAs per chain and trip
+    let iters = 1024u32; // loop trips; each makes 8 FMAs on each of 8 vec4 chains
     let out = gpu.alloc(&[threads * 4], DType::F32)?;
     let p = crate::ops::params(&[iters]);
     // Best of several runs: the ceiling is what the adapter can do on a quiet moment.
@@ -206,7 +206,7 @@ pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
     for _ in 0..5 {
         best = best.min(time_graph(gpu, 1, 1, |g| g.dispatch(&K, &[], &[], &[Binding::T(&out)], &p, [256, 1, 1]))?);
     }
-    Ok(2.0 * 4.0 * 8.0 * 8.0 * iters as f64 * threads as f64 / (best * 1e6))
+    Ok(2.0 * 4.0 * 8.0 * 8.0 * iters as f64 * threads as f64 / (best * 1e6)) // 2 FLOPs · vec4 · 8 chains · 8 FMAs
 }
 
 pub const MATMUL_SHAPES: &[(usize, usize, usize)] =
