@@ -283,34 +283,40 @@ fn t5_bias_case(d: usize) {
 #[test]
 fn embedding_gather_and_id_range_check() {
     let gpu = gpu();
-    let (vocab, d) = (37, 21);
-    let table = rand_vec(vocab * d, 31);
-    let ids: Vec<u32> = vec![0, 36, 5, 5, 17];
-    embed::check_ids(&ids, vocab, "ids").unwrap();
-    let tt = gpu.upload_f32("t", &table, &[vocab, d]).unwrap();
-    let it = gpu.upload_u32("ids", &ids, &[ids.len()]).unwrap();
-    let mut g = gpu.graph();
-    let y = embed::gather(&mut g, &tt, &it).unwrap();
-    let h = g.read(&y);
-    let got = g.submit().unwrap().f32(h);
-    let want: Vec<f32> = ids.iter().flat_map(|&i| table[i as usize * d..(i as usize + 1) * d].to_vec()).collect();
-    assert_eq!(got, want);
-    let err = embed::check_ids(&[1, 37], vocab, "latent ids").unwrap_err();
-    assert!(matches!(err, Error::Input(_)) && err.to_string().contains("37"), "{err}");
-    // A window of columns 4..13: those follow the ids, the rest of `out` keeps its values.
-    let base = rand_vec(ids.len() * d, 32);
-    let out = gpu.upload_f32("out", &base, &[ids.len(), d]).unwrap();
-    let mut g = gpu.graph();
-    embed::gather_window_into(&mut g, &tt, &it, &out, 4..13).unwrap();
-    let h = g.read(&out);
-    let got = g.submit().unwrap().f32(h);
-    let mut want = base.clone();
-    for (r, &i) in ids.iter().enumerate() {
-        want[r * d + 4..r * d + 13].copy_from_slice(&table[i as usize * d + 4..i as usize * d + 13]);
+    // d = 21: the f32 kernel; d = 24 with 4-aligned windows: the vec4 kernel.
+    for (d, windows) in [(21usize, vec![4..13]), (24, vec![4..16, 5..13, 0..24])] {
+        let vocab = 37;
+        let table = rand_vec(vocab * d, 31);
+        let ids: Vec<u32> = vec![0, 36, 5, 5, 17];
+        embed::check_ids(&ids, vocab, "ids").unwrap();
+        let tt = gpu.upload_f32("t", &table, &[vocab, d]).unwrap();
+        let it = gpu.upload_u32("ids", &ids, &[ids.len()]).unwrap();
+        let mut g = gpu.graph();
+        let y = embed::gather(&mut g, &tt, &it).unwrap();
+        let h = g.read(&y);
+        let got = g.submit().unwrap().f32(h);
+        let want: Vec<f32> = ids.iter().flat_map(|&i| table[i as usize * d..(i as usize + 1) * d].to_vec()).collect();
+        assert_eq!(got, want, "gather, d = {d}");
+        // A window of columns: those follow the ids, the rest of `out` keeps its values.
+        for w in windows {
+            let base = rand_vec(ids.len() * d, 32);
+            let out = gpu.upload_f32("out", &base, &[ids.len(), d]).unwrap();
+            let mut g = gpu.graph();
+            embed::gather_window_into(&mut g, &tt, &it, &out, w.clone()).unwrap();
+            let h = g.read(&out);
+            let got = g.submit().unwrap().f32(h);
+            let mut want = base.clone();
+            for (r, &i) in ids.iter().enumerate() {
+                want[r * d + w.start..r * d + w.end].copy_from_slice(&table[i as usize * d + w.start..i as usize * d + w.end]);
+            }
+            assert_eq!(got, want, "window {w:?} of d = {d}");
+        }
+        let out = gpu.alloc(&[ids.len(), d], DType::F32).unwrap();
+        let mut g = gpu.graph();
+        assert!(embed::gather_window_into(&mut g, &tt, &it, &out, 4..d + 1).is_err(), "a window past the row is refused");
     }
-    assert_eq!(got, want);
-    let mut g = gpu.graph();
-    assert!(embed::gather_window_into(&mut g, &tt, &it, &out, 4..22).is_err(), "a window past the row is refused");
+    let err = embed::check_ids(&[1, 37], 37, "latent ids").unwrap_err();
+    assert!(matches!(err, Error::Input(_)) && err.to_string().contains("37"), "{err}");
 }
 
 #[test]

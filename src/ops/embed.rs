@@ -1,11 +1,21 @@
 //! Embedding gather: ids → rows of a table.
 
-use super::{groups, params, u32_of};
+use super::{generated, groups, params, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
 pub const SOURCE: &str = include_str!("../../shaders/embed.wgsl");
-const KERNEL: KernelDesc = KernelDesc { name: "embed", source: SOURCE, entry: "main", bindings: &[BindKind::Read, BindKind::Read, BindKind::ReadWrite] };
+/// Elements each invocation copies (PER in embed.wgsl).
+const PER: usize = 4;
+const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::ReadWrite];
+const KERNEL: KernelDesc = KernelDesc { name: "embed", source: SOURCE, entry: "main", bindings: BINDINGS };
+
+/// embed.wgsl over vec4 elements (16-byte aligned windows).
+pub fn source4() -> String {
+    SOURCE
+        .replace("var<storage, read> table: array<f32>;", "var<storage, read> table: array<vec4<f32>>;")
+        .replace("var<storage, read_write> out: array<f32>;", "var<storage, read_write> out: array<vec4<f32>>;")
+}
 
 /// Checks host ids against the table size before anything is dispatched.
 pub fn check_ids(ids: &[u32], vocab: usize, what: &str) -> Result<()> {
@@ -42,7 +52,10 @@ pub fn gather_window_into(g: &mut Graph, table: &Tensor, ids: &Tensor, out: &Ten
     if cols.is_empty() || n == 0 {
         return Ok(());
     }
-    let words = [u32_of(n, "ids")?, u32_of(cols.len(), "columns")?, vocab as u32, u32_of(table.offset + cols.start, "offset")?, ids.offset as u32, cols.start as u32, d as u32, d as u32];
+    // Sizes and offsets count elements: f32, or vec4 when the window is 16-byte aligned.
+    let e = if [d, cols.start, cols.len(), table.offset].iter().all(|v| v % 4 == 0) { 4 } else { 1 };
+    let words = [u32_of(n, "ids")?, u32_of(cols.len() / e, "columns")?, vocab as u32, u32_of((table.offset + cols.start) / e, "offset")?, ids.offset as u32, (cols.start / e) as u32, (d / e) as u32, (d / e) as u32];
     let binds = [Binding::T(table), Binding::T(ids), Binding::T(out)];
-    g.dispatch(&KERNEL, &[], &[], &binds, &params(&words), [groups(cols.len(), 64), n.min(65535) as u32, n.div_ceil(65535) as u32])
+    let kd = if e == 4 { KernelDesc { name: "embed", source: generated("embed4".into(), source4), entry: "main", bindings: BINDINGS } } else { KERNEL };
+    g.dispatch(&kd, &[], &[], &binds, &params(&words), [groups(cols.len() / e, 64 * PER), n.min(65535) as u32, n.div_ceil(65535) as u32])
 }

@@ -54,6 +54,7 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("softmax.wgsl", softmax::SOURCE.to_string()),
         ("beam.wgsl", beam::SOURCE.to_string()),
         ("embed.wgsl", embed::SOURCE.to_string()),
+        ("embed.wgsl (vec4 elements)", embed::source4()),
         ("elementwise.wgsl", elementwise::SOURCE.to_string()),
         ("copy.wgsl", elementwise::COPY_SOURCE.to_string()),
         ("patch.wgsl", patch::SOURCE.to_string()),
