@@ -74,7 +74,8 @@ fn census_counts_dispatches_and_profiles_submissions_made_inside_a_pipeline() {
         assert_eq!(a.ids, b.ids);
         assert_eq!(a.logits, b.logits);
     }
-    // Profiling is off again afterwards: a plain call records no times anywhere.
-    let (_, none) = gpu.profiled(|| Ok(())).unwrap();
-    assert!(none.is_empty());
+    // Profiling is off again afterwards, also when the profiled call fails.
+    assert!(!gpu.is_profiling());
+    assert!(gpu.profiled(|| generate::greedy_steps(&gpt, &p, &[9999; 16], 0..2, true)).is_err());
+    assert!(!gpu.is_profiling());
 }

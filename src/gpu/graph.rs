@@ -285,15 +285,19 @@ impl Graph {
         Ok(Outputs { data })
     }
 
+    /// Adds this graph to the device's submission and dispatch counters (profiled or not).
+    fn count(&self) {
+        self.gpu.submissions.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.gpu.dispatched.fetch_add(self.dispatches.len() as u64, std::sync::atomic::Ordering::Relaxed);
+    }
+
     /// Encodes every recorded dispatch into one compute pass, submits once, waits, and returns
     /// the requested readbacks.
     pub fn submit(mut self) -> Result<Outputs> {
         if let Some(e) = self.error.take() {
             return Err(e);
         }
-        self.gpu.submissions.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        self.gpu.dispatched.fetch_add(self.dispatches.len() as u64, std::sync::atomic::Ordering::Relaxed);
-        if self.gpu.profile.lock().unwrap_or_else(|p| p.into_inner()).is_some() {
+        if self.gpu.is_profiling() {
             let gpu = self.gpu.clone();
             let (out, times) = self.submit_profiled()?;
             if let Some(v) = gpu.profile.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
@@ -301,6 +305,7 @@ impl Graph {
             }
             return Ok(out);
         }
+        self.count();
         self.gpu.check()?;
         let built = self.resolve()?;
         let (arena, offsets) = self.arena();
@@ -326,6 +331,7 @@ impl Graph {
         if let Some(e) = self.error.take() {
             return Err(e);
         }
+        self.count();
         self.gpu.check()?;
         let built = self.resolve()?;
         let (arena, offsets) = self.arena();

@@ -200,6 +200,11 @@ impl Gpu {
         self.dispatched.load(std::sync::atomic::Ordering::Relaxed)
     }
 
+    /// Whether [`Gpu::profiled`] is collecting kernel times right now.
+    pub fn is_profiling(&self) -> bool {
+        self.profile.lock().unwrap_or_else(|p| p.into_inner()).is_some()
+    }
+
     /// Runs `f` with every graph submission profiled (timestamp queries, one pass per dispatch)
     /// and returns its result with the kernel times of all its submissions. The switch is per
     /// device: submissions from other threads meanwhile are profiled (and counted) too.
