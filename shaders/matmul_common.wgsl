@@ -8,10 +8,9 @@ struct Params {
     sx: u32, sb: u32, sy: u32, sr: u32,      // batch strides (elements; sb in vec4)
     x_off: u32, b_off: u32, y_off: u32, r_off: u32,
     ldx: u32, ldy: u32, ldr: u32, bias_off: u32,
-    // The epilogue is a runtime choice, not a specialization: it runs once per output, and
-    // every override combination would be one more pipeline for the driver to compile
-    // (lavapipe: seconds per unrolled subgroup kernel).
-    act: u32, has_bias: u32, has_res: u32, _p0: u32,
+    // Bias and residual are runtime choices: skipped, they cost a masked load loop per output.
+    // The activation is a specialization (ACT below).
+    _act: u32, has_bias: u32, has_res: u32, _p0: u32,
 }
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
@@ -20,9 +19,18 @@ struct Params {
 @group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read> res: array<f32>;
 @group(0) @binding(5) var<storage, read_write> y: array<f32>;
-@group(0) @binding(6) var<uniform> p: Params;
+@group(0) @binding(6) var<storage, read> res4: array<vec4<f32>>; // same buffer as res
+@group(0) @binding(7) var<storage, read_write> y4: array<vec4<f32>>; // same buffer as y
+@group(0) @binding(8) var<uniform> p: Params;
 
 override XVEC: bool = false; // X rows start 16-byte aligned and K % 4 == 0
+// N % 4 == 0 and Y and residual rows start 16-byte aligned: one vec4 store per output vec4
+// (lavapipe runs a store as a loop over lanes, per component and per store instruction).
+override YVEC: bool = false;
+// Epilogue activation (matmul::Act). A specialization because CPU drivers run both sides of
+// every branch with lane masks: selected at run time, lavapipe evaluated all four activations
+// for every output (14% of a 197x1024x1024 matmul with none).
+override ACT: u32 = 0u;
 
 fn load_x(base: u32, row_in: u32, k4: u32) -> vec4<f32> {
     let row = min(row_in, p.m - 1u); // rows past M compute values that are never stored
@@ -48,10 +56,16 @@ fn store(batch: u32, row: u32, col4: u32, v_in: vec4<f32>) {
     if (p.has_bias != 0u) { v += bias[p.bias_off + col4]; }
     let yo = p.y_off + batch * p.sy + row * p.ldy;
     let ro = p.r_off + batch * p.sr + row * p.ldr;
+    if (YVEC) {
+        var o = vec4<f32>(activate(v.x, ACT), activate(v.y, ACT), activate(v.z, ACT), activate(v.w, ACT));
+        if (p.has_res != 0u) { o += res4[ro / 4u + col4]; }
+        y4[yo / 4u + col4] = o;
+        return;
+    }
     for (var i = 0u; i < 4u; i++) {
         let c = col4 * 4u + i;
         if (c < p.n) {
-            var o = activate(v[i], p.act);
+            var o = activate(v[i], ACT);
             if (p.has_res != 0u) { o += res[ro + c]; }
             y[yo + c] = o;
         }

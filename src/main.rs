@@ -283,6 +283,7 @@ fn info(cli: &Cli) -> moto::Result<()> {
     println!("  max_buffer_size                   {}", l.max_buffer_size);
     println!("  max_storage_buffer_binding_size   {}", l.max_storage_buffer_binding_size);
     println!("  max_storage_buffers_per_stage     {}", l.max_storage_buffers_per_shader_stage);
+    println!("  max_uniform_buffer_binding_size   {}", l.max_uniform_buffer_binding_size);
     println!("  max_compute_workgroup_storage     {}", l.max_compute_workgroup_storage_size);
     println!("  max_compute_invocations_per_wg    {}", l.max_compute_invocations_per_workgroup);
     println!("  max_compute_workgroups_per_dim    {}", l.max_compute_workgroups_per_dimension);

@@ -40,8 +40,10 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                 let pw = PackedWeight::new(&gpu, "w", &w, k, n, layout, with_bias.then_some(&b[..])).unwrap();
                 let rt = gpu.upload_f32("r", &r, &[m, n]).unwrap();
                 for v in variants() {
-                    // The two-column-group kernel is large to compile: a subset of epilogues covers it.
-                    if v == Variant::Subgroup2 && (ai > 1 || layout == WeightLayout::InOut) {
+                    // The activation is a specialization of the shared epilogue: the portable
+                    // kernels cover all five; the subgroup kernels, large to compile, cover none
+                    // and GELU (with a residual), the two-column-group one in one layout.
+                    if (v == Variant::Subgroup2 && (ai > 1 || layout == WeightLayout::InOut)) || (v == Variant::Subgroup && ai > 1) {
                         continue;
                     }
                     let mut g = gpu.graph();
@@ -413,22 +415,27 @@ fn oversized_tensors_are_refused_with_a_clear_error() {
 #[test]
 fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     let gpu = gpu();
-    // N = 30 and 29 pad to Np % 8 == 0: the 8-columns-per-lane f16 kernel (matmul_sg_h8) on CPU adapters.
-    for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030)] {
+    // On CPU adapters N = 30 and 29 (Np % 8 == 0) run the 8-columns-per-lane f16 kernel
+    // (matmul_sg_h8), N = 61 and 125 (Np % 16 == 0) the 16-column one (matmul_sg_h16), at row
+    // tiles of 8 to 40 rows. Even N adds a residual; N % 4 == 0 stores whole vec4s.
+    for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 125), (9, 20, 64)] {
         let x = rand_vec(m * k, 91);
         let w = rand_vec(k * n, 92);
         let b = rand_vec(n, 93);
+        let r = rand_vec(m * n, 94);
         let w16: Vec<f32> = w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
         let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
+        let rt = gpu.upload_f32("r", &r, &[m, n]).unwrap();
         let pw = PackedWeight::new_as(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true).unwrap();
+        let res = (n % 2 == 0).then_some(&r[..]);
         for v in variants() {
             let mut g = gpu.graph();
-            let y = matmul::matmul_variant(&mut g, &xt, &pw, Epilogue { act: Some(Act::Gelu), residual: None }, v).unwrap();
+            let y = matmul::matmul_variant(&mut g, &xt, &pw, Epilogue { act: Some(Act::Gelu), residual: res.map(|_| &rt) }, v).unwrap();
             let h = g.read(&y);
             let got = g.submit().unwrap().f32(h);
             // Against the f16-rounded weights: only f32 accumulation differs.
-            assert_close(&format!("f16 matmul {m}x{k}x{n} {v:?}"), &got, &reference::matmul(&x, &w16, Some(&b), None, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-5);
-            assert_close("f16 vs f32 weights", &got, &reference::matmul(&x, &w, Some(&b), None, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-2);
+            assert_close(&format!("f16 matmul {m}x{k}x{n} {v:?}"), &got, &reference::matmul(&x, &w16, Some(&b), res, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-5);
+            assert_close("f16 vs f32 weights", &got, &reference::matmul(&x, &w, Some(&b), res, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-2);
         }
     }
 }

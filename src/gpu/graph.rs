@@ -13,6 +13,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 /// What a kernel binding is bound to.
+#[derive(Clone, Copy)]
 pub enum Binding<'a> {
     T(&'a Tensor),
     /// An optional input the kernel does not read in this specialization.

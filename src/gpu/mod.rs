@@ -38,6 +38,32 @@ pub struct Caps {
     pub timestamp: bool,
 }
 
+/// Kernel choices forced from the environment for comparisons, read once when the device opens
+/// (a second device opened with other settings runs the other side of an A/B in one process).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct KernelOverrides {
+    /// `MOTO_MM_NO_SG2`: one column group per lane in the f32 subgroup matmul.
+    pub mm_no_sg2: bool,
+    /// `MOTO_MM_NO_H8`: f16 weights read 4 per load (no 8- or 16-column kernels).
+    pub mm_no_h8: bool,
+    /// `MOTO_MM_NO_H16`: f16 weights at 8 columns per lane instead of 16.
+    pub mm_no_h16: bool,
+    /// `MOTO_ATTN_QPL=1|2|4`: queries per lane of the subgroup attention.
+    pub attn_qpl: Option<u32>,
+}
+
+impl KernelOverrides {
+    pub fn from_env() -> Self {
+        let on = |k: &str| std::env::var(k).is_ok_and(|v| v != "0" && !v.is_empty());
+        KernelOverrides {
+            mm_no_sg2: on("MOTO_MM_NO_SG2"),
+            mm_no_h8: on("MOTO_MM_NO_H8"),
+            mm_no_h16: on("MOTO_MM_NO_H16"),
+            attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
+        }
+    }
+}
+
 /// An open GPU device plus everything cached on it. Cheap to share behind an `Arc`.
 pub struct Gpu {
     pub device: wgpu::Device,
@@ -45,6 +71,7 @@ pub struct Gpu {
     pub info: wgpu::AdapterInfo,
     pub limits: wgpu::Limits,
     pub caps: Caps,
+    pub overrides: KernelOverrides,
     pub(crate) pipelines: PipelineCache,
     pub(crate) pool: Arc<BufferPool>,
     /// Dummy buffer bound where a kernel's optional input is absent.
@@ -139,6 +166,7 @@ impl Gpu {
             info,
             limits,
             caps: Caps { f16, subgroup, timestamp: ts },
+            overrides: KernelOverrides::from_env(),
             pipelines: PipelineCache::default(),
             pool: Arc::new(BufferPool::default()),
             dummy,

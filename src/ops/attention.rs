@@ -312,7 +312,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             let qpl = match kernel {
                 AttnKernel::SubgroupQueries(n) if [1, 2, 4].contains(&n) => n,
                 AttnKernel::SubgroupQueries(n) => return Err(Error::shape(format!("subgroup attention runs 1, 2 or 4 queries per lane, got {n}"))),
-                _ => queries_per_lane(a.nq, g.gpu.info.device_type),
+                _ => g.gpu.overrides.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.info.device_type)),
             };
             // A few queries (decoding: one per sequence) get a workgroup of one subgroup, not 64
             // lanes that would mostly walk the keys for nothing.
@@ -332,11 +332,8 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
 /// so a workgroup's cost grows as 1 + QPL while it covers 64·QPL queries: the choice minimises
 /// ⌈nq / 64·QPL⌉·(1 + QPL) (197 or 403 queries → 4, 100 → 2, ≤ 64 → 1; 4 measured 1.7x faster
 /// than 1 at 197 and 403 queries). GPUs keep one query per lane: its 2·D4 vec4 registers are
-/// already many. `MOTO_ATTN_QPL=1|2|4` overrides the choice (for A/B runs).
+/// already many. `MOTO_ATTN_QPL=1|2|4` overrides the choice (for A/B runs; read at device open).
 pub fn queries_per_lane(nq: usize, device: wgpu::DeviceType) -> u32 {
-    if let Some(n) = std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse::<u32>().ok()).filter(|n| [1, 2, 4].contains(n)) {
-        return n;
-    }
     if device != wgpu::DeviceType::Cpu {
         return 1;
     }

@@ -11,7 +11,8 @@ const PORTABLE: &str = include_str!("../../shaders/matmul.wgsl");
 const SUBGROUP: &str = include_str!("../../shaders/matmul_sg.wgsl");
 const SUBGROUP2: &str = include_str!("../../shaders/matmul_sg2.wgsl");
 const SUBGROUP_H8: &str = include_str!("../../shaders/matmul_sg_h8.wgsl");
-const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
+const SUBGROUP_H16: &str = include_str!("../../shaders/matmul_sg_h16.wgsl");
+const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite];
 
 /// Epilogue activation, applied after the bias and before the residual add.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -178,9 +179,9 @@ pub fn two_column_groups(np4: usize) -> bool {
 }
 
 /// Accumulator, B value and output column names of column group g in the subgroup kernels.
-const ACC: [&str; 2] = ["acc", "acc2"];
-const BVAL: [&str; 2] = ["b", "e"];
-const COL: [&str; 2] = ["col4", "col4b"];
+const ACC: [&str; 4] = ["acc", "acc2", "acc3", "acc4"];
+const BVAL: [&str; 4] = ["b", "e", "f", "h"];
+const COL: [&str; 4] = ["col4", "col4b", "col4c", "col4d"];
 
 /// Unrolled load, FMA and store bodies of the subgroup kernels with `groups` column groups per
 /// lane (matmul_sg 1, matmul_sg2 and matmul_sg_h8 2): lane j's X rows reach
@@ -227,6 +228,22 @@ pub fn subgroup_h8_source(sg: u32, rpl: u32, wg: u32) -> String {
         .replace("var<storage, read> b: array<vec4<f32>>; // B_DECL", "var<storage, read> b: array<vec4<u32>>; // B_DECL")
         .replace("return b[i]; // B_LOAD", "return vec4<f32>(f32(i)); // B_LOAD: unused, the kernel loads B itself");
     let src = fill_generated(&format!("{common}\n{SUBGROUP_H8}"), sg, rpl, 2).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+    format!("{COMMON}\n{src}")
+}
+
+/// Largest row tile of the 16-columns-per-lane kernel: 4 column groups of 40 rows are 160 vec4
+/// accumulators per lane. On lavapipe (interleaved A/B, same outputs to the bit) 40 rows ran
+/// 1.03–1.14x faster than matmul_sg_h8 at 197, 237 and 2048 rows, while its own 48- and 64-row
+/// tiles ran 0.86–0.98x and 32 rows 0.90–1.03x.
+pub const H16_MAX_ROWS: u32 = 40;
+
+/// Source of the f16-weight kernel with 16 columns per lane (matmul_sg_h16.wgsl) for workgroups
+/// of `wg` invocations.
+pub fn subgroup_h16_source(sg: u32, rpl: u32, wg: u32) -> String {
+    let common = MATMUL_COMMON
+        .replace("var<storage, read> b: array<vec4<f32>>; // B_DECL", "var<storage, read> b: array<vec4<u32>>; // B_DECL")
+        .replace("return b[i]; // B_LOAD", "return vec4<f32>(f32(i)); // B_LOAD: unused, the kernel loads B itself");
+    let src = fill_generated(&format!("{common}\n{SUBGROUP_H16}"), sg, rpl, 4).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
     format!("{COMMON}\n{src}")
 }
 
@@ -296,16 +313,20 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         u32_of(a.ldy, "row stride")?,
         u32_of(ldr, "row stride")?,
         a.w.bias.as_ref().map_or(0, |b| (b.offset / 4) as u32),
-        a.epi.act.unwrap_or(Act::None) as u32,
+        0, // the activation is the ACT specialization
         a.w.bias.is_some() as u32,
         a.epi.residual.is_some() as u32,
     ];
     let xvec = k % 4 == 0 && a.ldx % 4 == 0 && a.x.offset % 4 == 0 && (a.batch <= 1 || a.sx % 4 == 0);
-    // X loads sit in the inner loop: their form stays a specialization.
-    let consts: [(&'static str, f64); 1] = [("XVEC", xvec as u32 as f64)];
+    // X loads sit in the inner loop and the activation would run masked for every output
+    // whichever is chosen: both are specializations.
+    let act = a.epi.act.unwrap_or(Act::None) as u32;
+    let aligned = |off: usize, ld: usize, stride: usize| off % 4 == 0 && ld % 4 == 0 && (a.batch <= 1 || stride % 4 == 0);
+    let yvec = n % 4 == 0 && aligned(a.y.offset, a.ldy, a.sy) && (a.epi.residual.is_none() || aligned(r_off, ldr, sr));
+    let consts: [(&'static str, f64); 3] = [("XVEC", xvec as u32 as f64), ("ACT", act as f64), ("YVEC", yvec as u32 as f64)];
     let bias = a.w.bias.as_ref().map_or(Binding::None, Binding::T);
     let res = a.epi.residual.map_or(Binding::None, Binding::T);
-    let binds = [Binding::T(a.x), Binding::T(a.x), Binding::T(&a.w.b), bias, res, Binding::T(a.y)];
+    let binds = [Binding::T(a.x), Binding::T(a.x), Binding::T(&a.w.b), bias, res, Binding::T(a.y), res, Binding::T(a.y)];
     match variant {
         Variant::Subgroup | Variant::Subgroup2 => {
             let sg = sg.ok_or_else(|| Error::Gpu("subgroup matmul needs a fixed subgroup size".into()))?;
@@ -314,9 +335,16 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             // Two column groups double the accumulators per lane: lavapipe keeps them in cached
             // stack memory, a GPU in registers (2·32 rows of vec4 would spill).
             let wide_ok = g.gpu.info.device_type == wgpu::DeviceType::Cpu;
-            let allow2 = std::env::var("MOTO_MM_NO_SG2").is_err() && wide_ok;
-            let two = variant == Variant::Subgroup2 || (allow2 && two_column_groups(np4));
-            if wide_ok && h8_fits(a.w, np4, a.sb / 4) && std::env::var("MOTO_MM_NO_H8").is_err() {
+            let ov = g.gpu.overrides;
+            let two = variant == Variant::Subgroup2 || (wide_ok && !ov.mm_no_sg2 && two_column_groups(np4));
+            if wide_ok && h8_fits(a.w, np4, a.sb / 4) && !ov.mm_no_h8 {
+                if np4 % 4 == 0 && !ov.mm_no_h16 {
+                    // 16 columns per lane: a workgroup of one subgroup covers 4·sg vec4 columns;
+                    // the row tile is capped for the accumulators (H16_MAX_ROWS).
+                    let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.info.device_type)));
+                    let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg)), entry: "main", bindings: BINDINGS };
+                    return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32]);
+                }
                 // One workgroup covers 2·wg vec4 columns: 128 where two groups pay off, else 64
                 // (N = 768 would pad by a third), never less than one subgroup.
                 let wg = (if two { 64 } else { 32 }).max(sg);

@@ -42,6 +42,8 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("matmul_sg2.wgsl (subgroup 32, f16 weights)", matmul::subgroup2_source(32, 1, true)),
         ("matmul_sg_h8.wgsl", matmul::subgroup_h8_source(8, 5, 64)),
         ("matmul_sg_h8.wgsl (subgroup 32)", matmul::subgroup_h8_source(32, 1, 32)),
+        ("matmul_sg_h16.wgsl", matmul::subgroup_h16_source(8, 5, 8)),
+        ("matmul_sg_h16.wgsl (subgroup 32)", matmul::subgroup_h16_source(32, 1, 32)),
         ("norm.wgsl", norm::SOURCE.to_string()),
         ("norm_sg.wgsl", norm::SOURCE_SG.to_string()),
         ("attention.wgsl (head dim 128)", attention::source(128)),

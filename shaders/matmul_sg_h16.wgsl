@@ -1,0 +1,54 @@
+// Subgroup matmul for f16 weights, 16 columns per lane: like matmul_sg_h8.wgsl, but each lane
+// owns vec4 columns 4q .. 4q + 3 and fetches them with two 16-byte loads per k row, so every
+// broadcast X row feeds 16 output columns (half the X loads per FMA of matmul_sg_h8). The host
+// prepends matmul_common.wgsl with B declared as array<vec4<u32>> (needs Np % 16 == 0 and a
+// 32-byte aligned weight offset) and generates the unrolled body.
+
+const SG: u32 = 8u;  // subgroup size (host substitutes)
+const RPL: u32 = 4u; // rows loaded per lane (host substitutes)
+const TM: u32 = SG * RPL;
+
+fn lo(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.x), unpack2x16float(w.y)); }
+fn hi(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.z), unpack2x16float(w.w)); }
+
+@compute @workgroup_size(64) // WG (host substitutes: a multiple of SG)
+fn main(@builtin(workgroup_id) wg: vec3<u32>,
+        @builtin(subgroup_invocation_id) lane: u32,
+        @builtin(subgroup_id) sgid: u32,
+        @builtin(num_subgroups) nsg: u32) {
+    let q = (wg.x * nsg + sgid) * SG + lane; // column quad: vec4 columns 4q .. 4q + 3
+    let col4 = 4u * q;
+    let col4b = col4 + 1u;
+    let col4c = col4 + 2u;
+    let col4d = col4 + 3u;
+    let np8 = p.np4 / 2u;
+    let qc = min(q, p.np4 / 4u - 1u);
+    let row0 = wg.y * TM;
+    let batch = wg.z;
+    let xb = p.x_off + batch * p.sx;
+    let bb = (p.b_off + batch * p.sb) / 2u;
+    let my_row = row0 + lane * RPL;
+    let kp4 = (p.k + 3u) / 4u;
+    var acc: array<vec4<f32>, TM>;
+    var acc2: array<vec4<f32>, TM>;
+    var acc3: array<vec4<f32>, TM>;
+    var acc4: array<vec4<f32>, TM>;
+    for (var k4 = 0u; k4 < kp4; k4++) {
+        let bo = bb + k4 * 4u * np8 + 2u * qc;
+        let w0 = b[bo];
+        let w1 = b[bo + np8];
+        let w2 = b[bo + 2u * np8];
+        let w3 = b[bo + 3u * np8];
+        let v0 = b[bo + 1u];
+        let v1 = b[bo + 1u + np8];
+        let v2 = b[bo + 1u + 2u * np8];
+        let v3 = b[bo + 1u + 3u * np8];
+        let b0 = lo(w0); let e0 = hi(w0); let f0 = lo(v0); let h0 = hi(v0);
+        let b1 = lo(w1); let e1 = hi(w1); let f1 = lo(v1); let h1 = hi(v1);
+        let b2 = lo(w2); let e2 = hi(w2); let f2 = lo(v2); let h2 = hi(v2);
+        let b3 = lo(w3); let e3 = hi(w3); let f3 = lo(v3); let h3 = hi(v3);
+        //@LOAD
+        //@FMA
+    }
+    //@STORE
+}
