@@ -2,7 +2,7 @@
 // owns vec4 columns 4q .. 4q + 3 and fetches them with two 16-byte loads per k row, so every
 // broadcast X row feeds 16 output columns (half the X loads per FMA of matmul_sg_h8). The host
 // prepends matmul_common.wgsl with B declared as array<vec4<u32>> (needs Np % 16 == 0 and a
-// 32-byte aligned weight offset) and generates the unrolled body.
+// 16-byte aligned weight offset) and generates the unrolled body.
 
 const SG: u32 = 8u;  // subgroup size (host substitutes)
 const RPL: u32 = 4u; // rows loaded per lane (host substitutes)

@@ -184,7 +184,7 @@ const BVAL: [&str; 4] = ["b", "e", "f", "h"];
 const COL: [&str; 4] = ["col4", "col4b", "col4c", "col4d"];
 
 /// Unrolled load, FMA and store bodies of the subgroup kernels with `groups` column groups per
-/// lane (matmul_sg 1, matmul_sg2 and matmul_sg_h8 2): lane j's X rows reach
+/// lane (matmul_sg 1, matmul_sg2 and matmul_sg_h8 2, matmul_sg_h16 4): lane j's X rows reach
 /// every lane by subgroupBroadcast and feed each group's 4-FMA chain.
 fn group_bodies(sg: u32, rpl: u32, groups: usize) -> (String, String, String) {
     let load: String = (0..rpl).map(|i| format!("let a{i} = load_x(xb, my_row + {i}u, k4);\n        ")).collect();
