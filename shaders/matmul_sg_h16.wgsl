@@ -1,15 +1,12 @@
 // Subgroup matmul for f16 weights, 16 columns per lane: like matmul_sg_h8.wgsl, but each lane
 // owns vec4 columns 4q .. 4q + 3 and fetches them with two 16-byte loads per k row, so every
 // broadcast X row feeds 16 output columns (half the X loads per FMA of matmul_sg_h8). The host
-// prepends matmul_common.wgsl with B declared as array<vec4<u32>> (needs Np % 16 == 0 and a
-// 16-byte aligned weight offset) and generates the unrolled body.
+// prepends matmul_common.wgsl with B declared as array<vec4<u32>> and the lo / hi unpack helpers
+// (needs Np % 16 == 0 and a 16-byte aligned weight offset) and generates the unrolled body.
 
 const SG: u32 = 8u;  // subgroup size (host substitutes)
 const RPL: u32 = 4u; // rows loaded per lane (host substitutes)
 const TM: u32 = SG * RPL;
-
-fn lo(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.x), unpack2x16float(w.y)); }
-fn hi(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.z), unpack2x16float(w.w)); }
 
 @compute @workgroup_size(64) // WG (host substitutes: a multiple of SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>,

@@ -1,15 +1,13 @@
 // Subgroup matmul for f16 weights, 8 columns per lane: each lane owns the adjacent vec4 columns
 // 2q and 2q + 1 and fetches both with one 16-byte load (8 halves) per k row, so per 4 k-steps a
 // lane issues RPL + 4 loads for 32·TM FMAs (matmul_sg2 with f16 weights needs RPL + 8). The
-// host prepends matmul_common.wgsl with B declared as array<vec4<u32>> (needs Np % 8 == 0 and a
-// 16-byte aligned weight offset) and generates the unrolled body as for matmul_sg2.wgsl.
+// host prepends matmul_common.wgsl with B declared as array<vec4<u32>> and the lo / hi unpack
+// helpers (needs Np % 8 == 0 and a 16-byte aligned weight offset) and generates the unrolled
+// body as for matmul_sg2.wgsl.
 
 const SG: u32 = 8u;  // subgroup size (host substitutes)
 const RPL: u32 = 4u; // rows loaded per lane (host substitutes)
 const TM: u32 = SG * RPL;
-
-fn lo(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.x), unpack2x16float(w.y)); }
-fn hi(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.z), unpack2x16float(w.w)); }
 
 @compute @workgroup_size(64) // WG (host substitutes: a multiple of SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>,

@@ -221,14 +221,24 @@ pub fn subgroup2_source(sg: u32, rpl: u32, f16: bool) -> String {
     format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
 }
 
-/// Source of the f16-weight kernel with 8 columns per lane (matmul_sg_h8.wgsl) for workgroups
-/// of `wg` invocations.
-pub fn subgroup_h8_source(sg: u32, rpl: u32, wg: u32) -> String {
+/// Source of a kernel that reads f16 weights as vec4<u32> words (8 halves per 16-byte load):
+/// matmul_common.wgsl with B declared that way and the `lo` / `hi` unpack helpers, then `kernel`
+/// with `groups` column groups per lane, for workgroups of `wg` invocations.
+fn packed_f16_source(kernel: &str, sg: u32, rpl: u32, wg: u32, groups: usize) -> String {
+    const UNPACK: &str = "// Words of 8 halves: columns 0-3 (lo) and 4-7 (hi), widened to f32.\n\
+fn lo(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.x), unpack2x16float(w.y)); }\n\
+fn hi(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.z), unpack2x16float(w.w)); }\n";
     let common = MATMUL_COMMON
         .replace("var<storage, read> b: array<vec4<f32>>; // B_DECL", "var<storage, read> b: array<vec4<u32>>; // B_DECL")
         .replace("return b[i]; // B_LOAD", "return vec4<f32>(f32(i)); // B_LOAD: unused, the kernel loads B itself");
-    let src = fill_generated(&format!("{common}\n{SUBGROUP_H8}"), sg, rpl, 2).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+    let src = fill_generated(&format!("{common}\n{UNPACK}\n{kernel}"), sg, rpl, groups).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
     format!("{COMMON}\n{src}")
+}
+
+/// Source of the f16-weight kernel with 8 columns per lane (matmul_sg_h8.wgsl) for workgroups
+/// of `wg` invocations.
+pub fn subgroup_h8_source(sg: u32, rpl: u32, wg: u32) -> String {
+    packed_f16_source(SUBGROUP_H8, sg, rpl, wg, 2)
 }
 
 /// Largest row tile of the 16-columns-per-lane kernel: 4 column groups of 40 rows are 160 vec4
@@ -240,11 +250,7 @@ pub const H16_MAX_ROWS: u32 = 40;
 /// Source of the f16-weight kernel with 16 columns per lane (matmul_sg_h16.wgsl) for workgroups
 /// of `wg` invocations.
 pub fn subgroup_h16_source(sg: u32, rpl: u32, wg: u32) -> String {
-    let common = MATMUL_COMMON
-        .replace("var<storage, read> b: array<vec4<f32>>; // B_DECL", "var<storage, read> b: array<vec4<u32>>; // B_DECL")
-        .replace("return b[i]; // B_LOAD", "return vec4<f32>(f32(i)); // B_LOAD: unused, the kernel loads B itself");
-    let src = fill_generated(&format!("{common}\n{SUBGROUP_H16}"), sg, rpl, 4).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
-    format!("{COMMON}\n{src}")
+    packed_f16_source(SUBGROUP_H16, sg, rpl, wg, 4)
 }
 
 /// Whether the f16 kernel with 8 columns per lane can read this weight: Np % 8 == 0 and the
