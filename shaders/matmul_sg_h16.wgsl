@@ -3,6 +3,14 @@
 // broadcast X row feeds 16 output columns (half the X loads per FMA of matmul_sg_h8). The host
 // prepends matmul_common.wgsl with B declared as array<vec4<u32>> and the lo / hi unpack helpers
 // (needs Np % 16 == 0 and a 16-byte aligned weight offset) and generates the unrolled body.
+// Where the weight has a texture copy (CPU adapters), the host binds it as `bt` and swaps the
+// body of `wload` (TEX_LOAD): lavapipe fetches a texel as one 16-byte load per lane, while a
+// buffer load runs a bounds-checked loop over the lanes for each of its 4 words.
+
+// Weight word (8 halves) h of lane quad qc in k row 4·k4 + j; bo = that quad's word in row 4·k4.
+fn wload(bo: u32, np8: u32, qc: u32, k4: u32, j: u32, h: u32) -> vec4<u32> {
+    return b[bo + h + j * np8]; // W_LOAD
+}
 
 const SG: u32 = 8u;  // subgroup size (host substitutes)
 const RPL: u32 = 4u; // rows loaded per lane (host substitutes)
@@ -32,14 +40,14 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     var acc4: array<vec4<f32>, TM>;
     for (var k4 = 0u; k4 < kp4; k4++) {
         let bo = bb + k4 * 4u * np8 + 2u * qc;
-        let w0 = b[bo];
-        let w1 = b[bo + np8];
-        let w2 = b[bo + 2u * np8];
-        let w3 = b[bo + 3u * np8];
-        let v0 = b[bo + 1u];
-        let v1 = b[bo + 1u + np8];
-        let v2 = b[bo + 1u + 2u * np8];
-        let v3 = b[bo + 1u + 3u * np8];
+        let w0 = wload(bo, np8, qc, k4, 0u, 0u);
+        let w1 = wload(bo, np8, qc, k4, 1u, 0u);
+        let w2 = wload(bo, np8, qc, k4, 2u, 0u);
+        let w3 = wload(bo, np8, qc, k4, 3u, 0u);
+        let v0 = wload(bo, np8, qc, k4, 0u, 1u);
+        let v1 = wload(bo, np8, qc, k4, 1u, 1u);
+        let v2 = wload(bo, np8, qc, k4, 2u, 1u);
+        let v3 = wload(bo, np8, qc, k4, 3u, 1u);
         let b0 = lo(w0); let e0 = hi(w0); let f0 = lo(v0); let h0 = hi(v0);
         let b1 = lo(w1); let e1 = hi(w1); let f1 = lo(v1); let h1 = hi(v1);
         let b2 = lo(w2); let e2 = hi(w2); let f2 = lo(v2); let h2 = hi(v2);

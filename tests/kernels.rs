@@ -68,7 +68,7 @@ fn matmul_batched_with_strides() {
     let packed: Vec<f32> = ws.iter().flat_map(|w| matmul::pack_host(w, k, n, WeightLayout::OutIn).unwrap()).collect();
     let (kp, np) = (24, 16);
     let bt = gpu.upload_f32("b", &packed, &[batch * kp, np]).unwrap();
-    let pw = PackedWeight { b: bt, bias: None, k, n, f16: false };
+    let pw = PackedWeight { b: bt, bias: None, k, n, f16: false, tex: None };
     let xt = gpu.upload_f32("x", &x, &[batch * m, k]).unwrap();
     for v in variants() {
         let y = gpu.alloc(&[batch * m, n], DType::F32).unwrap();
@@ -415,9 +415,12 @@ fn oversized_tensors_are_refused_with_a_clear_error() {
 #[test]
 fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     let gpu = gpu();
-    // On CPU adapters N = 30 and 29 (Np % 8 == 0) run the 8-columns-per-lane f16 kernel
-    // (matmul_sg_h8), N = 61 and 125 (Np % 16 == 0) the 16-column one (matmul_sg_h16), at row
-    // tiles of 8 to 40 rows. Even N adds a residual; N % 4 == 0 stores whole vec4s.
+    // On CPU adapters N = 200 and 1030 (Np % 8 == 0, Np % 16 != 0) run the 8-columns-per-lane
+    // f16 kernel (matmul_sg_h8), N = 29, 30, 61, 64 and 125 (Np % 16 == 0) the 16-column one
+    // (matmul_sg_h16), at row tiles of 8 to 40 rows, from the weight's texture copy and from
+    // its buffer. Even N adds a
+    // residual; N % 4 == 0 stores whole vec4s.
+    let textures = gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.caps.subgroup.is_some() && gpu.overrides == Default::default();
     for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 125), (9, 20, 64)] {
         let x = rand_vec(m * k, 91);
         let w = rand_vec(k * n, 92);
@@ -426,16 +429,23 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
         let w16: Vec<f32> = w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
         let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
         let rt = gpu.upload_f32("r", &r, &[m, n]).unwrap();
-        let pw = PackedWeight::new_as(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true).unwrap();
+        let mut pw = PackedWeight::new_as(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true).unwrap();
+        assert_eq!(pw.tex.is_some(), textures && n.div_ceil(4) % 4 == 0, "texture copy of the {k}x{n} weight");
         let res = (n % 2 == 0).then_some(&r[..]);
-        for v in variants() {
-            let mut g = gpu.graph();
-            let y = matmul::matmul_variant(&mut g, &xt, &pw, Epilogue { act: Some(Act::Gelu), residual: res.map(|_| &rt) }, v).unwrap();
-            let h = g.read(&y);
-            let got = g.submit().unwrap().f32(h);
-            // Against the f16-rounded weights: only f32 accumulation differs.
-            assert_close(&format!("f16 matmul {m}x{k}x{n} {v:?}"), &got, &reference::matmul(&x, &w16, Some(&b), res, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-5);
-            assert_close("f16 vs f32 weights", &got, &reference::matmul(&x, &w, Some(&b), res, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-2);
+        loop {
+            for v in variants() {
+                let mut g = gpu.graph();
+                let y = matmul::matmul_variant(&mut g, &xt, &pw, Epilogue { act: Some(Act::Gelu), residual: res.map(|_| &rt) }, v).unwrap();
+                let h = g.read(&y);
+                let got = g.submit().unwrap().f32(h);
+                // Against the f16-rounded weights: only f32 accumulation differs.
+                let what = format!("f16 matmul {m}x{k}x{n} {v:?} texture {}", pw.tex.is_some());
+                assert_close(&what, &got, &reference::matmul(&x, &w16, Some(&b), res, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-5);
+                assert_close("f16 vs f32 weights", &got, &reference::matmul(&x, &w, Some(&b), res, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-2);
+            }
+            if pw.tex.take().is_none() {
+                break;
+            }
         }
     }
 }

@@ -5,7 +5,7 @@
 //! and every binding is a whole buffer (element offsets travel in the parameters), so recording
 //! a dispatch allocates nothing on the GPU.
 
-use super::pipeline::{Built, KernelDesc, Key};
+use super::pipeline::{BindKind, Built, KernelDesc, Key};
 use super::tensor::Tensor;
 use super::Gpu;
 use crate::error::{Error, Result};
@@ -16,13 +16,21 @@ use std::time::Instant;
 #[derive(Clone, Copy)]
 pub enum Binding<'a> {
     T(&'a Tensor),
+    /// A texture, for a [`BindKind::TextureU32`] binding.
+    Tex(&'a wgpu::TextureView),
     /// An optional input the kernel does not read in this specialization.
     None,
 }
 
+/// What one binding of a recorded dispatch holds.
+enum Resource {
+    Buffer(wgpu::Buffer),
+    Texture(wgpu::TextureView),
+}
+
 struct Dispatch {
     built: Slot,
-    buffers: Vec<wgpu::Buffer>,
+    buffers: Vec<Resource>,
     params: Vec<u8>,
     groups: [u32; 3],
     label: &'static str,
@@ -153,13 +161,15 @@ impl Graph {
                 })
             }
         };
-        let buffers = bindings
-            .iter()
-            .map(|b| match b {
-                Binding::T(t) => t.buffer().clone(),
-                Binding::None => self.gpu.dummy.clone(),
-            })
-            .collect();
+        let mut buffers = Vec::with_capacity(bindings.len());
+        for (i, (b, kind)) in bindings.iter().zip(kernel.bindings).enumerate() {
+            buffers.push(match (b, *kind == BindKind::TextureU32) {
+                (Binding::T(t), false) => Resource::Buffer(t.buffer().clone()),
+                (Binding::None, false) => Resource::Buffer(self.gpu.dummy.clone()),
+                (Binding::Tex(v), true) => Resource::Texture((*v).clone()),
+                _ => return Err(Error::Gpu(format!("kernel `{}`: binding {i} is a {kind:?} binding, bound to the wrong kind of resource", kernel.name))),
+            });
+        }
         if groups.contains(&0) {
             return Ok(()); // empty problem: nothing to run
         }
@@ -240,7 +250,13 @@ impl Graph {
                     .buffers
                     .iter()
                     .enumerate()
-                    .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.as_entire_binding() })
+                    .map(|(i, r)| wgpu::BindGroupEntry {
+                        binding: i as u32,
+                        resource: match r {
+                            Resource::Buffer(b) => b.as_entire_binding(),
+                            Resource::Texture(v) => wgpu::BindingResource::TextureView(v),
+                        },
+                    })
                     .collect();
                 let size = (d.params.len() as u64).div_ceil(16).max(1) * 16;
                 entries.push(wgpu::BindGroupEntry {

@@ -48,6 +48,8 @@ pub struct KernelOverrides {
     pub mm_no_h8: bool,
     /// `MOTO_MM_NO_H16`: f16 weights at 8 columns per lane instead of 16.
     pub mm_no_h16: bool,
+    /// `MOTO_MM_NO_TEX`: no texture copies of f16 weights (CPU adapters read them from buffers).
+    pub mm_no_tex: bool,
     /// `MOTO_ATTN_QPL=1|2|4`: queries per lane of the subgroup attention.
     pub attn_qpl: Option<u32>,
 }
@@ -59,6 +61,7 @@ impl KernelOverrides {
             mm_no_sg2: on("MOTO_MM_NO_SG2"),
             mm_no_h8: on("MOTO_MM_NO_H8"),
             mm_no_h16: on("MOTO_MM_NO_H16"),
+            mm_no_tex: on("MOTO_MM_NO_TEX"),
             attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
         }
     }
@@ -81,7 +84,7 @@ pub struct Gpu {
     /// Test mode: every activation is a fresh buffer filled with NaN, so elements a kernel
     /// fails to write show up as NaN instead of stale values from the pool.
     pub(crate) poison: std::sync::atomic::AtomicBool,
-    /// Bytes of tensors uploaded with buffers of their own (weights, inputs).
+    /// Bytes of tensors uploaded with buffers of their own (weights, inputs) or as textures.
     pub(crate) uploaded: std::sync::atomic::AtomicU64,
     /// Graph submissions so far (tests check that a forward is one submission).
     pub(crate) submissions: std::sync::atomic::AtomicU64,
@@ -243,7 +246,7 @@ impl Gpu {
         Ok((r?, times))
     }
 
-    /// Bytes ever uploaded into buffers of their own (weights and inputs).
+    /// Bytes ever uploaded into buffers of their own (weights and inputs) or textures.
     pub fn uploaded_bytes(&self) -> u64 {
         self.uploaded.load(std::sync::atomic::Ordering::Relaxed)
     }

@@ -13,6 +13,9 @@ use std::sync::{Arc, Mutex};
 pub enum BindKind {
     Read,
     ReadWrite,
+    /// A 2D `texture_2d<u32>` read with `textureLoad` (weights held as textures, see
+    /// [`super::Gpu::upload_texture_u32x4`]).
+    TextureU32,
 }
 
 /// A kernel: its WGSL source, entry point and storage bindings (a uniform params block is
@@ -94,10 +97,17 @@ impl Gpu {
             .map(|(i, kind)| wgpu::BindGroupLayoutEntry {
                 binding: i as u32,
                 visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Storage { read_only: *kind == BindKind::Read },
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
+                ty: match kind {
+                    BindKind::TextureU32 => wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Uint,
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                        multisampled: false,
+                    },
+                    _ => wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Storage { read_only: *kind == BindKind::Read },
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
                 },
                 count: None,
             })

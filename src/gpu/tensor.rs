@@ -169,6 +169,43 @@ impl Gpu {
         Ok(Tensor { storage: Arc::new(Storage { buffer, pool: None }), shape: shape.to_vec(), dtype, offset: 0 })
     }
 
+    /// Whether a `width` x `height` texture fits the adapter's 2D texture limit.
+    pub fn texture_fits(&self, width: usize, height: usize) -> bool {
+        let max = self.limits.max_texture_dimension_2d as usize;
+        (1..=max).contains(&width) && (1..=max).contains(&height)
+    }
+
+    /// Uploads `bytes` (row-major, 16 bytes per texel) as a `width` x `height` Rgba32Uint
+    /// texture, read in kernels as `texture_2d<u32>` ([`super::BindKind::TextureU32`]).
+    pub fn upload_texture_u32x4(&self, name: &str, bytes: &[u8], width: usize, height: usize) -> Result<wgpu::TextureView> {
+        if bytes.len() != width * height * 16 {
+            return Err(Error::shape(format!("`{name}`: {} bytes for a {width}x{height} texture of 16-byte texels", bytes.len())));
+        }
+        if !self.texture_fits(width, height) {
+            let limit = self.limits.max_texture_dimension_2d as u64;
+            return Err(Error::TooLarge { name: format!("texture `{name}` ({width}x{height} texels)"), bytes: width.max(height) as u64, limit });
+        }
+        let size = wgpu::Extent3d { width: width as u32, height: height as u32, depth_or_array_layers: 1 };
+        let texture = self.device.create_texture(&wgpu::TextureDescriptor {
+            label: Some(name),
+            size,
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Uint,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            view_formats: &[],
+        });
+        self.queue.write_texture(
+            wgpu::TexelCopyTextureInfo { texture: &texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+            bytes,
+            wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(width as u32 * 16), rows_per_image: Some(height as u32) },
+            size,
+        );
+        self.uploaded.fetch_add(bytes.len() as u64, std::sync::atomic::Ordering::Relaxed);
+        Ok(texture.create_view(&wgpu::TextureViewDescriptor::default()))
+    }
+
     pub fn upload_f32(&self, name: &str, data: &[f32], shape: &[usize]) -> Result<Tensor> {
         self.upload_bytes(name, bytemuck::cast_slice(data), shape, DType::F32)
     }

@@ -13,6 +13,8 @@ const SUBGROUP2: &str = include_str!("../../shaders/matmul_sg2.wgsl");
 const SUBGROUP_H8: &str = include_str!("../../shaders/matmul_sg_h8.wgsl");
 const SUBGROUP_H16: &str = include_str!("../../shaders/matmul_sg_h16.wgsl");
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite];
+/// BINDINGS plus the weight's texture copy (binding 8; the params move to 9).
+const BINDINGS_TEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32];
 
 /// Epilogue activation, applied after the bias and before the residual add.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -51,6 +53,26 @@ pub struct PackedWeight {
     pub k: usize,
     pub n: usize,
     pub f16: bool,
+    /// The same f16 weight as an (Np/8 wide, Kp high) Rgba32Uint texture, 8 halves per texel,
+    /// on CPU adapters where the 16-column kernel reads it ([`weight_texture_wanted`]); the
+    /// buffer stays for the small-M kernels. Set to `None` to read the buffer instead.
+    pub tex: Option<wgpu::TextureView>,
+}
+
+/// Whether an f16 weight of K x N gets a texture copy: on CPU adapters, for the kernel with 16
+/// columns per lane (Np % 16 == 0), where lavapipe fetches a texel as one 16-byte load per lane
+/// while a buffer load runs a bounds-checked loop over the lanes for each 4-byte word. Same
+/// outputs to the bit; 1.05–1.12x at 197–237 x 1024 x 1024 and 2048³ in interleaved runs. The
+/// small-M (decoding) kernel was slower with texture loads, so it keeps reading the buffer: the
+/// copy costs one more f16 weight's memory (the size of the f32 weight). `MOTO_MM_NO_TEX=1` or
+/// `MOTO_MM_NO_H8` / `MOTO_MM_NO_H16` turn it off.
+pub fn weight_texture_wanted(gpu: &Gpu, k: usize, n: usize) -> bool {
+    let ov = gpu.overrides;
+    gpu.info.device_type == wgpu::DeviceType::Cpu
+        && gpu.caps.subgroup.is_some()
+        && !(ov.mm_no_tex || ov.mm_no_h8 || ov.mm_no_h16)
+        && pad4(n) % 16 == 0
+        && gpu.texture_fits(pad4(n) / 8, pad4(k))
 }
 
 /// Turns f32 kernel text into the f16-weight variant.
@@ -91,8 +113,12 @@ impl PackedWeight {
     #[allow(clippy::too_many_arguments)]
     pub fn new_as(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool) -> Result<Self> {
         let packed = pack_host(w, k, n, layout)?;
+        let mut tex = None;
         let b = if f16 {
             let h: Vec<half::f16> = packed.iter().map(|&v| half::f16::from_f32(v)).collect();
+            if weight_texture_wanted(gpu, k, n) {
+                tex = Some(gpu.upload_texture_u32x4(name, bytemuck::cast_slice(&h), pad4(n) / 8, pad4(k))?);
+            }
             gpu.upload_bytes(name, bytemuck::cast_slice(&h), &[pad4(k), pad4(n)], DType::F16)?
         } else {
             gpu.upload_f32(name, &packed, &[pad4(k), pad4(n)])?
@@ -108,7 +134,7 @@ impl PackedWeight {
             }
             None => None,
         };
-        Ok(PackedWeight { b, bias, k, n, f16 })
+        Ok(PackedWeight { b, bias, k, n, f16, tex })
     }
 }
 
@@ -248,9 +274,14 @@ pub fn subgroup_h8_source(sg: u32, rpl: u32, wg: u32) -> String {
 pub const H16_MAX_ROWS: u32 = 40;
 
 /// Source of the f16-weight kernel with 16 columns per lane (matmul_sg_h16.wgsl) for workgroups
-/// of `wg` invocations.
-pub fn subgroup_h16_source(sg: u32, rpl: u32, wg: u32) -> String {
-    packed_f16_source(SUBGROUP_H16, sg, rpl, wg, 4)
+/// of `wg` invocations; with `tex` it reads the weight's texture copy (binding 8, params at 9).
+pub fn subgroup_h16_source(sg: u32, rpl: u32, wg: u32, tex: bool) -> String {
+    let src = packed_f16_source(SUBGROUP_H16, sg, rpl, wg, 4);
+    if !tex {
+        return src;
+    }
+    src.replace("@group(0) @binding(8) var<uniform> p: Params;", "@group(0) @binding(8) var bt: texture_2d<u32>;\n@group(0) @binding(9) var<uniform> p: Params;")
+        .replace("return b[bo + h + j * np8]; // W_LOAD", "return textureLoad(bt, vec2<u32>(2u * qc + h, 4u * k4 + j), 0); // TEX_LOAD")
 }
 
 /// Whether the f16 kernel with 8 columns per lane can read this weight: Np % 8 == 0 and the
@@ -348,8 +379,16 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                     // 16 columns per lane: a workgroup of one subgroup covers 4·sg vec4 columns;
                     // the row tile is capped for the accumulators (H16_MAX_ROWS).
                     let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.info.device_type)));
-                    let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg)), entry: "main", bindings: BINDINGS };
-                    return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32]);
+                    let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
+                    // The texture holds one weight: batches must share it (B batch stride 0).
+                    if let (Some(tex), 0) = (&a.w.tex, a.sb) {
+                        let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16t/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg, true)), entry: "main", bindings: BINDINGS_TEX };
+                        let mut tb = binds.to_vec();
+                        tb.push(Binding::Tex(tex));
+                        return g.dispatch(&kd, &consts, &[], &tb, &params(&words), grid);
+                    }
+                    let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg, false)), entry: "main", bindings: BINDINGS };
+                    return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
                 }
                 // One workgroup covers 2·wg vec4 columns: 128 where two groups pay off, else 64
                 // (N = 768 would pad by a third), never less than one subgroup.
