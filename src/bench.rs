@@ -48,6 +48,9 @@ pub struct Row {
     pub gpu_mib: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub rss_mib: Option<f64>,
+    /// Storage of the stage's weights ("f32" or "f16"), for model stages.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub weights: Option<String>,
     pub adapter: String,
     /// Per-kernel GPU-time table of the profiled run (with MOTO_PROFILE=1), printed under the row.
     #[serde(skip)]
@@ -134,17 +137,24 @@ pub fn census(gpu: &Gpu, mut f: impl FnMut() -> Result<()>) -> Result<Census> {
     Ok(Census { dispatches, submissions, matmul_share, profile })
 }
 
-/// Engine matmul GFLOP/s at (M, K, N) with random f32 weights, measured once per shape and run.
-#[derive(Default)]
-pub struct MainMatmul(std::collections::HashMap<(usize, usize, usize), f64>);
+/// Engine matmul GFLOP/s at (M, K, N) with random weights, measured once per shape and run.
+pub struct MainMatmul {
+    /// Weights stored as f16, as in the stages compared.
+    f16: bool,
+    seen: std::collections::HashMap<(usize, usize, usize), f64>,
+}
 
 impl MainMatmul {
+    pub fn new(f16: bool) -> Self {
+        MainMatmul { f16, seen: Default::default() }
+    }
+
     pub fn gflops(&mut self, gpu: &Arc<Gpu>, m: usize, k: usize, n: usize) -> Result<f64> {
-        if let Some(&g) = self.0.get(&(m, k, n)) {
+        if let Some(&g) = self.seen.get(&(m, k, n)) {
             return Ok(g);
         }
-        let g = matmul_row(gpu, m, k, n, 1.0, 3, false)?.gflops.unwrap_or(0.0);
-        self.0.insert((m, k, n), g);
+        let g = matmul_row(gpu, m, k, n, 1.0, 3, self.f16)?.gflops.unwrap_or(0.0);
+        self.seen.insert((m, k, n), g);
         Ok(g)
     }
 
@@ -326,6 +336,9 @@ pub fn format_row(r: &Row) -> String {
     if let (Some(v), Some(shape)) = (r.vs_matmul, &r.main_matmul) {
         extra.push_str(&format!(" {:4.0}% of matmul {shape}", v * 100.0));
     }
+    if let Some(w) = r.weights.as_ref().filter(|w| *w != "f32") {
+        extra.push_str(&format!(" {w} weights"));
+    }
     if let (Some(g), Some(h)) = (r.gpu_mib, r.rss_mib) {
         extra.push_str(&format!(" gpu {g:.0} MiB, rss {h:.0} MiB"));
     }
@@ -365,16 +378,28 @@ pub fn stage_row(gpu: &Arc<Gpu>, stage: &str, flops: f64, runs: usize, mut body:
     })
 }
 
+/// Weight storage of the model stages: f16 where asked for and the adapter has SHADER_F16 (and
+/// `MOTO_FORCE_F32` is not set), as `Weights` decides when a model loads.
+fn stage_dtype(gpu: &Gpu, f16: bool) -> &'static str {
+    let force_f32 = std::env::var("MOTO_FORCE_F32").is_ok_and(|v| v != "0" && !v.is_empty());
+    if f16 && gpu.caps.f16 && !force_f32 {
+        "f16"
+    } else {
+        "f32"
+    }
+}
+
 /// `moto bench tokenizer`: MAE on one frame, M-Former + VQ on one pair, decode of one frame, at
-/// the released sizes with random weights.
-pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<Vec<Row>> {
+/// the released sizes with random weights (stored as f16 with `f16`, where the adapter can).
+pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row)) -> Result<Vec<Row>> {
     use crate::config::{presets, Converted, Model, Sources, FORMAT_VERSION};
     use crate::models::tokenizer::LatentMotionTokenizer;
     use crate::ops::{matmul::Act, vq};
+    let dtype = stage_dtype(gpu, f16);
     let cfg = presets::tokenizer();
     let conv = Converted {
         format_version: FORMAT_VERSION,
-        dtype: "f32".into(),
+        dtype: dtype.into(),
         model: Model::LatentMotionTokenizer(cfg.clone()),
         sources: Sources::default(),
         mae_prefix: "image_encoder.".into(),
@@ -387,9 +412,10 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> R
     let t = cfg.mae.num_patches() + 1;
     let mae_flops = vit_flops(&cfg.mae.vit, 1, t) + 2.0 * (cfg.mae.num_patches() * 3 * cfg.mae.patch_size.pow(2) * cfg.mae.vit.hidden) as f64;
     let mut rows = Vec::new();
-    let mut mm = MainMatmul::default();
+    let mut mm = MainMatmul::new(dtype == "f16");
     let mut r = stage_row(gpu, "tokenizer.mae (1 frame)", mae_flops, runs, |g| m.image_encoder.forward(g, &frame).map(drop))?;
     mm.compare(gpu, &mut r, (t, cfg.mae.vit.hidden, cfg.mae.vit.intermediate))?;
+    r.weights = Some(dtype.into());
     on_row(&r);
     rows.push(r);
     let mut g = gpu.graph();
@@ -404,6 +430,7 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> R
         vq::nearest(g, &z, &m.codebook, false).map(drop)
     })?;
     mm.compare(gpu, &mut r, (m.m_former.seq_len(), mf.vit.hidden, mf.vit.intermediate))?;
+    r.weights = Some(dtype.into());
     on_row(&r);
     rows.push(r);
     let d = &cfg.decoder;
@@ -411,6 +438,7 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> R
     let dec_flops = vit_flops(&d.vit, 1, d.num_patches) + 2.0 * (d.num_patches * d.vit.hidden * (3 * d.patch_size.pow(2) * 2) + d.query_num * d.vit.hidden * d.vit.hidden) as f64;
     let mut r = stage_row(gpu, "tokenizer.decode (1 frame)", dec_flops, runs, |g| m.decoder.forward(g, &frame, &codes).map(drop))?;
     mm.compare(gpu, &mut r, (d.num_patches, d.vit.hidden, d.vit.intermediate))?;
+    r.weights = Some(dtype.into());
     on_row(&r);
     rows.push(r);
     Ok(rows)
@@ -452,8 +480,9 @@ pub fn gpt_flops(c: &crate::config::MotoGptConfig, n: usize, lang: usize) -> f64
 
 /// `moto bench gpt` / `moto bench policy`: T5, MAE, one GPT pass, a policy step (MLMP 1) and a
 /// greedy 2-step latent decode with and without the KV cache, at the released sizes with random
-/// weights (a 12-token instruction).
-pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<Vec<Row>> {
+/// weights (a 12-token instruction), stored as f16 with `f16` where the adapter can.
+pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row)) -> Result<Vec<Row>> {
+    let dtype = stage_dtype(gpu, f16);
     use crate::config::{presets, Converted, Model, Sources, FORMAT_VERSION};
     use crate::models::moto_gpt::MotoGpt;
     use crate::models::text::TextTokenizer;
@@ -463,7 +492,7 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<
     let mk = |act_pred: bool, chunk: usize| -> Result<MotoGpt> {
         let conv = Converted {
             format_version: FORMAT_VERSION,
-            dtype: "f32".into(),
+            dtype: dtype.into(),
             model: Model::MotoGpt(presets::moto_gpt(act_pred, chunk)),
             sources: Sources::default(),
             mae_prefix: "model_vision.".into(),
@@ -474,6 +503,7 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<
     let instruction = "pick up the red block and put it in the drawer";
     let mut rows = Vec::new();
     let mut emit = |r: Row, rows: &mut Vec<Row>| {
+        let r = Row { weights: Some(dtype.into()), ..r };
         on_row(&r);
         rows.push(r);
     };
@@ -493,7 +523,7 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, mut on_row: impl FnMut(&Row)) -> Result<
     let l = ids.len();
     let ones = vec![1u32; l];
     let t5_flops = 2.0 * m.cfg.t5.layers as f64 * (l * m.cfg.t5.d_model * (4 * m.cfg.t5.heads * m.cfg.t5.d_kv + 2 * m.cfg.t5.d_ff)) as f64;
-    let mut mm = MainMatmul::default();
+    let mut mm = MainMatmul::new(dtype == "f16");
     let t5 = || {
         let mut g = gpu.graph();
         m.model_lang.forward(&mut g, &ids, &ones, 1, l)?;

@@ -222,6 +222,10 @@ enum Cmd {
         /// One JSON object per line.
         #[arg(long)]
         json: bool,
+        /// Weight storage of the model stages (the kernel table times both): f16 halves the
+        /// weights' memory where the adapter has SHADER_F16.
+        #[arg(long, value_enum, default_value = "f32", global = true)]
+        dtype: DTypeArg,
     },
 }
 
@@ -381,24 +385,25 @@ fn run(cli: &Cli) -> moto::Result<()> {
             print!("{}", moto::checkpoint::inspect::inspect(dir)?);
             Ok(())
         }
-        Cmd::Bench { what: None, json } => {
+        Cmd::Bench { what: None, json, dtype } => {
             let gpu = open(cli)?;
             if !json {
                 println!("moto bench on {}", gpu.adapter_name());
             }
+            let f16 = matches!(dtype, DTypeArg::F16);
             moto::bench::kernels(&gpu, false, |r| print_row(r, *json))?;
-            moto::bench::tokenizer(&gpu, 5, |r| print_row(r, *json))?;
-            moto::bench::gpt(&gpu, 5, |r| print_row(r, *json))?;
+            moto::bench::tokenizer(&gpu, 5, f16, |r| print_row(r, *json))?;
+            moto::bench::gpt(&gpu, 5, f16, |r| print_row(r, *json))?;
             Ok(())
         }
-        Cmd::Bench { what: Some(BenchWhat::Tokenizer { json }), .. } => {
+        Cmd::Bench { what: Some(BenchWhat::Tokenizer { json }), dtype, .. } => {
             let gpu = open(cli)?;
-            moto::bench::tokenizer(&gpu, 5, |r| print_row(r, *json))?;
+            moto::bench::tokenizer(&gpu, 5, matches!(dtype, DTypeArg::F16), |r| print_row(r, *json))?;
             Ok(())
         }
-        Cmd::Bench { what: Some(BenchWhat::Gpt { json } | BenchWhat::Policy { json }), .. } => {
+        Cmd::Bench { what: Some(BenchWhat::Gpt { json } | BenchWhat::Policy { json }), dtype, .. } => {
             let gpu = open(cli)?;
-            moto::bench::gpt(&gpu, 5, |r| print_row(r, *json))?;
+            moto::bench::gpt(&gpu, 5, matches!(dtype, DTypeArg::F16), |r| print_row(r, *json))?;
             Ok(())
         }
         Cmd::Bench { what: Some(BenchWhat::Kernels { json, quick }), .. } => {

@@ -50,6 +50,8 @@ pub struct KernelOverrides {
     pub mm_no_h16: bool,
     /// `MOTO_MM_NO_TEX`: no texture copies of f16 weights (CPU adapters read them from buffers).
     pub mm_no_tex: bool,
+    /// `MOTO_MM_WG64`: 64-invocation workgroups for the subgroup matmuls on CPU adapters too.
+    pub mm_wg64: bool,
     /// `MOTO_ATTN_QPL=1|2|4`: queries per lane of the subgroup attention.
     pub attn_qpl: Option<u32>,
 }
@@ -62,6 +64,7 @@ impl KernelOverrides {
             mm_no_h8: on("MOTO_MM_NO_H8"),
             mm_no_h16: on("MOTO_MM_NO_H16"),
             mm_no_tex: on("MOTO_MM_NO_TEX"),
+            mm_wg64: on("MOTO_MM_WG64"),
             attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
         }
     }

@@ -191,17 +191,30 @@ pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
 
 /// Source of the subgroup kernel for subgroup size `sg` and `rpl` rows loaded per lane
 /// (row tile TM = sg·rpl).
-pub fn subgroup_source(sg: u32, rpl: u32, f16: bool) -> String {
-    let src = fill_generated(&format!("{MATMUL_COMMON}\n{SUBGROUP}"), sg, rpl, 1);
+pub fn subgroup_source(sg: u32, rpl: u32, wg: u32, f16: bool) -> String {
+    let src = fill_generated(&format!("{MATMUL_COMMON}\n{SUBGROUP}"), sg, rpl, 1).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
     format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
 }
 
-/// Whether two column groups per lane pay off for N/4 = `np4` vec4 columns: they cut the
-/// broadcasts and X loads per FMA (about 1.2x on lavapipe) but a workgroup then covers 128
-/// vec4 columns, so N = 768 (192) would pad by a third.
-pub fn two_column_groups(np4: usize) -> bool {
+/// Whether two column groups per lane pay off for N/4 = `np4` vec4 columns when a workgroup
+/// covers `unit` vec4 columns with one group per lane: they cut the broadcasts and X loads per
+/// FMA (about 1.2x on lavapipe) but a workgroup then covers 2·unit columns, so with 64-wide
+/// workgroups N = 768 (192) would pad by a third.
+pub fn two_column_groups(np4: usize, unit: usize) -> bool {
     let padded = |w: usize| np4.div_ceil(w) * w;
-    padded(128) as f64 * 0.82 < padded(64) as f64
+    padded(2 * unit) as f64 * 0.82 < padded(unit) as f64
+}
+
+/// Workgroup size of the subgroup matmuls: one subgroup on CPU adapters, where a workgroup runs
+/// on one thread with its subgroups one after another, so a smaller workgroup only cuts the
+/// columns finer (more workgroups to share out between threads, less padding of N); 64
+/// invocations on GPUs.
+fn subgroup_workgroup(gpu: &Gpu, sg: u32) -> u32 {
+    if gpu.info.device_type == wgpu::DeviceType::Cpu && !gpu.overrides.mm_wg64 {
+        sg
+    } else {
+        64.max(sg)
+    }
 }
 
 /// Accumulator, B value and output column names of column group g in the subgroup kernels.
@@ -242,8 +255,8 @@ fn fill_generated(src: &str, sg: u32, rpl: u32, groups: usize) -> String {
 }
 
 /// Source of the two-column-group subgroup kernel (matmul_sg2.wgsl).
-pub fn subgroup2_source(sg: u32, rpl: u32, f16: bool) -> String {
-    let src = fill_generated(&format!("{MATMUL_COMMON}\n{SUBGROUP2}"), sg, rpl, 2);
+pub fn subgroup2_source(sg: u32, rpl: u32, wg: u32, f16: bool) -> String {
+    let src = fill_generated(&format!("{MATMUL_COMMON}\n{SUBGROUP2}"), sg, rpl, 2).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
     format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
 }
 
@@ -373,7 +386,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             // stack memory, a GPU in registers (2·32 rows of vec4 would spill).
             let wide_ok = g.gpu.info.device_type == wgpu::DeviceType::Cpu;
             let ov = g.gpu.overrides;
-            let two = variant == Variant::Subgroup2 || (wide_ok && !ov.mm_no_sg2 && two_column_groups(np4));
+            let wg = subgroup_workgroup(&g.gpu, sg);
+            let two = variant == Variant::Subgroup2 || (wide_ok && !ov.mm_no_sg2 && two_column_groups(np4, wg as usize));
             if wide_ok && h8_fits(a.w, np4, a.sb / 4) && !ov.mm_no_h8 {
                 if np4 % 4 == 0 && !ov.mm_no_h16 {
                     // 16 columns per lane: a workgroup of one subgroup covers 4·sg vec4 columns;
@@ -390,18 +404,18 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                     let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg, false)), entry: "main", bindings: BINDINGS };
                     return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
                 }
-                // One workgroup covers 2·wg vec4 columns: 128 where two groups pay off, else 64
-                // (N = 768 would pad by a third), never less than one subgroup.
-                let wg = (if two { 64 } else { 32 }).max(sg);
+                // One workgroup covers 2·wg vec4 columns; at 64 invocations 128 where two groups
+                // pay off, else 64 (N = 768 would pad by a third).
+                let wg = if wg == sg { sg } else { (if two { 64 } else { 32 }).max(sg) };
                 let kd = KernelDesc { name: "matmul_sg_h8", source: generated(format!("h8/{sg}/{rpl}/{wg}"), || subgroup_h8_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS };
                 return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
             }
             if two {
-                let kd = KernelDesc { name: "matmul_sg2", source: generated(format!("sg2/{sg}/{rpl}/{}", a.w.f16), || subgroup2_source(sg, rpl, a.w.f16)), entry: "main", bindings: BINDINGS };
-                return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 128), groups(a.m, tm), a.batch as u32]);
+                let kd = KernelDesc { name: "matmul_sg2", source: generated(format!("sg2/{sg}/{rpl}/{wg}/{}", a.w.f16), || subgroup2_source(sg, rpl, wg, a.w.f16)), entry: "main", bindings: BINDINGS };
+                return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
             }
-            let kd = KernelDesc { name: "matmul_sg", source: generated(format!("sg/{sg}/{rpl}/{}", a.w.f16), || subgroup_source(sg, rpl, a.w.f16)), entry: "main", bindings: BINDINGS };
-            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm), a.batch as u32])
+            let kd = KernelDesc { name: "matmul_sg", source: generated(format!("sg/{sg}/{rpl}/{wg}/{}", a.w.f16), || subgroup_source(sg, rpl, wg, a.w.f16)), entry: "main", bindings: BINDINGS };
+            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
         }
         Variant::Portable(tm) => {
             if !(1..=8).contains(&tm) {
