@@ -50,6 +50,12 @@ fn load_b(i: u32) -> vec4<f32> {
     return b[i]; // B_LOAD
 }
 
+// B's vec4 column c of k row 4·k4 + j, at word i of the buffer. For f32 weights held as a
+// texture (CPU adapters) the host binds it as `bt` and swaps the body (BK_LOAD).
+fn load_bk(i: u32, c: u32, k4: u32, j: u32) -> vec4<f32> {
+    return load_b(i); // BK_LOAD
+}
+
 fn store(batch: u32, row: u32, col4: u32, v_in: vec4<f32>) {
     if (row >= p.m || col4 >= p.np4) { return; }
     var v = v_in;

@@ -26,10 +26,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     var acc: array<vec4<f32>, TM>;
     for (var k4 = 0u; k4 < kp4; k4++) {
         let bo = bb + k4 * 4u * p.np4 + c;
-        let b0 = load_b(bo);
-        let b1 = load_b(bo + p.np4);
-        let b2 = load_b(bo + 2u * p.np4);
-        let b3 = load_b(bo + 3u * p.np4);
+        let b0 = load_bk(bo, c, k4, 0u);
+        let b1 = load_bk(bo + p.np4, c, k4, 1u);
+        let b2 = load_bk(bo + 2u * p.np4, c, k4, 2u);
+        let b3 = load_bk(bo + 3u * p.np4, c, k4, 3u);
         //@LOAD
         //@FMA
     }

@@ -3,9 +3,9 @@
 // broadcast X row feeds 16 output columns (half the X loads per FMA of matmul_sg_h8). The host
 // prepends matmul_common.wgsl with B declared as array<vec4<u32>> and the lo / hi unpack helpers
 // (needs Np % 16 == 0 and a 16-byte aligned weight offset) and generates the unrolled body.
-// Where the weight has a texture copy (CPU adapters), the host binds it as `bt` and swaps the
-// body of `wload` (TEX_LOAD): lavapipe fetches a texel as one 16-byte load per lane, while a
-// buffer load runs a bounds-checked loop over the lanes for each of its 4 words.
+// Where the weight is a texture (CPU adapters), the host binds it as `bt` and swaps the body of
+// `wload` (TEX_LOAD): lavapipe fetches a texel as one 16-byte load per lane, while a buffer
+// load runs a bounds-checked loop over the lanes for each of its 4 words.
 
 // Weight word (8 halves) h of lane quad qc in k row 4·k4 + j; bo = that quad's word in row 4·k4.
 fn wload(bo: u32, np8: u32, qc: u32, k4: u32, j: u32, h: u32) -> vec4<u32> {

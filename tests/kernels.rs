@@ -5,7 +5,7 @@ mod common;
 use common::*;
 use moto::gpu::DType;
 use moto::ops::attention::{self, AttnKernel, Attention, Mask, RelBias};
-use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout};
+use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout, WeightStore};
 use moto::ops::{beam, elementwise, embed, norm, patch, reference, softmax, vq};
 use moto::Error;
 
@@ -37,7 +37,10 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                 let with_res = ai % 3 == 1;
                 let want = reference::matmul(&x, &w, with_bias.then_some(&b[..]), with_res.then_some(&r[..]), m, k, n, layout, act);
                 let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
-                let pw = PackedWeight::new(&gpu, "w", &w, k, n, layout, with_bias.then_some(&b[..])).unwrap();
+                // Weights alternate between a buffer and a texture (CPU adapters hold f32
+                // weights as textures; the buffer kernels are what GPUs run).
+                let texture = ai % 2 == 1;
+                let pw = PackedWeight::new_in(&gpu, "w", &w, k, n, layout, with_bias.then_some(&b[..]), false, texture).unwrap();
                 let rt = gpu.upload_f32("r", &r, &[m, n]).unwrap();
                 for v in variants() {
                     // The activation is a specialization of the shared epilogue: the portable
@@ -51,11 +54,14 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                     let y = matmul::matmul_variant(&mut g, &xt, &pw, epi, v).unwrap();
                     let h = g.read(&y);
                     let got = g.submit().unwrap().f32(h);
-                    assert_close(&format!("matmul {m}x{k}x{n} {layout:?} {act:?} bias={with_bias} res={with_res} {v:?}"), &got, &want, 1e-5);
+                    assert_close(&format!("matmul {m}x{k}x{n} {layout:?} {act:?} bias={with_bias} res={with_res} {v:?} texture={texture}"), &got, &want, 1e-5);
                 }
             }
         }
     }
+    let cpu = gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.overrides == Default::default();
+    let pw = PackedWeight::new(&gpu, "w", &rand_vec(6 * 10, 1), 6, 10, WeightLayout::OutIn, None).unwrap();
+    assert_eq!(pw.buffer().is_none(), cpu, "f32 weights are textures on CPU adapters only");
 }
 
 #[test]
@@ -68,7 +74,7 @@ fn matmul_batched_with_strides() {
     let packed: Vec<f32> = ws.iter().flat_map(|w| matmul::pack_host(w, k, n, WeightLayout::OutIn).unwrap()).collect();
     let (kp, np) = (24, 16);
     let bt = gpu.upload_f32("b", &packed, &[batch * kp, np]).unwrap();
-    let pw = PackedWeight { b: bt, bias: None, k, n, f16: false, tex: None };
+    let pw = PackedWeight { store: WeightStore::Buffer(bt), bias: None, k, n, f16: false };
     let xt = gpu.upload_f32("x", &x, &[batch * m, k]).unwrap();
     for v in variants() {
         let y = gpu.alloc(&[batch * m, n], DType::F32).unwrap();
@@ -417,10 +423,10 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     let gpu = gpu();
     // On CPU adapters N = 200 and 1030 (Np % 8 == 0, Np % 16 != 0) run the 8-columns-per-lane
     // f16 kernel (matmul_sg_h8), N = 29, 30, 61, 64 and 125 (Np % 16 == 0) the 16-column one
-    // (matmul_sg_h16), at row tiles of 8 to 40 rows, from the weight's texture copy and from
-    // its buffer. Even N adds a
+    // (matmul_sg_h16), at row tiles of 8 to 40 rows. Weights with Np % 16 == 0 also run from a
+    // texture (matmul_sg_h16 and, for the portable variants, matmul_tex). Even N adds a
     // residual; N % 4 == 0 stores whole vec4s.
-    let textures = gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.caps.subgroup.is_some() && gpu.overrides == Default::default();
+    let textures = gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.overrides == Default::default();
     for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 125), (9, 20, 64)] {
         let x = rand_vec(m * k, 91);
         let w = rand_vec(k * n, 92);
@@ -429,25 +435,36 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
         let w16: Vec<f32> = w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
         let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
         let rt = gpu.upload_f32("r", &r, &[m, n]).unwrap();
-        let mut pw = PackedWeight::new_as(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true).unwrap();
-        assert_eq!(pw.tex.is_some(), textures && n.div_ceil(4) % 4 == 0, "texture copy of the {k}x{n} weight");
+        let tex_fits = n.div_ceil(4) % 4 == 0;
+        let pw = PackedWeight::new_as(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true).unwrap();
+        assert_eq!(pw.buffer().is_none(), textures && tex_fits, "{k}x{n} weight held as a texture");
         let res = (n % 2 == 0).then_some(&r[..]);
-        loop {
+        let mut stores = vec![PackedWeight::new_in(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true, false).unwrap()];
+        if tex_fits {
+            stores.push(PackedWeight::new_in(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true, true).unwrap());
+        }
+        for pw in &stores {
             for v in variants() {
                 let mut g = gpu.graph();
-                let y = matmul::matmul_variant(&mut g, &xt, &pw, Epilogue { act: Some(Act::Gelu), residual: res.map(|_| &rt) }, v).unwrap();
+                let y = matmul::matmul_variant(&mut g, &xt, pw, Epilogue { act: Some(Act::Gelu), residual: res.map(|_| &rt) }, v).unwrap();
                 let h = g.read(&y);
                 let got = g.submit().unwrap().f32(h);
                 // Against the f16-rounded weights: only f32 accumulation differs.
-                let what = format!("f16 matmul {m}x{k}x{n} {v:?} texture {}", pw.tex.is_some());
+                let what = format!("f16 matmul {m}x{k}x{n} {v:?} texture {}", pw.buffer().is_none());
                 assert_close(&what, &got, &reference::matmul(&x, &w16, Some(&b), res, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-5);
                 assert_close("f16 vs f32 weights", &got, &reference::matmul(&x, &w, Some(&b), res, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-2);
             }
-            if pw.tex.take().is_none() {
-                break;
-            }
         }
     }
+    // A texture weight is f16 with Np % 16 == 0, and holds one matrix.
+    let err = PackedWeight::new_in(&gpu, "w", &rand_vec(8 * 12, 1), 8, 12, WeightLayout::InOut, None, true, true).unwrap_err();
+    assert!(matches!(err, Error::Shape(_)), "{err}");
+    let pw = PackedWeight::new_in(&gpu, "w", &rand_vec(8 * 16, 1), 8, 16, WeightLayout::InOut, None, true, true).unwrap();
+    let xt = gpu.upload_f32("x", &rand_vec(2 * 3 * 8, 2), &[6, 8]).unwrap();
+    let y = gpu.alloc(&[6, 16], DType::F32).unwrap();
+    let mut g = gpu.graph();
+    let err = matmul::record(&mut g, &MatmulArgs { x: &xt, w: &pw, y: &y, m: 3, batch: 2, ldx: 8, ldy: 16, sx: 24, sb: 128, sy: 48, ldr: 0, sr: 0, epi: Epilogue::default(), variant: Variant::Auto }).unwrap_err();
+    assert!(matches!(err, Error::Shape(_)), "{err}");
 }
 
 #[test]

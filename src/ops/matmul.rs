@@ -12,8 +12,9 @@ const SUBGROUP: &str = include_str!("../../shaders/matmul_sg.wgsl");
 const SUBGROUP2: &str = include_str!("../../shaders/matmul_sg2.wgsl");
 const SUBGROUP_H8: &str = include_str!("../../shaders/matmul_sg_h8.wgsl");
 const SUBGROUP_H16: &str = include_str!("../../shaders/matmul_sg_h16.wgsl");
+const PORTABLE_TEX: &str = include_str!("../../shaders/matmul_tex.wgsl");
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite];
-/// BINDINGS plus the weight's texture copy (binding 8; the params move to 9).
+/// BINDINGS plus the weight's texture (binding 8; the params move to 9).
 const BINDINGS_TEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32];
 
 /// Epilogue activation, applied after the bias and before the residual add.
@@ -44,35 +45,59 @@ pub enum WeightLayout {
     InOut,
 }
 
-/// A weight packed for the matmul kernels: b is (Kp, Np) f32, or f16 pairs in u32 words
-/// (half the memory; the kernel widens to f32 and accumulates in f32); bias (Np) f32.
+/// A weight packed for the matmul kernels: (Kp, Np) f32, or f16 pairs in u32 words (half the
+/// memory; the kernels widen to f32 and accumulate in f32); bias (Np) f32.
 #[derive(Debug)]
 pub struct PackedWeight {
-    pub b: Tensor,
+    pub store: WeightStore,
     pub bias: Option<Tensor>,
     pub k: usize,
     pub n: usize,
     pub f16: bool,
-    /// The same f16 weight as an (Np/8 wide, Kp high) Rgba32Uint texture, 8 halves per texel,
-    /// on CPU adapters where the 16-column kernel reads it ([`weight_texture_wanted`]); the
-    /// buffer stays for the small-M kernels. Set to `None` to read the buffer instead.
-    pub tex: Option<wgpu::TextureView>,
 }
 
-/// Whether an f16 weight of K x N gets a texture copy: on CPU adapters, for the kernel with 16
-/// columns per lane (Np % 16 == 0), where lavapipe fetches a texel as one 16-byte load per lane
-/// while a buffer load runs a bounds-checked loop over the lanes for each 4-byte word. Same
-/// outputs to the bit; 1.05–1.12x at 197–237 x 1024 x 1024 and 2048³ in interleaved runs. The
-/// small-M (decoding) kernel was slower with texture loads, so it keeps reading the buffer: the
-/// copy costs one more f16 weight's memory (the size of the f32 weight). `MOTO_MM_NO_TEX=1` or
-/// `MOTO_MM_NO_H8` / `MOTO_MM_NO_H16` turn it off.
-pub fn weight_texture_wanted(gpu: &Gpu, k: usize, n: usize) -> bool {
+/// Where a packed weight lives.
+#[derive(Debug)]
+pub enum WeightStore {
+    /// A storage buffer of (Kp, Np) values (possibly several matrices, batch stride `sb`).
+    Buffer(Tensor),
+    /// One matrix as a Kp-high Rgba32Uint texture, where [`weight_texture_wanted`]: f16
+    /// weights Np/8 texels wide (8 halves per texel), f32 weights Np/4 wide (4 floats' bits).
+    Texture(wgpu::TextureView),
+}
+
+/// Texels per row of a texture weight of N columns.
+fn texture_width(n: usize, f16: bool) -> usize {
+    pad4(n) / if f16 { 8 } else { 4 }
+}
+
+/// Whether a weight of K x N is held as a texture: on CPU adapters, where lavapipe fetches a
+/// texel as one 16-byte load per lane while a buffer load runs a bounds-checked loop over the
+/// lanes for each 4-byte word. f16 weights need Np % 16 == 0 (the 16-column kernel's width).
+/// Same outputs to the bit; in interleaved runs f16 weights ran 1.03–1.12x faster at 197–237
+/// rows and 2048³ (matmul_sg_h16), 1.1–1.7x at 1–8 rows (matmul_tex against matmul on the
+/// buffer); f32 weights 1.02–1.19x at 16–2048 rows and 1.1–1.8x at 1–8 rows.
+/// `MOTO_MM_NO_TEX=1` keeps every weight in a buffer (`MOTO_MM_NO_H8` / `MOTO_MM_NO_H16` the
+/// f16 ones).
+pub fn weight_texture_wanted(gpu: &Gpu, k: usize, n: usize, f16: bool) -> bool {
     let ov = gpu.overrides;
-    gpu.info.device_type == wgpu::DeviceType::Cpu
-        && gpu.caps.subgroup.is_some()
-        && !(ov.mm_no_tex || ov.mm_no_h8 || ov.mm_no_h16)
-        && pad4(n) % 16 == 0
-        && gpu.texture_fits(pad4(n) / 8, pad4(k))
+    let shape_ok = if f16 { pad4(n) % 16 == 0 && !(ov.mm_no_h8 || ov.mm_no_h16) } else { true };
+    gpu.info.device_type == wgpu::DeviceType::Cpu && !ov.mm_no_tex && shape_ok && gpu.texture_fits(texture_width(n, f16), pad4(k))
+}
+
+impl PackedWeight {
+    /// The weight's buffer, if it is held in one.
+    pub fn buffer(&self) -> Option<&Tensor> {
+        match &self.store {
+            WeightStore::Buffer(t) => Some(t),
+            WeightStore::Texture(_) => None,
+        }
+    }
+
+    /// Element offset of the weight in its buffer (0 for a texture).
+    fn offset(&self) -> usize {
+        self.buffer().map_or(0, |t| t.offset)
+    }
 }
 
 /// Turns f32 kernel text into the f16-weight variant.
@@ -109,19 +134,33 @@ impl PackedWeight {
         Self::new_as(gpu, name, w, k, n, layout, bias, false)
     }
 
-    /// [`Self::new`], storing the weight as f16 when `f16`.
+    /// [`Self::new`], storing the weight as f16 when `f16` (as a texture where
+    /// [`weight_texture_wanted`]).
     #[allow(clippy::too_many_arguments)]
     pub fn new_as(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool) -> Result<Self> {
+        let texture = weight_texture_wanted(gpu, k, n, f16);
+        Self::new_in(gpu, name, w, k, n, layout, bias, f16, texture)
+    }
+
+    /// [`Self::new_as`] with the choice of texture (for f16, Np % 16 == 0) or buffer made by
+    /// the caller (tests run both).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new_in(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool, texture: bool) -> Result<Self> {
+        if texture && f16 && pad4(n) % 16 != 0 {
+            return Err(Error::shape(format!("`{name}`: an f16 texture weight needs N rounded up to 4 to be a multiple of 16 (N = {n})")));
+        }
         let packed = pack_host(w, k, n, layout)?;
-        let mut tex = None;
-        let b = if f16 {
+        let store = if f16 {
             let h: Vec<half::f16> = packed.iter().map(|&v| half::f16::from_f32(v)).collect();
-            if weight_texture_wanted(gpu, k, n) {
-                tex = Some(gpu.upload_texture_u32x4(name, bytemuck::cast_slice(&h), pad4(n) / 8, pad4(k))?);
+            if texture {
+                WeightStore::Texture(gpu.upload_texture_u32x4(name, bytemuck::cast_slice(&h), texture_width(n, true), pad4(k))?)
+            } else {
+                WeightStore::Buffer(gpu.upload_bytes(name, bytemuck::cast_slice(&h), &[pad4(k), pad4(n)], DType::F16)?)
             }
-            gpu.upload_bytes(name, bytemuck::cast_slice(&h), &[pad4(k), pad4(n)], DType::F16)?
+        } else if texture {
+            WeightStore::Texture(gpu.upload_texture_u32x4(name, bytemuck::cast_slice(&packed), texture_width(n, false), pad4(k))?)
         } else {
-            gpu.upload_f32(name, &packed, &[pad4(k), pad4(n)])?
+            WeightStore::Buffer(gpu.upload_f32(name, &packed, &[pad4(k), pad4(n)])?)
         };
         let bias = match bias {
             Some(bv) => {
@@ -134,7 +173,7 @@ impl PackedWeight {
             }
             None => None,
         };
-        Ok(PackedWeight { b, bias, k, n, f16, tex })
+        Ok(PackedWeight { store, bias, k, n, f16 })
     }
 }
 
@@ -264,14 +303,45 @@ pub fn subgroup2_source(sg: u32, rpl: u32, wg: u32, f16: bool) -> String {
 /// matmul_common.wgsl with B declared that way and the `lo` / `hi` unpack helpers, then `kernel`
 /// with `groups` column groups per lane, for workgroups of `wg` invocations.
 fn packed_f16_source(kernel: &str, sg: u32, rpl: u32, wg: u32, groups: usize) -> String {
+    let src = fill_generated(&format!("{}\n{kernel}", f16_words_common(false)), sg, rpl, groups).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+    format!("{COMMON}\n{src}")
+}
+
+/// matmul_common.wgsl for kernels that read f16 weights as words of 8 halves: B declared as
+/// array<vec4<u32>> (or, with `tex`, the texture `bt` at binding 8 and the params at 9), and
+/// the lo / hi unpack helpers.
+fn f16_words_common(tex: bool) -> String {
     const UNPACK: &str = "// Words of 8 halves: columns 0-3 (lo) and 4-7 (hi), widened to f32.\n\
 fn lo(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.x), unpack2x16float(w.y)); }\n\
 fn hi(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.z), unpack2x16float(w.w)); }\n";
-    let common = MATMUL_COMMON
+    let mut common = MATMUL_COMMON
         .replace("var<storage, read> b: array<vec4<f32>>; // B_DECL", "var<storage, read> b: array<vec4<u32>>; // B_DECL")
         .replace("return b[i]; // B_LOAD", "return vec4<f32>(f32(i)); // B_LOAD: unused, the kernel loads B itself");
-    let src = fill_generated(&format!("{common}\n{UNPACK}\n{kernel}"), sg, rpl, groups).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
-    format!("{COMMON}\n{src}")
+    if tex {
+        common = common.replace("@group(0) @binding(8) var<uniform> p: Params;", "@group(0) @binding(8) var bt: texture_2d<u32>;\n@group(0) @binding(9) var<uniform> p: Params;");
+    }
+    format!("{common}\n{UNPACK}")
+}
+
+/// `src` (a portable or subgroup f32-weight kernel) reading its weight from the texture `bt`
+/// (binding 8, params at 9) instead of the buffer.
+fn f32_texture_variant(src: &str) -> String {
+    src.replace("@group(0) @binding(8) var<uniform> p: Params;", "@group(0) @binding(8) var bt: texture_2d<u32>;\n@group(0) @binding(9) var<uniform> p: Params;")
+        .replace("return load_b(i); // BK_LOAD", "return bitcast<vec4<f32>>(textureLoad(bt, vec2<u32>(c, 4u * k4 + j), 0)); // BK_LOAD")
+}
+
+/// Source of the portable kernel for f16 texture weights (matmul_tex.wgsl) with `tm` rows per
+/// invocation, its row loop unrolled, for workgroups of `wg` invocations.
+pub fn portable_tex_source(tm: u32, wg: u32) -> String {
+    let chain = |acc: &str, b: &str, r: u32| format!("{acc}[{r}] = fma(vec4<f32>(a.x), {b}0, fma(vec4<f32>(a.y), {b}1, fma(vec4<f32>(a.z), {b}2, fma(vec4<f32>(a.w), {b}3, {acc}[{r}]))));");
+    let fma: String = (0..tm).map(|r| format!("{{ let a = load_x(xb, row0 + {r}u, k4); {} {} }}\n        ", chain("acc", "b", r), chain("acc2", "e", r))).collect();
+    let store: String = (0..tm).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]); store(batch, row0 + {r}u, col4b, acc2[{r}]);\n    ")).collect();
+    let kernel = PORTABLE_TEX
+        .replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;"))
+        .replace("@workgroup_size(8)", &format!("@workgroup_size({wg})"))
+        .replace("//@FMA", &fma)
+        .replace("//@STORE", &store);
+    format!("{COMMON}\n{}\n{kernel}", f16_words_common(true))
 }
 
 /// Source of the f16-weight kernel with 8 columns per lane (matmul_sg_h8.wgsl) for workgroups
@@ -287,20 +357,20 @@ pub fn subgroup_h8_source(sg: u32, rpl: u32, wg: u32) -> String {
 pub const H16_MAX_ROWS: u32 = 40;
 
 /// Source of the f16-weight kernel with 16 columns per lane (matmul_sg_h16.wgsl) for workgroups
-/// of `wg` invocations; with `tex` it reads the weight's texture copy (binding 8, params at 9).
+/// of `wg` invocations; with `tex` it reads a texture weight (binding 8, params at 9).
 pub fn subgroup_h16_source(sg: u32, rpl: u32, wg: u32, tex: bool) -> String {
-    let src = packed_f16_source(SUBGROUP_H16, sg, rpl, wg, 4);
     if !tex {
-        return src;
+        return packed_f16_source(SUBGROUP_H16, sg, rpl, wg, 4);
     }
-    src.replace("@group(0) @binding(8) var<uniform> p: Params;", "@group(0) @binding(8) var bt: texture_2d<u32>;\n@group(0) @binding(9) var<uniform> p: Params;")
-        .replace("return b[bo + h + j * np8]; // W_LOAD", "return textureLoad(bt, vec2<u32>(2u * qc + h, 4u * k4 + j), 0); // TEX_LOAD")
+    let kernel = SUBGROUP_H16.replace("return b[bo + h + j * np8]; // W_LOAD", "return textureLoad(bt, vec2<u32>(2u * qc + h, 4u * k4 + j), 0); // TEX_LOAD");
+    let src = fill_generated(&format!("{}\n{kernel}", f16_words_common(true)), sg, rpl, 4).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+    format!("{COMMON}\n{src}")
 }
 
 /// Whether the f16 kernel with 8 columns per lane can read this weight: Np % 8 == 0 and the
 /// weight and its batch stride start on 16-byte boundaries (both counted in vec4 columns).
 fn h8_fits(w: &PackedWeight, np4: usize, sb4: usize) -> bool {
-    w.f16 && np4 % 2 == 0 && (w.b.offset / 4) % 2 == 0 && sb4 % 2 == 0
+    w.f16 && np4 % 2 == 0 && (w.offset() / 4) % 2 == 0 && sb4 % 2 == 0
 }
 
 
@@ -329,7 +399,7 @@ pub struct MatmulArgs<'a> {
 pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     let (k, n) = (a.w.k, a.w.n);
     let np4 = pad4(n) / 4;
-    if a.sb % 4 != 0 || a.w.b.offset % 4 != 0 {
+    if a.sb % 4 != 0 || a.w.offset() % 4 != 0 {
         return Err(Error::shape("packed weight offsets must be multiples of 4"));
     }
     let sg = g.gpu.caps.subgroup;
@@ -356,7 +426,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         u32_of(a.sy, "batch stride")?,
         u32_of(sr, "batch stride")?,
         u32_of(a.x.offset, "offset")?,
-        u32_of(a.w.b.offset / 4, "offset")?,
+        u32_of(a.w.offset() / 4, "offset")?,
         u32_of(a.y.offset, "offset")?,
         u32_of(r_off, "offset")?,
         u32_of(a.ldx, "row stride")?,
@@ -376,7 +446,11 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     let consts: [(&'static str, f64); 3] = [("XVEC", xvec as u32 as f64), ("ACT", act as f64), ("YVEC", yvec as u32 as f64)];
     let bias = a.w.bias.as_ref().map_or(Binding::None, Binding::T);
     let res = a.epi.residual.map_or(Binding::None, Binding::T);
-    let binds = [Binding::T(a.x), Binding::T(a.x), Binding::T(&a.w.b), bias, res, Binding::T(a.y), res, Binding::T(a.y)];
+    let b = a.w.buffer().map_or(Binding::None, Binding::T);
+    let binds = [Binding::T(a.x), Binding::T(a.x), b, bias, res, Binding::T(a.y), res, Binding::T(a.y)];
+    if let WeightStore::Texture(tex) = &a.w.store {
+        return record_texture(g, a, variant, tex, &binds, &consts, &words);
+    }
     match variant {
         Variant::Subgroup | Variant::Subgroup2 => {
             let sg = sg.ok_or_else(|| Error::Gpu("subgroup matmul needs a fixed subgroup size".into()))?;
@@ -394,13 +468,6 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                     // the row tile is capped for the accumulators (H16_MAX_ROWS).
                     let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.info.device_type)));
                     let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
-                    // The texture holds one weight: batches must share it (B batch stride 0).
-                    if let (Some(tex), 0) = (&a.w.tex, a.sb) {
-                        let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16t/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg, true)), entry: "main", bindings: BINDINGS_TEX };
-                        let mut tb = binds.to_vec();
-                        tb.push(Binding::Tex(tex));
-                        return g.dispatch(&kd, &consts, &[], &tb, &params(&words), grid);
-                    }
                     let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg, false)), entry: "main", bindings: BINDINGS };
                     return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
                 }
@@ -425,6 +492,72 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32])
         }
         Variant::Auto => unreachable!("resolved above"),
+    }
+}
+
+/// Records a matmul whose weight is a texture (one matrix): f16 weights run the 16-column
+/// subgroup kernel or matmul_tex.wgsl (portable variant, 1–8 row tiles), f32 weights the
+/// buffer kernels with texture loads.
+fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::TextureView, binds: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
+    if a.sb != 0 {
+        return Err(Error::shape("a texture weight holds one matrix: its batch stride must be 0"));
+    }
+    let np4 = pad4(a.w.n) / 4;
+    let mut tb = binds.to_vec();
+    tb.push(Binding::Tex(tex));
+    if !a.w.f16 {
+        return record_texture_f32(g, a, variant, &tb, consts, words);
+    }
+    match (variant, g.gpu.caps.subgroup) {
+        (Variant::Subgroup | Variant::Subgroup2, Some(sg)) => {
+            let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.info.device_type)));
+            let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
+            let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16t/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg, true)), entry: "main", bindings: BINDINGS_TEX };
+            g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
+        }
+        (Variant::Subgroup | Variant::Subgroup2, None) => Err(Error::Gpu("subgroup matmul needs a fixed subgroup size".into())),
+        (Variant::Portable(tm), _) => {
+            if !(1..=8).contains(&tm) {
+                return Err(Error::shape(format!("portable matmul row tile must be 1 to 8, got {tm}")));
+            }
+            // Workgroups of 8 invocations (64 columns): lavapipe runs a workgroup on one thread,
+            // and N = 768 then splits into 12 of them.
+            const WG: u32 = 8;
+            let kd = KernelDesc { name: "matmul_tex", source: generated(format!("tex/{tm}/{WG}"), || portable_tex_source(tm, WG)), entry: "main", bindings: BINDINGS_TEX };
+            g.dispatch(&kd, consts, &[], &tb, &params(words), [groups(np4, 2 * WG as usize), groups(a.m, tm as usize), a.batch as u32])
+        }
+        (Variant::Auto, _) => unreachable!("resolved by record"),
+    }
+}
+
+/// [`record_texture`] for f32 weights: the subgroup kernels (two column groups where they pay
+/// off) or the portable one, loading B with textureLoad.
+fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
+    let np4 = pad4(a.w.n) / 4;
+    match (variant, g.gpu.caps.subgroup) {
+        (Variant::Subgroup | Variant::Subgroup2, Some(sg)) => {
+            let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.info.device_type));
+            let tm = (sg * rpl) as usize;
+            let wg = subgroup_workgroup(&g.gpu, sg);
+            if variant == Variant::Subgroup2 || (!g.gpu.overrides.mm_no_sg2 && two_column_groups(np4, wg as usize)) {
+                let kd = KernelDesc { name: "matmul_sg2", source: generated(format!("sg2t/{sg}/{rpl}/{wg}"), || f32_texture_variant(&subgroup2_source(sg, rpl, wg, false))), entry: "main", bindings: BINDINGS_TEX };
+                return g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
+            }
+            let kd = KernelDesc { name: "matmul_sg", source: generated(format!("sgt/{sg}/{rpl}/{wg}"), || f32_texture_variant(&subgroup_source(sg, rpl, wg, false))), entry: "main", bindings: BINDINGS_TEX };
+            g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
+        }
+        (Variant::Subgroup | Variant::Subgroup2, None) => Err(Error::Gpu("subgroup matmul needs a fixed subgroup size".into())),
+        (Variant::Portable(tm), _) => {
+            if !(1..=8).contains(&tm) {
+                return Err(Error::shape(format!("portable matmul row tile must be 1 to 8, got {tm}")));
+            }
+            // Workgroups of 8 invocations, as for matmul_tex.
+            const WG: u32 = 8;
+            let src = || f32_texture_variant(&portable_source(tm, false)).replace("@workgroup_size(64)", &format!("@workgroup_size({WG})"));
+            let kd = KernelDesc { name: "matmul", source: generated(format!("portablet/{tm}/{WG}"), src), entry: "main", bindings: BINDINGS_TEX };
+            g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, WG as usize), groups(a.m, tm as usize), a.batch as u32])
+        }
+        (Variant::Auto, _) => unreachable!("resolved by record"),
     }
 }
 

@@ -46,6 +46,8 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("matmul_sg_h16.wgsl (subgroup 32)", matmul::subgroup_h16_source(32, 1, 32, false)),
         ("matmul_sg_h16.wgsl (weight texture)", matmul::subgroup_h16_source(8, 5, 8, true)),
         ("matmul_sg_h16.wgsl (subgroup 32, weight texture)", matmul::subgroup_h16_source(32, 1, 32, true)),
+        ("matmul_tex.wgsl", matmul::portable_tex_source(1, 8)),
+        ("matmul_tex.wgsl (8 rows, 64 invocations)", matmul::portable_tex_source(8, 64)),
         ("norm.wgsl", norm::SOURCE.to_string()),
         ("norm_sg.wgsl", norm::SOURCE_SG.to_string()),
         ("attention.wgsl (head dim 128)", attention::source(128)),
