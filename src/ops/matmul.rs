@@ -300,10 +300,11 @@ pub fn subgroup2_source(sg: u32, rpl: u32, wg: u32, f16: bool) -> String {
 }
 
 /// Source of a kernel that reads f16 weights as vec4<u32> words (8 halves per 16-byte load):
-/// matmul_common.wgsl with B declared that way and the `lo` / `hi` unpack helpers, then `kernel`
-/// with `groups` column groups per lane, for workgroups of `wg` invocations.
-fn packed_f16_source(kernel: &str, sg: u32, rpl: u32, wg: u32, groups: usize) -> String {
-    let src = fill_generated(&format!("{}\n{kernel}", f16_words_common(false)), sg, rpl, groups).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+/// matmul_common.wgsl with B declared that way (with `tex`, the texture `bt` instead) and the
+/// `lo` / `hi` unpack helpers, then `kernel` with `groups` column groups per lane, for
+/// workgroups of `wg` invocations.
+fn packed_f16_source(kernel: &str, sg: u32, rpl: u32, wg: u32, groups: usize, tex: bool) -> String {
+    let src = fill_generated(&format!("{}\n{kernel}", f16_words_common(tex)), sg, rpl, groups).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
     format!("{COMMON}\n{src}")
 }
 
@@ -347,7 +348,7 @@ pub fn portable_tex_source(tm: u32, wg: u32) -> String {
 /// Source of the f16-weight kernel with 8 columns per lane (matmul_sg_h8.wgsl) for workgroups
 /// of `wg` invocations.
 pub fn subgroup_h8_source(sg: u32, rpl: u32, wg: u32) -> String {
-    packed_f16_source(SUBGROUP_H8, sg, rpl, wg, 2)
+    packed_f16_source(SUBGROUP_H8, sg, rpl, wg, 2, false)
 }
 
 /// Largest row tile of the 16-columns-per-lane kernel: 4 column groups of 40 rows are 160 vec4
@@ -360,11 +361,10 @@ pub const H16_MAX_ROWS: u32 = 40;
 /// of `wg` invocations; with `tex` it reads a texture weight (binding 8, params at 9).
 pub fn subgroup_h16_source(sg: u32, rpl: u32, wg: u32, tex: bool) -> String {
     if !tex {
-        return packed_f16_source(SUBGROUP_H16, sg, rpl, wg, 4);
+        return packed_f16_source(SUBGROUP_H16, sg, rpl, wg, 4, false);
     }
     let kernel = SUBGROUP_H16.replace("return b[bo + h + j * np8]; // W_LOAD", "return textureLoad(bt, vec2<u32>(2u * qc + h, 4u * k4 + j), 0); // TEX_LOAD");
-    let src = fill_generated(&format!("{}\n{kernel}", f16_words_common(true)), sg, rpl, 4).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
-    format!("{COMMON}\n{src}")
+    packed_f16_source(&kernel, sg, rpl, wg, 4, true)
 }
 
 /// Whether the f16 kernel with 8 columns per lane can read this weight: Np % 8 == 0 and the
