@@ -465,6 +465,12 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     let mut g = gpu.graph();
     let err = matmul::record(&mut g, &MatmulArgs { x: &xt, w: &pw, y: &y, m: 3, batch: 2, ldx: 8, ldy: 16, sx: 24, sb: 128, sy: 48, ldr: 0, sr: 0, epi: Epilogue::default(), variant: Variant::Auto }).unwrap_err();
     assert!(matches!(err, Error::Shape(_)), "{err}");
+    // A portable row tile outside 1..=8 is refused whichever way the weight is held.
+    for texture in [false, true] {
+        let pw = PackedWeight::new_in(&gpu, "w", &rand_vec(8 * 16, 1), 8, 16, WeightLayout::InOut, None, true, texture).unwrap();
+        let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), Variant::Portable(9)).unwrap_err();
+        assert!(matches!(err, Error::Shape(_)), "{err}");
+    }
 }
 
 #[test]

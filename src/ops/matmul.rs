@@ -412,6 +412,12 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         },
         v => v,
     };
+    // Checked once here for every kernel path below (buffer or texture weights).
+    match variant {
+        Variant::Portable(tm) if !(1..=8).contains(&tm) => return Err(Error::shape(format!("portable matmul row tile must be 1 to 8, got {tm}"))),
+        Variant::Subgroup | Variant::Subgroup2 if sg.is_none() => return Err(Error::Gpu("subgroup matmul needs a fixed subgroup size".into())),
+        _ => {}
+    }
     let (ldr, r_off, sr) = match a.epi.residual {
         Some(r) => (a.ldr, r.offset, a.sr),
         None => (0, 0, 0),
@@ -453,7 +459,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     }
     match variant {
         Variant::Subgroup | Variant::Subgroup2 => {
-            let sg = sg.ok_or_else(|| Error::Gpu("subgroup matmul needs a fixed subgroup size".into()))?;
+            let Some(sg) = sg else { unreachable!("checked above") };
             let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.info.device_type));
             let tm = (sg * rpl) as usize;
             // Two column groups double the accumulators per lane: lavapipe keeps them in cached
@@ -485,9 +491,6 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
         }
         Variant::Portable(tm) => {
-            if !(1..=8).contains(&tm) {
-                return Err(Error::shape(format!("portable matmul row tile must be 1 to 8, got {tm}")));
-            }
             let kd = KernelDesc { name: "matmul", source: generated(format!("portable/{tm}/{}", a.w.f16), || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32])
         }
@@ -515,18 +518,14 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
             let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16t/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg, true)), entry: "main", bindings: BINDINGS_TEX };
             g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
         }
-        (Variant::Subgroup | Variant::Subgroup2, None) => Err(Error::Gpu("subgroup matmul needs a fixed subgroup size".into())),
         (Variant::Portable(tm), _) => {
-            if !(1..=8).contains(&tm) {
-                return Err(Error::shape(format!("portable matmul row tile must be 1 to 8, got {tm}")));
-            }
             // Workgroups of 8 invocations (64 columns): lavapipe runs a workgroup on one thread,
             // and N = 768 then splits into 12 of them.
             const WG: u32 = 8;
             let kd = KernelDesc { name: "matmul_tex", source: generated(format!("tex/{tm}/{WG}"), || portable_tex_source(tm, WG)), entry: "main", bindings: BINDINGS_TEX };
             g.dispatch(&kd, consts, &[], &tb, &params(words), [groups(np4, 2 * WG as usize), groups(a.m, tm as usize), a.batch as u32])
         }
-        (Variant::Auto, _) => unreachable!("resolved by record"),
+        _ => unreachable!("variant resolved and checked by record"),
     }
 }
 
@@ -546,18 +545,14 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
             let kd = KernelDesc { name: "matmul_sg", source: generated(format!("sgt/{sg}/{rpl}/{wg}"), || f32_texture_variant(&subgroup_source(sg, rpl, wg, false))), entry: "main", bindings: BINDINGS_TEX };
             g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
         }
-        (Variant::Subgroup | Variant::Subgroup2, None) => Err(Error::Gpu("subgroup matmul needs a fixed subgroup size".into())),
         (Variant::Portable(tm), _) => {
-            if !(1..=8).contains(&tm) {
-                return Err(Error::shape(format!("portable matmul row tile must be 1 to 8, got {tm}")));
-            }
             // Workgroups of 8 invocations, as for matmul_tex.
             const WG: u32 = 8;
             let src = || f32_texture_variant(&portable_source(tm, false)).replace("@workgroup_size(64)", &format!("@workgroup_size({WG})"));
             let kd = KernelDesc { name: "matmul", source: generated(format!("portablet/{tm}/{WG}"), src), entry: "main", bindings: BINDINGS_TEX };
             g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, WG as usize), groups(a.m, tm as usize), a.batch as u32])
         }
-        (Variant::Auto, _) => unreachable!("resolved by record"),
+        _ => unreachable!("variant resolved and checked by record"),
     }
 }
 
