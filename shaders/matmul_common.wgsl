@@ -10,7 +10,7 @@ struct Params {
     ldx: u32, ldy: u32, ldr: u32, bias_off: u32,
     // Bias and residual are runtime choices: skipped, they cost a masked load loop per output.
     // The activation is a specialization (ACT below).
-    _act: u32, has_bias: u32, has_res: u32, _p0: u32,
+    _act: u32, has_bias: u32, has_res: u32, tex_shift: u32, // tex_shift: see matmul_texel.wgsl
 }
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;

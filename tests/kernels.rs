@@ -419,15 +419,40 @@ fn oversized_tensors_are_refused_with_a_clear_error() {
 }
 
 #[test]
+fn texture_weights_in_every_block_arrangement_match_the_reference() {
+    // Texture weights lie in blocks of 16 texel columns, 2^shift blocks per texture row; the
+    // loader widens the shift only for weights past the adapter's texture height, so the
+    // wider arrangements are forced here. 150 columns are 38 f32 texels (three blocks, the
+    // last partial), 365 are 46 f16 texels.
+    let gpu = gpu();
+    for &(m, k, n, f16) in &[(20, 37, 150, false), (5, 37, 150, false), (20, 44, 365, true), (3, 44, 365, true)] {
+        let x = rand_vec(m * k, 71);
+        let w = rand_vec(k * n, 72);
+        let b = rand_vec(n, 73);
+        let wr: Vec<f32> = if f16 { w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() } else { w.clone() };
+        let want = reference::matmul(&x, &wr, Some(&b), None, m, k, n, WeightLayout::OutIn, Act::None);
+        let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
+        for shift in 0..3 {
+            let pw = PackedWeight::new_texture_shifted(&gpu, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, shift).unwrap();
+            let mut g = gpu.graph();
+            let y = matmul::matmul(&mut g, &xt, &pw, Epilogue::default()).unwrap();
+            let h = g.read(&y);
+            let got = g.submit().unwrap().f32(h);
+            assert_close(&format!("texture matmul {m}x{k}x{n} f16={f16} shift {shift}"), &got, &want, 1e-5);
+        }
+    }
+}
+
+#[test]
 fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     let gpu = gpu();
     // On CPU adapters N = 200 and 1030 (Np % 8 == 0, Np % 16 != 0) run the 8-columns-per-lane
-    // f16 kernel (matmul_sg_h8), N = 29, 30, 61, 64 and 125 (Np % 16 == 0) the 16-column one
+    // f16 kernel (matmul_sg_h8), N = 29, 30, 61, 64 and 365 (Np % 16 == 0; 365: 46 texels, three texture blocks) the 16-column one
     // (matmul_sg_h16), at row tiles of 8 to 40 rows. Weights with Np % 16 == 0 also run from a
     // texture (matmul_sg_h16 and, for the portable variants, matmul_tex). Even N adds a
     // residual; N % 4 == 0 stores whole vec4s.
     let textures = gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.overrides == Default::default();
-    for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 125), (9, 20, 64)] {
+    for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 365), (9, 20, 64)] {
         let x = rand_vec(m * k, 91);
         let w = rand_vec(k * n, 92);
         let b = rand_vec(n, 93);

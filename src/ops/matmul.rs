@@ -13,6 +13,8 @@ const SUBGROUP2: &str = include_str!("../../shaders/matmul_sg2.wgsl");
 const SUBGROUP_H8: &str = include_str!("../../shaders/matmul_sg_h8.wgsl");
 const SUBGROUP_H16: &str = include_str!("../../shaders/matmul_sg_h16.wgsl");
 const PORTABLE_TEX: &str = include_str!("../../shaders/matmul_tex.wgsl");
+const TEXEL: &str = include_str!("../../shaders/matmul_texel.wgsl");
+const PARAMS_BINDING: &str = "@group(0) @binding(8) var<uniform> p: Params;";
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite];
 /// BINDINGS plus the weight's texture (binding 8; the params move to 9).
 const BINDINGS_TEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32];
@@ -61,14 +63,60 @@ pub struct PackedWeight {
 pub enum WeightStore {
     /// A storage buffer of (Kp, Np) values (possibly several matrices, batch stride `sb`).
     Buffer(Tensor),
-    /// One matrix as a Kp-high Rgba32Uint texture, where [`weight_texture_wanted`]: f16
-    /// weights Np/8 texels wide (8 halves per texel), f32 weights Np/4 wide (4 floats' bits).
-    Texture(wgpu::TextureView),
+    /// One matrix as an Rgba32Uint texture in [`TexLayout`], where [`weight_texture_wanted`].
+    Texture(wgpu::TextureView, TexLayout),
 }
 
-/// Texels per row of a texture weight of N columns.
-fn texture_width(n: usize, f16: bool) -> usize {
+/// Texels per k row of a texture weight of N columns: 8 halves (f16) or 4 floats' bits (f32)
+/// per texel.
+fn texels_per_row(n: usize, f16: bool) -> usize {
     pad4(n) / if f16 { 8 } else { 4 }
+}
+
+/// Texel columns per block of a texture weight: the widest strip one workgroup reads
+/// (matmul_sg2 and matmul_sg_h16 on 8-lane subgroups).
+const TEX_BLOCK: usize = 16;
+
+/// Where a texture weight's texels lie: blocks of [`TEX_BLOCK`] texel columns, each stored as
+/// Kp/4 texture rows of its 4 k rows side by side (64 texels, 1 KiB), so that a workgroup walks
+/// its column strip through memory in order. Row-major, a strip is 256 bytes every row pitch
+/// (several KiB): lavapipe's textures are linear, and at 16 rows with the weights read once
+/// (T5, decoding) the cache prefetchers did not follow that stride. 2^`shift` blocks sit side by
+/// side per texture row where Kp/4 rows per block would pass the adapter's height limit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TexLayout {
+    pub shift: u32,
+    pub width: usize,
+    pub height: usize,
+}
+
+impl TexLayout {
+    /// The layout of a K x N weight, if the adapter's texture limit allows one.
+    pub fn new(gpu: &Gpu, k: usize, n: usize, f16: bool) -> Option<Self> {
+        let blocks = texels_per_row(n, f16).div_ceil(TEX_BLOCK);
+        (0..=blocks.next_power_of_two().trailing_zeros()).map(|shift| Self::with_shift(k, n, f16, shift)).find(|l| gpu.texture_fits(l.width, l.height))
+    }
+
+    fn with_shift(k: usize, n: usize, f16: bool, shift: u32) -> Self {
+        let blocks = texels_per_row(n, f16).div_ceil(TEX_BLOCK);
+        TexLayout { shift, width: (4 * TEX_BLOCK) << shift, height: blocks.div_ceil(1 << shift) * (pad4(k) / 4) }
+    }
+
+    /// `texels` (row-major (Kp, texels_per_row), 4 words each) in this layout, zero padded.
+    fn arrange(&self, texels: &[[u32; 4]], row: usize) -> Vec<[u32; 4]> {
+        let mut out = vec![[0u32; 4]; self.width * self.height];
+        let kq = texels.len() / row / 4;
+        let per = 1usize << self.shift;
+        for (r, line) in texels.chunks_exact(row).enumerate() {
+            for (t, &v) in line.iter().enumerate() {
+                let blk = t / TEX_BLOCK;
+                let x = (blk % per) * 4 * TEX_BLOCK + (r % 4) * TEX_BLOCK + t % TEX_BLOCK;
+                let y = (blk / per) * kq + r / 4;
+                out[y * self.width + x] = v;
+            }
+        }
+        out
+    }
 }
 
 /// Whether a weight of K x N is held as a texture: on CPU adapters, where lavapipe fetches a
@@ -76,13 +124,15 @@ fn texture_width(n: usize, f16: bool) -> usize {
 /// lanes for each 4-byte word. f16 weights need Np % 16 == 0 (the 16-column kernel's width).
 /// Same outputs to the bit; in interleaved runs f16 weights ran 1.03–1.12x faster at 197–237
 /// rows and 2048³ (matmul_sg_h16), 1.1–1.7x at 1–8 rows (matmul_tex against matmul on the
-/// buffer); f32 weights 1.02–1.19x at 16–2048 rows and 1.1–1.8x at 1–8 rows.
+/// buffer); f32 weights 1.02–1.19x at 16–2048 rows and 1.1–1.8x at 1–8 rows. These were
+/// measured on row-major textures; the blocked [`TexLayout`] then ran 1.3–2.2x faster at 16 rows
+/// with the weights read once (T5 shapes, 6–12 weights in turn) and 0.95–1.1x at 197–237 rows.
 /// `MOTO_MM_NO_TEX=1` keeps every weight in a buffer (`MOTO_MM_NO_H8` / `MOTO_MM_NO_H16` the
 /// f16 ones).
 pub fn weight_texture_wanted(gpu: &Gpu, k: usize, n: usize, f16: bool) -> bool {
     let ov = gpu.overrides;
     let shape_ok = if f16 { pad4(n) % 16 == 0 && !(ov.mm_no_h8 || ov.mm_no_h16) } else { true };
-    gpu.info.device_type == wgpu::DeviceType::Cpu && !ov.mm_no_tex && shape_ok && gpu.texture_fits(texture_width(n, f16), pad4(k))
+    gpu.info.device_type == wgpu::DeviceType::Cpu && !ov.mm_no_tex && shape_ok && TexLayout::new(gpu, k, n, f16).is_some()
 }
 
 impl PackedWeight {
@@ -90,7 +140,7 @@ impl PackedWeight {
     pub fn buffer(&self) -> Option<&Tensor> {
         match &self.store {
             WeightStore::Buffer(t) => Some(t),
-            WeightStore::Texture(_) => None,
+            WeightStore::Texture(..) => None,
         }
     }
 
@@ -146,19 +196,37 @@ impl PackedWeight {
     /// the caller (tests run both).
     #[allow(clippy::too_many_arguments)]
     pub fn new_in(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool, texture: bool) -> Result<Self> {
-        if texture && f16 && pad4(n) % 16 != 0 {
+        let tex = match texture {
+            true => Some(TexLayout::new(gpu, k, n, f16).ok_or_else(|| Error::TooLarge { name: format!("texture weight `{name}` ({k}x{n})"), bytes: (k * n) as u64, limit: gpu.limits.max_texture_dimension_2d as u64 })?),
+            false => None,
+        };
+        Self::build(gpu, name, w, k, n, layout, bias, f16, tex)
+    }
+
+    /// A texture weight with 2^`shift` blocks per texture row, where [`TexLayout::new`] would
+    /// choose fewer (tests of the wide layouts that only very large weights need).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new_texture_shifted(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool, shift: u32) -> Result<Self> {
+        let l = TexLayout::with_shift(k, n, f16, shift);
+        if !gpu.texture_fits(l.width, l.height) {
+            return Err(Error::TooLarge { name: format!("texture weight `{name}` ({}x{} texels)", l.width, l.height), bytes: l.width.max(l.height) as u64, limit: gpu.limits.max_texture_dimension_2d as u64 });
+        }
+        Self::build(gpu, name, w, k, n, layout, bias, f16, Some(l))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn build(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool, tex: Option<TexLayout>) -> Result<Self> {
+        if tex.is_some() && f16 && pad4(n) % 16 != 0 {
             return Err(Error::shape(format!("`{name}`: an f16 texture weight needs N rounded up to 4 to be a multiple of 16 (N = {n})")));
         }
         let packed = pack_host(w, k, n, layout)?;
-        let store = if f16 {
-            let h: Vec<half::f16> = packed.iter().map(|&v| half::f16::from_f32(v)).collect();
-            if texture {
-                WeightStore::Texture(gpu.upload_texture_u32x4(name, bytemuck::cast_slice(&h), texture_width(n, true), pad4(k))?)
-            } else {
-                WeightStore::Buffer(gpu.upload_bytes(name, bytemuck::cast_slice(&h), &[pad4(k), pad4(n)], DType::F16)?)
-            }
-        } else if texture {
-            WeightStore::Texture(gpu.upload_texture_u32x4(name, bytemuck::cast_slice(&packed), texture_width(n, false), pad4(k))?)
+        let h: Vec<half::f16> = if f16 { packed.iter().map(|&v| half::f16::from_f32(v)).collect() } else { Vec::new() };
+        let store = if let Some(l) = tex {
+            let texels: &[[u32; 4]] = if f16 { bytemuck::cast_slice(&h) } else { bytemuck::cast_slice(&packed) };
+            let arranged = l.arrange(texels, texels_per_row(n, f16));
+            WeightStore::Texture(gpu.upload_texture_u32x4(name, bytemuck::cast_slice(&arranged), l.width, l.height)?, l)
+        } else if f16 {
+            WeightStore::Buffer(gpu.upload_bytes(name, bytemuck::cast_slice(&h), &[pad4(k), pad4(n)], DType::F16)?)
         } else {
             WeightStore::Buffer(gpu.upload_f32(name, &packed, &[pad4(k), pad4(n)])?)
         };
@@ -319,7 +387,7 @@ fn hi(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.z), unpack
         .replace("var<storage, read> b: array<vec4<f32>>; // B_DECL", "var<storage, read> b: array<vec4<u32>>; // B_DECL")
         .replace("return b[i]; // B_LOAD", "return vec4<f32>(f32(i)); // B_LOAD: unused, the kernel loads B itself");
     if tex {
-        common = common.replace("@group(0) @binding(8) var<uniform> p: Params;", "@group(0) @binding(8) var bt: texture_2d<u32>;\n@group(0) @binding(9) var<uniform> p: Params;");
+        common = common.replace(PARAMS_BINDING, TEXEL);
     }
     format!("{common}\n{UNPACK}")
 }
@@ -327,22 +395,41 @@ fn hi(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.z), unpack
 /// `src` (a portable or subgroup f32-weight kernel) reading its weight from the texture `bt`
 /// (binding 8, params at 9) instead of the buffer.
 fn f32_texture_variant(src: &str) -> String {
-    src.replace("@group(0) @binding(8) var<uniform> p: Params;", "@group(0) @binding(8) var bt: texture_2d<u32>;\n@group(0) @binding(9) var<uniform> p: Params;")
-        .replace("return load_b(i); // BK_LOAD", "return bitcast<vec4<f32>>(textureLoad(bt, vec2<u32>(c, 4u * k4 + j), 0)); // BK_LOAD")
+    src.replace(PARAMS_BINDING, TEXEL)
+        .replace("return load_b(i); // BK_LOAD", "return bitcast<vec4<f32>>(wtexel(c, k4, j)); // BK_LOAD")
 }
 
-/// Source of the portable kernel for f16 texture weights (matmul_tex.wgsl) with `tm` rows per
-/// invocation, its row loop unrolled, for workgroups of `wg` invocations.
-pub fn portable_tex_source(tm: u32, wg: u32) -> String {
-    let chain = |acc: &str, b: &str, r: u32| format!("{acc}[{r}] = fma(vec4<f32>(a.x), {b}0, fma(vec4<f32>(a.y), {b}1, fma(vec4<f32>(a.z), {b}2, fma(vec4<f32>(a.w), {b}3, {acc}[{r}]))));");
-    let fma: String = (0..tm).map(|r| format!("{{ let a = load_x(xb, row0 + {r}u, k4); {} {} }}\n        ", chain("acc", "b", r), chain("acc2", "e", r))).collect();
+/// Source of the small-M kernel for texture weights (matmul_tex.wgsl), f16 or f32, with `tm`
+/// rows per invocation for workgroups of `wg` invocations; `sg` (the subgroup size, 0 without
+/// subgroups) sets the chunk of k4 steps whose X values the lanes load once and broadcast.
+pub fn portable_tex_source(tm: u32, wg: u32, sg: u32, f16: bool) -> String {
+    let chain = |acc: &str, b: &str, r: u32| format!("{acc}[{r}] = fma(vec4<f32>(a.x), w.{b}0, fma(vec4<f32>(a.y), w.{b}1, fma(vec4<f32>(a.z), w.{b}2, fma(vec4<f32>(a.w), w.{b}3, {acc}[{r}]))));");
+    let rows = |a: &dyn Fn(u32) -> String| -> String { (0..tm).map(|r| format!("{{ let a = {}; {} {} }}\n        ", a(r), chain("acc", "b", r), chain("acc2", "e", r))).collect() };
+    let fma = rows(&|r| format!("load_x(xb, row0 + {r}u, k4)"));
+    let chunk = if sg == 0 {
+        String::new()
+    } else {
+        let loads: String = (0..tm).map(|r| format!("let x{r} = load_x(xb, row0 + {r}u, kx);\n        ")).collect();
+        let steps: String = (0..sg).map(|s| format!("{{\n        let w = bload(t, k4 + {s}u);\n        {}}}\n        ", rows(&|r| format!("subgroupBroadcast(x{r}, {s}u)")))).collect();
+        format!("for (; k4 + SG <= kp4; k4 += SG) {{\n        let kx = k4 + lane;\n        {loads}{steps}}}")
+    };
+    let bload = if f16 {
+        "let w0 = wtexel(t, k4, 0u); let w1 = wtexel(t, k4, 1u); let w2 = wtexel(t, k4, 2u); let w3 = wtexel(t, k4, 3u);\n    return Bk(lo(w0), lo(w1), lo(w2), lo(w3), hi(w0), hi(w1), hi(w2), hi(w3));"
+    } else {
+        "let c = 2u * t;\n    return Bk(bitcast<vec4<f32>>(wtexel(c, k4, 0u)), bitcast<vec4<f32>>(wtexel(c, k4, 1u)), bitcast<vec4<f32>>(wtexel(c, k4, 2u)), bitcast<vec4<f32>>(wtexel(c, k4, 3u)),\n        bitcast<vec4<f32>>(wtexel(c + 1u, k4, 0u)), bitcast<vec4<f32>>(wtexel(c + 1u, k4, 1u)), bitcast<vec4<f32>>(wtexel(c + 1u, k4, 2u)), bitcast<vec4<f32>>(wtexel(c + 1u, k4, 3u)));"
+    };
     let store: String = (0..tm).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]); store(batch, row0 + {r}u, col4b, acc2[{r}]);\n    ")).collect();
     let kernel = PORTABLE_TEX
         .replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;"))
+        .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
         .replace("@workgroup_size(8)", &format!("@workgroup_size({wg})"))
+        .replace("/*@LANE*/", if sg == 0 { "" } else { ", @builtin(subgroup_invocation_id) lane: u32" })
+        .replace("//@BLOAD", bload)
+        .replace("//@CHUNK", &chunk)
         .replace("//@FMA", &fma)
         .replace("//@STORE", &store);
-    format!("{COMMON}\n{}\n{kernel}", f16_words_common(true))
+    let common = if f16 { f16_words_common(true) } else { MATMUL_COMMON.replace(PARAMS_BINDING, TEXEL) };
+    format!("{COMMON}\n{common}\n{kernel}")
 }
 
 /// Source of the f16-weight kernel with 8 columns per lane (matmul_sg_h8.wgsl) for workgroups
@@ -363,7 +450,7 @@ pub fn subgroup_h16_source(sg: u32, rpl: u32, wg: u32, tex: bool) -> String {
     if !tex {
         return packed_f16_source(SUBGROUP_H16, sg, rpl, wg, 4, false);
     }
-    let kernel = SUBGROUP_H16.replace("return b[bo + h + j * np8]; // W_LOAD", "return textureLoad(bt, vec2<u32>(2u * qc + h, 4u * k4 + j), 0); // TEX_LOAD");
+    let kernel = SUBGROUP_H16.replace("return b[bo + h + j * np8]; // W_LOAD", "return wtexel(2u * qc + h, k4, j); // TEX_LOAD");
     packed_f16_source(&kernel, sg, rpl, wg, 4, true)
 }
 
@@ -442,6 +529,10 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         0, // the activation is the ACT specialization
         a.w.bias.is_some() as u32,
         a.epi.residual.is_some() as u32,
+        match &a.w.store {
+            WeightStore::Texture(_, l) => l.shift,
+            WeightStore::Buffer(_) => 0,
+        },
     ];
     let xvec = k % 4 == 0 && a.ldx % 4 == 0 && a.x.offset % 4 == 0 && (a.batch <= 1 || a.sx % 4 == 0);
     // X loads sit in the inner loop and the activation would run masked for every output
@@ -454,7 +545,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     let res = a.epi.residual.map_or(Binding::None, Binding::T);
     let b = a.w.buffer().map_or(Binding::None, Binding::T);
     let binds = [Binding::T(a.x), Binding::T(a.x), b, bias, res, Binding::T(a.y), res, Binding::T(a.y)];
-    if let WeightStore::Texture(tex) = &a.w.store {
+    if let WeightStore::Texture(tex, _) = &a.w.store {
         return record_texture(g, a, variant, tex, &binds, &consts, &words);
     }
     match variant {
@@ -499,8 +590,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
 }
 
 /// Records a matmul whose weight is a texture (one matrix): f16 weights run the 16-column
-/// subgroup kernel or matmul_tex.wgsl (portable variant, 1–8 row tiles), f32 weights the
-/// buffer kernels with texture loads.
+/// subgroup kernel, f32 weights the f32 subgroup kernels with texture loads, and both run
+/// matmul_tex.wgsl for the portable variant (1–8 row tiles).
 fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::TextureView, binds: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
     if a.sb != 0 {
         return Err(Error::shape("a texture weight holds one matrix: its batch stride must be 0"));
@@ -521,16 +612,26 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
         (Variant::Portable(tm), _) => {
             // Workgroups of 8 invocations (64 columns): lavapipe runs a workgroup on one thread,
             // and N = 768 then splits into 12 of them.
-            const WG: u32 = 8;
-            let kd = KernelDesc { name: "matmul_tex", source: generated(format!("tex/{tm}/{WG}"), || portable_tex_source(tm, WG)), entry: "main", bindings: BINDINGS_TEX };
-            g.dispatch(&kd, consts, &[], &tb, &params(words), [groups(np4, 2 * WG as usize), groups(a.m, tm as usize), a.batch as u32])
+            return record_tex_small(g, a, tm, &tb, consts, words);
         }
         _ => unreachable!("variant resolved and checked by record"),
     }
 }
 
+/// The small-M kernel (matmul_tex.wgsl) for a texture weight, f16 or f32, `tm` rows per
+/// invocation, in workgroups of 8 invocations (64 columns): lavapipe runs a workgroup on one
+/// thread, and N = 768 then splits into 12 of them.
+fn record_tex_small(g: &mut Graph, a: &MatmulArgs, tm: u32, tb: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
+    const WG: u32 = 8;
+    // X is shared within a subgroup, so a workgroup must be whole subgroups.
+    let sg = g.gpu.caps.subgroup.filter(|&s| WG % s == 0).unwrap_or(0);
+    let f16 = a.w.f16;
+    let kd = KernelDesc { name: "matmul_tex", source: generated(format!("tex/{tm}/{WG}/{sg}/{f16}"), || portable_tex_source(tm, WG, sg, f16)), entry: "main", bindings: BINDINGS_TEX };
+    g.dispatch(&kd, consts, &[], tb, &params(words), [groups(pad4(a.w.n) / 4, 2 * WG as usize), groups(a.m, tm as usize), a.batch as u32])
+}
+
 /// [`record_texture`] for f32 weights: the subgroup kernels (two column groups where they pay
-/// off) or the portable one, loading B with textureLoad.
+/// off) or the small-M one, loading B with texel fetches.
 fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
     let np4 = pad4(a.w.n) / 4;
     match (variant, g.gpu.caps.subgroup) {
@@ -545,13 +646,7 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
             let kd = KernelDesc { name: "matmul_sg", source: generated(format!("sgt/{sg}/{rpl}/{wg}"), || f32_texture_variant(&subgroup_source(sg, rpl, wg, false))), entry: "main", bindings: BINDINGS_TEX };
             g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
         }
-        (Variant::Portable(tm), _) => {
-            // Workgroups of 8 invocations, as for matmul_tex.
-            const WG: u32 = 8;
-            let src = || f32_texture_variant(&portable_source(tm, false)).replace("@workgroup_size(64)", &format!("@workgroup_size({WG})"));
-            let kd = KernelDesc { name: "matmul", source: generated(format!("portablet/{tm}/{WG}"), src), entry: "main", bindings: BINDINGS_TEX };
-            g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, WG as usize), groups(a.m, tm as usize), a.batch as u32])
-        }
+        (Variant::Portable(tm), _) => record_tex_small(g, a, tm, tb, consts, words),
         _ => unreachable!("variant resolved and checked by record"),
     }
 }
