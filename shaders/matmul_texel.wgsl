@@ -1,9 +1,10 @@
 // Texture weights (CPU adapters), spliced into matmul_common.wgsl by the host in place of the
-// params binding: the texture `bt` at binding 8, the params at 9, and the texel fetch for the
+// params binding: the texture `bt` at binding 8 (a read-only storage texture: lavapipe's sampled
+// fetch computes every lane's mip level first), the params at 9, and the texel fetch for the
 // blocked layout (matmul::TexLayout): blocks of 16 texel columns, each stored as Kp/4 texture
 // rows of its 4 k rows side by side, 2^tex_shift blocks per texture row.
 
-@group(0) @binding(8) var bt: texture_2d<u32>;
+@group(0) @binding(8) var bt: texture_storage_2d<rgba32uint, read>;
 @group(0) @binding(9) var<uniform> p: Params;
 
 // Texel column t of k row 4·k4 + j.
@@ -11,5 +12,5 @@ fn wtexel(t: u32, k4: u32, j: u32) -> vec4<u32> {
     let blk = t >> 4u;
     let x = ((blk & ((1u << p.tex_shift) - 1u)) << 6u) | (j << 4u) | (t & 15u);
     let y = (blk >> p.tex_shift) * ((p.k + 3u) / 4u) + k4;
-    return textureLoad(bt, vec2<u32>(x, y), 0);
+    return textureLoad(bt, vec2<u32>(x, y));
 }

@@ -39,7 +39,7 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                 let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
                 // Weights alternate between a buffer and a texture (CPU adapters hold f32
                 // weights as textures; the buffer kernels are what GPUs run).
-                let texture = ai % 2 == 1;
+                let texture = ai % 2 == 1 && gpu.caps.storage_texture;
                 let pw = PackedWeight::new_in(&gpu, "w", &w, k, n, layout, with_bias.then_some(&b[..]), false, texture).unwrap();
                 let rt = gpu.upload_f32("r", &r, &[m, n]).unwrap();
                 for v in variants() {
@@ -59,7 +59,7 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
             }
         }
     }
-    let cpu = gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.overrides == Default::default();
+    let cpu = gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && gpu.overrides == Default::default();
     let pw = PackedWeight::new(&gpu, "w", &rand_vec(6 * 10, 1), 6, 10, WeightLayout::OutIn, None).unwrap();
     assert_eq!(pw.buffer().is_none(), cpu, "f32 weights are textures on CPU adapters only");
 }
@@ -425,6 +425,10 @@ fn texture_weights_in_every_block_arrangement_match_the_reference() {
     // wider arrangements are forced here. 150 columns are 38 f32 texels (three blocks, the
     // last partial), 365 are 46 f16 texels.
     let gpu = gpu();
+    if !gpu.caps.storage_texture {
+        eprintln!("skipped: the adapter has no read-only storage textures");
+        return;
+    }
     for &(m, k, n, f16) in &[(20, 37, 150, false), (5, 37, 150, false), (20, 44, 365, true), (3, 44, 365, true)] {
         let x = rand_vec(m * k, 71);
         let w = rand_vec(k * n, 72);
@@ -451,7 +455,7 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     // (matmul_sg_h16), at row tiles of 8 to 40 rows. Weights with Np % 16 == 0 also run from a
     // texture (matmul_sg_h16 and, for the portable variants, matmul_tex). Even N adds a
     // residual; N % 4 == 0 stores whole vec4s.
-    let textures = gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.overrides == Default::default();
+    let textures = gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && gpu.overrides == Default::default();
     for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 365), (9, 20, 64)] {
         let x = rand_vec(m * k, 91);
         let w = rand_vec(k * n, 92);
@@ -465,7 +469,7 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
         assert_eq!(pw.buffer().is_none(), textures && tex_fits, "{k}x{n} weight held as a texture");
         let res = (n % 2 == 0).then_some(&r[..]);
         let mut stores = vec![PackedWeight::new_in(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true, false).unwrap()];
-        if tex_fits {
+        if tex_fits && gpu.caps.storage_texture {
             stores.push(PackedWeight::new_in(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true, true).unwrap());
         }
         for pw in &stores {
@@ -484,18 +488,21 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     // A texture weight is f16 with Np % 16 == 0, and holds one matrix.
     let err = PackedWeight::new_in(&gpu, "w", &rand_vec(8 * 12, 1), 8, 12, WeightLayout::InOut, None, true, true).unwrap_err();
     assert!(matches!(err, Error::Shape(_)), "{err}");
-    let pw = PackedWeight::new_in(&gpu, "w", &rand_vec(8 * 16, 1), 8, 16, WeightLayout::InOut, None, true, true).unwrap();
     let xt = gpu.upload_f32("x", &rand_vec(2 * 3 * 8, 2), &[6, 8]).unwrap();
-    let y = gpu.alloc(&[6, 16], DType::F32).unwrap();
-    let mut g = gpu.graph();
-    let err = matmul::record(&mut g, &MatmulArgs { x: &xt, w: &pw, y: &y, m: 3, batch: 2, ldx: 8, ldy: 16, sx: 24, sb: 128, sy: 48, ldr: 0, sr: 0, epi: Epilogue::default(), variant: Variant::Auto }).unwrap_err();
-    assert!(matches!(err, Error::Shape(_)), "{err}");
     // A portable row tile outside 1..=8 is refused whichever way the weight is held.
-    for texture in [false, true] {
+    for texture in [false, gpu.caps.storage_texture] {
         let pw = PackedWeight::new_in(&gpu, "w", &rand_vec(8 * 16, 1), 8, 16, WeightLayout::InOut, None, true, texture).unwrap();
         let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), Variant::Portable(9)).unwrap_err();
         assert!(matches!(err, Error::Shape(_)), "{err}");
     }
+    if !gpu.caps.storage_texture {
+        return; // the adapter holds no texture weights
+    }
+    let pw = PackedWeight::new_in(&gpu, "w", &rand_vec(8 * 16, 1), 8, 16, WeightLayout::InOut, None, true, true).unwrap();
+    let y = gpu.alloc(&[6, 16], DType::F32).unwrap();
+    let mut g = gpu.graph();
+    let err = matmul::record(&mut g, &MatmulArgs { x: &xt, w: &pw, y: &y, m: 3, batch: 2, ldx: 8, ldy: 16, sx: 24, sb: 128, sy: 48, ldr: 0, sr: 0, epi: Epilogue::default(), variant: Variant::Auto }).unwrap_err();
+    assert!(matches!(err, Error::Shape(_)), "{err}");
 }
 
 #[test]

@@ -36,6 +36,9 @@ pub struct Caps {
     /// the broadcast matmul needs to know the size when the shader is built.
     pub subgroup: Option<u32>,
     pub timestamp: bool,
+    /// Read-only Rgba32Uint storage textures (TEXTURE_ADAPTER_SPECIFIC_FORMAT_FEATURES and the
+    /// format's STORAGE_READ_ONLY flag): how CPU adapters hold matmul weights.
+    pub storage_texture: bool,
 }
 
 /// Kernel choices forced from the environment for comparisons, read once when the device opens
@@ -127,6 +130,11 @@ impl Gpu {
         if ts {
             features |= wgpu::Features::TIMESTAMP_QUERY;
         }
+        let storage_texture = offered.contains(wgpu::Features::TEXTURE_ADAPTER_SPECIFIC_FORMAT_FEATURES)
+            && adapter.get_texture_format_features(wgpu::TextureFormat::Rgba32Uint).flags.contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY);
+        if storage_texture {
+            features |= wgpu::Features::TEXTURE_ADAPTER_SPECIFIC_FORMAT_FEATURES;
+        }
         // Ask for everything the adapter offers: MAE-L and GPT tensors need more than the
         // WebGPU defaults (256 MiB buffers, 128 MiB bindings, 256 invocations).
         let limits = adapter.limits();
@@ -171,7 +179,7 @@ impl Gpu {
             queue,
             info,
             limits,
-            caps: Caps { f16, subgroup, timestamp: ts },
+            caps: Caps { f16, subgroup, timestamp: ts, storage_texture },
             overrides: KernelOverrides::from_env(),
             pipelines: PipelineCache::default(),
             pool: Arc::new(BufferPool::default()),

@@ -13,8 +13,8 @@ use std::sync::{Arc, Mutex};
 pub enum BindKind {
     Read,
     ReadWrite,
-    /// A 2D `texture_2d<u32>` read with `textureLoad` (weights held as textures, see
-    /// [`super::Gpu::upload_texture_u32x4`]).
+    /// A read-only `texture_storage_2d<rgba32uint, read>` read with `textureLoad` (weights held
+    /// as textures, see [`super::Gpu::upload_texture_u32x4`]).
     TextureU32,
 }
 
@@ -98,10 +98,10 @@ impl Gpu {
                 binding: i as u32,
                 visibility: wgpu::ShaderStages::COMPUTE,
                 ty: match kind {
-                    BindKind::TextureU32 => wgpu::BindingType::Texture {
-                        sample_type: wgpu::TextureSampleType::Uint,
+                    BindKind::TextureU32 => wgpu::BindingType::StorageTexture {
+                        access: wgpu::StorageTextureAccess::ReadOnly,
+                        format: wgpu::TextureFormat::Rgba32Uint,
                         view_dimension: wgpu::TextureViewDimension::D2,
-                        multisampled: false,
                     },
                     _ => wgpu::BindingType::Buffer {
                         ty: wgpu::BufferBindingType::Storage { read_only: *kind == BindKind::Read },

@@ -176,8 +176,12 @@ impl Gpu {
     }
 
     /// Uploads `bytes` (row-major, 16 bytes per texel) as a `width` x `height` Rgba32Uint
-    /// texture, read in kernels as `texture_2d<u32>` ([`super::BindKind::TextureU32`]).
+    /// texture, read in kernels as `texture_storage_2d<rgba32uint, read>`
+    /// ([`super::BindKind::TextureU32`]; needs [`super::Caps::storage_texture`]).
     pub fn upload_texture_u32x4(&self, name: &str, bytes: &[u8], width: usize, height: usize) -> Result<wgpu::TextureView> {
+        if !self.caps.storage_texture {
+            return Err(Error::Gpu(format!("texture `{name}`: the adapter has no read-only Rgba32Uint storage textures")));
+        }
         if bytes.len() != width * height * 16 {
             return Err(Error::shape(format!("`{name}`: {} bytes for a {width}x{height} texture of 16-byte texels", bytes.len())));
         }
@@ -193,7 +197,7 @@ impl Gpu {
             sample_count: 1,
             dimension: wgpu::TextureDimension::D2,
             format: wgpu::TextureFormat::Rgba32Uint,
-            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            usage: wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
             view_formats: &[],
         });
         self.queue.write_texture(

@@ -119,9 +119,12 @@ impl TexLayout {
     }
 }
 
-/// Whether a weight of K x N is held as a texture: on CPU adapters, where lavapipe fetches a
-/// texel as one 16-byte load per lane while a buffer load runs a bounds-checked loop over the
-/// lanes for each 4-byte word. f16 weights need Np % 16 == 0 (the 16-column kernel's width).
+/// Whether a weight of K x N is held as a texture: on CPU adapters with read-only storage
+/// textures, where lavapipe fetches a texel as one 16-byte load per lane while a buffer load
+/// runs a bounds-checked loop over the lanes for each 4-byte word. A read-only storage texture
+/// rather than a sampled one: lavapipe's sampled fetch computes each lane's mip level and
+/// loads its row pitch (~150 instructions per fetch); read as a storage image, the same
+/// kernels ran 1.2–2.4x faster at 1–16 rows and 1.0–1.2x at 197 rows. f16 weights need Np % 16 == 0 (the 16-column kernel's width).
 /// Same outputs to the bit; in interleaved runs f16 weights ran 1.03–1.12x faster at 197–237
 /// rows and 2048³ (matmul_sg_h16), 1.1–1.7x at 1–8 rows (matmul_tex against matmul on the
 /// buffer); f32 weights 1.02–1.19x at 16–2048 rows and 1.1–1.8x at 1–8 rows. These were
@@ -132,7 +135,7 @@ impl TexLayout {
 pub fn weight_texture_wanted(gpu: &Gpu, k: usize, n: usize, f16: bool) -> bool {
     let ov = gpu.overrides;
     let shape_ok = if f16 { pad4(n) % 16 == 0 && !(ov.mm_no_h8 || ov.mm_no_h16) } else { true };
-    gpu.info.device_type == wgpu::DeviceType::Cpu && !ov.mm_no_tex && shape_ok && TexLayout::new(gpu, k, n, f16).is_some()
+    gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !ov.mm_no_tex && shape_ok && TexLayout::new(gpu, k, n, f16).is_some()
 }
 
 impl PackedWeight {
