@@ -121,15 +121,15 @@ impl TexLayout {
 
 /// Whether a weight of K x N is held as a texture: on CPU adapters with read-only storage
 /// textures, where lavapipe fetches a texel as one 16-byte load per lane while a buffer load
-/// runs a bounds-checked loop over the lanes for each 4-byte word. A read-only storage texture
-/// rather than a sampled one: lavapipe's sampled fetch computes each lane's mip level and
-/// loads its row pitch (~150 instructions per fetch); read as a storage image, the same
-/// kernels ran 1.2–2.4x faster at 1–16 rows and 1.0–1.2x at 197 rows. f16 weights need Np % 16 == 0 (the 16-column kernel's width).
-/// Same outputs to the bit; in interleaved runs f16 weights ran 1.03–1.12x faster at 197–237
-/// rows and 2048³ (matmul_sg_h16), 1.1–1.7x at 1–8 rows (matmul_tex against matmul on the
-/// buffer); f32 weights 1.02–1.19x at 16–2048 rows and 1.1–1.8x at 1–8 rows. These were
-/// measured on row-major textures; the blocked [`TexLayout`] then ran 1.3–2.2x faster at 16 rows
-/// with the weights read once (T5 shapes, 6–12 weights in turn) and 0.95–1.1x at 197–237 rows.
+/// runs a bounds-checked loop over the lanes for each 4-byte word. f16 weights need
+/// Np % 16 == 0 (the 16-column kernel's width). Same outputs to the bit; in interleaved runs
+/// (row-major sampled textures against buffers) f16 weights ran 1.03–1.12x faster at 197–237
+/// rows and 2048³, 1.1–1.7x at 1–8 rows; f32 weights 1.02–1.19x at 16–2048 rows and 1.1–1.8x at
+/// 1–8 rows. The blocked [`TexLayout`] then ran 1.3–2.2x faster at 16 rows with the weights read
+/// once (T5 shapes, 6–12 weights in turn) and 1.0–1.2x at 197–237 rows (f16). Bound as read-only
+/// storage textures rather than sampled ones (lavapipe's sampled fetch computes each lane's mip
+/// level and loads its row pitch, ~150 instructions per fetch), the kernels ran 1.2–2.4x faster
+/// at 1–16 rows and 1.0–1.2x at 197 rows.
 /// `MOTO_MM_NO_TEX=1` keeps every weight in a buffer (`MOTO_MM_NO_H8` / `MOTO_MM_NO_H16` the
 /// f16 ones).
 pub fn weight_texture_wanted(gpu: &Gpu, k: usize, n: usize, f16: bool) -> bool {
@@ -602,6 +602,9 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
     let np4 = pad4(a.w.n) / 4;
     let mut tb = binds.to_vec();
     tb.push(Binding::Tex(tex));
+    if let Variant::Portable(tm) = variant {
+        return record_tex_small(g, a, tm, &tb, consts, words);
+    }
     if !a.w.f16 {
         return record_texture_f32(g, a, variant, &tb, consts, words);
     }
@@ -611,11 +614,6 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
             let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
             let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16t/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg, true)), entry: "main", bindings: BINDINGS_TEX };
             g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
-        }
-        (Variant::Portable(tm), _) => {
-            // Workgroups of 8 invocations (64 columns): lavapipe runs a workgroup on one thread,
-            // and N = 768 then splits into 12 of them.
-            return record_tex_small(g, a, tm, &tb, consts, words);
         }
         _ => unreachable!("variant resolved and checked by record"),
     }
@@ -633,8 +631,8 @@ fn record_tex_small(g: &mut Graph, a: &MatmulArgs, tm: u32, tb: &[Binding], cons
     g.dispatch(&kd, consts, &[], tb, &params(words), [groups(pad4(a.w.n) / 4, 2 * WG as usize), groups(a.m, tm as usize), a.batch as u32])
 }
 
-/// [`record_texture`] for f32 weights: the subgroup kernels (two column groups where they pay
-/// off) or the small-M one, loading B with texel fetches.
+/// [`record_texture`] for f32 weights at subgroup row tiles: the subgroup kernels (two column
+/// groups where they pay off), loading B with texel fetches.
 fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
     let np4 = pad4(a.w.n) / 4;
     match (variant, g.gpu.caps.subgroup) {
@@ -649,7 +647,6 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
             let kd = KernelDesc { name: "matmul_sg", source: generated(format!("sgt/{sg}/{rpl}/{wg}"), || f32_texture_variant(&subgroup_source(sg, rpl, wg, false))), entry: "main", bindings: BINDINGS_TEX };
             g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
         }
-        (Variant::Portable(tm), _) => record_tex_small(g, a, tm, tb, consts, words),
         _ => unreachable!("variant resolved and checked by record"),
     }
 }
