@@ -445,6 +445,9 @@ fn texture_weights_in_every_block_arrangement_match_the_reference() {
             assert_close(&format!("texture matmul {m}x{k}x{n} f16={f16} shift {shift}"), &got, &want, 1e-5);
         }
     }
+    // 2^12 blocks side by side are 262144 texels wide: past any adapter's limit, refused.
+    let err = PackedWeight::new_texture_shifted(&gpu, "w", &rand_vec(8 * 16, 1), 8, 16, WeightLayout::OutIn, None, false, 12).unwrap_err();
+    assert!(matches!(err, Error::TooLarge { .. }), "{err}");
 }
 
 #[test]

@@ -210,11 +210,8 @@ impl PackedWeight {
     /// choose fewer (tests of the wide layouts that only very large weights need).
     #[allow(clippy::too_many_arguments)]
     pub fn new_texture_shifted(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool, shift: u32) -> Result<Self> {
-        let l = TexLayout::with_shift(k, n, f16, shift);
-        if !gpu.texture_fits(l.width, l.height) {
-            return Err(Error::TooLarge { name: format!("texture weight `{name}` ({}x{} texels)", l.width, l.height), bytes: l.width.max(l.height) as u64, limit: gpu.limits.max_texture_dimension_2d as u64 });
-        }
-        Self::build(gpu, name, w, k, n, layout, bias, f16, Some(l))
+        // upload_texture_u32x4 refuses a layout past the adapter's texture limit.
+        Self::build(gpu, name, w, k, n, layout, bias, f16, Some(TexLayout::with_shift(k, n, f16, shift)))
     }
 
     #[allow(clippy::too_many_arguments)]
