@@ -49,7 +49,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             let bucket = bitcast<u32>(rel[p.rel_lut_off + u32(idx)]);
             add += rel[bucket * p.heads + h];
         }
-        let ko = p.k_off + b * p.k_bs + j * p.k_ld + h * d;
+        let ko = p.k_off + kv_batch(b, j, p.k_bs) + j * p.k_ld + h * d;
         var s = 0.0;
         for (var c = 0u; c < d; c++) { s = fma(qv[c], k[ko + c], s); }
         s += add;
@@ -62,7 +62,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
         let e = exp(s - mx);
         l += e;
-        let vo = p.v_off + b * p.v_bs + j * p.v_ld + h * d;
+        let vo = p.v_off + kv_batch(b, j, p.v_bs) + j * p.v_ld + h * d;
         for (var c = 0u; c < d; c++) { acc[c] = fma(e, v[vo + c], acc[c]); }
     }
     let inv = select(0.0, 1.0 / l, l > 0.0);

@@ -42,7 +42,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             let bucket = bitcast<u32>(rel[p.rel_lut_off + u32(idx)]);
             add += rel[bucket * p.heads + h];
         }
-        let ko = (p.k_off + b * p.k_bs + j * p.k_ld + h * p.d) / 4u;
+        let ko = (p.k_off + kv_batch(b, j, p.k_bs) + j * p.k_ld + h * p.d) / 4u;
         var sv = vec4<f32>(0.0);
         for (var c = 0u; c < D4; c++) { sv = fma(qv[c], k[ko + c], sv); }
         let s = (sv.x + sv.y) + (sv.z + sv.w) + add;
@@ -55,7 +55,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
         let e = exp(s - mx);
         l += e;
-        let vo = (p.v_off + b * p.v_bs + j * p.v_ld + h * p.d) / 4u;
+        let vo = (p.v_off + kv_batch(b, j, p.v_bs) + j * p.v_ld + h * p.d) / 4u;
         for (var c = 0u; c < D4; c++) { acc[c] = fma(vec4<f32>(e), v[vo + c], acc[c]); }
     }
     let inv = select(0.0, 1.0 / l, l > 0.0);

@@ -167,7 +167,8 @@ fn run_attention(a: &mut Attention) -> Vec<f32> {
     if a.head_dim % 4 == 0 {
         kernels.push(AttnKernel::Vec4);
         if gpu.caps.subgroup.is_some() {
-            kernels.extend([AttnKernel::SubgroupQueries(1), AttnKernel::SubgroupQueries(2), AttnKernel::SubgroupQueries(4)]);
+            kernels.extend([(1, 1), (2, 4), (4, 2), (1, 8)].map(|(queries, keys)| AttnKernel::SubgroupTile { queries, keys }));
+            kernels.extend([1, 4].map(|keys| AttnKernel::Decode { keys }));
         }
     }
     let mut results: Vec<Vec<f32>> = Vec::new();
@@ -263,6 +264,35 @@ fn attention_reads_a_fused_qkv_projection_in_place() {
     let mk = reference::AttnMasking { causal: Some(0), additive: None, keep: None, key_keep: None, bias: None };
     let want = reference::attention(&split(0), &split(w), &split(2 * w), n, n, heads, d, 1.0, &mk);
     assert_close("attention on fused qkv", &got, &want, 1e-5);
+}
+
+#[test]
+fn attention_reads_a_shared_prefix_from_the_first_sequence() {
+    // Beams store their common prefix once: keys below `shared` come from sequence 0, and the
+    // other sequences' prefix rows are NaN, so reading one fails. 1 query (decoding) and 6.
+    let gpu = gpu();
+    for (nq, d) in [(1usize, 64usize), (6, 20)] {
+        let (b, nk, shared, heads) = (3, 41, 30, 2);
+        let w = heads * d;
+        let q = rand_vec(b * nq * w, 41);
+        let (mut k, mut v) = (rand_vec(b * nk * w, 42), rand_vec(b * nk * w, 43));
+        for bi in 1..b {
+            k[bi * nk * w..][..shared * w].fill(f32::NAN);
+            v[bi * nk * w..][..shared * w].fill(f32::NAN);
+        }
+        let (qt, kt, vt) = (gpu.upload_f32("q", &q, &[b, nq, w]).unwrap(), gpu.upload_f32("k", &k, &[b, nk, w]).unwrap(), gpu.upload_f32("v", &v, &[b, nk, w]).unwrap());
+        let mut a = Attention::new(&qt, &kt, &vt, b, heads, 0.2);
+        a.causal = Some((nk - nq) as i32);
+        a.shared_keys = shared;
+        let got = run_attention(&mut a);
+        let mk = reference::AttnMasking { causal: Some((nk - nq) as i64), additive: None, keep: None, key_keep: None, bias: None };
+        let mut want = Vec::new();
+        for bi in 0..b {
+            let own = |x: &[f32]| -> Vec<f32> { [&x[..shared * w], &x[bi * nk * w + shared * w..(bi + 1) * nk * w]].concat() };
+            want.extend(reference::attention(&q[bi * nq * w..][..nq * w], &own(&k), &own(&v), nq, nk, heads, d, 0.2, &mk));
+        }
+        assert_close(&format!("attention with a shared prefix, {nq} queries"), &got, &want, 1e-5);
+    }
 }
 
 #[test]

@@ -57,6 +57,8 @@ pub struct KernelOverrides {
     pub mm_wg64: bool,
     /// `MOTO_ATTN_QPL=1|2|4`: queries per lane of the subgroup attention.
     pub attn_qpl: Option<u32>,
+    /// `MOTO_ATTN_KT=1|2|4|8`: keys per tile of the subgroup attention.
+    pub attn_kt: Option<u32>,
 }
 
 impl KernelOverrides {
@@ -69,6 +71,7 @@ impl KernelOverrides {
             mm_no_tex: on("MOTO_MM_NO_TEX"),
             mm_wg64: on("MOTO_MM_WG64"),
             attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
+            attn_kt: std::env::var("MOTO_ATTN_KT").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4, 8].contains(n)),
         }
     }
 }

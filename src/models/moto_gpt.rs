@@ -69,6 +69,16 @@ pub struct Prepared {
 pub struct KvState {
     pub qkv: Vec<Tensor>,
     pub batch: usize,
+    /// Rows below this are a prefix every sequence shares, stored only in sequence 0 (beams).
+    pub shared_prefix: usize,
+}
+
+impl KvState {
+    /// Sequence 0 alone (batch 1), e.g. to compute the prefix the others will share.
+    pub fn first_sequence(&self) -> KvState {
+        let qkv = self.qkv.iter().map(|t| t.offset_view(0, &[t.rows() / self.batch.max(1), t.cols()])).collect();
+        KvState { qkv, batch: 1, shared_prefix: 0 }
+    }
 }
 
 pub struct MotoGpt {
@@ -359,7 +369,7 @@ impl MotoGpt {
     pub fn kv_state(&self, g: &Graph, p: &Prepared, batch: usize) -> Result<KvState> {
         let w = 3 * self.cfg.hidden_size;
         let qkv = (0..self.cfg.gpt.n_layer).map(|_| g.gpu.alloc(&[batch * p.layout.n, w], DType::F32)).collect::<Result<_>>()?;
-        Ok(KvState { qkv, batch })
+        Ok(KvState { qkv, batch, shared_prefix: 0 })
     }
 
     /// GPT over rows [start, start + r) of every sequence (x: (B·r, h)), reading keys and values
@@ -370,6 +380,9 @@ impl MotoGpt {
         let (n, b) = (p.layout.n, kv.batch);
         if start + r > n || x.numel() != b * r * hsz {
             return Err(Error::shape(format!("forward rows {start}..{} of {n} with input {:?}", start + r, x.shape)));
+        }
+        if b > 1 && start < kv.shared_prefix {
+            return Err(Error::shape(format!("forward rows from {start}: rows below {} are shared by the {b} sequences", kv.shared_prefix)));
         }
         let d = hsz / heads;
         let mut x = x.clone();
@@ -395,6 +408,7 @@ impl MotoGpt {
             att.head_dim = d;
             att.causal = Some(start as i32);
             att.mask = Some(Mask::Keep { t: &mask, ld: n, bs: 0 });
+            att.shared_keys = kv.shared_prefix;
             let ctx = attention::attention(g, &att)?.reshape(&[b * r, hsz])?;
             let hid = blk.c_proj.forward(g, &ctx, None, Some(&x))?;
             let m = blk.ln_2.forward(g, &hid)?;

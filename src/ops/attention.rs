@@ -7,17 +7,43 @@ use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 const ATTN_COMMON: &str = include_str!("../../shaders/attention_common.wgsl");
 const SOURCE: &str = include_str!("../../shaders/attention.wgsl");
 const SOURCE4: &str = include_str!("../../shaders/attention4.wgsl");
+const SOURCE_SG_ROWS: &str = include_str!("../../shaders/attention_sg_rows.wgsl");
 const SOURCE_SG: &str = include_str!("../../shaders/attention_sg.wgsl");
+const SOURCE_DEC: &str = include_str!("../../shaders/attention_dec.wgsl");
+
+/// Key u of a tile (`j{u}`, read at row `jl{u}`, clamped to the keys there are) and its row of
+/// `k` or `v`: lane chunks lane, lane + SG, … into `kr{u}_{r}` or `vr{u}_{r}`.
+fn load_row(which: char, u: u32, kr: u32, sg: u32) -> String {
+    let mut s = if which == 'k' { format!("let j{u} = j0 + {u}u; let jl{u} = min(j{u}, p.nk - 1u);\n        ") } else { String::new() };
+    s += &format!("let {which}b{u} = (p.{which}_off + kv_batch(b, jl{u}, p.{which}_bs) + jl{u} * p.{which}_ld + h * p.d) / 4u;\n        ");
+    for r in 0..kr {
+        s += &format!("let {which}r{u}_{r} = chunk_{which}({which}b{u}, lane + {}u);\n        ", r * sg);
+    }
+    s
+}
+
+/// Online softmax over a tile of `kt` scores `s{t}_{u}` (kept where `ok{t}_{u}`) of query slot
+/// `t`: one new running max `mx{t}`, the factor `corr{t}` that rescales what came before, the
+/// keys' weights `e{t}_{u}` and the running sum `l{t}`.
+fn tile_softmax(t: &str, kt: u32) -> String {
+    let mut s = format!("var m_new{t} = mx{t};\n        ");
+    for u in 0..kt {
+        s += &format!("m_new{t} = select(m_new{t}, max(m_new{t}, s{t}_{u}), ok{t}_{u});\n        ");
+    }
+    s += &format!("let corr{t} = exp(mx{t} - m_new{t}); mx{t} = m_new{t};\n        ");
+    for u in 0..kt {
+        s += &format!("let e{t}_{u} = select(0.0, exp(s{t}_{u} - m_new{t}), ok{t}_{u});\n        ");
+    }
+    let sum: Vec<String> = (0..kt).map(|u| format!("e{t}_{u}")).collect();
+    s + &format!("l{t} = l{t} * corr{t} + ({});\n        ", sum.join(" + "))
+}
 
 /// Source of the subgroup kernel for subgroup size `sg`, head dim 4·d4, `qpl` queries per
-/// lane and workgroups of `wg` invocations (unrolled bodies; slot t of a lane holds `q{t}`,
-/// `acc{t}`, `mx{t}`, `l{t}`).
-pub fn source_sg(sg: u32, d4: u32, qpl: u32, wg: u32) -> String {
+/// lane, `kt` keys per tile and workgroups of `wg` invocations (unrolled bodies; slot t of a
+/// lane holds `q{t}`, `acc{t}`, `mx{t}`, `l{t}`; key u of a tile is `j{u}`, its score `s{t}_{u}`).
+pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32) -> String {
     let kr = d4.div_ceil(sg);
     let ts = 0..qpl;
-    let load = |name: &str, f: &str, base: &str| -> String {
-        (0..kr).map(|r| format!("let {name}{r} = {f}({base}, lane + {}u);\n        ", r * sg)).collect()
-    };
     let init: String = ts
         .clone()
         .map(|t| {
@@ -31,29 +57,39 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, wg: u32) -> String {
             )
         })
         .collect();
-    // For every chunk c of a K or V row: broadcast it from its lane once, then update each query.
+    // For every chunk c of a loaded row: broadcast it from its lane once, then update each query.
     let per_chunk = |regs: &str, update: &dyn Fn(u32, u32) -> String| -> String {
         (0..d4)
             .map(|c| {
                 let each: String = (0..qpl).map(|t| update(t, c)).collect();
-                format!("{{ let ch = subgroupBroadcast({regs}{}, {}u); {each}}}\n        ", c / sg, c % sg)
+                format!("{{ let ch = subgroupBroadcast({regs}_{}, {}u); {each}}}\n        ", c / sg, c % sg)
             })
             .collect()
     };
-    let mut dot: String = ts.clone().map(|t| format!("var sv{t} = vec4<f32>(0.0);\n        ")).collect();
-    dot.push_str(&per_chunk("kr", &|t, c| format!("sv{t} = fma(q{t}[{c}], ch, sv{t}); ")));
-    let softmax: String = ts
-        .clone()
-        .map(|t| {
-            format!(
-                "var corr{t} = 1.0; var e{t} = 0.0;\n        {{ let x = key_term(c{t}, j, h, b, live{t}); \
-                 let s = (sv{t}.x + sv{t}.y) + (sv{t}.z + sv{t}.w) + x.y; let valid = x.x > 0.5 && s >= -3.0e38; \
-                 let m_new = select(mx{t}, max(mx{t}, s), valid); corr{t} = exp(mx{t} - m_new); \
-                 e{t} = select(0.0, exp(s - m_new), valid); l{t} = l{t} * corr{t} + e{t}; mx{t} = m_new; }}\n        "
-            )
-        })
-        .collect();
-    let acc = per_chunk("vr", &|t, c| format!("acc{t}[{c}] = fma(vec4<f32>(e{t}), ch, acc{t}[{c}] * corr{t}); "));
+    let mut tile = String::new();
+    for u in 0..kt {
+        tile += &load_row('k', u, kr, sg);
+        for t in ts.clone() {
+            tile += &format!("var sv{t}_{u} = vec4<f32>(0.0);\n        ");
+        }
+        tile += &per_chunk(&format!("kr{u}"), &|t, c| format!("sv{t}_{u} = fma(q{t}[{c}], ch, sv{t}_{u}); "));
+        for t in ts.clone() {
+            tile += &format!(
+                "let x{t}_{u} = key_term(c{t}, j{u}, h, b, live{t}); let s{t}_{u} = (sv{t}_{u}.x + sv{t}_{u}.y) + (sv{t}_{u}.z + sv{t}_{u}.w) + x{t}_{u}.y; \
+                 let ok{t}_{u} = x{t}_{u}.x > 0.5 && s{t}_{u} >= -3.0e38;\n        "
+            );
+        }
+    }
+    for t in ts.clone() {
+        tile += &tile_softmax(&t.to_string(), kt);
+    }
+    for u in 0..kt {
+        tile += &load_row('v', u, kr, sg);
+        tile += &per_chunk(&format!("vr{u}"), &|t, c| {
+            let prev = if u == 0 { format!("acc{t}[{c}] * corr{t}") } else { format!("acc{t}[{c}]") };
+            format!("acc{t}[{c}] = fma(vec4<f32>(e{t}_{u}), ch, {prev}); ")
+        });
+    }
     let store: String = ts
         .map(|t| {
             format!(
@@ -62,18 +98,54 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, wg: u32) -> String {
             )
         })
         .collect();
-    format!("{ATTN_COMMON}\n{SOURCE_SG}")
+    format!("{ATTN_COMMON}\n{SOURCE_SG_ROWS}\n{SOURCE_SG}")
         .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
         .replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
         .replace("const KR: u32 = 2u;", &format!("const KR: u32 = {kr}u;"))
         .replace("const QPL: u32 = 1u;", &format!("const QPL: u32 = {qpl}u;"))
         .replace("const WG: u32 = 64u;", &format!("const WG: u32 = {wg}u;"))
+        .replace("const KT: u32 = 1u;", &format!("const KT: u32 = {kt}u;"))
         .replace("//@INIT", &init)
-        .replace("//@KLOAD", &load("kr", "chunk_k", "kb"))
-        .replace("//@VLOAD", &load("vr", "chunk_v", "vb"))
-        .replace("//@DOT", &dot)
-        .replace("//@SOFTMAX", &softmax)
-        .replace("//@ACC", &acc)
+        .replace("//@TILE", &tile)
+        .replace("//@STORE", &store)
+}
+
+/// Source of the decoding kernel (one subgroup per query, the head dim split over the lanes)
+/// for subgroup size `sg`, head dim 4·d4 and `kt` keys per tile. Lane chunk r (chunk
+/// lane + r·SG) of the query is `q{r}`, of the output `acc{r}`; key u of a tile is `j{u}`, its
+/// score `s_{u}`.
+pub fn source_dec(sg: u32, d4: u32, kt: u32) -> String {
+    let kr = d4.div_ceil(sg);
+    let rs = 0..kr;
+    let init: String = rs
+        .clone()
+        .map(|r| format!("let q{r} = select(vec4<f32>(0.0), q[qo + min(lane + {o}u, D4 - 1u)], lane + {o}u < D4) * p.scale;\n    var acc{r} = vec4<f32>(0.0);\n    ", o = r * sg))
+        .collect();
+    let mut tile = String::new();
+    for u in 0..kt {
+        tile += &load_row('k', u, kr, sg);
+        let dots: Vec<String> = rs.clone().map(|r| format!("dot(q{r}, kr{u}_{r})")).collect();
+        tile += &format!(
+            "let x_{u} = key_term(i, j{u}, h, b, true); let s_{u} = subgroupAdd({}) + x_{u}.y; let ok_{u} = x_{u}.x > 0.5 && s_{u} >= -3.0e38;\n        ",
+            dots.join(" + ")
+        );
+    }
+    tile += &tile_softmax("", kt);
+    for u in 0..kt {
+        tile += &load_row('v', u, kr, sg);
+        for r in rs.clone() {
+            let prev = if u == 0 { format!("acc{r} * corr") } else { format!("acc{r}") };
+            tile += &format!("acc{r} = fma(vec4<f32>(e_{u}), vr{u}_{r}, {prev});\n        ");
+        }
+    }
+    let store: String = rs.map(|r| format!("if (lane + {o}u < D4) {{ o[oo + lane + {o}u] = acc{r} * inv; }}\n    ", o = r * sg)).collect();
+    format!("{ATTN_COMMON}\n{SOURCE_SG_ROWS}\n{SOURCE_DEC}")
+        .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
+        .replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
+        .replace("const KR: u32 = 2u;", &format!("const KR: u32 = {kr}u;"))
+        .replace("const KT: u32 = 1u;", &format!("const KT: u32 = {kt}u;"))
+        .replace("//@INIT", &init)
+        .replace("//@TILE", &tile)
         .replace("//@STORE", &store)
 }
 
@@ -176,8 +248,12 @@ pub enum AttnKernel {
     /// vec4 + subgroup broadcast of K/V rows (fixed subgroup size), queries per lane chosen
     /// by shape.
     Subgroup,
-    /// [`AttnKernel::Subgroup`] with this many queries per lane (1, 2 or 4).
-    SubgroupQueries(u32),
+    /// [`AttnKernel::Subgroup`] with `queries` per lane (1, 2 or 4) and `keys` per tile (1, 2, 4
+    /// or 8).
+    SubgroupTile { queries: u32, keys: u32 },
+    /// One subgroup per query with the head dim split over its lanes (decoding steps), `keys`
+    /// per tile (1, 2, 4 or 8); needs what [`AttnKernel::Subgroup`] needs.
+    Decode { keys: u32 },
 }
 
 pub struct Attention<'a> {
@@ -197,6 +273,9 @@ pub struct Attention<'a> {
     /// Key keep-vector (B, Nk) u32 with batch stride.
     pub key_keep: Option<(&'a Tensor, usize)>,
     pub rel: Option<&'a RelBias>,
+    /// Keys below this are a prefix every sequence shares, read from sequence 0 (beams store
+    /// their common prefix once).
+    pub shared_keys: usize,
 }
 
 impl<'a> Attention<'a> {
@@ -219,6 +298,7 @@ impl<'a> Attention<'a> {
             mask: None,
             key_keep: None,
             rel: None,
+            shared_keys: 0,
         }
     }
 }
@@ -274,6 +354,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         a.rel.map_or(0, |r| r.buckets as u32),
         a.rel.map_or(0, |r| (r.t.offset + r.buckets * r.heads) as u32),
         a.rel.map_or(0, |r| r.center as u32),
+        u32_of(a.shared_keys, "shared keys")?,
     ];
     if let Some(r) = a.rel {
         if r.heads != a.heads || a.nq > r.center + 1 || r.t.numel() < r.buckets * r.heads + r.center + a.nk {
@@ -301,24 +382,40 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         .all(|w| w % 4 == 0);
     let vec_ok = d % 4 == 0 && d <= 256 && aligned;
     let kernel = match (a.kernel, g.gpu.caps.subgroup) {
+        (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => AttnKernel::Decode { keys: g.gpu.overrides.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, g.gpu.info.device_type)) },
         (AttnKernel::Auto, Some(_)) if vec_ok => AttnKernel::Subgroup,
         (AttnKernel::Auto, _) if vec_ok => AttnKernel::Vec4,
         (AttnKernel::Auto, _) => AttnKernel::Scalar,
         (k, _) => k,
     };
     let kd = match kernel {
-        AttnKernel::Subgroup | AttnKernel::SubgroupQueries(_) => {
+        AttnKernel::Subgroup | AttnKernel::SubgroupTile { .. } => {
             let sg = g.gpu.caps.subgroup.filter(|_| vec_ok).ok_or_else(|| Error::shape("subgroup attention needs a fixed subgroup size and aligned vec4 rows"))?;
-            let qpl = match kernel {
-                AttnKernel::SubgroupQueries(n) if [1, 2, 4].contains(&n) => n,
-                AttnKernel::SubgroupQueries(n) => return Err(Error::shape(format!("subgroup attention runs 1, 2 or 4 queries per lane, got {n}"))),
-                _ => g.gpu.overrides.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.info.device_type)),
+            let (qpl, kt) = match kernel {
+                AttnKernel::SubgroupTile { queries, keys } if [1, 2, 4].contains(&queries) && [1, 2, 4, 8].contains(&keys) => (queries, keys),
+                AttnKernel::SubgroupTile { queries, keys } => {
+                    return Err(Error::shape(format!("subgroup attention runs 1, 2 or 4 queries per lane and 1, 2, 4 or 8 keys per tile, got {queries} and {keys}")))
+                }
+                _ => {
+                    let o = g.gpu.overrides;
+                    let device = g.gpu.info.device_type;
+                    (o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, device)), o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device)))
+                }
             };
             // A few queries (decoding: one per sequence) get a workgroup of one subgroup, not 64
             // lanes that would mostly walk the keys for nothing.
             let wg = if a.nq <= (sg * qpl) as usize && sg < 64 { sg } else { 64 };
-            let kd = KernelDesc { name: "attention_sg", source: generated(format!("attention_sg/{sg}/{d}/{qpl}/{wg}"), || source_sg(sg, (d / 4) as u32, qpl, wg)), entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "attention_sg", source: generated(format!("attention_sg/{sg}/{d}/{qpl}/{kt}/{wg}"), || source_sg(sg, (d / 4) as u32, qpl, kt, wg)), entry: "main", bindings: BINDINGS };
             return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, (wg * qpl) as usize), a.heads as u32, a.batch as u32]);
+        }
+        AttnKernel::Decode { keys } => {
+            let sg = g.gpu.caps.subgroup.filter(|_| vec_ok).ok_or_else(|| Error::shape("decoding attention needs a fixed subgroup size and aligned vec4 rows"))?;
+            if ![1, 2, 4, 8].contains(&keys) {
+                return Err(Error::shape(format!("decoding attention runs 1, 2, 4 or 8 keys per tile, got {keys}")));
+            }
+            let kd = KernelDesc { name: "attention_dec", source: generated(format!("attention_dec/{sg}/{d}/{keys}"), || source_dec(sg, (d / 4) as u32, keys)), entry: "main", bindings: BINDINGS };
+            let nq = u32::try_from(a.nq).ok().filter(|&n| n <= g.gpu.limits.max_compute_workgroups_per_dimension).ok_or_else(|| Error::shape(format!("decoding attention over {} queries", a.nq)))?;
+            return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [nq, a.heads as u32, a.batch as u32]);
         }
         AttnKernel::Vec4 if vec_ok => KernelDesc { name: "attention4", source: generated(format!("attention4/{d}"), || source4((d / 4) as u32)), entry: "main", bindings: BINDINGS },
         AttnKernel::Vec4 => return Err(Error::shape("vec4 attention needs a head dim that is a multiple of 4 and aligned rows")),
@@ -341,6 +438,31 @@ pub fn queries_per_lane(nq: usize, device: wgpu::DeviceType) -> u32 {
     [1u32, 2, 4].into_iter().min_by_key(|&q| (cost(q), q)).unwrap_or(1)
 }
 
+/// Keys per tile of the subgroup kernel for `nk` keys on a `device`. On CPU adapters a tile of
+/// KEYS_PER_TILE_CPU keys saves per query one exp and D4 multiplies of the accumulators for
+/// every key but one. GPUs keep one key per tile (their registers are fewer). `MOTO_ATTN_KT=1|2|4|8`
+/// overrides the choice.
+pub fn keys_per_tile(nk: usize, device: wgpu::DeviceType) -> u32 {
+    if device != wgpu::DeviceType::Cpu {
+        return 1;
+    }
+    // A tile past the last key only costs masked work: keep it within the keys there are.
+    let mut kt = KEYS_PER_TILE_CPU;
+    while kt > 1 && kt as usize > nk {
+        kt /= 2;
+    }
+    kt
+}
+
+const KEYS_PER_TILE_CPU: u32 = 4;
+
+/// Up to this many queries per sequence and head, [`AttnKernel::Auto`] runs the decoding kernel.
+/// On lavapipe both kernels cost about the same per key row loaded (the loads dominate), and the
+/// decoding kernel loads each row once per query where the subgroup kernel loads it once for
+/// SG·QPL queries: measured 1.36x faster at one query (12 heads, 240 or 480 keys, 5 beams), 1.3x
+/// slower at two.
+const DECODE_MAX_QUERIES: usize = 1;
+
 /// O (B, Nq, H·d) as a new tensor.
 pub fn attention(g: &mut Graph, a: &Attention) -> Result<Tensor> {
     let width = a.heads * a.head_dim;
@@ -351,13 +473,20 @@ pub fn attention(g: &mut Graph, a: &Attention) -> Result<Tensor> {
 
 #[cfg(test)]
 mod tests {
-    use super::{queries_per_lane, t5_bucket};
+    use super::{keys_per_tile, queries_per_lane, t5_bucket};
 
     #[test]
     fn queries_per_lane_follow_the_cost_model() {
         let cpu = wgpu::DeviceType::Cpu;
         assert_eq!([1, 50, 64, 100, 197, 403].map(|n| queries_per_lane(n, cpu)), [1, 1, 1, 2, 4, 4]);
         assert_eq!(queries_per_lane(403, wgpu::DeviceType::DiscreteGpu), 1);
+    }
+
+    #[test]
+    fn key_tiles_stay_within_the_keys() {
+        let cpu = wgpu::DeviceType::Cpu;
+        assert_eq!([1, 2, 3, 4, 5, 240].map(|n| keys_per_tile(n, cpu)), [1, 2, 2, 4, 4, 4]);
+        assert_eq!(keys_per_tile(240, wgpu::DeviceType::DiscreteGpu), 1);
     }
 
     #[test]

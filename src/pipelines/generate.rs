@@ -265,17 +265,10 @@ pub fn search_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &
     };
     let idt = m.upload_ids(ids)?;
     let mut g = m.gpu.graph();
-    // Position 0: one sequence (every beam is identical so far).
+    // Position 0: one sequence (every beam is identical so far). With the cache, its rows are
+    // the prefix the beams share: computed into sequence 0 of one cache buffer, copied to the
+    // other's, and read from there by every beam.
     let p0 = lay.pos(s, 0) + 1;
-    let kv1 = m.kv_state(&g, p, 1)?;
-    let rows0 = if kv_cache { p0 } else { lay.n };
-    let x = m.assemble(&mut g, p, &idt, 1, rows0)?;
-    let hid = m.forward_rows(&mut g, p, &kv1, &x, 0, rows0)?;
-    let row = m.pick_rows(&mut g, &hid, 1, rows0, lay.pos(s, 0), 1, 0, 1)?;
-    let l = m.latent_logits(&mut g, &row)?;
-    let zero = m.gpu.upload_f32("beam_scores", &[0.0], &[1])?;
-    let empty = m.gpu.upload_u32("beam_hist", &vec![0; nl], &[1, nl])?;
-    let mut beams = beam::select(&mut g, &l, &zero, &empty, 0, k, pick(0))?;
     enum Mode {
         /// The cache follows the beams, alternating between two buffers (a gather cannot run
         /// in place).
@@ -289,16 +282,31 @@ pub fn search_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &
     } else {
         Mode::Full { seqs: m.upload_ids(&ids.repeat(k))?, scratch: m.kv_state(&g, p, k)? }
     };
+    let (kv1, rows0) = match &mode {
+        Mode::Cache { cur, .. } => (cur.first_sequence(), p0),
+        Mode::Full { .. } => (m.kv_state(&g, p, 1)?, lay.n),
+    };
+    let x = m.assemble(&mut g, p, &idt, 1, rows0)?;
+    let hid = m.forward_rows(&mut g, p, &kv1, &x, 0, rows0)?;
+    let row = m.pick_rows(&mut g, &hid, 1, rows0, lay.pos(s, 0), 1, 0, 1)?;
+    let l = m.latent_logits(&mut g, &row)?;
+    let zero = m.gpu.upload_f32("beam_scores", &[0.0], &[1])?;
+    let empty = m.gpu.upload_u32("beam_hist", &vec![0; nl], &[1, nl])?;
+    let mut beams = beam::select(&mut g, &l, &zero, &empty, 0, k, pick(0))?;
+    if let Mode::Cache { cur, next } = &mut mode {
+        for (c, n) in cur.qkv.iter().zip(&next.qkv) {
+            let w = c.cols();
+            copy_box(&mut g, c, n, &CopyBox { n: [1, 1, 1, p0 * w], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: 0 })?;
+        }
+        cur.shared_prefix = p0;
+        next.shared_prefix = p0;
+    }
     let per_seq = lay.steps * nl;
     for j in 1..nl {
         let logits = match &mut mode {
             Mode::Cache { cur, next } => {
-                // Rows before p0 are the prefix every beam shares: copied into both buffers
-                // once, after that only the beams' own rows p0.. follow their parents.
-                if j == 1 {
-                    reorder_kv(&mut g, &kv1, cur, &beams.parent, lay.n, 0..p0)?;
-                    reorder_kv(&mut g, &kv1, next, &beams.parent, lay.n, 0..p0)?;
-                } else {
+                // Only the beams' own rows p0.. follow their parents (none yet at j = 1).
+                if j > 1 {
                     reorder_kv(&mut g, cur, next, &beams.parent, lay.n, p0..p0 + j - 1)?;
                     std::mem::swap(cur, next);
                 }
