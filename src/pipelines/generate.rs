@@ -294,10 +294,9 @@ pub fn search_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &
     let empty = m.gpu.upload_u32("beam_hist", &vec![0; nl], &[1, nl])?;
     let mut beams = beam::select(&mut g, &l, &zero, &empty, 0, k, pick(0))?;
     if let Mode::Cache { cur, next } = &mut mode {
-        for (c, n) in cur.qkv.iter().zip(&next.qkv) {
-            let w = c.cols();
-            copy_box(&mut g, c, n, &CopyBox { n: [1, 1, 1, p0 * w], src_strides: [0, 0, 0, 1], src_off: 0, dst_strides: [0, 0, 0, 1], dst_off: 0 })?;
-        }
+        // A gather of sequence 0 (vec4 loads) copies faster than the strided-box copy.
+        let first = m.upload_ids(&[0])?;
+        reorder_kv(&mut g, &cur.first_sequence(), &next.first_sequence(), &first, lay.n, 0..p0)?;
         cur.shared_prefix = p0;
         next.shared_prefix = p0;
     }
