@@ -137,34 +137,92 @@ pub fn census(gpu: &Gpu, mut f: impl FnMut() -> Result<()>) -> Result<Census> {
     Ok(Census { dispatches, submissions, matmul_share, profile })
 }
 
-/// Engine matmul GFLOP/s at (M, K, N) with random weights, measured once per shape and run.
+/// The engine's matmul at a stage's main shape (M, K, N), random weights, timed in rounds
+/// paired with the stage's own runs: on a shared host the speed moves by up to 2x within
+/// minutes, so a ratio of two medians measured at different moments says little.
 pub struct MainMatmul {
     /// Weights stored as f16, as in the stages compared.
     f16: bool,
-    seen: std::collections::HashMap<(usize, usize, usize), f64>,
+    refs: std::collections::HashMap<(usize, usize, usize), RefMatmul>,
+}
+
+struct RefMatmul {
+    x: Tensor,
+    w: PackedWeight,
+    /// Matmuls per timed submission (about 100 ms).
+    reps: usize,
+}
+
+/// A stage timed against its reference matmul: median ms of the stage's runs, and the median
+/// over rounds of (stage GFLOP/s) / (matmul GFLOP/s) of the same round.
+pub struct Paired {
+    pub ms: f64,
+    pub vs_matmul: f64,
+    pub shape: (usize, usize, usize),
+}
+
+impl Paired {
+    pub fn apply(&self, r: &mut Row) {
+        let (m, k, n) = self.shape;
+        r.main_matmul = Some(format!("{m}x{k}x{n}"));
+        r.vs_matmul = Some(self.vs_matmul);
+    }
 }
 
 impl MainMatmul {
     pub fn new(f16: bool) -> Self {
-        MainMatmul { f16, seen: Default::default() }
+        MainMatmul { f16, refs: Default::default() }
     }
 
-    pub fn gflops(&mut self, gpu: &Arc<Gpu>, m: usize, k: usize, n: usize) -> Result<f64> {
-        if let Some(&g) = self.seen.get(&(m, k, n)) {
-            return Ok(g);
+    /// ms per matmul of one timed submission at `shape` (built and warmed up on first use).
+    fn matmul_ms(&mut self, gpu: &Arc<Gpu>, (m, k, n): (usize, usize, usize)) -> Result<f64> {
+        let r = match self.refs.entry((m, k, n)) {
+            std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::hash_map::Entry::Vacant(e) => {
+                let x = gpu.upload_f32("x", &random_vec(m * k, 1), &[m, k])?;
+                let w = PackedWeight::new_as(gpu, "w", &random_vec(k * n, 2), k, n, WeightLayout::OutIn, Some(&random_vec(n, 3)), self.f16)?;
+                let mut r = RefMatmul { x, w, reps: 1 };
+                submit_matmuls(gpu, &r, 1)?;
+                r.reps = reps_for(submit_matmuls(gpu, &r, 1)?, 100.0);
+                e.insert(r)
+            }
+        };
+        Ok(submit_matmuls(gpu, r, r.reps)? / r.reps as f64)
+    }
+
+    /// Times `stage` (`flops` per call) `runs` times after a warm-up call, each run followed by
+    /// one timed submission of the matmul at `shape`.
+    pub fn paired(&mut self, gpu: &Arc<Gpu>, runs: usize, flops: f64, shape: (usize, usize, usize), mut stage: impl FnMut() -> Result<()>) -> Result<Paired> {
+        let (m, k, n) = shape;
+        let mm_flops = 2.0 * (m * k * n) as f64;
+        stage()?;
+        let (mut ms, mut ratio) = (Vec::new(), Vec::new());
+        for _ in 0..runs.max(1) {
+            let t0 = Instant::now();
+            stage()?;
+            let t = t0.elapsed().as_secs_f64() * 1e3;
+            let mm = self.matmul_ms(gpu, shape)?;
+            ms.push(t);
+            ratio.push((flops / t) / (mm_flops / mm));
         }
-        let g = matmul_row(gpu, m, k, n, 1.0, 3, self.f16)?.gflops.unwrap_or(0.0);
-        self.seen.insert((m, k, n), g);
-        Ok(g)
+        Ok(Paired { ms: median(&mut ms), vs_matmul: median(&mut ratio), shape })
     }
+}
 
-    /// Sets `r.main_matmul` / `r.vs_matmul` for a stage whose main matmul is (M, K, N).
-    pub fn compare(&mut self, gpu: &Arc<Gpu>, r: &mut Row, (m, k, n): (usize, usize, usize)) -> Result<()> {
-        let mm = self.gflops(gpu, m, k, n)?;
-        r.main_matmul = Some(format!("{m}x{k}x{n}"));
-        r.vs_matmul = r.gflops.filter(|_| mm > 0.0).map(|g| g / mm);
-        Ok(())
+/// Wall ms of one submission of `reps` matmuls.
+fn submit_matmuls(gpu: &Arc<Gpu>, r: &RefMatmul, reps: usize) -> Result<f64> {
+    let mut g = gpu.graph();
+    for _ in 0..reps {
+        matmul::matmul(&mut g, &r.x, &r.w, Epilogue::default())?;
     }
+    let t0 = Instant::now();
+    g.submit()?;
+    Ok(t0.elapsed().as_secs_f64() * 1e3)
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
 }
 
 /// Deterministic pseudo-random values in [-1, 1) (xorshift), so benchmarks need no RNG crate.
@@ -356,15 +414,21 @@ pub fn vit_flops(v: &crate::config::VitStack, b: usize, n: usize) -> f64 {
     v.layers as f64 * b as f64 * (2.0 * n * h * 4.0 * h + 4.0 * n * h * f + 4.0 * n * n * h)
 }
 
-/// One stage row: median ms of `runs` timed submissions after a warm-up, GFLOP/s, dispatches.
-pub fn stage_row(gpu: &Arc<Gpu>, stage: &str, flops: f64, runs: usize, mut body: impl FnMut(&mut Graph) -> Result<()>) -> Result<Row> {
+/// One stage row: median ms of `runs` timed submissions after a warm-up, each paired with a
+/// run of the matmul at `main` (the stage's main shape), GFLOP/s, dispatches.
+pub fn stage_row(gpu: &Arc<Gpu>, mm: &mut MainMatmul, stage: &str, flops: f64, runs: usize, main: (usize, usize, usize), mut body: impl FnMut(&mut Graph) -> Result<()>) -> Result<Row> {
     let mut g = gpu.graph();
     body(&mut g)?;
     let dispatches = g.dispatch_count();
     drop(g);
-    let ms = time_graph(gpu, runs, 1, &mut body)?;
+    let paired = mm.paired(gpu, runs, flops, main, || {
+        let mut g = gpu.graph();
+        body(&mut g)?;
+        g.submit().map(drop)
+    })?;
     let (share, profile) = matmul_share(gpu, &mut body)?;
-    Ok(Row {
+    let ms = paired.ms;
+    let mut r = Row {
         kernel: stage.into(),
         ms,
         gflops: Some(flops / (ms * 1e6)),
@@ -375,7 +439,9 @@ pub fn stage_row(gpu: &Arc<Gpu>, stage: &str, flops: f64, runs: usize, mut body:
         gpu_mib: Some(gpu_mib(gpu)),
         rss_mib: peak_rss_mib(),
         ..Row::on(gpu, "")
-    })
+    };
+    paired.apply(&mut r);
+    Ok(r)
 }
 
 /// Weight storage of the model stages: f16 where asked for and the adapter has SHADER_F16 (and
@@ -413,8 +479,7 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(
     let mae_flops = vit_flops(&cfg.mae.vit, 1, t) + 2.0 * (cfg.mae.num_patches() * 3 * cfg.mae.patch_size.pow(2) * cfg.mae.vit.hidden) as f64;
     let mut rows = Vec::new();
     let mut mm = MainMatmul::new(dtype == "f16");
-    let mut r = stage_row(gpu, "tokenizer.mae (1 frame)", mae_flops, runs, |g| m.image_encoder.forward(g, &frame).map(drop))?;
-    mm.compare(gpu, &mut r, (t, cfg.mae.vit.hidden, cfg.mae.vit.intermediate))?;
+    let mut r = stage_row(gpu, &mut mm, "tokenizer.mae (1 frame)", mae_flops, runs, (t, cfg.mae.vit.hidden, cfg.mae.vit.intermediate), |g| m.image_encoder.forward(g, &frame).map(drop))?;
     r.weights = Some(dtype.into());
     on_row(&r);
     rows.push(r);
@@ -423,21 +488,20 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(
     g.submit()?;
     let mf = &cfg.m_former;
     let mf_flops = vit_flops(&mf.vit, 1, m.m_former.seq_len()) + 2.0 * (2 * t * mf.input_hidden * mf.vit.hidden) as f64;
-    let mut r = stage_row(gpu, "tokenizer.m_former+vq (1 pair)", mf_flops, runs, |g| {
+    let mf_main = (m.m_former.seq_len(), mf.vit.hidden, mf.vit.intermediate);
+    let mut r = stage_row(gpu, &mut mm, "tokenizer.m_former+vq (1 pair)", mf_flops, runs, mf_main, |g| {
         let o = m.m_former.forward(g, &feats, 2)?;
         let z = m.vq_down_0.forward(g, &o.queries, Some(Act::Tanh), None)?;
         let z = m.vq_down_2.forward(g, &z, None, None)?;
         vq::nearest(g, &z, &m.codebook, false).map(drop)
     })?;
-    mm.compare(gpu, &mut r, (m.m_former.seq_len(), mf.vit.hidden, mf.vit.intermediate))?;
     r.weights = Some(dtype.into());
     on_row(&r);
     rows.push(r);
     let d = &cfg.decoder;
     let codes = gpu.upload_f32("codes", &random_vec(d.query_num * cfg.codebook_dim, 4), &[d.query_num, cfg.codebook_dim])?;
     let dec_flops = vit_flops(&d.vit, 1, d.num_patches) + 2.0 * (d.num_patches * d.vit.hidden * (3 * d.patch_size.pow(2) * 2) + d.query_num * d.vit.hidden * d.vit.hidden) as f64;
-    let mut r = stage_row(gpu, "tokenizer.decode (1 frame)", dec_flops, runs, |g| m.decoder.forward(g, &frame, &codes).map(drop))?;
-    mm.compare(gpu, &mut r, (d.num_patches, d.vit.hidden, d.vit.intermediate))?;
+    let mut r = stage_row(gpu, &mut mm, "tokenizer.decode (1 frame)", dec_flops, runs, (d.num_patches, d.vit.hidden, d.vit.intermediate), |g| m.decoder.forward(g, &frame, &codes).map(drop))?;
     r.weights = Some(dtype.into());
     on_row(&r);
     rows.push(r);
@@ -529,9 +593,9 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
         m.model_lang.forward(&mut g, &ids, &ones, 1, l)?;
         g.submit().map(drop)
     };
-    let ms = time_fn(runs, t5)?;
-    let mut r = row(gpu, "t5 (L tokens)", ms, Some(t5_flops), format!("L = {l}")).with(census(gpu, t5)?);
-    mm.compare(gpu, &mut r, (l, m.cfg.t5.d_model, m.cfg.t5.d_ff))?;
+    let pr = mm.paired(gpu, runs, t5_flops, (l, m.cfg.t5.d_model, m.cfg.t5.d_ff), t5)?;
+    let mut r = row(gpu, "t5 (L tokens)", pr.ms, Some(t5_flops), format!("L = {l}")).with(census(gpu, t5)?);
+    pr.apply(&mut r);
     emit(r, &mut rows);
     let px = gpu.upload_f32("frame", &frame, &[1, 3, s, s])?;
     let mae_flops = vit_flops(&m.cfg.mae.vit, 1, m.cfg.mae.num_patches() + 1) + 2.0 * (m.cfg.mae.num_patches() * 768 * m.cfg.mae.vit.hidden) as f64;
@@ -540,24 +604,25 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
         m.model_vision.forward(&mut g, &px)?;
         g.submit().map(drop)
     };
-    let ms = time_fn(runs, mae)?;
     let mae_main = (m.cfg.mae.num_patches() + 1, m.cfg.mae.vit.hidden, m.cfg.mae.vit.intermediate);
-    let mut r = row(gpu, "mae (1 frame)", ms, Some(mae_flops), String::new()).with(census(gpu, mae)?);
-    mm.compare(gpu, &mut r, mae_main)?;
+    let pr = mm.paired(gpu, runs, mae_flops, mae_main, mae)?;
+    let mut r = row(gpu, "mae (1 frame)", pr.ms, Some(mae_flops), String::new()).with(census(gpu, mae)?);
+    pr.apply(&mut r);
     emit(r, &mut rows);
     let p = m.prepare(&frame, instruction, false)?;
     let n = p.layout.n;
     let zeros = vec![0u32; m.cfg.sequence_length * m.cfg.per_latent_motion_len];
     let pass = || full_forward(m, &p, &zeros, false).map(drop);
-    let ms = time_fn(runs, pass)?;
     let flops = gpt_flops(&m.cfg, n, 0) - 2.0 * ((m.cfg.mae.num_patches() + 1) * m.cfg.patch_feat_dim * m.cfg.hidden_size) as f64;
-    let mut r = row(gpu, "gpt pass (RT-1 layout)", ms, Some(flops), format!("N = {n}")).with(census(gpu, pass)?);
-    mm.compare(gpu, &mut r, (n, m.cfg.gpt.n_embd, m.cfg.gpt.n_inner))?;
+    let pr = mm.paired(gpu, runs, flops, (n, m.cfg.gpt.n_embd, m.cfg.gpt.n_inner), pass)?;
+    let mut r = row(gpu, "gpt pass (RT-1 layout)", pr.ms, Some(flops), format!("N = {n}")).with(census(gpu, pass)?);
+    pr.apply(&mut r);
     emit(r, &mut rows);
     let step = || policy.step_in(&mut Default::default(), &frame, instruction).map(drop);
-    let ms = time_fn(runs, step)?;
-    let mut r = row(gpu, "policy step (MLMP 1)", ms, Some(mae_flops + gpt_flops(&m.cfg, p.layout.n_cond + 6, l)), "T5 cached per instruction; latent slots left out".into()).with(census(gpu, step)?);
-    mm.compare(gpu, &mut r, mae_main)?;
+    let step_flops = mae_flops + gpt_flops(&m.cfg, p.layout.n_cond + 6, l);
+    let pr = mm.paired(gpu, runs, step_flops, mae_main, step)?;
+    let mut r = row(gpu, "policy step (MLMP 1)", pr.ms, Some(step_flops), "T5 cached per instruction; latent slots left out".into()).with(census(gpu, step)?);
+    pr.apply(&mut r);
     emit(r, &mut rows);
     let mut policy = policy;
     policy.opts.mlmp = 0;
