@@ -402,9 +402,9 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
                     (o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, device)), o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device)))
                 }
             };
-            // A few queries (decoding: one per sequence) get a workgroup of one subgroup, not 64
-            // lanes that would mostly walk the keys for nothing.
-            let wg = if a.nq <= (sg * qpl) as usize && sg < 64 { sg } else { 64 };
+            // Every subgroup of a workgroup walks all its keys, so a few queries (T5's 16, say)
+            // get as few subgroups as hold them (1, 2 or 4), not 64 lanes mostly walking for nothing.
+            let wg = workgroup_size(a.nq, sg, qpl);
             let kd = KernelDesc { name: "attention_sg", source: generated(format!("attention_sg/{sg}/{d}/{qpl}/{kt}/{wg}"), || source_sg(sg, (d / 4) as u32, qpl, kt, wg)), entry: "main", bindings: BINDINGS };
             return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, (wg * qpl) as usize), a.heads as u32, a.batch as u32]);
         }
@@ -436,6 +436,13 @@ pub fn queries_per_lane(nq: usize, device: wgpu::DeviceType) -> u32 {
     }
     let cost = |q: u32| nq.div_ceil(64 * q as usize) * (1 + q as usize);
     [1u32, 2, 4].into_iter().min_by_key(|&q| (cost(q), q)).unwrap_or(1)
+}
+
+/// Invocations per workgroup of the subgroup kernel: 64, or fewer subgroups (1, 2 or 4) where
+/// they hold all `nq` queries at `qpl` per lane.
+pub fn workgroup_size(nq: usize, sg: u32, qpl: u32) -> u32 {
+    let subgroups = nq.div_ceil((sg * qpl).max(1) as usize).next_power_of_two() as u32;
+    (subgroups * sg).min(64.max(sg))
 }
 
 /// Keys per tile of the subgroup kernel for `nk` keys on a `device`. On CPU adapters a tile of
@@ -473,13 +480,21 @@ pub fn attention(g: &mut Graph, a: &Attention) -> Result<Tensor> {
 
 #[cfg(test)]
 mod tests {
-    use super::{keys_per_tile, queries_per_lane, t5_bucket};
+    use super::{keys_per_tile, queries_per_lane, t5_bucket, workgroup_size};
 
     #[test]
     fn queries_per_lane_follow_the_cost_model() {
         let cpu = wgpu::DeviceType::Cpu;
         assert_eq!([1, 50, 64, 100, 197, 403].map(|n| queries_per_lane(n, cpu)), [1, 1, 1, 2, 4, 4]);
         assert_eq!(queries_per_lane(403, wgpu::DeviceType::DiscreteGpu), 1);
+    }
+
+    #[test]
+    fn workgroups_shrink_to_the_subgroups_a_few_queries_need() {
+        assert_eq!([1, 8, 9, 16, 17, 33, 64, 300].map(|n| workgroup_size(n, 8, 1)), [8, 8, 16, 16, 32, 64, 64, 64]);
+        assert_eq!([16, 64, 65].map(|n| workgroup_size(n, 8, 4)), [8, 16, 32]);
+        assert_eq!([1, 32, 33].map(|n| workgroup_size(n, 32, 1)), [32, 32, 64]);
+        assert_eq!(workgroup_size(1, 64, 1), 64);
     }
 
     #[test]
