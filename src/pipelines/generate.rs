@@ -295,7 +295,7 @@ pub fn search_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &
     let mut beams = beam::select(&mut g, &l, &zero, &empty, 0, k, pick(0))?;
     if let Mode::Cache { cur, next } = &mut mode {
         // A gather of sequence 0 (vec4 loads) copies faster than the strided-box copy.
-        let first = m.upload_ids(&[0])?;
+        let first = m.gpu.upload_u32("first_sequence", &[0], &[1])?;
         reorder_kv(&mut g, &cur.first_sequence(), &next.first_sequence(), &first, lay.n, 0..p0)?;
         cur.shared_prefix = p0;
         next.shared_prefix = p0;
