@@ -13,7 +13,7 @@ fn every_shader_parses_and_validates() {
             .validate(&module)
             .unwrap_or_else(|e| panic!("{name}: {e:?}"));
     }
-    // No kernel file may escape validation: the *common.wgsl files and attention_sg_rows.wgsl are
+    // No kernel file may escape validation: the *common.wgsl files and attention_vec4_rows.wgsl are
     // prepended to others and matmul_texel.wgsl is spliced into the texture-weight matmuls;
     // peak.wgsl is the benchmark probe and validated here too.
     let peak = include_str!("../shaders/peak.wgsl");
@@ -25,7 +25,7 @@ fn every_shader_parses_and_validates() {
     assert!(sources.iter().any(|(n, s)| n.contains("texture") && s.contains("fn wtexel")), "matmul_texel.wgsl is validated in a texture variant");
     seen.insert("matmul_texel.wgsl".into());
     seen.insert("attention_common.wgsl".into());
-    seen.insert("attention_sg_rows.wgsl".into());
+    seen.insert("attention_vec4_rows.wgsl".into());
     seen.insert("norm_common.wgsl".into());
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
     for entry in std::fs::read_dir(dir).unwrap() {

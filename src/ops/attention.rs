@@ -7,7 +7,7 @@ use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 const ATTN_COMMON: &str = include_str!("../../shaders/attention_common.wgsl");
 const SOURCE: &str = include_str!("../../shaders/attention.wgsl");
 const SOURCE4: &str = include_str!("../../shaders/attention4.wgsl");
-const SOURCE_SG_ROWS: &str = include_str!("../../shaders/attention_sg_rows.wgsl");
+const SOURCE_VEC4_ROWS: &str = include_str!("../../shaders/attention_vec4_rows.wgsl");
 const SOURCE_SG: &str = include_str!("../../shaders/attention_sg.wgsl");
 const SOURCE_DEC: &str = include_str!("../../shaders/attention_dec.wgsl");
 
@@ -98,7 +98,7 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32) -> String {
             )
         })
         .collect();
-    format!("{ATTN_COMMON}\n{SOURCE_SG_ROWS}\n{SOURCE_SG}")
+    format!("{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{SOURCE_SG}")
         .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
         .replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
         .replace("const KR: u32 = 2u;", &format!("const KR: u32 = {kr}u;"))
@@ -139,7 +139,7 @@ pub fn source_dec(sg: u32, d4: u32, kt: u32) -> String {
         }
     }
     let store: String = rs.map(|r| format!("if (lane + {o}u < D4) {{ o[oo + lane + {o}u] = acc{r} * inv; }}\n    ", o = r * sg)).collect();
-    format!("{ATTN_COMMON}\n{SOURCE_SG_ROWS}\n{SOURCE_DEC}")
+    format!("{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{SOURCE_DEC}")
         .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
         .replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
         .replace("const KR: u32 = 2u;", &format!("const KR: u32 = {kr}u;"))
@@ -158,7 +158,7 @@ pub fn source(maxd: u32) -> String {
 
 /// Source of the vec4 kernel for head dim 4·d4.
 pub fn source4(d4: u32) -> String {
-    format!("{ATTN_COMMON}\n{}", SOURCE4.replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;")))
+    format!("{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{}", SOURCE4.replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;")))
 }
 
 /// Rows of Q, K, V or O inside a tensor: element `off` (relative to the tensor's own offset),

@@ -1,5 +1,6 @@
-// Shared by the two subgroup attention kernels (attention_sg.wgsl, attention_dec.wgsl; the host
-// prepends it after attention_common.wgsl): vec4 row bindings and the chunk loads.
+// Shared by the vec4 attention kernels (attention4.wgsl, attention_sg.wgsl, attention_dec.wgsl;
+// the host prepends it after attention_common.wgsl): vec4 row bindings and the subgroup kernels'
+// chunk loads.
 
 @group(0) @binding(0) var<storage, read> q: array<vec4<f32>>;
 @group(0) @binding(1) var<storage, read> k: array<vec4<f32>>;
