@@ -252,8 +252,7 @@ pub fn time_graph(gpu: &Arc<Gpu>, runs: usize, reps: usize, mut body: impl FnMut
     };
     once(1)?;
     let mut v: Vec<f64> = (0..runs.max(1)).map(|_| once(reps)).collect::<Result<_>>()?;
-    v.sort_by(|a, b| a.total_cmp(b));
-    Ok(v[v.len() / 2])
+    Ok(median(&mut v))
 }
 
 /// Picks repetitions so one timed submission takes roughly `target_ms`.
@@ -517,8 +516,7 @@ pub fn time_fn(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
         f()?;
         v.push(t0.elapsed().as_secs_f64() * 1e3);
     }
-    v.sort_by(|a, b| a.total_cmp(b));
-    Ok(v[v.len() / 2])
+    Ok(median(&mut v))
 }
 
 fn row(gpu: &Gpu, stage: &str, ms: f64, flops: Option<f64>, note: String) -> Row {

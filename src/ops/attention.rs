@@ -381,27 +381,24 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         .iter()
         .all(|w| w % 4 == 0);
     let vec_ok = d % 4 == 0 && d <= 256 && aligned;
+    // Queries per lane and keys per tile by shape and device, unless the environment fixes them.
+    let (o, device) = (g.gpu.overrides, g.gpu.info.device_type);
+    let keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device));
+    let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, device)), keys };
     let kernel = match (a.kernel, g.gpu.caps.subgroup) {
-        (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => AttnKernel::Decode { keys: g.gpu.overrides.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, g.gpu.info.device_type)) },
-        (AttnKernel::Auto, Some(_)) if vec_ok => AttnKernel::Subgroup,
+        (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => AttnKernel::Decode { keys },
+        (AttnKernel::Auto, Some(_)) if vec_ok => tile,
         (AttnKernel::Auto, _) if vec_ok => AttnKernel::Vec4,
         (AttnKernel::Auto, _) => AttnKernel::Scalar,
+        (AttnKernel::Subgroup, _) => tile,
         (k, _) => k,
     };
     let kd = match kernel {
-        AttnKernel::Subgroup | AttnKernel::SubgroupTile { .. } => {
+        AttnKernel::SubgroupTile { queries: qpl, keys: kt } => {
             let sg = g.gpu.caps.subgroup.filter(|_| vec_ok).ok_or_else(|| Error::shape("subgroup attention needs a fixed subgroup size and aligned vec4 rows"))?;
-            let (qpl, kt) = match kernel {
-                AttnKernel::SubgroupTile { queries, keys } if [1, 2, 4].contains(&queries) && [1, 2, 4, 8].contains(&keys) => (queries, keys),
-                AttnKernel::SubgroupTile { queries, keys } => {
-                    return Err(Error::shape(format!("subgroup attention runs 1, 2 or 4 queries per lane and 1, 2, 4 or 8 keys per tile, got {queries} and {keys}")))
-                }
-                _ => {
-                    let o = g.gpu.overrides;
-                    let device = g.gpu.info.device_type;
-                    (o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, device)), o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device)))
-                }
-            };
+            if ![1, 2, 4].contains(&qpl) || ![1, 2, 4, 8].contains(&kt) {
+                return Err(Error::shape(format!("subgroup attention runs 1, 2 or 4 queries per lane and 1, 2, 4 or 8 keys per tile, got {qpl} and {kt}")));
+            }
             // Every subgroup of a workgroup walks all its keys, so a few queries (T5's 16, say)
             // get as few subgroups as hold them (1, 2 or 4), not 64 lanes mostly walking for nothing.
             let wg = workgroup_size(a.nq, sg, qpl);
