@@ -121,8 +121,9 @@ fn layer_norm_and_rms_norm_match_reference() {
         let xt = gpu.upload_f32("x", &x, &[rows, d]).unwrap();
         let gt = gpu.upload_f32("g", &gm, &[d]).unwrap();
         let btt = gpu.upload_f32("b", &bt, &[d]).unwrap();
-        // Auto is the subgroup kernel (one row per subgroup) where the subgroup size is fixed.
-        for kernel in [norm::NormKernel::Auto, norm::NormKernel::Workgroup] {
+        // Auto is the subgroup kernel (one row per subgroup) where the subgroup size is fixed, with
+        // vec4 loads where the width is a multiple of 4; Scalar is the same with f32 loads.
+        for kernel in [norm::NormKernel::Auto, norm::NormKernel::Workgroup, norm::NormKernel::Scalar] {
             let mut g = gpu.graph();
             let ln = norm::record(&mut g, &xt, &gt, Some(&btt), eps, false, kernel).unwrap();
             let rms = norm::record(&mut g, &xt, &gt, None, eps, true, kernel).unwrap();

@@ -27,6 +27,8 @@ fn every_shader_parses_and_validates() {
     seen.insert("attention_common.wgsl".into());
     seen.insert("attention_vec4_rows.wgsl".into());
     seen.insert("norm_common.wgsl".into());
+    seen.insert("norm_f32.wgsl".into());
+    seen.insert("norm_vec4.wgsl".into());
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
     for entry in std::fs::read_dir(dir).unwrap() {
         let name = entry.unwrap().file_name().to_string_lossy().to_string();

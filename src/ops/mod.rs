@@ -52,6 +52,8 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("matmul_tex.wgsl (f32 weights, subgroup 4)", matmul::portable_tex_source(3, 8, 4, false)),
         ("norm.wgsl", norm::SOURCE.to_string()),
         ("norm_sg.wgsl", norm::SOURCE_SG.to_string()),
+        ("norm.wgsl vec4", norm::SOURCE_VEC4.to_string()),
+        ("norm_sg.wgsl vec4", norm::SOURCE_SG_VEC4.to_string()),
         ("attention.wgsl (head dim 128)", attention::source(128)),
         ("attention4.wgsl", attention::source4(16)),
         ("attention4.wgsl (head dim 20)", attention::source4(5)),

@@ -4,11 +4,26 @@ use super::{params, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
-pub const SOURCE: &str = concat!(include_str!("../../shaders/norm_common.wgsl"), include_str!("../../shaders/norm.wgsl"));
-pub const SOURCE_SG: &str = concat!(include_str!("../../shaders/norm_common.wgsl"), include_str!("../../shaders/norm_sg.wgsl"));
+/// A norm kernel over element type E: `$elem` (norm_f32.wgsl or norm_vec4.wgsl), then
+/// norm_common.wgsl, then the kernel.
+macro_rules! norm_source {
+    ($elem:literal, $kernel:literal) => {
+        concat!(include_str!(concat!("../../shaders/", $elem)), include_str!("../../shaders/norm_common.wgsl"), include_str!(concat!("../../shaders/", $kernel)))
+    };
+}
+pub const SOURCE: &str = norm_source!("norm_f32.wgsl", "norm.wgsl");
+pub const SOURCE_SG: &str = norm_source!("norm_f32.wgsl", "norm_sg.wgsl");
+pub const SOURCE_VEC4: &str = norm_source!("norm_vec4.wgsl", "norm.wgsl");
+pub const SOURCE_SG_VEC4: &str = norm_source!("norm_vec4.wgsl", "norm_sg.wgsl");
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
-const KERNEL: KernelDesc = KernelDesc { name: "norm", source: SOURCE, entry: "main", bindings: BINDINGS };
-const KERNEL_SG: KernelDesc = KernelDesc { name: "norm_sg", source: SOURCE_SG, entry: "main", bindings: BINDINGS };
+const fn kernel(name: &'static str, source: &'static str) -> KernelDesc {
+    KernelDesc { name, source, entry: "main", bindings: BINDINGS }
+}
+/// [workgroup, subgroup] kernels, by element type [f32, vec4].
+const KERNELS: [[KernelDesc; 2]; 2] = [
+    [kernel("norm", SOURCE), kernel("norm_vec4", SOURCE_VEC4)],
+    [kernel("norm_sg", SOURCE_SG), kernel("norm_sg_vec4", SOURCE_SG_VEC4)],
+];
 
 /// Which norm kernel to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -17,6 +32,8 @@ pub enum NormKernel {
     Auto,
     /// One row per workgroup, reduced in workgroup memory (any adapter).
     Workgroup,
+    /// `Auto` with f32 loads even where the rows allow vec4 (the reference for the vec4 path).
+    Scalar,
 }
 
 /// Workgroups for one-workgroup-per-row kernels: rows beyond 65535 spill into y.
@@ -33,25 +50,29 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
     }
     let y = g.gpu.alloc(&x.shape, DType::F32)?;
     let rows = x.rows();
+    // vec4 elements where the row width and every offset allow (y starts at 0).
+    let vec4 = kernel != NormKernel::Scalar && [d, x.offset, gamma.offset, beta.map_or(0, |b| b.offset)].iter().all(|v| v % 4 == 0);
+    let e = if vec4 { 4 } else { 1 };
     let words = [
         u32_of(rows, "rows")?,
         u32_of(d, "d")?,
-        x.offset as u32,
+        (x.offset / e) as u32,
         0,
-        d as u32,
-        d as u32,
+        (d / e) as u32,
+        (d / e) as u32,
         eps.to_bits(),
-        gamma.offset as u32,
-        beta.map_or(0, |b| b.offset as u32),
+        (gamma.offset / e) as u32,
+        beta.map_or(0, |b| b.offset / e) as u32,
+        (d / e) as u32,
     ];
     let binds = [Binding::T(x), Binding::T(gamma), beta.map_or(Binding::None, Binding::T), Binding::T(&y)];
     let consts = [("RMS", rms as u32 as f64)];
     match (kernel, g.gpu.caps.subgroup) {
-        (NormKernel::Auto, Some(sg)) if sg <= 64 => {
+        (NormKernel::Auto | NormKernel::Scalar, Some(sg)) if sg <= 64 => {
             let per = (64 / sg) as usize;
-            g.dispatch(&KERNEL_SG, &consts, &[], &binds, &params(&words), row_groups(rows.div_ceil(per)))?
+            g.dispatch(&KERNELS[1][vec4 as usize], &consts, &[], &binds, &params(&words), row_groups(rows.div_ceil(per)))?
         }
-        _ => g.dispatch(&KERNEL, &consts, &[], &binds, &params(&words), row_groups(rows))?,
+        _ => g.dispatch(&KERNELS[0][vec4 as usize], &consts, &[], &binds, &params(&words), row_groups(rows))?,
     }
     Ok(y)
 }
