@@ -5,7 +5,7 @@
 // CPU-emulated adapters), and each broadcast chunk then feeds the QPL queries of the lane
 // (lavapipe: a broadcast is a register shuffle per component, as dear as the FMAs it feeds
 // when QPL = 1). The key loop is uniform across the workgroup (masked keys contribute e = 0),
-// so every lane reaches every broadcast. Keys go in tiles of KT: the running max and the
+// so every lane reaches every broadcast; a subgroup past the last query returns at once. Keys go in tiles of KT: the running max and the
 // rescale of the accumulators (one exp and D4 multiplies per query) happen once per tile, not
 // once per key. The host generates the unrolled bodies at the @ markers for the adapter's
 // fixed subgroup size.
@@ -25,7 +25,11 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
         @builtin(num_subgroups) nsg: u32) {
     let h = wg.y;
     let b = wg.z;
-    let first = (wg.x * nsg + sgid) * SG * QPL + lane;
+    let base = (wg.x * nsg + sgid) * SG * QPL;
+    // Nothing to do past the last query, and no barrier waits (uniform per subgroup; 403
+    // queries at 32 per subgroup leave 3 of 16 subgroups empty).
+    if (base >= p.nq) { return; }
+    let first = base + lane;
     //@INIT
     // Keys some lane of the workgroup may see: a bound uniform over the workgroup.
     var nk_all = p.nk;

@@ -384,7 +384,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     // Queries per lane and keys per tile by shape and device, unless the environment fixes them.
     let (o, device) = (g.gpu.overrides, g.gpu.info.device_type);
     let keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device));
-    let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, device)), keys };
+    let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.caps.subgroup.unwrap_or(1), device)), keys };
     let kernel = match (a.kernel, g.gpu.caps.subgroup) {
         (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => AttnKernel::Decode { keys },
         (AttnKernel::Auto, Some(_)) if vec_ok => tile,
@@ -421,17 +421,19 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, 64), a.heads as u32, a.batch as u32])
 }
 
-/// Queries per lane of the subgroup kernel for `nq` queries on a `device`. On CPU adapters
-/// (lavapipe) each broadcast K/V chunk costs about as much as the FMAs of one query it feeds,
-/// so a workgroup's cost grows as 1 + QPL while it covers 64·QPL queries: the choice minimises
-/// ⌈nq / 64·QPL⌉·(1 + QPL) (197 or 403 queries → 4, 100 → 2, ≤ 64 → 1; 4 measured 1.7x faster
-/// than 1 at 197 and 403 queries). GPUs keep one query per lane: its 2·D4 vec4 registers are
+/// Queries per lane of the subgroup kernel for `nq` queries on a `device` with subgroups of
+/// `sg` lanes. On CPU adapters (lavapipe) each broadcast K/V chunk costs about as much as the
+/// FMAs of one query it feeds, so a subgroup's cost grows as 1 + QPL while it covers sg·QPL
+/// queries (subgroups past the last query return at once): the choice minimises
+/// ⌈nq / sg·QPL⌉·(1 + QPL). At sg 8 that gives 2 for 9–16 queries and 4 from 17 on; measured
+/// against 1 query per lane (12 heads, d 64): 1.09x at 16 queries (QPL 2), 1.24x at 50, 1.46x
+/// at 100 and 1.61x at 197 (QPL 4). GPUs keep one query per lane: its 2·D4 vec4 registers are
 /// already many. `MOTO_ATTN_QPL=1|2|4` overrides the choice (for A/B runs; read at device open).
-pub fn queries_per_lane(nq: usize, device: wgpu::DeviceType) -> u32 {
+pub fn queries_per_lane(nq: usize, sg: u32, device: wgpu::DeviceType) -> u32 {
     if device != wgpu::DeviceType::Cpu {
         return 1;
     }
-    let cost = |q: u32| nq.div_ceil(64 * q as usize) * (1 + q as usize);
+    let cost = |q: u32| nq.div_ceil((sg * q).max(1) as usize) * (1 + q as usize);
     [1u32, 2, 4].into_iter().min_by_key(|&q| (cost(q), q)).unwrap_or(1)
 }
 
@@ -482,8 +484,9 @@ mod tests {
     #[test]
     fn queries_per_lane_follow_the_cost_model() {
         let cpu = wgpu::DeviceType::Cpu;
-        assert_eq!([1, 50, 64, 100, 197, 403].map(|n| queries_per_lane(n, cpu)), [1, 1, 1, 2, 4, 4]);
-        assert_eq!(queries_per_lane(403, wgpu::DeviceType::DiscreteGpu), 1);
+        assert_eq!([1, 8, 9, 16, 17, 50, 100, 197, 403].map(|n| queries_per_lane(n, 8, cpu)), [1, 1, 2, 2, 4, 4, 4, 4, 4]);
+        assert_eq!([16, 32, 33, 64].map(|n| queries_per_lane(n, 32, cpu)), [1, 1, 2, 2]);
+        assert_eq!(queries_per_lane(403, 32, wgpu::DeviceType::DiscreteGpu), 1);
     }
 
     #[test]
