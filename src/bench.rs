@@ -413,6 +413,11 @@ pub fn vit_flops(v: &crate::config::VitStack, b: usize, n: usize) -> f64 {
     v.layers as f64 * b as f64 * (2.0 * n * h * 4.0 * h + 4.0 * n * h * f + 4.0 * n * n * h)
 }
 
+/// FLOPs of the MAE on one frame: the ViT over the patches and [CLS], and the patch embedding.
+pub fn mae_flops(c: &crate::config::MaeConfig) -> f64 {
+    vit_flops(&c.vit, 1, c.num_patches() + 1) + 2.0 * (c.num_patches() * c.channels * c.patch_size.pow(2) * c.vit.hidden) as f64
+}
+
 /// One stage row: median ms of `runs` timed submissions after a warm-up, each paired with a
 /// run of the matmul at `main` (the stage's main shape), GFLOP/s, dispatches.
 pub fn stage_row(gpu: &Arc<Gpu>, mm: &mut MainMatmul, stage: &str, flops: f64, runs: usize, main: (usize, usize, usize), mut body: impl FnMut(&mut Graph) -> Result<()>) -> Result<Row> {
@@ -472,10 +477,11 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(
     };
     let m = LatentMotionTokenizer::from_weights(gpu, &conv, crate::checkpoint::random_weights(&conv, 1))?;
     let s = cfg.mae.image_size;
-    let frame = gpu.upload_f32("frame", &random_vec(3 * s * s, 2), &[1, 3, s, s])?;
-    let pair = gpu.upload_f32("pair", &random_vec(2 * 3 * s * s, 3), &[2, 3, s, s])?;
+    let ch = cfg.mae.channels;
+    let frame = gpu.upload_f32("frame", &random_vec(ch * s * s, 2), &[1, ch, s, s])?;
+    let pair = gpu.upload_f32("pair", &random_vec(2 * ch * s * s, 3), &[2, ch, s, s])?;
     let t = cfg.mae.num_patches() + 1;
-    let mae_flops = vit_flops(&cfg.mae.vit, 1, t) + 2.0 * (cfg.mae.num_patches() * 3 * cfg.mae.patch_size.pow(2) * cfg.mae.vit.hidden) as f64;
+    let mae_flops = mae_flops(&cfg.mae);
     let mut rows = Vec::new();
     let mut mm = MainMatmul::new(dtype == "f16");
     let mut r = stage_row(gpu, &mut mm, "tokenizer.mae (1 frame)", mae_flops, runs, (t, cfg.mae.vit.hidden, cfg.mae.vit.intermediate), |g| m.image_encoder.forward(g, &frame).map(drop))?;
@@ -499,7 +505,7 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(
     rows.push(r);
     let d = &cfg.decoder;
     let codes = gpu.upload_f32("codes", &random_vec(d.query_num * cfg.codebook_dim, 4), &[d.query_num, cfg.codebook_dim])?;
-    let dec_flops = vit_flops(&d.vit, 1, d.num_patches) + 2.0 * (d.num_patches * d.vit.hidden * (3 * d.patch_size.pow(2) * 2) + d.query_num * d.vit.hidden * d.vit.hidden) as f64;
+    let dec_flops = vit_flops(&d.vit, 1, d.num_patches) + 2.0 * (d.num_patches * d.vit.hidden * (d.channels * d.patch_size.pow(2) * 2) + d.query_num * d.vit.hidden * d.vit.hidden) as f64;
     let mut r = stage_row(gpu, &mut mm, "tokenizer.decode (1 frame)", dec_flops, runs, (d.num_patches, d.vit.hidden, d.vit.intermediate), |g| m.decoder.forward(g, &frame, &codes).map(drop))?;
     r.weights = Some(dtype.into());
     on_row(&r);
@@ -573,8 +579,8 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
     let policy = Policy::new(mk(true, 3)?, PolicyOptions { chunk: Some(5), ..Default::default() })?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let m = &policy.gpt;
-    let s = m.image_size();
-    let frame = random_vec(3 * s * s, 11);
+    let (s, ch) = (m.image_size(), m.cfg.mae.channels);
+    let frame = random_vec(ch * s * s, 11);
     emit(row(gpu, "policy build (random host weights: generate, pack, upload)", load_ms, None, String::new()), &mut rows);
     // First call: every pipeline of the step is built (in parallel) and compiled by the driver.
     let t0 = Instant::now();
@@ -595,8 +601,8 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
     let mut r = row(gpu, "t5 (L tokens)", pr.ms, Some(t5_flops), format!("L = {l}")).with(census(gpu, t5)?);
     pr.apply(&mut r);
     emit(r, &mut rows);
-    let px = gpu.upload_f32("frame", &frame, &[1, 3, s, s])?;
-    let mae_flops = vit_flops(&m.cfg.mae.vit, 1, m.cfg.mae.num_patches() + 1) + 2.0 * (m.cfg.mae.num_patches() * 768 * m.cfg.mae.vit.hidden) as f64;
+    let px = gpu.upload_f32("frame", &frame, &[1, ch, s, s])?;
+    let mae_flops = mae_flops(&m.cfg.mae);
     let mae = || {
         let mut g = gpu.graph();
         m.model_vision.forward(&mut g, &px)?;
