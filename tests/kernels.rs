@@ -169,7 +169,10 @@ fn run_attention(a: &mut Attention) -> Vec<f32> {
         kernels.push(AttnKernel::Vec4);
         if gpu.caps.subgroup.is_some() {
             kernels.extend([(1, 1), (2, 4), (4, 2), (1, 8)].map(|(queries, keys)| AttnKernel::SubgroupTile { queries, keys }));
-            kernels.extend([1, 4].map(|keys| AttnKernel::Decode { keys }));
+            kernels.extend([1, 4].map(|keys| AttnKernel::Decode { keys, together: false }));
+            if a.batch <= attention::DECODE_MAX_TOGETHER {
+                kernels.extend([1, 4].map(|keys| AttnKernel::Decode { keys, together: true }));
+            }
         }
     }
     let mut results: Vec<Vec<f32>> = Vec::new();
@@ -271,6 +274,8 @@ fn attention_reads_a_fused_qkv_projection_in_place() {
 fn attention_reads_a_shared_prefix_from_the_first_sequence() {
     // Beams store their common prefix once: keys below `shared` come from sequence 0, and the
     // other sequences' prefix rows are NaN, so reading one fails. 1 query (decoding) and 6.
+    // Each sequence drops other keys (key padding), inside the prefix too, so a kernel that
+    // scores the prefix once for all sequences must still mask each one by its own row.
     let gpu = gpu();
     for (nq, d) in [(1usize, 64usize), (6, 20)] {
         let (b, nk, shared, heads) = (3, 41, 30, 2);
@@ -282,14 +287,17 @@ fn attention_reads_a_shared_prefix_from_the_first_sequence() {
             v[bi * nk * w..][..shared * w].fill(f32::NAN);
         }
         let (qt, kt, vt) = (gpu.upload_f32("q", &q, &[b, nq, w]).unwrap(), gpu.upload_f32("k", &k, &[b, nk, w]).unwrap(), gpu.upload_f32("v", &v, &[b, nk, w]).unwrap());
+        let key_keep: Vec<u32> = (0..b * nk).map(|j| (j % nk % (3 + j / nk) != 1) as u32).collect();
+        let kkt = gpu.upload_u32("kk", &key_keep, &[b, nk]).unwrap();
         let mut a = Attention::new(&qt, &kt, &vt, b, heads, 0.2);
         a.causal = Some((nk - nq) as i32);
         a.shared_keys = shared;
+        a.key_keep = Some((&kkt, nk));
         let got = run_attention(&mut a);
-        let mk = reference::AttnMasking { causal: Some((nk - nq) as i64), additive: None, keep: None, key_keep: None, bias: None };
         let mut want = Vec::new();
         for bi in 0..b {
             let own = |x: &[f32]| -> Vec<f32> { [&x[..shared * w], &x[bi * nk * w + shared * w..(bi + 1) * nk * w]].concat() };
+            let mk = reference::AttnMasking { causal: Some((nk - nq) as i64), additive: None, keep: None, key_keep: Some(&key_keep[bi * nk..(bi + 1) * nk]), bias: None };
             want.extend(reference::attention(&q[bi * nq * w..][..nq * w], &own(&k), &own(&v), nq, nk, heads, d, 0.2, &mk));
         }
         assert_close(&format!("attention with a shared prefix, {nq} queries"), &got, &want, 1e-5);

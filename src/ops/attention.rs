@@ -111,41 +111,70 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32) -> String {
 }
 
 /// Source of the decoding kernel (one subgroup per query, the head dim split over the lanes)
-/// for subgroup size `sg`, head dim 4·d4 and `kt` keys per tile. Lane chunk r (chunk
-/// lane + r·SG) of the query is `q{r}`, of the output `acc{r}`; key u of a tile is `j{u}`, its
-/// score `s_{u}`.
-pub fn source_dec(sg: u32, d4: u32, kt: u32) -> String {
+/// for subgroup size `sg`, head dim 4·d4, `kt` keys per tile and `nb` sequences per workgroup
+/// (1, or all of them, which share a key prefix). Sequence t of a workgroup holds the lane's
+/// query chunk r (chunk lane + r·SG) in `q{t}_{r}`, its output in `acc{t}_{r}`; key u of a
+/// tile is `j{u}`, its score `s{t}_{u}`.
+pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32) -> String {
     let kr = d4.div_ceil(sg);
     let rs = 0..kr;
-    let init: String = rs
+    let ts = 0..nb;
+    let init: String = ts
         .clone()
-        .map(|r| format!("let q{r} = select(vec4<f32>(0.0), q[qo + min(lane + {o}u, D4 - 1u)], lane + {o}u < D4) * p.scale;\n    var acc{r} = vec4<f32>(0.0);\n    ", o = r * sg))
+        .map(|t| {
+            let q: String = rs.clone().map(|r| format!("let q{t}_{r} = select(vec4<f32>(0.0), q[qo{t} + min(lane + {o}u, D4 - 1u)], lane + {o}u < D4) * p.scale;\n    var acc{t}_{r} = vec4<f32>(0.0);\n    ", o = r * sg)).collect();
+            format!("let b{t} = wg.z * NB + {t}u;\n    let qo{t} = (p.q_off + b{t} * p.q_bs + i * p.q_ld + h * p.d) / 4u;\n    {q}var mx{t} = -3.0e38;\n    var l{t} = 0.0;\n    ")
+        })
         .collect();
-    let mut tile = String::new();
-    for u in 0..kt {
-        tile += &load_row('k', u, kr, sg);
-        let dots: Vec<String> = rs.clone().map(|r| format!("dot(q{r}, kr{u}_{r})")).collect();
-        tile += &format!(
-            "let x_{u} = key_term(i, j{u}, h, b, true); let s_{u} = subgroupAdd({}) + x_{u}.y; let ok_{u} = x_{u}.x > 0.5 && s_{u} >= -3.0e38;\n        ",
-            dots.join(" + ")
-        );
-    }
-    tile += &tile_softmax("", kt);
-    for u in 0..kt {
-        tile += &load_row('v', u, kr, sg);
-        for r in rs.clone() {
-            let prev = if u == 0 { format!("acc{r} * corr") } else { format!("acc{r}") };
-            tile += &format!("acc{r} = fma(vec4<f32>(e_{u}), vr{u}_{r}, {prev});\n        ");
+    // A tile of key rows (loaded once, at batch `b`) scored and accumulated for sequences `seqs`;
+    // `limit` bounds the keys it may count.
+    let tile = |seqs: &[u32], limit: &str| -> String {
+        let mut s = String::new();
+        for u in 0..kt {
+            s += &load_row('k', u, kr, sg);
+            for &t in seqs {
+                let dots: Vec<String> = rs.clone().map(|r| format!("dot(q{t}_{r}, kr{u}_{r})")).collect();
+                s += &format!(
+                    "let x{t}_{u} = key_term(i, j{u}, h, b{t}, true); let s{t}_{u} = subgroupAdd({}) + x{t}_{u}.y; let ok{t}_{u} = x{t}_{u}.x > 0.5 && j{u} < {limit} && s{t}_{u} >= -3.0e38;\n        ",
+                    dots.join(" + ")
+                );
+            }
         }
-    }
-    let store: String = rs.map(|r| format!("if (lane + {o}u < D4) {{ o[oo + lane + {o}u] = acc{r} * inv; }}\n    ", o = r * sg)).collect();
+        for &t in seqs {
+            s += &tile_softmax(&t.to_string(), kt);
+        }
+        for u in 0..kt {
+            s += &load_row('v', u, kr, sg);
+            for &t in seqs {
+                for r in rs.clone() {
+                    let prev = if u == 0 { format!("acc{t}_{r} * corr{t}") } else { format!("acc{t}_{r}") };
+                    s += &format!("acc{t}_{r} = fma(vec4<f32>(e{t}_{u}), vr{u}_{r}, {prev});\n        ");
+                }
+            }
+        }
+        s
+    };
+    let all: Vec<u32> = ts.clone().collect();
+    let shared = tile(&all, "shared_end");
+    let own: String = ts
+        .clone()
+        .map(|t| format!("for (var j0 = shared_end; j0 < my_nk; j0 += KT) {{\n        let b = b{t};\n        {}}}\n    ", tile(&[t], "my_nk")))
+        .collect();
+    let store: String = ts
+        .flat_map(|t| {
+            let oo = format!("let oo{t} = (p.o_off + b{t} * p.o_bs + i * p.o_ld + h * p.d) / 4u; let inv{t} = select(0.0, 1.0 / l{t}, l{t} > 0.0);\n    ");
+            std::iter::once(oo).chain(rs.clone().map(move |r| format!("if (lane + {o}u < D4) {{ o[oo{t} + lane + {o}u] = acc{t}_{r} * inv{t}; }}\n    ", o = r * sg)))
+        })
+        .collect();
     format!("{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{SOURCE_DEC}")
         .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
         .replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
         .replace("const KR: u32 = 2u;", &format!("const KR: u32 = {kr}u;"))
         .replace("const KT: u32 = 1u;", &format!("const KT: u32 = {kt}u;"))
+        .replace("const NB: u32 = 1u;", &format!("const NB: u32 = {nb}u;"))
         .replace("//@INIT", &init)
-        .replace("//@TILE", &tile)
+        .replace("//@SHARED", &shared)
+        .replace("//@OWN", &own)
         .replace("//@STORE", &store)
 }
 
@@ -252,8 +281,10 @@ pub enum AttnKernel {
     /// or 8).
     SubgroupTile { queries: u32, keys: u32 },
     /// One subgroup per query with the head dim split over its lanes (decoding steps), `keys`
-    /// per tile (1, 2, 4 or 8); needs what [`AttnKernel::Subgroup`] needs.
-    Decode { keys: u32 },
+    /// per tile (1, 2, 4 or 8); with `together`, one workgroup serves every sequence (up to
+    /// [`DECODE_MAX_TOGETHER`]) and loads each key row of their shared prefix once. Needs what
+    /// [`AttnKernel::Subgroup`] needs.
+    Decode { keys: u32, together: bool },
 }
 
 pub struct Attention<'a> {
@@ -386,7 +417,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     let keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device));
     let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.caps.subgroup.unwrap_or(1), device)), keys };
     let kernel = match (a.kernel, g.gpu.caps.subgroup) {
-        (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => AttnKernel::Decode { keys },
+        (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => AttnKernel::Decode { keys, together: decode_together(a.batch, a.shared_keys, device) },
         (AttnKernel::Auto, Some(_)) if vec_ok => tile,
         (AttnKernel::Auto, _) if vec_ok => AttnKernel::Vec4,
         (AttnKernel::Auto, _) => AttnKernel::Scalar,
@@ -405,14 +436,18 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             let kd = KernelDesc { name: "attention_sg", source: generated(format!("attention_sg/{sg}/{d}/{qpl}/{kt}/{wg}"), || source_sg(sg, (d / 4) as u32, qpl, kt, wg)), entry: "main", bindings: BINDINGS };
             return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, (wg * qpl) as usize), a.heads as u32, a.batch as u32]);
         }
-        AttnKernel::Decode { keys } => {
+        AttnKernel::Decode { keys, together } => {
             let sg = g.gpu.caps.subgroup.filter(|_| vec_ok).ok_or_else(|| Error::shape("decoding attention needs a fixed subgroup size and aligned vec4 rows"))?;
             if ![1, 2, 4, 8].contains(&keys) {
                 return Err(Error::shape(format!("decoding attention runs 1, 2, 4 or 8 keys per tile, got {keys}")));
             }
-            let kd = KernelDesc { name: "attention_dec", source: generated(format!("attention_dec/{sg}/{d}/{keys}"), || source_dec(sg, (d / 4) as u32, keys)), entry: "main", bindings: BINDINGS };
+            if together && !(1..=DECODE_MAX_TOGETHER).contains(&a.batch) {
+                return Err(Error::shape(format!("decoding attention serves 1 to {DECODE_MAX_TOGETHER} sequences together, got {}", a.batch)));
+            }
+            let nb = if together { a.batch as u32 } else { 1 };
+            let kd = KernelDesc { name: "attention_dec", source: generated(format!("attention_dec/{sg}/{d}/{keys}/{nb}"), || source_dec(sg, (d / 4) as u32, keys, nb)), entry: "main", bindings: BINDINGS };
             let nq = u32::try_from(a.nq).ok().filter(|&n| n <= g.gpu.limits.max_compute_workgroups_per_dimension).ok_or_else(|| Error::shape(format!("decoding attention over {} queries", a.nq)))?;
-            return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [nq, a.heads as u32, a.batch as u32]);
+            return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [nq, a.heads as u32, a.batch as u32 / nb]);
         }
         AttnKernel::Vec4 if vec_ok => KernelDesc { name: "attention4", source: generated(format!("attention4/{d}"), || source4((d / 4) as u32)), entry: "main", bindings: BINDINGS },
         AttnKernel::Vec4 => return Err(Error::shape("vec4 attention needs a head dim that is a multiple of 4 and aligned rows")),
@@ -462,6 +497,18 @@ pub fn keys_per_tile(nk: usize, device: wgpu::DeviceType) -> u32 {
 
 const KEYS_PER_TILE_CPU: u32 = 4;
 
+/// Most sequences one decoding workgroup serves together (their state is kept per lane).
+pub const DECODE_MAX_TOGETHER: usize = 8;
+
+/// Whether the decoding kernel serves all `batch` sequences in one workgroup: where they share
+/// a key prefix, on CPU adapters, where each key row then costs one load for all instead of
+/// one per sequence (beam-5 step of the released GPT on lavapipe, two builds alternately: its
+/// decoding attention 115–139 → 67–72 ms of GPU time). GPUs keep one workgroup per sequence
+/// (more workgroups to spread).
+pub fn decode_together(batch: usize, shared_keys: usize, device: wgpu::DeviceType) -> bool {
+    device == wgpu::DeviceType::Cpu && shared_keys > 0 && (2..=DECODE_MAX_TOGETHER).contains(&batch)
+}
+
 /// Up to this many queries per sequence and head, [`AttnKernel::Auto`] runs the decoding kernel.
 /// On lavapipe both kernels cost about the same per key row loaded (the loads dominate), and the
 /// decoding kernel loads each row once per query where the subgroup kernel loads it once for
@@ -479,7 +526,7 @@ pub fn attention(g: &mut Graph, a: &Attention) -> Result<Tensor> {
 
 #[cfg(test)]
 mod tests {
-    use super::{keys_per_tile, queries_per_lane, t5_bucket, workgroup_size};
+    use super::{decode_together, keys_per_tile, queries_per_lane, t5_bucket, workgroup_size};
 
     #[test]
     fn queries_per_lane_follow_the_cost_model() {
@@ -495,6 +542,13 @@ mod tests {
         assert_eq!([16, 64, 65].map(|n| workgroup_size(n, 8, 4)), [8, 16, 32]);
         assert_eq!([1, 32, 33].map(|n| workgroup_size(n, 32, 1)), [32, 32, 64]);
         assert_eq!(workgroup_size(1, 64, 1), 64);
+    }
+
+    #[test]
+    fn decoding_serves_sequences_together_only_where_they_share_keys_on_a_cpu() {
+        let cpu = wgpu::DeviceType::Cpu;
+        assert_eq!([(5, 233), (8, 1), (1, 233), (9, 233), (5, 0)].map(|(b, s)| decode_together(b, s, cpu)), [true, true, false, false, false]);
+        assert!(!decode_together(5, 233, wgpu::DeviceType::DiscreteGpu));
     }
 
     #[test]
