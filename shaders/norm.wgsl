@@ -1,7 +1,8 @@
 // LayerNorm and RMSNorm over the last dim, one workgroup per row, statistics in f32.
 // LayerNorm: two passes (mean, then mean of squared deviations; never E[x²]−E[x]²),
 // y = (x − mean)/sqrt(var + eps)·γ + β. RMSNorm (T5): y = x/sqrt(mean(x²) + eps)·γ.
-// The host prepends norm_common.wgsl (parameters, bindings).
+// The host prepends norm_f32.wgsl or norm_vec4.wgsl (the element type) and norm_common.wgsl
+// (parameters, bindings, the passes over a row).
 
 const WG: u32 = 64u;
 

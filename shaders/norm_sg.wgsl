@@ -2,7 +2,7 @@
 // subgroupAdd, so no workgroup barrier is needed (on lavapipe a barrier costs more than a row's
 // arithmetic). Same parameters, bindings and two-pass statistics as norm.wgsl; used when the
 // adapter has a fixed subgroup size (the host derives rows per workgroup from it and prepends
-// norm_common.wgsl).
+// norm_f32.wgsl or norm_vec4.wgsl, then norm_common.wgsl).
 
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wg: vec3<u32>,
