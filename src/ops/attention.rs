@@ -22,6 +22,19 @@ fn load_row(which: char, u: u32, kr: u32, sg: u32) -> String {
     s
 }
 
+/// `src` with each `const NAME: u32 = …;` of `consts` set to its value and each marker of
+/// `bodies` replaced by its generated code (the subgroup kernels' host-generated parts).
+fn specialize(mut src: String, consts: &[(&str, u32)], bodies: &[(&str, &str)]) -> String {
+    for (name, v) in consts {
+        let head = format!("const {name}: u32 = ");
+        if let Some(start) = src.find(&head).map(|at| at + head.len()) {
+            let end = start + src[start..].find(';').unwrap_or(0);
+            src.replace_range(start..end, &format!("{v}u"));
+        }
+    }
+    bodies.iter().fold(src, |s, (marker, body)| s.replace(marker, body))
+}
+
 /// Online softmax over a tile of `kt` scores `s{t}_{u}` (kept where `ok{t}_{u}`) of query slot
 /// `t`: one new running max `mx{t}`, the factor `corr{t}` that rescales what came before, the
 /// keys' weights `e{t}_{u}` and the running sum `l{t}`.
@@ -98,16 +111,11 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32) -> String {
             )
         })
         .collect();
-    format!("{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{SOURCE_SG}")
-        .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
-        .replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
-        .replace("const KR: u32 = 2u;", &format!("const KR: u32 = {kr}u;"))
-        .replace("const QPL: u32 = 1u;", &format!("const QPL: u32 = {qpl}u;"))
-        .replace("const WG: u32 = 64u;", &format!("const WG: u32 = {wg}u;"))
-        .replace("const KT: u32 = 1u;", &format!("const KT: u32 = {kt}u;"))
-        .replace("//@INIT", &init)
-        .replace("//@TILE", &tile)
-        .replace("//@STORE", &store)
+    specialize(
+        format!("{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{SOURCE_SG}"),
+        &[("SG", sg), ("D4", d4), ("KR", kr), ("QPL", qpl), ("WG", wg), ("KT", kt)],
+        &[("//@INIT", &init), ("//@TILE", &tile), ("//@STORE", &store)],
+    )
 }
 
 /// Source of the decoding kernel (one subgroup per query, the head dim split over the lanes)
@@ -166,16 +174,11 @@ pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32) -> String {
             std::iter::once(oo).chain(rs.clone().map(move |r| format!("if (lane + {o}u < D4) {{ o[oo{t} + lane + {o}u] = acc{t}_{r} * inv{t}; }}\n    ", o = r * sg)))
         })
         .collect();
-    format!("{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{SOURCE_DEC}")
-        .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
-        .replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
-        .replace("const KR: u32 = 2u;", &format!("const KR: u32 = {kr}u;"))
-        .replace("const KT: u32 = 1u;", &format!("const KT: u32 = {kt}u;"))
-        .replace("const NB: u32 = 1u;", &format!("const NB: u32 = {nb}u;"))
-        .replace("//@INIT", &init)
-        .replace("//@SHARED", &shared)
-        .replace("//@OWN", &own)
-        .replace("//@STORE", &store)
+    specialize(
+        format!("{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{SOURCE_DEC}"),
+        &[("SG", sg), ("D4", d4), ("KR", kr), ("KT", kt), ("NB", nb)],
+        &[("//@INIT", &init), ("//@SHARED", &shared), ("//@OWN", &own), ("//@STORE", &store)],
+    )
 }
 
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
@@ -542,6 +545,19 @@ mod tests {
         assert_eq!([16, 64, 65].map(|n| workgroup_size(n, 8, 4)), [8, 16, 32]);
         assert_eq!([1, 32, 33].map(|n| workgroup_size(n, 32, 1)), [32, 32, 64]);
         assert_eq!(workgroup_size(1, 64, 1), 64);
+    }
+
+    #[test]
+    fn generated_sources_carry_their_constants() {
+        let sg = super::source_sg(16, 5, 4, 2, 32);
+        for c in ["const SG: u32 = 16u;", "const D4: u32 = 5u;", "const KR: u32 = 1u;", "const QPL: u32 = 4u;", "const WG: u32 = 32u;", "const KT: u32 = 2u;"] {
+            assert!(sg.contains(c), "{c}");
+        }
+        let dec = super::source_dec(32, 16, 4, 5);
+        for c in ["const SG: u32 = 32u;", "const KT: u32 = 4u;", "const NB: u32 = 5u;"] {
+            assert!(dec.contains(c), "{c}");
+        }
+        assert!(!sg.contains("//@") && !dec.contains("//@"), "every marker is filled");
     }
 
     #[test]
