@@ -280,6 +280,9 @@ fn info(cli: &Cli) -> moto::Result<()> {
     println!("in use: {}", i.name);
     println!("  backend      {:?}", i.backend);
     println!("  device type  {:?}", i.device_type);
+    if gpu.kernel_device() != i.device_type {
+        println!("  kernels for  {:?} (MOTO_KERNELS_FOR)", gpu.kernel_device());
+    }
     println!("  driver       {} {}", i.driver, i.driver_info);
     println!("  subgroups    {}..{} lanes", i.subgroup_min_size, i.subgroup_max_size);
     let l = &gpu.limits;

@@ -2,20 +2,12 @@
 
 mod common;
 use common::*;
-use moto::checkpoint::convert::{convert, ConvertOptions, StoreDType};
+use moto::checkpoint::convert::StoreDType;
 use moto::image::RgbImage;
 use moto::models::moto_gpt::MotoGpt;
 use moto::models::tokenizer::LatentMotionTokenizer;
 use moto::pipelines::generate;
 use moto::pipelines::policy::{Policy, PolicyOptions};
-use std::path::PathBuf;
-
-fn convert16(model: &str, root: &std::path::Path) -> PathBuf {
-    let o = fixtures().join("official");
-    let out = root.join(model);
-    convert(&ConvertOptions { official: o.join(model), mae: o.join("vit-mae"), t5: Some(o.join("t5")), out: out.clone(), dtype: StoreDType::F16, force: false }).unwrap();
-    out
-}
 
 #[test]
 fn f16_models_match_f32_within_1e2_with_identical_ids() {
@@ -23,8 +15,7 @@ fn f16_models_match_f32_within_1e2_with_identical_ids() {
     if !gpu.caps.f16 {
         eprintln!("adapter without SHADER_F16: f16 folders load as f32; nothing f16-specific to check");
     }
-    let tmp = tempfile::tempdir().unwrap();
-    let tok = LatentMotionTokenizer::load(&gpu, &convert16("latent_motion_tokenizer", tmp.path())).unwrap();
+    let tok = LatentMotionTokenizer::load(&gpu, &converted_as("latent_motion_tokenizer", StoreDType::F16)).unwrap();
     let frames: Vec<Vec<f32>> = ["f000", "f005", "f010", "f015", "f020"]
         .iter()
         .map(|f| RgbImage::load(&fixtures().join(format!("inputs/calvin_2786_2850_{f}.png"))).unwrap().preprocess(&tok.cfg.preprocess).unwrap())
@@ -40,7 +31,7 @@ fn f16_models_match_f32_within_1e2_with_identical_ids() {
     let recon: Vec<f32> = tok.decode(&frames[..4], &enc.ids).unwrap().concat();
     assert_close("f16 decode", &recon, &fixture_f32(ex, "calvin_2786_2850.decode.recons").0, 1e-2);
 
-    let gpt = MotoGpt::load(&gpu, &convert16("moto_gpt_pretrained", tmp.path())).unwrap();
+    let gpt = MotoGpt::load(&gpu, &converted_as("moto_gpt_pretrained", StoreDType::F16)).unwrap();
     let ex = "expected/moto_gpt_pretrained.safetensors";
     let p = gpt.prepare(&frames[0], "pick up the red block", false).unwrap();
     let mut ids = vec![0u32; 16];
@@ -51,7 +42,7 @@ fn f16_models_match_f32_within_1e2_with_identical_ids() {
         assert_close("f16 greedy logits", &st.logits, &fixture_f32(ex, &format!("greedy.buffer_len{}.step_logits", s + 1)).0, 1e-2);
         ids[s * 8..(s + 1) * 8].copy_from_slice(&st.ids);
     }
-    let mut pol = Policy::new(MotoGpt::load(&gpu, &convert16("moto_gpt_finetuned_calvin", tmp.path())).unwrap(), PolicyOptions { chunk: Some(8), binary_gripper: true, ..Default::default() }).unwrap();
+    let mut pol = Policy::new(MotoGpt::load(&gpu, &converted_as("moto_gpt_finetuned_calvin", StoreDType::F16)).unwrap(), PolicyOptions { chunk: Some(8), binary_gripper: true, ..Default::default() }).unwrap();
     let st = pol.step(&frames[0], "pick up the red block").unwrap();
     assert_close("f16 arm", &st.arm, &fixture_f32("expected/moto_gpt_finetuned_calvin.safetensors", "mlmp1.arm_action_preds").0, 1e-2);
     assert_close("f16 actions", &st.actions.concat(), &fixture_f32("expected/moto_gpt_finetuned_calvin.safetensors", "mlmp1.step_action").0, 1e-2);

@@ -12,7 +12,7 @@ use moto::Error;
 const ACTS: [Act; 5] = [Act::None, Act::Gelu, Act::GeluTanh, Act::Relu, Act::Tanh];
 
 fn variants() -> Vec<Variant> {
-    let mut v = vec![Variant::Portable(1), Variant::Portable(2), Variant::Portable(5), Variant::Portable(8)];
+    let mut v = vec![Variant::Portable(1), Variant::Portable(2), Variant::Portable(5), Variant::Portable(8), Variant::Tiled(1), Variant::Tiled(2), Variant::Tiled(4)];
     if gpu().caps.subgroup.is_some() {
         v.push(Variant::Subgroup);
         v.push(Variant::Subgroup2);
@@ -49,6 +49,9 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                     if (v == Variant::Subgroup2 && (ai > 1 || layout == WeightLayout::InOut)) || (v == Variant::Subgroup && ai > 1) {
                         continue;
                     }
+                    if matches!(v, Variant::Tiled(_)) && texture {
+                        continue; // the GPU kernel reads buffer weights (refusal tested below)
+                    }
                     let mut g = gpu.graph();
                     let epi = Epilogue { act: Some(act), residual: with_res.then_some(&rt) };
                     let y = matmul::matmul_variant(&mut g, &xt, &pw, epi, v).unwrap();
@@ -59,7 +62,7 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
             }
         }
     }
-    let cpu = gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && gpu.overrides == Default::default();
+    let cpu = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && gpu.overrides == Default::default();
     let pw = PackedWeight::new(&gpu, "w", &rand_vec(6 * 10, 1), 6, 10, WeightLayout::OutIn, None).unwrap();
     assert_eq!(pw.buffer().is_none(), cpu, "f32 weights are textures on CPU adapters only");
 }
@@ -132,6 +135,21 @@ fn layer_norm_and_rms_norm_match_reference() {
             assert_close(&format!("layernorm {rows}x{d} eps {eps} {kernel:?}"), &out.f32(h1), &reference::norm(&x, &gm, Some(&bt), d, eps as f64), 1e-5);
             assert_close(&format!("rmsnorm {rows}x{d} {kernel:?}"), &out.f32(h2), &reference::norm(&x, &gm, None, d, eps as f64), 1e-5);
         }
+    }
+    // Width a multiple of 4 but the rows (or γ, β) 1–3 elements into their buffers: the vec4
+    // loads would read the wrong elements, so these take the f32 loads.
+    let (rows, d) = (5, 64);
+    let x: Vec<f32> = rand_vec(rows * d + 3, 7).iter().map(|v| v + 30.0).collect();
+    let p = rand_vec(2 * d + 3, 8);
+    let xt = gpu.upload_f32("x", &x, &[rows * d + 3]).unwrap();
+    let pt = gpu.upload_f32("p", &p, &[2 * d + 3]).unwrap();
+    for (xo, go, bo) in [(1, 0, 0), (3, 0, 0), (0, 1, 0), (0, 0, 2), (2, 3, 1)] {
+        let (xv, gv, bv) = (xt.offset_view(xo, &[rows, d]), pt.offset_view(go, &[d]), pt.offset_view(d + bo, &[d]));
+        let want = reference::norm(&x[xo..xo + rows * d], &p[go..go + d], Some(&p[d + bo..d + bo + d]), d, 1e-5);
+        let mut g = gpu.graph();
+        let ln = norm::record(&mut g, &xv, &gv, Some(&bv), 1e-5, false, norm::NormKernel::Auto).unwrap();
+        let h = g.read(&ln);
+        assert_close(&format!("layernorm {rows}x{d}, offsets x {xo} γ {go} β {bo}"), &g.submit().unwrap().f32(h), &want, 1e-5);
     }
 }
 
@@ -497,7 +515,7 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     // (matmul_sg_h16), at row tiles of 8 to 40 rows. Weights with Np % 16 == 0 also run from a
     // texture (matmul_sg_h16 and, for the portable variants, matmul_tex). Even N adds a
     // residual; N % 4 == 0 stores whole vec4s.
-    let textures = gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && gpu.overrides == Default::default();
+    let textures = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && gpu.overrides == Default::default();
     for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 365), (9, 20, 64)] {
         let x = rand_vec(m * k, 91);
         let w = rand_vec(k * n, 92);
@@ -516,6 +534,9 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
         }
         for pw in &stores {
             for v in variants() {
+                if matches!(v, Variant::Tiled(_)) && pw.buffer().is_none() {
+                    continue;
+                }
                 let mut g = gpu.graph();
                 let y = matmul::matmul_variant(&mut g, &xt, pw, Epilogue { act: Some(Act::Gelu), residual: res.map(|_| &rt) }, v).unwrap();
                 let h = g.read(&y);
@@ -536,6 +557,12 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
         let pw = PackedWeight::new_in(&gpu, "w", &rand_vec(8 * 16, 1), 8, 16, WeightLayout::InOut, None, true, texture).unwrap();
         let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), Variant::Portable(9)).unwrap_err();
         assert!(matches!(err, Error::Shape(_)), "{err}");
+        let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), Variant::Tiled(3)).unwrap_err();
+        assert!(matches!(err, Error::Shape(_)), "{err}");
+        if texture {
+            let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), Variant::Tiled(4)).unwrap_err();
+            assert!(err.to_string().contains("buffer"), "{err}");
+        }
     }
     if !gpu.caps.storage_texture {
         return; // the adapter holds no texture weights

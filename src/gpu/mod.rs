@@ -26,6 +26,9 @@ pub struct GpuOptions {
     pub no_f16: bool,
     pub no_subgroup: bool,
     pub no_timestamp: bool,
+    /// Choose kernels as for this kind of adapter (before `MOTO_KERNELS_FOR`); see
+    /// `KernelOverrides::kernels_for`.
+    pub kernels_for: Option<wgpu::DeviceType>,
 }
 
 /// Optional adapter features in use.
@@ -59,6 +62,20 @@ pub struct KernelOverrides {
     pub attn_qpl: Option<u32>,
     /// `MOTO_ATTN_KT=1|2|4|8`: keys per tile of the subgroup attention.
     pub attn_kt: Option<u32>,
+    /// `MOTO_KERNELS_FOR=cpu|gpu`: choose kernels as for that kind of adapter (tile sizes,
+    /// textures, workgroup shapes), whatever the adapter is. Tests run a GPU's choices on
+    /// lavapipe this way, so the paths a real GPU takes are checked against the fixtures.
+    pub kernels_for: Option<wgpu::DeviceType>,
+}
+
+/// The device type named by `MOTO_KERNELS_FOR` / `GpuOptions::kernels_for`: `cpu`, or `gpu`
+/// (a discrete GPU).
+pub fn parse_kernels_for(s: &str) -> Option<wgpu::DeviceType> {
+    match s.trim().to_ascii_lowercase().as_str() {
+        "cpu" => Some(wgpu::DeviceType::Cpu),
+        "gpu" | "discrete" => Some(wgpu::DeviceType::DiscreteGpu),
+        _ => None,
+    }
 }
 
 impl KernelOverrides {
@@ -72,6 +89,7 @@ impl KernelOverrides {
             mm_wg64: on("MOTO_MM_WG64"),
             attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
             attn_kt: std::env::var("MOTO_ATTN_KT").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4, 8].contains(n)),
+            kernels_for: std::env::var("MOTO_KERNELS_FOR").ok().as_deref().and_then(parse_kernels_for),
         }
     }
 }
@@ -171,6 +189,7 @@ impl Gpu {
                 }
             });
         }
+        let env_overrides = KernelOverrides::from_env();
         let dummy = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("dummy"),
             size: 256,
@@ -183,7 +202,7 @@ impl Gpu {
             info,
             limits,
             caps: Caps { f16, subgroup, timestamp: ts, storage_texture },
-            overrides: KernelOverrides::from_env(),
+            overrides: KernelOverrides { kernels_for: opts.kernels_for.or(env_overrides.kernels_for), ..env_overrides },
             pipelines: PipelineCache::default(),
             pool: Arc::new(BufferPool::default()),
             dummy,
@@ -197,9 +216,20 @@ impl Gpu {
         }))
     }
 
-    /// One line naming the adapter, for logs and benchmark tables.
+    /// The kind of adapter kernels are chosen for: the adapter's own type unless
+    /// `kernels_for` overrides it.
+    pub fn kernel_device(&self) -> wgpu::DeviceType {
+        self.overrides.kernels_for.unwrap_or(self.info.device_type)
+    }
+
+    /// One line naming the adapter, for logs and benchmark tables (and the kind of adapter
+    /// kernels are chosen for, where `kernels_for` differs from it).
     pub fn adapter_name(&self) -> String {
-        format!("{} ({:?}, {:?})", self.info.name, self.info.backend, self.info.device_type)
+        let i = &self.info;
+        match self.kernel_device() {
+            d if d != i.device_type => format!("{} ({:?}, {:?}, kernels for {d:?})", i.name, i.backend, i.device_type),
+            _ => format!("{} ({:?}, {:?})", i.name, i.backend, i.device_type),
+        }
     }
 
     /// Largest storage binding the device allows, in bytes.

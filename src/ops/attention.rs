@@ -416,7 +416,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         .all(|w| w % 4 == 0);
     let vec_ok = d % 4 == 0 && d <= 256 && aligned;
     // Queries per lane and keys per tile by shape and device, unless the environment fixes them.
-    let (o, device) = (g.gpu.overrides, g.gpu.info.device_type);
+    let (o, device) = (g.gpu.overrides, g.gpu.kernel_device());
     let keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device));
     let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.caps.subgroup.unwrap_or(1), device)), keys };
     let kernel = match (a.kernel, g.gpu.caps.subgroup) {

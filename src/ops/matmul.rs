@@ -13,6 +13,7 @@ const SUBGROUP2: &str = include_str!("../../shaders/matmul_sg2.wgsl");
 const SUBGROUP_H8: &str = include_str!("../../shaders/matmul_sg_h8.wgsl");
 const SUBGROUP_H16: &str = include_str!("../../shaders/matmul_sg_h16.wgsl");
 const PORTABLE_TEX: &str = include_str!("../../shaders/matmul_tex.wgsl");
+const TILED: &str = include_str!("../../shaders/matmul_tiled.wgsl");
 const TEXEL: &str = include_str!("../../shaders/matmul_texel.wgsl");
 const PARAMS_BINDING: &str = "@group(0) @binding(8) var<uniform> p: Params;";
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite];
@@ -135,7 +136,7 @@ impl TexLayout {
 pub fn weight_texture_wanted(gpu: &Gpu, k: usize, n: usize, f16: bool) -> bool {
     let ov = gpu.overrides;
     let shape_ok = if f16 { pad4(n) % 16 == 0 && !(ov.mm_no_h8 || ov.mm_no_h16) } else { true };
-    gpu.info.device_type == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !ov.mm_no_tex && shape_ok && TexLayout::new(gpu, k, n, f16).is_some()
+    gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !ov.mm_no_tex && shape_ok && TexLayout::new(gpu, k, n, f16).is_some()
 }
 
 impl PackedWeight {
@@ -256,6 +257,9 @@ pub enum Variant {
     Subgroup,
     /// Subgroup kernel with two column groups per lane (matmul_sg2), whatever the shape.
     Subgroup2,
+    /// Workgroup-memory tiles of 16·TR rows × 64 columns (matmul_tiled), TR = 1, 2 or 4 rows
+    /// per invocation: what GPUs run (buffer weights only).
+    Tiled(u32),
 }
 
 /// Source of the portable kernel with `tm` rows per invocation, its row loop unrolled.
@@ -266,6 +270,28 @@ pub fn portable_source(tm: u32, f16: bool) -> String {
     let store: String = (0..tm).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]);\n    ")).collect();
     let s = format!("{MATMUL_COMMON}\n{}", PORTABLE.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;")).replace("//@FMA", &fma).replace("//@STORE", &store));
     format!("{COMMON}\n{}", if f16 { f16_variant(&s) } else { s })
+}
+
+/// Source of the tiled kernel with `tr` rows per invocation (tiles of 16·tr rows).
+pub fn tiled_source(tr: u32, f16: bool) -> String {
+    let s = format!("{MATMUL_COMMON}\n{}", TILED.replace("const TR: u32 = 4u;", &format!("const TR: u32 = {tr}u;")));
+    format!("{COMMON}\n{}", if f16 { f16_variant(&s) } else { s })
+}
+
+/// Rows per invocation of the tiled kernel for M rows: the smallest tile (16·TR rows) that
+/// holds M, up to 64 rows.
+pub fn tiled_rows(m: usize) -> u32 {
+    match m {
+        0..=16 => 1,
+        17..=32 => 2,
+        _ => 4,
+    }
+}
+
+/// Whether the adapter runs the tiled kernel: 256 invocations and 16 KiB of workgroup memory
+/// per workgroup (WebGPU's defaults; some downlevel adapters offer a little less).
+pub fn tiled_fits(l: &wgpu::Limits) -> bool {
+    l.max_compute_invocations_per_workgroup >= 256 && l.max_compute_workgroup_size_x >= 256 && l.max_compute_workgroup_storage_size >= 16 * 1024
 }
 
 /// Largest row tile by device type: CPU adapters (lavapipe) keep accumulators in cached stack
@@ -317,7 +343,7 @@ pub fn two_column_groups(np4: usize, unit: usize) -> bool {
 /// columns finer (more workgroups to share out between threads, less padding of N); 64
 /// invocations on GPUs.
 fn subgroup_workgroup(gpu: &Gpu, sg: u32) -> u32 {
-    if gpu.info.device_type == wgpu::DeviceType::Cpu && !gpu.overrides.mm_wg64 {
+    if gpu.kernel_device() == wgpu::DeviceType::Cpu && !gpu.overrides.mm_wg64 {
         sg
     } else {
         64.max(sg)
@@ -491,6 +517,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     }
     let sg = g.gpu.caps.subgroup;
     let variant = match a.variant {
+        // GPUs: many invocations per matmul (see matmul_tiled.wgsl); weights there are buffers.
+        Variant::Auto if g.gpu.kernel_device() != wgpu::DeviceType::Cpu && a.w.buffer().is_some() && tiled_fits(&g.gpu.limits) => Variant::Tiled(tiled_rows(a.m)),
         Variant::Auto => match sg {
             Some(_) if a.m > 8 => Variant::Subgroup,
             // One row tile of exactly M rows: every padded row costs its X loads and FMAs
@@ -503,6 +531,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     match variant {
         Variant::Portable(tm) if !(1..=8).contains(&tm) => return Err(Error::shape(format!("portable matmul row tile must be 1 to 8, got {tm}"))),
         Variant::Subgroup | Variant::Subgroup2 if sg.is_none() => return Err(Error::Gpu("subgroup matmul needs a fixed subgroup size".into())),
+        Variant::Tiled(tr) if ![1, 2, 4].contains(&tr) => return Err(Error::shape(format!("tiled matmul rows per invocation must be 1, 2 or 4, got {tr}"))),
+        Variant::Tiled(_) if a.w.buffer().is_none() => return Err(Error::shape("the tiled matmul reads weights from a buffer, not a texture")),
         _ => {}
     }
     let (ldr, r_off, sr) = match a.epi.residual {
@@ -551,11 +581,11 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     match variant {
         Variant::Subgroup | Variant::Subgroup2 => {
             let Some(sg) = sg else { unreachable!("checked above") };
-            let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.info.device_type));
+            let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.kernel_device()));
             let tm = (sg * rpl) as usize;
             // Two column groups double the accumulators per lane: lavapipe keeps them in cached
             // stack memory, a GPU in registers (2·32 rows of vec4 would spill).
-            let wide_ok = g.gpu.info.device_type == wgpu::DeviceType::Cpu;
+            let wide_ok = g.gpu.kernel_device() == wgpu::DeviceType::Cpu;
             let ov = g.gpu.overrides;
             let wg = subgroup_workgroup(&g.gpu, sg);
             let two = variant == Variant::Subgroup2 || (wide_ok && !ov.mm_no_sg2 && two_column_groups(np4, wg as usize));
@@ -563,7 +593,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                 if np4 % 4 == 0 && !ov.mm_no_h16 {
                     // 16 columns per lane: a workgroup of one subgroup covers 4·sg vec4 columns;
                     // the row tile is capped for the accumulators (H16_MAX_ROWS).
-                    let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.info.device_type)));
+                    let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
                     let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
                     let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg, false)), entry: "main", bindings: BINDINGS };
                     return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
@@ -580,6 +610,10 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             }
             let kd = KernelDesc { name: "matmul_sg", source: generated(format!("sg/{sg}/{rpl}/{wg}/{}", a.w.f16), || subgroup_source(sg, rpl, wg, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
+        }
+        Variant::Tiled(tr) => {
+            let kd = KernelDesc { name: "matmul_tiled", source: generated(format!("tiled/{tr}/{}", a.w.f16), || tiled_source(tr, a.w.f16)), entry: "main", bindings: BINDINGS };
+            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 16), groups(a.m, 16 * tr as usize), a.batch as u32])
         }
         Variant::Portable(tm) => {
             let kd = KernelDesc { name: "matmul", source: generated(format!("portable/{tm}/{}", a.w.f16), || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
@@ -607,7 +641,7 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
     }
     match (variant, g.gpu.caps.subgroup) {
         (Variant::Subgroup | Variant::Subgroup2, Some(sg)) => {
-            let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.info.device_type)));
+            let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
             let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
             let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16t/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg, true)), entry: "main", bindings: BINDINGS_TEX };
             g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
@@ -634,7 +668,7 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
     let np4 = pad4(a.w.n) / 4;
     match (variant, g.gpu.caps.subgroup) {
         (Variant::Subgroup | Variant::Subgroup2, Some(sg)) => {
-            let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.info.device_type));
+            let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.kernel_device()));
             let tm = (sg * rpl) as usize;
             let wg = subgroup_workgroup(&g.gpu, sg);
             if variant == Variant::Subgroup2 || (!g.gpu.overrides.mm_no_sg2 && two_column_groups(np4, wg as usize)) {
@@ -688,5 +722,14 @@ mod tests {
         assert_eq!(rows_per_lane(9, 8, cpu), 2);
         assert_eq!(rows_per_lane(197, 32, max_tile_rows(wgpu::DeviceType::DiscreteGpu)), 1);
         assert_eq!(rows_per_lane(197, 64, cpu), 1);
+    }
+
+    #[test]
+    fn tiled_kernel_tiles_and_limits() {
+        assert_eq!([1, 16, 17, 32, 33, 237].map(tiled_rows), [1, 1, 2, 2, 4, 4]);
+        let src = tiled_source(2, true);
+        assert!(src.contains("const TR: u32 = 2u;") && src.contains("array<vec2<u32>>"));
+        assert!(tiled_fits(&wgpu::Limits::default()));
+        assert!(!tiled_fits(&wgpu::Limits::downlevel_defaults()));
     }
 }

@@ -75,22 +75,31 @@ pub fn fixture_int(file: &str, key: &str) -> (Vec<i64>, Vec<usize>) {
 
 /// Converts an official fixture model once per test binary into a temporary folder.
 pub fn converted(model: &str) -> PathBuf {
+    converted_as(model, moto::checkpoint::convert::StoreDType::F32)
+}
+
+/// Like `converted`, storing the weights as `dtype` (f16 folders sit beside the f32 ones).
+pub fn converted_as(model: &str, dtype: moto::checkpoint::convert::StoreDType) -> PathBuf {
     use std::collections::HashMap;
     use std::sync::Mutex;
     static DIRS: OnceLock<Mutex<HashMap<String, PathBuf>>> = OnceLock::new();
     static ROOT: OnceLock<tempfile::TempDir> = OnceLock::new();
     let root = ROOT.get_or_init(|| tempfile::tempdir().unwrap()).path().to_path_buf();
+    let name = match dtype {
+        moto::checkpoint::convert::StoreDType::F32 => model.to_string(),
+        d => format!("{model}.{d:?}"),
+    };
     let mut m = DIRS.get_or_init(Default::default).lock().unwrap();
-    m.entry(model.to_string())
+    m.entry(name.clone())
         .or_insert_with(|| {
             let o = fixtures().join("official");
-            let out = root.join(model);
+            let out = root.join(&name);
             moto::checkpoint::convert::convert(&moto::checkpoint::convert::ConvertOptions {
                 official: o.join(model),
                 mae: o.join("vit-mae"),
                 t5: Some(o.join("t5")),
                 out: out.clone(),
-                dtype: moto::checkpoint::convert::StoreDType::F32,
+                dtype,
                 force: false,
             })
             .unwrap();

@@ -1,0 +1,151 @@
+//! The kernel choices a real GPU makes, run on the test adapter against the official fixtures.
+//! CI has only lavapipe, which picks CPU kernels (weight textures, one-subgroup workgroups,
+//! 40–64-row tiles, beams decoded together); a device opened with `kernels_for` = GPU picks
+//! what a discrete GPU would (buffer weights, 64-invocation workgroups, 32-row tiles, one
+//! workgroup per beam), so those paths are checked for correctness here, at this adapter's
+//! subgroup size.
+
+mod common;
+use common::*;
+use moto::checkpoint::convert::StoreDType;
+use moto::image::RgbImage;
+use moto::models::moto_gpt::MotoGpt;
+use moto::ops::matmul::{self, Epilogue, PackedWeight, WeightLayout};
+use moto::models::tokenizer::LatentMotionTokenizer;
+use moto::pipelines::generate::{self, Decoding};
+use moto::pipelines::policy::{Policy, PolicyOptions};
+use moto::{Gpu, GpuOptions};
+use std::sync::{Arc, OnceLock};
+
+const CLIP: &str = "calvin_2786_2850";
+const INSTR: &str = "pick up the red block";
+
+fn gpu_choices() -> Arc<Gpu> {
+    static G: OnceLock<Arc<Gpu>> = OnceLock::new();
+    G.get_or_init(|| {
+        let g = Gpu::new(&GpuOptions { kernels_for: Some(wgpu::DeviceType::DiscreteGpu), ..Default::default() }).expect("tests need a GPU adapter");
+        g.set_poison(true);
+        assert_eq!(g.kernel_device(), wgpu::DeviceType::DiscreteGpu);
+        if g.info.device_type != wgpu::DeviceType::DiscreteGpu {
+            assert!(g.adapter_name().contains("kernels for DiscreteGpu"), "benchmark tables name the choice: {}", g.adapter_name());
+        }
+        g
+    })
+    .clone()
+}
+
+fn frames(pre: &moto::config::Preprocess, names: &[&str]) -> Vec<Vec<f32>> {
+    names.iter().map(|f| RgbImage::load(&fixtures().join(format!("inputs/{CLIP}_{f}.png"))).unwrap().preprocess(pre).unwrap()).collect()
+}
+
+fn ids_of(file: &str, key: &str) -> Vec<u32> {
+    fixture_int(file, key).0.iter().map(|&v| v as u32).collect()
+}
+
+/// The kernels run by matmuls of 197 rows (f32 and f16 weights) and of 1 row, on a device
+/// of its own (profiling collects every submission of its device).
+fn matmul_kernels(kernels_for: wgpu::DeviceType) -> Vec<&'static str> {
+    let g = Gpu::new(&GpuOptions { kernels_for: Some(kernels_for), ..Default::default() }).unwrap();
+    let (k, n) = (64, 192);
+    let w = rand_vec(k * n, 2);
+    let run = || {
+        let mut graph = g.graph();
+        for (m, f16) in [(197, false), (197, true), (1, false)] {
+            let x = g.upload_f32("x", &rand_vec(m * k, 1), &[m, k])?;
+            let pw = PackedWeight::new_as(&g, "w", &w, k, n, WeightLayout::OutIn, None, f16)?;
+            let y = matmul::matmul(&mut graph, &x, &pw, Epilogue::default())?;
+            graph.read(&y);
+        }
+        graph.submit().map(|_| ())
+    };
+    let ((), times) = g.profiled(run).unwrap();
+    times.iter().map(|t| t.label).collect()
+}
+
+#[test]
+fn gpu_choices_run_other_kernels_than_cpu_choices() {
+    let g = gpu_choices();
+    if !g.caps.timestamp {
+        eprintln!("adapter without timestamp queries: kernel names cannot be profiled");
+        return;
+    }
+    // A GPU keeps weights in buffers and runs the tiled kernel at every M.
+    assert_eq!(matmul_kernels(wgpu::DeviceType::DiscreteGpu), ["matmul_tiled"; 3]);
+    let pw = PackedWeight::new(&g, "w", &rand_vec(6 * 10, 1), 6, 10, WeightLayout::OutIn, None).unwrap();
+    assert!(pw.buffer().is_some(), "GPU choices keep f32 weights in buffers");
+    if g.caps.storage_texture && g.caps.f16 && g.caps.subgroup.is_some() {
+        assert_eq!(matmul_kernels(wgpu::DeviceType::Cpu), ["matmul_sg2", "matmul_sg_h16", "matmul_tex"], "CPU choices");
+    }
+}
+
+#[test]
+fn tokenizer_matches_with_gpu_choices() {
+    let g = gpu_choices();
+    let m = LatentMotionTokenizer::load(&g, &converted("latent_motion_tokenizer")).unwrap();
+    let fr = frames(&m.cfg.preprocess, &["f000", "f005", "f010", "f015", "f020"]);
+    let enc = m.encode(&fr, true).unwrap();
+    let d = enc.dump.unwrap();
+    let ex = "expected/tokenizer.safetensors";
+    assert_close("GPU choices: MAE", &d.mae, &fixture_f32(ex, &format!("{CLIP}.mae_last_hidden_state")).0, 1e-4);
+    assert_close("GPU choices: M-Former queries", &d.queries, &fixture_f32(ex, &format!("{CLIP}.pairs.mformer_queries")).0, 1e-4);
+    assert_close("GPU choices: vq_down", &d.vq_down, &fixture_f32(ex, &format!("{CLIP}.pairs.vq_down")).0, 1e-4);
+    let got: Vec<i64> = enc.ids.iter().flatten().map(|&v| v as i64).collect();
+    assert_eq!(got, fixture_int(ex, &format!("{CLIP}.pairs.indices")).0, "GPU choices: motion token ids");
+    let recons: Vec<f32> = m.decode(&fr[..4], &enc.ids).unwrap().concat();
+    assert_close("GPU choices: decode", &recons, &fixture_f32(ex, &format!("{CLIP}.decode.recons")).0, 1e-4);
+}
+
+/// Greedy and beam-3 decoding with the KV cache: one new query per sequence (the decoding
+/// attention, one workgroup per beam on GPUs) over a prefix stored once.
+fn check_decoding(m: &MotoGpt, fr: &[f32], tol: f64, what: &str) {
+    let ex = "expected/moto_gpt_pretrained.safetensors";
+    let p = m.prepare(fr, INSTR, false).unwrap();
+    let mut ids = vec![0u32; 16];
+    for s in 0..2 {
+        let st = generate::greedy_step(m, &p, &ids, s, true).unwrap();
+        assert_eq!(st.ids, ids_of(ex, &format!("greedy.buffer_len{}.latent_motion_id_preds", s + 1)), "{what}: greedy step {s}");
+        assert_close(&format!("{what}: greedy logits step {s}"), &st.logits, &fixture_f32(ex, &format!("greedy.buffer_len{}.step_logits", s + 1)).0, tol);
+        ids[s * 8..(s + 1) * 8].copy_from_slice(&st.ids);
+    }
+    let mut ids = vec![0u32; 16];
+    for s in 0..2 {
+        let st = generate::decode_step(m, &p, &ids, s, &Decoding::Beam(3), true).unwrap();
+        assert_eq!(st.ids, ids_of(ex, &format!("beam3.buffer_len{}.latent_motion_id_preds", s + 1)), "{what}: beam step {s}");
+        ids[s * 8..(s + 1) * 8].copy_from_slice(&st.ids);
+    }
+}
+
+#[test]
+fn gpt_decoding_matches_with_gpu_choices() {
+    let g = gpu_choices();
+    let m = MotoGpt::load(&g, &converted("moto_gpt_pretrained")).unwrap();
+    let fr = frames(&m.cfg.preprocess, &["f000"]);
+    check_decoding(&m, &fr[0], 1e-4, "GPU choices");
+}
+
+#[test]
+fn f16_gpt_decoding_matches_with_gpu_choices() {
+    let g = gpu_choices();
+    let m = MotoGpt::load(&g, &converted_as("moto_gpt_pretrained", StoreDType::F16)).unwrap();
+    let fr = frames(&m.cfg.preprocess, &["f000"]);
+    check_decoding(&m, &fr[0], 1e-2, "GPU choices, f16 weights");
+}
+
+#[test]
+fn policy_matches_with_gpu_choices() {
+    let g = gpu_choices();
+    let model = "moto_gpt_finetuned_calvin";
+    let ex = format!("expected/{model}.safetensors");
+    for (mlmp, key) in [(1u8, "mlmp1"), (0, "mlmp0")] {
+        let m = MotoGpt::load(&g, &converted(model)).unwrap();
+        let fr = frames(&m.cfg.preprocess, &["f000"]);
+        let mut pol = Policy::new(m, PolicyOptions { chunk: Some(8), mlmp, binary_gripper: true, ..Default::default() }).unwrap();
+        let st = pol.step(&fr[0], INSTR).unwrap();
+        assert_close(&format!("GPU choices: {key} actions"), &st.actions.concat(), &fixture_f32(&ex, &format!("{key}.step_action")).0, 1e-4);
+        if mlmp == 0 {
+            for s in 0..2 {
+                assert_eq!(st.latent_ids[s], ids_of(&ex, &format!("mlmp0.buffer_len{}.latent_motion_id_preds", s + 1)), "GPU choices: MLMP 0 ids step {s}");
+            }
+        }
+    }
+}
