@@ -1,6 +1,6 @@
 //! The kernel choices a real GPU makes, run on the test adapter against the official fixtures.
 //! CI has only lavapipe, which picks CPU kernels (weight textures, one-subgroup workgroups,
-//! 40–64-row tiles, beams decoded together); a device opened with `kernels_for` = GPU picks
+//! 40–64-row tiles, beams decoded together); a device opened with `KernelOverrides::kernels_for` = GPU picks
 //! what a discrete GPU would (buffer weights, 64-invocation workgroups, 32-row tiles, one
 //! workgroup per beam), so those paths are checked for correctness here, at this adapter's
 //! subgroup size.
@@ -14,16 +14,21 @@ use moto::ops::matmul::{self, Epilogue, PackedWeight, WeightLayout};
 use moto::models::tokenizer::LatentMotionTokenizer;
 use moto::pipelines::generate::{self, Decoding};
 use moto::pipelines::policy::{Policy, PolicyOptions};
+use moto::gpu::KernelOverrides;
 use moto::{Gpu, GpuOptions};
 use std::sync::{Arc, OnceLock};
 
 const CLIP: &str = "calvin_2786_2850";
 const INSTR: &str = "pick up the red block";
 
+fn for_kind(kind: wgpu::DeviceType) -> KernelOverrides {
+    KernelOverrides { kernels_for: Some(kind), ..Default::default() }
+}
+
 fn gpu_choices() -> Arc<Gpu> {
     static G: OnceLock<Arc<Gpu>> = OnceLock::new();
     G.get_or_init(|| {
-        let g = Gpu::new(&GpuOptions { kernels_for: Some(wgpu::DeviceType::DiscreteGpu), ..Default::default() }).expect("tests need a GPU adapter");
+        let g = Gpu::new(&GpuOptions { overrides: Some(for_kind(wgpu::DeviceType::DiscreteGpu)), ..Default::default() }).expect("tests need a GPU adapter");
         g.set_poison(true);
         assert_eq!(g.kernel_device(), wgpu::DeviceType::DiscreteGpu);
         if g.info.device_type != wgpu::DeviceType::DiscreteGpu {
@@ -44,8 +49,8 @@ fn ids_of(file: &str, key: &str) -> Vec<u32> {
 
 /// The kernels run by matmuls of 197 rows (f32 and f16 weights) and of 1 row, on a device
 /// of its own (profiling collects every submission of its device).
-fn matmul_kernels(kernels_for: wgpu::DeviceType) -> Vec<&'static str> {
-    let g = Gpu::new(&GpuOptions { kernels_for: Some(kernels_for), ..Default::default() }).unwrap();
+fn matmul_kernels(ov: KernelOverrides) -> Vec<&'static str> {
+    let g = Gpu::new(&GpuOptions { overrides: Some(ov), ..Default::default() }).unwrap();
     let (k, n) = (64, 192);
     let w = rand_vec(k * n, 2);
     let run = || {
@@ -70,11 +75,15 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
         return;
     }
     // A GPU keeps weights in buffers and runs the tiled kernel at every M.
-    assert_eq!(matmul_kernels(wgpu::DeviceType::DiscreteGpu), ["matmul_tiled"; 3]);
+    assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::DiscreteGpu)), ["matmul_tiled"; 3]);
     let pw = PackedWeight::new(&g, "w", &rand_vec(6 * 10, 1), 6, 10, WeightLayout::OutIn, None).unwrap();
     assert!(pw.buffer().is_some(), "GPU choices keep f32 weights in buffers");
     if g.caps.storage_texture && g.caps.f16 && g.caps.subgroup.is_some() {
-        assert_eq!(matmul_kernels(wgpu::DeviceType::Cpu), ["matmul_sg2", "matmul_sg_h16", "matmul_tex"], "CPU choices");
+        assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::Cpu)), ["matmul_sg2", "matmul_sg_h16", "matmul_tex"], "CPU choices");
+        // MOTO_MM_NO_TILED: the kernels GPUs ran before the tiled one (one column group per
+        // lane, f16 weights 4 per load, 1 row in the portable kernel).
+        let old = KernelOverrides { mm_no_tiled: true, ..for_kind(wgpu::DeviceType::DiscreteGpu) };
+        assert_eq!(matmul_kernels(old), ["matmul_sg", "matmul_sg", "matmul"], "GPU choices without the tiled kernel");
     }
 }
 

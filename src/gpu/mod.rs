@@ -26,9 +26,9 @@ pub struct GpuOptions {
     pub no_f16: bool,
     pub no_subgroup: bool,
     pub no_timestamp: bool,
-    /// Choose kernels as for this kind of adapter (before `MOTO_KERNELS_FOR`); see
-    /// `KernelOverrides::kernels_for`.
-    pub kernels_for: Option<wgpu::DeviceType>,
+    /// Kernel choices to force; `None` reads them from the environment (`MOTO_MM_*`,
+    /// `MOTO_ATTN_*`, `MOTO_KERNELS_FOR`).
+    pub overrides: Option<KernelOverrides>,
 }
 
 /// Optional adapter features in use.
@@ -58,6 +58,8 @@ pub struct KernelOverrides {
     pub mm_no_tex: bool,
     /// `MOTO_MM_WG64`: 64-invocation workgroups for the subgroup matmuls on CPU adapters too.
     pub mm_wg64: bool,
+    /// `MOTO_MM_NO_TILED`: GPUs run the subgroup / portable matmuls instead of the tiled one.
+    pub mm_no_tiled: bool,
     /// `MOTO_ATTN_QPL=1|2|4`: queries per lane of the subgroup attention.
     pub attn_qpl: Option<u32>,
     /// `MOTO_ATTN_KT=1|2|4|8`: keys per tile of the subgroup attention.
@@ -68,8 +70,7 @@ pub struct KernelOverrides {
     pub kernels_for: Option<wgpu::DeviceType>,
 }
 
-/// The device type named by `MOTO_KERNELS_FOR` / `GpuOptions::kernels_for`: `cpu`, or `gpu`
-/// (a discrete GPU).
+/// The device type named by `MOTO_KERNELS_FOR`: `cpu`, or `gpu` (a discrete GPU).
 pub fn parse_kernels_for(s: &str) -> Option<wgpu::DeviceType> {
     match s.trim().to_ascii_lowercase().as_str() {
         "cpu" => Some(wgpu::DeviceType::Cpu),
@@ -87,6 +88,7 @@ impl KernelOverrides {
             mm_no_h16: on("MOTO_MM_NO_H16"),
             mm_no_tex: on("MOTO_MM_NO_TEX"),
             mm_wg64: on("MOTO_MM_WG64"),
+            mm_no_tiled: on("MOTO_MM_NO_TILED"),
             attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
             attn_kt: std::env::var("MOTO_ATTN_KT").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4, 8].contains(n)),
             kernels_for: std::env::var("MOTO_KERNELS_FOR").ok().as_deref().and_then(parse_kernels_for),
@@ -189,7 +191,6 @@ impl Gpu {
                 }
             });
         }
-        let env_overrides = KernelOverrides::from_env();
         let dummy = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("dummy"),
             size: 256,
@@ -202,7 +203,7 @@ impl Gpu {
             info,
             limits,
             caps: Caps { f16, subgroup, timestamp: ts, storage_texture },
-            overrides: KernelOverrides { kernels_for: opts.kernels_for.or(env_overrides.kernels_for), ..env_overrides },
+            overrides: opts.overrides.unwrap_or_else(KernelOverrides::from_env),
             pipelines: PipelineCache::default(),
             pool: Arc::new(BufferPool::default()),
             dummy,

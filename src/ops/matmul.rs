@@ -518,7 +518,9 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     let sg = g.gpu.caps.subgroup;
     let variant = match a.variant {
         // GPUs: many invocations per matmul (see matmul_tiled.wgsl); weights there are buffers.
-        Variant::Auto if g.gpu.kernel_device() != wgpu::DeviceType::Cpu && a.w.buffer().is_some() && tiled_fits(&g.gpu.limits) => Variant::Tiled(tiled_rows(a.m)),
+        Variant::Auto if g.gpu.kernel_device() != wgpu::DeviceType::Cpu && a.w.buffer().is_some() && tiled_fits(&g.gpu.limits) && !g.gpu.overrides.mm_no_tiled => {
+            Variant::Tiled(tiled_rows(a.m))
+        }
         Variant::Auto => match sg {
             Some(_) if a.m > 8 => Variant::Subgroup,
             // One row tile of exactly M rows: every padded row costs its X loads and FMAs
