@@ -16,6 +16,7 @@ fn variants() -> Vec<Variant> {
     if gpu().caps.subgroup.is_some() {
         v.push(Variant::Subgroup);
         v.push(Variant::Subgroup2);
+        v.push(Variant::Subgroup4); // f32 texture weights only (refusals tested)
     }
     v
 }
@@ -45,8 +46,14 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                 for v in variants() {
                     // The activation is a specialization of the shared epilogue: the portable
                     // kernels cover all five; the subgroup kernels, large to compile, cover none
-                    // and GELU (with a residual), the two-column-group one in one layout.
-                    if (v == Variant::Subgroup2 && (ai > 1 || layout == WeightLayout::InOut)) || (v == Variant::Subgroup && ai > 1) {
+                    // and GELU (with a residual), the two- and four-column-group ones in one
+                    // layout (the four-column-group one on textures only).
+                    if (v == Variant::Subgroup2 && (ai > 1 || layout == WeightLayout::InOut)) || (v == Variant::Subgroup && ai > 1) || (v == Variant::Subgroup4 && (ai > 1 || layout == WeightLayout::InOut)) {
+                        continue;
+                    }
+                    if v == Variant::Subgroup4 && !texture {
+                        let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), v).unwrap_err();
+                        assert!(err.to_string().contains("texture"), "{err}");
                         continue;
                     }
                     if matches!(v, Variant::Tiled(_)) && texture {
@@ -79,7 +86,7 @@ fn matmul_batched_with_strides() {
     let bt = gpu.upload_f32("b", &packed, &[batch * kp, np]).unwrap();
     let pw = PackedWeight { store: WeightStore::Buffer(bt), bias: None, k, n, f16: false };
     let xt = gpu.upload_f32("x", &x, &[batch * m, k]).unwrap();
-    for v in variants() {
+    for v in variants().into_iter().filter(|&v| v != Variant::Subgroup4) {
         let y = gpu.alloc(&[batch * m, n], DType::F32).unwrap();
         let mut g = gpu.graph();
         matmul::record(&mut g, &MatmulArgs { x: &xt, w: &pw, y: &y, m, batch, ldx: k, ldy: n, sx: m * k, sb: kp * np, sy: m * n, ldr: 0, sr: 0, epi: Epilogue::default(), variant: v }).unwrap();
@@ -493,13 +500,17 @@ fn texture_weights_in_every_block_arrangement_match_the_reference() {
         let wr: Vec<f32> = if f16 { w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() } else { w.clone() };
         let want = reference::matmul(&x, &wr, Some(&b), None, m, k, n, WeightLayout::OutIn, Act::None);
         let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
+        // f32 weights also at four column groups per lane (Auto takes two at 150 columns).
+        let forced = if !f16 && gpu.caps.subgroup.is_some() { vec![Variant::Auto, Variant::Subgroup4] } else { vec![Variant::Auto] };
         for shift in 0..3 {
             let pw = PackedWeight::new_texture_shifted(&gpu, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, shift).unwrap();
-            let mut g = gpu.graph();
-            let y = matmul::matmul(&mut g, &xt, &pw, Epilogue::default()).unwrap();
-            let h = g.read(&y);
-            let got = g.submit().unwrap().f32(h);
-            assert_close(&format!("texture matmul {m}x{k}x{n} f16={f16} shift {shift}"), &got, &want, 1e-5);
+            for &v in &forced {
+                let mut g = gpu.graph();
+                let y = matmul::matmul_variant(&mut g, &xt, &pw, Epilogue::default(), v).unwrap();
+                let h = g.read(&y);
+                let got = g.submit().unwrap().f32(h);
+                assert_close(&format!("texture matmul {m}x{k}x{n} f16={f16} shift {shift} {v:?}"), &got, &want, 1e-5);
+            }
         }
     }
     // 2^12 blocks side by side are 262144 texels wide: past any adapter's limit, refused.
@@ -535,6 +546,11 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
         for pw in &stores {
             for v in variants() {
                 if matches!(v, Variant::Tiled(_)) && pw.buffer().is_none() {
+                    continue;
+                }
+                if v == Variant::Subgroup4 {
+                    let err = matmul::matmul_variant(&mut gpu.graph(), &xt, pw, Epilogue::default(), v).unwrap_err();
+                    assert!(err.to_string().contains("f32 weights from a texture"), "f16: {err}");
                     continue;
                 }
                 let mut g = gpu.graph();

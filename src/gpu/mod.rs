@@ -60,6 +60,8 @@ pub struct KernelOverrides {
     pub mm_wg64: bool,
     /// `MOTO_MM_NO_TILED`: GPUs run the subgroup / portable matmuls instead of the tiled one.
     pub mm_no_tiled: bool,
+    /// `MOTO_MM_NO_SG4`: f32 texture weights at two column groups per lane at most.
+    pub mm_no_sg4: bool,
     /// `MOTO_ATTN_QPL=1|2|4`: queries per lane of the subgroup attention.
     pub attn_qpl: Option<u32>,
     /// `MOTO_ATTN_KT=1|2|4|8`: keys per tile of the subgroup attention.
@@ -89,6 +91,7 @@ impl KernelOverrides {
             mm_no_tex: on("MOTO_MM_NO_TEX"),
             mm_wg64: on("MOTO_MM_WG64"),
             mm_no_tiled: on("MOTO_MM_NO_TILED"),
+            mm_no_sg4: on("MOTO_MM_NO_SG4"),
             attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
             attn_kt: std::env::var("MOTO_ATTN_KT").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4, 8].contains(n)),
             kernels_for: std::env::var("MOTO_KERNELS_FOR").ok().as_deref().and_then(parse_kernels_for),

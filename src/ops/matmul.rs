@@ -14,6 +14,7 @@ const SUBGROUP_H8: &str = include_str!("../../shaders/matmul_sg_h8.wgsl");
 const SUBGROUP_H16: &str = include_str!("../../shaders/matmul_sg_h16.wgsl");
 const PORTABLE_TEX: &str = include_str!("../../shaders/matmul_tex.wgsl");
 const TILED: &str = include_str!("../../shaders/matmul_tiled.wgsl");
+const SUBGROUP4: &str = include_str!("../../shaders/matmul_sg4.wgsl");
 const TEXEL: &str = include_str!("../../shaders/matmul_texel.wgsl");
 const PARAMS_BINDING: &str = "@group(0) @binding(8) var<uniform> p: Params;";
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite];
@@ -257,6 +258,9 @@ pub enum Variant {
     Subgroup,
     /// Subgroup kernel with two column groups per lane (matmul_sg2), whatever the shape.
     Subgroup2,
+    /// Subgroup kernel with four column groups per lane (matmul_sg4), whatever the shape: f32
+    /// texture weights only (CPU adapters).
+    Subgroup4,
     /// Workgroup-memory tiles of 16·TR rows × 64 columns (matmul_tiled), TR = 1, 2 or 4 rows
     /// per invocation: what GPUs run (buffer weights only).
     Tiled(u32),
@@ -336,6 +340,23 @@ pub fn subgroup_source(sg: u32, rpl: u32, wg: u32, f16: bool) -> String {
 pub fn two_column_groups(np4: usize, unit: usize) -> bool {
     let padded = |w: usize| np4.div_ceil(w) * w;
     padded(2 * unit) as f64 * 0.82 < padded(unit) as f64
+}
+
+/// Column groups per lane (1, 2 or 4) of the subgroup kernels for f32 texture weights with
+/// N/4 = `np4` vec4 columns, a workgroup covering `unit` vec4 columns per group: each doubling
+/// halves the X broadcasts per FMA (lavapipe, one process, same outputs to the bit: 4 groups
+/// ran 1.05–1.14x faster than 2 at 197×1024×{1024, 4096}, 197×4096×1024, 403×768×768,
+/// 237×768×3072, 16×768×3072 and 2048³), against the padding of N to a whole workgroup.
+pub fn texture_column_groups(np4: usize, unit: usize) -> u32 {
+    let cost = |g: usize, f: f64| (np4.div_ceil(g * unit) * g * unit) as f64 * f;
+    [(1, 1.0), (2, 0.82), (4, 0.74)].into_iter().min_by(|a, b| cost(a.0, a.1).total_cmp(&cost(b.0, b.1))).map_or(1, |(g, _)| g as u32)
+}
+
+/// Source of the four-column-group subgroup kernel (matmul_sg4.wgsl) reading f32 weights from
+/// a texture.
+pub fn subgroup4_texture_source(sg: u32, rpl: u32, wg: u32) -> String {
+    let src = fill_generated(&format!("{MATMUL_COMMON}\n{SUBGROUP4}"), sg, rpl, 4).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+    f32_texture_variant(&format!("{COMMON}\n{src}"))
 }
 
 /// Workgroup size of the subgroup matmuls: one subgroup on CPU adapters, where a workgroup runs
@@ -464,10 +485,12 @@ pub fn subgroup_h8_source(sg: u32, rpl: u32, wg: u32) -> String {
     packed_f16_source(SUBGROUP_H8, sg, rpl, wg, 2, false)
 }
 
-/// Largest row tile of the 16-columns-per-lane kernel: 4 column groups of 40 rows are 160 vec4
-/// accumulators per lane. On lavapipe (interleaved A/B, same outputs to the bit) 40 rows ran
-/// 1.03–1.14x faster than matmul_sg_h8 at 197, 237 and 2048 rows, while its own 48- and 64-row
-/// tiles ran 0.86–0.98x and 32 rows 0.90–1.03x.
+/// Largest row tile of the 16-columns-per-lane kernels (matmul_sg_h16, and matmul_sg4 for f32
+/// weights): 4 column groups of 40 rows are 160 vec4 accumulators per lane. On lavapipe
+/// (interleaved A/B, same outputs to the bit) matmul_sg_h16 at 40 rows ran 1.03–1.14x faster
+/// than matmul_sg_h8 at 197, 237 and 2048 rows, while its own 48- and 64-row tiles ran
+/// 0.86–0.98x and 32 rows 0.90–1.03x; matmul_sg4 at 32 and 48 rows ran 0.90–1.05x of 40, at 64
+/// rows 0.68–1.03x.
 pub const H16_MAX_ROWS: u32 = 40;
 
 /// Source of the f16-weight kernel with 16 columns per lane (matmul_sg_h16.wgsl) for workgroups
@@ -532,7 +555,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     // Checked once here for every kernel path below (buffer or texture weights).
     match variant {
         Variant::Portable(tm) if !(1..=8).contains(&tm) => return Err(Error::shape(format!("portable matmul row tile must be 1 to 8, got {tm}"))),
-        Variant::Subgroup | Variant::Subgroup2 if sg.is_none() => return Err(Error::Gpu("subgroup matmul needs a fixed subgroup size".into())),
+        Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 if sg.is_none() => return Err(Error::Gpu("subgroup matmul needs a fixed subgroup size".into())),
+        Variant::Subgroup4 if a.w.f16 || a.w.buffer().is_some() => return Err(Error::shape("four column groups per lane read f32 weights from a texture")),
         Variant::Tiled(tr) if ![1, 2, 4].contains(&tr) => return Err(Error::shape(format!("tiled matmul rows per invocation must be 1, 2 or 4, got {tr}"))),
         Variant::Tiled(_) if a.w.buffer().is_none() => return Err(Error::shape("the tiled matmul reads weights from a buffer, not a texture")),
         _ => {}
@@ -621,7 +645,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             let kd = KernelDesc { name: "matmul", source: generated(format!("portable/{tm}/{}", a.w.f16), || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32])
         }
-        Variant::Auto => unreachable!("resolved above"),
+        Variant::Auto | Variant::Subgroup4 => unreachable!("resolved and checked above"),
     }
 }
 
@@ -669,11 +693,25 @@ fn record_tex_small(g: &mut Graph, a: &MatmulArgs, tm: u32, tb: &[Binding], cons
 fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
     let np4 = pad4(a.w.n) / 4;
     match (variant, g.gpu.caps.subgroup) {
-        (Variant::Subgroup | Variant::Subgroup2, Some(sg)) => {
+        (Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4, Some(sg)) => {
             let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.kernel_device()));
             let tm = (sg * rpl) as usize;
             let wg = subgroup_workgroup(&g.gpu, sg);
-            if variant == Variant::Subgroup2 || (!g.gpu.overrides.mm_no_sg2 && two_column_groups(np4, wg as usize)) {
+            let ov = g.gpu.overrides;
+            let column_groups = match variant {
+                Variant::Subgroup4 => 4,
+                Variant::Subgroup2 => 2,
+                _ if ov.mm_no_sg2 => 1,
+                _ if ov.mm_no_sg4 => if two_column_groups(np4, wg as usize) { 2 } else { 1 },
+                _ => texture_column_groups(np4, wg as usize),
+            };
+            if column_groups == 4 {
+                // 160 vec4 accumulators per lane at 40 rows, as in matmul_sg_h16.
+                let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
+                let kd = KernelDesc { name: "matmul_sg4", source: generated(format!("sg4t/{sg}/{rpl}/{wg}"), || subgroup4_texture_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS_TEX };
+                return g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, 4 * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32]);
+            }
+            if column_groups == 2 {
                 let kd = KernelDesc { name: "matmul_sg2", source: generated(format!("sg2t/{sg}/{rpl}/{wg}"), || f32_texture_variant(&subgroup2_source(sg, rpl, wg, false))), entry: "main", bindings: BINDINGS_TEX };
                 return g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
             }

@@ -50,6 +50,8 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("matmul_tex.wgsl (f32 weights, 5 rows)", matmul::portable_tex_source(5, 8, 8, false)),
         ("matmul_tex.wgsl (8 rows, 64 invocations, no subgroups)", matmul::portable_tex_source(8, 64, 0, true)),
         ("matmul_tex.wgsl (f32 weights, subgroup 4)", matmul::portable_tex_source(3, 8, 4, false)),
+        ("matmul_sg4.wgsl (weight texture)", matmul::subgroup4_texture_source(8, 5, 8)),
+        ("matmul_sg4.wgsl (subgroup 32, weight texture)", matmul::subgroup4_texture_source(32, 1, 32)),
         ("matmul_tiled.wgsl", matmul::tiled_source(4, false)),
         ("matmul_tiled.wgsl (1 row per invocation, f16 weights)", matmul::tiled_source(1, true)),
         ("matmul_tiled.wgsl (2 rows per invocation)", matmul::tiled_source(2, false)),
