@@ -3,7 +3,7 @@
 // lane issues RPL + 4 loads for 32·TM FMAs (matmul_sg2 with f16 weights needs RPL + 8). The
 // host prepends matmul_common.wgsl with B declared as array<vec4<u32>> and the lo / hi unpack
 // helpers (needs Np % 8 == 0 and a 16-byte aligned weight offset) and generates the unrolled
-// body as for matmul_sg2.wgsl.
+// body as for matmul_sg.wgsl with two column groups.
 
 const SG: u32 = 8u;  // subgroup size (host substitutes)
 const RPL: u32 = 4u; // rows loaded per lane (host substitutes)

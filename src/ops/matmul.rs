@@ -9,12 +9,10 @@ use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 const MATMUL_COMMON: &str = include_str!("../../shaders/matmul_common.wgsl");
 const PORTABLE: &str = include_str!("../../shaders/matmul.wgsl");
 const SUBGROUP: &str = include_str!("../../shaders/matmul_sg.wgsl");
-const SUBGROUP2: &str = include_str!("../../shaders/matmul_sg2.wgsl");
 const SUBGROUP_H8: &str = include_str!("../../shaders/matmul_sg_h8.wgsl");
 const SUBGROUP_H16: &str = include_str!("../../shaders/matmul_sg_h16.wgsl");
 const PORTABLE_TEX: &str = include_str!("../../shaders/matmul_tex.wgsl");
 const TILED: &str = include_str!("../../shaders/matmul_tiled.wgsl");
-const SUBGROUP4: &str = include_str!("../../shaders/matmul_sg4.wgsl");
 const TEXEL: &str = include_str!("../../shaders/matmul_texel.wgsl");
 const PARAMS_BINDING: &str = "@group(0) @binding(8) var<uniform> p: Params;";
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite];
@@ -326,10 +324,10 @@ pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
         .unwrap_or(1)
 }
 
-/// Source of the subgroup kernel for subgroup size `sg` and `rpl` rows loaded per lane
-/// (row tile TM = sg·rpl).
+/// Source of the subgroup kernel (one column group per lane) for subgroup size `sg` and `rpl`
+/// rows loaded per lane (row tile TM = sg·rpl).
 pub fn subgroup_source(sg: u32, rpl: u32, wg: u32, f16: bool) -> String {
-    let src = fill_generated(&format!("{MATMUL_COMMON}\n{SUBGROUP}"), sg, rpl, 1).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+    let src = subgroup_groups_source(sg, rpl, wg, 1);
     format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
 }
 
@@ -352,11 +350,10 @@ pub fn texture_column_groups(np4: usize, unit: usize) -> u32 {
     [(1, 1.0), (2, 0.82), (4, 0.74)].into_iter().min_by(|a, b| cost(a.0, a.1).total_cmp(&cost(b.0, b.1))).map_or(1, |(g, _)| g as u32)
 }
 
-/// Source of the four-column-group subgroup kernel (matmul_sg4.wgsl) reading f32 weights from
-/// a texture.
+/// Source of the subgroup kernel with four column groups per lane (matmul_sg.wgsl; dispatched
+/// as "matmul_sg4") reading f32 weights from a texture.
 pub fn subgroup4_texture_source(sg: u32, rpl: u32, wg: u32) -> String {
-    let src = fill_generated(&format!("{MATMUL_COMMON}\n{SUBGROUP4}"), sg, rpl, 4).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
-    f32_texture_variant(&format!("{COMMON}\n{src}"))
+    f32_texture_variant(&format!("{COMMON}\n{}", subgroup_groups_source(sg, rpl, wg, 4)))
 }
 
 /// Workgroup size of the subgroup matmuls: one subgroup on CPU adapters, where a workgroup runs
@@ -399,6 +396,35 @@ fn group_bodies(sg: u32, rpl: u32, groups: usize) -> (String, String, String) {
     (load, fma, store)
 }
 
+/// Column indices (col4.., clamped c..), accumulators and B loads of matmul_sg.wgsl with `groups`
+/// column groups per lane (the other kernels declare theirs).
+fn column_group_bodies(groups: usize) -> (String, String, String) {
+    const CLAMPED: [&str; 4] = ["c", "cb", "cc", "cd"];
+    let mut cols = match groups {
+        1 => "let col4 = unit * SG + lane;\n    ".to_string(),
+        2 => "let col4 = unit * 2u * SG + lane;\n    let col4b = col4 + SG;\n    ".to_string(),
+        _ => "let q = unit * SG + lane;\n    let col4 = 4u * q;\n    let col4b = col4 + 1u;\n    let col4c = col4 + 2u;\n    let col4d = col4 + 3u;\n    ".to_string(),
+    };
+    let (mut acc, mut bload) = (String::new(), String::new());
+    for g in 0..groups {
+        let (c, b) = (CLAMPED[g], BVAL[g]);
+        cols.push_str(&format!("let {c} = min({}, p.np4 - 1u);\n    ", COL[g]));
+        acc.push_str(&format!("var {}: array<vec4<f32>, TM>;\n    ", ACC[g]));
+        for j in 0..4 {
+            bload.push_str(&format!("let {b}{j} = load_bk(bo + {j}u * p.np4 + {c}, {c}, k4, {j}u);\n        "));
+        }
+    }
+    (cols, acc, bload)
+}
+
+/// Source of the f32-weight subgroup kernel (matmul_sg.wgsl) with `groups` column groups per
+/// lane, for subgroup size `sg`, `rpl` rows loaded per lane and workgroups of `wg` invocations.
+fn subgroup_groups_source(sg: u32, rpl: u32, wg: u32, groups: usize) -> String {
+    let (cols, acc, bload) = column_group_bodies(groups);
+    let kernel = SUBGROUP.replace("//@COLS", &cols).replace("//@ACC", &acc).replace("//@BLOAD", &bload);
+    fill_generated(&format!("{MATMUL_COMMON}\n{kernel}"), sg, rpl, groups).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"))
+}
+
 fn fill_generated(src: &str, sg: u32, rpl: u32, groups: usize) -> String {
     let (load, fma, store) = group_bodies(sg, rpl, groups);
     src.replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
@@ -408,9 +434,10 @@ fn fill_generated(src: &str, sg: u32, rpl: u32, groups: usize) -> String {
         .replace("//@STORE", &store)
 }
 
-/// Source of the two-column-group subgroup kernel (matmul_sg2.wgsl).
+/// Source of the subgroup kernel with two column groups per lane (matmul_sg.wgsl; dispatched as
+/// "matmul_sg2").
 pub fn subgroup2_source(sg: u32, rpl: u32, wg: u32, f16: bool) -> String {
-    let src = fill_generated(&format!("{MATMUL_COMMON}\n{SUBGROUP2}"), sg, rpl, 2).replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+    let src = subgroup_groups_source(sg, rpl, wg, 2);
     format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
 }
 
