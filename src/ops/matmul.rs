@@ -343,8 +343,8 @@ pub fn two_column_groups(np4: usize, unit: usize) -> bool {
 /// Column groups per lane (1, 2 or 4) of the subgroup kernels for f32 texture weights with
 /// N/4 = `np4` vec4 columns, a workgroup covering `unit` vec4 columns per group: each doubling
 /// halves the X broadcasts per FMA (lavapipe, one process, same outputs to the bit: 4 groups
-/// ran 1.05–1.14x faster than 2 at 197×1024×{1024, 4096}, 197×4096×1024, 403×768×768,
-/// 237×768×3072, 16×768×3072 and 2048³), against the padding of N to a whole workgroup.
+/// ran 1.06–1.15x faster than 2 at eight shapes from 16×768×3072 to 197×4096×1024, 1.30x at
+/// 2048³, 0.96–1.08x at 237×768×2304), against the padding of N to a whole workgroup.
 pub fn texture_column_groups(np4: usize, unit: usize) -> u32 {
     let cost = |g: usize, f: f64| (np4.div_ceil(g * unit) * g * unit) as f64 * f;
     [(1, 1.0), (2, 0.82), (4, 0.74)].into_iter().min_by(|a, b| cost(a.0, a.1).total_cmp(&cost(b.0, b.1))).map_or(1, |(g, _)| g as u32)
