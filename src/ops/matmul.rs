@@ -331,23 +331,16 @@ pub fn subgroup_source(sg: u32, rpl: u32, wg: u32, f16: bool) -> String {
     format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
 }
 
-/// Whether two column groups per lane pay off for N/4 = `np4` vec4 columns when a workgroup
-/// covers `unit` vec4 columns with one group per lane: they cut the broadcasts and X loads per
-/// FMA (about 1.2x on lavapipe) but a workgroup then covers 2·unit columns, so with 64-wide
-/// workgroups N = 768 (192) would pad by a third.
-pub fn two_column_groups(np4: usize, unit: usize) -> bool {
-    let padded = |w: usize| np4.div_ceil(w) * w;
-    padded(2 * unit) as f64 * 0.82 < padded(unit) as f64
-}
-
-/// Column groups per lane (1, 2 or 4) of the subgroup kernels for f32 texture weights with
-/// N/4 = `np4` vec4 columns, a workgroup covering `unit` vec4 columns per group: each doubling
-/// halves the X broadcasts per FMA (lavapipe, one process, same outputs to the bit: 4 groups
-/// ran 1.06–1.15x faster than 2 at eight shapes from 16×768×3072 to 197×4096×1024, 1.30x at
-/// 2048³, 0.96–1.08x at 237×768×2304), against the padding of N to a whole workgroup.
-pub fn texture_column_groups(np4: usize, unit: usize) -> u32 {
-    let cost = |g: usize, f: f64| (np4.div_ceil(g * unit) * g * unit) as f64 * f;
-    [(1, 1.0), (2, 0.82), (4, 0.74)].into_iter().min_by(|a, b| cost(a.0, a.1).total_cmp(&cost(b.0, b.1))).map_or(1, |(g, _)| g as u32)
+/// Column groups per lane (1, 2 or 4, at most `max`) of the f32 subgroup kernels for N/4 =
+/// `np4` vec4 columns, a workgroup covering `unit` vec4 columns per group. Each doubling halves
+/// the X broadcasts per FMA, but a workgroup then covers twice the columns, so N pads further
+/// (with 64-wide workgroups two groups would pad N = 768 by a third). Relative cost per padded
+/// column on lavapipe: two groups 0.82 of one (about 1.2x); four 0.74 with texture weights
+/// (one process, same outputs to the bit: 1.06–1.15x over two at eight shapes from 16×768×3072
+/// to 197×4096×1024, 1.30x at 2048³, 0.96–1.08x at 237×768×2304). Ties keep fewer groups.
+pub fn column_groups(np4: usize, unit: usize, max: u32) -> u32 {
+    let cost = |g: u32, f: f64| (np4.div_ceil(g as usize * unit) * g as usize * unit) as f64 * f;
+    [(1, 1.0), (2, 0.82), (4, 0.74)].into_iter().filter(|&(g, _)| g <= max).min_by(|a, b| cost(a.0, a.1).total_cmp(&cost(b.0, b.1))).map_or(1, |(g, _)| g)
 }
 
 /// Source of the subgroup kernel with four column groups per lane (matmul_sg.wgsl; dispatched
@@ -641,7 +634,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             let wide_ok = g.gpu.kernel_device() == wgpu::DeviceType::Cpu;
             let ov = g.gpu.overrides;
             let wg = subgroup_workgroup(&g.gpu, sg);
-            let two = variant == Variant::Subgroup2 || (wide_ok && !ov.mm_no_sg2 && two_column_groups(np4, wg as usize));
+            let two = variant == Variant::Subgroup2 || (wide_ok && !ov.mm_no_sg2 && column_groups(np4, wg as usize, 2) == 2);
             if wide_ok && h8_fits(a.w, np4, a.sb / 4) && !ov.mm_no_h8 {
                 if np4 % 4 == 0 && !ov.mm_no_h16 {
                     // 16 columns per lane: a workgroup of one subgroup covers 4·sg vec4 columns;
@@ -729,8 +722,7 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
                 Variant::Subgroup4 => 4,
                 Variant::Subgroup2 => 2,
                 _ if ov.mm_no_sg2 => 1,
-                _ if ov.mm_no_sg4 => if two_column_groups(np4, wg as usize) { 2 } else { 1 },
-                _ => texture_column_groups(np4, wg as usize),
+                _ => column_groups(np4, wg as usize, if ov.mm_no_sg4 { 2 } else { 4 }),
             };
             if column_groups == 4 {
                 // 160 vec4 accumulators per lane at 40 rows, as in matmul_sg_h16.
@@ -789,6 +781,19 @@ mod tests {
         assert_eq!(rows_per_lane(9, 8, cpu), 2);
         assert_eq!(rows_per_lane(197, 32, max_tile_rows(wgpu::DeviceType::DiscreteGpu)), 1);
         assert_eq!(rows_per_lane(197, 64, cpu), 1);
+    }
+
+    #[test]
+    fn column_groups_weigh_padding() {
+        // One-subgroup workgroups (8 vec4 columns): N = 768 takes 4, N = 30 one, N = 150 two.
+        assert_eq!(column_groups(192, 8, 4), 4);
+        assert_eq!(column_groups(8, 8, 4), 1);
+        assert_eq!(column_groups(38, 8, 4), 2);
+        // 64-wide workgroups: N = 768 would pad by a third at two groups; N = 1024 does not.
+        assert_eq!(column_groups(192, 64, 2), 1);
+        assert_eq!(column_groups(256, 64, 2), 2);
+        assert_eq!(column_groups(192, 8, 2), 2);
+        assert_eq!(column_groups(192, 8, 1), 1);
     }
 
     #[test]
