@@ -1,7 +1,7 @@
 //! Kernel benchmarks (`moto bench kernels`, `cargo bench`): ms, GFLOP/s or GB/s, and the share
 //! of the adapter's arithmetic peak measured by an FMA probe on the same adapter.
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 use crate::ops::attention::{self, Attention};
 use crate::ops::matmul::{self, Epilogue, PackedWeight, WeightLayout};
@@ -546,6 +546,16 @@ pub fn gpt_flops(c: &crate::config::MotoGptConfig, n: usize, lang: usize) -> f64
     trunk + embeds
 }
 
+/// The T5 tokenizer [`gpt`] reads: the one shipped with the demo models (the benchmark's
+/// weights are random). Checked before a run, so a relocated binary fails before it benchmarks.
+pub fn tokenizer_path() -> Result<std::path::PathBuf> {
+    let path = crate::shipped_weights_dir().join("demo/moto_gpt_pretrained/tokenizer.json");
+    if !path.exists() {
+        return Err(Error::file(&path, "the GPT benchmark reads the shipped T5 tokenizer; point MOTO_WEIGHTS at the weights/ folder of the source tree"));
+    }
+    Ok(path)
+}
+
 /// `moto bench gpt` / `moto bench policy`: T5, MAE, one GPT pass, a policy step (MLMP 1) and a
 /// greedy 2-step latent decode with and without the KV cache, at the released sizes with random
 /// weights (a 12-token instruction), stored as f16 with `f16` where the adapter can.
@@ -556,7 +566,7 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
     use crate::models::text::TextTokenizer;
     use crate::pipelines::generate::{decode_step, full_forward, greedy_steps, Decoding};
     use crate::pipelines::policy::{Policy, PolicyOptions};
-    let tok_path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights/demo/moto_gpt_pretrained/tokenizer.json");
+    let tok_path = tokenizer_path()?;
     let mk = |act_pred: bool, chunk: usize| -> Result<MotoGpt> {
         let conv = Converted {
             format_version: FORMAT_VERSION,

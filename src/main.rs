@@ -389,6 +389,7 @@ fn run(cli: &Cli) -> moto::Result<()> {
             Ok(())
         }
         Cmd::Bench { what: None, json, dtype } => {
+            moto::bench::tokenizer_path()?;
             let gpu = open(cli)?;
             if !json {
                 println!("moto bench on {}", gpu.adapter_name());

@@ -11,6 +11,18 @@ fn moto(args: &[&str]) -> (bool, String, String) {
     (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
 }
 
+/// A GPT benchmark whose shipped tokenizer is not found fails at once, naming MOTO_WEIGHTS.
+#[test]
+fn bench_without_the_shipped_weights_fails_first() {
+    let tmp = tempfile::tempdir().unwrap();
+    for args in [&["bench", "gpt"][..], &["bench"][..]] {
+        let out = Command::new(env!("CARGO_BIN_EXE_moto")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).env("MOTO_WEIGHTS", tmp.path()).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("MOTO_WEIGHTS") && err.contains("tokenizer.json"), "{args:?}: {err}");
+        assert!(out.stdout.is_empty(), "{args:?} printed rows before failing");
+    }
+}
+
 fn input(f: &str) -> String {
     fixtures().join("inputs").join(format!("calvin_2786_2850_{f}.png")).display().to_string()
 }

@@ -15,10 +15,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-/// The shipped weights and sample frames (weights/ of the source tree), or MOTO_WEIGHTS.
-pub fn weights_dir() -> PathBuf {
-    std::env::var_os("MOTO_WEIGHTS").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights"))
-}
 
 /// 2× nearest-neighbour upscaling, so the small demo frames are visible.
 fn upscale(img: &RgbImage, f: usize) -> RgbImage {
@@ -45,7 +41,7 @@ pub struct DemoArgs<'a> {
 }
 
 pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
-    let root = weights_dir();
+    let root = moto::shipped_weights_dir();
     let models = a.model_dir.map(Path::to_path_buf).unwrap_or_else(|| root.join("demo"));
     let samples = root.join("samples");
     let instr_path = samples.join("instructions.json");

@@ -47,8 +47,9 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f64) {
     assert!(e <= tol, "{what}: max relative error {e:.3e} > {tol:.0e}");
 }
 
+/// `MOTO_FIXTURES`, else tests/fixtures of the source tree (a test binary run elsewhere sets it).
 pub fn fixtures() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+    std::env::var_os("MOTO_FIXTURES").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures"))
 }
 
 /// Reads one f32 tensor of a safetensors fixture.
