@@ -74,8 +74,10 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
         eprintln!("adapter without timestamp queries: kernel names cannot be profiled");
         return;
     }
-    // A GPU keeps weights in buffers and runs the tiled kernel at every M.
-    assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::DiscreteGpu)), ["matmul_tiled"; 3]);
+    // A GPU keeps weights in buffers and runs the tiled kernel, split-K at 1–16 rows.
+    assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::DiscreteGpu)), ["matmul_tiled", "matmul_tiled", "matmul_splitk"]);
+    let tiled_only = KernelOverrides { mm_no_splitk: true, ..for_kind(wgpu::DeviceType::DiscreteGpu) };
+    assert_eq!(matmul_kernels(tiled_only), ["matmul_tiled"; 3], "MOTO_MM_NO_SPLITK");
     let pw = PackedWeight::new(&g, "w", &rand_vec(6 * 10, 1), 6, 10, WeightLayout::OutIn, None).unwrap();
     assert!(pw.buffer().is_some(), "GPU choices keep f32 weights in buffers");
     if g.caps.storage_texture && g.caps.f16 && g.caps.subgroup.is_some() {

@@ -12,7 +12,7 @@ use moto::Error;
 const ACTS: [Act; 5] = [Act::None, Act::Gelu, Act::GeluTanh, Act::Relu, Act::Tanh];
 
 fn variants() -> Vec<Variant> {
-    let mut v = vec![Variant::Portable(1), Variant::Portable(2), Variant::Portable(5), Variant::Portable(8), Variant::Tiled(1), Variant::Tiled(2), Variant::Tiled(4)];
+    let mut v = vec![Variant::Portable(1), Variant::Portable(2), Variant::Portable(5), Variant::Portable(8), Variant::Tiled(1), Variant::Tiled(2), Variant::Tiled(4), Variant::SplitK(1), Variant::SplitK(3), Variant::SplitK(16)];
     if gpu().caps.subgroup.is_some() {
         v.push(Variant::Subgroup);
         v.push(Variant::Subgroup2);
@@ -56,8 +56,8 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                         assert!(err.to_string().contains("texture"), "{err}");
                         continue;
                     }
-                    if matches!(v, Variant::Tiled(_)) && texture {
-                        continue; // the GPU kernel reads buffer weights (refusal tested below)
+                    if matches!(v, Variant::Tiled(_) | Variant::SplitK(_)) && texture {
+                        continue; // the GPU kernels read buffer weights (refusals tested below)
                     }
                     let mut g = gpu.graph();
                     let epi = Epilogue { act: Some(act), residual: with_res.then_some(&rt) };
@@ -94,6 +94,28 @@ fn matmul_batched_with_strides() {
         let got = g.submit().unwrap().f32(h);
         let want: Vec<f32> = (0..batch).flat_map(|i| reference::matmul(&x[i * m * k..(i + 1) * m * k], &ws[i], None, None, m, k, n, WeightLayout::OutIn, Act::None)).collect();
         assert_close(&format!("batched matmul {v:?}"), &got, &want, 1e-5);
+    }
+}
+
+/// The split-K kernel's 32 k slices at K past 2·32 k4 steps (several steps per slice, the last
+/// ones partial) and K below one step per slice, rows past its row tile, f32 and f16 weights.
+#[test]
+fn matmul_splitk_sums_every_k_slice() {
+    let gpu = gpu();
+    for &(m, k, n, tm) in &[(1, 300, 37, 1), (16, 520, 70, 16), (7, 257, 9, 3), (3, 6, 40, 4)] {
+        let x = rand_vec(m * k, 21);
+        let w = rand_vec(k * n, 22);
+        let b = rand_vec(n, 23);
+        let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
+        for f16 in [false, true] {
+            let wr: Vec<f32> = if f16 { w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() } else { w.clone() };
+            let pw = PackedWeight::new_in(&gpu, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, false).unwrap();
+            let mut g = gpu.graph();
+            let y = matmul::matmul_variant(&mut g, &xt, &pw, Epilogue { act: Some(Act::Relu), residual: None }, Variant::SplitK(tm)).unwrap();
+            let h = g.read(&y);
+            let got = g.submit().unwrap().f32(h);
+            assert_close(&format!("split-K matmul {m}x{k}x{n} TM {tm} f16={f16}"), &got, &reference::matmul(&x, &wr, Some(&b), None, m, k, n, WeightLayout::OutIn, Act::Relu), 1e-5);
+        }
     }
 }
 
@@ -545,7 +567,7 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
         }
         for pw in &stores {
             for v in variants() {
-                if matches!(v, Variant::Tiled(_)) && pw.buffer().is_none() {
+                if matches!(v, Variant::Tiled(_) | Variant::SplitK(_)) && pw.buffer().is_none() {
                     continue;
                 }
                 if v == Variant::Subgroup4 {
@@ -573,11 +595,15 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
         let pw = PackedWeight::new_in(&gpu, "w", &rand_vec(8 * 16, 1), 8, 16, WeightLayout::InOut, None, true, texture).unwrap();
         let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), Variant::Portable(9)).unwrap_err();
         assert!(matches!(err, Error::Shape(_)), "{err}");
-        let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), Variant::Tiled(3)).unwrap_err();
-        assert!(matches!(err, Error::Shape(_)), "{err}");
+        for v in [Variant::Tiled(3), Variant::SplitK(0), Variant::SplitK(17)] {
+            let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), v).unwrap_err();
+            assert!(matches!(err, Error::Shape(_)), "{v:?}: {err}");
+        }
         if texture {
-            let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), Variant::Tiled(4)).unwrap_err();
-            assert!(err.to_string().contains("buffer"), "{err}");
+            for v in [Variant::Tiled(4), Variant::SplitK(4)] {
+                let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), v).unwrap_err();
+                assert!(err.to_string().contains("buffer"), "{v:?}: {err}");
+            }
         }
     }
     if !gpu.caps.storage_texture {

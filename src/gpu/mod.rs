@@ -62,6 +62,8 @@ pub struct KernelOverrides {
     pub mm_no_tiled: bool,
     /// `MOTO_MM_NO_SG4`: f32 texture weights at two column groups per lane at most.
     pub mm_no_sg4: bool,
+    /// `MOTO_MM_NO_SPLITK`: GPUs run matmuls of 1–16 rows in the tiled kernel too.
+    pub mm_no_splitk: bool,
     /// `MOTO_ATTN_QPL=1|2|4`: queries per lane of the subgroup attention.
     pub attn_qpl: Option<u32>,
     /// `MOTO_ATTN_KT=1|2|4|8`: keys per tile of the subgroup attention.
@@ -92,6 +94,7 @@ impl KernelOverrides {
             mm_wg64: on("MOTO_MM_WG64"),
             mm_no_tiled: on("MOTO_MM_NO_TILED"),
             mm_no_sg4: on("MOTO_MM_NO_SG4"),
+            mm_no_splitk: on("MOTO_MM_NO_SPLITK"),
             attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
             attn_kt: std::env::var("MOTO_ATTN_KT").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4, 8].contains(n)),
             kernels_for: std::env::var("MOTO_KERNELS_FOR").ok().as_deref().and_then(parse_kernels_for),

@@ -13,6 +13,7 @@ const SUBGROUP_H8: &str = include_str!("../../shaders/matmul_sg_h8.wgsl");
 const SUBGROUP_H16: &str = include_str!("../../shaders/matmul_sg_h16.wgsl");
 const PORTABLE_TEX: &str = include_str!("../../shaders/matmul_tex.wgsl");
 const TILED: &str = include_str!("../../shaders/matmul_tiled.wgsl");
+const SPLITK: &str = include_str!("../../shaders/matmul_splitk.wgsl");
 const TEXEL: &str = include_str!("../../shaders/matmul_texel.wgsl");
 const PARAMS_BINDING: &str = "@group(0) @binding(8) var<uniform> p: Params;";
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite];
@@ -262,6 +263,9 @@ pub enum Variant {
     /// Workgroup-memory tiles of 16·TR rows × 64 columns (matmul_tiled), TR = 1, 2 or 4 rows
     /// per invocation: what GPUs run (buffer weights only).
     Tiled(u32),
+    /// TM = 1 to 16 rows per workgroup, K split over 32 slices of invocations
+    /// (matmul_splitk): what GPUs run at 1–16 rows (buffer weights only).
+    SplitK(u32),
 }
 
 /// Source of the portable kernel with `tm` rows per invocation, its row loop unrolled.
@@ -277,6 +281,13 @@ pub fn portable_source(tm: u32, f16: bool) -> String {
 /// Source of the tiled kernel with `tr` rows per invocation (tiles of 16·tr rows).
 pub fn tiled_source(tr: u32, f16: bool) -> String {
     let s = format!("{MATMUL_COMMON}\n{}", TILED.replace("const TR: u32 = 4u;", &format!("const TR: u32 = {tr}u;")));
+    format!("{COMMON}\n{}", if f16 { f16_variant(&s) } else { s })
+}
+
+/// Source of the split-K kernel with `tm` rows per workgroup.
+pub fn splitk_source(tm: u32, f16: bool) -> String {
+    let body = SPLITK.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;")).replace("const RR: u32 = 4u;", &format!("const RR: u32 = {}u;", tm.min(4)));
+    let s = format!("{MATMUL_COMMON}\n{body}");
     format!("{COMMON}\n{}", if f16 { f16_variant(&s) } else { s })
 }
 
@@ -562,7 +573,10 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     let variant = match a.variant {
         // GPUs: many invocations per matmul (see matmul_tiled.wgsl); weights there are buffers.
         Variant::Auto if g.gpu.kernel_device() != wgpu::DeviceType::Cpu && a.w.buffer().is_some() && tiled_fits(&g.gpu.limits) && !g.gpu.overrides.mm_no_tiled => {
-            Variant::Tiled(tiled_rows(a.m))
+            match a.m {
+                1..=16 if !g.gpu.overrides.mm_no_splitk => Variant::SplitK(a.m as u32),
+                _ => Variant::Tiled(tiled_rows(a.m)),
+            }
         }
         Variant::Auto => match sg {
             Some(_) if a.m > 8 => Variant::Subgroup,
@@ -579,6 +593,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         Variant::Subgroup4 if a.w.f16 || a.w.buffer().is_some() => return Err(Error::shape("four column groups per lane read f32 weights from a texture")),
         Variant::Tiled(tr) if ![1, 2, 4].contains(&tr) => return Err(Error::shape(format!("tiled matmul rows per invocation must be 1, 2 or 4, got {tr}"))),
         Variant::Tiled(_) if a.w.buffer().is_none() => return Err(Error::shape("the tiled matmul reads weights from a buffer, not a texture")),
+        Variant::SplitK(tm) if !(1..=16).contains(&tm) => return Err(Error::shape(format!("split-K matmul rows per workgroup must be 1 to 16, got {tm}"))),
+        Variant::SplitK(_) if a.w.buffer().is_none() => return Err(Error::shape("the split-K matmul reads weights from a buffer, not a texture")),
         _ => {}
     }
     let (ldr, r_off, sr) = match a.epi.residual {
@@ -660,6 +676,10 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         Variant::Tiled(tr) => {
             let kd = KernelDesc { name: "matmul_tiled", source: generated(format!("tiled/{tr}/{}", a.w.f16), || tiled_source(tr, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 16), groups(a.m, 16 * tr as usize), a.batch as u32])
+        }
+        Variant::SplitK(tm) => {
+            let kd = KernelDesc { name: "matmul_splitk", source: generated(format!("splitk/{tm}/{}", a.w.f16), || splitk_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
+            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 8), groups(a.m, tm as usize), a.batch as u32])
         }
         Variant::Portable(tm) => {
             let kd = KernelDesc { name: "matmul", source: generated(format!("portable/{tm}/{}", a.w.f16), || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
@@ -803,5 +823,8 @@ mod tests {
         assert!(src.contains("const TR: u32 = 2u;") && src.contains("array<vec2<u32>>"));
         assert!(tiled_fits(&wgpu::Limits::default()));
         assert!(!tiled_fits(&wgpu::Limits::downlevel_defaults()));
+        let src = splitk_source(5, true);
+        assert!(src.contains("const TM: u32 = 5u;") && src.contains("const RR: u32 = 4u;") && src.contains("array<vec2<u32>>"));
+        assert!(splitk_source(2, false).contains("const RR: u32 = 2u;"));
     }
 }

@@ -55,6 +55,8 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("matmul_tiled.wgsl", matmul::tiled_source(4, false)),
         ("matmul_tiled.wgsl (1 row per invocation, f16 weights)", matmul::tiled_source(1, true)),
         ("matmul_tiled.wgsl (2 rows per invocation)", matmul::tiled_source(2, false)),
+        ("matmul_splitk.wgsl", matmul::splitk_source(1, false)),
+        ("matmul_splitk.wgsl (16 rows, f16 weights)", matmul::splitk_source(16, true)),
         ("norm.wgsl", norm::SOURCE.to_string()),
         ("norm_sg.wgsl", norm::SOURCE_SG.to_string()),
         ("norm.wgsl vec4", norm::SOURCE_VEC4.to_string()),
