@@ -15,7 +15,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-
 /// 2× nearest-neighbour upscaling, so the small demo frames are visible.
 fn upscale(img: &RgbImage, f: usize) -> RgbImage {
     let (w, h) = (img.width * f, img.height * f);
