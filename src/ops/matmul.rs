@@ -154,6 +154,12 @@ impl PackedWeight {
     }
 }
 
+/// A buffer-weight kernel's full text: the shared helpers, then `src`, turned into its f16-weight
+/// variant with `f16`.
+fn buffer_weight_source(src: String, f16: bool) -> String {
+    format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
+}
+
 /// Turns f32 kernel text into the f16-weight variant.
 fn f16_variant(src: &str) -> String {
     src.replace("var<storage, read> b: array<vec4<f32>>; // B_DECL", "var<storage, read> b: array<vec2<u32>>; // B_DECL")
@@ -275,20 +281,20 @@ pub fn portable_source(tm: u32, f16: bool) -> String {
         .collect();
     let store: String = (0..tm).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]);\n    ")).collect();
     let s = format!("{MATMUL_COMMON}\n{}", PORTABLE.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;")).replace("//@FMA", &fma).replace("//@STORE", &store));
-    format!("{COMMON}\n{}", if f16 { f16_variant(&s) } else { s })
+    buffer_weight_source(s, f16)
 }
 
 /// Source of the tiled kernel with `tr` rows per invocation (tiles of 16·tr rows).
 pub fn tiled_source(tr: u32, f16: bool) -> String {
     let s = format!("{MATMUL_COMMON}\n{}", TILED.replace("const TR: u32 = 4u;", &format!("const TR: u32 = {tr}u;")));
-    format!("{COMMON}\n{}", if f16 { f16_variant(&s) } else { s })
+    buffer_weight_source(s, f16)
 }
 
 /// Source of the split-K kernel with `tm` rows per workgroup.
 pub fn splitk_source(tm: u32, f16: bool) -> String {
     let body = SPLITK.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;")).replace("const RR: u32 = 4u;", &format!("const RR: u32 = {}u;", tm.min(4)));
     let s = format!("{MATMUL_COMMON}\n{body}");
-    format!("{COMMON}\n{}", if f16 { f16_variant(&s) } else { s })
+    buffer_weight_source(s, f16)
 }
 
 /// Rows per invocation of the tiled kernel for M rows: the smallest tile (16·TR rows) that
@@ -339,7 +345,7 @@ pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
 /// rows loaded per lane (row tile TM = sg·rpl).
 pub fn subgroup_source(sg: u32, rpl: u32, wg: u32, f16: bool) -> String {
     let src = subgroup_groups_source(sg, rpl, wg, 1);
-    format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
+    buffer_weight_source(src, f16)
 }
 
 /// Column groups per lane (1, 2 or 4, at most `max`) of the f32 subgroup kernels for N/4 =
@@ -442,7 +448,7 @@ fn fill_generated(src: &str, sg: u32, rpl: u32, groups: usize) -> String {
 /// "matmul_sg2").
 pub fn subgroup2_source(sg: u32, rpl: u32, wg: u32, f16: bool) -> String {
     let src = subgroup_groups_source(sg, rpl, wg, 2);
-    format!("{COMMON}\n{}", if f16 { f16_variant(&src) } else { src })
+    buffer_weight_source(src, f16)
 }
 
 /// Source of a kernel that reads f16 weights as vec4<u32> words (8 halves per 16-byte load):
