@@ -305,6 +305,19 @@ fn info(cli: &Cli) -> moto::Result<()> {
         }
     );
     println!("  TIMESTAMP_QUERY  {}", if c.timestamp { "yes" } else { "no" });
+    let wanted = gpu.coop_offered.iter().any(moto::gpu::coop_16_f16_f32);
+    println!(
+        "  COOP_MATRIX      {}",
+        match (c.coop, gpu.coop_offered.is_empty(), wanted) {
+            (true, _, _) => "yes (16x16x16 f16 -> f32: matmul_coop, X rounded to f16)",
+            (false, true, _) => "no (the adapter offers no cooperative matrices)",
+            (false, false, false) => "no (none of 16x16x16 f16 -> f32)",
+            (false, false, true) => "offered, off (MOTO_MM_COOP=1 turns it on; needs SHADER_F16 and a fixed subgroup size of 16, 32 or 64)",
+        }
+    );
+    for p in &gpu.coop_offered {
+        println!("    {}x{}x{} {:?} x {:?} -> {:?}{}", p.m_size, p.n_size, p.k_size, p.ab_type, p.ab_type, p.cr_type, if p.saturating_accumulation { " (saturating)" } else { "" });
+    }
     Ok(())
 }
 

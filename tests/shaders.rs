@@ -37,3 +37,42 @@ fn every_shader_parses_and_validates() {
         }
     }
 }
+
+/// The cooperative-matrix matmul cannot run on lavapipe (no VK_KHR_cooperative_matrix), so its
+/// SPIR-V is checked here: naga specializes and writes it as wgpu's Vulkan backend does. With
+/// `--features spirv-val`, SPIRV-Tools' validator (built from source, several minutes) also
+/// checks it against Vulkan 1.3's rules; Debian 12's spirv-val predates the extension.
+#[test]
+fn coop_matmul_compiles_to_valid_spirv() {
+    for (sg, f16) in [(32, false), (32, true), (64, false), (16, true)] {
+        let src = moto::ops::matmul::coop_source(sg, f16);
+        let module = naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| panic!("{}", e.emit_to_string(&src)));
+        let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("sg {sg}: {e:?}"));
+        for (xvec, act) in [(1.0, 1.0), (0.0, 0.0)] {
+            // As wgpu does: specialize the overrides first (aligned X and Y with GELU, or not).
+            let consts: naga::back::PipelineConstants = [("XVEC", xvec), ("YVEC", xvec), ("ACT", act)].into_iter().map(|(k, v)| (k.to_string(), v)).collect();
+            let (module, info) = naga::back::pipeline_constants::process_overrides(&module, &info, Some((naga::ShaderStage::Compute, "main")), &consts).unwrap_or_else(|e| panic!("sg {sg}: {e}"));
+            // wgpu's Vulkan options on a Vulkan 1.3 device without robustBufferAccess2.
+            let restrict = naga::proc::BoundsCheckPolicy::Restrict;
+            let opts = naga::back::spv::Options {
+                lang_version: (1, 6),
+                bounds_check_policies: naga::proc::BoundsCheckPolicies { index: restrict, buffer: restrict, image_load: restrict, binding_array: naga::proc::BoundsCheckPolicy::Unchecked },
+                zero_initialize_workgroup_memory: naga::back::spv::ZeroInitializeWorkgroupMemoryMode::Polyfill,
+                force_loop_bounding: true,
+                ..Default::default()
+            };
+            let pipe = naga::back::spv::PipelineOptions { shader_stage: naga::ShaderStage::Compute, entry_point: "main".into() };
+            let words = naga::back::spv::write_vec(&module, &info, &opts, Some(&pipe)).unwrap_or_else(|e| panic!("sg {sg}: {e}"));
+            let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
+            assert!(bytes.windows(26).any(|w| w == b"SPV_KHR_cooperative_matrix"), "sg {sg}: the SPIR-V declares the cooperative-matrix extension");
+            #[cfg(feature = "spirv-val")]
+            {
+                use spirv_tools::val::Validator;
+                let v = spirv_tools::val::create(Some(spirv_tools::TargetEnv::Vulkan_1_3));
+                v.validate(&words, None).unwrap_or_else(|e| panic!("sg {sg} f16 {f16} XVEC {xvec}: spirv-val: {e}"));
+            }
+        }
+    }
+}

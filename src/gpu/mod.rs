@@ -42,6 +42,10 @@ pub struct Caps {
     /// Read-only Rgba32Uint storage textures (TEXTURE_ADAPTER_SPECIFIC_FORMAT_FEATURES and the
     /// format's STORAGE_READ_ONLY flag): how CPU adapters hold matmul weights.
     pub storage_texture: bool,
+    /// Cooperative matrices of 16×16×16, f16 × f16 → f32, at subgroup scope (tensor cores),
+    /// with f16 and a fixed subgroup size of 16, 32 or 64: only when asked for with
+    /// `MOTO_MM_COOP=1` (wgpu marks the feature experimental), see matmul_coop.wgsl.
+    pub coop: bool,
 }
 
 /// Kernel choices forced from the environment for comparisons, read once when the device opens
@@ -64,6 +68,9 @@ pub struct KernelOverrides {
     pub mm_no_sg4: bool,
     /// `MOTO_MM_NO_SPLITK`: GPUs run matmuls of 1–16 rows in the tiled kernel too.
     pub mm_no_splitk: bool,
+    /// `MOTO_MM_COOP`: open the device with cooperative matrices where the adapter has 16×16×16
+    /// f16 → f32 ones, and run matmuls of more than 16 rows on them (X rounded to f16).
+    pub mm_coop: bool,
     /// `MOTO_ATTN_QPL=1|2|4`: queries per lane of the subgroup attention.
     pub attn_qpl: Option<u32>,
     /// `MOTO_ATTN_KT=1|2|4|8`: keys per tile of the subgroup attention.
@@ -95,6 +102,7 @@ impl KernelOverrides {
             mm_no_tiled: on("MOTO_MM_NO_TILED"),
             mm_no_sg4: on("MOTO_MM_NO_SG4"),
             mm_no_splitk: on("MOTO_MM_NO_SPLITK"),
+            mm_coop: on("MOTO_MM_COOP"),
             attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
             attn_kt: std::env::var("MOTO_ATTN_KT").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4, 8].contains(n)),
             kernels_for: std::env::var("MOTO_KERNELS_FOR").ok().as_deref().and_then(parse_kernels_for),
@@ -109,6 +117,8 @@ pub struct Gpu {
     pub info: wgpu::AdapterInfo,
     pub limits: wgpu::Limits,
     pub caps: Caps,
+    /// Cooperative-matrix configurations the adapter reports (`moto info` lists them).
+    pub coop_offered: Vec<wgpu::CooperativeMatrixProperties>,
     pub overrides: KernelOverrides,
     pub(crate) pipelines: PipelineCache,
     pub(crate) pool: Arc<BufferPool>,
@@ -128,6 +138,12 @@ pub struct Gpu {
     /// While `Some`, every graph submission is profiled and its kernel times collected here
     /// (benchmarks use it for forwards that submit from inside a pipeline).
     pub(crate) profile: Mutex<Option<Vec<graph::KernelTime>>>,
+}
+
+/// The cooperative-matrix configuration matmul_coop.wgsl is written for.
+pub fn coop_16_f16_f32(p: &wgpu::CooperativeMatrixProperties) -> bool {
+    use wgpu::CooperativeScalarType as T;
+    (p.m_size, p.n_size, p.k_size) == (16, 16, 16) && p.ab_type == T::F16 && p.cr_type == T::F32
 }
 
 fn env_off(name: &str) -> bool {
@@ -164,15 +180,32 @@ impl Gpu {
         if storage_texture {
             features |= wgpu::Features::TEXTURE_ADAPTER_SPECIFIC_FORMAT_FEATURES;
         }
+        let overrides = opts.overrides.unwrap_or_else(KernelOverrides::from_env);
         // Ask for everything the adapter offers: MAE-L and GPT tensors need more than the
         // WebGPU defaults (256 MiB buffers, 128 MiB bindings, 256 invocations).
         let limits = adapter.limits();
+        let fixed_sg = (info.subgroup_min_size == info.subgroup_max_size).then_some(info.subgroup_min_size);
+        let coop_offered = if offered.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX) { adapter.cooperative_matrix_properties() } else { Vec::new() };
+        let coop = overrides.mm_coop
+            && f16
+            && sg_on
+            && offered.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX)
+            && coop_offered.iter().any(coop_16_f16_f32)
+            && fixed_sg.is_some_and(|sg| [16, 32, 64].contains(&sg) && 4 * sg <= limits.max_compute_invocations_per_workgroup.min(limits.max_compute_workgroup_size_x));
+        let experimental = if coop {
+            features |= wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
+            // SAFETY: wgpu's token for experimental features; only asked for with MOTO_MM_COOP=1,
+            // and only matmul_coop.wgsl uses the feature.
+            unsafe { wgpu::ExperimentalFeatures::enabled() }
+        } else {
+            wgpu::ExperimentalFeatures::disabled()
+        };
         let (device, queue) = adapter
             .request_device(&wgpu::DeviceDescriptor {
                 label: Some("moto"),
                 required_features: features,
                 required_limits: limits.clone(),
-                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                experimental_features: experimental,
                 memory_hints: wgpu::MemoryHints::Performance,
                 trace: wgpu::Trace::Off,
             })
@@ -208,8 +241,9 @@ impl Gpu {
             queue,
             info,
             limits,
-            caps: Caps { f16, subgroup, timestamp: ts, storage_texture },
-            overrides: opts.overrides.unwrap_or_else(KernelOverrides::from_env),
+            caps: Caps { f16, subgroup, timestamp: ts, storage_texture, coop },
+            coop_offered,
+            overrides,
             pipelines: PipelineCache::default(),
             pool: Arc::new(BufferPool::default()),
             dummy,

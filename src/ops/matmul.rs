@@ -14,6 +14,7 @@ const SUBGROUP_H16: &str = include_str!("../../shaders/matmul_sg_h16.wgsl");
 const PORTABLE_TEX: &str = include_str!("../../shaders/matmul_tex.wgsl");
 const TILED: &str = include_str!("../../shaders/matmul_tiled.wgsl");
 const SPLITK: &str = include_str!("../../shaders/matmul_splitk.wgsl");
+const COOP: &str = include_str!("../../shaders/matmul_coop.wgsl");
 const TEXEL: &str = include_str!("../../shaders/matmul_texel.wgsl");
 const PARAMS_BINDING: &str = "@group(0) @binding(8) var<uniform> p: Params;";
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite];
@@ -272,6 +273,13 @@ pub enum Variant {
     /// TM = 1 to 16 rows per workgroup, K split over 32 slices of invocations
     /// (matmul_splitk): what GPUs run at 1–16 rows (buffer weights only).
     SplitK(u32),
+    /// 64 × 64 tiles on 16×16×16 f16 cooperative matrices with f32 accumulation
+    /// (matmul_coop): adapters with `Caps::coop` (MOTO_MM_COOP=1) at more than 16 rows.
+    Coop,
+    /// matmul_coop with its cooperative-matrix operations emulated ([`coop_emulated_source`]):
+    /// checks the rest of that kernel on adapters without them (needs f16 and a fixed subgroup
+    /// size); slow, for tests.
+    CoopEmulated,
 }
 
 /// Source of the portable kernel with `tm` rows per invocation, its row loop unrolled.
@@ -295,6 +303,73 @@ pub fn splitk_source(tm: u32, f16: bool) -> String {
     let body = SPLITK.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;")).replace("const RR: u32 = 4u;", &format!("const RR: u32 = {}u;", tm.min(4)));
     let s = format!("{MATMUL_COMMON}\n{body}");
     buffer_weight_source(s, f16)
+}
+
+/// Source of the cooperative-matrix kernel for subgroup size `sg`: the `enable` directives must
+/// open the module, before the shared helpers.
+pub fn coop_source(sg: u32, f16: bool) -> String {
+    let body = COOP.replace("const SG: u32 = 32u;", &format!("const SG: u32 = {sg}u;"));
+    format!("enable f16;\nenable wgpu_cooperative_matrix;\n{}", buffer_weight_source(format!("{MATMUL_COMMON}\n{body}"), f16))
+}
+
+/// [`coop_source`] with its cooperative-matrix operations done by plain loads and FMAs, for
+/// adapters without them (the tests on lavapipe): every other line of the kernel (tile loads,
+/// f16 staging, fragment offsets, the staged epilogue) runs as written. A fragment becomes the
+/// 256 / `sg` elements a lane owns (element l + sg·j); a loaded A or B fragment becomes its
+/// offset in workgroup memory, read when it is multiplied, which the stage's barriers make
+/// the same values.
+pub fn coop_emulated_source(sg: u32, f16: bool) -> Result<String> {
+    let src = coop_source(sg, f16).replace("enable wgpu_cooperative_matrix;\n", "");
+    let fe = 256 / sg;
+    let emu = format!(
+        "struct Frag {{ v: array<f32, {fe}> }}
+// C (16 × 16) += A (16 × 16 at xs[a], row stride 32) · B (16 × 16 at bs[b], row stride 64).
+fn emu_mma(a: u32, b: u32, acc: Frag, lane: u32) -> Frag {{
+    var o = acc;
+    for (var j = 0u; j < {fe}u; j++) {{
+        let e = lane + SG * j;
+        var sum = o.v[j];
+        for (var k = 0u; k < 16u; k++) {{ sum += f32(xs[a + (e / 16u) * 32u + k]) * f32(bs[b + k * 64u + e % 16u]); }}
+        o.v[j] = sum;
+    }}
+    return o;
+}}
+fn emu_store(c: Frag, at: u32, lane: u32) {{
+    for (var j = 0u; j < {fe}u; j++) {{ let e = lane + SG * j; cs[at + (e / 16u) * 16u + e % 16u] = c.v[j]; }}
+}}
+"
+    );
+    let mut out = String::with_capacity(src.len() + emu.len());
+    for line in src.lines() {
+        let t = line.trim_start();
+        let ind = &line[..line.len() - t.len()];
+        let new = if let Some(v) = t.strip_prefix("var ").and_then(|r| r.strip_suffix(": coop_mat16x16<f32, C>;")) {
+            format!("{ind}var {v}: Frag;")
+        } else if let Some((lhs, rest)) = t.split_once(" = coopLoadT<coop_mat16x16<f16, ") {
+            // `let a0 = coopLoadT<coop_mat16x16<f16, A>>(&xs[OFF], 32u);` → `let a0 = OFF;`
+            let off = rest.split_once(">>(&").and_then(|(_, r)| r.split_once('[')).and_then(|(_, r)| r.rsplit_once("], ")).map(|(o, _)| o);
+            let Some(off) = off else { return Err(Error::Gpu(format!("coop emulation: unexpected load {t}"))) };
+            format!("{ind}{lhs} = {off};")
+        } else if let Some((lhs, args)) = t.split_once(" = coopMultiplyAdd(") {
+            format!("{ind}{lhs} = emu_mma({}, lane);", args.trim_end_matches(");"))
+        } else if let Some(args) = t.strip_prefix("coopStoreT(") {
+            let c = args.split(',').next().unwrap_or_default();
+            format!("{ind}emu_store({c}, 256u * s, lane);")
+        } else if t.starts_with("let st = &cs[") {
+            continue;
+        } else {
+            line.to_string()
+        };
+        out.push_str(&new);
+        out.push('\n');
+        if t.starts_with("var<workgroup> cs:") {
+            out.push_str(&emu);
+        }
+    }
+    if out.lines().any(|l| l.contains("coopLoad") || l.contains("coopStore") || l.contains("coopMultiplyAdd") || l.contains("coop_mat")) {
+        return Err(Error::Gpu("coop emulation: a cooperative-matrix operation was left in the kernel".into()));
+    }
+    Ok(out)
 }
 
 /// Rows per invocation of the tiled kernel for M rows: the smallest tile (16·TR rows) that
@@ -581,6 +656,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         Variant::Auto if g.gpu.kernel_device() != wgpu::DeviceType::Cpu && a.w.buffer().is_some() && tiled_fits(&g.gpu.limits) && !g.gpu.overrides.mm_no_tiled => {
             match a.m {
                 1..=16 if !g.gpu.overrides.mm_no_splitk => Variant::SplitK(a.m as u32),
+                // Tensor cores where asked for (an X row tile below 17 rows would be mostly padding).
+                17.. if g.gpu.caps.coop => Variant::Coop,
                 _ => Variant::Tiled(tiled_rows(a.m)),
             }
         }
@@ -601,6 +678,9 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         Variant::Tiled(_) if a.w.buffer().is_none() => return Err(Error::shape("the tiled matmul reads weights from a buffer, not a texture")),
         Variant::SplitK(tm) if !(1..=16).contains(&tm) => return Err(Error::shape(format!("split-K matmul rows per workgroup must be 1 to 16, got {tm}"))),
         Variant::SplitK(_) if a.w.buffer().is_none() => return Err(Error::shape("the split-K matmul reads weights from a buffer, not a texture")),
+        Variant::Coop if !g.gpu.caps.coop => return Err(Error::Gpu("the cooperative-matrix matmul needs 16x16x16 f16 cooperative matrices, asked for with MOTO_MM_COOP=1 (see `moto info`)".into())),
+        Variant::CoopEmulated if !g.gpu.caps.f16 || sg.is_none_or(|s| ![8, 16, 32, 64].contains(&s)) => return Err(Error::Gpu("the emulated cooperative-matrix matmul needs SHADER_F16 and a fixed subgroup size of 8 to 64".into())),
+        Variant::Coop | Variant::CoopEmulated if a.w.buffer().is_none() => return Err(Error::shape("the cooperative-matrix matmul reads weights from a buffer, not a texture")),
         _ => {}
     }
     let (ldr, r_off, sr) = match a.epi.residual {
@@ -686,6 +766,17 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         Variant::SplitK(tm) => {
             let kd = KernelDesc { name: "matmul_splitk", source: generated(format!("splitk/{tm}/{}", a.w.f16), || splitk_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 8), groups(a.m, tm as usize), a.batch as u32])
+        }
+        Variant::Coop => {
+            let Some(sg) = sg else { unreachable!("Caps::coop implies a fixed subgroup size") };
+            let kd = KernelDesc { name: "matmul_coop", source: generated(format!("coop/{sg}/{}", a.w.f16), || coop_source(sg, a.w.f16)), entry: "main", bindings: BINDINGS };
+            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 16), groups(a.m, 64), a.batch as u32])
+        }
+        Variant::CoopEmulated => {
+            let Some(sg) = sg else { unreachable!("checked above") };
+            let src = coop_emulated_source(sg, a.w.f16)?;
+            let kd = KernelDesc { name: "matmul_coop_emulated", source: generated(format!("coop-emu/{sg}/{}", a.w.f16), || src), entry: "main", bindings: BINDINGS };
+            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 16), groups(a.m, 64), a.batch as u32])
         }
         Variant::Portable(tm) => {
             let kd = KernelDesc { name: "matmul", source: generated(format!("portable/{tm}/{}", a.w.f16), || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };

@@ -56,6 +56,8 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("matmul_tiled.wgsl (1 row per invocation, f16 weights)", matmul::tiled_source(1, true)),
         ("matmul_tiled.wgsl (2 rows per invocation)", matmul::tiled_source(2, false)),
         ("matmul_splitk.wgsl", matmul::splitk_source(1, false)),
+        ("matmul_coop.wgsl (subgroups of 32)", matmul::coop_source(32, false)),
+        ("matmul_coop.wgsl (subgroups of 64, f16 weights)", matmul::coop_source(64, true)),
         ("matmul_splitk.wgsl (16 rows, f16 weights)", matmul::splitk_source(16, true)),
         ("norm.wgsl", norm::SOURCE.to_string()),
         ("norm_sg.wgsl", norm::SOURCE_SG.to_string()),

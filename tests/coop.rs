@@ -1,0 +1,184 @@
+//! The cooperative-matrix (tensor-core) matmul, matmul_coop.wgsl, on a device opened as
+//! `MOTO_MM_COOP=1` opens one. It needs 16×16×16 f16 → f32 cooperative matrices, which
+//! lavapipe does not have: there the same kernel runs with those operations emulated
+//! (`Variant::CoopEmulated`: tile loads, f16 staging, fragment offsets and the epilogue as
+//! written), tests/shaders.rs checks its SPIR-V, and `scripts/gpu-check` runs the rest on a GPU.
+
+mod common;
+use common::*;
+use moto::gpu::{DType, KernelOverrides};
+use moto::models::moto_gpt::MotoGpt;
+use moto::models::tokenizer::LatentMotionTokenizer;
+use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout, WeightStore};
+use moto::ops::reference;
+use moto::pipelines::generate;
+use moto::pipelines::policy::{Policy, PolicyOptions};
+use moto::{Error, Gpu, GpuOptions};
+use std::sync::{Arc, OnceLock};
+
+const CLIP: &str = "calvin_2786_2850";
+const INSTR: &str = "pick up the red block";
+
+/// The device with cooperative matrices and GPU kernel choices, or `None` where the adapter
+/// has no 16×16×16 f16 ones.
+fn coop_gpu() -> Option<Arc<Gpu>> {
+    static G: OnceLock<Option<Arc<Gpu>>> = OnceLock::new();
+    G.get_or_init(|| {
+        let ov = KernelOverrides { mm_coop: true, kernels_for: Some(wgpu::DeviceType::DiscreteGpu), ..Default::default() };
+        let g = Gpu::new(&GpuOptions { overrides: Some(ov), ..Default::default() }).expect("tests need a GPU adapter");
+        if !g.caps.coop {
+            eprintln!("{}: no 16x16x16 f16 cooperative matrices, the cooperative-matrix matmul is not run", g.adapter_name());
+            return None;
+        }
+        g.set_poison(true);
+        Some(g)
+    })
+    .clone()
+}
+
+fn round_f16(v: &[f32]) -> Vec<f32> {
+    v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect()
+}
+
+#[test]
+fn coop_matmul_is_refused_without_cooperative_matrices() {
+    let g = gpu();
+    if g.caps.coop {
+        return; // opened with MOTO_MM_COOP on an adapter that has them
+    }
+    let xt = g.upload_f32("x", &rand_vec(20 * 8, 1), &[20, 8]).unwrap();
+    let pw = PackedWeight::new_in(&g, "w", &rand_vec(8 * 16, 2), 8, 16, WeightLayout::InOut, None, false, false).unwrap();
+    let err = matmul::matmul_variant(&mut g.graph(), &xt, &pw, Epilogue::default(), Variant::Coop).unwrap_err();
+    assert!(matches!(err, Error::Gpu(_)) && err.to_string().contains("MOTO_MM_COOP"), "{err}");
+}
+
+/// With X and W rounded to f16 on the host, the f64 reference sees what the tensor cores see:
+/// what is left is f32 accumulation, so any misplaced fragment, stage or edge shows. Sizes off
+/// the 64 × 64 × 32 tiles, every epilogue, f32 and f16 weights, both layouts.
+fn check_against_reference(g: &Arc<Gpu>, v: Variant) {
+    let shapes = [(17, 16, 16), (197, 100, 150), (64, 64, 64), (130, 300, 77), (150, 40, 202), (33, 3, 5)];
+    let acts = [Act::None, Act::Gelu, Act::Relu, Act::Tanh, Act::GeluTanh];
+    for (i, &(m, k, n)) in shapes.iter().enumerate() {
+        for f16 in [false, true] {
+            let seed = 10 * i as u64 + f16 as u64;
+            let (x, w, b, r) = (rand_vec(m * k, seed), rand_vec(k * n, seed + 1), rand_vec(n, seed + 2), rand_vec(m * n, seed + 3));
+            let layout = if i % 2 == 0 { WeightLayout::OutIn } else { WeightLayout::InOut };
+            let act = acts[i % acts.len()];
+            let (with_bias, with_res) = (i % 2 == 1, i % 3 != 2);
+            let xt = g.upload_f32("x", &x, &[m, k]).unwrap();
+            let rt = g.upload_f32("r", &r, &[m, n]).unwrap();
+            let pw = PackedWeight::new_in(g, "w", &w, k, n, layout, with_bias.then_some(&b[..]), f16, false).unwrap();
+            let mut graph = g.graph();
+            let y = matmul::matmul_variant(&mut graph, &xt, &pw, Epilogue { act: Some(act), residual: with_res.then_some(&rt) }, v).unwrap();
+            let h = graph.read(&y);
+            let got = graph.submit().unwrap().f32(h);
+            let what = format!("{v:?} matmul {m}x{k}x{n} {layout:?} {act:?} bias={with_bias} res={with_res} f16 weights={f16}");
+            let want = reference::matmul(&round_f16(&x), &round_f16(&w), with_bias.then_some(&b[..]), with_res.then_some(&r[..]), m, k, n, layout, act);
+            assert_close(&what, &got, &want, 1e-4);
+            // Against the unrounded inputs: the precision the f16 rounding of X costs.
+            let exact = reference::matmul(&x, &w, with_bias.then_some(&b[..]), with_res.then_some(&r[..]), m, k, n, layout, act);
+            assert_close(&format!("{what} (unrounded)"), &got, &exact, 1e-2);
+        }
+    }
+}
+
+fn check_batched(g: &Arc<Gpu>, v: Variant) {
+    let (batch, m, k, n) = (3, 70, 24, 13);
+    let x = round_f16(&rand_vec(batch * m * k, 7));
+    let ws: Vec<Vec<f32>> = (0..batch).map(|i| round_f16(&rand_vec(k * n, 70 + i as u64))).collect();
+    let packed: Vec<f32> = ws.iter().flat_map(|w| matmul::pack_host(w, k, n, WeightLayout::OutIn).unwrap()).collect();
+    let (kp, np) = (24, 16);
+    let bt = g.upload_f32("b", &packed, &[batch * kp, np]).unwrap();
+    let pw = PackedWeight { store: WeightStore::Buffer(bt), bias: None, k, n, f16: false };
+    let xt = g.upload_f32("x", &x, &[batch * m, k]).unwrap();
+    let y = g.alloc(&[batch * m, n], DType::F32).unwrap();
+    let mut graph = g.graph();
+    matmul::record(&mut graph, &MatmulArgs { x: &xt, w: &pw, y: &y, m, batch, ldx: k, ldy: n, sx: m * k, sb: kp * np, sy: m * n, ldr: 0, sr: 0, epi: Epilogue::default(), variant: v }).unwrap();
+    let h = graph.read(&y);
+    let got = graph.submit().unwrap().f32(h);
+    let want: Vec<f32> = (0..batch).flat_map(|i| reference::matmul(&x[i * m * k..(i + 1) * m * k], &ws[i], None, None, m, k, n, WeightLayout::OutIn, Act::None)).collect();
+    assert_close(&format!("{v:?} batched matmul"), &got, &want, 1e-4);
+}
+
+/// The kernel with its cooperative-matrix operations emulated, on the test adapter.
+#[test]
+fn coop_kernel_with_emulated_fragments_matches_the_reference() {
+    let g = gpu();
+    if !g.caps.f16 || g.caps.subgroup.is_none() {
+        let err = matmul::matmul_variant(&mut g.graph(), &g.upload_f32("x", &[0.0; 8], &[1, 8]).unwrap(), &PackedWeight::new_in(&g, "w", &[0.0; 32], 8, 4, WeightLayout::InOut, None, false, false).unwrap(), Epilogue::default(), Variant::CoopEmulated).unwrap_err();
+        assert!(err.to_string().contains("subgroup"), "{err}");
+        return;
+    }
+    check_against_reference(&g, Variant::CoopEmulated);
+    check_batched(&g, Variant::CoopEmulated);
+}
+
+#[test]
+fn coop_matmul_matches_the_reference_on_f16_rounded_inputs() {
+    let Some(g) = coop_gpu() else { return };
+    check_against_reference(&g, Variant::Coop);
+    check_batched(&g, Variant::Coop);
+    // Auto picks it above 16 rows and keeps split-K below.
+    let xt = g.upload_f32("x", &rand_vec(40 * 8, 5), &[40, 8]).unwrap();
+    let x1 = g.upload_f32("x1", &rand_vec(8, 6), &[1, 8]).unwrap();
+    let pw = PackedWeight::new(&g, "w", &rand_vec(8 * 16, 7), 8, 16, WeightLayout::OutIn, None).unwrap();
+    let ((), times) = g
+        .profiled(|| {
+            let mut graph = g.graph();
+            for x in [&xt, &x1] {
+                let y = matmul::matmul(&mut graph, x, &pw, Epilogue::default())?;
+                graph.read(&y);
+            }
+            graph.submit().map(|_| ())
+        })
+        .unwrap();
+    if g.caps.timestamp {
+        assert_eq!(times.iter().map(|t| t.label).collect::<Vec<_>>(), ["matmul_coop", "matmul_splitk"]);
+    }
+}
+
+fn frames(pre: &moto::config::Preprocess, names: &[&str]) -> Vec<Vec<f32>> {
+    names.iter().map(|f| moto::image::RgbImage::load(&fixtures().join(format!("inputs/{CLIP}_{f}.png"))).unwrap().preprocess(pre).unwrap()).collect()
+}
+
+fn ids_of(file: &str, key: &str) -> Vec<u32> {
+    fixture_int(file, key).0.iter().map(|&v| v as u32).collect()
+}
+
+/// The models with X rounded to f16 in every matmul of more than 16 rows: within 1e-2 of the
+/// fixtures, as f16 weights must be, with the same ids.
+#[test]
+fn coop_models_match_the_fixtures() {
+    let Some(g) = coop_gpu() else { return };
+    let m = LatentMotionTokenizer::load(&g, &converted("latent_motion_tokenizer")).unwrap();
+    let fr = frames(&m.cfg.preprocess, &["f000", "f005", "f010", "f015", "f020"]);
+    let enc = m.encode(&fr, true).unwrap();
+    let d = enc.dump.unwrap();
+    let ex = "expected/tokenizer.safetensors";
+    assert_close("coop: MAE", &d.mae, &fixture_f32(ex, &format!("{CLIP}.mae_last_hidden_state")).0, 1e-2);
+    assert_close("coop: vq_down", &d.vq_down, &fixture_f32(ex, &format!("{CLIP}.pairs.vq_down")).0, 1e-2);
+    let got: Vec<i64> = enc.ids.iter().flatten().map(|&v| v as i64).collect();
+    assert_eq!(got, fixture_int(ex, &format!("{CLIP}.pairs.indices")).0, "coop: motion token ids");
+    let recons: Vec<f32> = m.decode(&fr[..4], &enc.ids).unwrap().concat();
+    assert_close("coop: decode", &recons, &fixture_f32(ex, &format!("{CLIP}.decode.recons")).0, 1e-2);
+
+    let gpt = MotoGpt::load(&g, &converted("moto_gpt_pretrained")).unwrap();
+    let fr = frames(&gpt.cfg.preprocess, &["f000"]);
+    let ex = "expected/moto_gpt_pretrained.safetensors";
+    let p = gpt.prepare(&fr[0], INSTR, false).unwrap();
+    let mut ids = vec![0u32; 16];
+    for s in 0..2 {
+        let st = generate::greedy_step(&gpt, &p, &ids, s, true).unwrap();
+        assert_eq!(st.ids, ids_of(ex, &format!("greedy.buffer_len{}.latent_motion_id_preds", s + 1)), "coop: greedy step {s}");
+        assert_close(&format!("coop: greedy logits step {s}"), &st.logits, &fixture_f32(ex, &format!("greedy.buffer_len{}.step_logits", s + 1)).0, 1e-2);
+        ids[s * 8..(s + 1) * 8].copy_from_slice(&st.ids);
+    }
+
+    let model = "moto_gpt_finetuned_calvin";
+    let ex = format!("expected/{model}.safetensors");
+    let m = MotoGpt::load(&g, &converted(model)).unwrap();
+    let fr = frames(&m.cfg.preprocess, &["f000"]);
+    let mut pol = Policy::new(m, PolicyOptions { chunk: Some(8), mlmp: 1, binary_gripper: true, ..Default::default() }).unwrap();
+    let st = pol.step(&fr[0], INSTR).unwrap();
+    assert_close("coop: MLMP 1 actions", &st.actions.concat(), &fixture_f32(&ex, "mlmp1.step_action").0, 1e-2);
+}
