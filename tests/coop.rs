@@ -11,13 +11,9 @@ use moto::models::moto_gpt::MotoGpt;
 use moto::models::tokenizer::LatentMotionTokenizer;
 use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout, WeightStore};
 use moto::ops::reference;
-use moto::pipelines::generate;
 use moto::pipelines::policy::{Policy, PolicyOptions};
 use moto::{Error, Gpu, GpuOptions};
 use std::sync::{Arc, OnceLock};
-
-const CLIP: &str = "calvin_2786_2850";
-const INSTR: &str = "pick up the red block";
 
 /// The device with cooperative matrices and GPU kernel choices, or `None` where the adapter
 /// has no 16×16×16 f16 ones.
@@ -137,47 +133,21 @@ fn coop_matmul_matches_the_reference_on_f16_rounded_inputs() {
     }
 }
 
-fn frames(pre: &moto::config::Preprocess, names: &[&str]) -> Vec<Vec<f32>> {
-    names.iter().map(|f| moto::image::RgbImage::load(&fixtures().join(format!("inputs/{CLIP}_{f}.png"))).unwrap().preprocess(pre).unwrap()).collect()
-}
-
-fn ids_of(file: &str, key: &str) -> Vec<u32> {
-    fixture_int(file, key).0.iter().map(|&v| v as u32).collect()
-}
-
 /// The models with X rounded to f16 in every matmul of more than 16 rows: within 1e-2 of the
 /// fixtures, as f16 weights must be, with the same ids.
 #[test]
 fn coop_models_match_the_fixtures() {
     let Some(g) = coop_gpu() else { return };
     let m = LatentMotionTokenizer::load(&g, &converted("latent_motion_tokenizer")).unwrap();
-    let fr = frames(&m.cfg.preprocess, &["f000", "f005", "f010", "f015", "f020"]);
-    let enc = m.encode(&fr, true).unwrap();
-    let d = enc.dump.unwrap();
-    let ex = "expected/tokenizer.safetensors";
-    assert_close("coop: MAE", &d.mae, &fixture_f32(ex, &format!("{CLIP}.mae_last_hidden_state")).0, 1e-2);
-    assert_close("coop: vq_down", &d.vq_down, &fixture_f32(ex, &format!("{CLIP}.pairs.vq_down")).0, 1e-2);
-    let got: Vec<i64> = enc.ids.iter().flatten().map(|&v| v as i64).collect();
-    assert_eq!(got, fixture_int(ex, &format!("{CLIP}.pairs.indices")).0, "coop: motion token ids");
-    let recons: Vec<f32> = m.decode(&fr[..4], &enc.ids).unwrap().concat();
-    assert_close("coop: decode", &recons, &fixture_f32(ex, &format!("{CLIP}.decode.recons")).0, 1e-2);
-
+    check_tokenizer_fixture(&m, 1e-2, "coop");
     let gpt = MotoGpt::load(&g, &converted("moto_gpt_pretrained")).unwrap();
-    let fr = frames(&gpt.cfg.preprocess, &["f000"]);
-    let ex = "expected/moto_gpt_pretrained.safetensors";
-    let p = gpt.prepare(&fr[0], INSTR, false).unwrap();
-    let mut ids = vec![0u32; 16];
-    for s in 0..2 {
-        let st = generate::greedy_step(&gpt, &p, &ids, s, true).unwrap();
-        assert_eq!(st.ids, ids_of(ex, &format!("greedy.buffer_len{}.latent_motion_id_preds", s + 1)), "coop: greedy step {s}");
-        assert_close(&format!("coop: greedy logits step {s}"), &st.logits, &fixture_f32(ex, &format!("greedy.buffer_len{}.step_logits", s + 1)).0, 1e-2);
-        ids[s * 8..(s + 1) * 8].copy_from_slice(&st.ids);
-    }
+    let p = gpt.prepare(&clip_frames(&gpt.cfg.preprocess, &["f000"])[0], INSTR, false).unwrap();
+    check_greedy_fixture(&gpt, &p, true, 1e-2, "coop");
 
     let model = "moto_gpt_finetuned_calvin";
     let ex = format!("expected/{model}.safetensors");
     let m = MotoGpt::load(&g, &converted(model)).unwrap();
-    let fr = frames(&m.cfg.preprocess, &["f000"]);
+    let fr = clip_frames(&m.cfg.preprocess, &["f000"]);
     let mut pol = Policy::new(m, PolicyOptions { chunk: Some(8), mlmp: 1, binary_gripper: true, ..Default::default() }).unwrap();
     let st = pol.step(&fr[0], INSTR).unwrap();
     assert_close("coop: MLMP 1 actions", &st.actions.concat(), &fixture_f32(&ex, "mlmp1.step_action").0, 1e-2);

@@ -11,9 +11,6 @@ use moto::pipelines::policy::{Policy, PolicyOptions};
 use moto::pipelines::score;
 use std::sync::{Arc, OnceLock};
 
-const CLIP: &str = "calvin_2786_2850";
-const INSTR: &str = "pick up the red block";
-
 fn gpt(model: &str) -> Arc<MotoGpt> {
     use std::collections::HashMap;
     use std::sync::Mutex;
@@ -24,10 +21,6 @@ fn gpt(model: &str) -> Arc<MotoGpt> {
 
 fn frame(m: &MotoGpt, f: &str) -> Vec<f32> {
     RgbImage::load(&fixtures().join(format!("inputs/{CLIP}_{f}.png"))).unwrap().preprocess(&m.cfg.preprocess).unwrap()
-}
-
-fn ids_of(file: &str, key: &str) -> Vec<u32> {
-    fixture_int(file, key).0.iter().map(|&v| v as u32).collect()
 }
 
 #[test]
@@ -84,13 +77,7 @@ fn greedy_and_beam_ids_match_and_kv_cache_equals_full_recompute() {
     let ex = "expected/moto_gpt_pretrained.safetensors";
     let p = m.prepare(&frame(&m, "f000"), INSTR, false).unwrap();
     for kv in [true, false] {
-        let mut ids = vec![0u32; 16];
-        for s in 0..2 {
-            let st = generate::greedy_step(&m, &p, &ids, s, kv).unwrap();
-            assert_eq!(st.ids, ids_of(ex, &format!("greedy.buffer_len{}.latent_motion_id_preds", s + 1)), "greedy step {s}, kv {kv}");
-            assert_close(&format!("greedy logits step {s} kv {kv}"), &st.logits, &fixture_f32(ex, &format!("greedy.buffer_len{}.step_logits", s + 1)).0, 1e-4);
-            ids[s * 8..(s + 1) * 8].copy_from_slice(&st.ids);
-        }
+        check_greedy_fixture(&m, &p, kv, 1e-4, &format!("kv {kv}"));
         // Both steps in one submission (the KV cache carried from step 1 into step 2).
         let both = generate::greedy_steps(&m, &p, &[0; 16], 0..2, kv).unwrap();
         for (s, st) in both.iter().enumerate() {

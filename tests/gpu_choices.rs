@@ -8,7 +8,6 @@
 mod common;
 use common::*;
 use moto::checkpoint::convert::StoreDType;
-use moto::image::RgbImage;
 use moto::models::moto_gpt::MotoGpt;
 use moto::ops::matmul::{self, Epilogue, PackedWeight, WeightLayout};
 use moto::models::tokenizer::LatentMotionTokenizer;
@@ -17,9 +16,6 @@ use moto::pipelines::policy::{Policy, PolicyOptions};
 use moto::gpu::KernelOverrides;
 use moto::{Gpu, GpuOptions};
 use std::sync::{Arc, OnceLock};
-
-const CLIP: &str = "calvin_2786_2850";
-const INSTR: &str = "pick up the red block";
 
 fn for_kind(kind: wgpu::DeviceType) -> KernelOverrides {
     KernelOverrides { kernels_for: Some(kind), ..Default::default() }
@@ -37,14 +33,6 @@ fn gpu_choices() -> Arc<Gpu> {
         g
     })
     .clone()
-}
-
-fn frames(pre: &moto::config::Preprocess, names: &[&str]) -> Vec<Vec<f32>> {
-    names.iter().map(|f| RgbImage::load(&fixtures().join(format!("inputs/{CLIP}_{f}.png"))).unwrap().preprocess(pre).unwrap()).collect()
-}
-
-fn ids_of(file: &str, key: &str) -> Vec<u32> {
-    fixture_int(file, key).0.iter().map(|&v| v as u32).collect()
 }
 
 /// The kernels run by matmuls of 197 rows (f32 and f16 weights) and of 1 row, on a device
@@ -93,17 +81,7 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
 fn tokenizer_matches_with_gpu_choices() {
     let g = gpu_choices();
     let m = LatentMotionTokenizer::load(&g, &converted("latent_motion_tokenizer")).unwrap();
-    let fr = frames(&m.cfg.preprocess, &["f000", "f005", "f010", "f015", "f020"]);
-    let enc = m.encode(&fr, true).unwrap();
-    let d = enc.dump.unwrap();
-    let ex = "expected/tokenizer.safetensors";
-    assert_close("GPU choices: MAE", &d.mae, &fixture_f32(ex, &format!("{CLIP}.mae_last_hidden_state")).0, 1e-4);
-    assert_close("GPU choices: M-Former queries", &d.queries, &fixture_f32(ex, &format!("{CLIP}.pairs.mformer_queries")).0, 1e-4);
-    assert_close("GPU choices: vq_down", &d.vq_down, &fixture_f32(ex, &format!("{CLIP}.pairs.vq_down")).0, 1e-4);
-    let got: Vec<i64> = enc.ids.iter().flatten().map(|&v| v as i64).collect();
-    assert_eq!(got, fixture_int(ex, &format!("{CLIP}.pairs.indices")).0, "GPU choices: motion token ids");
-    let recons: Vec<f32> = m.decode(&fr[..4], &enc.ids).unwrap().concat();
-    assert_close("GPU choices: decode", &recons, &fixture_f32(ex, &format!("{CLIP}.decode.recons")).0, 1e-4);
+    check_tokenizer_fixture(&m, 1e-4, "GPU choices");
 }
 
 /// Greedy and beam-3 decoding with the KV cache: one new query per sequence (the decoding
@@ -111,13 +89,7 @@ fn tokenizer_matches_with_gpu_choices() {
 fn check_decoding(m: &MotoGpt, fr: &[f32], tol: f64, what: &str) {
     let ex = "expected/moto_gpt_pretrained.safetensors";
     let p = m.prepare(fr, INSTR, false).unwrap();
-    let mut ids = vec![0u32; 16];
-    for s in 0..2 {
-        let st = generate::greedy_step(m, &p, &ids, s, true).unwrap();
-        assert_eq!(st.ids, ids_of(ex, &format!("greedy.buffer_len{}.latent_motion_id_preds", s + 1)), "{what}: greedy step {s}");
-        assert_close(&format!("{what}: greedy logits step {s}"), &st.logits, &fixture_f32(ex, &format!("greedy.buffer_len{}.step_logits", s + 1)).0, tol);
-        ids[s * 8..(s + 1) * 8].copy_from_slice(&st.ids);
-    }
+    check_greedy_fixture(m, &p, true, tol, what);
     let mut ids = vec![0u32; 16];
     for s in 0..2 {
         let st = generate::decode_step(m, &p, &ids, s, &Decoding::Beam(3), true).unwrap();
@@ -130,7 +102,7 @@ fn check_decoding(m: &MotoGpt, fr: &[f32], tol: f64, what: &str) {
 fn gpt_decoding_matches_with_gpu_choices() {
     let g = gpu_choices();
     let m = MotoGpt::load(&g, &converted("moto_gpt_pretrained")).unwrap();
-    let fr = frames(&m.cfg.preprocess, &["f000"]);
+    let fr = clip_frames(&m.cfg.preprocess, &["f000"]);
     check_decoding(&m, &fr[0], 1e-4, "GPU choices");
 }
 
@@ -138,7 +110,7 @@ fn gpt_decoding_matches_with_gpu_choices() {
 fn f16_gpt_decoding_matches_with_gpu_choices() {
     let g = gpu_choices();
     let m = MotoGpt::load(&g, &converted_as("moto_gpt_pretrained", StoreDType::F16)).unwrap();
-    let fr = frames(&m.cfg.preprocess, &["f000"]);
+    let fr = clip_frames(&m.cfg.preprocess, &["f000"]);
     check_decoding(&m, &fr[0], 1e-2, "GPU choices, f16 weights");
 }
 
@@ -149,7 +121,7 @@ fn policy_matches_with_gpu_choices() {
     let ex = format!("expected/{model}.safetensors");
     for (mlmp, key) in [(1u8, "mlmp1"), (0, "mlmp0")] {
         let m = MotoGpt::load(&g, &converted(model)).unwrap();
-        let fr = frames(&m.cfg.preprocess, &["f000"]);
+        let fr = clip_frames(&m.cfg.preprocess, &["f000"]);
         let mut pol = Policy::new(m, PolicyOptions { chunk: Some(8), mlmp, binary_gripper: true, ..Default::default() }).unwrap();
         let st = pol.step(&fr[0], INSTR).unwrap();
         assert_close(&format!("GPU choices: {key} actions"), &st.actions.concat(), &fixture_f32(&ex, &format!("{key}.step_action")).0, 1e-4);

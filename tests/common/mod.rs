@@ -108,3 +108,46 @@ pub fn converted_as(model: &str, dtype: moto::checkpoint::convert::StoreDType) -
         })
         .clone()
 }
+
+/// The fixture clip and instruction the expected outputs were made from.
+pub const CLIP: &str = "calvin_2786_2850";
+pub const INSTR: &str = "pick up the red block";
+
+/// Frames `names` (e.g. "f000") of the fixture clip, preprocessed for a model.
+pub fn clip_frames(pre: &moto::config::Preprocess, names: &[&str]) -> Vec<Vec<f32>> {
+    names.iter().map(|f| moto::image::RgbImage::load(&fixtures().join(format!("inputs/{CLIP}_{f}.png"))).unwrap().preprocess(pre).unwrap()).collect()
+}
+
+/// An integer fixture tensor as token ids.
+pub fn ids_of(file: &str, key: &str) -> Vec<u32> {
+    fixture_int(file, key).0.iter().map(|&v| v as u32).collect()
+}
+
+/// The pretrained GPT fixture's two greedy steps from `p` (ids exact, logits within `tol`);
+/// `kv` decodes with the KV cache.
+pub fn check_greedy_fixture(m: &moto::models::moto_gpt::MotoGpt, p: &moto::models::moto_gpt::Prepared, kv: bool, tol: f64, what: &str) {
+    let ex = "expected/moto_gpt_pretrained.safetensors";
+    let mut ids = vec![0u32; 16];
+    for s in 0..2 {
+        let st = moto::pipelines::generate::greedy_step(m, p, &ids, s, kv).unwrap();
+        assert_eq!(st.ids, ids_of(ex, &format!("greedy.buffer_len{}.latent_motion_id_preds", s + 1)), "{what}: greedy step {s}");
+        assert_close(&format!("{what}: greedy logits step {s}"), &st.logits, &fixture_f32(ex, &format!("greedy.buffer_len{}.step_logits", s + 1)).0, tol);
+        ids[s * 8..(s + 1) * 8].copy_from_slice(&st.ids);
+    }
+}
+
+/// The tokenizer fixture on frames f000..f020 of the clip: MAE features, M-Former queries,
+/// vq_down and the decoder's reconstructions within `tol`, motion token ids exact.
+pub fn check_tokenizer_fixture(m: &moto::models::tokenizer::LatentMotionTokenizer, tol: f64, what: &str) {
+    let fr = clip_frames(&m.cfg.preprocess, &["f000", "f005", "f010", "f015", "f020"]);
+    let enc = m.encode(&fr, true).unwrap();
+    let d = enc.dump.unwrap();
+    let ex = "expected/tokenizer.safetensors";
+    assert_close(&format!("{what}: MAE"), &d.mae, &fixture_f32(ex, &format!("{CLIP}.mae_last_hidden_state")).0, tol);
+    assert_close(&format!("{what}: M-Former queries"), &d.queries, &fixture_f32(ex, &format!("{CLIP}.pairs.mformer_queries")).0, tol);
+    assert_close(&format!("{what}: vq_down"), &d.vq_down, &fixture_f32(ex, &format!("{CLIP}.pairs.vq_down")).0, tol);
+    let got: Vec<i64> = enc.ids.iter().flatten().map(|&v| v as i64).collect();
+    assert_eq!(got, fixture_int(ex, &format!("{CLIP}.pairs.indices")).0, "{what}: motion token ids");
+    let recons: Vec<f32> = m.decode(&fr[..4], &enc.ids).unwrap().concat();
+    assert_close(&format!("{what}: decode"), &recons, &fixture_f32(ex, &format!("{CLIP}.decode.recons")).0, tol);
+}
