@@ -6,10 +6,10 @@
 
 mod common;
 use common::*;
-use moto::gpu::{DType, KernelOverrides};
+use moto::gpu::KernelOverrides;
 use moto::models::moto_gpt::MotoGpt;
 use moto::models::tokenizer::LatentMotionTokenizer;
-use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout, WeightStore};
+use moto::ops::matmul::{self, Act, Epilogue, PackedWeight, Variant, WeightLayout};
 use moto::ops::reference;
 use moto::pipelines::policy::{Policy, PolicyOptions};
 use moto::{Error, Gpu, GpuOptions};
@@ -82,17 +82,7 @@ fn check_batched(g: &Arc<Gpu>, v: Variant) {
     let (batch, m, k, n) = (3, 70, 24, 13);
     let x = round_f16(&rand_vec(batch * m * k, 7));
     let ws: Vec<Vec<f32>> = (0..batch).map(|i| round_f16(&rand_vec(k * n, 70 + i as u64))).collect();
-    let packed: Vec<f32> = ws.iter().flat_map(|w| matmul::pack_host(w, k, n, WeightLayout::OutIn).unwrap()).collect();
-    let (kp, np) = (24, 16);
-    let bt = g.upload_f32("b", &packed, &[batch * kp, np]).unwrap();
-    let pw = PackedWeight { store: WeightStore::Buffer(bt), bias: None, k, n, f16: false };
-    let xt = g.upload_f32("x", &x, &[batch * m, k]).unwrap();
-    let y = g.alloc(&[batch * m, n], DType::F32).unwrap();
-    let mut graph = g.graph();
-    matmul::record(&mut graph, &MatmulArgs { x: &xt, w: &pw, y: &y, m, batch, ldx: k, ldy: n, sx: m * k, sb: kp * np, sy: m * n, ldr: 0, sr: 0, epi: Epilogue::default(), variant: v }).unwrap();
-    let h = graph.read(&y);
-    let got = graph.submit().unwrap().f32(h);
-    let want: Vec<f32> = (0..batch).flat_map(|i| reference::matmul(&x[i * m * k..(i + 1) * m * k], &ws[i], None, None, m, k, n, WeightLayout::OutIn, Act::None)).collect();
+    let (got, want) = batched_matmul(g, v, &x, &ws, m, k, n);
     assert_close(&format!("{v:?} batched matmul"), &got, &want, 1e-4);
 }
 

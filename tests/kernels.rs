@@ -5,7 +5,7 @@ mod common;
 use common::*;
 use moto::gpu::DType;
 use moto::ops::attention::{self, AttnKernel, Attention, Mask, RelBias};
-use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout, WeightStore};
+use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout};
 use moto::ops::{beam, elementwise, embed, norm, patch, reference, softmax, vq};
 use moto::Error;
 
@@ -80,19 +80,8 @@ fn matmul_batched_with_strides() {
     let (batch, m, k, n) = (3, 19, 24, 13);
     let x = rand_vec(batch * m * k, 7);
     let ws: Vec<Vec<f32>> = (0..batch).map(|i| rand_vec(k * n, 70 + i as u64)).collect();
-    // Stack the packed weights of each batch element: (batch, Kp, Np).
-    let packed: Vec<f32> = ws.iter().flat_map(|w| matmul::pack_host(w, k, n, WeightLayout::OutIn).unwrap()).collect();
-    let (kp, np) = (24, 16);
-    let bt = gpu.upload_f32("b", &packed, &[batch * kp, np]).unwrap();
-    let pw = PackedWeight { store: WeightStore::Buffer(bt), bias: None, k, n, f16: false };
-    let xt = gpu.upload_f32("x", &x, &[batch * m, k]).unwrap();
     for v in variants().into_iter().filter(|&v| v != Variant::Subgroup4) {
-        let y = gpu.alloc(&[batch * m, n], DType::F32).unwrap();
-        let mut g = gpu.graph();
-        matmul::record(&mut g, &MatmulArgs { x: &xt, w: &pw, y: &y, m, batch, ldx: k, ldy: n, sx: m * k, sb: kp * np, sy: m * n, ldr: 0, sr: 0, epi: Epilogue::default(), variant: v }).unwrap();
-        let h = g.read(&y);
-        let got = g.submit().unwrap().f32(h);
-        let want: Vec<f32> = (0..batch).flat_map(|i| reference::matmul(&x[i * m * k..(i + 1) * m * k], &ws[i], None, None, m, k, n, WeightLayout::OutIn, Act::None)).collect();
+        let (got, want) = batched_matmul(&gpu, v, &x, &ws, m, k, n);
         assert_close(&format!("batched matmul {v:?}"), &got, &want, 1e-5);
     }
 }

@@ -151,3 +151,22 @@ pub fn check_tokenizer_fixture(m: &moto::models::tokenizer::LatentMotionTokenize
     let recons: Vec<f32> = m.decode(&fr[..4], &enc.ids).unwrap().concat();
     assert_close(&format!("{what}: decode"), &recons, &fixture_f32(ex, &format!("{CLIP}.decode.recons")).0, tol);
 }
+
+/// One matmul over `ws.len()` problems in one dispatch (stacked packed weights, strided X and
+/// Y) with `variant`: returns (got, the f64 reference).
+pub fn batched_matmul(g: &Arc<Gpu>, variant: moto::ops::matmul::Variant, x: &[f32], ws: &[Vec<f32>], m: usize, k: usize, n: usize) -> (Vec<f32>, Vec<f32>) {
+    use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, WeightLayout, WeightStore};
+    let batch = ws.len();
+    let packed: Vec<f32> = ws.iter().flat_map(|w| matmul::pack_host(w, k, n, WeightLayout::OutIn).unwrap()).collect();
+    let (kp, np) = (k.div_ceil(4) * 4, n.div_ceil(4) * 4);
+    let bt = g.upload_f32("b", &packed, &[batch * kp, np]).unwrap();
+    let pw = PackedWeight { store: WeightStore::Buffer(bt), bias: None, k, n, f16: false };
+    let xt = g.upload_f32("x", x, &[batch * m, k]).unwrap();
+    let y = g.alloc(&[batch * m, n], moto::gpu::DType::F32).unwrap();
+    let mut graph = g.graph();
+    matmul::record(&mut graph, &MatmulArgs { x: &xt, w: &pw, y: &y, m, batch, ldx: k, ldy: n, sx: m * k, sb: kp * np, sy: m * n, ldr: 0, sr: 0, epi: Epilogue::default(), variant }).unwrap();
+    let h = graph.read(&y);
+    let got = graph.submit().unwrap().f32(h);
+    let want = (0..batch).flat_map(|i| moto::ops::reference::matmul(&x[i * m * k..(i + 1) * m * k], &ws[i], None, None, m, k, n, WeightLayout::OutIn, Act::None)).collect();
+    (got, want)
+}
