@@ -264,12 +264,15 @@ impl Gpu {
     }
 
     /// One line naming the adapter, for logs and benchmark tables (and the kind of adapter
-    /// kernels are chosen for, where `kernels_for` differs from it).
+    /// kernels are chosen for, where `kernels_for` differs from it, and the tensor-core matmul
+    /// where it is on).
     pub fn adapter_name(&self) -> String {
         let i = &self.info;
+        // Benchmark rows name what changes their numbers beyond the adapter itself.
+        let coop = if self.caps.coop { ", cooperative-matrix matmul" } else { "" };
         match self.kernel_device() {
-            d if d != i.device_type => format!("{} ({:?}, {:?}, kernels for {d:?})", i.name, i.backend, i.device_type),
-            _ => format!("{} ({:?}, {:?})", i.name, i.backend, i.device_type),
+            d if d != i.device_type => format!("{} ({:?}, {:?}, kernels for {d:?}{coop})", i.name, i.backend, i.device_type),
+            _ => format!("{} ({:?}, {:?}{coop})", i.name, i.backend, i.device_type),
         }
     }
 
