@@ -317,8 +317,9 @@ pub fn coop_source(sg: u32, f16: bool) -> String {
 /// f16 staging, fragment offsets, the staged epilogue) runs as written. A fragment becomes the
 /// 256 / `sg` elements a lane owns (element l + sg·j); a loaded A or B fragment becomes its
 /// offset in workgroup memory, read when it is multiplied, which the stage's barriers make
-/// the same values.
-pub fn coop_emulated_source(sg: u32, f16: bool) -> Result<String> {
+/// the same values. The rewrite follows matmul_coop.wgsl's lines (a unit test checks that no
+/// cooperative-matrix operation is left).
+pub fn coop_emulated_source(sg: u32, f16: bool) -> String {
     let src = coop_source(sg, f16).replace("enable wgpu_cooperative_matrix;\n", "");
     let fe = 256 / sg;
     let emu = format!(
@@ -347,8 +348,7 @@ fn emu_store(c: Frag, at: u32, lane: u32) {{
             format!("{ind}var {v}: Frag;")
         } else if let Some((lhs, rest)) = t.split_once(" = coopLoadT<coop_mat16x16<f16, ") {
             // `let a0 = coopLoadT<coop_mat16x16<f16, A>>(&xs[OFF], 32u);` → `let a0 = OFF;`
-            let off = rest.split_once(">>(&").and_then(|(_, r)| r.split_once('[')).and_then(|(_, r)| r.rsplit_once("], ")).map(|(o, _)| o);
-            let Some(off) = off else { return Err(Error::Gpu(format!("coop emulation: unexpected load {t}"))) };
+            let off = rest.split_once(">>(&").and_then(|(_, r)| r.split_once('[')).and_then(|(_, r)| r.rsplit_once("], ")).map_or(rest, |(o, _)| o);
             format!("{ind}{lhs} = {off};")
         } else if let Some((lhs, args)) = t.split_once(" = coopMultiplyAdd(") {
             format!("{ind}{lhs} = emu_mma({}, lane);", args.trim_end_matches(");"))
@@ -366,10 +366,7 @@ fn emu_store(c: Frag, at: u32, lane: u32) {{
             out.push_str(&emu);
         }
     }
-    if out.lines().any(|l| l.contains("coopLoad") || l.contains("coopStore") || l.contains("coopMultiplyAdd") || l.contains("coop_mat")) {
-        return Err(Error::Gpu("coop emulation: a cooperative-matrix operation was left in the kernel".into()));
-    }
-    Ok(out)
+    out
 }
 
 /// Rows per invocation of the tiled kernel for M rows: the smallest tile (16·TR rows) that
@@ -767,15 +764,15 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             let kd = KernelDesc { name: "matmul_splitk", source: generated(format!("splitk/{tm}/{}", a.w.f16), || splitk_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 8), groups(a.m, tm as usize), a.batch as u32])
         }
-        Variant::Coop => {
-            let Some(sg) = sg else { unreachable!("Caps::coop implies a fixed subgroup size") };
-            let kd = KernelDesc { name: "matmul_coop", source: generated(format!("coop/{sg}/{}", a.w.f16), || coop_source(sg, a.w.f16)), entry: "main", bindings: BINDINGS };
-            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 16), groups(a.m, 64), a.batch as u32])
-        }
-        Variant::CoopEmulated => {
-            let Some(sg) = sg else { unreachable!("checked above") };
-            let src = coop_emulated_source(sg, a.w.f16)?;
-            let kd = KernelDesc { name: "matmul_coop_emulated", source: generated(format!("coop-emu/{sg}/{}", a.w.f16), || src), entry: "main", bindings: BINDINGS };
+        Variant::Coop | Variant::CoopEmulated => {
+            let Some(sg) = sg else { unreachable!("checked above: both need a fixed subgroup size") };
+            let f16 = a.w.f16;
+            let (name, source) = if variant == Variant::Coop {
+                ("matmul_coop", generated(format!("coop/{sg}/{f16}"), || coop_source(sg, f16)))
+            } else {
+                ("matmul_coop_emulated", generated(format!("coop-emu/{sg}/{f16}"), || coop_emulated_source(sg, f16)))
+            };
+            let kd = KernelDesc { name, source, entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 16), groups(a.m, 64), a.batch as u32])
         }
         Variant::Portable(tm) => {
@@ -898,6 +895,17 @@ mod tests {
         assert_eq!(rows_per_lane(9, 8, cpu), 2);
         assert_eq!(rows_per_lane(197, 32, max_tile_rows(wgpu::DeviceType::DiscreteGpu)), 1);
         assert_eq!(rows_per_lane(197, 64, cpu), 1);
+    }
+
+    #[test]
+    fn coop_emulation_leaves_no_cooperative_matrix_operation() {
+        for sg in [8, 32] {
+            let src = coop_emulated_source(sg, sg == 8);
+            assert!(src.contains("fn emu_mma") && src.matches("emu_mma(").count() == 5 && src.matches("emu_store(").count() == 5, "sg {sg}");
+            for op in ["coopLoad", "coopStore", "coopMultiplyAdd", "coop_mat", "wgpu_cooperative_matrix;", "&cs["] {
+                assert!(!src.lines().filter(|l| !l.trim_start().starts_with("//")).any(|l| l.contains(op)), "sg {sg}: {op} left");
+            }
+        }
     }
 
     #[test]
