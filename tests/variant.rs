@@ -1,0 +1,94 @@
+//! Models at other sizes than the official fixtures (tests/fixtures/variant, made by
+//! scripts/variant-fixtures.py): 48 px frames in 8 px patches, head dims 11, 12, 8 and 10, widths
+//! that are not multiples of 4, 5 motion queries, 100 codes of 20, 3 steps, chunk 4, 5-dim
+//! actions, a T5 whose heads × d_kv (30) differs from d_model (52). Every size is read from the
+//! configs; these tests fail where one is taken from elsewhere.
+
+mod common;
+use common::*;
+use moto::checkpoint::convert::{convert, ConvertOptions, StoreDType};
+use moto::models::moto_gpt::MotoGpt;
+use moto::models::tokenizer::LatentMotionTokenizer;
+use moto::pipelines::generate;
+use moto::pipelines::policy::{Policy, PolicyOptions};
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+const EX: &str = "variant/expected/variant.safetensors";
+
+/// Converts a variant model once per test binary.
+fn variant(model: &str) -> PathBuf {
+    static ROOT: OnceLock<tempfile::TempDir> = OnceLock::new();
+    let root = ROOT.get_or_init(|| tempfile::tempdir().unwrap()).path().join(model);
+    if !root.exists() {
+        let o = fixtures().join("variant/official");
+        convert(&ConvertOptions { official: o.join(model), mae: o.join("vit-mae"), t5: Some(o.join("t5")), out: root.clone(), dtype: StoreDType::F32, force: false }).unwrap();
+    }
+    root
+}
+
+#[test]
+fn tokenizer_at_other_sizes_matches_the_reference() {
+    let m = LatentMotionTokenizer::load(&gpu(), &variant("latent_motion_tokenizer")).unwrap();
+    assert_eq!((m.cfg.preprocess.size, m.cfg.m_former.query_num, m.cfg.codebook_size), (48, 5, 100));
+    let fr = clip_frames(&m.cfg.preprocess, &["f000", "f005", "f010", "f015", "f020"]);
+    let enc = m.encode(&fr, true).unwrap();
+    let d = enc.dump.unwrap();
+    assert_close("MAE", &d.mae, &fixture_f32(EX, "tokenizer.mae").0, 1e-4);
+    assert_close("M-Former queries", &d.queries, &fixture_f32(EX, "tokenizer.queries").0, 1e-4);
+    assert_close("vq_down", &d.vq_down, &fixture_f32(EX, "tokenizer.vq_down").0, 1e-4);
+    let ids: Vec<i64> = enc.ids.iter().flatten().map(|&v| v as i64).collect();
+    assert_eq!(ids, fixture_int(EX, "tokenizer.ids").0, "motion token ids");
+    let recons: Vec<f32> = m.decode(&fr[..4], &enc.ids).unwrap().concat();
+    assert_close("decode", &recons, &fixture_f32(EX, "tokenizer.recons").0, 1e-4);
+}
+
+#[test]
+fn moto_gpt_at_other_sizes_matches_the_reference() {
+    let m = MotoGpt::load(&gpu(), &variant("moto_gpt_finetuned")).unwrap();
+    assert_eq!((m.cfg.sequence_length, m.cfg.chunk_size, m.cfg.per_latent_motion_len, m.cfg.act_dim), (3, 4, 5, 5));
+    let fr = clip_frames(&m.cfg.preprocess, &["f000"]).remove(0);
+    let b = m.text.encode_batch(&[INSTR]).unwrap();
+    assert_eq!(b.ids, ids_of(EX, "gpt.language"));
+    let mut g = m.gpu.graph();
+    let y = m.model_lang.forward(&mut g, &b.ids, &b.mask, 1, b.len).unwrap();
+    let h = g.read(&y);
+    assert_close("T5", &g.submit().unwrap().f32(h), &fixture_f32(EX, "gpt.t5").0, 1e-4);
+
+    let ids = ids_of(EX, "gpt.ids");
+    for (keep, key) in [(false, "mlmp1"), (true, "mlmp0")] {
+        let p = m.prepare(&fr, INSTR, keep).unwrap();
+        let out = generate::full_forward(&m, &p, &ids, true).unwrap();
+        assert_eq!(out.mask, ids_of(EX, &format!("gpt.{key}.mask")), "{key} mask");
+        assert_close(&format!("{key} stacked inputs"), &out.stacked, &fixture_f32(EX, &format!("gpt.{key}.stacked")).0, 1e-4);
+        assert_close(&format!("{key} hidden"), &out.hidden, &fixture_f32(EX, &format!("gpt.{key}.hidden")).0, 1e-4);
+        assert_close(&format!("{key} latent logits"), &out.latent_logits, &fixture_f32(EX, &format!("gpt.{key}.logits")).0, 1e-4);
+        assert_close(&format!("{key} arm"), &out.arm, &fixture_f32(EX, &format!("gpt.{key}.arm")).0, 1e-4);
+        assert_close(&format!("{key} gripper"), &out.gripper, &fixture_f32(EX, &format!("gpt.{key}.gripper")).0, 1e-4);
+    }
+
+    // Greedy decoding of all three steps, with and without the KV cache.
+    let p = m.prepare(&fr, INSTR, true).unwrap();
+    let want = ids_of(EX, "gpt.greedy.ids");
+    for kv in [true, false] {
+        let steps = generate::greedy_steps(&m, &p, &[0; 15], 0..3, kv).unwrap();
+        for (s, st) in steps.iter().enumerate() {
+            assert_eq!(st.ids, want[s * 5..(s + 1) * 5], "greedy step {s}, kv {kv}");
+            assert_close(&format!("greedy logits step {s}, kv {kv}"), &st.logits, &fixture_f32(EX, &format!("gpt.greedy.step{s}.logits")).0, 1e-4);
+        }
+    }
+
+    // Policy steps: MLMP 1 (the actions-only pass) and MLMP 0 (greedy decoding of all three
+    // steps, then the actions with those ids), with and without the KV cache.
+    for (mlmp, kv, arm, gripper) in [(1u8, true, "gpt.mlmp1.arm", "gpt.mlmp1.gripper"), (0, true, "gpt.greedy.arm", "gpt.greedy.gripper"), (0, false, "gpt.greedy.arm", "gpt.greedy.gripper")] {
+        let mut pol = Policy::new(MotoGpt::load(&gpu(), &variant("moto_gpt_finetuned")).unwrap(), PolicyOptions { mlmp, kv_cache: kv, ..Default::default() }).unwrap();
+        let st = pol.step(&fr, INSTR).unwrap();
+        if mlmp == 0 {
+            assert_eq!(st.latent_ids.concat(), want, "policy MLMP 0 ids, kv {kv}");
+        }
+        assert_close(&format!("policy MLMP {mlmp} arm, kv {kv}"), &st.arm, &fixture_f32(EX, arm).0, 1e-4);
+        assert_close(&format!("policy MLMP {mlmp} gripper, kv {kv}"), &st.gripper, &fixture_f32(EX, gripper).0, 1e-4);
+        assert_eq!(st.actions.len(), 12, "a chunk of sequence_length x chunk_size actions");
+        assert!(st.actions.iter().all(|a| a.len() == 5), "act_dim 5");
+    }
+}
