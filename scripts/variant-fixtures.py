@@ -31,6 +31,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIX = os.path.join(ROOT, "tests/fixtures")
 OUT = os.path.join(FIX, "variant")
 CLIP = "calvin_2786_2850"
+SAMPLE = os.path.join(ROOT, "weights/samples/fractal20220817_eps_00084175")
+VARIANT_FRAMES = ["000", "003", "006", "009", "012"]
+VARIANT_INSTRUCTION = json.load(open(os.path.join(ROOT, "weights/samples/instructions.json")))["fractal20220817_eps_00084175"]
 torch.set_num_threads(1)
 torch.use_deterministic_algorithms(True)
 
@@ -451,11 +454,12 @@ def main():
     write_t5(os.path.join(o, "t5"))
     write_tokenizer(os.path.join(o, "latent_motion_tokenizer"), gen)
     write_gpt(os.path.join(o, "moto_gpt_finetuned"), gen)
-    # Expected outputs on the same frames and instruction as the official fixtures.
+    # Expected outputs on other frames and another instruction than the official fixtures':
+    # an RT-1 clip (320 x 256, not square) of the shipped samples.
     exp = {}
     tk = Tokenizer(os.path.join(o, "latent_motion_tokenizer"), os.path.join(o, "vit-mae"))
     pp = json.load(open(os.path.join(o, "vit-mae/preprocessor_config.json")))
-    fr = torch.stack([preprocess(os.path.join(FIX, f"inputs/{CLIP}_{f}.png"), pp["size"], pp["image_mean"], pp["image_std"]) for f in ["f000", "f005", "f010", "f015", "f020"]])
+    fr = torch.stack([preprocess(os.path.join(SAMPLE, f"{f}.png"), pp["size"], pp["image_mean"], pp["image_std"]) for f in VARIANT_FRAMES])
     r = tk.tokenize(fr)
     exp.update({"tokenizer.mae": r["mae"], "tokenizer.queries": r["queries"], "tokenizer.vq_down": r["vq_down"], "tokenizer.ids": r["ids"]})
     exp["tokenizer.recons"] = tk.decode(fr[:4], r["ids"])
@@ -464,7 +468,7 @@ def main():
     ids = torch.randint(0, GPT["codes"], (g.t, g.per), generator=gen)
     exp["gpt.ids"] = ids
     for mlmp in [1, 0]:
-        p = g.prepare(fr[0], "pick up the red block", mlmp)
+        p = g.prepare(fr[0], VARIANT_INSTRUCTION, mlmp)
         out = g.forward(p, ids)
         for k in ["stacked", "mask", "hidden", "logits", "arm", "gripper"]:
             exp[f"gpt.mlmp{mlmp}.{k}"] = out[k]
@@ -477,6 +481,12 @@ def main():
             exp["gpt.greedy.ids"] = dec
             out = g.forward(p, dec)
             exp["gpt.greedy.arm"], exp["gpt.greedy.gripper"] = out["arm"], out["gripper"]
+    # The smallest gap behind each kind of discrete decision (a test's ids are exact).
+    z = exp["tokenizer.vq_down"].reshape(-1, TOK["code_dim"])
+    e = tk.sd["vector_quantizer.embedding.weight"]
+    d = ((z ** 2).sum(1, keepdim=True) + (e ** 2).sum(1) - 2 * z @ e.t()).sort(1).values
+    lg = torch.cat([exp[f"gpt.greedy.step{s}.logits"] for s in range(g.t)]).sort(1, descending=True).values
+    print(f"smallest gaps: VQ squared distance {(d[:, 1] - d[:, 0]).min().item():.3e}, greedy logits {(lg[:, 0] - lg[:, 1]).min().item():.3e}")
     exp = {k: v.detach().contiguous() for k, v in exp.items()}
     os.makedirs(os.path.join(OUT, "expected"))
     save_file(exp, os.path.join(OUT, "expected/variant.safetensors"))

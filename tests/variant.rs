@@ -1,7 +1,8 @@
 //! Models at other sizes than the official fixtures (tests/fixtures/variant, made by
 //! scripts/variant-fixtures.py): 48 px frames in 8 px patches, head dims 11, 12, 8 and 10, widths
 //! that are not multiples of 4, 5 motion queries, 100 codes of 20, 3 steps, chunk 4, 5-dim
-//! actions, a T5 whose heads × d_kv (30) differs from d_model (52). Every size is read from the
+//! actions, a T5 whose heads × d_kv (30) differs from d_model (52), on other inputs: an RT-1 clip
+//! of the shipped samples (320 × 256 frames) and its instruction. Every size is read from the
 //! configs; these tests fail where one is taken from elsewhere.
 
 mod common;
@@ -11,27 +12,66 @@ use moto::models::moto_gpt::MotoGpt;
 use moto::models::tokenizer::LatentMotionTokenizer;
 use moto::pipelines::generate;
 use moto::pipelines::policy::{Policy, PolicyOptions};
+use moto::{Gpu, GpuOptions};
 use std::path::PathBuf;
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 const EX: &str = "variant/expected/variant.safetensors";
+const SAMPLE: &str = "weights/samples/fractal20220817_eps_00084175";
+const INSTRUCTION: &str = "move pepsi can near coke can";
 
-/// Converts a variant model once per test binary.
+/// Frames of the sample clip, preprocessed for a model.
+fn frames(pre: &moto::config::Preprocess, names: &[&str]) -> Vec<Vec<f32>> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(SAMPLE);
+    names.iter().map(|f| moto::image::RgbImage::load(&dir.join(format!("{f}.png"))).unwrap().preprocess(pre).unwrap()).collect()
+}
+
+/// Converts a variant model once per test binary (tests run in parallel: one converts, the
+/// others wait).
 fn variant(model: &str) -> PathBuf {
-    static ROOT: OnceLock<tempfile::TempDir> = OnceLock::new();
-    let root = ROOT.get_or_init(|| tempfile::tempdir().unwrap()).path().join(model);
-    if !root.exists() {
+    static ROOT: OnceLock<std::sync::Mutex<Option<tempfile::TempDir>>> = OnceLock::new();
+    let mut root = ROOT.get_or_init(Default::default).lock().unwrap();
+    let dir = root.get_or_insert_with(|| tempfile::tempdir().unwrap()).path().join(model);
+    if !dir.exists() {
         let o = fixtures().join("variant/official");
-        convert(&ConvertOptions { official: o.join(model), mae: o.join("vit-mae"), t5: Some(o.join("t5")), out: root.clone(), dtype: StoreDType::F32, force: false }).unwrap();
+        convert(&ConvertOptions { official: o.join(model), mae: o.join("vit-mae"), t5: Some(o.join("t5")), out: dir.clone(), dtype: StoreDType::F32, force: false }).unwrap();
     }
-    root
+    dir
+}
+
+/// A device making a discrete GPU's kernel choices (tests/gpu_choices.rs): tiled and split-K
+/// matmuls with buffer weights, GPU attention and decoding kernels.
+fn gpu_choices() -> Arc<Gpu> {
+    let ov = moto::gpu::KernelOverrides { kernels_for: Some(wgpu::DeviceType::DiscreteGpu), ..Default::default() };
+    let g = Gpu::new(&GpuOptions { overrides: Some(ov), ..Default::default() }).expect("tests need a GPU adapter");
+    g.set_poison(true);
+    g
 }
 
 #[test]
 fn tokenizer_at_other_sizes_matches_the_reference() {
-    let m = LatentMotionTokenizer::load(&gpu(), &variant("latent_motion_tokenizer")).unwrap();
+    check_tokenizer(&gpu());
+}
+
+#[test]
+fn tokenizer_at_other_sizes_matches_with_gpu_choices() {
+    check_tokenizer(&gpu_choices());
+}
+
+#[test]
+fn moto_gpt_at_other_sizes_matches_the_reference() {
+    check_moto_gpt(&gpu());
+}
+
+#[test]
+fn moto_gpt_at_other_sizes_matches_with_gpu_choices() {
+    check_moto_gpt(&gpu_choices());
+}
+
+fn check_tokenizer(gpu: &Arc<Gpu>) {
+    let m = LatentMotionTokenizer::load(gpu, &variant("latent_motion_tokenizer")).unwrap();
     assert_eq!((m.cfg.preprocess.size, m.cfg.m_former.query_num, m.cfg.codebook_size), (48, 5, 100));
-    let fr = clip_frames(&m.cfg.preprocess, &["f000", "f005", "f010", "f015", "f020"]);
+    let fr = frames(&m.cfg.preprocess, &["000", "003", "006", "009", "012"]);
     let enc = m.encode(&fr, true).unwrap();
     let d = enc.dump.unwrap();
     assert_close("MAE", &d.mae, &fixture_f32(EX, "tokenizer.mae").0, 1e-4);
@@ -43,12 +83,11 @@ fn tokenizer_at_other_sizes_matches_the_reference() {
     assert_close("decode", &recons, &fixture_f32(EX, "tokenizer.recons").0, 1e-4);
 }
 
-#[test]
-fn moto_gpt_at_other_sizes_matches_the_reference() {
-    let m = MotoGpt::load(&gpu(), &variant("moto_gpt_finetuned")).unwrap();
+fn check_moto_gpt(gpu: &Arc<Gpu>) {
+    let m = MotoGpt::load(gpu, &variant("moto_gpt_finetuned")).unwrap();
     assert_eq!((m.cfg.sequence_length, m.cfg.chunk_size, m.cfg.per_latent_motion_len, m.cfg.act_dim), (3, 4, 5, 5));
-    let fr = clip_frames(&m.cfg.preprocess, &["f000"]).remove(0);
-    let b = m.text.encode_batch(&[INSTR]).unwrap();
+    let fr = frames(&m.cfg.preprocess, &["000"]).remove(0);
+    let b = m.text.encode_batch(&[INSTRUCTION]).unwrap();
     assert_eq!(b.ids, ids_of(EX, "gpt.language"));
     let mut g = m.gpu.graph();
     let y = m.model_lang.forward(&mut g, &b.ids, &b.mask, 1, b.len).unwrap();
@@ -57,7 +96,7 @@ fn moto_gpt_at_other_sizes_matches_the_reference() {
 
     let ids = ids_of(EX, "gpt.ids");
     for (keep, key) in [(false, "mlmp1"), (true, "mlmp0")] {
-        let p = m.prepare(&fr, INSTR, keep).unwrap();
+        let p = m.prepare(&fr, INSTRUCTION, keep).unwrap();
         let out = generate::full_forward(&m, &p, &ids, true).unwrap();
         assert_eq!(out.mask, ids_of(EX, &format!("gpt.{key}.mask")), "{key} mask");
         assert_close(&format!("{key} stacked inputs"), &out.stacked, &fixture_f32(EX, &format!("gpt.{key}.stacked")).0, 1e-4);
@@ -68,7 +107,7 @@ fn moto_gpt_at_other_sizes_matches_the_reference() {
     }
 
     // Greedy decoding of all three steps, with and without the KV cache.
-    let p = m.prepare(&fr, INSTR, true).unwrap();
+    let p = m.prepare(&fr, INSTRUCTION, true).unwrap();
     let want = ids_of(EX, "gpt.greedy.ids");
     for kv in [true, false] {
         let steps = generate::greedy_steps(&m, &p, &[0; 15], 0..3, kv).unwrap();
@@ -81,8 +120,8 @@ fn moto_gpt_at_other_sizes_matches_the_reference() {
     // Policy steps: MLMP 1 (the actions-only pass) and MLMP 0 (greedy decoding of all three
     // steps, then the actions with those ids), with and without the KV cache.
     for (mlmp, kv, arm, gripper) in [(1u8, true, "gpt.mlmp1.arm", "gpt.mlmp1.gripper"), (0, true, "gpt.greedy.arm", "gpt.greedy.gripper"), (0, false, "gpt.greedy.arm", "gpt.greedy.gripper")] {
-        let mut pol = Policy::new(MotoGpt::load(&gpu(), &variant("moto_gpt_finetuned")).unwrap(), PolicyOptions { mlmp, kv_cache: kv, ..Default::default() }).unwrap();
-        let st = pol.step(&fr, INSTR).unwrap();
+        let mut pol = Policy::new(MotoGpt::load(gpu, &variant("moto_gpt_finetuned")).unwrap(), PolicyOptions { mlmp, kv_cache: kv, ..Default::default() }).unwrap();
+        let st = pol.step(&fr, INSTRUCTION).unwrap();
         if mlmp == 0 {
             assert_eq!(st.latent_ids.concat(), want, "policy MLMP 0 ids, kv {kv}");
         }
