@@ -222,6 +222,28 @@ class MotoGpt:
         return ids, torch.stack(logits)
 
 
+    def beam_step(self, p, ids, s, k):
+        """Deterministic beam search of step s with k beams (§5.8, §0b.9): the best beam's ids."""
+        lp = torch.log(torch.softmax(self.forward(p, ids)["logits"][s, 0], -1))
+        score, idx = torch.topk(lp, k)
+        beams = [ids.clone() for _ in range(k)]
+        for b in range(k):
+            beams[b][s, 0] = idx[b]
+        for j in range(1, self.per):
+            lps = torch.stack([torch.log(torch.softmax(self.forward(p, x)["logits"][s, j], -1)) for x in beams])
+            v = lps.shape[1]
+            score, idx = torch.topk((score[:, None] + lps).flatten(), k)
+            beams = [beams[i // v].clone() for i in idx.tolist()]
+            for b in range(k):
+                beams[b][s, j] = idx[b] % v
+        return beams[int(torch.argmax(score))]
+
+    def loglik(self, p, ids):
+        """Log-likelihood of each id under the teacher-forced pass (t, per)."""
+        lp = torch.log_softmax(self.forward(p, ids)["logits"], -1)
+        return lp.gather(-1, ids[..., None])[..., 0]
+
+
 # ---------------------------------------------------------------- self-check on the official fixtures
 def close(what, got, want, tol=1e-5):
     got, want = got.detach().double(), want.detach().double()
@@ -260,6 +282,11 @@ def check_against_official():
                 ids, lg = g.greedy_step(p, ids, s)
                 assert torch.equal(ids[s], w[f"greedy.buffer_len{s + 1}.latent_motion_id_preds"][0])
                 close(f"greedy logits {s}", lg, w[f"greedy.buffer_len{s + 1}.step_logits"][0])
+            ids = torch.zeros(g.t, g.per, dtype=torch.long)
+            for s in range(2):
+                ids = g.beam_step(p, ids, s, 3)
+                assert torch.equal(ids[s], w[f"beam3.buffer_len{s + 1}.latent_motion_id_preds"][0])
+            close("log-likelihood", g.loglik(p, w["inputs.latent_motion_ids"][0]), w["tf.loglik_per_token"][0])
         else:
             out = g.forward(p, torch.zeros(g.t, g.per, dtype=torch.long))
             assert torch.equal(out["mask"], w["mlmp1.stacked_attention_mask"][0, 0].long())
@@ -481,6 +508,11 @@ def main():
             exp["gpt.greedy.ids"] = dec
             out = g.forward(p, dec)
             exp["gpt.greedy.arm"], exp["gpt.greedy.gripper"] = out["arm"], out["gripper"]
+            beam = torch.zeros(g.t, g.per, dtype=torch.long)
+            for s in range(g.t):
+                beam = g.beam_step(p, beam, s, 4)
+            exp["gpt.beam4.ids"] = beam
+            exp["gpt.loglik"] = g.loglik(p, ids)
     # The smallest gap behind each kind of discrete decision (a test's ids are exact).
     z = exp["tokenizer.vq_down"].reshape(-1, TOK["code_dim"])
     e = tk.sd["vector_quantizer.embedding.weight"]

@@ -108,14 +108,28 @@ fn check_moto_gpt(gpu: &Arc<Gpu>) {
 
     // Greedy decoding of all three steps, with and without the KV cache.
     let p = m.prepare(&fr, INSTRUCTION, true).unwrap();
-    let want = ids_of(EX, "gpt.greedy.ids");
+    let greedy = ids_of(EX, "gpt.greedy.ids");
     for kv in [true, false] {
         let steps = generate::greedy_steps(&m, &p, &[0; 15], 0..3, kv).unwrap();
         for (s, st) in steps.iter().enumerate() {
-            assert_eq!(st.ids, want[s * 5..(s + 1) * 5], "greedy step {s}, kv {kv}");
+            assert_eq!(st.ids, greedy[s * 5..(s + 1) * 5], "greedy step {s}, kv {kv}");
             assert_close(&format!("greedy logits step {s}, kv {kv}"), &st.logits, &fixture_f32(EX, &format!("gpt.greedy.step{s}.logits")).0, 1e-4);
         }
     }
+
+    // Beam search (4 beams over 100 codes) of all three steps, and teacher-forced scoring.
+    let want = ids_of(EX, "gpt.beam4.ids");
+    for kv in [true, false] {
+        let mut ids = vec![0u32; 15];
+        for s in 0..3 {
+            let st = generate::decode_step(&m, &p, &ids, s, &generate::Decoding::Beam(4), kv).unwrap();
+            assert_eq!(st.ids, want[s * 5..(s + 1) * 5], "beam-4 step {s}, kv {kv}");
+            ids[s * 5..(s + 1) * 5].copy_from_slice(&st.ids);
+        }
+    }
+    let steps: Vec<Vec<u8>> = ids.chunks(5).map(|c| c.iter().map(|&v| v as u8).collect()).collect();
+    let ll = moto::pipelines::score::score_steps(&m, &fr, INSTRUCTION, &steps).unwrap();
+    assert_close("log-likelihood per token", &ll.concat(), &fixture_f32(EX, "gpt.loglik").0, 1e-4);
 
     // Policy steps: MLMP 1 (the actions-only pass) and MLMP 0 (greedy decoding of all three
     // steps, then the actions with those ids), with and without the KV cache.
@@ -123,7 +137,7 @@ fn check_moto_gpt(gpu: &Arc<Gpu>) {
         let mut pol = Policy::new(MotoGpt::load(gpu, &variant("moto_gpt_finetuned")).unwrap(), PolicyOptions { mlmp, kv_cache: kv, ..Default::default() }).unwrap();
         let st = pol.step(&fr, INSTRUCTION).unwrap();
         if mlmp == 0 {
-            assert_eq!(st.latent_ids.concat(), want, "policy MLMP 0 ids, kv {kv}");
+            assert_eq!(st.latent_ids.concat(), greedy, "policy MLMP 0 ids, kv {kv}");
         }
         assert_close(&format!("policy MLMP {mlmp} arm, kv {kv}"), &st.arm, &fixture_f32(EX, arm).0, 1e-4);
         assert_close(&format!("policy MLMP {mlmp} gripper, kv {kv}"), &st.gripper, &fixture_f32(EX, gripper).0, 1e-4);
