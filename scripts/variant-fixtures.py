@@ -31,8 +31,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIX = os.path.join(ROOT, "tests/fixtures")
 OUT = os.path.join(FIX, "variant")
 CLIP = "calvin_2786_2850"
-SAMPLE = os.path.join(ROOT, "weights/samples/fractal20220817_eps_00084175")
-VARIANT_FRAMES = ["000", "003", "006", "009", "012"]
+SAMPLES = os.path.join(ROOT, "weights/samples")
+# Frames of three sample clips (RT-1 320 x 256, CALVIN 200 x 200): pairs across clips make the
+# random tokenizer's ids differ from pair to pair.
+VARIANT_FRAMES = ["fractal20220817_eps_00084175/000", "fractal20220817_eps_00084175/030", "fractal20220817_eps_00083076/015",
+                  "task_ABC_D_validation_eps_13126_13190/000", "task_ABC_D_validation_eps_13126_13190/060"]
 VARIANT_INSTRUCTION = json.load(open(os.path.join(ROOT, "weights/samples/instructions.json")))["fractal20220817_eps_00084175"]
 torch.set_num_threads(1)
 torch.use_deterministic_algorithms(True)
@@ -481,12 +484,11 @@ def main():
     write_t5(os.path.join(o, "t5"))
     write_tokenizer(os.path.join(o, "latent_motion_tokenizer"), gen)
     write_gpt(os.path.join(o, "moto_gpt_finetuned"), gen)
-    # Expected outputs on other frames and another instruction than the official fixtures':
-    # an RT-1 clip (320 x 256, not square) of the shipped samples.
+    # Expected outputs on other frames and another instruction than the official fixtures'.
     exp = {}
     tk = Tokenizer(os.path.join(o, "latent_motion_tokenizer"), os.path.join(o, "vit-mae"))
     pp = json.load(open(os.path.join(o, "vit-mae/preprocessor_config.json")))
-    fr = torch.stack([preprocess(os.path.join(SAMPLE, f"{f}.png"), pp["size"], pp["image_mean"], pp["image_std"]) for f in VARIANT_FRAMES])
+    fr = torch.stack([preprocess(os.path.join(SAMPLES, f"{f}.png"), pp["size"], pp["image_mean"], pp["image_std"]) for f in VARIANT_FRAMES])
     r = tk.tokenize(fr)
     exp.update({"tokenizer.mae": r["mae"], "tokenizer.queries": r["queries"], "tokenizer.vq_down": r["vq_down"], "tokenizer.ids": r["ids"]})
     exp["tokenizer.recons"] = tk.decode(fr[:4], r["ids"])

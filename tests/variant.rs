@@ -1,8 +1,8 @@
 //! Models at other sizes than the official fixtures (tests/fixtures/variant, made by
 //! scripts/variant-fixtures.py): 48 px frames in 8 px patches, head dims 11, 12, 8 and 10, widths
 //! that are not multiples of 4, 5 motion queries, 100 codes of 20, 3 steps, chunk 4, 5-dim
-//! actions, a T5 whose heads × d_kv (30) differs from d_model (52), on other inputs: an RT-1 clip
-//! of the shipped samples (320 × 256 frames) and its instruction. Every size is read from the
+//! actions, a T5 whose heads × d_kv (30) differs from d_model (52), on other inputs: frames of three
+//! sample clips (320 × 256 and 200 × 200) and an RT-1 instruction. Every size is read from the
 //! configs; these tests fail where one is taken from elsewhere.
 
 mod common;
@@ -17,12 +17,20 @@ use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
 const EX: &str = "variant/expected/variant.safetensors";
-const SAMPLE: &str = "weights/samples/fractal20220817_eps_00084175";
 const INSTRUCTION: &str = "move pepsi can near coke can";
+/// Frames of three sample clips (RT-1 320 × 256, CALVIN 200 × 200): pairs across clips make
+/// the random tokenizer's ids differ from pair to pair.
+const FRAMES: [&str; 5] = [
+    "fractal20220817_eps_00084175/000",
+    "fractal20220817_eps_00084175/030",
+    "fractal20220817_eps_00083076/015",
+    "task_ABC_D_validation_eps_13126_13190/000",
+    "task_ABC_D_validation_eps_13126_13190/060",
+];
 
-/// Frames of the sample clip, preprocessed for a model.
+/// Sample frames (weights/samples), preprocessed for a model.
 fn frames(pre: &moto::config::Preprocess, names: &[&str]) -> Vec<Vec<f32>> {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(SAMPLE);
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/samples");
     names.iter().map(|f| moto::image::RgbImage::load(&dir.join(format!("{f}.png"))).unwrap().preprocess(pre).unwrap()).collect()
 }
 
@@ -71,7 +79,7 @@ fn moto_gpt_at_other_sizes_matches_with_gpu_choices() {
 fn check_tokenizer(gpu: &Arc<Gpu>) {
     let m = LatentMotionTokenizer::load(gpu, &variant("latent_motion_tokenizer")).unwrap();
     assert_eq!((m.cfg.preprocess.size, m.cfg.m_former.query_num, m.cfg.codebook_size), (48, 5, 100));
-    let fr = frames(&m.cfg.preprocess, &["000", "003", "006", "009", "012"]);
+    let fr = frames(&m.cfg.preprocess, &FRAMES);
     let enc = m.encode(&fr, true).unwrap();
     let d = enc.dump.unwrap();
     assert_close("MAE", &d.mae, &fixture_f32(EX, "tokenizer.mae").0, 1e-4);
@@ -86,7 +94,7 @@ fn check_tokenizer(gpu: &Arc<Gpu>) {
 fn check_moto_gpt(gpu: &Arc<Gpu>) {
     let m = MotoGpt::load(gpu, &variant("moto_gpt_finetuned")).unwrap();
     assert_eq!((m.cfg.sequence_length, m.cfg.chunk_size, m.cfg.per_latent_motion_len, m.cfg.act_dim), (3, 4, 5, 5));
-    let fr = frames(&m.cfg.preprocess, &["000"]).remove(0);
+    let fr = frames(&m.cfg.preprocess, &FRAMES[..1]).remove(0);
     let b = m.text.encode_batch(&[INSTRUCTION]).unwrap();
     assert_eq!(b.ids, ids_of(EX, "gpt.language"));
     let mut g = m.gpu.graph();
