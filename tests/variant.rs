@@ -36,13 +36,13 @@ fn frames(pre: &moto::config::Preprocess, names: &[&str]) -> Vec<Vec<f32>> {
 
 /// Converts a variant model once per test binary (tests run in parallel: one converts, the
 /// others wait).
-fn variant(model: &str) -> PathBuf {
+fn variant(model: &str, dtype: StoreDType) -> PathBuf {
     static ROOT: OnceLock<std::sync::Mutex<Option<tempfile::TempDir>>> = OnceLock::new();
     let mut root = ROOT.get_or_init(Default::default).lock().unwrap();
-    let dir = root.get_or_insert_with(|| tempfile::tempdir().unwrap()).path().join(model);
+    let dir = root.get_or_insert_with(|| tempfile::tempdir().unwrap()).path().join(format!("{model}.{dtype:?}"));
     if !dir.exists() {
         let o = fixtures().join("variant/official");
-        convert(&ConvertOptions { official: o.join(model), mae: o.join("vit-mae"), t5: Some(o.join("t5")), out: dir.clone(), dtype: StoreDType::F32, force: false }).unwrap();
+        convert(&ConvertOptions { official: o.join(model), mae: o.join("vit-mae"), t5: Some(o.join("t5")), out: dir.clone(), dtype, force: false }).unwrap();
     }
     dir
 }
@@ -58,41 +58,50 @@ fn gpu_choices() -> Arc<Gpu> {
 
 #[test]
 fn tokenizer_at_other_sizes_matches_the_reference() {
-    check_tokenizer(&gpu());
+    check_tokenizer(&gpu(), StoreDType::F32, 1e-4);
 }
 
 #[test]
 fn tokenizer_at_other_sizes_matches_with_gpu_choices() {
-    check_tokenizer(&gpu_choices());
+    check_tokenizer(&gpu_choices(), StoreDType::F32, 1e-4);
 }
 
 #[test]
 fn moto_gpt_at_other_sizes_matches_the_reference() {
-    check_moto_gpt(&gpu());
+    check_moto_gpt(&gpu(), StoreDType::F32, 1e-4);
+}
+
+/// f16 weights at these sizes (widths that are no multiple of 16 keep buffer weights).
+#[test]
+fn f16_variants_match_within_1e2_with_identical_ids() {
+    check_tokenizer(&gpu(), StoreDType::F16, 1e-2);
+    check_moto_gpt(&gpu(), StoreDType::F16, 1e-2);
 }
 
 #[test]
 fn moto_gpt_at_other_sizes_matches_with_gpu_choices() {
-    check_moto_gpt(&gpu_choices());
+    check_moto_gpt(&gpu_choices(), StoreDType::F32, 1e-4);
 }
 
-fn check_tokenizer(gpu: &Arc<Gpu>) {
-    let m = LatentMotionTokenizer::load(gpu, &variant("latent_motion_tokenizer")).unwrap();
+/// The tokenizer within `tol` of the reference, ids exact.
+fn check_tokenizer(gpu: &Arc<Gpu>, dtype: StoreDType, tol: f64) {
+    let m = LatentMotionTokenizer::load(gpu, &variant("latent_motion_tokenizer", dtype)).unwrap();
     assert_eq!((m.cfg.preprocess.size, m.cfg.m_former.query_num, m.cfg.codebook_size), (48, 5, 100));
     let fr = frames(&m.cfg.preprocess, &FRAMES);
     let enc = m.encode(&fr, true).unwrap();
     let d = enc.dump.unwrap();
-    assert_close("MAE", &d.mae, &fixture_f32(EX, "tokenizer.mae").0, 1e-4);
-    assert_close("M-Former queries", &d.queries, &fixture_f32(EX, "tokenizer.queries").0, 1e-4);
-    assert_close("vq_down", &d.vq_down, &fixture_f32(EX, "tokenizer.vq_down").0, 1e-4);
+    assert_close("MAE", &d.mae, &fixture_f32(EX, "tokenizer.mae").0, tol);
+    assert_close("M-Former queries", &d.queries, &fixture_f32(EX, "tokenizer.queries").0, tol);
+    assert_close("vq_down", &d.vq_down, &fixture_f32(EX, "tokenizer.vq_down").0, tol);
     let ids: Vec<i64> = enc.ids.iter().flatten().map(|&v| v as i64).collect();
     assert_eq!(ids, fixture_int(EX, "tokenizer.ids").0, "motion token ids");
     let recons: Vec<f32> = m.decode(&fr[..4], &enc.ids).unwrap().concat();
-    assert_close("decode", &recons, &fixture_f32(EX, "tokenizer.recons").0, 1e-4);
+    assert_close("decode", &recons, &fixture_f32(EX, "tokenizer.recons").0, tol);
 }
 
-fn check_moto_gpt(gpu: &Arc<Gpu>) {
-    let m = MotoGpt::load(gpu, &variant("moto_gpt_finetuned")).unwrap();
+/// T5, GPT passes, decoding, scoring and policy steps within `tol` of the reference, ids exact.
+fn check_moto_gpt(gpu: &Arc<Gpu>, dtype: StoreDType, tol: f64) {
+    let m = MotoGpt::load(gpu, &variant("moto_gpt_finetuned", dtype)).unwrap();
     assert_eq!((m.cfg.sequence_length, m.cfg.chunk_size, m.cfg.per_latent_motion_len, m.cfg.act_dim), (3, 4, 5, 5));
     let fr = frames(&m.cfg.preprocess, &FRAMES[..1]).remove(0);
     let b = m.text.encode_batch(&[INSTRUCTION]).unwrap();
@@ -100,18 +109,18 @@ fn check_moto_gpt(gpu: &Arc<Gpu>) {
     let mut g = m.gpu.graph();
     let y = m.model_lang.forward(&mut g, &b.ids, &b.mask, 1, b.len).unwrap();
     let h = g.read(&y);
-    assert_close("T5", &g.submit().unwrap().f32(h), &fixture_f32(EX, "gpt.t5").0, 1e-4);
+    assert_close("T5", &g.submit().unwrap().f32(h), &fixture_f32(EX, "gpt.t5").0, tol);
 
     let ids = ids_of(EX, "gpt.ids");
     for (keep, key) in [(false, "mlmp1"), (true, "mlmp0")] {
         let p = m.prepare(&fr, INSTRUCTION, keep).unwrap();
         let out = generate::full_forward(&m, &p, &ids, true).unwrap();
         assert_eq!(out.mask, ids_of(EX, &format!("gpt.{key}.mask")), "{key} mask");
-        assert_close(&format!("{key} stacked inputs"), &out.stacked, &fixture_f32(EX, &format!("gpt.{key}.stacked")).0, 1e-4);
-        assert_close(&format!("{key} hidden"), &out.hidden, &fixture_f32(EX, &format!("gpt.{key}.hidden")).0, 1e-4);
-        assert_close(&format!("{key} latent logits"), &out.latent_logits, &fixture_f32(EX, &format!("gpt.{key}.logits")).0, 1e-4);
-        assert_close(&format!("{key} arm"), &out.arm, &fixture_f32(EX, &format!("gpt.{key}.arm")).0, 1e-4);
-        assert_close(&format!("{key} gripper"), &out.gripper, &fixture_f32(EX, &format!("gpt.{key}.gripper")).0, 1e-4);
+        assert_close(&format!("{key} stacked inputs"), &out.stacked, &fixture_f32(EX, &format!("gpt.{key}.stacked")).0, tol);
+        assert_close(&format!("{key} hidden"), &out.hidden, &fixture_f32(EX, &format!("gpt.{key}.hidden")).0, tol);
+        assert_close(&format!("{key} latent logits"), &out.latent_logits, &fixture_f32(EX, &format!("gpt.{key}.logits")).0, tol);
+        assert_close(&format!("{key} arm"), &out.arm, &fixture_f32(EX, &format!("gpt.{key}.arm")).0, tol);
+        assert_close(&format!("{key} gripper"), &out.gripper, &fixture_f32(EX, &format!("gpt.{key}.gripper")).0, tol);
     }
 
     // Greedy decoding of all three steps, with and without the KV cache.
@@ -121,7 +130,7 @@ fn check_moto_gpt(gpu: &Arc<Gpu>) {
         let steps = generate::greedy_steps(&m, &p, &[0; 15], 0..3, kv).unwrap();
         for (s, st) in steps.iter().enumerate() {
             assert_eq!(st.ids, greedy[s * 5..(s + 1) * 5], "greedy step {s}, kv {kv}");
-            assert_close(&format!("greedy logits step {s}, kv {kv}"), &st.logits, &fixture_f32(EX, &format!("gpt.greedy.step{s}.logits")).0, 1e-4);
+            assert_close(&format!("greedy logits step {s}, kv {kv}"), &st.logits, &fixture_f32(EX, &format!("gpt.greedy.step{s}.logits")).0, tol);
         }
     }
 
@@ -137,18 +146,18 @@ fn check_moto_gpt(gpu: &Arc<Gpu>) {
     }
     let steps: Vec<Vec<u8>> = ids.chunks(5).map(|c| c.iter().map(|&v| v as u8).collect()).collect();
     let ll = moto::pipelines::score::score_steps(&m, &fr, INSTRUCTION, &steps).unwrap();
-    assert_close("log-likelihood per token", &ll.concat(), &fixture_f32(EX, "gpt.loglik").0, 1e-4);
+    assert_close("log-likelihood per token", &ll.concat(), &fixture_f32(EX, "gpt.loglik").0, tol);
 
     // Policy steps: MLMP 1 (the actions-only pass) and MLMP 0 (greedy decoding of all three
     // steps, then the actions with those ids), with and without the KV cache.
     for (mlmp, kv, arm, gripper) in [(1u8, true, "gpt.mlmp1.arm", "gpt.mlmp1.gripper"), (0, true, "gpt.greedy.arm", "gpt.greedy.gripper"), (0, false, "gpt.greedy.arm", "gpt.greedy.gripper")] {
-        let mut pol = Policy::new(MotoGpt::load(gpu, &variant("moto_gpt_finetuned")).unwrap(), PolicyOptions { mlmp, kv_cache: kv, ..Default::default() }).unwrap();
+        let mut pol = Policy::new(MotoGpt::load(gpu, &variant("moto_gpt_finetuned", dtype)).unwrap(), PolicyOptions { mlmp, kv_cache: kv, ..Default::default() }).unwrap();
         let st = pol.step(&fr, INSTRUCTION).unwrap();
         if mlmp == 0 {
             assert_eq!(st.latent_ids.concat(), greedy, "policy MLMP 0 ids, kv {kv}");
         }
-        assert_close(&format!("policy MLMP {mlmp} arm, kv {kv}"), &st.arm, &fixture_f32(EX, arm).0, 1e-4);
-        assert_close(&format!("policy MLMP {mlmp} gripper, kv {kv}"), &st.gripper, &fixture_f32(EX, gripper).0, 1e-4);
+        assert_close(&format!("policy MLMP {mlmp} arm, kv {kv}"), &st.arm, &fixture_f32(EX, arm).0, tol);
+        assert_close(&format!("policy MLMP {mlmp} gripper, kv {kv}"), &st.gripper, &fixture_f32(EX, gripper).0, tol);
         assert_eq!(st.actions.len(), 12, "a chunk of sequence_length x chunk_size actions");
         assert!(st.actions.iter().all(|a| a.len() == 5), "act_dim 5");
     }
