@@ -12,6 +12,8 @@ against the official code's outputs.
 
 Needs torch 2.4 and transformers 4.38.2 (not needed by the tests):
     python3 scripts/variant-fixtures.py            # from the repository root
+`--sizes released --out DIR` writes the same set at the released sizes (about 2.5 GB); then
+`MOTO_VARIANT=DIR cargo test --release --test variant` runs the same checks on it.
 """
 import copy
 import json
@@ -307,11 +309,22 @@ def check_against_official():
 
 
 # ---------------------------------------------------------------- the variant models
-MAE = dict(hidden_size=44, num_hidden_layers=3, num_attention_heads=4, intermediate_size=90, image_size=48, patch_size=8,
-           decoder_hidden_size=20, decoder_num_hidden_layers=1, decoder_num_attention_heads=2, decoder_intermediate_size=36)
-T5 = dict(d_model=52, d_kv=10, num_heads=3, d_ff=70, num_layers=3, num_decoder_layers=1, relative_attention_num_buckets=16, relative_attention_max_distance=40)
-TOK = dict(query_num=5, mf_hidden=36, mf_layers=3, mf_heads=3, mf_inter=70, codes=100, code_dim=20, dec_hidden=40, dec_layers=2, dec_heads=5, dec_inter=72)
-GPT = dict(n_embd=60, n_layer=2, n_head=5, act_dim=5, t=3, chunk=4, per=5, codes=100, n_positions=128)
+SIZES = {
+    # The committed set: sizes unlike the official fixtures'.
+    "variant": dict(
+        MAE=dict(hidden_size=44, num_hidden_layers=3, num_attention_heads=4, intermediate_size=90, image_size=48, patch_size=8),
+        T5=dict(d_model=52, d_kv=10, num_heads=3, d_ff=70, num_layers=3, relative_attention_num_buckets=16, relative_attention_max_distance=40),
+        TOK=dict(query_num=5, mf_hidden=36, mf_layers=3, mf_heads=3, mf_inter=70, codes=100, code_dim=20, dec_hidden=40, dec_layers=2, dec_heads=5, dec_inter=72),
+        GPT=dict(n_embd=60, n_layer=2, n_head=5, act_dim=5, t=3, chunk=4, per=5, codes=100, n_positions=128)),
+    # The released sizes (facebook/vit-mae-large, t5-base but for the fixture tokenizer's 232-piece
+    # vocabulary, the released tokenizer and CALVIN Moto-GPT): about 2.5 GB, not committed.
+    "released": dict(
+        MAE=dict(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, intermediate_size=4096, image_size=224, patch_size=16),
+        T5=dict(d_model=768, d_kv=64, num_heads=12, d_ff=3072, num_layers=12, relative_attention_num_buckets=32, relative_attention_max_distance=128),
+        TOK=dict(query_num=8, mf_hidden=768, mf_layers=4, mf_heads=12, mf_inter=3072, codes=128, code_dim=32, dec_hidden=768, dec_layers=12, dec_heads=12, dec_inter=3072),
+        GPT=dict(n_embd=768, n_layer=12, n_head=12, act_dim=7, t=2, chunk=5, per=8, codes=128, n_positions=1024)),
+}
+MAE, T5, TOK, GPT = (SIZES["variant"][k] for k in ("MAE", "T5", "TOK", "GPT"))
 
 
 def randn(gen, shape, std):
@@ -334,6 +347,8 @@ def fill_random(module, seed):
             else:
                 fan_in = t.shape[0] if "c_attn" in name or "c_fc" in name or "c_proj" in name else t[0].numel()
                 t.copy_(randn(gen, t.shape, fan_in ** -0.5))
+                if name.endswith("SelfAttention.q.weight"):
+                    t /= module.config.d_kv ** 0.5  # as the official fixtures' T5
 
 
 def tokenizer_state(gen):
@@ -403,6 +418,8 @@ def write_tokenizer(folder, gen):
 def write_mae(folder):
     cfg = json.load(open(os.path.join(FIX, "official/vit-mae/config.json")))
     cfg.update(MAE)
+    # The pre-training decoder is stored in the hub file but unused by Moto: kept small.
+    cfg.update(decoder_hidden_size=20, decoder_num_hidden_layers=1, decoder_num_attention_heads=2, decoder_intermediate_size=36)
     c = transformers.ViTMAEConfig(**{k: v for k, v in cfg.items() if k not in ("architectures", "transformers_version", "torch_dtype")})
     model = transformers.ViTMAEForPreTraining(c)
     fill_random(model, 181)
@@ -417,8 +434,9 @@ def write_t5(folder):
     cfg = transformers.T5Config.from_pretrained(src)
     for k, v in T5.items():
         setattr(cfg, k, v)
+    cfg.num_decoder_layers = 1  # unused by Moto
     model = transformers.T5ForConditionalGeneration(cfg)
-    fill_random(model, 182)
+    fill_random(model, 185)
     model.save_pretrained(folder)
     for f in ["special_tokens_map.json", "spiece.model", "tokenizer.json", "tokenizer_config.json"]:
         shutil.copy(os.path.join(src, f), folder)
@@ -475,6 +493,14 @@ def write_gpt(folder, gen):
 
 
 def main():
+    import argparse
+    global MAE, T5, TOK, GPT, OUT
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", choices=sorted(SIZES), default="variant")
+    ap.add_argument("--out", default=OUT, help="folder to write (replaced); default tests/fixtures/variant")
+    a = ap.parse_args()
+    MAE, T5, TOK, GPT = (SIZES[a.sizes][k] for k in ("MAE", "T5", "TOK", "GPT"))
+    OUT = a.out
     check_against_official()
     if os.path.exists(OUT):
         shutil.rmtree(OUT)

@@ -3,7 +3,8 @@
 //! that are not multiples of 4, 5 motion queries, 100 codes of 20, 3 steps, chunk 4, 5-dim
 //! actions, a T5 whose heads × d_kv (30) differs from d_model (52), on other inputs: frames of three
 //! sample clips (320 × 256 and 200 × 200) and an RT-1 instruction. Every size is read from the
-//! configs; these tests fail where one is taken from elsewhere.
+//! configs; these tests fail where one is taken from elsewhere. `MOTO_VARIANT=DIR` runs them on
+//! another such set (`scripts/variant-fixtures.py --sizes released --out DIR`: the released sizes).
 
 mod common;
 use common::*;
@@ -16,7 +17,19 @@ use moto::{Gpu, GpuOptions};
 use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
-const EX: &str = "variant/expected/variant.safetensors";
+/// The fixture set: `MOTO_VARIANT`, else tests/fixtures/variant.
+fn set() -> PathBuf {
+    std::env::var_os("MOTO_VARIANT").map(PathBuf::from).unwrap_or_else(|| fixtures().join("variant"))
+}
+
+/// The expected outputs (an absolute path: `fixtures().join` keeps it).
+fn ex() -> String {
+    set().join("expected/variant.safetensors").to_string_lossy().into_owned()
+}
+
+fn committed_set() -> bool {
+    std::env::var_os("MOTO_VARIANT").is_none()
+}
 const INSTRUCTION: &str = "move pepsi can near coke can";
 /// Frames of three sample clips (RT-1 320 × 256, CALVIN 200 × 200): pairs across clips make
 /// the random tokenizer's ids differ from pair to pair.
@@ -41,7 +54,7 @@ fn variant(model: &str, dtype: StoreDType) -> PathBuf {
     let mut root = ROOT.get_or_init(Default::default).lock().unwrap();
     let dir = root.get_or_insert_with(|| tempfile::tempdir().unwrap()).path().join(format!("{model}.{dtype:?}"));
     if !dir.exists() {
-        let o = fixtures().join("variant/official");
+        let o = set().join("official");
         convert(&ConvertOptions { official: o.join(model), mae: o.join("vit-mae"), t5: Some(o.join("t5")), out: dir.clone(), dtype, force: false }).unwrap();
     }
     dir
@@ -86,67 +99,72 @@ fn moto_gpt_at_other_sizes_matches_with_gpu_choices() {
 /// The tokenizer within `tol` of the reference, ids exact.
 fn check_tokenizer(gpu: &Arc<Gpu>, dtype: StoreDType, tol: f64) {
     let m = LatentMotionTokenizer::load(gpu, &variant("latent_motion_tokenizer", dtype)).unwrap();
-    assert_eq!((m.cfg.preprocess.size, m.cfg.m_former.query_num, m.cfg.codebook_size), (48, 5, 100));
+    if committed_set() {
+        assert_eq!((m.cfg.preprocess.size, m.cfg.m_former.query_num, m.cfg.codebook_size), (48, 5, 100));
+    }
     let fr = frames(&m.cfg.preprocess, &FRAMES);
     let enc = m.encode(&fr, true).unwrap();
     let d = enc.dump.unwrap();
-    assert_close("MAE", &d.mae, &fixture_f32(EX, "tokenizer.mae").0, tol);
-    assert_close("M-Former queries", &d.queries, &fixture_f32(EX, "tokenizer.queries").0, tol);
-    assert_close("vq_down", &d.vq_down, &fixture_f32(EX, "tokenizer.vq_down").0, tol);
+    assert_close("MAE", &d.mae, &fixture_f32(&ex(), "tokenizer.mae").0, tol);
+    assert_close("M-Former queries", &d.queries, &fixture_f32(&ex(), "tokenizer.queries").0, tol);
+    assert_close("vq_down", &d.vq_down, &fixture_f32(&ex(), "tokenizer.vq_down").0, tol);
     let ids: Vec<i64> = enc.ids.iter().flatten().map(|&v| v as i64).collect();
-    assert_eq!(ids, fixture_int(EX, "tokenizer.ids").0, "motion token ids");
+    assert_eq!(ids, fixture_int(&ex(), "tokenizer.ids").0, "motion token ids");
     let recons: Vec<f32> = m.decode(&fr[..4], &enc.ids).unwrap().concat();
-    assert_close("decode", &recons, &fixture_f32(EX, "tokenizer.recons").0, tol);
+    assert_close("decode", &recons, &fixture_f32(&ex(), "tokenizer.recons").0, tol);
 }
 
 /// T5, GPT passes, decoding, scoring and policy steps within `tol` of the reference, ids exact.
 fn check_moto_gpt(gpu: &Arc<Gpu>, dtype: StoreDType, tol: f64) {
     let m = MotoGpt::load(gpu, &variant("moto_gpt_finetuned", dtype)).unwrap();
-    assert_eq!((m.cfg.sequence_length, m.cfg.chunk_size, m.cfg.per_latent_motion_len, m.cfg.act_dim), (3, 4, 5, 5));
+    let (t, nl, act_dim) = (m.cfg.sequence_length, m.cfg.per_latent_motion_len, m.cfg.act_dim);
+    if committed_set() {
+        assert_eq!((t, m.cfg.chunk_size, nl, act_dim), (3, 4, 5, 5));
+    }
     let fr = frames(&m.cfg.preprocess, &FRAMES[..1]).remove(0);
     let b = m.text.encode_batch(&[INSTRUCTION]).unwrap();
-    assert_eq!(b.ids, ids_of(EX, "gpt.language"));
+    assert_eq!(b.ids, ids_of(&ex(), "gpt.language"));
     let mut g = m.gpu.graph();
     let y = m.model_lang.forward(&mut g, &b.ids, &b.mask, 1, b.len).unwrap();
     let h = g.read(&y);
-    assert_close("T5", &g.submit().unwrap().f32(h), &fixture_f32(EX, "gpt.t5").0, tol);
+    assert_close("T5", &g.submit().unwrap().f32(h), &fixture_f32(&ex(), "gpt.t5").0, tol);
 
-    let ids = ids_of(EX, "gpt.ids");
+    let ids = ids_of(&ex(), "gpt.ids");
     for (keep, key) in [(false, "mlmp1"), (true, "mlmp0")] {
         let p = m.prepare(&fr, INSTRUCTION, keep).unwrap();
         let out = generate::full_forward(&m, &p, &ids, true).unwrap();
-        assert_eq!(out.mask, ids_of(EX, &format!("gpt.{key}.mask")), "{key} mask");
-        assert_close(&format!("{key} stacked inputs"), &out.stacked, &fixture_f32(EX, &format!("gpt.{key}.stacked")).0, tol);
-        assert_close(&format!("{key} hidden"), &out.hidden, &fixture_f32(EX, &format!("gpt.{key}.hidden")).0, tol);
-        assert_close(&format!("{key} latent logits"), &out.latent_logits, &fixture_f32(EX, &format!("gpt.{key}.logits")).0, tol);
-        assert_close(&format!("{key} arm"), &out.arm, &fixture_f32(EX, &format!("gpt.{key}.arm")).0, tol);
-        assert_close(&format!("{key} gripper"), &out.gripper, &fixture_f32(EX, &format!("gpt.{key}.gripper")).0, tol);
+        assert_eq!(out.mask, ids_of(&ex(), &format!("gpt.{key}.mask")), "{key} mask");
+        assert_close(&format!("{key} stacked inputs"), &out.stacked, &fixture_f32(&ex(), &format!("gpt.{key}.stacked")).0, tol);
+        assert_close(&format!("{key} hidden"), &out.hidden, &fixture_f32(&ex(), &format!("gpt.{key}.hidden")).0, tol);
+        assert_close(&format!("{key} latent logits"), &out.latent_logits, &fixture_f32(&ex(), &format!("gpt.{key}.logits")).0, tol);
+        assert_close(&format!("{key} arm"), &out.arm, &fixture_f32(&ex(), &format!("gpt.{key}.arm")).0, tol);
+        assert_close(&format!("{key} gripper"), &out.gripper, &fixture_f32(&ex(), &format!("gpt.{key}.gripper")).0, tol);
     }
 
     // Greedy decoding of all three steps, with and without the KV cache.
     let p = m.prepare(&fr, INSTRUCTION, true).unwrap();
-    let greedy = ids_of(EX, "gpt.greedy.ids");
+    let greedy = ids_of(&ex(), "gpt.greedy.ids");
     for kv in [true, false] {
-        let steps = generate::greedy_steps(&m, &p, &[0; 15], 0..3, kv).unwrap();
+        let steps = generate::greedy_steps(&m, &p, &vec![0; t * nl], 0..t, kv).unwrap();
         for (s, st) in steps.iter().enumerate() {
-            assert_eq!(st.ids, greedy[s * 5..(s + 1) * 5], "greedy step {s}, kv {kv}");
-            assert_close(&format!("greedy logits step {s}, kv {kv}"), &st.logits, &fixture_f32(EX, &format!("gpt.greedy.step{s}.logits")).0, tol);
+            assert_eq!(st.ids, greedy[s * nl..(s + 1) * nl], "greedy step {s}, kv {kv}");
+            assert_close(&format!("greedy logits step {s}, kv {kv}"), &st.logits, &fixture_f32(&ex(), &format!("gpt.greedy.step{s}.logits")).0, tol);
         }
     }
 
     // Beam search (4 beams over 100 codes) of all three steps, and teacher-forced scoring.
-    let want = ids_of(EX, "gpt.beam4.ids");
+    let want = ids_of(&ex(), "gpt.beam4.ids");
     for kv in [true, false] {
-        let mut ids = vec![0u32; 15];
-        for s in 0..3 {
+        let mut ids = vec![0u32; t * nl];
+        for s in 0..t {
             let st = generate::decode_step(&m, &p, &ids, s, &generate::Decoding::Beam(4), kv).unwrap();
-            assert_eq!(st.ids, want[s * 5..(s + 1) * 5], "beam-4 step {s}, kv {kv}");
-            ids[s * 5..(s + 1) * 5].copy_from_slice(&st.ids);
+            assert_eq!(st.ids, want[s * nl..(s + 1) * nl], "beam-4 step {s}, kv {kv}");
+            ids[s * nl..(s + 1) * nl].copy_from_slice(&st.ids);
         }
     }
-    let steps: Vec<Vec<u8>> = ids.chunks(5).map(|c| c.iter().map(|&v| v as u8).collect()).collect();
+    let steps: Vec<Vec<u8>> = ids.chunks(nl).map(|c| c.iter().map(|&v| v as u8).collect()).collect();
     let ll = moto::pipelines::score::score_steps(&m, &fr, INSTRUCTION, &steps).unwrap();
-    assert_close("log-likelihood per token", &ll.concat(), &fixture_f32(EX, "gpt.loglik").0, tol);
+    assert_close("log-likelihood per token", &ll.concat(), &fixture_f32(&ex(), "gpt.loglik").0, tol);
 
     // Policy steps: MLMP 1 (the actions-only pass) and MLMP 0 (greedy decoding of all three
     // steps, then the actions with those ids), with and without the KV cache.
@@ -156,9 +174,9 @@ fn check_moto_gpt(gpu: &Arc<Gpu>, dtype: StoreDType, tol: f64) {
         if mlmp == 0 {
             assert_eq!(st.latent_ids.concat(), greedy, "policy MLMP 0 ids, kv {kv}");
         }
-        assert_close(&format!("policy MLMP {mlmp} arm, kv {kv}"), &st.arm, &fixture_f32(EX, arm).0, tol);
-        assert_close(&format!("policy MLMP {mlmp} gripper, kv {kv}"), &st.gripper, &fixture_f32(EX, gripper).0, tol);
-        assert_eq!(st.actions.len(), 12, "a chunk of sequence_length x chunk_size actions");
-        assert!(st.actions.iter().all(|a| a.len() == 5), "act_dim 5");
+        assert_close(&format!("policy MLMP {mlmp} arm, kv {kv}"), &st.arm, &fixture_f32(&ex(), arm).0, tol);
+        assert_close(&format!("policy MLMP {mlmp} gripper, kv {kv}"), &st.gripper, &fixture_f32(&ex(), gripper).0, tol);
+        assert_eq!(st.actions.len(), t * m.cfg.chunk_size, "a chunk of sequence_length x chunk_size actions");
+        assert!(st.actions.iter().all(|a| a.len() == act_dim), "act_dim actions");
     }
 }
