@@ -165,7 +165,7 @@ enum Cmd {
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
     },
-    /// One policy step of a fine-tuned Moto-GPT: a chunk of 7-D actions.
+    /// One policy step of a fine-tuned Moto-GPT: a chunk of actions (arm deltas + gripper; 7-D for the released models).
     Act {
         #[arg(long)]
         model: PathBuf,
