@@ -15,25 +15,6 @@ use moto::pipelines::generate::{self, Decoding};
 use moto::pipelines::policy::{Policy, PolicyOptions};
 use moto::gpu::KernelOverrides;
 use moto::{Gpu, GpuOptions};
-use std::sync::{Arc, OnceLock};
-
-fn for_kind(kind: wgpu::DeviceType) -> KernelOverrides {
-    KernelOverrides { kernels_for: Some(kind), ..Default::default() }
-}
-
-fn gpu_choices() -> Arc<Gpu> {
-    static G: OnceLock<Arc<Gpu>> = OnceLock::new();
-    G.get_or_init(|| {
-        let g = Gpu::new(&GpuOptions { overrides: Some(for_kind(wgpu::DeviceType::DiscreteGpu)), ..Default::default() }).expect("tests need a GPU adapter");
-        g.set_poison(true);
-        assert_eq!(g.kernel_device(), wgpu::DeviceType::DiscreteGpu);
-        if g.info.device_type != wgpu::DeviceType::DiscreteGpu {
-            assert!(g.adapter_name().contains("kernels for DiscreteGpu"), "benchmark tables name the choice: {}", g.adapter_name());
-        }
-        g
-    })
-    .clone()
-}
 
 /// The kernels run by matmuls of 197 rows (f32 and f16 weights) and of 1 row, on a device
 /// of its own (profiling collects every submission of its device).

@@ -8,14 +8,14 @@
 
 mod common;
 use common::*;
-use moto::checkpoint::convert::{convert, ConvertOptions, StoreDType};
+use moto::checkpoint::convert::StoreDType;
 use moto::models::moto_gpt::MotoGpt;
 use moto::models::tokenizer::LatentMotionTokenizer;
 use moto::pipelines::generate;
 use moto::pipelines::policy::{Policy, PolicyOptions};
-use moto::{Gpu, GpuOptions};
+use moto::Gpu;
 use std::path::PathBuf;
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 
 /// The fixture set: `MOTO_VARIANT`, else tests/fixtures/variant.
 fn set() -> PathBuf {
@@ -47,26 +47,9 @@ fn frames(pre: &moto::config::Preprocess, names: &[&str]) -> Vec<Vec<f32>> {
     names.iter().map(|f| moto::image::RgbImage::load(&dir.join(format!("{f}.png"))).unwrap().preprocess(pre).unwrap()).collect()
 }
 
-/// Converts a variant model once per test binary (tests run in parallel: one converts, the
-/// others wait).
+/// A variant model, converted once per test binary.
 fn variant(model: &str, dtype: StoreDType) -> PathBuf {
-    static ROOT: OnceLock<std::sync::Mutex<Option<tempfile::TempDir>>> = OnceLock::new();
-    let mut root = ROOT.get_or_init(Default::default).lock().unwrap();
-    let dir = root.get_or_insert_with(|| tempfile::tempdir().unwrap()).path().join(format!("{model}.{dtype:?}"));
-    if !dir.exists() {
-        let o = set().join("official");
-        convert(&ConvertOptions { official: o.join(model), mae: o.join("vit-mae"), t5: Some(o.join("t5")), out: dir.clone(), dtype, force: false }).unwrap();
-    }
-    dir
-}
-
-/// A device making a discrete GPU's kernel choices (tests/gpu_choices.rs): tiled and split-K
-/// matmuls with buffer weights, GPU attention and decoding kernels.
-fn gpu_choices() -> Arc<Gpu> {
-    let ov = moto::gpu::KernelOverrides { kernels_for: Some(wgpu::DeviceType::DiscreteGpu), ..Default::default() };
-    let g = Gpu::new(&GpuOptions { overrides: Some(ov), ..Default::default() }).expect("tests need a GPU adapter");
-    g.set_poison(true);
-    g
+    converted_from(&set().join("official"), model, dtype)
 }
 
 #[test]

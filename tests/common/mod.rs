@@ -20,6 +20,27 @@ pub fn gpu() -> Arc<Gpu> {
     .clone()
 }
 
+/// Kernel overrides making the choices of an adapter of `kind`.
+pub fn for_kind(kind: wgpu::DeviceType) -> moto::gpu::KernelOverrides {
+    moto::gpu::KernelOverrides { kernels_for: Some(kind), ..Default::default() }
+}
+
+/// A second test GPU making a discrete GPU's kernel choices (buffer weights, tiled and split-K
+/// matmuls, 64-invocation workgroups, one workgroup per beam), NaN-poisoned too.
+pub fn gpu_choices() -> Arc<Gpu> {
+    static G: OnceLock<Arc<Gpu>> = OnceLock::new();
+    G.get_or_init(|| {
+        let g = Gpu::new(&GpuOptions { overrides: Some(for_kind(wgpu::DeviceType::DiscreteGpu)), ..Default::default() }).expect("tests need a GPU adapter");
+        g.set_poison(true);
+        assert_eq!(g.kernel_device(), wgpu::DeviceType::DiscreteGpu);
+        if g.info.device_type != wgpu::DeviceType::DiscreteGpu {
+            assert!(g.adapter_name().contains("kernels for DiscreteGpu"), "benchmark tables name the choice: {}", g.adapter_name());
+        }
+        g
+    })
+    .clone()
+}
+
 pub fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
     let mut r = SmallRng::seed_from_u64(seed);
     (0..n).map(|_| r.gen_range(-1.0f32..1.0)).collect()
@@ -81,9 +102,15 @@ pub fn converted(model: &str) -> PathBuf {
 
 /// Like `converted`, storing the weights as `dtype` (f16 folders sit beside the f32 ones).
 pub fn converted_as(model: &str, dtype: moto::checkpoint::convert::StoreDType) -> PathBuf {
+    converted_from(&fixtures().join("official"), model, dtype)
+}
+
+/// Converts `official/model` (with `official/vit-mae` and `official/t5`) once per test binary
+/// into a temporary folder; parallel tests wait for the one converting.
+pub fn converted_from(official: &std::path::Path, model: &str, dtype: moto::checkpoint::convert::StoreDType) -> PathBuf {
     use std::collections::HashMap;
     use std::sync::Mutex;
-    static DIRS: OnceLock<Mutex<HashMap<String, PathBuf>>> = OnceLock::new();
+    static DIRS: OnceLock<Mutex<HashMap<(PathBuf, String), PathBuf>>> = OnceLock::new();
     static ROOT: OnceLock<tempfile::TempDir> = OnceLock::new();
     let root = ROOT.get_or_init(|| tempfile::tempdir().unwrap()).path().to_path_buf();
     let name = match dtype {
@@ -91,14 +118,14 @@ pub fn converted_as(model: &str, dtype: moto::checkpoint::convert::StoreDType) -
         d => format!("{model}.{d:?}"),
     };
     let mut m = DIRS.get_or_init(Default::default).lock().unwrap();
-    m.entry(name.clone())
+    let n = m.len();
+    m.entry((official.to_path_buf(), name.clone()))
         .or_insert_with(|| {
-            let o = fixtures().join("official");
-            let out = root.join(&name);
+            let out = root.join(format!("{n}.{name}"));
             moto::checkpoint::convert::convert(&moto::checkpoint::convert::ConvertOptions {
-                official: o.join(model),
-                mae: o.join("vit-mae"),
-                t5: Some(o.join("t5")),
+                official: official.join(model),
+                mae: official.join("vit-mae"),
+                t5: Some(official.join("t5")),
                 out: out.clone(),
                 dtype,
                 force: false,
