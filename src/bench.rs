@@ -34,6 +34,10 @@ pub struct Row {
     /// Graph submissions of one run of a stage.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub submissions: Option<u64>,
+    /// Host ms of one run spent recording, encoding and submitting its graphs (median), while
+    /// the GPU waits for them: what a fast GPU cannot hide.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub host_ms: Option<f64>,
     /// Share of the stage's GPU time spent in matmul kernels (timestamp queries).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub matmul_share: Option<f64>,
@@ -65,7 +69,7 @@ impl Row {
 
     /// Adds what a [`census`] of the stage found.
     fn with(self, c: Census) -> Row {
-        Row { dispatches: Some(c.dispatches), submissions: Some(c.submissions), matmul_share: c.matmul_share, profile: c.profile, ..self }
+        Row { dispatches: Some(c.dispatches), submissions: Some(c.submissions), host_ms: Some(c.host_ms), matmul_share: c.matmul_share, profile: c.profile, ..self }
     }
 }
 
@@ -125,16 +129,18 @@ fn matmul_share(gpu: &Arc<Gpu>, body: &mut impl FnMut(&mut Graph) -> Result<()>)
 pub struct Census {
     pub dispatches: usize,
     pub submissions: u64,
+    /// Host ms of the counted call (see [`Row::host_ms`]).
+    pub host_ms: f64,
     pub matmul_share: Option<f64>,
     pub profile: Option<String>,
 }
 
 pub fn census(gpu: &Gpu, mut f: impl FnMut() -> Result<()>) -> Result<Census> {
-    let (d0, s0) = (gpu.dispatched(), gpu.submissions());
+    let (d0, s0, h0) = (gpu.dispatched(), gpu.submissions(), gpu.host_ms());
     f()?;
-    let (dispatches, submissions) = ((gpu.dispatched() - d0) as usize, gpu.submissions() - s0);
+    let (dispatches, submissions, host_ms) = ((gpu.dispatched() - d0) as usize, gpu.submissions() - s0, gpu.host_ms() - h0);
     let (matmul_share, profile) = if gpu.caps.timestamp { share_of(&gpu.profiled(f)?.1) } else { (None, None) };
-    Ok(Census { dispatches, submissions, matmul_share, profile })
+    Ok(Census { dispatches, submissions, host_ms, matmul_share, profile })
 }
 
 /// The engine's matmul at a stage's main shape (M, K, N), random weights, timed in rounds
@@ -159,6 +165,8 @@ pub struct Paired {
     pub ms: f64,
     pub vs_matmul: f64,
     pub shape: (usize, usize, usize),
+    /// Median host ms per run (see [`Row::host_ms`]).
+    pub host_ms: f64,
 }
 
 impl Paired {
@@ -166,6 +174,7 @@ impl Paired {
         let (m, k, n) = self.shape;
         r.main_matmul = Some(format!("{m}x{k}x{n}"));
         r.vs_matmul = Some(self.vs_matmul);
+        r.host_ms = Some(self.host_ms);
     }
 }
 
@@ -196,16 +205,17 @@ impl MainMatmul {
         let (m, k, n) = shape;
         let mm_flops = 2.0 * (m * k * n) as f64;
         stage()?;
-        let (mut ms, mut ratio) = (Vec::new(), Vec::new());
+        let (mut ms, mut ratio, mut host) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..runs.max(1) {
-            let t0 = Instant::now();
+            let (t0, h0) = (Instant::now(), gpu.host_ms());
             stage()?;
             let t = t0.elapsed().as_secs_f64() * 1e3;
+            host.push(gpu.host_ms() - h0);
             let mm = self.matmul_ms(gpu, shape)?;
             ms.push(t);
             ratio.push((flops / t) / (mm_flops / mm));
         }
-        Ok(Paired { ms: median(&mut ms), vs_matmul: median(&mut ratio), shape })
+        Ok(Paired { ms: median(&mut ms), vs_matmul: median(&mut ratio), shape, host_ms: median(&mut host) })
     }
 }
 
@@ -386,6 +396,9 @@ pub fn format_row(r: &Row) -> String {
     }
     if let Some(s) = r.submissions.filter(|&s| s != 1) {
         extra.push_str(&format!(" ({s} submissions)"));
+    }
+    if let Some(h) = r.host_ms {
+        extra.push_str(&format!(" host {h:.2} ms"));
     }
     if let Some(s) = r.matmul_share {
         extra.push_str(&format!(" {:4.0}% in matmul", s * 100.0));

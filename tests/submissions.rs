@@ -50,6 +50,53 @@ fn forwards_are_single_submissions() {
 }
 
 #[test]
+fn a_forward_run_again_reuses_its_bind_groups_and_matches_the_fixtures() {
+    // Not the poisoned test device: there every activation is a fresh buffer. Here the pool
+    // hands a forward run again the same buffers, so it finds its bind groups cached; the
+    // parameters of each dispatch still come from its own arena window.
+    let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
+    let tok = LatentMotionTokenizer::load(&gpu, &converted("latent_motion_tokenizer")).unwrap();
+    let gpt = MotoGpt::load(&gpu, &converted("moto_gpt_pretrained")).unwrap();
+    let frame = clip_frames(&gpt.cfg.preprocess, &["f000"]).remove(0);
+    let p = gpt.prepare(&frame, INSTR, true).unwrap();
+    let ex = "expected/moto_gpt_finetuned_rt1.safetensors";
+    let policies: Vec<(Policy, &str)> = [(1u8, "mlmp1"), (0, "mlmp0")]
+        .into_iter()
+        .map(|(mlmp, key)| (Policy::new(MotoGpt::load(&gpu, &converted("moto_gpt_finetuned_rt1")).unwrap(), PolicyOptions { chunk: Some(5), mlmp, ..Default::default() }).unwrap(), key))
+        .collect();
+    let policy_frame = clip_frames(&policies[0].0.gpt.cfg.preprocess, &["f000"]).remove(0);
+    for run in 0..3 {
+        let (b0, d0) = (gpu.bind_groups(), gpu.dispatched());
+        check_tokenizer_fixture(&tok, 1e-4, &format!("tokenizer, run {run}"));
+        for kv in [true, false] {
+            check_greedy_fixture(&gpt, &p, kv, 1e-4, &format!("greedy, kv {kv}, run {run}"));
+        }
+        for (pol, key) in &policies {
+            let st = pol.step_in(&mut Default::default(), &policy_frame, INSTR).unwrap();
+            assert_close(&format!("policy {key} actions, run {run}"), &st.actions.concat(), &fixture_f32(ex, &format!("{key}.step_action")).0, 1e-4);
+        }
+        let (b1, d1) = (gpu.bind_groups(), gpu.dispatched());
+        let (created, reused, dispatches) = (b1.created - b0.created, b1.reused - b0.reused, d1 - d0);
+        eprintln!("run {run}: {dispatches} dispatches, {created} bind groups created, {reused} reused");
+        assert_eq!(created + reused, dispatches, "one bind group per dispatch");
+        if run == 2 {
+            // Once the pool holds every buffer the forwards need (the second run may still
+            // create some, which shifts the lowest-first order), only dispatches that bind a
+            // tensor uploaded for this call (frames, ids, masks) miss.
+            assert!(created * 20 < dispatches, "run {run}: {created} of {dispatches} bind groups created again");
+        }
+    }
+    // A dropped model's groups go with it (they would keep its weights alive); groups that
+    // bind only pooled activations stay.
+    let before = gpu.bind_groups().cached;
+    drop((tok, gpt, p, policies));
+    let after = gpu.bind_groups().cached;
+    eprintln!("cached bind groups: {before} with the models, {after} after dropping them");
+    assert!(after * 4 < before, "{after} of {before} cached bind groups outlived their models");
+}
+
+#[test]
 fn census_counts_dispatches_and_profiles_submissions_made_inside_a_pipeline() {
     // What `moto bench` reports per stage: dispatches over one call, and kernel times of every
     // submission the call makes while `Gpu::profiled` is on, with unchanged outputs.

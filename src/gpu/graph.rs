@@ -1,10 +1,12 @@
 //! A [`Graph`] records the dispatches of a forward pass, then encodes them into one compute
 //! pass and submits once; only the tensors asked for with [`Graph::read`] come back.
 //!
-//! Kernel parameters of all dispatches live in one uniform arena uploaded at submit time,
-//! and every binding is a whole buffer (element offsets travel in the parameters), so recording
-//! a dispatch allocates nothing on the GPU.
+//! Kernel parameters of all dispatches go into one uniform arena at submit time, bound with a
+//! dynamic offset, and every binding is a whole buffer (element offsets travel in the
+//! parameters): recording a dispatch allocates nothing on the GPU, and a forward run again
+//! finds its bind groups cached (bind.rs).
 
+use super::bind::Resource;
 use super::pipeline::{BindKind, Built, KernelDesc, Key};
 use super::tensor::Tensor;
 use super::Gpu;
@@ -20,12 +22,6 @@ pub enum Binding<'a> {
     Tex(&'a wgpu::TextureView),
     /// An optional input the kernel does not read in this specialization.
     None,
-}
-
-/// What one binding of a recorded dispatch holds.
-enum Resource {
-    Buffer(wgpu::Buffer),
-    Texture(wgpu::TextureView),
 }
 
 struct Dispatch {
@@ -94,11 +90,13 @@ pub struct Graph {
     pending: Vec<PendingKernel>,
     reads: Vec<Tensor>,
     error: Option<Error>,
+    /// When recording began (host time per forward, see `Gpu::host_ms`).
+    created: Instant,
 }
 
 impl Graph {
     pub(crate) fn new(gpu: Arc<Gpu>) -> Self {
-        Graph { gpu, dispatches: Vec::new(), pending: Vec::new(), reads: Vec::new(), error: None }
+        Graph { gpu, dispatches: Vec::new(), pending: Vec::new(), reads: Vec::new(), error: None, created: Instant::now() }
     }
 
     /// Number of dispatches recorded so far.
@@ -216,56 +214,13 @@ impl Graph {
             .collect())
     }
 
-    fn arena(&self) -> (wgpu::Buffer, Vec<u64>) {
-        let align = self.gpu.limits.min_uniform_buffer_offset_alignment.max(16) as u64;
-        let mut bytes = Vec::new();
-        let mut offsets = Vec::with_capacity(self.dispatches.len());
-        for d in &self.dispatches {
-            offsets.push(bytes.len() as u64);
-            bytes.extend_from_slice(&d.params);
-            // Pad to a 16-byte multiple (the bound size), then to the next aligned offset.
-            let bound = (bytes.len() as u64).div_ceil(16) * 16;
-            bytes.resize(bound.div_ceil(align).max(1) as usize * align as usize, 0);
-        }
-        if bytes.is_empty() {
-            bytes.resize(16, 0);
-        }
-        let buf = self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("params"),
-            size: bytes.len() as u64,
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        self.gpu.queue.write_buffer(&buf, 0, &bytes);
-        (buf, offsets)
-    }
-
-    fn bind_groups(&self, built: &[Arc<Built>], arena: &wgpu::Buffer, offsets: &[u64]) -> Vec<wgpu::BindGroup> {
-        self.dispatches
-            .iter()
-            .zip(built)
-            .zip(offsets)
-            .map(|((d, b), &off)| {
-                let mut entries: Vec<wgpu::BindGroupEntry> = d
-                    .buffers
-                    .iter()
-                    .enumerate()
-                    .map(|(i, r)| wgpu::BindGroupEntry {
-                        binding: i as u32,
-                        resource: match r {
-                            Resource::Buffer(b) => b.as_entire_binding(),
-                            Resource::Texture(v) => wgpu::BindingResource::TextureView(v),
-                        },
-                    })
-                    .collect();
-                let size = (d.params.len() as u64).div_ceil(16).max(1) * 16;
-                entries.push(wgpu::BindGroupEntry {
-                    binding: d.buffers.len() as u32,
-                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: arena, offset: off, size: wgpu::BufferSize::new(size) }),
-                });
-                self.gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(d.label), layout: &b.layout, entries: &entries })
-            })
-            .collect()
+    /// Uploads the parameters and finds or makes the bind group of every dispatch; returns
+    /// them with their dynamic offsets into the arena. `binds` stays locked until the submit.
+    fn bind_groups(&self, binds: &mut super::bind::Inner, built: &[Arc<Built>]) -> Result<Vec<(wgpu::BindGroup, u32)>> {
+        let gpu = &self.gpu;
+        let offsets = binds.write_params(&gpu.device, &gpu.queue, &gpu.limits, self.dispatches.iter().map(|d| d.params.as_slice()))?;
+        let keep = !gpu.poison.load(std::sync::atomic::Ordering::Relaxed);
+        Ok(self.dispatches.iter().zip(built).zip(offsets).map(|((d, b), off)| (binds.group(&gpu.device, b, &d.buffers, d.params.len(), d.label, keep), off)).collect())
     }
 
     fn staging(&self, encoder: &mut wgpu::CommandEncoder) -> Vec<(wgpu::Buffer, u64)> {
@@ -325,19 +280,24 @@ impl Graph {
         self.count();
         self.gpu.check()?;
         let built = self.resolve()?;
-        let (arena, offsets) = self.arena();
-        let groups = self.bind_groups(&built, &arena, &offsets);
+        let gpu = self.gpu.clone();
+        let mut binds = gpu.binds.lock();
+        let groups = self.bind_groups(&mut binds, &built)?;
         let mut encoder = self.gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("forward") });
         {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("forward"), timestamp_writes: None });
-            for ((d, b), bg) in self.dispatches.iter().zip(&built).zip(&groups) {
+            for ((d, b), (bg, off)) in self.dispatches.iter().zip(&built).zip(&groups) {
                 pass.set_pipeline(&b.pipeline);
-                pass.set_bind_group(0, bg, &[]);
+                pass.set_bind_group(0, bg, &[*off]);
                 pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
             }
         }
         let staged = self.staging(&mut encoder);
         self.gpu.queue.submit([encoder.finish()]);
+        binds.submitted();
+        drop(binds);
+        let host = self.created.elapsed().as_nanos() as u64;
+        self.gpu.host_ns.fetch_add(host, std::sync::atomic::Ordering::Relaxed);
         Self::finish_reads(&self.gpu, staged)
     }
 
@@ -351,9 +311,10 @@ impl Graph {
         self.count();
         self.gpu.check()?;
         let built = self.resolve()?;
-        let (arena, offsets) = self.arena();
-        let groups = self.bind_groups(&built, &arena, &offsets);
         let gpu = self.gpu.clone();
+        // Held to the last submit: every chunk below reads this graph's parameters.
+        let mut binds = gpu.binds.lock();
+        let groups = self.bind_groups(&mut binds, &built)?;
         let mut times = Vec::with_capacity(self.dispatches.len());
         if gpu.caps.timestamp {
             const CHUNK: usize = 1024; // dispatches per query set (2 queries each)
@@ -378,8 +339,9 @@ impl Graph {
                             end_of_pass_write_index: Some(2 * i + 1),
                         }),
                     });
+                    let (bg, off) = &groups[ci * CHUNK + i as usize];
                     pass.set_pipeline(&built[ci * CHUNK + i as usize].pipeline);
-                    pass.set_bind_group(0, &groups[ci * CHUNK + i as usize], &[]);
+                    pass.set_bind_group(0, bg, &[*off]);
                     pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
                 }
                 encoder.resolve_query_set(&qs, 0..2 * n, &resolve, 0);
@@ -399,13 +361,13 @@ impl Graph {
                 }
             }
         } else {
-            for ((d, b), bg) in self.dispatches.iter().zip(&built).zip(&groups) {
+            for ((d, b), (bg, off)) in self.dispatches.iter().zip(&built).zip(&groups) {
                 let t0 = Instant::now();
                 let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("profile") });
                 {
                     let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(d.label), timestamp_writes: None });
                     pass.set_pipeline(&b.pipeline);
-                    pass.set_bind_group(0, bg, &[]);
+                    pass.set_bind_group(0, bg, &[*off]);
                     pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
                 }
                 gpu.queue.submit([encoder.finish()]);
@@ -416,6 +378,8 @@ impl Graph {
         let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
         let staged = self.staging(&mut encoder);
         gpu.queue.submit([encoder.finish()]);
+        binds.submitted();
+        drop(binds);
         Ok((Self::finish_reads(&gpu, staged)?, times))
     }
 }

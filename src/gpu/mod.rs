@@ -2,6 +2,7 @@
 //! and the [`Graph`] that records a whole forward pass into one submission.
 
 mod adapter;
+mod bind;
 mod graph;
 mod pipeline;
 mod tensor;
@@ -9,7 +10,7 @@ mod tensor;
 pub use adapter::{describe_adapter, list_adapters, AdapterSpec};
 pub use graph::{Binding, Graph, KernelTime, Outputs, ReadHandle};
 pub use pipeline::{BindKind, KernelDesc};
-pub use tensor::{DType, Tensor};
+pub use tensor::{DType, Tensor, TextureWeights};
 
 use crate::error::{Error, Result};
 use pipeline::PipelineCache;
@@ -122,6 +123,8 @@ pub struct Gpu {
     pub overrides: KernelOverrides,
     pub(crate) pipelines: PipelineCache,
     pub(crate) pool: Arc<BufferPool>,
+    /// Bind groups kept across submissions and the parameter arena (see bind.rs).
+    pub(crate) binds: Arc<bind::BindCache>,
     /// Dummy buffer bound where a kernel's optional input is absent.
     pub(crate) dummy: wgpu::Buffer,
     error: Arc<Mutex<Option<String>>>,
@@ -135,9 +138,21 @@ pub struct Gpu {
     pub(crate) submissions: std::sync::atomic::AtomicU64,
     /// Dispatches submitted so far (benchmarks report dispatches per forward).
     pub(crate) dispatched: std::sync::atomic::AtomicU64,
+    /// Host nanoseconds of unprofiled graphs from their creation to the return of their
+    /// submit: recording, bind groups, encoding. The GPU has nothing to do meanwhile, so on a
+    /// fast GPU this is what a forward costs beyond its kernels (benchmarks report it).
+    pub(crate) host_ns: std::sync::atomic::AtomicU64,
     /// While `Some`, every graph submission is profiled and its kernel times collected here
     /// (benchmarks use it for forwards that submit from inside a pipeline).
     pub(crate) profile: Mutex<Option<Vec<graph::KernelTime>>>,
+}
+
+/// See [`Gpu::bind_groups`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BindGroupStats {
+    pub created: u64,
+    pub reused: u64,
+    pub cached: usize,
 }
 
 /// The cooperative-matrix configuration matmul_coop.wgsl is written for.
@@ -246,6 +261,7 @@ impl Gpu {
             overrides,
             pipelines: PipelineCache::default(),
             pool: Arc::new(BufferPool::default()),
+            binds: Arc::new(bind::BindCache::new(env_off("MOTO_NO_BIND_CACHE"))),
             dummy,
             error,
             lost,
@@ -253,6 +269,7 @@ impl Gpu {
             uploaded: Default::default(),
             submissions: Default::default(),
             dispatched: Default::default(),
+            host_ns: Default::default(),
             profile: Mutex::new(None),
         }))
     }
@@ -317,6 +334,18 @@ impl Gpu {
     /// Dispatches submitted so far.
     pub fn dispatched(&self) -> u64 {
         self.dispatched.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Bind groups created and reused so far, and cached now (a forward run again should
+    /// reuse nearly all of its own).
+    pub fn bind_groups(&self) -> BindGroupStats {
+        let b = self.binds.lock();
+        BindGroupStats { created: b.created, reused: b.reused, cached: b.cached() }
+    }
+
+    /// Host milliseconds spent so far recording, encoding and submitting unprofiled graphs.
+    pub fn host_ms(&self) -> f64 {
+        self.host_ns.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1e6
     }
 
     /// Whether [`Gpu::profiled`] is collecting kernel times right now.

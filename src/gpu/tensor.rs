@@ -1,6 +1,7 @@
 //! Tensors: a GPU buffer + shape + dtype. Activations come from a pool that hands buffers back
 //! when the last handle drops; weights and uploads get buffers of their own.
 
+use super::bind::{BindCache, Resource};
 use super::Gpu;
 use crate::error::{Error, Result};
 use std::collections::HashMap;
@@ -46,21 +47,24 @@ fn bucket(bytes: u64) -> u64 {
 
 #[derive(Default)]
 pub(crate) struct BufferPool {
-    free: Mutex<HashMap<u64, Vec<wgpu::Buffer>>>,
+    /// Free buffers by size, handed out lowest first: a forward that runs again gets the same
+    /// buffers in the same places whatever order the last one returned them in, so its cached
+    /// bind groups are found again (see bind.rs).
+    free: Mutex<HashMap<u64, std::collections::BTreeSet<wgpu::Buffer>>>,
     total: Mutex<u64>,
 }
 
 impl BufferPool {
     fn take(&self, device: &wgpu::Device, bytes: u64) -> wgpu::Buffer {
         let size = bucket(bytes);
-        if let Some(b) = self.free.lock().unwrap_or_else(|p| p.into_inner()).get_mut(&size).and_then(Vec::pop) {
+        if let Some(b) = self.free.lock().unwrap_or_else(|p| p.into_inner()).get_mut(&size).and_then(|f| f.pop_first()) {
             return b;
         }
         *self.total.lock().unwrap_or_else(|p| p.into_inner()) += size;
         device.create_buffer(&wgpu::BufferDescriptor { label: Some("activation"), size, usage: USAGE, mapped_at_creation: false })
     }
     fn give(&self, buf: wgpu::Buffer) {
-        self.free.lock().unwrap_or_else(|p| p.into_inner()).entry(buf.size()).or_default().push(buf);
+        self.free.lock().unwrap_or_else(|p| p.into_inner()).entry(buf.size()).or_default().insert(buf);
     }
     pub(crate) fn total_bytes(&self) -> u64 {
         *self.total.lock().unwrap_or_else(|p| p.into_inner())
@@ -72,14 +76,41 @@ impl BufferPool {
 /// written after every earlier dispatch that reads it (dispatches run in recording order).
 pub(crate) struct Storage {
     pub(crate) buffer: wgpu::Buffer,
-    pool: Option<Arc<BufferPool>>,
+    home: Home,
+}
+
+/// Where a buffer goes when its last tensor is dropped.
+enum Home {
+    /// Back to the activation pool (its cached bind groups stay valid).
+    Pool(Arc<BufferPool>),
+    /// Freed: the bind groups cached with it go first.
+    Own(Arc<BindCache>),
 }
 
 impl Drop for Storage {
     fn drop(&mut self) {
-        if let Some(pool) = &self.pool {
-            pool.give(self.buffer.clone());
+        match &self.home {
+            Home::Pool(pool) => pool.give(self.buffer.clone()),
+            Home::Own(binds) => binds.forget(Resource::Buffer(self.buffer.clone())),
         }
+    }
+}
+
+/// A weight texture's view; dropping it drops the bind groups cached with it.
+pub struct TextureWeights {
+    pub view: wgpu::TextureView,
+    binds: Arc<BindCache>,
+}
+
+impl std::fmt::Debug for TextureWeights {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TextureWeights").field("view", &self.view).finish()
+    }
+}
+
+impl Drop for TextureWeights {
+    fn drop(&mut self) {
+        self.binds.forget(Resource::Texture(self.view.clone()));
     }
 }
 
@@ -140,10 +171,10 @@ impl Gpu {
             let size = padded(bytes);
             let nan = vec![0x7fc0_0000u32; (size / 4) as usize];
             let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some("poisoned"), contents: bytemuck::cast_slice(&nan), usage: USAGE });
-            return Ok(Tensor { storage: Arc::new(Storage { buffer, pool: None }), shape: shape.to_vec(), dtype, offset: 0 });
+            return Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Own(self.binds.clone()) }), shape: shape.to_vec(), dtype, offset: 0 });
         }
         let buffer = self.pool.take(&self.device, bytes);
-        Ok(Tensor { storage: Arc::new(Storage { buffer, pool: Some(self.pool.clone()) }), shape: shape.to_vec(), dtype, offset: 0 })
+        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Pool(self.pool.clone()) }), shape: shape.to_vec(), dtype, offset: 0 })
     }
 
     pub(crate) fn check_size(&self, name: &str, bytes: u64) -> Result<()> {
@@ -166,7 +197,7 @@ impl Gpu {
         data.resize(padded(bytes.len() as u64) as usize, 0);
         self.uploaded.fetch_add(data.len() as u64, std::sync::atomic::Ordering::Relaxed);
         let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(name), contents: &data, usage: USAGE });
-        Ok(Tensor { storage: Arc::new(Storage { buffer, pool: None }), shape: shape.to_vec(), dtype, offset: 0 })
+        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Own(self.binds.clone()) }), shape: shape.to_vec(), dtype, offset: 0 })
     }
 
     /// Whether a `width` x `height` texture fits the adapter's 2D texture limit.
@@ -178,7 +209,7 @@ impl Gpu {
     /// Uploads `bytes` (row-major, 16 bytes per texel) as a `width` x `height` Rgba32Uint
     /// texture, read in kernels as `texture_storage_2d<rgba32uint, read>`
     /// ([`super::BindKind::TextureU32`]; needs [`super::Caps::storage_texture`]).
-    pub fn upload_texture_u32x4(&self, name: &str, bytes: &[u8], width: usize, height: usize) -> Result<wgpu::TextureView> {
+    pub fn upload_texture_u32x4(&self, name: &str, bytes: &[u8], width: usize, height: usize) -> Result<TextureWeights> {
         if !self.caps.storage_texture {
             return Err(Error::Gpu(format!("texture `{name}`: the adapter has no read-only Rgba32Uint storage textures")));
         }
@@ -207,7 +238,7 @@ impl Gpu {
             size,
         );
         self.uploaded.fetch_add(bytes.len() as u64, std::sync::atomic::Ordering::Relaxed);
-        Ok(texture.create_view(&wgpu::TextureViewDescriptor::default()))
+        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), binds: self.binds.clone() })
     }
 
     pub fn upload_f32(&self, name: &str, data: &[f32], shape: &[usize]) -> Result<Tensor> {

@@ -66,7 +66,7 @@ pub enum WeightStore {
     /// A storage buffer of (Kp, Np) values (possibly several matrices, batch stride `sb`).
     Buffer(Tensor),
     /// One matrix as an Rgba32Uint texture in [`TexLayout`], where [`weight_texture_wanted`].
-    Texture(wgpu::TextureView, TexLayout),
+    Texture(crate::gpu::TextureWeights, TexLayout),
 }
 
 /// Texels per k row of a texture weight of N columns: 8 halves (f16) or 4 floats' bits (f32)
@@ -721,7 +721,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     let b = a.w.buffer().map_or(Binding::None, Binding::T);
     let binds = [Binding::T(a.x), Binding::T(a.x), b, bias, res, Binding::T(a.y), res, Binding::T(a.y)];
     if let WeightStore::Texture(tex, _) = &a.w.store {
-        return record_texture(g, a, variant, tex, &binds, &consts, &words);
+        return record_texture(g, a, variant, &tex.view, &binds, &consts, &words);
     }
     match variant {
         Variant::Subgroup | Variant::Subgroup2 => {
