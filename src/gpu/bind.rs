@@ -72,9 +72,7 @@ impl BindCache {
     pub(crate) fn lock(&self) -> MutexGuard<'_, Inner> {
         let mut inner = self.inner.lock().unwrap_or_else(|p| p.into_inner());
         let dropped = std::mem::take(&mut *self.dropped.lock().unwrap_or_else(|p| p.into_inner()));
-        if !dropped.is_empty() {
-            inner.groups.retain(|k, _| !k.resources.iter().any(|r| dropped.contains(r)));
-        }
+        inner.forget(&dropped);
         inner
     }
 
@@ -82,8 +80,8 @@ impl BindCache {
     /// would keep it alive, and a model dropped to load another must free its memory first.
     pub(crate) fn forget(&self, r: Resource) {
         match self.inner.try_lock() {
-            Ok(mut inner) => inner.groups.retain(|k, _| !k.resources.contains(&r)),
-            Err(std::sync::TryLockError::Poisoned(p)) => p.into_inner().groups.retain(|k, _| !k.resources.contains(&r)),
+            Ok(mut inner) => inner.forget(&[r]),
+            Err(std::sync::TryLockError::Poisoned(p)) => p.into_inner().forget(&[r]),
             // Locked by a submission (perhaps this thread's): forgotten at the next lock.
             Err(std::sync::TryLockError::WouldBlock) => self.dropped.lock().unwrap_or_else(|p| p.into_inner()).push(r),
         }
@@ -98,6 +96,13 @@ pub(crate) fn params_size(len: usize) -> u64 {
 impl Inner {
     pub(crate) fn cached(&self) -> usize {
         self.groups.len()
+    }
+
+    /// Drops the cached groups that bind any of `gone`.
+    fn forget(&mut self, gone: &[Resource]) {
+        if !gone.is_empty() {
+            self.groups.retain(|k, _| !k.resources.iter().any(|r| gone.contains(r)));
+        }
     }
 
     /// Uploads every dispatch's parameters into the arena (grown where they do not fit, which
