@@ -81,10 +81,10 @@ fn a_forward_run_again_reuses_its_bind_groups_and_matches_the_fixtures() {
         eprintln!("run {run}: {dispatches} dispatches, {created} bind groups created, {reused} reused");
         assert_eq!(created + reused, dispatches, "one bind group per dispatch");
         if run == 2 {
-            // Once the pool holds every buffer the forwards need (the second run may still
-            // create some, which shifts the lowest-first order), only dispatches that bind a
-            // tensor uploaded for this call (frames, ids, masks) miss.
-            assert!(created * 20 < dispatches, "run {run}: {created} of {dispatches} bind groups created again");
+            // Once the pools hold every buffer the forwards need (the second run may still
+            // create some, which shifts the lowest-first order), nothing misses: activations
+            // and per-call inputs (frames, ids, masks) come back in the same buffers.
+            assert_eq!(created, 0, "run {run}: {created} of {dispatches} bind groups created again");
         }
     }
     // A dropped model's groups go with it (they would keep its weights alive); groups that
@@ -94,6 +94,44 @@ fn a_forward_run_again_reuses_its_bind_groups_and_matches_the_fixtures() {
     let after = gpu.bind_groups().cached;
     eprintln!("cached bind groups: {before} with the models, {after} after dropping them");
     assert!(after * 4 < before, "{after} of {before} cached bind groups outlived their models");
+}
+
+#[test]
+fn an_input_freed_while_a_graph_is_recorded_keeps_its_data_until_that_graph_runs() {
+    // Per-call inputs are written with queue.write_buffer, which lands before the next
+    // submission: reused for a new input while a graph that binds it is still being recorded,
+    // that graph would read the new input instead of its own.
+    let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
+    let n = 1000; // a size class of its own here (1024 floats)
+    let (ones, twos) = (vec![1.0f32; n], vec![2.0f32; n]);
+    let mut g = gpu.graph();
+    let a = gpu.input_f32("a", &ones, &[n]).unwrap();
+    let y = moto::ops::elementwise::scale(&mut g, &a, 3.0).unwrap();
+    let h = g.read(&y);
+    drop((a, y)); // freed while g is open
+    let b = gpu.input_f32("b", &twos, &[n]).unwrap(); // must not take a's buffer
+    let mut g2 = gpu.graph();
+    let y2 = moto::ops::elementwise::scale(&mut g2, &b, 3.0).unwrap();
+    let h2 = g2.read(&y2);
+    let all = |v: Vec<f32>, want: f32| v.len() == n && v.iter().all(|&x| x == want);
+    assert!(all(g.submit().unwrap().f32(h), 3.0), "the first graph read a later input");
+    assert!(all(g2.submit().unwrap().f32(h2), 6.0), "the second graph's input");
+    // Once no graph that was open at the free is left, the buffer serves the next input, and a
+    // call made again finds its bind group.
+    drop((b, y2));
+    let run = |v: &[f32]| {
+        let mut g = gpu.graph();
+        let x = gpu.input_f32("x", v, &[n]).unwrap();
+        let y = moto::ops::elementwise::scale(&mut g, &x, 3.0).unwrap();
+        let h = g.read(&y);
+        g.submit().unwrap().f32(h)
+    };
+    assert!(all(run(&ones), 3.0));
+    let before = gpu.bind_groups();
+    assert!(all(run(&twos), 6.0), "a reused input buffer holds the new input");
+    let after = gpu.bind_groups();
+    assert_eq!((after.created - before.created, after.reused - before.reused), (0, 1), "the call made again binds the same buffers");
 }
 
 #[test]

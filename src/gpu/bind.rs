@@ -14,7 +14,7 @@
 
 use super::pipeline::Built;
 use crate::error::{Error, Result};
-use std::collections::HashMap;
+use hashbrown::{Equivalent, HashMap};
 use std::sync::{Mutex, MutexGuard};
 
 /// What one binding of a recorded dispatch holds (the identity of a buffer or texture view).
@@ -30,6 +30,21 @@ struct Key {
     resources: Vec<Resource>,
     /// Bound size of the parameter block.
     params: u64,
+}
+
+/// A [`Key`] by reference, to look one up without cloning a dispatch's resources. Its derived
+/// hash is the key's: a `Vec` hashes as its slice.
+#[derive(Hash)]
+struct KeyRef<'a> {
+    layout: &'a wgpu::BindGroupLayout,
+    resources: &'a [Resource],
+    params: u64,
+}
+
+impl Equivalent<Key> for KeyRef<'_> {
+    fn equivalent(&self, k: &Key) -> bool {
+        *self.layout == k.layout && self.resources == k.resources.as_slice() && self.params == k.params
+    }
 }
 
 struct Entry {
@@ -139,9 +154,9 @@ impl Inner {
     /// a NaN-poisoned test device, where every activation is a fresh buffer that a cached
     /// group would keep alive).
     pub(crate) fn group(&mut self, device: &wgpu::Device, built: &Built, resources: &[Resource], params_len: usize, label: &str, keep: bool) -> wgpu::BindGroup {
-        let key = Key { layout: built.layout.clone(), resources: resources.to_vec(), params: params_size(params_len) };
+        let params = params_size(params_len);
         let now = self.submissions;
-        if let Some(e) = self.groups.get_mut(&key) {
+        if let Some(e) = self.groups.get_mut(&KeyRef { layout: &built.layout, resources, params }) {
             e.last = now;
             self.reused += 1;
             return e.group.clone();
@@ -160,12 +175,12 @@ impl Inner {
             .collect();
         entries.push(wgpu::BindGroupEntry {
             binding: resources.len() as u32,
-            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: arena, offset: 0, size: wgpu::BufferSize::new(key.params) }),
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: arena, offset: 0, size: wgpu::BufferSize::new(params) }),
         });
         let group = device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(label), layout: &built.layout, entries: &entries });
         self.created += 1;
         if keep && !self.off {
-            self.groups.insert(key, Entry { group: group.clone(), last: now });
+            self.groups.insert(Key { layout: built.layout.clone(), resources: resources.to_vec(), params }, Entry { group: group.clone(), last: now });
         }
         group
     }

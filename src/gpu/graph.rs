@@ -92,11 +92,21 @@ pub struct Graph {
     error: Option<Error>,
     /// When recording began (host time per forward, see `Gpu::host_ms`).
     created: Instant,
+    /// Id among the device's open graphs (per-call input buffers freed while it is open are
+    /// not written again before it is submitted, see inputs.rs).
+    id: u64,
+}
+
+impl Drop for Graph {
+    fn drop(&mut self) {
+        self.gpu.inputs.close(self.id);
+    }
 }
 
 impl Graph {
     pub(crate) fn new(gpu: Arc<Gpu>) -> Self {
-        Graph { gpu, dispatches: Vec::new(), pending: Vec::new(), reads: Vec::new(), error: None, created: Instant::now() }
+        let id = gpu.inputs.open();
+        Graph { gpu, dispatches: Vec::new(), pending: Vec::new(), reads: Vec::new(), error: None, created: Instant::now(), id }
     }
 
     /// Number of dispatches recorded so far.
@@ -223,17 +233,21 @@ impl Graph {
         Ok(self.dispatches.iter().zip(built).zip(offsets).map(|((d, b), off)| (binds.group(&gpu.device, b, &d.buffers, d.params.len(), d.label, keep), off)).collect())
     }
 
+    /// Readback buffers for the requested tensors (kept across submissions, see inputs.rs),
+    /// with the copies into them recorded on `encoder`.
     fn staging(&self, encoder: &mut wgpu::CommandEncoder) -> Vec<(wgpu::Buffer, u64)> {
         self.reads
             .iter()
             .map(|t| {
                 let bytes = t.dtype.bytes(t.numel()).div_ceil(4) * 4;
-                let size = bytes.max(4);
-                let buf = self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some("readback"),
-                    size,
-                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                    mapped_at_creation: false,
+                let size = super::tensor::bucket(bytes);
+                let buf = self.gpu.inputs.take_readback(size).unwrap_or_else(|| {
+                    self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                        label: Some("readback"),
+                        size,
+                        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                        mapped_at_creation: false,
+                    })
                 });
                 if bytes > 0 {
                     encoder.copy_buffer_to_buffer(t.buffer(), t.dtype.bytes(t.offset), &buf, 0, bytes);
@@ -251,8 +265,12 @@ impl Graph {
         gpu.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::DeviceLost(e.to_string()))?;
         gpu.check()?;
         for (buf, len) in staged {
-            let view = buf.slice(..).get_mapped_range().map_err(|e| Error::Gpu(e.to_string()))?;
-            data.push(view[..len as usize].to_vec());
+            {
+                let view = buf.slice(..).get_mapped_range().map_err(|e| Error::Gpu(e.to_string()))?;
+                data.push(view[..len as usize].to_vec());
+            }
+            buf.unmap();
+            gpu.inputs.give_readback(buf);
         }
         Ok(Outputs { data })
     }
@@ -286,8 +304,13 @@ impl Graph {
         let mut encoder = self.gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("forward") });
         {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("forward"), timestamp_writes: None });
+            let mut last: Option<&Arc<Built>> = None;
             for ((d, b), (bg, off)) in self.dispatches.iter().zip(&built).zip(&groups) {
-                pass.set_pipeline(&b.pipeline);
+                // wgpu validates and encodes every set_pipeline, the same one again included.
+                if !last.is_some_and(|l| Arc::ptr_eq(l, b)) {
+                    pass.set_pipeline(&b.pipeline);
+                    last = Some(b);
+                }
                 pass.set_bind_group(0, bg, &[*off]);
                 pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
             }

@@ -4,6 +4,7 @@
 mod adapter;
 mod bind;
 mod graph;
+mod inputs;
 mod pipeline;
 mod tensor;
 
@@ -123,6 +124,9 @@ pub struct Gpu {
     pub overrides: KernelOverrides,
     pub(crate) pipelines: PipelineCache,
     pub(crate) pool: Arc<BufferPool>,
+    /// Per-call input and readback buffers kept across calls, and the graphs being recorded
+    /// (see inputs.rs).
+    pub(crate) inputs: Arc<inputs::InputPool>,
     /// Bind groups kept across submissions and the parameter arena (see bind.rs).
     pub(crate) binds: Arc<bind::BindCache>,
     /// Dummy buffer bound where a kernel's optional input is absent.
@@ -132,7 +136,7 @@ pub struct Gpu {
     /// Test mode: every activation is a fresh buffer filled with NaN, so elements a kernel
     /// fails to write show up as NaN instead of stale values from the pool.
     pub(crate) poison: std::sync::atomic::AtomicBool,
-    /// Bytes of tensors uploaded with buffers of their own (weights, inputs) or as textures.
+    /// Bytes of tensors uploaded with buffers of their own (weights, tables) or as textures.
     pub(crate) uploaded: std::sync::atomic::AtomicU64,
     /// Graph submissions so far (tests check that a forward is one submission).
     pub(crate) submissions: std::sync::atomic::AtomicU64,
@@ -261,6 +265,7 @@ impl Gpu {
             overrides,
             pipelines: PipelineCache::default(),
             pool: Arc::new(BufferPool::default()),
+            inputs: Default::default(),
             binds: Arc::new(bind::BindCache::new(env_off("MOTO_NO_BIND_CACHE"))),
             dummy,
             error,
@@ -321,9 +326,9 @@ impl Gpu {
     }
 
     /// Bytes currently held by the activation pool (free and in use; the pool only grows, so
-    /// this is also its peak).
+    /// this is also its peak) and by per-call input buffers.
     pub fn pool_bytes(&self) -> u64 {
-        self.pool.total_bytes()
+        self.pool.total_bytes() + self.inputs.input_bytes.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Graph submissions so far.
@@ -363,7 +368,7 @@ impl Gpu {
         Ok((r?, times))
     }
 
-    /// Bytes ever uploaded into buffers of their own (weights and inputs) or textures.
+    /// Bytes ever uploaded into buffers of their own (weights and tables) or textures.
     pub fn uploaded_bytes(&self) -> u64 {
         self.uploaded.load(std::sync::atomic::Ordering::Relaxed)
     }

@@ -5,7 +5,8 @@
 
 use super::Gpu;
 use crate::error::{Error, Result};
-use std::collections::HashMap;
+use hashbrown::{Equivalent, HashMap};
+use std::hash::{Hash, Hasher};
 use std::sync::{Arc, Mutex};
 
 /// How a kernel binding is used. Bindings are numbered in order; the last is the uniform params.
@@ -29,7 +30,7 @@ pub struct KernelDesc {
 }
 
 /// Identity of a built pipeline: kernel, source text, entry point and specialization.
-#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub(crate) struct Key {
     name: &'static str,
     /// Address of the source text: generated sources of one kernel family get distinct keys.
@@ -48,6 +49,44 @@ impl Key {
             consts: consts.iter().map(|(n, v)| (*n, v.to_bits())).collect(),
             subst: subst.to_vec(),
         }
+    }
+}
+
+/// The parts of a [`Key`], hashed the same whether owned or borrowed.
+fn hash_key<H: Hasher>(h: &mut H, name: &str, src: usize, entry: &str, consts: impl ExactSizeIterator<Item = (&'static str, u64)>, subst: &[(String, String)]) {
+    (name, src, entry, consts.len()).hash(h);
+    consts.for_each(|c| c.hash(h));
+    subst.hash(h);
+}
+
+impl Hash for Key {
+    fn hash<H: Hasher>(&self, h: &mut H) {
+        hash_key(h, self.name, self.src, self.entry, self.consts.iter().copied(), &self.subst);
+    }
+}
+
+/// A dispatch's [`Key`] by reference: every recorded dispatch looks its pipeline up, and
+/// building a key allocates.
+struct KeyRef<'a> {
+    k: &'a KernelDesc,
+    consts: &'a [(&'static str, f64)],
+    subst: &'a [(String, String)],
+}
+
+impl Hash for KeyRef<'_> {
+    fn hash<H: Hasher>(&self, h: &mut H) {
+        hash_key(h, self.k.name, self.k.source.as_ptr() as usize, self.k.entry, self.consts.iter().map(|(n, v)| (*n, v.to_bits())), self.subst);
+    }
+}
+
+impl Equivalent<Key> for KeyRef<'_> {
+    fn equivalent(&self, key: &Key) -> bool {
+        key.name == self.k.name
+            && key.src == self.k.source.as_ptr() as usize
+            && key.entry == self.k.entry
+            && key.consts.len() == self.consts.len()
+            && key.consts.iter().zip(self.consts).all(|(a, b)| a.0 == b.0 && a.1 == b.1.to_bits())
+            && key.subst == self.subst
     }
 }
 
@@ -73,7 +112,7 @@ pub fn specialize_source(source: &str, subst: &[(String, String)]) -> String {
 impl Gpu {
     /// The pipeline for `k` if it was built already.
     pub(crate) fn cached_pipeline(&self, k: &KernelDesc, consts: &[(&'static str, f64)], subst: &[(String, String)]) -> Option<Arc<Built>> {
-        self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).get(&Key::of(k, consts, subst)).cloned()
+        self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).get(&KeyRef { k, consts, subst }).cloned()
     }
 
     /// The pipeline for `k` with override constants `consts` and source substitutions `subst`.

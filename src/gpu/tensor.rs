@@ -1,7 +1,9 @@
 //! Tensors: a GPU buffer + shape + dtype. Activations come from a pool that hands buffers back
-//! when the last handle drops; weights and uploads get buffers of their own.
+//! when the last handle drops; weights get buffers of their own; per-call inputs get buffers
+//! kept for later inputs (inputs.rs).
 
 use super::bind::{BindCache, Resource};
+use super::inputs::InputPool;
 use super::Gpu;
 use crate::error::{Error, Result};
 use std::collections::HashMap;
@@ -36,7 +38,7 @@ fn padded(bytes: u64) -> u64 {
 
 /// Size classes: powers of two up to 1 MiB, then 1 MiB steps, so buffers are reused across
 /// slightly different sequence lengths without wasting much.
-fn bucket(bytes: u64) -> u64 {
+pub(crate) fn bucket(bytes: u64) -> u64 {
     let b = padded(bytes);
     if b <= 1 << 20 {
         b.next_power_of_two()
@@ -85,6 +87,8 @@ enum Home {
     Pool(Arc<BufferPool>),
     /// Freed: the bind groups cached with it go first.
     Own(Arc<BindCache>),
+    /// Kept for a later input (its cached bind groups stay valid), else freed like `Own`.
+    Input(Arc<InputPool>, Arc<BindCache>),
 }
 
 impl Drop for Storage {
@@ -92,6 +96,11 @@ impl Drop for Storage {
         match &self.home {
             Home::Pool(pool) => pool.give(self.buffer.clone()),
             Home::Own(binds) => binds.forget(Resource::Buffer(self.buffer.clone())),
+            Home::Input(inputs, binds) => {
+                if let Some(b) = inputs.give_input(self.buffer.clone()) {
+                    binds.forget(Resource::Buffer(b));
+                }
+            }
         }
     }
 }
@@ -185,8 +194,44 @@ impl Gpu {
         Ok(())
     }
 
-    /// Uploads raw bytes into a buffer of its own (never pooled, so an upload made while a graph
-    /// is being recorded can't land in a buffer that graph also writes).
+    /// Uploads a per-call input (a frame, token ids, a mask) into a buffer kept for later
+    /// inputs of its size class: a call made again binds the same buffer (inputs.rs says when
+    /// one may be written again). Weights go through [`Gpu::upload_bytes`], whose buffers are
+    /// freed with their model.
+    pub fn input_bytes(&self, name: &str, bytes: &[u8], shape: &[usize], dtype: DType) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        if dtype.bytes(n) != bytes.len() as u64 {
+            return Err(Error::shape(format!("`{name}`: {} bytes for shape {shape:?} {dtype:?}", bytes.len())));
+        }
+        self.check_size(name, bytes.len() as u64)?;
+        let size = bucket(bytes.len() as u64);
+        let buffer = self.inputs.take_input(size).unwrap_or_else(|| {
+            self.inputs.input_bytes.fetch_add(size, std::sync::atomic::Ordering::Relaxed);
+            self.device.create_buffer(&wgpu::BufferDescriptor { label: Some("input"), size, usage: USAGE, mapped_at_creation: false })
+        });
+        let mut data = bytes.to_vec();
+        data.resize(padded(bytes.len() as u64) as usize, 0);
+        if self.poison.load(std::sync::atomic::Ordering::Relaxed) {
+            // Past the tensor's own 16-byte padding: NaN, so a kernel reading there fails.
+            data.resize(size as usize, 0);
+            for w in data[padded(bytes.len() as u64) as usize..].chunks_exact_mut(4) {
+                w.copy_from_slice(&0x7fc0_0000u32.to_le_bytes());
+            }
+        }
+        self.queue.write_buffer(&buffer, 0, &data);
+        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Input(self.inputs.clone(), self.binds.clone()) }), shape: shape.to_vec(), dtype, offset: 0 })
+    }
+
+    pub fn input_f32(&self, name: &str, data: &[f32], shape: &[usize]) -> Result<Tensor> {
+        self.input_bytes(name, bytemuck::cast_slice(data), shape, DType::F32)
+    }
+
+    pub fn input_u32(&self, name: &str, data: &[u32], shape: &[usize]) -> Result<Tensor> {
+        self.input_bytes(name, bytemuck::cast_slice(data), shape, DType::U32)
+    }
+
+    /// Uploads raw bytes into a buffer of its own, freed when its last tensor drops (weights
+    /// and tables made at load; per-call inputs go through [`Gpu::input_bytes`]).
     pub fn upload_bytes(&self, name: &str, bytes: &[u8], shape: &[usize], dtype: DType) -> Result<Tensor> {
         let n: usize = shape.iter().product();
         if dtype.bytes(n) != bytes.len() as u64 {

@@ -310,8 +310,8 @@ impl MotoGpt {
         }
         let hsz = self.cfg.hidden_size;
         let p = self.cfg.mae.num_patches();
-        let pixels = self.gpu.upload_f32("frame", frame, &[1, 3, s, s])?;
-        let keep = self.gpu.upload_u32("lang_keep", &vec![1; ids.len()], &[ids.len()])?;
+        let pixels = self.gpu.input_f32("frame", frame, &[1, 3, s, s])?;
+        let keep = self.gpu.input_u32("lang_keep", &vec![1; ids.len()], &[ids.len()])?;
         let feats = self.model_vision.forward(g, &pixels)?; // (1+P, in): CLS, patches
         let raw = g.gpu.alloc(&[lay.n_cond, hsz], DType::F32)?;
         copy_box(g, &lang, &raw, &CopyBox { n: [1, 1, ids.len(), hsz], src_strides: [0, 0, hsz, 1], src_off: 0, dst_strides: [0, 0, hsz, 1], dst_off: 0 })?;
@@ -447,6 +447,6 @@ impl MotoGpt {
     /// Uploads (B, t, 8) ids, checking their range.
     pub fn upload_ids(&self, ids: &[u32]) -> Result<Tensor> {
         embed::check_ids(ids, self.cfg.codebook_size, "latent motion ids")?;
-        self.gpu.upload_u32("latent_ids", ids, &[ids.len()])
+        self.gpu.input_u32("latent_ids", ids, &[ids.len()])
     }
 }

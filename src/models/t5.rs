@@ -63,8 +63,8 @@ impl T5Encoder {
             return Err(Error::shape(format!("T5: {} ids / {} mask values for {batch}x{len}", ids.len(), mask.len())));
         }
         embed::check_ids(ids, c.vocab, "T5 token ids")?;
-        let idt = self.gpu.upload_u32("t5.ids", ids, &[ids.len()])?;
-        let keep = self.gpu.upload_u32("t5.mask", mask, &[batch, len])?;
+        let idt = self.gpu.input_u32("t5.ids", ids, &[ids.len()])?;
+        let keep = self.gpu.input_u32("t5.mask", mask, &[batch, len])?;
         let rel = RelBias::t5(&self.gpu, &self.relative_attention_bias, c.buckets, c.heads, c.max_distance, len, len, true)?;
         let inner = c.heads * c.d_kv;
         let mut x = embed::gather(g, &self.shared, &idt)?;

@@ -101,7 +101,7 @@ impl LatentMotionTokenizer {
         }
         let flat: Vec<f32> = frames.iter().flat_map(|f| f.iter().copied()).collect();
         let s = self.image_size();
-        self.gpu.upload_f32("frames", &flat, &[frames.len(), 3, s, s])
+        self.gpu.input_f32("frames", &flat, &[frames.len(), 3, s, s])
     }
 
     /// Frames per submission: bounded so every intermediate fits one storage binding.
@@ -208,7 +208,7 @@ impl LatentMotionTokenizer {
         for (cc, ic) in cond.chunks(self.window()).zip(flat.chunks(self.window() * q)) {
             let frames: Vec<&[f32]> = cc.iter().map(Vec::as_slice).collect();
             let pixels = self.upload_frames(&frames)?;
-            let idt = self.gpu.upload_u32("ids", ic, &[ic.len()])?;
+            let idt = self.gpu.input_u32("ids", ic, &[ic.len()])?;
             let mut g = self.gpu.graph();
             let codes = embed::gather(&mut g, &self.codebook, &idt)?;
             let img = self.decoder.forward(&mut g, &pixels, &codes)?;

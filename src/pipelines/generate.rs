@@ -290,12 +290,12 @@ pub fn search_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &
     let hid = m.forward_rows(&mut g, p, &kv1, &x, 0, rows0)?;
     let row = m.pick_rows(&mut g, &hid, 1, rows0, lay.pos(s, 0), 1, 0, 1)?;
     let l = m.latent_logits(&mut g, &row)?;
-    let zero = m.gpu.upload_f32("beam_scores", &[0.0], &[1])?;
-    let empty = m.gpu.upload_u32("beam_hist", &vec![0; nl], &[1, nl])?;
+    let zero = m.gpu.input_f32("beam_scores", &[0.0], &[1])?;
+    let empty = m.gpu.input_u32("beam_hist", &vec![0; nl], &[1, nl])?;
     let mut beams = beam::select(&mut g, &l, &zero, &empty, 0, k, pick(0))?;
     if let Mode::Cache { cur, next } = &mut mode {
         // A gather of sequence 0 (vec4 loads) copies faster than the strided-box copy.
-        let first = m.gpu.upload_u32("first_sequence", &[0], &[1])?;
+        let first = m.gpu.input_u32("first_sequence", &[0], &[1])?;
         reorder_kv(&mut g, &cur.first_sequence(), &next.first_sequence(), &first, lay.n, 0..p0)?;
         cur.shared_prefix = p0;
         next.shared_prefix = p0;
