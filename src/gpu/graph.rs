@@ -240,21 +240,27 @@ impl Graph {
             .iter()
             .map(|t| {
                 let bytes = t.dtype.bytes(t.numel()).div_ceil(4) * 4;
-                let size = super::tensor::bucket(bytes);
-                let buf = self.gpu.inputs.take_readback(size).unwrap_or_else(|| {
-                    self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
-                        label: Some("readback"),
-                        size,
-                        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                        mapped_at_creation: false,
-                    })
-                });
+                let buf = Self::readback_buffer(&self.gpu, bytes);
                 if bytes > 0 {
                     encoder.copy_buffer_to_buffer(t.buffer(), t.dtype.bytes(t.offset), &buf, 0, bytes);
                 }
                 (buf, t.dtype.bytes(t.numel()))
             })
             .collect()
+    }
+
+    /// A mappable buffer of at least `bytes`, kept across submissions (see inputs.rs;
+    /// [`Graph::finish_reads`] gives it back).
+    fn readback_buffer(gpu: &Gpu, bytes: u64) -> wgpu::Buffer {
+        let size = super::tensor::bucket(bytes);
+        gpu.inputs.take_readback(size).unwrap_or_else(|| {
+            gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("readback"),
+                size,
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            })
+        })
     }
 
     fn finish_reads(gpu: &Gpu, staged: Vec<(wgpu::Buffer, u64)>) -> Result<Outputs> {
@@ -368,12 +374,7 @@ impl Graph {
                     pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
                 }
                 encoder.resolve_query_set(&qs, 0..2 * n, &resolve, 0);
-                let read = gpu.device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some("timestamps-read"),
-                    size: 16 * n as u64,
-                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                    mapped_at_creation: false,
-                });
+                let read = Self::readback_buffer(&gpu, 16 * n as u64);
                 encoder.copy_buffer_to_buffer(&resolve, 0, &read, 0, 16 * n as u64);
                 gpu.queue.submit([encoder.finish()]);
                 let out = Self::finish_reads(&gpu, vec![(read, 16 * n as u64)])?;

@@ -183,3 +183,27 @@ impl Gpu {
         self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).len()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::hash::BuildHasher;
+
+    /// Every recorded dispatch looks its pipeline up by a borrowed key: hashed unlike the owned
+    /// key, every lookup would miss and rebuild the pipeline's key at submit.
+    #[test]
+    fn a_borrowed_key_hashes_and_compares_as_its_owned_key() {
+        let k = KernelDesc { name: "k", source: "src", entry: "main", bindings: &[] };
+        let subst = vec![("A".to_string(), "B".to_string())];
+        let hasher = hashbrown::DefaultHashBuilder::default();
+        for consts in [vec![], vec![("TM", 4.0), ("HAS_BIAS", 1.0)]] {
+            let owned = Key::of(&k, &consts, &subst);
+            let borrowed = KeyRef { k: &k, consts: &consts, subst: &subst };
+            assert_eq!(hasher.hash_one(&owned), hasher.hash_one(&borrowed));
+            assert!(borrowed.equivalent(&owned));
+            let other = [("TM", 8.0), ("HAS_BIAS", 1.0)];
+            assert!(!KeyRef { k: &k, consts: &other, subst: &subst }.equivalent(&owned));
+        }
+    }
+}
+

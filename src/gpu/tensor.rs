@@ -199,22 +199,17 @@ impl Gpu {
     /// one may be written again). Weights go through [`Gpu::upload_bytes`], whose buffers are
     /// freed with their model.
     pub fn input_bytes(&self, name: &str, bytes: &[u8], shape: &[usize], dtype: DType) -> Result<Tensor> {
-        let n: usize = shape.iter().product();
-        if dtype.bytes(n) != bytes.len() as u64 {
-            return Err(Error::shape(format!("`{name}`: {} bytes for shape {shape:?} {dtype:?}", bytes.len())));
-        }
-        self.check_size(name, bytes.len() as u64)?;
+        let mut data = self.padded_upload(name, bytes, shape, dtype)?;
         let size = bucket(bytes.len() as u64);
         let buffer = self.inputs.take_input(size).unwrap_or_else(|| {
             self.inputs.input_bytes.fetch_add(size, std::sync::atomic::Ordering::Relaxed);
             self.device.create_buffer(&wgpu::BufferDescriptor { label: Some("input"), size, usage: USAGE, mapped_at_creation: false })
         });
-        let mut data = bytes.to_vec();
-        data.resize(padded(bytes.len() as u64) as usize, 0);
         if self.poison.load(std::sync::atomic::Ordering::Relaxed) {
             // Past the tensor's own 16-byte padding: NaN, so a kernel reading there fails.
+            let own = data.len();
             data.resize(size as usize, 0);
-            for w in data[padded(bytes.len() as u64) as usize..].chunks_exact_mut(4) {
+            for w in data[own..].chunks_exact_mut(4) {
                 w.copy_from_slice(&0x7fc0_0000u32.to_le_bytes());
             }
         }
@@ -233,6 +228,14 @@ impl Gpu {
     /// Uploads raw bytes into a buffer of its own, freed when its last tensor drops (weights
     /// and tables made at load; per-call inputs go through [`Gpu::input_bytes`]).
     pub fn upload_bytes(&self, name: &str, bytes: &[u8], shape: &[usize], dtype: DType) -> Result<Tensor> {
+        let data = self.padded_upload(name, bytes, shape, dtype)?;
+        self.uploaded.fetch_add(data.len() as u64, std::sync::atomic::Ordering::Relaxed);
+        let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(name), contents: &data, usage: USAGE });
+        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Own(self.binds.clone()) }), shape: shape.to_vec(), dtype, offset: 0 })
+    }
+
+    /// `bytes` checked against `shape` and the binding limit, zero-padded to 16-byte words.
+    fn padded_upload(&self, name: &str, bytes: &[u8], shape: &[usize], dtype: DType) -> Result<Vec<u8>> {
         let n: usize = shape.iter().product();
         if dtype.bytes(n) != bytes.len() as u64 {
             return Err(Error::shape(format!("`{name}`: {} bytes for shape {shape:?} {dtype:?}", bytes.len())));
@@ -240,9 +243,7 @@ impl Gpu {
         self.check_size(name, bytes.len() as u64)?;
         let mut data = bytes.to_vec();
         data.resize(padded(bytes.len() as u64) as usize, 0);
-        self.uploaded.fetch_add(data.len() as u64, std::sync::atomic::Ordering::Relaxed);
-        let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(name), contents: &data, usage: USAGE });
-        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Own(self.binds.clone()) }), shape: shape.to_vec(), dtype, offset: 0 })
+        Ok(data)
     }
 
     /// Whether a `width` x `height` texture fits the adapter's 2D texture limit.
