@@ -98,8 +98,8 @@ fn a_forward_run_again_reuses_its_bind_groups_and_matches_the_fixtures() {
 
 #[test]
 fn an_input_freed_while_a_graph_is_recorded_keeps_its_data_until_that_graph_runs() {
-    // Per-call inputs are written with queue.write_buffer, which lands before the next
-    // submission: reused for a new input while a graph that binds it is still being recorded,
+    // Per-call inputs are written before the next submission (staged copies run first in
+    // it, as queue.write_buffer would): reused for a new input while a graph that binds it is still being recorded,
     // that graph would read the new input instead of its own.
     let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
     let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
@@ -132,6 +132,41 @@ fn an_input_freed_while_a_graph_is_recorded_keeps_its_data_until_that_graph_runs
     assert!(all(run(&twos), 6.0), "a reused input buffer holds the new input");
     let after = gpu.bind_groups();
     assert_eq!((after.created - before.created, after.reused - before.reused), (0, 1), "the call made again binds the same buffers");
+}
+
+#[test]
+fn staged_inputs_of_every_size_land_in_order_and_reuse_their_staging_memory() {
+    // Inputs and kernel parameters are copied from mapped staging chunks (1 MiB) that are
+    // mapped again after their submission; an input over a chunk goes through
+    // queue.write_buffer. One submission here stages several chunks' worth: an input past a
+    // chunk, inputs that do not fit the rest of the current chunk, and a buffer written twice.
+    let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
+    let sizes = [3usize, 1000, 200_000, 300_000, 150_000, 70_001]; // floats: 12 B to 1.2 MB
+    let round = |seed: u64| {
+        let data: Vec<Vec<f32>> = sizes.iter().enumerate().map(|(i, &n)| rand_vec(n, seed * 10 + i as u64)).collect();
+        // Written, then freed with no graph open: the next input of its size class takes the
+        // same buffer, and its copy must land after the first one.
+        drop(gpu.input_f32("overwritten", &vec![9.0f32; sizes[1]], &[sizes[1]]).unwrap());
+        let mut g = gpu.graph();
+        let inputs: Vec<_> = data.iter().map(|d| gpu.input_f32("x", d, &[d.len()]).unwrap()).collect();
+        let scaled: Vec<_> = inputs.iter().map(|x| moto::ops::elementwise::scale(&mut g, x, 2.0).unwrap()).collect();
+        let reads: Vec<_> = inputs.iter().chain(&scaled).map(|t| g.read(t)).collect();
+        let out = g.submit().unwrap();
+        for (i, d) in data.iter().enumerate() {
+            assert_eq!(&out.f32(reads[i]), d, "seed {seed}: input {i} ({} floats) read back", d.len());
+            let twice: Vec<f32> = d.iter().map(|v| v * 2.0).collect();
+            assert_eq!(out.f32(reads[sizes.len() + i]), twice, "seed {seed}: input {i} scaled");
+        }
+    };
+    round(1);
+    round(2);
+    let made = gpu.staging_chunks();
+    assert!(made >= 2, "one submission staged {made} chunk(s) for more than 1 MiB of small inputs");
+    for seed in 3..6 {
+        round(seed);
+    }
+    assert_eq!(gpu.staging_chunks(), made, "steady rounds made staging chunks of their own");
 }
 
 #[test]

@@ -9,8 +9,8 @@
 //! `MOTO_NO_BIND_CACHE=1` makes every bind group anew, for an A/B.
 //!
 //! The arena is rewritten by every submission: its lock is held from the parameter upload to
-//! the queue submit, so the writes of two graphs never interleave (`queue.write_buffer` lands
-//! in queue order, after the previous submission's reads).
+//! the queue submit, so the writes of two graphs never interleave (a staged write lands in
+//! queue order, after the previous submission's reads; staging.rs).
 
 use super::pipeline::Built;
 use crate::error::{Error, Result};
@@ -122,8 +122,8 @@ impl Inner {
 
     /// Uploads every dispatch's parameters into the arena (grown where they do not fit, which
     /// drops the cached groups bound to the old one) and returns each one's dynamic offset.
-    pub(crate) fn write_params<'a>(&mut self, device: &wgpu::Device, queue: &wgpu::Queue, limits: &wgpu::Limits, params: impl Iterator<Item = &'a [u8]>) -> Result<Vec<u32>> {
-        let align = limits.min_uniform_buffer_offset_alignment.max(16) as usize;
+    pub(crate) fn write_params<'a>(&mut self, gpu: &super::Gpu, params: impl Iterator<Item = &'a [u8]>) -> Result<Vec<u32>> {
+        let align = gpu.limits.min_uniform_buffer_offset_alignment.max(16) as usize;
         let mut bytes = Vec::new();
         let mut offsets = Vec::new();
         for p in params {
@@ -136,16 +136,14 @@ impl Inner {
         if self.arena.as_ref().is_none_or(|a| a.size() < need) {
             let size = need.next_power_of_two().max(64 << 10);
             self.groups.clear();
-            self.arena = Some(device.create_buffer(&wgpu::BufferDescriptor {
+            self.arena = Some(gpu.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("params"),
                 size,
                 usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             }));
         }
-        if !bytes.is_empty() {
-            queue.write_buffer(self.arena.as_ref().expect("arena made above"), 0, &bytes);
-        }
+        gpu.write_staged(self.arena.as_ref().expect("arena made above"), &bytes)?;
         Ok(offsets)
     }
 

@@ -228,7 +228,7 @@ impl Graph {
     /// them with their dynamic offsets into the arena. `binds` stays locked until the submit.
     fn bind_groups(&self, binds: &mut super::bind::Inner, built: &[Arc<Built>]) -> Result<Vec<(wgpu::BindGroup, u32)>> {
         let gpu = &self.gpu;
-        let offsets = binds.write_params(&gpu.device, &gpu.queue, &gpu.limits, self.dispatches.iter().map(|d| d.params.as_slice()))?;
+        let offsets = binds.write_params(gpu, self.dispatches.iter().map(|d| d.params.as_slice()))?;
         let keep = !gpu.poison.load(std::sync::atomic::Ordering::Relaxed);
         Ok(self.dispatches.iter().zip(built).zip(offsets).map(|((d, b), off)| (binds.group(&gpu.device, b, &d.buffers, d.params.len(), d.label, keep), off)).collect())
     }
@@ -322,7 +322,7 @@ impl Graph {
             }
         }
         let staged = self.staging(&mut encoder);
-        self.gpu.queue.submit([encoder.finish()]);
+        self.gpu.queue_submit(encoder.finish());
         binds.submitted();
         drop(binds);
         let host = self.created.elapsed().as_nanos() as u64;
@@ -376,7 +376,7 @@ impl Graph {
                 encoder.resolve_query_set(&qs, 0..2 * n, &resolve, 0);
                 let read = Self::readback_buffer(&gpu, 16 * n as u64);
                 encoder.copy_buffer_to_buffer(&resolve, 0, &read, 0, 16 * n as u64);
-                gpu.queue.submit([encoder.finish()]);
+                gpu.queue_submit(encoder.finish());
                 let out = Self::finish_reads(&gpu, vec![(read, 16 * n as u64)])?;
                 let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(&out.data[0]);
                 for (i, d) in chunk.iter().enumerate() {
@@ -394,14 +394,14 @@ impl Graph {
                     pass.set_bind_group(0, bg, &[*off]);
                     pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
                 }
-                gpu.queue.submit([encoder.finish()]);
+                gpu.queue_submit(encoder.finish());
                 gpu.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::DeviceLost(e.to_string()))?;
                 times.push(KernelTime { label: d.label, ms: t0.elapsed().as_secs_f64() * 1e3 });
             }
         }
         let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
         let staged = self.staging(&mut encoder);
-        gpu.queue.submit([encoder.finish()]);
+        gpu.queue_submit(encoder.finish());
         binds.submitted();
         drop(binds);
         Ok((Self::finish_reads(&gpu, staged)?, times))

@@ -6,6 +6,7 @@ mod bind;
 mod graph;
 mod inputs;
 mod pipeline;
+mod staging;
 mod tensor;
 
 pub use adapter::{describe_adapter, list_adapters, AdapterSpec};
@@ -129,6 +130,8 @@ pub struct Gpu {
     pub(crate) inputs: Arc<inputs::InputPool>,
     /// Bind groups kept across submissions and the parameter arena (see bind.rs).
     pub(crate) binds: Arc<bind::BindCache>,
+    /// Mapped memory the writes of the next submission are staged in (see staging.rs).
+    pub(crate) staging: Mutex<staging::Staging>,
     /// Dummy buffer bound where a kernel's optional input is absent.
     pub(crate) dummy: wgpu::Buffer,
     error: Arc<Mutex<Option<String>>>,
@@ -267,6 +270,7 @@ impl Gpu {
             pool: Arc::new(BufferPool::default()),
             inputs: Default::default(),
             binds: Arc::new(bind::BindCache::new(env_off("MOTO_NO_BIND_CACHE"))),
+            staging: Default::default(),
             dummy,
             error,
             lost,
@@ -346,6 +350,12 @@ impl Gpu {
     pub fn bind_groups(&self) -> BindGroupStats {
         let b = self.binds.lock();
         BindGroupStats { created: b.created, reused: b.reused, cached: b.cached() }
+    }
+
+    /// Chunks of staging memory made so far for inputs and kernel parameters (staging.rs);
+    /// steady calls reuse theirs.
+    pub fn staging_chunks(&self) -> u64 {
+        self.staging.lock().unwrap_or_else(|p| p.into_inner()).made
     }
 
     /// Host milliseconds spent so far recording, encoding and submitting unprofiled graphs.

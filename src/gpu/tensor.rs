@@ -213,8 +213,24 @@ impl Gpu {
                 w.copy_from_slice(&0x7fc0_0000u32.to_le_bytes());
             }
         }
-        self.queue.write_buffer(&buffer, 0, &data);
+        self.write_staged(&buffer, &data)?;
         Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Input(self.inputs.clone(), self.binds.clone()) }), shape: shape.to_vec(), dtype, offset: 0 })
+    }
+
+    /// Writes `data` to the start of `buffer` before the next submission: through the
+    /// staging chunks where it fits one (staging.rs), else through `queue.write_buffer`.
+    pub(crate) fn write_staged(&self, buffer: &wgpu::Buffer, data: &[u8]) -> Result<()> {
+        if super::staging::Staging::stages(data.len() as u64) {
+            self.staging.lock().unwrap_or_else(|p| p.into_inner()).write(&self.device, buffer, 0, data)
+        } else {
+            self.queue.write_buffer(buffer, 0, data);
+            Ok(())
+        }
+    }
+
+    /// Submits `commands` after the writes staged since the last submission.
+    pub(crate) fn queue_submit(&self, commands: wgpu::CommandBuffer) {
+        self.staging.lock().unwrap_or_else(|p| p.into_inner()).submit(&self.queue, [commands]);
     }
 
     pub fn input_f32(&self, name: &str, data: &[f32], shape: &[usize]) -> Result<Tensor> {
@@ -308,13 +324,6 @@ impl Gpu {
         let h = g.read(t);
         let out = g.submit()?;
         Ok(out.u32(h))
-    }
-
-    /// Fills a tensor with a constant bit pattern (tests fill outputs with NaN this way).
-    pub fn fill_bits(&self, t: &Tensor, word: u32) {
-        let n = (t.dtype.bytes(t.numel()) / 4) as usize;
-        let data = vec![word; n];
-        self.queue.write_buffer(t.buffer(), (t.offset * 4) as u64, bytemuck::cast_slice(&data));
     }
 }
 
