@@ -26,8 +26,10 @@ pub enum Binding<'a> {
 
 struct Dispatch {
     built: Slot,
-    buffers: Vec<Resource>,
-    params: Vec<u8>,
+    /// Its bindings in the graph's `resources`, its parameter block in the graph's `params`
+    /// (one allocation per graph, not two per dispatch).
+    resources: std::ops::Range<usize>,
+    params: std::ops::Range<usize>,
     groups: [u32; 3],
     label: &'static str,
 }
@@ -87,6 +89,9 @@ impl Outputs {
 pub struct Graph {
     pub gpu: Arc<Gpu>,
     dispatches: Vec<Dispatch>,
+    /// Bindings and parameter blocks of every dispatch, in order.
+    resources: Vec<Resource>,
+    params: Vec<u8>,
     pending: Vec<PendingKernel>,
     reads: Vec<Tensor>,
     error: Option<Error>,
@@ -106,7 +111,7 @@ impl Drop for Graph {
 impl Graph {
     pub(crate) fn new(gpu: Arc<Gpu>) -> Self {
         let id = gpu.inputs.open();
-        Graph { gpu, dispatches: Vec::new(), pending: Vec::new(), reads: Vec::new(), error: None, created: Instant::now(), id }
+        Graph { gpu, dispatches: Vec::new(), resources: Vec::new(), params: Vec::new(), pending: Vec::new(), reads: Vec::new(), error: None, created: Instant::now(), id }
     }
 
     /// Number of dispatches recorded so far.
@@ -169,19 +174,25 @@ impl Graph {
                 })
             }
         };
-        let mut buffers = Vec::with_capacity(bindings.len());
+        let start = self.resources.len();
         for (i, (b, kind)) in bindings.iter().zip(kernel.bindings).enumerate() {
-            buffers.push(match (b, *kind == BindKind::TextureU32) {
+            self.resources.push(match (b, *kind == BindKind::TextureU32) {
                 (Binding::T(t), false) => Resource::Buffer(t.buffer().clone()),
                 (Binding::None, false) => Resource::Buffer(self.gpu.dummy.clone()),
                 (Binding::Tex(v), true) => Resource::Texture((*v).clone()),
-                _ => return Err(Error::Gpu(format!("kernel `{}`: binding {i} is a {kind:?} binding, bound to the wrong kind of resource", kernel.name))),
+                _ => {
+                    self.resources.truncate(start);
+                    return Err(Error::Gpu(format!("kernel `{}`: binding {i} is a {kind:?} binding, bound to the wrong kind of resource", kernel.name)));
+                }
             });
         }
         if groups.contains(&0) {
+            self.resources.truncate(start);
             return Ok(()); // empty problem: nothing to run
         }
-        self.dispatches.push(Dispatch { built, buffers, params: params.to_vec(), groups, label: kernel.name });
+        let at = self.params.len();
+        self.params.extend_from_slice(params);
+        self.dispatches.push(Dispatch { built, resources: start..self.resources.len(), params: at..self.params.len(), groups, label: kernel.name });
         Ok(())
     }
 
@@ -228,9 +239,9 @@ impl Graph {
     /// them with their dynamic offsets into the arena. `binds` stays locked until the submit.
     fn bind_groups(&self, binds: &mut super::bind::Inner, built: &[Arc<Built>]) -> Result<Vec<(wgpu::BindGroup, u32)>> {
         let gpu = &self.gpu;
-        let offsets = binds.write_params(gpu, self.dispatches.iter().map(|d| d.params.as_slice()))?;
+        let offsets = binds.write_params(gpu, self.dispatches.iter().map(|d| &self.params[d.params.clone()]))?;
         let keep = !gpu.poison.load(std::sync::atomic::Ordering::Relaxed);
-        Ok(self.dispatches.iter().zip(built).zip(offsets).map(|((d, b), off)| (binds.group(&gpu.device, b, &d.buffers, d.params.len(), d.label, keep), off)).collect())
+        Ok(self.dispatches.iter().zip(built).zip(offsets).map(|((d, b), off)| (binds.group(&gpu.device, b, &self.resources[d.resources.clone()], d.params.len(), d.label, keep), off)).collect())
     }
 
     /// Readback buffers for the requested tensors (kept across submissions, see inputs.rs),

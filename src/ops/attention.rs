@@ -436,7 +436,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             // Every subgroup of a workgroup walks all its keys, so a few queries (T5's 16, say)
             // get as few subgroups as hold them (1, 2 or 4), not 64 lanes mostly walking for nothing.
             let wg = workgroup_size(a.nq, sg, qpl);
-            let kd = KernelDesc { name: "attention_sg", source: generated(format!("attention_sg/{sg}/{d}/{qpl}/{kt}/{wg}"), || source_sg(sg, (d / 4) as u32, qpl, kt, wg)), entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "attention_sg", source: generated("attention_sg", &[sg as u64, d as u64, qpl as u64, kt as u64, wg as u64], || source_sg(sg, (d / 4) as u32, qpl, kt, wg)), entry: "main", bindings: BINDINGS };
             return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, (wg * qpl) as usize), a.heads as u32, a.batch as u32]);
         }
         AttnKernel::Decode { keys, together } => {
@@ -448,13 +448,13 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
                 return Err(Error::shape(format!("decoding attention serves 1 to {DECODE_MAX_TOGETHER} sequences together, got {}", a.batch)));
             }
             let nb = if together { a.batch as u32 } else { 1 };
-            let kd = KernelDesc { name: "attention_dec", source: generated(format!("attention_dec/{sg}/{d}/{keys}/{nb}"), || source_dec(sg, (d / 4) as u32, keys, nb)), entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "attention_dec", source: generated("attention_dec", &[sg as u64, d as u64, keys as u64, nb as u64], || source_dec(sg, (d / 4) as u32, keys, nb)), entry: "main", bindings: BINDINGS };
             let nq = u32::try_from(a.nq).ok().filter(|&n| n <= g.gpu.limits.max_compute_workgroups_per_dimension).ok_or_else(|| Error::shape(format!("decoding attention over {} queries", a.nq)))?;
             return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [nq, a.heads as u32, a.batch as u32 / nb]);
         }
-        AttnKernel::Vec4 if vec_ok => KernelDesc { name: "attention4", source: generated(format!("attention4/{d}"), || source4((d / 4) as u32)), entry: "main", bindings: BINDINGS },
+        AttnKernel::Vec4 if vec_ok => KernelDesc { name: "attention4", source: generated("attention4", &[d as u64], || source4((d / 4) as u32)), entry: "main", bindings: BINDINGS },
         AttnKernel::Vec4 => return Err(Error::shape("vec4 attention needs a head dim that is a multiple of 4 and aligned rows")),
-        _ => KernelDesc { name: "attention", source: generated(format!("attention/{maxd}"), || source(maxd)), entry: "main", bindings: BINDINGS },
+        _ => KernelDesc { name: "attention", source: generated("attention", &[maxd as u64], || source(maxd)), entry: "main", bindings: BINDINGS },
     };
     g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, 64), a.heads as u32, a.batch as u32])
 }

@@ -56,6 +56,6 @@ pub fn gather_window_into(g: &mut Graph, table: &Tensor, ids: &Tensor, out: &Ten
     let e = if [d, cols.start, cols.len(), table.offset].iter().all(|v| v % 4 == 0) { 4 } else { 1 };
     let words = [u32_of(n, "ids")?, u32_of(cols.len() / e, "columns")?, vocab as u32, u32_of((table.offset + cols.start) / e, "offset")?, ids.offset as u32, (cols.start / e) as u32, (d / e) as u32, (d / e) as u32];
     let binds = [Binding::T(table), Binding::T(ids), Binding::T(out)];
-    let kd = if e == 4 { KernelDesc { name: "embed", source: generated("embed4".into(), source4), entry: "main", bindings: BINDINGS } } else { KERNEL };
+    let kd = if e == 4 { KernelDesc { name: "embed", source: generated("embed4", &[], source4), entry: "main", bindings: BINDINGS } } else { KERNEL };
     g.dispatch(&kd, &[], &[], &binds, &params(&words), [groups(cols.len() / e, 64 * PER), n.min(65535) as u32, n.div_ceil(65535) as u32])
 }

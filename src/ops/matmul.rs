@@ -740,43 +740,43 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                     // the row tile is capped for the accumulators (H16_MAX_ROWS).
                     let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
                     let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
-                    let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg, false)), entry: "main", bindings: BINDINGS };
+                    let kd = KernelDesc { name: "matmul_sg_h16", source: generated("h16", &[sg as u64, rpl as u64], || subgroup_h16_source(sg, rpl, sg, false)), entry: "main", bindings: BINDINGS };
                     return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
                 }
                 // One workgroup covers 2·wg vec4 columns; at 64 invocations 128 where two groups
                 // pay off, else 64 (N = 768 would pad by a third).
                 let wg = if wg == sg { sg } else { (if two { 64 } else { 32 }).max(sg) };
-                let kd = KernelDesc { name: "matmul_sg_h8", source: generated(format!("h8/{sg}/{rpl}/{wg}"), || subgroup_h8_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS };
+                let kd = KernelDesc { name: "matmul_sg_h8", source: generated("h8", &[sg as u64, rpl as u64, wg as u64], || subgroup_h8_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS };
                 return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
             }
             if two {
-                let kd = KernelDesc { name: "matmul_sg2", source: generated(format!("sg2/{sg}/{rpl}/{wg}/{}", a.w.f16), || subgroup2_source(sg, rpl, wg, a.w.f16)), entry: "main", bindings: BINDINGS };
+                let kd = KernelDesc { name: "matmul_sg2", source: generated("sg2", &[sg as u64, rpl as u64, wg as u64, a.w.f16 as u64], || subgroup2_source(sg, rpl, wg, a.w.f16)), entry: "main", bindings: BINDINGS };
                 return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
             }
-            let kd = KernelDesc { name: "matmul_sg", source: generated(format!("sg/{sg}/{rpl}/{wg}/{}", a.w.f16), || subgroup_source(sg, rpl, wg, a.w.f16)), entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "matmul_sg", source: generated("sg", &[sg as u64, rpl as u64, wg as u64, a.w.f16 as u64], || subgroup_source(sg, rpl, wg, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
         }
         Variant::Tiled(tr) => {
-            let kd = KernelDesc { name: "matmul_tiled", source: generated(format!("tiled/{tr}/{}", a.w.f16), || tiled_source(tr, a.w.f16)), entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "matmul_tiled", source: generated("tiled", &[tr as u64, a.w.f16 as u64], || tiled_source(tr, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 16), groups(a.m, 16 * tr as usize), a.batch as u32])
         }
         Variant::SplitK(tm) => {
-            let kd = KernelDesc { name: "matmul_splitk", source: generated(format!("splitk/{tm}/{}", a.w.f16), || splitk_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "matmul_splitk", source: generated("splitk", &[tm as u64, a.w.f16 as u64], || splitk_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 8), groups(a.m, tm as usize), a.batch as u32])
         }
         Variant::Coop | Variant::CoopEmulated => {
             let Some(sg) = sg else { unreachable!("checked above: both need a fixed subgroup size") };
             let f16 = a.w.f16;
             let (name, source) = if variant == Variant::Coop {
-                ("matmul_coop", generated(format!("coop/{sg}/{f16}"), || coop_source(sg, f16)))
+                ("matmul_coop", generated("coop", &[sg as u64, f16 as u64], || coop_source(sg, f16)))
             } else {
-                ("matmul_coop_emulated", generated(format!("coop-emu/{sg}/{f16}"), || coop_emulated_source(sg, f16)))
+                ("matmul_coop_emulated", generated("coop-emu", &[sg as u64, f16 as u64], || coop_emulated_source(sg, f16)))
             };
             let kd = KernelDesc { name, source, entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 16), groups(a.m, 64), a.batch as u32])
         }
         Variant::Portable(tm) => {
-            let kd = KernelDesc { name: "matmul", source: generated(format!("portable/{tm}/{}", a.w.f16), || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
+            let kd = KernelDesc { name: "matmul", source: generated("portable", &[tm as u64, a.w.f16 as u64], || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32])
         }
         Variant::Auto | Variant::Subgroup4 => unreachable!("resolved and checked above"),
@@ -803,7 +803,7 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
         (Variant::Subgroup | Variant::Subgroup2, Some(sg)) => {
             let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
             let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
-            let kd = KernelDesc { name: "matmul_sg_h16", source: generated(format!("h16t/{sg}/{rpl}"), || subgroup_h16_source(sg, rpl, sg, true)), entry: "main", bindings: BINDINGS_TEX };
+            let kd = KernelDesc { name: "matmul_sg_h16", source: generated("h16t", &[sg as u64, rpl as u64], || subgroup_h16_source(sg, rpl, sg, true)), entry: "main", bindings: BINDINGS_TEX };
             g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
         }
         _ => unreachable!("variant resolved and checked by record"),
@@ -818,7 +818,7 @@ fn record_tex_small(g: &mut Graph, a: &MatmulArgs, tm: u32, tb: &[Binding], cons
     // X is shared within a subgroup, so a workgroup must be whole subgroups.
     let sg = g.gpu.caps.subgroup.filter(|&s| WG % s == 0).unwrap_or(0);
     let f16 = a.w.f16;
-    let kd = KernelDesc { name: "matmul_tex", source: generated(format!("tex/{tm}/{WG}/{sg}/{f16}"), || portable_tex_source(tm, WG, sg, f16)), entry: "main", bindings: BINDINGS_TEX };
+    let kd = KernelDesc { name: "matmul_tex", source: generated("tex", &[tm as u64, WG as u64, sg as u64, f16 as u64], || portable_tex_source(tm, WG, sg, f16)), entry: "main", bindings: BINDINGS_TEX };
     g.dispatch(&kd, consts, &[], tb, &params(words), [groups(pad4(a.w.n) / 4, 2 * WG as usize), groups(a.m, tm as usize), a.batch as u32])
 }
 
@@ -841,14 +841,14 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
             if column_groups == 4 {
                 // 160 vec4 accumulators per lane at 40 rows, as in matmul_sg_h16.
                 let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
-                let kd = KernelDesc { name: "matmul_sg4", source: generated(format!("sg4t/{sg}/{rpl}/{wg}"), || subgroup4_texture_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS_TEX };
+                let kd = KernelDesc { name: "matmul_sg4", source: generated("sg4t", &[sg as u64, rpl as u64, wg as u64], || subgroup4_texture_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS_TEX };
                 return g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, 4 * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32]);
             }
             if column_groups == 2 {
-                let kd = KernelDesc { name: "matmul_sg2", source: generated(format!("sg2t/{sg}/{rpl}/{wg}"), || f32_texture_variant(&subgroup2_source(sg, rpl, wg, false))), entry: "main", bindings: BINDINGS_TEX };
+                let kd = KernelDesc { name: "matmul_sg2", source: generated("sg2t", &[sg as u64, rpl as u64, wg as u64], || f32_texture_variant(&subgroup2_source(sg, rpl, wg, false))), entry: "main", bindings: BINDINGS_TEX };
                 return g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
             }
-            let kd = KernelDesc { name: "matmul_sg", source: generated(format!("sgt/{sg}/{rpl}/{wg}"), || f32_texture_variant(&subgroup_source(sg, rpl, wg, false))), entry: "main", bindings: BINDINGS_TEX };
+            let kd = KernelDesc { name: "matmul_sg", source: generated("sgt", &[sg as u64, rpl as u64, wg as u64], || f32_texture_variant(&subgroup_source(sg, rpl, wg, false))), entry: "main", bindings: BINDINGS_TEX };
             g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
         }
         _ => unreachable!("variant resolved and checked by record"),
