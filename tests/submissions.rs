@@ -170,6 +170,27 @@ fn staged_inputs_of_every_size_land_in_order_and_reuse_their_staging_memory() {
 }
 
 #[test]
+fn a_destroyed_device_fails_every_later_call_as_lost() {
+    // Its own device: destroyed under a loaded policy, every later step and load must return
+    // DeviceLost (not a validation error of some buffer, and no panic).
+    let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
+    let dir = converted("moto_gpt_finetuned_rt1");
+    let pol = Policy::new(MotoGpt::load(&gpu, &dir).unwrap(), PolicyOptions::default()).unwrap();
+    let s = pol.gpt.image_size();
+    let frame = rand_vec(3 * s * s, 7);
+    let mut ep = Default::default();
+    pol.step_in(&mut ep, &frame, "pick up the red block").unwrap();
+    gpu.device.destroy();
+    for call in 0..2 {
+        let e = pol.step_in(&mut ep, &frame, "pick up the red block").err();
+        assert!(matches!(e, Some(moto::Error::DeviceLost(_))), "step {call} after the device was destroyed: {e:?}");
+    }
+    let e = MotoGpt::load(&gpu, &dir).err();
+    assert!(matches!(e, Some(moto::Error::DeviceLost(_))), "a load after the device was destroyed: {e:?}");
+}
+
+#[test]
 fn census_counts_dispatches_and_profiles_submissions_made_inside_a_pipeline() {
     // What `moto bench` reports per stage: dispatches over one call, and kernel times of every
     // submission the call makes while `Gpu::profiled` is on, with unchanged outputs.

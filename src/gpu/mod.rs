@@ -246,10 +246,11 @@ impl Gpu {
                 }
             }));
             let lost = lost.clone();
+            // Destroyed too: a device destroyed under a loaded model must fail its next call
+            // as lost (at the Gpu's own drop nothing reads this any more).
             device.set_device_lost_callback(move |reason, msg| {
-                if reason != wgpu::DeviceLostReason::Destroyed {
-                    *lost.lock().unwrap_or_else(|p| p.into_inner()) = Some(format!("{reason:?}: {msg}"));
-                }
+                let why = if msg.is_empty() { format!("{reason:?}") } else { format!("{reason:?}: {msg}") };
+                *lost.lock().unwrap_or_else(|p| p.into_inner()) = Some(why);
             });
         }
         let dummy = device.create_buffer(&wgpu::BufferDescriptor {
@@ -310,13 +311,20 @@ impl Gpu {
     /// Returns the first error the device reported since the last check (validation, out of
     /// memory, device lost), so callers turn it into a `Result` instead of a panic.
     pub fn check(&self) -> Result<()> {
-        if let Some(msg) = self.lost.lock().unwrap_or_else(|p| p.into_inner()).clone() {
-            return Err(Error::DeviceLost(msg));
-        }
+        self.check_lost()?;
         if let Some(msg) = self.error.lock().unwrap_or_else(|p| p.into_inner()).take() {
             return Err(Error::Gpu(msg));
         }
         Ok(())
+    }
+
+    /// Fails once the device is lost (or destroyed): what a call reports before it writes
+    /// inputs, whose buffers a lost device no longer makes.
+    pub fn check_lost(&self) -> Result<()> {
+        match self.lost.lock().unwrap_or_else(|p| p.into_inner()).clone() {
+            Some(msg) => Err(Error::DeviceLost(msg)),
+            None => Ok(()),
+        }
     }
 
     /// Turns NaN-poisoned fresh activations on or off (for tests).

@@ -199,6 +199,7 @@ impl Gpu {
     /// one may be written again). Weights go through [`Gpu::upload_bytes`], whose buffers are
     /// freed with their model.
     pub fn input_bytes(&self, name: &str, bytes: &[u8], shape: &[usize], dtype: DType) -> Result<Tensor> {
+        self.check_lost()?;
         let mut data = self.padded_upload(name, bytes, shape, dtype)?;
         let size = bucket(bytes.len() as u64);
         let buffer = self.inputs.take_input(size).unwrap_or_else(|| {
@@ -244,6 +245,7 @@ impl Gpu {
     /// Uploads raw bytes into a buffer of its own, freed when its last tensor drops (weights
     /// and tables made at load; per-call inputs go through [`Gpu::input_bytes`]).
     pub fn upload_bytes(&self, name: &str, bytes: &[u8], shape: &[usize], dtype: DType) -> Result<Tensor> {
+        self.check_lost()?;
         let data = self.padded_upload(name, bytes, shape, dtype)?;
         self.uploaded.fetch_add(data.len() as u64, std::sync::atomic::Ordering::Relaxed);
         let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(name), contents: &data, usage: USAGE });
