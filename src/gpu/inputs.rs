@@ -8,7 +8,8 @@
 //! An input's write lands before the next submission (staging.rs). A buffer freed while a
 //! graph is being recorded may be bound in that graph; written with a new input before that
 //! graph is submitted, the graph would read the new data. So a freed input buffer waits until
-//! every graph that was open when it was freed has been submitted or dropped. Readback buffers need no such wait: they come back after their data was copied out.
+//! every graph that was open when it was freed has been submitted or dropped. Readback buffers
+//! need no such wait: they come back after their data was copied out.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::Mutex;
