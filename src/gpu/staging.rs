@@ -42,9 +42,9 @@ impl Staging {
         super::tensor::bucket(len) <= CHUNK
     }
 
-    /// Records a copy of `bytes` (a multiple of 4, at most [`CHUNK`]) into `target` at
-    /// `offset`, run before the next submission's commands.
-    pub(crate) fn write(&mut self, device: &wgpu::Device, target: &wgpu::Buffer, offset: u64, bytes: &[u8]) -> Result<()> {
+    /// Records a copy of `bytes` (a multiple of 4, at most [`CHUNK`]) to the start of
+    /// `target`, run before the next submission's commands.
+    pub(crate) fn write(&mut self, device: &wgpu::Device, target: &wgpu::Buffer, bytes: &[u8]) -> Result<()> {
         let len = bytes.len() as u64;
         if len == 0 {
             return Ok(());
@@ -73,7 +73,7 @@ impl Staging {
         // Map alignment (8) for the next write's range.
         *used = (at + len).next_multiple_of(wgpu::MAP_ALIGNMENT);
         let encoder = self.pending.get_or_insert_with(|| device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("staged writes") }));
-        encoder.copy_buffer_to_buffer(chunk, at, target, offset, len);
+        encoder.copy_buffer_to_buffer(chunk, at, target, 0, len);
         Ok(())
     }
 

@@ -222,7 +222,7 @@ impl Gpu {
     /// staging chunks where it fits one (staging.rs), else through `queue.write_buffer`.
     pub(crate) fn write_staged(&self, buffer: &wgpu::Buffer, data: &[u8]) -> Result<()> {
         if super::staging::Staging::stages(data.len() as u64) {
-            self.staging.lock().unwrap_or_else(|p| p.into_inner()).write(&self.device, buffer, 0, data)
+            self.staging.lock().unwrap_or_else(|p| p.into_inner()).write(&self.device, buffer, data)
         } else {
             self.queue.write_buffer(buffer, 0, data);
             Ok(())
