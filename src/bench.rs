@@ -4,7 +4,7 @@
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 use crate::ops::attention::{self, Attention};
-use crate::ops::matmul::{self, Epilogue, PackedWeight, WeightLayout};
+use crate::ops::matmul::{self, Epilogue, PackedWeight, Variant, WeightLayout};
 use crate::ops::norm;
 use std::sync::Arc;
 use std::time::Instant;
@@ -290,14 +290,19 @@ pub const MATMUL_SHAPES: &[(usize, usize, usize)] =
     &[(197, 1024, 1024), (197, 1024, 4096), (197, 4096, 1024), (403, 768, 768), (233, 768, 3072), (1, 768, 768), (5, 768, 3072), (2048, 2048, 2048)];
 
 fn matmul_row(gpu: &Arc<Gpu>, m: usize, k: usize, n: usize, peak: f64, runs: usize, f16: bool) -> Result<Row> {
+    matmul_row_as(gpu, (m, k, n), peak, runs, f16, Variant::Auto, if f16 { "matmul (f16 weights)" } else { "matmul" })
+}
+
+/// [`matmul_row`] of kernel `variant`, named `label`.
+fn matmul_row_as(gpu: &Arc<Gpu>, (m, k, n): (usize, usize, usize), peak: f64, runs: usize, f16: bool, variant: Variant, label: &str) -> Result<Row> {
     let x = gpu.upload_f32("x", &random_vec(m * k, 1), &[m, k])?;
     let w = PackedWeight::new_as(gpu, "w", &random_vec(k * n, 2), k, n, WeightLayout::OutIn, Some(&random_vec(n, 3)), f16)?;
     let flops = 2.0 * m as f64 * k as f64 * n as f64;
     let est = flops / 20e9 * 1e3;
-    let ms = time_graph(gpu, runs, reps_for(est, 300.0), |g| matmul::matmul(g, &x, &w, Epilogue::default()).map(drop))?;
+    let ms = time_graph(gpu, runs, reps_for(est, 300.0), |g| matmul::matmul_variant(g, &x, &w, Epilogue::default(), variant).map(drop))?;
     let gflops = flops / (ms * 1e6);
     Ok(Row {
-        kernel: if f16 { "matmul (f16 weights)".into() } else { "matmul".into() },
+        kernel: label.into(),
         m: Some(m),
         k: Some(k),
         n: Some(n),
@@ -355,6 +360,8 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
         ..Row::on(gpu, "")
     }];
     on_row(&rows[0]);
+    // Kernel choices measured on this adapter (ops/tune.rs), as a model load makes them.
+    crate::ops::tune::prepare(gpu, 4096);
     for &(m, k, n) in MATMUL_SHAPES {
         if quick && m == 2048 {
             continue;
@@ -370,6 +377,17 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
         let r = matmul_row(gpu, m, k, n, peak, runs, true)?;
         on_row(&r);
         rows.push(r);
+    }
+    // The f32 texture kernels of four and eight column groups side by side, where eight are a
+    // choice (the measured cost picks between them per shape).
+    if crate::ops::tune::sg8_applies(gpu) {
+        for &(m, k, n) in &[(197, 1024, 1024), (233, 768, 3072)] {
+            for (v, label) in [(Variant::Subgroup4, "matmul (sg4)"), (Variant::Subgroup8, "matmul (sg8)")] {
+                let r = matmul_row_as(gpu, (m, k, n), peak, runs, false, v, label)?;
+                on_row(&r);
+                rows.push(r);
+            }
+        }
     }
     for r in [layernorm_row(gpu, 197, 1024, runs)?, attention_row(gpu, 16, 197, 64, peak, runs)?, attention_row(gpu, 12, 403, 64, peak, runs)?] {
         on_row(&r);

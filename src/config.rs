@@ -18,6 +18,13 @@ pub struct VitStack {
     pub act: String,
 }
 
+impl VitStack {
+    /// Output columns of the stack's widest matmul (the FFN up-projection or the fused QKV).
+    pub fn widest_matmul(&self) -> usize {
+        self.intermediate.max(3 * self.hidden)
+    }
+}
+
 /// `facebook/vit-mae-large`'s encoder (ViTMAEModel with mask ratio 0, identity patch order).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MaeConfig {

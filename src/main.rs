@@ -318,6 +318,20 @@ fn info(cli: &Cli) -> moto::Result<()> {
     for p in &gpu.coop_offered {
         println!("    {}x{}x{} {:?} x {:?} -> {:?}{}", p.m_size, p.n_size, p.k_size, p.ab_type, p.ab_type, p.cr_type, if p.saturating_accumulation { " (saturating)" } else { "" });
     }
+    if moto::ops::tune::sg8_applies(&gpu) {
+        let file = moto::gpu::tuning::cache_file();
+        let where_ = file.as_ref().map_or("no cache folder".to_string(), |f| f.display().to_string());
+        println!("kernel choices measured on this adapter (at the first model load; {where_}; MOTO_TUNE=0 keeps the defaults):");
+        // Read from the cache only: `info` measures nothing.
+        let cost = (!gpu.overrides.tune_off).then(|| gpu.tuned_in(file.as_deref(), moto::ops::tune::SG8_COST, || Err(moto::Error::input("not measured")))).flatten();
+        println!(
+            "  matmul_sg8       {}",
+            match cost {
+                Some(c) => format!("cost per column {c:.3} against {:.2} for matmul_sg4: {}", moto::ops::matmul::SG4_COST, if c < moto::ops::matmul::SG4_COST { "eight column groups where N pads alike" } else { "four column groups" }),
+                None => "not measured yet (four column groups)".into(),
+            }
+        );
+    }
     Ok(())
 }
 

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::process::Command;
 
 fn moto(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_moto")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_moto")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).env("MOTO_TUNE", "0").output().unwrap();
     (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
 }
 
@@ -16,7 +16,7 @@ fn moto(args: &[&str]) -> (bool, String, String) {
 fn bench_without_the_shipped_weights_fails_first() {
     let tmp = tempfile::tempdir().unwrap();
     for args in [&["bench", "gpt"][..], &["bench"][..]] {
-        let out = Command::new(env!("CARGO_BIN_EXE_moto")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).env("MOTO_WEIGHTS", tmp.path()).output().unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_moto")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).env("MOTO_TUNE", "0").env("MOTO_WEIGHTS", tmp.path()).output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success() && err.contains("MOTO_WEIGHTS") && err.contains("tokenizer.json"), "{args:?}: {err}");
         assert!(out.stdout.is_empty(), "{args:?} printed rows before failing");

@@ -17,6 +17,9 @@ fn variants() -> Vec<Variant> {
         v.push(Variant::Subgroup);
         v.push(Variant::Subgroup2);
         v.push(Variant::Subgroup4); // f32 texture weights only (refusals tested)
+        // Subgroup8 too, where its larger unrolled body compiles for minutes on lavapipe at
+        // unaligned shapes: tested on texture weights below, refused on buffers here.
+        v.push(Variant::Subgroup8);
     }
     v
 }
@@ -48,10 +51,11 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                     // kernels cover all five; the subgroup kernels, large to compile, cover none
                     // and GELU (with a residual), the two- and four-column-group ones in one
                     // layout (the four-column-group one on textures only).
-                    if (v == Variant::Subgroup2 && (ai > 1 || layout == WeightLayout::InOut)) || (v == Variant::Subgroup && ai > 1) || (v == Variant::Subgroup4 && (ai > 1 || layout == WeightLayout::InOut)) {
+                    let wide = matches!(v, Variant::Subgroup4 | Variant::Subgroup8);
+                    if (v == Variant::Subgroup2 && (ai > 1 || layout == WeightLayout::InOut)) || (v == Variant::Subgroup && ai > 1) || (wide && (ai > 1 || layout == WeightLayout::InOut)) || (v == Variant::Subgroup8 && texture) {
                         continue;
                     }
-                    if v == Variant::Subgroup4 && !texture {
+                    if wide && !texture {
                         let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), v).unwrap_err();
                         assert!(err.to_string().contains("texture"), "{err}");
                         continue;
@@ -69,7 +73,7 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
             }
         }
     }
-    let cpu = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && gpu.overrides == Default::default();
+    let cpu = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && default_choices(&gpu);
     let pw = PackedWeight::new(&gpu, "w", &rand_vec(6 * 10, 1), 6, 10, WeightLayout::OutIn, None).unwrap();
     assert_eq!(pw.buffer().is_none(), cpu, "f32 weights are textures on CPU adapters only");
 }
@@ -80,7 +84,7 @@ fn matmul_batched_with_strides() {
     let (batch, m, k, n) = (3, 19, 24, 13);
     let x = rand_vec(batch * m * k, 7);
     let ws: Vec<Vec<f32>> = (0..batch).map(|i| rand_vec(k * n, 70 + i as u64)).collect();
-    for v in variants().into_iter().filter(|&v| v != Variant::Subgroup4) {
+    for v in variants().into_iter().filter(|&v| !matches!(v, Variant::Subgroup4 | Variant::Subgroup8)) {
         let (got, want) = batched_matmul(&gpu, v, &x, &ws, m, k, n);
         assert_close(&format!("batched matmul {v:?}"), &got, &want, 1e-5);
     }
@@ -511,16 +515,30 @@ fn texture_weights_in_every_block_arrangement_match_the_reference() {
         let wr: Vec<f32> = if f16 { w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() } else { w.clone() };
         let want = reference::matmul(&x, &wr, Some(&b), None, m, k, n, WeightLayout::OutIn, Act::None);
         let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
-        // f32 weights also at four column groups per lane (Auto takes two at 150 columns).
-        let forced = if !f16 && gpu.caps.subgroup.is_some() { vec![Variant::Auto, Variant::Subgroup4] } else { vec![Variant::Auto] };
+        // f32 weights also at four and eight column groups per lane (Auto takes two at 150
+        // columns); those two sum every output in the same order: the same bits. Eight at 5
+        // rows only (one 8-row tile, unaligned K and N): at 24-row tiles and these unaligned
+        // sizes lavapipe takes a minute to compile it (the tuning test below runs 24-row tiles
+        // at aligned sizes, as the models do).
+        let forced = match (f16, gpu.caps.subgroup.is_some()) {
+            (false, true) if m <= 8 => vec![Variant::Auto, Variant::Subgroup4, Variant::Subgroup8],
+            (false, true) => vec![Variant::Auto, Variant::Subgroup4],
+            _ => vec![Variant::Auto],
+        };
         for shift in 0..3 {
             let pw = PackedWeight::new_texture_shifted(&gpu, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, shift).unwrap();
+            let mut four = None;
             for &v in &forced {
                 let mut g = gpu.graph();
                 let y = matmul::matmul_variant(&mut g, &xt, &pw, Epilogue::default(), v).unwrap();
                 let h = g.read(&y);
                 let got = g.submit().unwrap().f32(h);
                 assert_close(&format!("texture matmul {m}x{k}x{n} f16={f16} shift {shift} {v:?}"), &got, &want, 1e-5);
+                match v {
+                    Variant::Subgroup4 => four = Some(got),
+                    Variant::Subgroup8 => assert!(four.as_ref().is_some_and(|f| f.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits())), "{m}x{k}x{n}: eight column groups differ from four"),
+                    _ => {}
+                }
             }
         }
     }
@@ -537,7 +555,7 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     // (matmul_sg_h16), at row tiles of 8 to 40 rows. Weights with Np % 16 == 0 also run from a
     // texture (matmul_sg_h16 and, for the portable variants, matmul_tex). Even N adds a
     // residual; N % 4 == 0 stores whole vec4s.
-    let textures = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && gpu.overrides == Default::default();
+    let textures = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && default_choices(&gpu);
     for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 365), (9, 20, 64)] {
         let x = rand_vec(m * k, 91);
         let w = rand_vec(k * n, 92);
@@ -559,7 +577,7 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
                 if matches!(v, Variant::Tiled(_) | Variant::SplitK(_)) && pw.buffer().is_none() {
                     continue;
                 }
-                if v == Variant::Subgroup4 {
+                if matches!(v, Variant::Subgroup4 | Variant::Subgroup8) {
                     let err = matmul::matmul_variant(&mut gpu.graph(), &xt, pw, Epilogue::default(), v).unwrap_err();
                     assert!(err.to_string().contains("f32 weights from a texture"), "f16: {err}");
                     continue;
@@ -747,4 +765,52 @@ fn beam_select_rejects_bad_sizes() {
     assert!(matches!(beam::select(&mut g, &lt, &st, &ht, 1, 2, beam::Pick::Best), Err(Error::Shape(_))));
     let bad_t = beam::Pick::Sample { temperature: 0.0, top_k: 0, top_p: 1.0, seed: 0, stream: 0 };
     assert!(matches!(beam::select(&mut g, &lt, &st, &ht, 0, 2, bad_t), Err(Error::Input(_))));
+}
+
+#[test]
+fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
+    use moto::ops::tune;
+    let open = || moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides::default()), ..Default::default() }).unwrap();
+    let first = open();
+    if !tune::sg8_applies(&first) {
+        eprintln!("skipped: {} does not run the f32 texture matmuls", first.adapter_name());
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("cache/tuning.json");
+    // Too narrow a model measures nothing; a wide one measures once and keeps it.
+    assert_eq!(tune::prepare_in(&first, Some(&file), 200), None);
+    assert!(!file.exists());
+    let cost = tune::prepare_in(&first, Some(&file), 3072).expect("measured");
+    assert!(cost > 0.0 && cost.is_finite(), "{cost}");
+    let kept: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+    let key = first.tuning_key(tune::SG8_COST);
+    assert!(key.contains(&first.info.name), "{key}");
+    assert_eq!(kept[&key].as_f64(), Some(cost));
+    // A later device reads the file instead of measuring (this value was never measured).
+    std::fs::write(&file, serde_json::json!({ &key: 0.5 }).to_string()).unwrap();
+    let second = open();
+    assert_eq!(tune::prepare_in(&second, Some(&file), 3072), Some(0.5));
+    assert_eq!(tune::sg8_cost(&second), Some(0.5));
+    // The cost decides the kernel of an automatic f32 texture matmul (N = 1024: no column group
+    // count pads); both give the same bits.
+    let third = open();
+    assert_eq!(third.tuned_in(None, tune::SG8_COST, || Ok(0.9)), Some(0.9));
+    let (m, k, n) = (37, 40, 1024);
+    let x = rand_vec(m * k, 5);
+    let w = rand_vec(k * n, 6);
+    let run = |gpu: &std::sync::Arc<moto::Gpu>| {
+        let pw = PackedWeight::new(gpu, "w", &w, k, n, WeightLayout::OutIn, None).unwrap();
+        let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
+        let mut g = gpu.graph();
+        let y = matmul::matmul(&mut g, &xt, &pw, Epilogue::default()).unwrap();
+        let h = g.read(&y);
+        let (out, times) = g.submit_profiled().unwrap();
+        (out.f32(h), times.iter().map(|t| t.label).collect::<Vec<_>>())
+    };
+    let (eight, kernels8) = run(&second);
+    let (four, kernels4) = run(&third);
+    assert_eq!((kernels8, kernels4), (vec!["matmul_sg8"], vec!["matmul_sg4"]));
+    assert!(eight.iter().zip(&four).all(|(a, b)| a.to_bits() == b.to_bits()));
+    assert_close("matmul at the tuned kernel", &eight, &reference::matmul(&x, &w, None, None, m, k, n, WeightLayout::OutIn, Act::None), 1e-5);
 }

@@ -8,6 +8,7 @@ mod inputs;
 mod pipeline;
 mod staging;
 mod tensor;
+pub mod tuning;
 
 pub use adapter::{describe_adapter, list_adapters, AdapterSpec};
 pub use graph::{Binding, Graph, KernelTime, Outputs, ReadHandle};
@@ -69,6 +70,12 @@ pub struct KernelOverrides {
     pub mm_no_tiled: bool,
     /// `MOTO_MM_NO_SG4`: f32 texture weights at two column groups per lane at most.
     pub mm_no_sg4: bool,
+    /// `MOTO_MM_NO_SG8`: f32 texture weights at four column groups per lane at most (and no
+    /// measurement of eight, see ops/tune.rs).
+    pub mm_no_sg8: bool,
+    /// `MOTO_TUNE=0`: measure no kernel choice and read none from the cache file; every choice
+    /// keeps its default (see tuning.rs).
+    pub tune_off: bool,
     /// `MOTO_MM_NO_SPLITK`: GPUs run matmuls of 1–16 rows in the tiled kernel too.
     pub mm_no_splitk: bool,
     /// `MOTO_MM_COOP`: open the device with cooperative matrices where the adapter has 16×16×16
@@ -104,6 +111,8 @@ impl KernelOverrides {
             mm_wg64: on("MOTO_MM_WG64"),
             mm_no_tiled: on("MOTO_MM_NO_TILED"),
             mm_no_sg4: on("MOTO_MM_NO_SG4"),
+            mm_no_sg8: on("MOTO_MM_NO_SG8"),
+            tune_off: std::env::var("MOTO_TUNE").is_ok_and(|v| v == "0"),
             mm_no_splitk: on("MOTO_MM_NO_SPLITK"),
             mm_coop: on("MOTO_MM_COOP"),
             attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
@@ -132,6 +141,8 @@ pub struct Gpu {
     pub(crate) binds: Arc<bind::BindCache>,
     /// Mapped memory the writes of the next submission are staged in (see staging.rs).
     pub(crate) staging: Mutex<staging::Staging>,
+    /// Kernel choices measured on this adapter (see tuning.rs).
+    pub(crate) tuning: tuning::Tuning,
     /// Dummy buffer bound where a kernel's optional input is absent.
     pub(crate) dummy: wgpu::Buffer,
     error: Arc<Mutex<Option<String>>>,
@@ -272,6 +283,7 @@ impl Gpu {
             inputs: Default::default(),
             binds: Arc::new(bind::BindCache::new(env_off("MOTO_NO_BIND_CACHE"))),
             staging: Default::default(),
+            tuning: Default::default(),
             dummy,
             error,
             lost,

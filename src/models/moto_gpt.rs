@@ -134,6 +134,9 @@ impl MotoGpt {
             Model::MotoGpt(c) => c.clone(),
             m => return Err(Error::input(format!("a {} config is not a Moto-GPT", m.kind()))),
         };
+        // Kernel choices measured on this adapter, once per host (ops/tune.rs): before the
+        // first forward, which never stops to measure.
+        crate::ops::tune::prepare(gpu, cfg.gpt.n_inner.max(3 * cfg.gpt.n_embd).max(cfg.mae.vit.widest_matmul()).max(cfg.t5.d_ff));
         let w = Weights::for_model(tensors, conv, gpu);
         let hsz = cfg.hidden_size;
         let eps = cfg.gpt.eps;

@@ -66,6 +66,9 @@ impl LatentMotionTokenizer {
             Model::LatentMotionTokenizer(c) => c.clone(),
             m => return Err(Error::input(format!("a {} config is not a latent motion tokenizer", m.kind()))),
         };
+        // Kernel choices measured on this adapter, once per host (ops/tune.rs): before the
+        // first forward, which never stops to measure.
+        crate::ops::tune::prepare(gpu, [&cfg.mae.vit, &cfg.m_former.vit, &cfg.decoder.vit].iter().map(|v| v.widest_matmul()).max().unwrap_or(0));
         let w = Weights::for_model(tensors, conv, gpu);
         Ok(LatentMotionTokenizer {
             image_encoder: Mae::load(gpu, &w, &conv.mae_prefix, &cfg.mae)?,

@@ -267,6 +267,9 @@ pub enum Variant {
     /// Subgroup kernel with four column groups per lane (matmul_sg4), whatever the shape: f32
     /// texture weights only (CPU adapters).
     Subgroup4,
+    /// Subgroup kernel with eight column groups per lane (matmul_sg8), whatever the shape: f32
+    /// texture weights only (CPU adapters, where tune.rs measured it faster).
+    Subgroup8,
     /// Workgroup-memory tiles of 16·TR rows × 64 columns (matmul_tiled), TR = 1, 2 or 4 rows
     /// per invocation: what GPUs run (buffer weights only).
     Tiled(u32),
@@ -427,16 +430,40 @@ pub fn subgroup_source(sg: u32, rpl: u32, wg: u32, f16: bool) -> String {
 /// column on lavapipe: two groups 0.82 of one (about 1.2x); four 0.74 with texture weights
 /// (one process, same outputs to the bit: 1.06–1.15x over two at eight shapes from 16×768×3072
 /// to 197×4096×1024, 1.30x at 2048³, 0.96–1.08x at 237×768×2304). Ties keep fewer groups.
-pub fn column_groups(np4: usize, unit: usize, max: u32) -> u32 {
+/// Eight groups (f32 texture weights, matmul_sg8) are a candidate at `cost8`, their cost per
+/// padded column as measured on the adapter in use (tune.rs).
+pub fn column_groups(np4: usize, unit: usize, max: u32, cost8: Option<f64>) -> u32 {
     let cost = |g: u32, f: f64| (np4.div_ceil(g as usize * unit) * g as usize * unit) as f64 * f;
-    [(1, 1.0), (2, 0.82), (4, 0.74)].into_iter().filter(|&(g, _)| g <= max).min_by(|a, b| cost(a.0, a.1).total_cmp(&cost(b.0, b.1))).map_or(1, |(g, _)| g)
+    [(1, 1.0), (2, 0.82), (4, SG4_COST)]
+        .into_iter()
+        .chain(cost8.map(|c| (8, c)))
+        .filter(|&(g, _)| g <= max)
+        .min_by(|a, b| cost(a.0, a.1).total_cmp(&cost(b.0, b.1)))
+        .map_or(1, |(g, _)| g)
 }
+
+/// Cost per padded column of four column groups per lane, relative to one (see
+/// [`column_groups`]); tune.rs measures eight against it.
+pub const SG4_COST: f64 = 0.74;
 
 /// Source of the subgroup kernel with four column groups per lane (matmul_sg.wgsl; dispatched
 /// as "matmul_sg4") reading f32 weights from a texture.
 pub fn subgroup4_texture_source(sg: u32, rpl: u32, wg: u32) -> String {
     f32_texture_variant(&format!("{COMMON}\n{}", subgroup_groups_source(sg, rpl, wg, 4)))
 }
+
+/// Source of the subgroup kernel with eight column groups per lane (matmul_sg.wgsl; dispatched
+/// as "matmul_sg8") reading f32 weights from a texture: half the X broadcasts per FMA of four
+/// groups, at a smaller row tile ([`SG8_MAX_ROWS`]).
+pub fn subgroup8_texture_source(sg: u32, rpl: u32, wg: u32) -> String {
+    f32_texture_variant(&format!("{COMMON}\n{}", subgroup_groups_source(sg, rpl, wg, 8)))
+}
+
+/// Largest row tile of matmul_sg8: 8 column groups of 24 rows are 192 vec4 accumulators per
+/// lane. On lavapipe on an AMD EPYC host (one process, each setting in turn), 24-row tiles ran
+/// 29.0–33.5 GFLOP/s at five shapes from 197×1024×1024 to 403×768×768, 32-row tiles 29.8–33.0,
+/// 16-row tiles 20.4–32.0, and matmul_sg4 at 40 rows 22.9–27.9.
+pub const SG8_MAX_ROWS: u32 = 24;
 
 /// Workgroup size of the subgroup matmuls: one subgroup on CPU adapters, where a workgroup runs
 /// on one thread with its subgroups one after another, so a smaller workgroup only cuts the
@@ -451,9 +478,9 @@ fn subgroup_workgroup(gpu: &Gpu, sg: u32) -> u32 {
 }
 
 /// Accumulator, B value and output column names of column group g in the subgroup kernels.
-const ACC: [&str; 4] = ["acc", "acc2", "acc3", "acc4"];
-const BVAL: [&str; 4] = ["b", "e", "f", "h"];
-const COL: [&str; 4] = ["col4", "col4b", "col4c", "col4d"];
+const ACC: [&str; 8] = ["acc", "acc2", "acc3", "acc4", "acc5", "acc6", "acc7", "acc8"];
+const BVAL: [&str; 8] = ["b", "e", "f", "h", "g4", "g5", "g6", "g7"];
+const COL: [&str; 8] = ["col4", "col4b", "col4c", "col4d", "col4e", "col4f", "col4g", "col4h"];
 
 /// Unrolled load, FMA and store bodies of the subgroup kernels with `groups` column groups per
 /// lane (matmul_sg 1, matmul_sg2 and matmul_sg_h8 2, matmul_sg_h16 4): lane j's X rows reach
@@ -481,11 +508,12 @@ fn group_bodies(sg: u32, rpl: u32, groups: usize) -> (String, String, String) {
 /// Column indices (col4.., clamped c..), accumulators and B loads of matmul_sg.wgsl with `groups`
 /// column groups per lane (the other kernels declare theirs).
 fn column_group_bodies(groups: usize) -> (String, String, String) {
-    const CLAMPED: [&str; 4] = ["c", "cb", "cc", "cd"];
+    const CLAMPED: [&str; 8] = ["c", "cb", "cc", "cd", "ce", "cf", "cg", "ch"];
     let mut cols = match groups {
         1 => "let col4 = unit * SG + lane;\n    ".to_string(),
         2 => "let col4 = unit * 2u * SG + lane;\n    let col4b = col4 + SG;\n    ".to_string(),
-        _ => "let q = unit * SG + lane;\n    let col4 = 4u * q;\n    let col4b = col4 + 1u;\n    let col4c = col4 + 2u;\n    let col4d = col4 + 3u;\n    ".to_string(),
+        // A lane's 4 or 8 consecutive vec4 columns.
+        g => format!("let q = unit * SG + lane;\n    let col4 = {g}u * q;\n    ") + &(1..g).map(|i| format!("let {} = col4 + {i}u;\n    ", COL[i])).collect::<String>(),
     };
     let (mut acc, mut bload) = (String::new(), String::new());
     for g in 0..groups {
@@ -669,8 +697,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     // Checked once here for every kernel path below (buffer or texture weights).
     match variant {
         Variant::Portable(tm) if !(1..=8).contains(&tm) => return Err(Error::shape(format!("portable matmul row tile must be 1 to 8, got {tm}"))),
-        Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 if sg.is_none() => return Err(Error::Gpu("subgroup matmul needs a fixed subgroup size".into())),
-        Variant::Subgroup4 if a.w.f16 || a.w.buffer().is_some() => return Err(Error::shape("four column groups per lane read f32 weights from a texture")),
+        Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 | Variant::Subgroup8 if sg.is_none() => return Err(Error::Gpu("subgroup matmul needs a fixed subgroup size".into())),
+        Variant::Subgroup4 | Variant::Subgroup8 if a.w.f16 || a.w.buffer().is_some() => return Err(Error::shape("four or eight column groups per lane read f32 weights from a texture")),
         Variant::Tiled(tr) if ![1, 2, 4].contains(&tr) => return Err(Error::shape(format!("tiled matmul rows per invocation must be 1, 2 or 4, got {tr}"))),
         Variant::Tiled(_) if a.w.buffer().is_none() => return Err(Error::shape("the tiled matmul reads weights from a buffer, not a texture")),
         Variant::SplitK(tm) if !(1..=16).contains(&tm) => return Err(Error::shape(format!("split-K matmul rows per workgroup must be 1 to 16, got {tm}"))),
@@ -733,7 +761,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             let wide_ok = g.gpu.kernel_device() == wgpu::DeviceType::Cpu;
             let ov = g.gpu.overrides;
             let wg = subgroup_workgroup(&g.gpu, sg);
-            let two = variant == Variant::Subgroup2 || (wide_ok && !ov.mm_no_sg2 && column_groups(np4, wg as usize, 2) == 2);
+            let two = variant == Variant::Subgroup2 || (wide_ok && !ov.mm_no_sg2 && column_groups(np4, wg as usize, 2, None) == 2);
             if wide_ok && h8_fits(a.w, np4, a.sb / 4) && !ov.mm_no_h8 {
                 if np4 % 4 == 0 && !ov.mm_no_h16 {
                     // 16 columns per lane: a workgroup of one subgroup covers 4·sg vec4 columns;
@@ -779,7 +807,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             let kd = KernelDesc { name: "matmul", source: generated("portable", &[tm as u64, a.w.f16 as u64], || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
             g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32])
         }
-        Variant::Auto | Variant::Subgroup4 => unreachable!("resolved and checked above"),
+        Variant::Auto | Variant::Subgroup4 | Variant::Subgroup8 => unreachable!("resolved and checked above"),
     }
 }
 
@@ -827,17 +855,26 @@ fn record_tex_small(g: &mut Graph, a: &MatmulArgs, tm: u32, tb: &[Binding], cons
 fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
     let np4 = pad4(a.w.n) / 4;
     match (variant, g.gpu.caps.subgroup) {
-        (Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4, Some(sg)) => {
+        (Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 | Variant::Subgroup8, Some(sg)) => {
             let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.kernel_device()));
             let tm = (sg * rpl) as usize;
             let wg = subgroup_workgroup(&g.gpu, sg);
             let ov = g.gpu.overrides;
             let column_groups = match variant {
+                Variant::Subgroup8 => 8,
                 Variant::Subgroup4 => 4,
                 Variant::Subgroup2 => 2,
                 _ if ov.mm_no_sg2 => 1,
-                _ => column_groups(np4, wg as usize, if ov.mm_no_sg4 { 2 } else { 4 }),
+                _ if ov.mm_no_sg4 => column_groups(np4, wg as usize, 2, None),
+                // Eight groups where the one-time measurement on this adapter found them cheaper.
+                _ => column_groups(np4, wg as usize, 8, if ov.mm_no_sg8 { None } else { super::tune::sg8_cost(&g.gpu) }),
             };
+            if column_groups == 8 {
+                // 192 vec4 accumulators per lane at 24 rows.
+                let rpl = rows_per_lane(a.m, sg, SG8_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
+                let kd = KernelDesc { name: "matmul_sg8", source: generated("sg8t", &[sg as u64, rpl as u64, wg as u64], || subgroup8_texture_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS_TEX };
+                return g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, 8 * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32]);
+            }
             if column_groups == 4 {
                 // 160 vec4 accumulators per lane at 40 rows, as in matmul_sg_h16.
                 let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
@@ -911,14 +948,22 @@ mod tests {
     #[test]
     fn column_groups_weigh_padding() {
         // One-subgroup workgroups (8 vec4 columns): N = 768 takes 4, N = 30 one, N = 150 two.
-        assert_eq!(column_groups(192, 8, 4), 4);
-        assert_eq!(column_groups(8, 8, 4), 1);
-        assert_eq!(column_groups(38, 8, 4), 2);
+        assert_eq!(column_groups(192, 8, 4, None), 4);
+        assert_eq!(column_groups(8, 8, 4, None), 1);
+        assert_eq!(column_groups(38, 8, 4, None), 2);
         // 64-wide workgroups: N = 768 would pad by a third at two groups; N = 1024 does not.
-        assert_eq!(column_groups(192, 64, 2), 1);
-        assert_eq!(column_groups(256, 64, 2), 2);
-        assert_eq!(column_groups(192, 8, 2), 2);
-        assert_eq!(column_groups(192, 8, 1), 1);
+        assert_eq!(column_groups(192, 64, 2, None), 1);
+        assert_eq!(column_groups(256, 64, 2, None), 2);
+        assert_eq!(column_groups(192, 8, 2, None), 2);
+        assert_eq!(column_groups(192, 8, 1, None), 1);
+        // Eight groups: only where measured cheaper, and where N pads no worse than it gains
+        // (N = 768 pads to none at 64 vec4 columns per workgroup; N = 800 to 896 columns at
+        // four groups, 1024 at eight).
+        assert_eq!(column_groups(192, 8, 8, Some(0.6)), 8);
+        assert_eq!(column_groups(192, 8, 8, Some(0.8)), 4);
+        assert_eq!(column_groups(192, 8, 4, Some(0.6)), 4);
+        assert_eq!(column_groups(200, 8, 8, Some(0.7)), 4);
+        assert_eq!(column_groups(200, 8, 8, Some(0.6)), 8);
     }
 
     #[test]

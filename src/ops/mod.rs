@@ -12,6 +12,7 @@ pub mod patch;
 pub mod reference;
 pub mod resize;
 pub mod softmax;
+pub mod tune;
 pub mod vq;
 
 pub use matmul::{matmul, Act, Epilogue, PackedWeight, WeightLayout};

@@ -12,12 +12,21 @@ use std::sync::{Arc, OnceLock};
 pub fn gpu() -> Arc<Gpu> {
     static GPU: OnceLock<Arc<Gpu>> = OnceLock::new();
     GPU.get_or_init(|| {
-        let g = Gpu::new(&GpuOptions::default()).unwrap_or_else(|e| panic!("tests need a GPU adapter (lavapipe in CI): {e}"));
+        // No kernel choice measured (ops/tune.rs): tests running side by side would time each
+        // other and leave that in the user's cache. tests/kernels.rs measures on devices of its own.
+        let ov = moto::gpu::KernelOverrides { tune_off: true, ..moto::gpu::KernelOverrides::from_env() };
+        let g = Gpu::new(&GpuOptions { overrides: Some(ov), ..Default::default() }).unwrap_or_else(|e| panic!("tests need a GPU adapter (lavapipe in CI): {e}"));
         g.set_poison(true);
         eprintln!("test adapter: {}", g.adapter_name());
         g
     })
     .clone()
+}
+
+/// Whether `gpu` makes the default kernel choices (no override from the environment; tuning
+/// off or on).
+pub fn default_choices(gpu: &Gpu) -> bool {
+    moto::gpu::KernelOverrides { tune_off: false, ..gpu.overrides } == Default::default()
 }
 
 /// Kernel overrides making the choices of an adapter of `kind`.

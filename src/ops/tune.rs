@@ -1,0 +1,82 @@
+//! Kernel choices measured once per adapter and host, kept on disk by gpu/tuning.rs.
+//!
+//! lavapipe reports one adapter name on every x86 host, but its kernels do not run alike on
+//! every CPU: with f32 texture weights, eight column groups per lane (matmul_sg8, half the X
+//! broadcasts per FMA of four) ran 1.09–1.46x faster than four on an AMD EPYC host, where the
+//! four-group kernel reached under 30% of the host's FMA peak. So the cost of eight groups is
+//! measured against four on the host itself, at a shape where neither pads, and the matmul
+//! picks per shape with its padding model ([`matmul::column_groups`]). Both kernels sum each
+//! output in the same order, so the choice changes no bit of any output.
+
+use super::matmul::{self, Epilogue, PackedWeight, Variant, WeightLayout, SG4_COST};
+use crate::error::Result;
+use crate::gpu::Gpu;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// What [`sg8_cost`] measures (the first part of its cache key).
+pub const SG8_COST: &str = "matmul_sg8 cost per column (matmul_sg4 = 0.74)";
+
+/// Whether the adapter runs the f32 texture-weight subgroup kernels, where eight groups are a
+/// choice: CPU adapters with a fixed subgroup size and read-only storage textures.
+pub fn sg8_applies(gpu: &Gpu) -> bool {
+    gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.subgroup.is_some() && matmul::weight_texture_wanted(gpu, 1024, 1024, false) && !gpu.overrides.mm_no_sg8 && !gpu.overrides.mm_no_sg4
+}
+
+/// The measured cost per padded column of matmul_sg8 (in [`matmul::column_groups`]'s units) if
+/// this process knows it; recording a matmul never measures (see [`prepare`]).
+pub fn sg8_cost(gpu: &Gpu) -> Option<f64> {
+    gpu.tuned_known(SG8_COST)
+}
+
+/// Measures what the kernels of this adapter choose by, for a model whose widest matmul has
+/// `widest` output columns, where the cache file does not hold it yet: model loads call it, so
+/// a forward never stops to measure. Returns the eight-group cost.
+pub fn prepare(gpu: &Arc<Gpu>, widest: usize) -> Option<f64> {
+    if !sg8_applies(gpu) || !sg8_fits(gpu, widest) {
+        return None;
+    }
+    gpu.tuned(SG8_COST, || measure_sg8_cost(gpu))
+}
+
+/// [`prepare`] with the cache file `file` (tests).
+pub fn prepare_in(gpu: &Arc<Gpu>, file: Option<&std::path::Path>, widest: usize) -> Option<f64> {
+    if !sg8_applies(gpu) || !sg8_fits(gpu, widest) {
+        return None;
+    }
+    gpu.tuned_in(file, SG8_COST, || measure_sg8_cost(gpu))
+}
+
+/// Whether a matmul of `n` output columns fills one matmul_sg8 workgroup (8 vec4 columns per
+/// lane of one subgroup): narrower ones never take eight groups, so a model of only those
+/// measures nothing.
+fn sg8_fits(gpu: &Gpu, n: usize) -> bool {
+    gpu.caps.subgroup.is_some_and(|sg| n >= 32 * sg as usize)
+}
+
+/// Times matmul_sg8 against matmul_sg4 at 240×1024×1024 (whole row tiles and column groups for
+/// both: 10 tiles of 24 rows, 6 of 40), fastest of three alternating runs each after one to
+/// build and compile, and returns eight groups' cost per column: [`SG4_COST`] × t8 / t4.
+pub fn measure_sg8_cost(gpu: &Arc<Gpu>) -> Result<f64> {
+    eprintln!("moto: timing the f32 matmul at four and eight column groups per lane on this adapter, once (on lavapipe mostly their compilation: up to a minute)");
+    let (m, k, n) = (240, 1024, 1024);
+    let w: Vec<f32> = (0..k * n).map(|i| ((i * 7919) % 997) as f32 / 997.0 - 0.5).collect();
+    let pw = PackedWeight::new_in(gpu, "tune.w", &w, k, n, WeightLayout::OutIn, None, false, true)?;
+    let x = gpu.upload_f32("tune.x", &vec![0.25; m * k], &[m, k])?;
+    let run = |v: Variant| -> Result<f64> {
+        let mut g = gpu.graph();
+        let y = matmul::matmul_variant(&mut g, &x, &pw, Epilogue::default(), v)?;
+        let h = g.read(&y.rows_view(0, 1)?);
+        let t = Instant::now();
+        g.submit()?.f32(h);
+        Ok(t.elapsed().as_secs_f64())
+    };
+    run(Variant::Subgroup4)?;
+    run(Variant::Subgroup8)?;
+    let (mut t4, mut t8) = (f64::INFINITY, f64::INFINITY);
+    for _ in 0..3 {
+        t4 = t4.min(run(Variant::Subgroup4)?);
+        t8 = t8.min(run(Variant::Subgroup8)?);
+    }
+    Ok(SG4_COST * t8 / t4)
+}
