@@ -459,6 +459,17 @@ pub fn subgroup8_texture_source(sg: u32, rpl: u32, wg: u32) -> String {
     f32_texture_variant(&format!("{COMMON}\n{}", subgroup_groups_source(sg, rpl, wg, 8)))
 }
 
+/// The measured cost per column of matmul_sg8 (`cost8`, at a row count both kernels tile
+/// whole) at M rows: scaled by the rows its smaller tiles pad M to, against matmul_sg4's
+/// (M = 197: 216 rows in 24-row tiles, 200 in 40-row ones).
+pub fn sg8_cost_at(cost8: f64, m: usize, sg: u32, max_rows: u32) -> f64 {
+    let padded = |cap: u32| {
+        let tm = (sg * rows_per_lane(m, sg, cap.min(max_rows))) as usize;
+        m.div_ceil(tm) * tm
+    };
+    cost8 * padded(SG8_MAX_ROWS) as f64 / padded(H16_MAX_ROWS) as f64
+}
+
 /// Largest row tile of matmul_sg8: 8 column groups of 24 rows are 192 vec4 accumulators per
 /// lane. On lavapipe on an AMD EPYC host (one process, each setting in turn), 24-row tiles ran
 /// 29.0–33.5 GFLOP/s at five shapes from 197×1024×1024 to 403×768×768, 32-row tiles 29.8–33.0,
@@ -867,7 +878,7 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
                 _ if ov.mm_no_sg2 => 1,
                 _ if ov.mm_no_sg4 => column_groups(np4, wg as usize, 2, None),
                 // Eight groups where the one-time measurement on this adapter found them cheaper.
-                _ => column_groups(np4, wg as usize, 8, if ov.mm_no_sg8 { None } else { super::tune::sg8_cost(&g.gpu) }),
+                _ => column_groups(np4, wg as usize, 8, if ov.mm_no_sg8 { None } else { super::tune::sg8_cost(&g.gpu).map(|c| sg8_cost_at(c, a.m, sg, max_tile_rows(g.gpu.kernel_device()))) }),
             };
             if column_groups == 8 {
                 // 192 vec4 accumulators per lane at 24 rows.
@@ -964,6 +975,10 @@ mod tests {
         assert_eq!(column_groups(192, 8, 4, Some(0.6)), 4);
         assert_eq!(column_groups(200, 8, 8, Some(0.7)), 4);
         assert_eq!(column_groups(200, 8, 8, Some(0.6)), 8);
+        // Row padding: at 197 rows eight groups' 24-row tiles pad to 216, four's 40-row ones to
+        // 200; at 240 neither pads.
+        assert!((sg8_cost_at(0.6, 240, 8, 64) - 0.6).abs() < 1e-12);
+        assert!((sg8_cost_at(0.6, 197, 8, 64) - 0.6 * 216.0 / 200.0).abs() < 1e-12);
     }
 
     #[test]
