@@ -1,10 +1,10 @@
 // Subgroup matmul: Y (M,N) = act(X (M,K) · B (K,N) + bias) + R, batched; same layout and
 // parameters as matmul.wgsl. The SG lanes of a subgroup share TM = SG·RPL rows: each lane loads
 // RPL rows of X (vec4 along K) and hands them to the others with subgroupBroadcast. Each lane
-// owns GROUPS vec4 columns (1, 2 or 4; the host generates their indices at @COLS), so every
+// owns GROUPS vec4 columns (1, 2, 4 or 8; the host generates their indices at @COLS), so every
 // broadcast X row feeds 4·GROUPS FMAs per k and a lane issues RPL + 4·GROUPS loads per 4 k-steps
 // for 16·TM·GROUPS FMAs. Two groups are columns c and c + SG; four are the lane's quad 4q..4q+3
-// (one 16-column texture block per lane quad where weights are textures).
+// (one 16-column texture block per lane quad where weights are textures), eight 8q..8q+7.
 // subgroupBroadcast needs a constant lane, so the host generates the unrolled body for the
 // adapter's subgroup size (it must be fixed: min == max) at the @ACC, @BLOAD, @LOAD, @FMA and
 // @STORE markers; constant indices everywhere keep the accumulators out of indexed memory.
