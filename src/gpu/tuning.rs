@@ -68,16 +68,6 @@ impl super::Gpu {
         format!("{what} | {suffix}")
     }
 
-    /// The value of `what` measured on this adapter: from this process, else from the cache
-    /// file, else `measure()` (saved to the file). `None` where tuning is off or the
-    /// measurement fails (the caller keeps its default).
-    pub fn tuned(&self, what: &str, measure: impl FnOnce() -> crate::Result<f64>) -> Option<f64> {
-        if self.overrides.tune_off {
-            return None;
-        }
-        self.tuned_in(cache_file().as_deref(), what, measure)
-    }
-
     /// The value of `what` if this process has measured or read it already (kernel choices
     /// made while recording: they never measure).
     pub fn tuned_known(&self, what: &str) -> Option<f64> {
@@ -87,17 +77,28 @@ impl super::Gpu {
         self.tuning.known.lock().unwrap_or_else(|p| p.into_inner()).get(what).copied().flatten()
     }
 
-    /// [`Self::tuned`] with the cache file `file` (tests), whatever the environment says.
-    pub fn tuned_in(&self, file: Option<&std::path::Path>, what: &str, measure: impl FnOnce() -> crate::Result<f64>) -> Option<f64> {
+    /// The value of `what` known to this process, else the one in the cache file `file`;
+    /// measures nothing (`moto info`).
+    pub fn tuned_stored(&self, file: Option<&std::path::Path>, what: &str) -> Option<f64> {
         if let Some(v) = self.tuning.known.lock().unwrap_or_else(|p| p.into_inner()).get(what) {
             return *v;
         }
         let key = self.tuning_key(what);
-        let stored = file.and_then(|f| read_file(f).get(&key).and_then(|v| v.as_f64())).filter(|v| v.is_finite());
+        file.and_then(|f| read_file(f).get(&key).and_then(|v| v.as_f64())).filter(|v| v.is_finite())
+    }
+
+    /// The value of `what` measured on this adapter: from this process, else from the cache
+    /// file `file`, else `measure()` (saved to the file). `None` where the measurement fails
+    /// (the caller keeps its default). Callers check `KernelOverrides::tune_off` first.
+    pub fn tuned_in(&self, file: Option<&std::path::Path>, what: &str, measure: impl FnOnce() -> crate::Result<f64>) -> Option<f64> {
+        if let Some(v) = self.tuning.known.lock().unwrap_or_else(|p| p.into_inner()).get(what) {
+            return *v; // a failed measurement too: not repeated
+        }
         // Not measured under the lock: a measurement records and submits graphs of its own.
-        let value = stored.or_else(|| {
+        let value = self.tuned_stored(file, what).or_else(|| {
             let v = measure().ok().filter(|v| v.is_finite())?;
             if let Some(f) = file {
+                let key = self.tuning_key(what);
                 if let Err(e) = save(f, &key, v) {
                     eprintln!("moto: could not keep the measured `{what}` in {}: {e}", f.display());
                 }

@@ -33,13 +33,13 @@ pub fn sg8_cost(gpu: &Gpu) -> Option<f64> {
 /// `widest` output columns, where the cache file does not hold it yet: model loads call it, so
 /// a forward never stops to measure. Returns the eight-group cost.
 pub fn prepare(gpu: &Arc<Gpu>, widest: usize) -> Option<f64> {
-    if !sg8_applies(gpu) || !sg8_fits(gpu, widest) {
+    if gpu.overrides.tune_off {
         return None;
     }
-    gpu.tuned(SG8_COST, || measure_sg8_cost(gpu))
+    prepare_in(gpu, crate::gpu::tuning::cache_file().as_deref(), widest)
 }
 
-/// [`prepare`] with the cache file `file` (tests).
+/// [`prepare`] with the cache file `file` (tests), whether or not tuning is off.
 pub fn prepare_in(gpu: &Arc<Gpu>, file: Option<&std::path::Path>, widest: usize) -> Option<f64> {
     if !sg8_applies(gpu) || !sg8_fits(gpu, widest) {
         return None;
