@@ -323,7 +323,7 @@ fn info(cli: &Cli) -> moto::Result<()> {
         let where_ = file.as_ref().map_or("no cache folder".to_string(), |f| f.display().to_string());
         println!("kernel choices measured on this adapter (at the first model load; {where_}; MOTO_TUNE=0 keeps the defaults):");
         // Read from the cache only: `info` measures nothing.
-        let cost = (!gpu.overrides.tune_off).then(|| gpu.tuned_stored(file.as_deref(), moto::ops::tune::SG8_COST)).flatten();
+        let cost = (!gpu.overrides.tune_off).then(|| gpu.tuned_stored(file.as_deref(), moto::ops::tune::sg8_what(&gpu))).flatten();
         println!(
             "  matmul_sg8       {}",
             match cost {

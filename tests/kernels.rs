@@ -784,7 +784,7 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     let cost = tune::prepare_in(&first, Some(&file), 3072).expect("measured");
     assert!(cost > 0.0 && cost.is_finite(), "{cost}");
     let kept: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
-    let key = first.tuning_key(tune::SG8_COST);
+    let key = first.tuning_key(tune::sg8_what(&first));
     assert!(key.contains(&first.info.name), "{key}");
     assert_eq!(kept[&key].as_f64(), Some(cost));
     // A later device reads the file instead of measuring (this value was never measured).
@@ -795,7 +795,7 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     // The cost decides the kernel of an automatic f32 texture matmul (N = 1024: no column group
     // count pads); both give the same bits.
     let third = open();
-    assert_eq!(third.tuned_in(None, tune::SG8_COST, || Ok(0.9)), Some(0.9));
+    assert_eq!(third.tuned_in(None, tune::sg8_what(&third), || Ok(0.9)), Some(0.9));
     let (m, k, n) = (37, 40, 1024);
     let x = rand_vec(m * k, 5);
     let w = rand_vec(k * n, 6);
@@ -810,7 +810,62 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     };
     let (eight, kernels8) = run(&second);
     let (four, kernels4) = run(&third);
-    assert_eq!((kernels8, kernels4), (vec!["matmul_sg8"], vec!["matmul_sg4"]));
+    assert_eq!((kernels8, kernels4), (vec!["pack_x", "matmul_sg8"], vec!["pack_x", "matmul_sg4"]));
     assert!(eight.iter().zip(&four).all(|(a, b)| a.to_bits() == b.to_bits()));
     assert_close("matmul at the tuned kernel", &eight, &reference::matmul(&x, &w, None, None, m, k, n, WeightLayout::OutIn, Act::None), 1e-5);
+}
+
+#[test]
+fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
+    // On CPU adapters the subgroup matmuls with texture weights copy X into a scratch texture
+    // first (pack_x.wgsl; gpu/scratch.rs). Against the same matmuls loading X from its buffer
+    // (MOTO_MM_NO_XTEX), on a second poisoned device: every bit equal, with X unaligned (K = 37),
+    // a view into a larger tensor (row offset, row stride past K) and a bias and a residual; f32 weights at
+    // one, two, four and eight column groups, f16 weights at 16 columns per lane.
+    let gpu = gpu();
+    if gpu.kernel_device() != wgpu::DeviceType::Cpu || !gpu.caps.storage_texture || gpu.caps.subgroup.is_none() || gpu.overrides.mm_no_xtex {
+        eprintln!("skipped: {} does not run the texture-weight subgroup matmuls", gpu.adapter_name());
+        return;
+    }
+    let plain = moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides { mm_no_xtex: true, ..gpu.overrides }), ..Default::default() }).unwrap();
+    plain.set_poison(true);
+    // (M, K, N, f16, row stride of X, first row, variants); eight groups at one 8-row tile only
+    // (lavapipe compiles its 24-row tiles at unaligned sizes for a minute, see above).
+    let cases: &[(usize, usize, usize, bool, usize, usize, &[Variant])] = &[
+        (45, 37, 150, false, 37, 0, &[Variant::Auto, Variant::Subgroup, Variant::Subgroup4]),
+        (20, 64, 150, false, 72, 3, &[Variant::Auto, Variant::Subgroup2]),
+        (7, 40, 64, false, 40, 0, &[Variant::Subgroup8]),
+        (30, 52, 365, true, 60, 2, &[Variant::Auto]),
+    ];
+    for &(m, k, n, f16, ldx, first, variants) in cases {
+        let x = rand_vec((first + m) * ldx, 81);
+        let w = rand_vec(k * n, 82);
+        let b = rand_vec(n, 83);
+        let r = rand_vec(m * n, 84);
+        let run = |dev: &std::sync::Arc<moto::Gpu>, v: Variant| {
+            let pw = PackedWeight::new_in(dev, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, true).unwrap();
+            let xt = dev.upload_f32("x", &x, &[first + m, ldx]).unwrap();
+            let rt = dev.upload_f32("r", &r, &[m, n]).unwrap();
+            let y = dev.alloc(&[m, n], DType::F32).unwrap();
+            let mut g = dev.graph();
+            let args = MatmulArgs { x: &xt.offset_view(first * ldx, &[m, ldx]), w: &pw, y: &y, m, batch: 1, ldx, ldy: n, sx: 0, sb: 0, sy: 0, ldr: n, sr: 0, epi: Epilogue { act: None, residual: Some(&rt) }, variant: v };
+            matmul::record(&mut g, &args).unwrap();
+            let h = g.read(&y);
+            let (out, times) = g.submit_profiled().unwrap();
+            (out.f32(h), times.iter().map(|t| t.label).collect::<Vec<_>>())
+        };
+        let xr: Vec<f32> = (0..m).flat_map(|i| x[(first + i) * ldx..][..k].to_vec()).collect();
+        let wr: Vec<f32> = if f16 { w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() } else { w.clone() };
+        let want = reference::matmul(&xr, &wr, Some(&b), Some(&r), m, k, n, WeightLayout::OutIn, Act::None);
+        for &v in variants {
+            let (tex, kernels) = run(&gpu, v);
+            let (buf, kernels_buf) = run(&plain, v);
+            let what = format!("{m}x{k}x{n} f16={f16} ldx {ldx} from row {first} {v:?}");
+            assert_eq!(kernels.len(), 2, "{what}: {kernels:?}");
+            assert_eq!((kernels[0], &kernels[1..]), ("pack_x", &kernels_buf[..]), "{what}");
+            assert!(kernels_buf[0].starts_with("matmul_sg"), "{what}: {kernels_buf:?}");
+            assert_close(&what, &tex, &want, 1e-5);
+            assert!(tex.iter().zip(&buf).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: X from a texture changed bits");
+        }
+    }
 }

@@ -7,7 +7,7 @@
 //! finds its bind groups cached (bind.rs).
 
 use super::bind::Resource;
-use super::pipeline::{BindKind, Built, KernelDesc, Key};
+use super::pipeline::{Built, KernelDesc, Key};
 use super::tensor::Tensor;
 use super::Gpu;
 use crate::error::{Error, Result};
@@ -18,7 +18,7 @@ use std::time::Instant;
 #[derive(Clone, Copy)]
 pub enum Binding<'a> {
     T(&'a Tensor),
-    /// A texture, for a [`BindKind::TextureU32`] binding.
+    /// A texture, for a [`super::BindKind::TextureU32`] or [`super::BindKind::TextureWriteU32`] binding.
     Tex(&'a wgpu::TextureView),
     /// An optional input the kernel does not read in this specialization.
     None,
@@ -176,7 +176,7 @@ impl Graph {
         };
         let start = self.resources.len();
         for (i, (b, kind)) in bindings.iter().zip(kernel.bindings).enumerate() {
-            self.resources.push(match (b, *kind == BindKind::TextureU32) {
+            self.resources.push(match (b, kind.is_texture()) {
                 (Binding::T(t), false) => Resource::Buffer(t.buffer().clone()),
                 (Binding::None, false) => Resource::Buffer(self.gpu.dummy.clone()),
                 (Binding::Tex(v), true) => Resource::Texture((*v).clone()),

@@ -6,6 +6,7 @@ mod bind;
 mod graph;
 mod inputs;
 mod pipeline;
+mod scratch;
 mod staging;
 mod tensor;
 pub mod tuning;
@@ -73,6 +74,9 @@ pub struct KernelOverrides {
     /// `MOTO_MM_NO_SG8`: f32 texture weights at four column groups per lane at most (and no
     /// measurement of eight, see ops/tune.rs).
     pub mm_no_sg8: bool,
+    /// `MOTO_MM_NO_XTEX`: the subgroup matmuls with texture weights load X from its buffer
+    /// instead of a scratch texture copy (see scratch.rs).
+    pub mm_no_xtex: bool,
     /// `MOTO_TUNE=0`: measure no kernel choice and read none from the cache file; every choice
     /// keeps its default (see tuning.rs).
     pub tune_off: bool,
@@ -112,6 +116,7 @@ impl KernelOverrides {
             mm_no_tiled: on("MOTO_MM_NO_TILED"),
             mm_no_sg4: on("MOTO_MM_NO_SG4"),
             mm_no_sg8: on("MOTO_MM_NO_SG8"),
+            mm_no_xtex: on("MOTO_MM_NO_XTEX"),
             tune_off: std::env::var("MOTO_TUNE").is_ok_and(|v| v == "0"),
             mm_no_splitk: on("MOTO_MM_NO_SPLITK"),
             mm_coop: on("MOTO_MM_COOP"),
@@ -143,6 +148,8 @@ pub struct Gpu {
     pub(crate) staging: Mutex<staging::Staging>,
     /// Kernel choices measured on this adapter (see tuning.rs).
     pub(crate) tuning: tuning::Tuning,
+    /// Textures matmuls copy X into on CPU adapters (see scratch.rs).
+    pub(crate) scratch: scratch::ScratchTextures,
     /// Dummy buffer bound where a kernel's optional input is absent.
     pub(crate) dummy: wgpu::Buffer,
     error: Arc<Mutex<Option<String>>>,
@@ -284,6 +291,7 @@ impl Gpu {
             binds: Arc::new(bind::BindCache::new(env_off("MOTO_NO_BIND_CACHE"))),
             staging: Default::default(),
             tuning: Default::default(),
+            scratch: Default::default(),
             dummy,
             error,
             lost,
@@ -350,9 +358,9 @@ impl Gpu {
     }
 
     /// Bytes currently held by the activation pool (free and in use; the pool only grows, so
-    /// this is also its peak) and by per-call input buffers.
+    /// this is also its peak), by per-call input buffers and by scratch textures.
     pub fn pool_bytes(&self) -> u64 {
-        self.pool.total_bytes() + self.inputs.input_bytes.load(std::sync::atomic::Ordering::Relaxed)
+        self.pool.total_bytes() + self.inputs.input_bytes.load(std::sync::atomic::Ordering::Relaxed) + self.scratch.bytes()
     }
 
     /// Graph submissions so far.

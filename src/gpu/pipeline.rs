@@ -17,6 +17,15 @@ pub enum BindKind {
     /// A read-only `texture_storage_2d<rgba32uint, read>` read with `textureLoad` (weights held
     /// as textures, see [`super::Gpu::upload_texture_u32x4`]).
     TextureU32,
+    /// A write-only `texture_storage_2d<rgba32uint, write>` written with `textureStore`
+    /// (scratch textures, see [`super::Gpu::scratch_texture`]).
+    TextureWriteU32,
+}
+
+impl BindKind {
+    pub fn is_texture(self) -> bool {
+        matches!(self, BindKind::TextureU32 | BindKind::TextureWriteU32)
+    }
 }
 
 /// A kernel: its WGSL source, entry point and storage bindings (a uniform params block is
@@ -137,8 +146,8 @@ impl Gpu {
                 binding: i as u32,
                 visibility: wgpu::ShaderStages::COMPUTE,
                 ty: match kind {
-                    BindKind::TextureU32 => wgpu::BindingType::StorageTexture {
-                        access: wgpu::StorageTextureAccess::ReadOnly,
+                    BindKind::TextureU32 | BindKind::TextureWriteU32 => wgpu::BindingType::StorageTexture {
+                        access: if *kind == BindKind::TextureU32 { wgpu::StorageTextureAccess::ReadOnly } else { wgpu::StorageTextureAccess::WriteOnly },
                         format: wgpu::TextureFormat::Rgba32Uint,
                         view_dimension: wgpu::TextureViewDimension::D2,
                     },

@@ -274,11 +274,29 @@ impl Gpu {
     /// texture, read in kernels as `texture_storage_2d<rgba32uint, read>`
     /// ([`super::BindKind::TextureU32`]; needs [`super::Caps::storage_texture`]).
     pub fn upload_texture_u32x4(&self, name: &str, bytes: &[u8], width: usize, height: usize) -> Result<TextureWeights> {
-        if !self.caps.storage_texture {
-            return Err(Error::Gpu(format!("texture `{name}`: the adapter has no read-only Rgba32Uint storage textures")));
-        }
         if bytes.len() != width * height * 16 {
             return Err(Error::shape(format!("`{name}`: {} bytes for a {width}x{height} texture of 16-byte texels", bytes.len())));
+        }
+        let (texture, size) = self.create_texture_u32x4(name, width, height, wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST)?;
+        self.queue.write_texture(
+            wgpu::TexelCopyTextureInfo { texture: &texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+            bytes,
+            wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(width as u32 * 16), rows_per_image: Some(height as u32) },
+            size,
+        );
+        self.uploaded.fetch_add(bytes.len() as u64, std::sync::atomic::Ordering::Relaxed);
+        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), binds: self.binds.clone() })
+    }
+
+    /// A `width` x `height` Rgba32Uint texture with `usage`, its contents undefined.
+    pub(crate) fn empty_texture_u32x4(&self, name: &str, width: usize, height: usize, usage: wgpu::TextureUsages) -> Result<TextureWeights> {
+        let (texture, _) = self.create_texture_u32x4(name, width, height, usage)?;
+        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), binds: self.binds.clone() })
+    }
+
+    fn create_texture_u32x4(&self, name: &str, width: usize, height: usize, usage: wgpu::TextureUsages) -> Result<(wgpu::Texture, wgpu::Extent3d)> {
+        if !self.caps.storage_texture {
+            return Err(Error::Gpu(format!("texture `{name}`: the adapter has no read-only Rgba32Uint storage textures")));
         }
         if !self.texture_fits(width, height) {
             let limit = self.limits.max_texture_dimension_2d as u64;
@@ -292,17 +310,10 @@ impl Gpu {
             sample_count: 1,
             dimension: wgpu::TextureDimension::D2,
             format: wgpu::TextureFormat::Rgba32Uint,
-            usage: wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
+            usage,
             view_formats: &[],
         });
-        self.queue.write_texture(
-            wgpu::TexelCopyTextureInfo { texture: &texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
-            bytes,
-            wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(width as u32 * 16), rows_per_image: Some(height as u32) },
-            size,
-        );
-        self.uploaded.fetch_add(bytes.len() as u64, std::sync::atomic::Ordering::Relaxed);
-        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), binds: self.binds.clone() })
+        Ok((texture, size))
     }
 
     pub fn upload_f32(&self, name: &str, data: &[f32], shape: &[usize]) -> Result<Tensor> {

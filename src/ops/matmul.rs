@@ -16,10 +16,13 @@ const TILED: &str = include_str!("../../shaders/matmul_tiled.wgsl");
 const SPLITK: &str = include_str!("../../shaders/matmul_splitk.wgsl");
 const COOP: &str = include_str!("../../shaders/matmul_coop.wgsl");
 const TEXEL: &str = include_str!("../../shaders/matmul_texel.wgsl");
+const PACK_X: KernelDesc = KernelDesc { name: "pack_x", source: include_str!("../../shaders/pack_x.wgsl"), entry: "main", bindings: &[BindKind::Read, BindKind::Read, BindKind::TextureWriteU32] };
 const PARAMS_BINDING: &str = "@group(0) @binding(8) var<uniform> p: Params;";
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite];
 /// BINDINGS plus the weight's texture (binding 8; the params move to 9).
 const BINDINGS_TEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32];
+/// BINDINGS_TEX plus X's scratch texture (binding 9; the params move to 10).
+const BINDINGS_XTEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32, BindKind::TextureU32];
 
 /// Epilogue activation, applied after the bias and before the residual add.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -594,6 +597,31 @@ fn f32_texture_variant(src: &str) -> String {
         .replace("return load_b(i); // BK_LOAD", "return bitcast<vec4<f32>>(wtexel(c, k4, j)); // BK_LOAD")
 }
 
+/// `src` (a subgroup kernel reading its weight from a texture) loading X rows from the scratch
+/// texture `xt` (binding 9, params at 10) that [`pack_x`] fills, instead of the buffer.
+fn x_texture_variant(src: &str) -> String {
+    const TEX_PARAMS: &str = "@group(0) @binding(9) var<uniform> p: Params;";
+    const XT: &str = "@group(0) @binding(9) var xt: texture_storage_2d<rgba32uint, read>;\n@group(0) @binding(10) var<uniform> p: Params;";
+    const LOAD_X: &str = "fn load_x(base: u32, row_in: u32, k4: u32) -> vec4<f32> {\n    let row = min(row_in, p.m - 1u); // rows past M compute values that are never stored\n    return bitcast<vec4<f32>>(textureLoad(xt, vec2<u32>(k4, row)));\n}";
+    let start = src.find("fn load_x(").expect("matmul_common.wgsl defines load_x");
+    let end = start + src[start..].find("\n}").expect("load_x ends") + 2;
+    format!("{}{LOAD_X}{}", &src[..start], &src[end..]).replace(TEX_PARAMS, XT)
+}
+
+/// Copies X into a scratch texture (pack_x.wgsl) for a subgroup kernel that reads its weight
+/// from a texture, where one holds it (one problem, M rows and K/4 texels within the texture
+/// limit, not turned off with `MOTO_MM_NO_XTEX`): see gpu/scratch.rs for why.
+fn pack_x(g: &mut Graph, a: &MatmulArgs, xvec: f64) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
+    let kp4 = pad4(a.w.k) / 4;
+    if g.gpu.overrides.mm_no_xtex || a.batch > 1 || !g.gpu.texture_fits(kp4, a.m) {
+        return Ok(None);
+    }
+    let t = g.gpu.scratch_texture(kp4, a.m)?;
+    let words = [u32_of(a.m, "M")?, u32_of(a.w.k, "K")?, kp4 as u32, u32_of(a.ldx, "row stride")?, u32_of(a.x.offset, "offset")?];
+    g.dispatch(&PACK_X, &[("XVEC", xvec)], &[], &[Binding::T(a.x), Binding::T(a.x), Binding::Tex(&t.view)], &params(&words), [groups(kp4, 64), a.m as u32, 1])?;
+    Ok(Some(t))
+}
+
 /// Source of the small-M kernel for texture weights (matmul_tex.wgsl), f16 or f32, with `tm`
 /// rows per invocation for workgroups of `wg` invocations; `sg` (the subgroup size, 0 without
 /// subgroups) sets the chunk of k4 steps whose X values the lanes load once and broadcast.
@@ -842,11 +870,26 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
         (Variant::Subgroup | Variant::Subgroup2, Some(sg)) => {
             let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
             let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
-            let kd = KernelDesc { name: "matmul_sg_h16", source: generated("h16t", &[sg as u64, rpl as u64], || subgroup_h16_source(sg, rpl, sg, true)), entry: "main", bindings: BINDINGS_TEX };
+            let xt = pack_x(g, a, consts[0].1)?;
+            let (kd, tb) = with_x_texture(KernelDesc { name: "matmul_sg_h16", source: "", entry: "main", bindings: BINDINGS_TEX }, tb, xt.as_deref(), ("h16t", &[sg as u64, rpl as u64]), || subgroup_h16_source(sg, rpl, sg, true));
             g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
         }
         _ => unreachable!("variant resolved and checked by record"),
     }
+}
+
+/// `kd` with its generated source (cached under `key`, made by `make`), bound to `tb`; with a
+/// scratch texture `xt`, the source that loads X from it ([`x_texture_variant`]) and `xt`
+/// bound after the weight.
+fn with_x_texture<'a>(mut kd: KernelDesc, mut tb: Vec<Binding<'a>>, xt: Option<&'a crate::gpu::TextureWeights>, key: (&'static str, &[u64]), make: impl FnOnce() -> String) -> (KernelDesc, Vec<Binding<'a>>) {
+    let mut args = key.1.to_vec();
+    args.push(xt.is_some() as u64);
+    kd.source = generated(key.0, &args, || if xt.is_some() { x_texture_variant(&make()) } else { make() });
+    if let Some(t) = xt {
+        kd.bindings = BINDINGS_XTEX;
+        tb.push(Binding::Tex(&t.view));
+    }
+    (kd, tb)
 }
 
 /// The small-M kernel (matmul_tex.wgsl) for a texture weight, f16 or f32, `tm` rows per
@@ -880,24 +923,31 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
                 // Eight groups where the one-time measurement on this adapter found them cheaper.
                 _ => column_groups(np4, wg as usize, 8, if ov.mm_no_sg8 { None } else { super::tune::sg8_cost(&g.gpu).map(|c| sg8_cost_at(c, a.m, sg, max_tile_rows(g.gpu.kernel_device()))) }),
             };
-            if column_groups == 8 {
-                // 192 vec4 accumulators per lane at 24 rows.
-                let rpl = rows_per_lane(a.m, sg, SG8_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
-                let kd = KernelDesc { name: "matmul_sg8", source: generated("sg8t", &[sg as u64, rpl as u64, wg as u64], || subgroup8_texture_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS_TEX };
-                return g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, 8 * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32]);
-            }
-            if column_groups == 4 {
-                // 160 vec4 accumulators per lane at 40 rows, as in matmul_sg_h16.
-                let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
-                let kd = KernelDesc { name: "matmul_sg4", source: generated("sg4t", &[sg as u64, rpl as u64, wg as u64], || subgroup4_texture_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS_TEX };
-                return g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, 4 * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32]);
-            }
-            if column_groups == 2 {
-                let kd = KernelDesc { name: "matmul_sg2", source: generated("sg2t", &[sg as u64, rpl as u64, wg as u64], || f32_texture_variant(&subgroup2_source(sg, rpl, wg, false))), entry: "main", bindings: BINDINGS_TEX };
-                return g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
-            }
-            let kd = KernelDesc { name: "matmul_sg", source: generated("sgt", &[sg as u64, rpl as u64, wg as u64], || f32_texture_variant(&subgroup_source(sg, rpl, wg, false))), entry: "main", bindings: BINDINGS_TEX };
-            g.dispatch(&kd, consts, &[], tb, &params(words), [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
+            let xt = pack_x(g, a, consts[0].1)?;
+            let kd = |name| KernelDesc { name, source: "", entry: "main", bindings: BINDINGS_TEX };
+            let (kd, tb, grid) = match column_groups {
+                8 => {
+                    // 192 vec4 accumulators per lane at 24 rows.
+                    let rpl = rows_per_lane(a.m, sg, SG8_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
+                    let (kd, tb) = with_x_texture(kd("matmul_sg8"), tb.to_vec(), xt.as_deref(), ("sg8t", &[sg as u64, rpl as u64, wg as u64]), || subgroup8_texture_source(sg, rpl, wg));
+                    (kd, tb, [groups(np4, 8 * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32])
+                }
+                4 => {
+                    // 160 vec4 accumulators per lane at 40 rows, as in matmul_sg_h16.
+                    let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
+                    let (kd, tb) = with_x_texture(kd("matmul_sg4"), tb.to_vec(), xt.as_deref(), ("sg4t", &[sg as u64, rpl as u64, wg as u64]), || subgroup4_texture_source(sg, rpl, wg));
+                    (kd, tb, [groups(np4, 4 * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32])
+                }
+                2 => {
+                    let (kd, tb) = with_x_texture(kd("matmul_sg2"), tb.to_vec(), xt.as_deref(), ("sg2t", &[sg as u64, rpl as u64, wg as u64]), || f32_texture_variant(&subgroup2_source(sg, rpl, wg, false)));
+                    (kd, tb, [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32])
+                }
+                _ => {
+                    let (kd, tb) = with_x_texture(kd("matmul_sg"), tb.to_vec(), xt.as_deref(), ("sgt", &[sg as u64, rpl as u64, wg as u64]), || f32_texture_variant(&subgroup_source(sg, rpl, wg, false)));
+                    (kd, tb, [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
+                }
+            };
+            g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
         }
         _ => unreachable!("variant resolved and checked by record"),
     }

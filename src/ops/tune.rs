@@ -14,8 +14,20 @@ use crate::gpu::Gpu;
 use std::sync::Arc;
 use std::time::Instant;
 
-/// What [`sg8_cost`] measures (the first part of its cache key).
-pub const SG8_COST: &str = "matmul_sg8 cost per column (matmul_sg4 = 0.74)";
+/// What [`sg8_cost`] measures (the first part of its cache key), with X read from a scratch
+/// texture (gpu/scratch.rs): that cut the cost of an X row more for four groups than for eight.
+pub const SG8_COST: &str = "matmul_sg8 cost per column, X from a texture (matmul_sg4 = 0.74)";
+/// [`SG8_COST`] with X read from its buffer (`MOTO_MM_NO_XTEX`).
+pub const SG8_COST_X_BUFFER: &str = "matmul_sg8 cost per column (matmul_sg4 = 0.74)";
+
+/// The cache key's first part for this device's X loads.
+pub fn sg8_what(gpu: &Gpu) -> &'static str {
+    if gpu.overrides.mm_no_xtex {
+        SG8_COST_X_BUFFER
+    } else {
+        SG8_COST
+    }
+}
 
 /// Whether the adapter runs the f32 texture-weight subgroup kernels, where eight groups are a
 /// choice: CPU adapters with a fixed subgroup size and read-only storage textures.
@@ -26,7 +38,7 @@ pub fn sg8_applies(gpu: &Gpu) -> bool {
 /// The measured cost per padded column of matmul_sg8 (in [`matmul::column_groups`]'s units) if
 /// this process knows it; recording a matmul never measures (see [`prepare`]).
 pub fn sg8_cost(gpu: &Gpu) -> Option<f64> {
-    gpu.tuned_known(SG8_COST)
+    gpu.tuned_known(sg8_what(gpu))
 }
 
 /// Measures what the kernels of this adapter choose by, for a model whose widest matmul has
@@ -44,7 +56,7 @@ pub fn prepare_in(gpu: &Arc<Gpu>, file: Option<&std::path::Path>, widest: usize)
     if !sg8_applies(gpu) || !sg8_fits(gpu, widest) {
         return None;
     }
-    gpu.tuned_in(file, SG8_COST, || measure_sg8_cost(gpu))
+    gpu.tuned_in(file, sg8_what(gpu), || measure_sg8_cost(gpu))
 }
 
 /// Whether a matmul of `n` output columns fills one matmul_sg8 workgroup (8 vec4 columns per
@@ -55,8 +67,9 @@ fn sg8_fits(gpu: &Gpu, n: usize) -> bool {
 }
 
 /// Times matmul_sg8 against matmul_sg4 at 240×1024×1024 (whole row tiles and column groups for
-/// both: 10 tiles of 24 rows, 6 of 40), fastest of three alternating runs each after one to
-/// build and compile, and returns eight groups' cost per column: [`SG4_COST`] × t8 / t4.
+/// both: 10 tiles of 24 rows, 6 of 40), fastest of seven alternating runs each after one to
+/// build and compile, and returns eight groups' cost per column: [`SG4_COST`] × t8 / t4. (Of
+/// three runs each, one process in six measured 0.50 where the others measured 0.73–0.77.)
 pub fn measure_sg8_cost(gpu: &Arc<Gpu>) -> Result<f64> {
     eprintln!("moto: timing the f32 matmul at four and eight column groups per lane on this adapter, once (on lavapipe mostly their compilation: up to a minute)");
     let (m, k, n) = (240, 1024, 1024);
@@ -74,7 +87,7 @@ pub fn measure_sg8_cost(gpu: &Arc<Gpu>) -> Result<f64> {
     run(Variant::Subgroup4)?;
     run(Variant::Subgroup8)?;
     let (mut t4, mut t8) = (f64::INFINITY, f64::INFINITY);
-    for _ in 0..3 {
+    for _ in 0..7 {
         t4 = t4.min(run(Variant::Subgroup4)?);
         t8 = t8.min(run(Variant::Subgroup8)?);
     }

@@ -1,0 +1,66 @@
+//! Scratch textures that a matmul's X is copied into on CPU adapters (see ops/matmul.rs,
+//! `pack_x.wgsl`).
+//!
+//! lavapipe loads a storage buffer one lane and one 4-byte word at a time, each load a
+//! bounds-checked branch that goes through the stack, while it fetches a texel as one 16-byte
+//! load per lane. The subgroup matmuls load an X row per lane every 4 k steps. With X read from
+//! a texture instead, copy included, they ran 1.24x (eight column groups) and 1.41x (four)
+//! faster at 240×1024×1024, and f16 weights 1.43x at 197×1024×1024, on lavapipe on an AMD EPYC
+//! host. The copy costs about a tenth of such a matmul; writing X's producers into the texture
+//! would save it.
+//!
+//! One texture per width (K/4 texels) is kept and reused by every matmul of that width: the
+//! copy into it and the matmul that reads it are recorded back to back, and a queue runs its
+//! dispatches in order with a barrier between a write and a read. It grows to the most rows
+//! asked for.
+
+use super::tensor::TextureWeights;
+use super::Gpu;
+use crate::error::{Error, Result};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+/// Rows a scratch texture is rounded up to, so that nearby row counts share one.
+const ROWS: usize = 64;
+
+#[derive(Default)]
+pub(crate) struct ScratchTextures {
+    by_width: Mutex<HashMap<usize, (usize, Arc<TextureWeights>)>>,
+}
+
+impl ScratchTextures {
+    /// Bytes held by the kept textures.
+    pub(crate) fn bytes(&self) -> u64 {
+        let map = self.by_width.lock().unwrap_or_else(|p| p.into_inner());
+        map.iter().map(|(w, (h, _))| (w * h * 16) as u64).sum()
+    }
+}
+
+impl Gpu {
+    /// A `width` x (at least `rows`) Rgba32Uint texture that kernels write
+    /// ([`super::BindKind::TextureWriteU32`]) and then read ([`super::BindKind::TextureU32`]).
+    /// In poison mode (tests) each call gets a fresh one filled with NaN, so a texel the
+    /// writing kernel misses shows up in the result.
+    pub fn scratch_texture(&self, width: usize, rows: usize) -> Result<Arc<TextureWeights>> {
+        let height = rows.div_ceil(ROWS) * ROWS;
+        let height = if self.texture_fits(width, height) { height } else { rows };
+        if !self.texture_fits(width, height) {
+            let limit = self.limits.max_texture_dimension_2d as u64;
+            return Err(Error::TooLarge { name: format!("scratch texture ({width}x{rows} texels)"), bytes: width.max(rows) as u64, limit });
+        }
+        if self.poison.load(std::sync::atomic::Ordering::Relaxed) {
+            let nan = f32::NAN.to_bits().to_le_bytes();
+            let bytes: Vec<u8> = nan.iter().copied().cycle().take(width * height * 16).collect();
+            return Ok(Arc::new(self.upload_texture_u32x4("scratch (poisoned)", &bytes, width, height)?));
+        }
+        let mut map = self.scratch.by_width.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((h, t)) = map.get(&width) {
+            if *h >= height {
+                return Ok(t.clone());
+            }
+        }
+        let t = Arc::new(self.empty_texture_u32x4("scratch", width, height, wgpu::TextureUsages::STORAGE_BINDING)?);
+        map.insert(width, (height, t.clone()));
+        Ok(t)
+    }
+}
