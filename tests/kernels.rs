@@ -644,7 +644,9 @@ fn profiled_submission_times_every_dispatch_and_returns_the_same_outputs() {
     let (out, times) = g.submit_profiled().unwrap();
     assert_eq!(out.f32(h), plain);
     assert_eq!(times.len(), n);
-    assert!(times[0].label.starts_with("matmul") && times[1].label == "softmax", "{times:?}");
+    // CPU adapters copy X into a scratch texture first (pack_x; see gpu/scratch.rs).
+    let labels: Vec<&str> = times.iter().map(|t| t.label).filter(|&l| l != "pack_x").collect();
+    assert!(labels.len() == 2 && labels[0].starts_with("matmul") && labels[1] == "softmax", "{times:?}");
     assert!(times.iter().all(|t| t.ms >= 0.0 && t.ms.is_finite()));
 }
 
@@ -818,10 +820,11 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
 #[test]
 fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
     // On CPU adapters the subgroup matmuls with texture weights copy X into a scratch texture
-    // first (pack_x.wgsl; gpu/scratch.rs). Against the same matmuls loading X from its buffer
-    // (MOTO_MM_NO_XTEX), on a second poisoned device: every bit equal, with X unaligned (K = 37),
-    // a view into a larger tensor (row offset, row stride past K) and a bias and a residual; f32 weights at
-    // one, two, four and eight column groups, f16 weights at 16 columns per lane.
+    // first (gpu/scratch.rs): a queue copy where rows are whole texels 256 bytes apart, else
+    // pack_x.wgsl. Against the same matmuls loading X from its buffer (MOTO_MM_NO_XTEX), on a
+    // second poisoned device: every bit equal, with X unaligned (K = 37), a view into a larger
+    // tensor (row offset, row stride past K) and a bias and a residual; f32 weights at one,
+    // two, four and eight column groups, f16 weights at 16 columns per lane.
     let gpu = gpu();
     if gpu.kernel_device() != wgpu::DeviceType::Cpu || !gpu.caps.storage_texture || gpu.caps.subgroup.is_none() || gpu.overrides.mm_no_xtex {
         eprintln!("skipped: {} does not run the texture-weight subgroup matmuls", gpu.adapter_name());
@@ -836,6 +839,9 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
         (20, 64, 150, false, 72, 3, &[Variant::Auto, Variant::Subgroup2]),
         (7, 40, 64, false, 40, 0, &[Variant::Subgroup8]),
         (30, 52, 365, true, 60, 2, &[Variant::Auto]),
+        // Queue copies: 64 floats are 256 bytes; rows 128 floats apart from row 3 on.
+        (21, 64, 150, false, 64, 0, &[Variant::Auto]),
+        (33, 64, 365, true, 128, 3, &[Variant::Auto]),
     ];
     for &(m, k, n, f16, ldx, first, variants) in cases {
         let x = rand_vec((first + m) * ldx, 81);
@@ -850,20 +856,24 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
             let mut g = dev.graph();
             let args = MatmulArgs { x: &xt.offset_view(first * ldx, &[m, ldx]), w: &pw, y: &y, m, batch: 1, ldx, ldy: n, sx: 0, sb: 0, sy: 0, ldr: n, sr: 0, epi: Epilogue { act: None, residual: Some(&rt) }, variant: v };
             matmul::record(&mut g, &args).unwrap();
+            let copies = g.copy_count();
             let h = g.read(&y);
             let (out, times) = g.submit_profiled().unwrap();
-            (out.f32(h), times.iter().map(|t| t.label).collect::<Vec<_>>())
+            (out.f32(h), times.iter().map(|t| t.label).collect::<Vec<_>>(), copies)
         };
         let xr: Vec<f32> = (0..m).flat_map(|i| x[(first + i) * ldx..][..k].to_vec()).collect();
         let wr: Vec<f32> = if f16 { w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() } else { w.clone() };
         let want = reference::matmul(&xr, &wr, Some(&b), Some(&r), m, k, n, WeightLayout::OutIn, Act::None);
         for &v in variants {
-            let (tex, kernels) = run(&gpu, v);
-            let (buf, kernels_buf) = run(&plain, v);
+            let (tex, kernels, copies) = run(&gpu, v);
+            let (buf, kernels_buf, copies_buf) = run(&plain, v);
             let what = format!("{m}x{k}x{n} f16={f16} ldx {ldx} from row {first} {v:?}");
-            assert_eq!(kernels.len(), 2, "{what}: {kernels:?}");
-            assert_eq!((kernels[0], &kernels[1..]), ("pack_x", &kernels_buf[..]), "{what}");
-            assert!(kernels_buf[0].starts_with("matmul_sg"), "{what}: {kernels_buf:?}");
+            assert!(kernels_buf.len() == 1 && kernels_buf[0].starts_with("matmul_sg") && copies_buf == 0, "{what}: {kernels_buf:?}");
+            if k % 4 == 0 && ldx % 64 == 0 {
+                assert_eq!((&kernels, copies), (&kernels_buf, 1), "{what}");
+            } else {
+                assert_eq!((kernels[0], &kernels[1..], copies), ("pack_x", &kernels_buf[..], 0), "{what}");
+            }
             assert_close(&what, &tex, &want, 1e-5);
             assert!(tex.iter().zip(&buf).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: X from a texture changed bits");
         }

@@ -34,6 +34,29 @@ struct Dispatch {
     label: &'static str,
 }
 
+/// A buffer-to-texture copy, encoded between the passes of the dispatches recorded before and
+/// after it (see [`Graph::copy_to_texture`]).
+struct TexCopy {
+    /// Dispatches recorded before it.
+    before: usize,
+    buffer: wgpu::Buffer,
+    offset: u64,
+    row_bytes: u32,
+    texture: wgpu::Texture,
+    width: u32,
+    rows: u32,
+}
+
+impl TexCopy {
+    fn encode(&self, encoder: &mut wgpu::CommandEncoder) {
+        encoder.copy_buffer_to_texture(
+            wgpu::TexelCopyBufferInfo { buffer: &self.buffer, layout: wgpu::TexelCopyBufferLayout { offset: self.offset, bytes_per_row: Some(self.row_bytes), rows_per_image: None } },
+            wgpu::TexelCopyTextureInfo { texture: &self.texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+            wgpu::Extent3d { width: self.width, height: self.rows, depth_or_array_layers: 1 },
+        );
+    }
+}
+
 /// A dispatch's pipeline: cached already, or one of the graph's pending kernels (built in
 /// parallel at submit, so a model's first forward compiles its kernels on every core).
 enum Slot {
@@ -93,6 +116,7 @@ pub struct Graph {
     resources: Vec<Resource>,
     params: Vec<u8>,
     pending: Vec<PendingKernel>,
+    copies: Vec<TexCopy>,
     reads: Vec<Tensor>,
     error: Option<Error>,
     /// When recording began (host time per forward, see `Gpu::host_ms`).
@@ -111,7 +135,7 @@ impl Drop for Graph {
 impl Graph {
     pub(crate) fn new(gpu: Arc<Gpu>) -> Self {
         let id = gpu.inputs.open();
-        Graph { gpu, dispatches: Vec::new(), resources: Vec::new(), params: Vec::new(), pending: Vec::new(), reads: Vec::new(), error: None, created: Instant::now(), id }
+        Graph { gpu, dispatches: Vec::new(), resources: Vec::new(), params: Vec::new(), pending: Vec::new(), copies: Vec::new(), reads: Vec::new(), error: None, created: Instant::now(), id }
     }
 
     /// Number of dispatches recorded so far.
@@ -194,6 +218,44 @@ impl Graph {
         self.params.extend_from_slice(params);
         self.dispatches.push(Dispatch { built, resources: start..self.resources.len(), params: at..self.params.len(), groups, label: kernel.name });
         Ok(())
+    }
+
+    /// Number of buffer-to-texture copies recorded so far.
+    pub fn copy_count(&self) -> usize {
+        self.copies.len()
+    }
+
+    /// Records a copy of `rows` rows of `width` 16-byte texels from `src`'s buffer, starting at
+    /// `src`'s offset with rows `row_bytes` apart, into `tex` at its origin, to run after the
+    /// dispatches recorded so far and before those recorded next (the compute pass is split
+    /// there). `row_bytes` must be a multiple of 256 and the offset of 16 (wgpu's rules for
+    /// buffer-to-texture copies). Errors are kept for `submit`, as with [`Graph::dispatch`].
+    pub fn copy_to_texture(&mut self, src: &Tensor, row_bytes: u32, tex: &super::TextureWeights, width: u32, rows: u32) -> Result<()> {
+        let offset = src.dtype.bytes(src.offset);
+        let end = offset + row_bytes as u64 * rows.saturating_sub(1) as u64 + 16 * width as u64;
+        let r = if row_bytes % wgpu::COPY_BYTES_PER_ROW_ALIGNMENT != 0 || offset % 16 != 0 || (16 * width) > row_bytes {
+            Err(Error::shape(format!("texture copy: rows of {row_bytes} bytes from byte {offset} (rows must be multiples of 256 bytes holding {width} texels, the start a multiple of 16)")))
+        } else if end > src.buffer().size() {
+            Err(Error::shape(format!("texture copy: {rows} rows of {row_bytes} bytes from byte {offset} pass the end of a {}-byte buffer", src.buffer().size())))
+        } else {
+            self.copies.push(TexCopy { before: self.dispatches.len(), buffer: src.buffer().clone(), offset, row_bytes, texture: tex.texture.clone(), width, rows });
+            Ok(())
+        };
+        if let Err(e) = &r {
+            if self.error.is_none() {
+                self.error = Some(Error::Gpu(e.to_string()));
+            }
+        }
+        r
+    }
+
+    /// Encodes the copies from `next` on that run before dispatch `at`; returns the next one.
+    fn encode_copies(&self, encoder: &mut wgpu::CommandEncoder, at: usize, mut next: usize) -> usize {
+        while let Some(c) = self.copies.get(next).filter(|c| c.before <= at) {
+            c.encode(encoder);
+            next += 1;
+        }
+        next
     }
 
     /// Asks for `t` to be read back when the graph is submitted.
@@ -319,18 +381,30 @@ impl Graph {
         let mut binds = gpu.binds.lock();
         let groups = self.bind_groups(&mut binds, &built)?;
         let mut encoder = self.gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("forward") });
-        {
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("forward"), timestamp_writes: None });
-            let mut last: Option<&Arc<Built>> = None;
-            for ((d, b), (bg, off)) in self.dispatches.iter().zip(&built).zip(&groups) {
-                // wgpu validates and encodes every set_pipeline, the same one again included.
-                if !last.is_some_and(|l| Arc::ptr_eq(l, b)) {
-                    pass.set_pipeline(&b.pipeline);
-                    last = Some(b);
+        // One compute pass, split where a texture copy sits between two dispatches.
+        let n = self.dispatches.len();
+        let (mut start, mut next) = (0, 0);
+        loop {
+            next = self.encode_copies(&mut encoder, start, next);
+            let end = self.copies.get(next).map_or(n, |c| c.before);
+            if end > start {
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("forward"), timestamp_writes: None });
+                let mut last: Option<&Arc<Built>> = None;
+                for i in start..end {
+                    let (d, b, (bg, off)) = (&self.dispatches[i], &built[i], &groups[i]);
+                    // wgpu validates and encodes every set_pipeline, the same one again included.
+                    if !last.is_some_and(|l| Arc::ptr_eq(l, b)) {
+                        pass.set_pipeline(&b.pipeline);
+                        last = Some(b);
+                    }
+                    pass.set_bind_group(0, bg, &[*off]);
+                    pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
                 }
-                pass.set_bind_group(0, bg, &[*off]);
-                pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
             }
+            if end >= n && next >= self.copies.len() {
+                break;
+            }
+            start = end;
         }
         let staged = self.staging(&mut encoder);
         self.gpu.queue_submit(encoder.finish());
@@ -356,6 +430,7 @@ impl Graph {
         let mut binds = gpu.binds.lock();
         let groups = self.bind_groups(&mut binds, &built)?;
         let mut times = Vec::with_capacity(self.dispatches.len());
+        let mut next = 0; // the next texture copy to encode
         if gpu.caps.timestamp {
             const CHUNK: usize = 1024; // dispatches per query set (2 queries each)
             let period = gpu.queue.get_timestamp_period() as f64;
@@ -370,6 +445,7 @@ impl Graph {
                 });
                 let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("profile") });
                 for (i, d) in chunk.iter().enumerate() {
+                    next = self.encode_copies(&mut encoder, ci * CHUNK + i, next);
                     let i = i as u32;
                     let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                         label: Some(d.label),
@@ -396,9 +472,10 @@ impl Graph {
                 }
             }
         } else {
-            for ((d, b), (bg, off)) in self.dispatches.iter().zip(&built).zip(&groups) {
+            for (i, ((d, b), (bg, off))) in self.dispatches.iter().zip(&built).zip(&groups).enumerate() {
                 let t0 = Instant::now();
                 let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("profile") });
+                next = self.encode_copies(&mut encoder, i, next);
                 {
                     let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(d.label), timestamp_writes: None });
                     pass.set_pipeline(&b.pipeline);
@@ -411,6 +488,7 @@ impl Graph {
             }
         }
         let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
+        self.encode_copies(&mut encoder, usize::MAX, next);
         let staged = self.staging(&mut encoder);
         gpu.queue_submit(encoder.finish());
         binds.submitted();

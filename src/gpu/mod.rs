@@ -77,6 +77,9 @@ pub struct KernelOverrides {
     /// `MOTO_MM_NO_XTEX`: the subgroup matmuls with texture weights load X from its buffer
     /// instead of a scratch texture copy (see scratch.rs).
     pub mm_no_xtex: bool,
+    /// `MOTO_MM_PACK_X`: X is copied into that texture by a kernel (pack_x.wgsl) even where the
+    /// queue could copy it.
+    pub mm_pack_x: bool,
     /// `MOTO_TUNE=0`: measure no kernel choice and read none from the cache file; every choice
     /// keeps its default (see tuning.rs).
     pub tune_off: bool,
@@ -117,6 +120,7 @@ impl KernelOverrides {
             mm_no_sg4: on("MOTO_MM_NO_SG4"),
             mm_no_sg8: on("MOTO_MM_NO_SG8"),
             mm_no_xtex: on("MOTO_MM_NO_XTEX"),
+            mm_pack_x: on("MOTO_MM_PACK_X"),
             tune_off: std::env::var("MOTO_TUNE").is_ok_and(|v| v == "0"),
             mm_no_splitk: on("MOTO_MM_NO_SPLITK"),
             mm_coop: on("MOTO_MM_COOP"),

@@ -6,8 +6,8 @@
 //! load per lane. The subgroup matmuls load an X row per lane every 4 k steps. With X read from
 //! a texture instead, copy included, they ran 1.24x (eight column groups) and 1.41x (four)
 //! faster at 240×1024×1024, and f16 weights 1.43x at 197×1024×1024, on lavapipe on an AMD EPYC
-//! host. The copy costs about a tenth of such a matmul; writing X's producers into the texture
-//! would save it.
+//! host, with X copied by pack_x.wgsl. Where X's rows are whole texels 256 bytes apart (the
+//! models' matmuls) the queue copies it instead, which ran 1.07–1.14x faster again.
 //!
 //! One texture per width (K/4 texels) is kept and reused by every matmul of that width: the
 //! copy into it and the matmul that reads it are recorded back to back, and a queue runs its
@@ -37,8 +37,9 @@ impl ScratchTextures {
 }
 
 impl Gpu {
-    /// A `width` x (at least `rows`) Rgba32Uint texture that kernels write
-    /// ([`super::BindKind::TextureWriteU32`]) and then read ([`super::BindKind::TextureU32`]).
+    /// A `width` x (at least `rows`) Rgba32Uint texture that a copy ([`super::Graph::copy_to_texture`])
+    /// or a kernel ([`super::BindKind::TextureWriteU32`]) writes and kernels then read
+    /// ([`super::BindKind::TextureU32`]).
     /// In poison mode (tests) each call gets a fresh one filled with NaN, so a texel the
     /// writing kernel misses shows up in the result.
     pub fn scratch_texture(&self, width: usize, rows: usize) -> Result<Arc<TextureWeights>> {
@@ -59,7 +60,7 @@ impl Gpu {
                 return Ok(t.clone());
             }
         }
-        let t = Arc::new(self.empty_texture_u32x4("scratch", width, height, wgpu::TextureUsages::STORAGE_BINDING)?);
+        let t = Arc::new(self.empty_texture_u32x4("scratch", width, height, wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST)?);
         map.insert(width, (height, t.clone()));
         Ok(t)
     }

@@ -108,6 +108,8 @@ impl Drop for Storage {
 /// A weight texture's view; dropping it drops the bind groups cached with it.
 pub struct TextureWeights {
     pub view: wgpu::TextureView,
+    /// The texture itself, for copies into it (scratch textures, see scratch.rs).
+    pub(crate) texture: wgpu::Texture,
     binds: Arc<BindCache>,
 }
 
@@ -285,13 +287,13 @@ impl Gpu {
             size,
         );
         self.uploaded.fetch_add(bytes.len() as u64, std::sync::atomic::Ordering::Relaxed);
-        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), binds: self.binds.clone() })
+        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), texture, binds: self.binds.clone() })
     }
 
     /// A `width` x `height` Rgba32Uint texture with `usage`, its contents undefined.
     pub(crate) fn empty_texture_u32x4(&self, name: &str, width: usize, height: usize, usage: wgpu::TextureUsages) -> Result<TextureWeights> {
         let (texture, _) = self.create_texture_u32x4(name, width, height, usage)?;
-        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), binds: self.binds.clone() })
+        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), texture, binds: self.binds.clone() })
     }
 
     fn create_texture_u32x4(&self, name: &str, width: usize, height: usize, usage: wgpu::TextureUsages) -> Result<(wgpu::Texture, wgpu::Extent3d)> {

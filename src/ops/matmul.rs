@@ -16,7 +16,7 @@ const TILED: &str = include_str!("../../shaders/matmul_tiled.wgsl");
 const SPLITK: &str = include_str!("../../shaders/matmul_splitk.wgsl");
 const COOP: &str = include_str!("../../shaders/matmul_coop.wgsl");
 const TEXEL: &str = include_str!("../../shaders/matmul_texel.wgsl");
-const PACK_X: KernelDesc = KernelDesc { name: "pack_x", source: include_str!("../../shaders/pack_x.wgsl"), entry: "main", bindings: &[BindKind::Read, BindKind::Read, BindKind::TextureWriteU32] };
+pub const PACK_X: KernelDesc = KernelDesc { name: "pack_x", source: include_str!("../../shaders/pack_x.wgsl"), entry: "main", bindings: &[BindKind::Read, BindKind::Read, BindKind::TextureWriteU32] };
 const PARAMS_BINDING: &str = "@group(0) @binding(8) var<uniform> p: Params;";
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite];
 /// BINDINGS plus the weight's texture (binding 8; the params move to 9).
@@ -599,7 +599,7 @@ fn f32_texture_variant(src: &str) -> String {
 
 /// `src` (a subgroup kernel reading its weight from a texture) loading X rows from the scratch
 /// texture `xt` (binding 9, params at 10) that [`pack_x`] fills, instead of the buffer.
-fn x_texture_variant(src: &str) -> String {
+pub fn x_texture_variant(src: &str) -> String {
     const TEX_PARAMS: &str = "@group(0) @binding(9) var<uniform> p: Params;";
     const XT: &str = "@group(0) @binding(9) var xt: texture_storage_2d<rgba32uint, read>;\n@group(0) @binding(10) var<uniform> p: Params;";
     const LOAD_X: &str = "fn load_x(base: u32, row_in: u32, k4: u32) -> vec4<f32> {\n    let row = min(row_in, p.m - 1u); // rows past M compute values that are never stored\n    return bitcast<vec4<f32>>(textureLoad(xt, vec2<u32>(k4, row)));\n}";
@@ -608,15 +608,24 @@ fn x_texture_variant(src: &str) -> String {
     format!("{}{LOAD_X}{}", &src[..start], &src[end..]).replace(TEX_PARAMS, XT)
 }
 
-/// Copies X into a scratch texture (pack_x.wgsl) for a subgroup kernel that reads its weight
-/// from a texture, where one holds it (one problem, M rows and K/4 texels within the texture
-/// limit, not turned off with `MOTO_MM_NO_XTEX`): see gpu/scratch.rs for why.
+/// Copies X into a scratch texture for a subgroup kernel that reads its weight from a
+/// texture, where one holds it (one problem, M rows and K/4 texels within the texture limit,
+/// not turned off with `MOTO_MM_NO_XTEX`): see gpu/scratch.rs for why. Rows of whole texels
+/// 256-byte aligned are copied by the queue (a memcpy on lavapipe; the compute pass is split
+/// there), other X by pack_x.wgsl, which pads K with zeros (`MOTO_MM_PACK_X=1`: always). With
+/// the copy the matmul ran 1.07–1.14x faster than with pack_x.wgsl at 240×1024×1024,
+/// 197×4096×1024 and f16 197×1024×1024 (AMD EPYC host).
 fn pack_x(g: &mut Graph, a: &MatmulArgs, xvec: f64) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
     let kp4 = pad4(a.w.k) / 4;
     if g.gpu.overrides.mm_no_xtex || a.batch > 1 || !g.gpu.texture_fits(kp4, a.m) {
         return Ok(None);
     }
     let t = g.gpu.scratch_texture(kp4, a.m)?;
+    let row_bytes = 4 * a.ldx;
+    if a.w.k % 4 == 0 && row_bytes % 256 == 0 && a.x.offset % 4 == 0 && !g.gpu.overrides.mm_pack_x {
+        g.copy_to_texture(a.x, u32_of(row_bytes, "row stride")?, &t, kp4 as u32, u32_of(a.m, "M")?)?;
+        return Ok(Some(t));
+    }
     let words = [u32_of(a.m, "M")?, u32_of(a.w.k, "K")?, kp4 as u32, u32_of(a.ldx, "row stride")?, u32_of(a.x.offset, "offset")?];
     g.dispatch(&PACK_X, &[("XVEC", xvec)], &[], &[Binding::T(a.x), Binding::T(a.x), Binding::Tex(&t.view)], &params(&words), [groups(kp4, 64), a.m as u32, 1])?;
     Ok(Some(t))
