@@ -7,7 +7,8 @@
 //! a texture instead, copy included, they ran 1.24x (eight column groups) and 1.41x (four)
 //! faster at 240×1024×1024, and f16 weights 1.43x at 197×1024×1024, on lavapipe on an AMD EPYC
 //! host, with X copied by pack_x.wgsl. Where X's rows are whole texels 256 bytes apart (the
-//! models' matmuls) the queue copies it instead, which ran 1.07–1.14x faster again.
+//! models' matmuls) the queue copies it instead, which ran 1.07–1.14x faster again in single
+//! matmuls.
 //!
 //! One texture per width (K/4 texels) is kept and reused by every matmul of that width: the
 //! copy into it and the matmul that reads it are recorded back to back, and a queue runs its

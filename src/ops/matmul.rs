@@ -598,7 +598,8 @@ fn f32_texture_variant(src: &str) -> String {
 }
 
 /// `src` (a subgroup kernel reading its weight from a texture) loading X rows from the scratch
-/// texture `xt` (binding 9, params at 10) that [`pack_x`] fills, instead of the buffer.
+/// texture `xt` (binding 9, params at 10) that [`pack_x`] fills (a queue copy or pack_x.wgsl),
+/// instead of the buffer.
 pub fn x_texture_variant(src: &str) -> String {
     const TEX_PARAMS: &str = "@group(0) @binding(9) var<uniform> p: Params;";
     const XT: &str = "@group(0) @binding(9) var xt: texture_storage_2d<rgba32uint, read>;\n@group(0) @binding(10) var<uniform> p: Params;";
@@ -613,8 +614,9 @@ pub fn x_texture_variant(src: &str) -> String {
 /// not turned off with `MOTO_MM_NO_XTEX`): see gpu/scratch.rs for why. Rows of whole texels
 /// 256-byte aligned are copied by the queue (a memcpy on lavapipe; the compute pass is split
 /// there), other X by pack_x.wgsl, which pads K with zeros (`MOTO_MM_PACK_X=1`: always). With
-/// the copy the matmul ran 1.07–1.14x faster than with pack_x.wgsl at 240×1024×1024,
-/// 197×4096×1024 and f16 197×1024×1024 (AMD EPYC host).
+/// the copy, single matmuls ran 1.07–1.14x faster than with pack_x.wgsl at 240×1024×1024,
+/// 197×4096×1024 and f16 197×1024×1024 (AMD EPYC host); at stage level the two are not yet
+/// compared on a quiet host (BENCHMARKS.md, sixteenth set).
 fn pack_x(g: &mut Graph, a: &MatmulArgs, xvec: f64) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
     let kp4 = pad4(a.w.k) / 4;
     if g.gpu.overrides.mm_no_xtex || a.batch > 1 || !g.gpu.texture_fits(kp4, a.m) {
