@@ -157,6 +157,11 @@ impl Graph {
         groups: [u32; 3],
     ) -> Result<()> {
         let r = self.try_dispatch(kernel, consts, subst, bindings, params, groups);
+        self.keep_error(r)
+    }
+
+    /// Keeps the first recording error for `submit` and hands `r` back.
+    fn keep_error(&mut self, r: Result<()>) -> Result<()> {
         if let Err(e) = &r {
             if self.error.is_none() {
                 self.error = Some(Error::Gpu(e.to_string()));
@@ -241,12 +246,7 @@ impl Graph {
             self.copies.push(TexCopy { before: self.dispatches.len(), buffer: src.buffer().clone(), offset, row_bytes, texture: tex.texture.clone(), width, rows });
             Ok(())
         };
-        if let Err(e) = &r {
-            if self.error.is_none() {
-                self.error = Some(Error::Gpu(e.to_string()));
-            }
-        }
-        r
+        self.keep_error(r)
     }
 
     /// Encodes the copies from `next` on that run before dispatch `at`; returns the next one.

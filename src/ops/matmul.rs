@@ -893,9 +893,12 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
 /// scratch texture `xt`, the source that loads X from it ([`x_texture_variant`]) and `xt`
 /// bound after the weight.
 fn with_x_texture<'a>(mut kd: KernelDesc, mut tb: Vec<Binding<'a>>, xt: Option<&'a crate::gpu::TextureWeights>, key: (&'static str, &[u64]), make: impl FnOnce() -> String) -> (KernelDesc, Vec<Binding<'a>>) {
-    let mut args = key.1.to_vec();
-    args.push(xt.is_some() as u64);
-    kd.source = generated(key.0, &args, || if xt.is_some() { x_texture_variant(&make()) } else { make() });
+    // A fixed-size key: this runs for every recorded matmul.
+    let n = key.1.len();
+    let mut args = [0u64; 4];
+    args[..n].copy_from_slice(key.1);
+    args[n] = xt.is_some() as u64;
+    kd.source = generated(key.0, &args[..=n], || if xt.is_some() { x_texture_variant(&make()) } else { make() });
     if let Some(t) = xt {
         kd.bindings = BINDINGS_XTEX;
         tb.push(Binding::Tex(&t.view));
