@@ -147,8 +147,10 @@ fn layer_norm_and_rms_norm_match_reference() {
         let gt = gpu.upload_f32("g", &gm, &[d]).unwrap();
         let btt = gpu.upload_f32("b", &bt, &[d]).unwrap();
         // Auto is the subgroup kernel (one row per subgroup) where the subgroup size is fixed, with
-        // vec4 loads where the width is a multiple of 4; Scalar is the same with f32 loads.
-        for kernel in [norm::NormKernel::Auto, norm::NormKernel::Workgroup, norm::NormKernel::Scalar] {
+        // vec4 rows held in registers where the width is a multiple of 4; SubgroupPasses reads
+        // them from the buffer in each pass; Scalar is the same with f32 loads.
+        let mut bits = vec![];
+        for kernel in [norm::NormKernel::Auto, norm::NormKernel::SubgroupPasses, norm::NormKernel::Workgroup, norm::NormKernel::Scalar] {
             let mut g = gpu.graph();
             let ln = norm::record(&mut g, &xt, &gt, Some(&btt), eps, false, kernel).unwrap();
             let rms = norm::record(&mut g, &xt, &gt, None, eps, true, kernel).unwrap();
@@ -156,7 +158,10 @@ fn layer_norm_and_rms_norm_match_reference() {
             let out = g.submit().unwrap();
             assert_close(&format!("layernorm {rows}x{d} eps {eps} {kernel:?}"), &out.f32(h1), &reference::norm(&x, &gm, Some(&bt), d, eps as f64), 1e-5);
             assert_close(&format!("rmsnorm {rows}x{d} {kernel:?}"), &out.f32(h2), &reference::norm(&x, &gm, None, d, eps as f64), 1e-5);
+            bits.push([out.f32(h1), out.f32(h2)].map(|v| v.iter().map(|f| f.to_bits()).collect::<Vec<u32>>()));
         }
+        // The register-row kernel sums in the same order as the one that reads the row per pass.
+        assert!(bits[0] == bits[1], "layernorm {rows}x{d}: Auto and SubgroupPasses differ in bits");
     }
     // Width a multiple of 4 but the rows (or γ, β) 1–3 elements into their buffers: the vec4
     // loads would read the wrong elements, so these take the f32 loads.

@@ -15,6 +15,29 @@ pub const SOURCE: &str = norm_source!("norm_f32.wgsl", "norm.wgsl");
 pub const SOURCE_SG: &str = norm_source!("norm_f32.wgsl", "norm_sg.wgsl");
 pub const SOURCE_VEC4: &str = norm_source!("norm_vec4.wgsl", "norm.wgsl");
 pub const SOURCE_SG_VEC4: &str = norm_source!("norm_vec4.wgsl", "norm_sg.wgsl");
+const SOURCE_SG_ROWS: &str = norm_source!("norm_vec4.wgsl", "norm_sg_rows.wgsl");
+
+/// Most vec4 chunks per lane the register-row kernel holds (a row of 2048 floats at 8 lanes).
+const MAX_CHUNKS_PER_LANE: usize = 64;
+
+/// Source of the register-row kernel (norm_sg_rows.wgsl) holding `nr` vec4 chunks per lane,
+/// unrolled into named values (lavapipe indexes a local array per lane, through memory).
+pub fn source_sg_rows(nr: u32) -> String {
+    let mut b = String::from("var s = E(0.0);\n    ");
+    for r in 0..nr {
+        b += &format!("let i{r} = lane + {r}u * sg; var x{r} = E(0.0); if (i{r} < p.n) {{ x{r} = x[xo + i{r}]; }} s += x{r};\n    ");
+    }
+    b += "var mean = 0.0;\n    if (!RMS) { mean = subgroupAdd(hsum(s)) / df; }\n    var q = E(0.0);\n    ";
+    for r in 0..nr {
+        // Chunks past the row add 0 (the same bits as skipping them).
+        b += &format!("let c{r} = select(E(0.0), x{r} - mean, i{r} < p.n); q += c{r} * c{r};\n    ");
+    }
+    b += "let inv = 1.0 / sqrt(subgroupAdd(hsum(q)) / df + p.eps);\n    ";
+    for r in 0..nr {
+        b += &format!("if (i{r} < p.n) {{ var v = c{r} * inv * gamma[p.g_off + i{r}]; if (!RMS) {{ v += beta[p.b_off + i{r}]; }} y[yo + i{r}] = v; }}\n    ");
+    }
+    SOURCE_SG_ROWS.replacen("//@BODY", &b, 1)
+}
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 const fn kernel(name: &'static str, source: &'static str) -> KernelDesc {
     KernelDesc { name, source, entry: "main", bindings: BINDINGS }
@@ -28,8 +51,12 @@ const KERNELS: [[KernelDesc; 2]; 2] = [
 /// Which norm kernel to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum NormKernel {
-    /// One row per subgroup where the subgroup size is fixed, else one row per workgroup.
+    /// One row per subgroup where the subgroup size is fixed (with vec4 rows that fit, held in
+    /// registers and read once), else one row per workgroup.
     Auto,
+    /// One row per subgroup, read from the buffer in each of the three passes (the kernel
+    /// `Auto` ran before the register-row one: its reference).
+    SubgroupPasses,
     /// One row per workgroup, reduced in workgroup memory (any adapter).
     Workgroup,
     /// `Auto` with f32 loads even where the rows allow vec4 (the reference for the vec4 path).
@@ -68,7 +95,14 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
     let binds = [Binding::T(x), Binding::T(gamma), beta.map_or(Binding::None, Binding::T), Binding::T(&y)];
     let consts = [("RMS", rms as u32 as f64)];
     match (kernel, g.gpu.caps.subgroup) {
-        (NormKernel::Auto | NormKernel::Scalar, Some(sg)) if sg <= 64 => {
+        (NormKernel::Auto, Some(sg)) if sg <= 64 && vec4 && (d / 4).div_ceil(sg as usize) <= MAX_CHUNKS_PER_LANE => {
+            // Row held in registers: x read once instead of three times (lavapipe on an AMD
+            // EPYC host, best of 24 submissions of 20: 1.39–1.41x at 197×1024, 1.25x at 403×768).
+            let nr = (d / 4).div_ceil(sg as usize) as u32;
+            let kd = KernelDesc { name: "norm_sg_rows", source: super::generated("norm_sg_rows", &[nr as u64], || source_sg_rows(nr)), entry: "main", bindings: BINDINGS };
+            g.dispatch(&kd, &consts, &[], &binds, &params(&words), row_groups(rows.div_ceil((64 / sg) as usize)))?
+        }
+        (NormKernel::Auto | NormKernel::SubgroupPasses | NormKernel::Scalar, Some(sg)) if sg <= 64 => {
             let per = (64 / sg) as usize;
             g.dispatch(&KERNELS[1][vec4 as usize], &consts, &[], &binds, &params(&words), row_groups(rows.div_ceil(per)))?
         }
