@@ -2,7 +2,9 @@
 // subgroupAdd, so no workgroup barrier is needed (on lavapipe a barrier costs more than a row's
 // arithmetic). Same parameters, bindings and two-pass statistics as norm.wgsl; used when the
 // adapter has a fixed subgroup size (the host derives rows per workgroup from it and prepends
-// norm_f32.wgsl or norm_vec4.wgsl, then norm_common.wgsl).
+// norm_f32.wgsl or norm_vec4.wgsl, then norm_common.wgsl). Where vec4 rows fit, the host runs a
+// variant that holds the row in registers instead of the three passes (ops/norm.rs,
+// `source_sg_rows`).
 
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wg: vec3<u32>,

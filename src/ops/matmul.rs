@@ -924,8 +924,6 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
     let np4 = pad4(a.w.n) / 4;
     match (variant, g.gpu.caps.subgroup) {
         (Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 | Variant::Subgroup8, Some(sg)) => {
-            let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.kernel_device()));
-            let tm = (sg * rpl) as usize;
             let wg = subgroup_workgroup(&g.gpu, sg);
             let ov = g.gpu.overrides;
             let column_groups = match variant {
@@ -938,29 +936,21 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
                 _ => column_groups(np4, wg as usize, 8, if ov.mm_no_sg8 { None } else { super::tune::sg8_cost(&g.gpu).map(|c| sg8_cost_at(c, a.m, sg, max_tile_rows(g.gpu.kernel_device()))) }),
             };
             let xt = pack_x(g, a, consts[0].1)?;
-            let kd = |name| KernelDesc { name, source: "", entry: "main", bindings: BINDINGS_TEX };
-            let (kd, tb, grid) = match column_groups {
-                8 => {
-                    // 192 vec4 accumulators per lane at 24 rows.
-                    let rpl = rows_per_lane(a.m, sg, SG8_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
-                    let (kd, tb) = with_x_texture(kd("matmul_sg8"), tb.to_vec(), xt.as_deref(), ("sg8t", &[sg as u64, rpl as u64, wg as u64]), || subgroup8_texture_source(sg, rpl, wg));
-                    (kd, tb, [groups(np4, 8 * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32])
-                }
-                4 => {
-                    // 160 vec4 accumulators per lane at 40 rows, as in matmul_sg_h16.
-                    let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
-                    let (kd, tb) = with_x_texture(kd("matmul_sg4"), tb.to_vec(), xt.as_deref(), ("sg4t", &[sg as u64, rpl as u64, wg as u64]), || subgroup4_texture_source(sg, rpl, wg));
-                    (kd, tb, [groups(np4, 4 * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32])
-                }
-                2 => {
-                    let (kd, tb) = with_x_texture(kd("matmul_sg2"), tb.to_vec(), xt.as_deref(), ("sg2t", &[sg as u64, rpl as u64, wg as u64]), || f32_texture_variant(&subgroup2_source(sg, rpl, wg, false)));
-                    (kd, tb, [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32])
-                }
-                _ => {
-                    let (kd, tb) = with_x_texture(kd("matmul_sg"), tb.to_vec(), xt.as_deref(), ("sgt", &[sg as u64, rpl as u64, wg as u64]), || f32_texture_variant(&subgroup_source(sg, rpl, wg, false)));
-                    (kd, tb, [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
-                }
+            let cap = max_tile_rows(g.gpu.kernel_device());
+            // By column groups: kernel, source key, row-tile cap and source. The caps bound the
+            // accumulators per lane: 192 vec4 at 24 rows of eight groups, 160 at 40 rows of four
+            // (as in matmul_sg_h16).
+            type Make = fn(u32, u32, u32) -> String;
+            let (name, key, rows_cap, make): (&'static str, &'static str, u32, Make) = match column_groups {
+                8 => ("matmul_sg8", "sg8t", SG8_MAX_ROWS.min(cap), subgroup8_texture_source),
+                4 => ("matmul_sg4", "sg4t", H16_MAX_ROWS.min(cap), subgroup4_texture_source),
+                2 => ("matmul_sg2", "sg2t", cap, |sg, rpl, wg| f32_texture_variant(&subgroup2_source(sg, rpl, wg, false))),
+                _ => ("matmul_sg", "sgt", cap, |sg, rpl, wg| f32_texture_variant(&subgroup_source(sg, rpl, wg, false))),
             };
+            let rpl = rows_per_lane(a.m, sg, rows_cap);
+            let kd = KernelDesc { name, source: "", entry: "main", bindings: BINDINGS_TEX };
+            let (kd, tb) = with_x_texture(kd, tb.to_vec(), xt.as_deref(), (key, &[sg as u64, rpl as u64, wg as u64]), || make(sg, rpl, wg));
+            let grid = [groups(np4, column_groups as usize * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
             g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
         }
         _ => unreachable!("variant resolved and checked by record"),

@@ -72,7 +72,7 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("norm_sg.wgsl", norm::SOURCE_SG.to_string()),
         ("norm.wgsl vec4", norm::SOURCE_VEC4.to_string()),
         ("norm_sg.wgsl vec4", norm::SOURCE_SG_VEC4.to_string()),
-        ("norm_sg_rows.wgsl (24 chunks per lane)", norm::source_sg_rows(24)),
+        ("norm_sg.wgsl (rows held in registers, 24 chunks per lane)", norm::source_sg_rows(24)),
         ("attention.wgsl (head dim 128)", attention::source(128)),
         ("attention4.wgsl", attention::source4(16)),
         ("attention4.wgsl (head dim 20)", attention::source4(5)),

@@ -15,13 +15,16 @@ pub const SOURCE: &str = norm_source!("norm_f32.wgsl", "norm.wgsl");
 pub const SOURCE_SG: &str = norm_source!("norm_f32.wgsl", "norm_sg.wgsl");
 pub const SOURCE_VEC4: &str = norm_source!("norm_vec4.wgsl", "norm.wgsl");
 pub const SOURCE_SG_VEC4: &str = norm_source!("norm_vec4.wgsl", "norm_sg.wgsl");
-const SOURCE_SG_ROWS: &str = norm_source!("norm_vec4.wgsl", "norm_sg_rows.wgsl");
 
 /// Most vec4 chunks per lane the register-row kernel holds (a row of 2048 floats at 8 lanes).
 const MAX_CHUNKS_PER_LANE: usize = 64;
 
-/// Source of the register-row kernel (norm_sg_rows.wgsl) holding `nr` vec4 chunks per lane,
-/// unrolled into named values (lavapipe indexes a local array per lane, through memory).
+/// Source of the register-row kernel: norm_sg.wgsl with vec4 elements whose lanes load their
+/// `nr` chunks of the row once, into named values, and take both statistics and the output
+/// from there, where the three passes of norm_sg.wgsl read the row three times (on lavapipe
+/// each storage-buffer load is a per-lane, per-word bounds-checked loop, so loads set a norm's
+/// cost). The sums run in the same order (the same bits). Unrolled by the host for the
+/// adapter's fixed subgroup size: lavapipe would index a local array per lane, through memory.
 pub fn source_sg_rows(nr: u32) -> String {
     let mut b = String::from("var s = E(0.0);\n    ");
     for r in 0..nr {
@@ -36,7 +39,10 @@ pub fn source_sg_rows(nr: u32) -> String {
     for r in 0..nr {
         b += &format!("if (i{r} < p.n) {{ var v = c{r} * inv * gamma[p.g_off + i{r}]; if (!RMS) {{ v += beta[p.b_off + i{r}]; }} y[yo + i{r}] = v; }}\n    ");
     }
-    SOURCE_SG_ROWS.replacen("//@BODY", &b, 1)
+    let src = SOURCE_SG_VEC4;
+    let start = src.find("    var mean = 0.0;").expect("norm_sg.wgsl computes the mean");
+    let end = src.find("write_row(xo, yo, mean, inv, lane, sg);").expect("norm_sg.wgsl writes the row") + "write_row(xo, yo, mean, inv, lane, sg);".len();
+    format!("{}    {}{}", &src[..start], b.trim_end(), &src[end..])
 }
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 const fn kernel(name: &'static str, source: &'static str) -> KernelDesc {
