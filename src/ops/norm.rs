@@ -101,16 +101,18 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
     let binds = [Binding::T(x), Binding::T(gamma), beta.map_or(Binding::None, Binding::T), Binding::T(&y)];
     let consts = [("RMS", rms as u32 as f64)];
     match (kernel, g.gpu.caps.subgroup) {
-        (NormKernel::Auto, Some(sg)) if sg <= 64 && vec4 && (d / 4).div_ceil(sg as usize) <= MAX_CHUNKS_PER_LANE => {
-            // Row held in registers: x read once instead of three times (lavapipe on an AMD
-            // EPYC host, best of 24 submissions of 20: 1.39–1.41x at 197×1024, 1.25x at 403×768).
-            let nr = (d / 4).div_ceil(sg as usize) as u32;
-            let kd = KernelDesc { name: "norm_sg_rows", source: super::generated("norm_sg_rows", &[nr as u64], || source_sg_rows(nr)), entry: "main", bindings: BINDINGS };
-            g.dispatch(&kd, &consts, &[], &binds, &params(&words), row_groups(rows.div_ceil((64 / sg) as usize)))?
-        }
         (NormKernel::Auto | NormKernel::SubgroupPasses | NormKernel::Scalar, Some(sg)) if sg <= 64 => {
-            let per = (64 / sg) as usize;
-            g.dispatch(&KERNELS[1][vec4 as usize], &consts, &[], &binds, &params(&words), row_groups(rows.div_ceil(per)))?
+            let grid = row_groups(rows.div_ceil((64 / sg) as usize));
+            let nr = (d / 4).div_ceil(sg as usize);
+            if kernel == NormKernel::Auto && vec4 && nr <= MAX_CHUNKS_PER_LANE {
+                // Row held in registers: x read once instead of three times (lavapipe on an AMD
+                // EPYC host, best of 24 submissions of 20: 1.39–1.41x at 197×1024, 1.25x at 403×768).
+                let nr = nr as u32;
+                let kd = KernelDesc { name: "norm_sg_rows", source: super::generated("norm_sg_rows", &[nr as u64], || source_sg_rows(nr)), entry: "main", bindings: BINDINGS };
+                g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid)?
+            } else {
+                g.dispatch(&KERNELS[1][vec4 as usize], &consts, &[], &binds, &params(&words), grid)?
+            }
         }
         _ => g.dispatch(&KERNELS[0][vec4 as usize], &consts, &[], &binds, &params(&words), row_groups(rows))?,
     }
