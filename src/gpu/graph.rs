@@ -266,6 +266,10 @@ impl Graph {
 
     /// Builds the pending kernels, on up to one thread per core (wgpu devices are shareable;
     /// naga translation and the driver's compile run in parallel), and resolves every dispatch.
+    /// The threads take the kernels from one queue, longest source first: lavapipe's build
+    /// time grows faster than the source (in the released policy's first step, 0.7–1.1 s for a
+    /// 22 KB matmul, 2.7–4.7 s for a 39 KB one), and the contiguous shares of before left one
+    /// thread with both of the MAE's big kernels.
     fn resolve(&mut self) -> Result<Vec<Arc<Built>>> {
         let pending = std::mem::take(&mut self.pending);
         let built: Vec<Result<Arc<Built>>> = if pending.len() <= 1 {
@@ -273,17 +277,32 @@ impl Graph {
         } else {
             let threads = pipeline_threads().min(pending.len());
             let gpu = &self.gpu;
-            let mut out: Vec<Option<Result<Arc<Built>>>> = (0..pending.len()).map(|_| None).collect();
-            std::thread::scope(|sc| {
-                let chunk = pending.len().div_ceil(threads);
-                for (ps, os) in pending.chunks(chunk).zip(out.chunks_mut(chunk)) {
-                    sc.spawn(move || {
-                        for (p, o) in ps.iter().zip(os.iter_mut()) {
-                            *o = Some(gpu.pipeline(&p.kernel, &p.consts, &p.subst));
-                        }
-                    });
-                }
+            let mut order: Vec<usize> = (0..pending.len()).collect();
+            order.sort_by_key(|&i| std::cmp::Reverse(pending[i].kernel.source.len()));
+            let t0 = std::time::Instant::now();
+            let next = std::sync::atomic::AtomicUsize::new(0);
+            let done: Vec<Vec<(usize, Result<Arc<Built>>)>> = std::thread::scope(|sc| {
+                let workers: Vec<_> = (0..threads)
+                    .map(|_| {
+                        sc.spawn(|| {
+                            let mut mine = Vec::new();
+                            while let Some(&i) = order.get(next.fetch_add(1, std::sync::atomic::Ordering::Relaxed)) {
+                                let p = &pending[i];
+                                mine.push((i, gpu.pipeline(&p.kernel, &p.consts, &p.subst)));
+                            }
+                            mine
+                        })
+                    })
+                    .collect();
+                workers.into_iter().map(|w| w.join().unwrap_or_default()).collect()
             });
+            if std::env::var_os("MOTO_LOG_PIPELINES").is_some() {
+                eprintln!("[moto] built {} pipelines on {threads} threads in {:.0} ms", pending.len(), t0.elapsed().as_secs_f64() * 1e3);
+            }
+            let mut out: Vec<Option<Result<Arc<Built>>>> = (0..pending.len()).map(|_| None).collect();
+            for (i, r) in done.into_iter().flatten() {
+                out[i] = Some(r);
+            }
             out.into_iter().map(|o| o.unwrap_or_else(|| Err(Error::Gpu("pipeline build thread panicked".into())))).collect()
         };
         let built = built.into_iter().collect::<Result<Vec<_>>>()?;

@@ -131,9 +131,8 @@ impl Gpu {
             return Ok(b.clone());
         }
         let src = specialize_source(k.source, subst);
-        if std::env::var_os("MOTO_LOG_PIPELINES").is_some() {
-            eprintln!("[moto] building pipeline `{}` {consts:?} ({} bytes of WGSL)", k.name, src.len());
-        }
+        let log = std::env::var_os("MOTO_LOG_PIPELINES").is_some();
+        let (t0, bytes) = (std::time::Instant::now(), src.len());
         let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some(k.name),
             source: wgpu::ShaderSource::Wgsl(src.into()),
@@ -182,6 +181,9 @@ impl Gpu {
             cache: None,
         });
         self.check().map_err(|e| Error::Gpu(format!("building kernel `{}::{}`: {e}", k.name, k.entry)))?;
+        if log {
+            eprintln!("[moto] built pipeline `{}` {consts:?} ({bytes} bytes of WGSL) in {:.0} ms", k.name, t0.elapsed().as_secs_f64() * 1e3);
+        }
         let built = Arc::new(Built { pipeline, layout });
         self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).insert(key, built.clone());
         Ok(built)
