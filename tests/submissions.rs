@@ -97,6 +97,24 @@ fn a_forward_run_again_reuses_its_bind_groups_and_matches_the_fixtures() {
 }
 
 #[test]
+fn weights_submitted_in_small_flushes_while_loading_match_the_fixtures() {
+    // Uploads are submitted every few KiB here (every 256 MiB by default), without waiting:
+    // the models that load that way still match.
+    let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
+    gpu.set_upload_flush(16 << 10);
+    let tok = LatentMotionTokenizer::load(&gpu, &converted("latent_motion_tokenizer")).unwrap();
+    let pol = Policy::new(MotoGpt::load(&gpu, &converted("moto_gpt_finetuned_rt1")).unwrap(), PolicyOptions { chunk: Some(5), ..Default::default() }).unwrap();
+    let flushes = gpu.upload_flushes();
+    assert!(flushes >= 20, "{flushes} flushes");
+    check_tokenizer_fixture(&tok, 1e-4, "tokenizer loaded in flushes");
+    let frame = clip_frames(&pol.gpt.cfg.preprocess, &["f000"]).remove(0);
+    let st = pol.step_in(&mut Default::default(), &frame, INSTR).unwrap();
+    let ex = "expected/moto_gpt_finetuned_rt1.safetensors";
+    assert_close("policy loaded in flushes", &st.actions.concat(), &fixture_f32(ex, "mlmp1.step_action").0, 1e-4);
+}
+
+#[test]
 fn an_input_freed_while_a_graph_is_recorded_keeps_its_data_until_that_graph_runs() {
     // Per-call inputs are written before the next submission (staged copies run first in
     // it, as queue.write_buffer would): reused for a new input while a graph that binds it is still being recorded,

@@ -163,6 +163,11 @@ pub struct Gpu {
     pub(crate) poison: std::sync::atomic::AtomicBool,
     /// Bytes of tensors uploaded with buffers of their own (weights, tables) or as textures.
     pub(crate) uploaded: std::sync::atomic::AtomicU64,
+    /// Bytes of such uploads since the last submission, the bytes after which they are
+    /// submitted, and how often that happened (see `Gpu::count_upload`).
+    pub(crate) unflushed: std::sync::atomic::AtomicU64,
+    pub(crate) upload_flush: std::sync::atomic::AtomicU64,
+    pub(crate) upload_flushes: std::sync::atomic::AtomicU64,
     /// Graph submissions so far (tests check that a forward is one submission).
     pub(crate) submissions: std::sync::atomic::AtomicU64,
     /// Dispatches submitted so far (benchmarks report dispatches per forward).
@@ -301,6 +306,9 @@ impl Gpu {
             lost,
             poison: Default::default(),
             uploaded: Default::default(),
+            unflushed: Default::default(),
+            upload_flush: (256u64 << 20).into(),
+            upload_flushes: Default::default(),
             submissions: Default::default(),
             dispatched: Default::default(),
             host_ns: Default::default(),
@@ -349,6 +357,17 @@ impl Gpu {
             Some(msg) => Err(Error::DeviceLost(msg)),
             None => Ok(()),
         }
+    }
+
+    /// Weight bytes uploaded between two submissions at most (256 MiB by default; the queue
+    /// copies them in while the rest loads). Tests set it small.
+    pub fn set_upload_flush(&self, bytes: u64) {
+        self.upload_flush.store(bytes.max(1), std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// How often uploads were submitted while a model loaded (see [`Gpu::set_upload_flush`]).
+    pub fn upload_flushes(&self) -> u64 {
+        self.upload_flushes.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Turns NaN-poisoned fresh activations on or off (for tests).

@@ -231,6 +231,11 @@ impl Gpu {
         }
     }
 
+    /// Submits the writes staged since the last submission (no commands of its own).
+    fn queue_submit_empty(&self) {
+        self.staging.lock().unwrap_or_else(|p| p.into_inner()).submit(&self.queue, []);
+    }
+
     /// Submits `commands` after the writes staged since the last submission.
     pub(crate) fn queue_submit(&self, commands: wgpu::CommandBuffer) {
         self.staging.lock().unwrap_or_else(|p| p.into_inner()).submit(&self.queue, [commands]);
@@ -249,9 +254,28 @@ impl Gpu {
     pub fn upload_bytes(&self, name: &str, bytes: &[u8], shape: &[usize], dtype: DType) -> Result<Tensor> {
         self.check_lost()?;
         let data = self.padded_upload(name, bytes, shape, dtype)?;
-        self.uploaded.fetch_add(data.len() as u64, std::sync::atomic::Ordering::Relaxed);
         let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(name), contents: &data, usage: USAGE });
+        self.count_upload(data.len() as u64)?;
         Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Own(self.binds.clone()) }), shape: shape.to_vec(), dtype, offset: 0 })
+    }
+
+    /// Counts `bytes` of weights uploaded; once [`Gpu::set_upload_flush`]'s bytes (256 MiB by
+    /// default) are waiting for a submission, submits
+    /// them without waiting and frees the staging memory of uploads the queue has finished.
+    /// So the driver copies the weights while the model loads, and not all at its first
+    /// forward. The released policy on lavapipe (2 cores): first step 12.1–14.1 s instead of
+    /// 19.5–25.0 s, peak host RSS 4.9 GiB instead of 5.1–6.3, load time within its noise
+    /// (8.7–20.6 s either way); waiting for each flush made the load 6 s longer.
+    fn count_upload(&self, bytes: u64) -> Result<()> {
+        use std::sync::atomic::Ordering::Relaxed;
+        self.uploaded.fetch_add(bytes, Relaxed);
+        if self.unflushed.fetch_add(bytes, Relaxed) + bytes >= self.upload_flush.load(Relaxed) {
+            self.unflushed.store(0, Relaxed);
+            self.upload_flushes.fetch_add(1, Relaxed);
+            self.queue_submit_empty();
+            self.device.poll(wgpu::PollType::Poll).map_err(|e| Error::DeviceLost(e.to_string()))?;
+        }
+        Ok(())
     }
 
     /// `bytes` checked against `shape` and the binding limit, zero-padded to 16-byte words.
@@ -286,7 +310,7 @@ impl Gpu {
             wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(width as u32 * 16), rows_per_image: Some(height as u32) },
             size,
         );
-        self.uploaded.fetch_add(bytes.len() as u64, std::sync::atomic::Ordering::Relaxed);
+        self.count_upload(bytes.len() as u64)?;
         Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), texture, binds: self.binds.clone() })
     }
 
