@@ -214,6 +214,11 @@ enum Cmd {
         /// Average every chunk's prediction for the current step (one action per request).
         #[arg(long)]
         temporal_ensemble: bool,
+        /// An instruction the clients will send (repeatable): the warm-up before serving
+        /// builds the kernels of its length too and caches its T5 features, so its first
+        /// request runs at full speed.
+        #[arg(long = "warm-up", value_name = "INSTRUCTION")]
+        warm_up: Vec<String>,
     },
     /// Benchmarks at the released sizes with random weights (all tables when no subcommand).
     Bench {
@@ -394,7 +399,7 @@ fn run(cli: &Cli) -> moto::Result<()> {
             let opts = moto::pipelines::policy::PolicyOptions { chunk: *chunk, mlmp: *mlmp, binary_gripper: *binary_gripper, temporal_ensemble: false, kv_cache: !no_kv_cache };
             cli::gpt::act(&gpu, &cli::gpt::ActArgs { model, frame, instruction, opts, json: *json, dump: dump.as_deref() })
         }
-        Cmd::Serve { model, tokenizer, host, port, api_key, max_message_bytes, chunk, mlmp, binary_gripper, temporal_ensemble } => {
+        Cmd::Serve { model, tokenizer, host, port, api_key, max_message_bytes, chunk, mlmp, binary_gripper, temporal_ensemble, warm_up } => {
             let gpu = open(cli)?;
             let gpt = match tokenizer {
                 Some(t) => moto::models::moto_gpt::MotoGpt::load_with_tokenizer(&gpu, model, t)?,
@@ -403,7 +408,11 @@ fn run(cli: &Cli) -> moto::Result<()> {
             let opts = moto::pipelines::policy::PolicyOptions { chunk: *chunk, mlmp: *mlmp, binary_gripper: *binary_gripper, temporal_ensemble: *temporal_ensemble, kv_cache: true };
             let policy = moto::pipelines::policy::Policy::new(gpt, opts)?;
             let t = std::time::Instant::now();
-            policy.warm_up()?;
+            let mut warm: Vec<&str> = warm_up.iter().map(String::as_str).collect();
+            if warm.is_empty() {
+                warm.push("warm up");
+            }
+            policy.warm_up_for(&warm)?;
             eprintln!("pipelines ready in {:.0} ms", t.elapsed().as_secs_f64() * 1e3);
             let sopts = moto::server::ServerOptions { host: host.clone(), port: *port, api_key: api_key.clone(), max_message_bytes: *max_message_bytes, ..Default::default() };
             let running = moto::server::start(policy, sopts)?;

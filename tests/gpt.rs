@@ -185,6 +185,23 @@ fn policy_calvin_chunk5_matches() {
 }
 
 #[test]
+fn warming_up_for_an_instruction_leaves_its_first_step_nothing_to_build() {
+    // A device of its own: pipelines are cached per device, and other tests build theirs.
+    let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
+    for mlmp in [1u8, 0] {
+        let pol = Policy::new(MotoGpt::load(&gpu, &converted("moto_gpt_finetuned_rt1")).unwrap(), PolicyOptions { mlmp, ..Default::default() }).unwrap();
+        let fr = frame(&pol.gpt, "f000");
+        let before = gpu.pipeline_count();
+        pol.warm_up_for(&[INSTR, INSTR]).unwrap();
+        let warmed = gpu.pipeline_count();
+        assert!(mlmp == 0 || warmed > before, "the warm-up built the step's kernels");
+        let st = pol.step_in(&mut Default::default(), &fr, INSTR).unwrap();
+        assert_eq!(gpu.pipeline_count(), warmed, "MLMP {mlmp}: the first step after the warm-up built kernels");
+        assert!(st.actions.iter().flatten().all(|v| v.is_finite()));
+    }
+}
+
+#[test]
 fn generation_flow_matches_greedy_and_beam() {
     let g = gpt("moto_gpt_pretrained");
     let tok = LatentMotionTokenizer::load(&gpu(), &converted("latent_motion_tokenizer")).unwrap();

@@ -128,7 +128,7 @@ pub fn act(gpu: &Arc<Gpu>, a: &ActArgs) -> Result<()> {
     let mut pol = Policy::load(gpu, a.model, a.opts.clone())?;
     let load_ms = ms(t0);
     let tw = Instant::now();
-    pol.warm_up()?;
+    pol.warm_up_for(&[a.instruction])?;
     let warm_ms = ms(tw);
     let frame = RgbImage::load(a.frame)?.preprocess(&pol.gpt.cfg.preprocess)?;
     let t1 = Instant::now();

@@ -150,8 +150,23 @@ impl Policy {
     /// Runs one throwaway step so every pipeline of the step is built and compiled (the driver
     /// compiles a kernel at its first dispatch: lavapipe takes up to a second per kernel).
     pub fn warm_up(&self) -> Result<()> {
+        self.warm_up_for(&["warm up"])
+    }
+
+    /// Like [`Policy::warm_up`], with one throwaway step per token count among `instructions`
+    /// (their T5 features are cached on the way). The step's kernels depend on the sequence
+    /// length, which the instruction's tokens set: a matmul's row tile follows its row count,
+    /// so another length may need other kernels, several seconds each on lavapipe.
+    pub fn warm_up_for(&self, instructions: &[&str]) -> Result<()> {
         let s = self.gpt.image_size();
-        self.step_in(&mut Episode::default(), &vec![0.0; 3 * s * s], "warm up").map(drop)
+        let frame = vec![0.0; 3 * s * s];
+        let mut lengths = std::collections::HashSet::new();
+        for ins in instructions {
+            if lengths.insert(self.gpt.text.encode(ins)?.len()) {
+                self.step_in(&mut Episode::default(), &frame, ins)?;
+            }
+        }
+        Ok(())
     }
 
     /// Starts a new episode (clears the temporal ensemble).
