@@ -615,8 +615,9 @@ pub fn x_texture_variant(src: &str) -> String {
 /// 256-byte aligned are copied by the queue (a memcpy on lavapipe; the compute pass is split
 /// there), other X by pack_x.wgsl, which pads K with zeros (`MOTO_MM_PACK_X=1`: always). With
 /// the copy, single matmuls ran 1.07–1.14x faster than with pack_x.wgsl at 240×1024×1024,
-/// 197×4096×1024 and f16 197×1024×1024 (AMD EPYC host); at stage level the two are not yet
-/// compared on a quiet host (BENCHMARKS.md, sixteenth set).
+/// 197×4096×1024 and f16 197×1024×1024 (AMD EPYC host). In the released policy step the two
+/// were a wash on the GPU side (best 3505 against 3523 ms) and the copies, which split the
+/// compute pass, cost about 0.7 ms of host time (BENCHMARKS.md, eighteenth set).
 fn pack_x(g: &mut Graph, a: &MatmulArgs, xvec: f64) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
     let kp4 = pad4(a.w.k) / 4;
     if g.gpu.overrides.mm_no_xtex || a.batch > 1 || !g.gpu.texture_fits(kp4, a.m) {
