@@ -210,6 +210,7 @@ impl Gpu {
         });
         if self.poison.load(std::sync::atomic::Ordering::Relaxed) {
             // Past the tensor's own 16-byte padding: NaN, so a kernel reading there fails.
+            let data = data.to_mut();
             let own = data.len();
             data.resize(size as usize, 0);
             for w in data[own..].chunks_exact_mut(4) {
@@ -278,15 +279,20 @@ impl Gpu {
     }
 
     /// `bytes` checked against `shape` and the binding limit, zero-padded to 16-byte words.
-    fn padded_upload(&self, name: &str, bytes: &[u8], shape: &[usize], dtype: DType) -> Result<Vec<u8>> {
+    /// Borrowed where `bytes` is whole words already (a frame, most weights): no copy.
+    fn padded_upload<'a>(&self, name: &str, bytes: &'a [u8], shape: &[usize], dtype: DType) -> Result<std::borrow::Cow<'a, [u8]>> {
         let n: usize = shape.iter().product();
         if dtype.bytes(n) != bytes.len() as u64 {
             return Err(Error::shape(format!("`{name}`: {} bytes for shape {shape:?} {dtype:?}", bytes.len())));
         }
         self.check_size(name, bytes.len() as u64)?;
+        let len = padded(bytes.len() as u64) as usize;
+        if len == bytes.len() {
+            return Ok(std::borrow::Cow::Borrowed(bytes));
+        }
         let mut data = bytes.to_vec();
-        data.resize(padded(bytes.len() as u64) as usize, 0);
-        Ok(data)
+        data.resize(len, 0);
+        Ok(std::borrow::Cow::Owned(data))
     }
 
     /// Whether a `width` x `height` texture fits the adapter's 2D texture limit.
