@@ -408,11 +408,11 @@ fn run(cli: &Cli) -> moto::Result<()> {
             let opts = moto::pipelines::policy::PolicyOptions { chunk: *chunk, mlmp: *mlmp, binary_gripper: *binary_gripper, temporal_ensemble: *temporal_ensemble, kv_cache: true };
             let policy = moto::pipelines::policy::Policy::new(gpt, opts)?;
             let t = std::time::Instant::now();
-            let mut warm: Vec<&str> = warm_up.iter().map(String::as_str).collect();
-            if warm.is_empty() {
-                warm.push("warm up");
+            if warm_up.is_empty() {
+                policy.warm_up()?;
+            } else {
+                policy.warm_up_for(&warm_up.iter().map(String::as_str).collect::<Vec<_>>())?;
             }
-            policy.warm_up_for(&warm)?;
             eprintln!("pipelines ready in {:.0} ms", t.elapsed().as_secs_f64() * 1e3);
             let sopts = moto::server::ServerOptions { host: host.clone(), port: *port, api_key: api_key.clone(), max_message_bytes: *max_message_bytes, ..Default::default() };
             let running = moto::server::start(policy, sopts)?;
