@@ -125,6 +125,10 @@ mod tests {
         assert!(read_file(&f).is_empty());
         save(&f, "c", 1.0).unwrap(); // a broken file is replaced, not a reason to fail
         assert_eq!(read_file(&f).len(), 1);
+        // A measured cost reads back with every bit (serde_json's default parse is one ulp off
+        // for about one value in nine, this one among them).
+        save(&f, "d", 0.41841029086093573).unwrap();
+        assert_eq!(read_file(&f)["d"].as_f64().map(f64::to_bits), Some(0.41841029086093573f64.to_bits()));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
