@@ -9,8 +9,8 @@ struct Params {
     x_off: u32, b_off: u32, y_off: u32, r_off: u32,
     ldx: u32, ldy: u32, ldr: u32, bias_off: u32,
     // Bias and residual are runtime choices: skipped, they cost a masked load loop per output.
-    // The activation is a specialization (ACT below).
-    _act: u32, has_bias: u32, has_res: u32, tex_shift: u32, // tex_shift: see matmul_texel.wgsl
+    // The activation is a specialization (ACT below), but for ReLU (relu = 1 with ACT 0).
+    relu: u32, has_bias: u32, has_res: u32, tex_shift: u32, // tex_shift: see matmul_texel.wgsl
 }
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
@@ -29,8 +29,15 @@ override XVEC: bool = false; // X rows start 16-byte aligned and K % 4 == 0
 override YVEC: bool = false;
 // Epilogue activation (matmul::Act). A specialization because CPU drivers run both sides of
 // every branch with lane masks: selected at run time, lavapipe evaluated all four activations
-// for every output (14% of a 197x1024x1024 matmul with none).
+// for every output (14% of a 197x1024x1024 matmul with none). ReLU, a max and a select, is
+// the exception: ACT 0 with p.relu, so a model's plain and ReLU matmuls share a pipeline
+// (lavapipe builds each big matmul pipeline for seconds).
 override ACT: u32 = 0u;
+
+fn epilogue_act(v: f32) -> f32 {
+    if (ACT == 0u) { return select(v, max(v, 0.0), p.relu != 0u); }
+    return activate(v, ACT);
+}
 
 fn load_x(base: u32, row_in: u32, k4: u32) -> vec4<f32> {
     let row = min(row_in, p.m - 1u); // rows past M compute values that are never stored
@@ -63,7 +70,7 @@ fn store(batch: u32, row: u32, col4: u32, v_in: vec4<f32>) {
     let yo = p.y_off + batch * p.sy + row * p.ldy;
     let ro = p.r_off + batch * p.sr + row * p.ldr;
     if (YVEC) {
-        var o = vec4<f32>(activate(v.x, ACT), activate(v.y, ACT), activate(v.z, ACT), activate(v.w, ACT));
+        var o = vec4<f32>(epilogue_act(v.x), epilogue_act(v.y), epilogue_act(v.z), epilogue_act(v.w));
         if (p.has_res != 0u) { o += res4[ro / 4u + col4]; }
         y4[yo / 4u + col4] = o;
         return;
@@ -71,7 +78,7 @@ fn store(batch: u32, row: u32, col4: u32, v_in: vec4<f32>) {
     for (var i = 0u; i < 4u; i++) {
         let c = col4 * 4u + i;
         if (c < p.n) {
-            var o = activate(v[i], ACT);
+            var o = epilogue_act(v[i]);
             if (p.has_res != 0u) { o += res[ro + c]; }
             y[yo + c] = o;
         }

@@ -780,7 +780,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         u32_of(a.ldy, "row stride")?,
         u32_of(ldr, "row stride")?,
         a.w.bias.as_ref().map_or(0, |b| (b.offset / 4) as u32),
-        0, // the activation is the ACT specialization
+        (a.epi.act == Some(Act::Relu)) as u32, // other activations are the ACT specialization
         a.w.bias.is_some() as u32,
         a.epi.residual.is_some() as u32,
         match &a.w.store {
@@ -790,8 +790,11 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     ];
     let xvec = k % 4 == 0 && a.ldx % 4 == 0 && a.x.offset % 4 == 0 && (a.batch <= 1 || a.sx % 4 == 0);
     // X loads sit in the inner loop and the activation would run masked for every output
-    // whichever is chosen: both are specializations.
-    let act = a.epi.act.unwrap_or(Act::None) as u32;
+    // whichever is chosen: both are specializations (ReLU, cheap, is not).
+    let act = match a.epi.act {
+        None | Some(Act::Relu) => 0, // ReLU is the run-time flag above
+        Some(act) => act as u32,
+    };
     let aligned = |off: usize, ld: usize, stride: usize| off % 4 == 0 && ld % 4 == 0 && (a.batch <= 1 || stride % 4 == 0);
     let yvec = n % 4 == 0 && aligned(a.y.offset, a.ldy, a.sy) && (a.epi.residual.is_none() || aligned(r_off, ldr, sr));
     let consts: [(&'static str, f64); 3] = [("XVEC", xvec as u32 as f64), ("ACT", act as f64), ("YVEC", yvec as u32 as f64)];
