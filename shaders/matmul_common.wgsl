@@ -31,7 +31,7 @@ override YVEC: bool = false;
 // every branch with lane masks: selected at run time, lavapipe evaluated all four activations
 // for every output (14% of a 197x1024x1024 matmul with none). ReLU, a max and a select, is
 // the exception: ACT 0 with p.relu, so a model's plain and ReLU matmuls share a pipeline
-// (lavapipe builds each big matmul pipeline for seconds).
+// (lavapipe compiles each big matmul for seconds).
 override ACT: u32 = 0u;
 
 fn epilogue_act(v: f32) -> f32 {
@@ -63,25 +63,68 @@ fn load_bk(i: u32, c: u32, k4: u32, j: u32) -> vec4<f32> {
     return load_b(i); // BK_LOAD
 }
 
+// The epilogue in parts. store() runs them for one vec4 of Y. The unrolled kernels (the host's
+// `unrolled_epilogue`) add the bias and put() every accumulator, then finish() Y row by row in a
+// loop: lavapipe inlines each call before it drops dead code, so the activation and the
+// residual branch inlined per accumulator made a 40-row matmul_sg4 build for 5–7 s and compile
+// for ~20 s more.
 fn store(batch: u32, row: u32, col4: u32, v_in: vec4<f32>) {
-    if (row >= p.m || col4 >= p.np4) { return; }
     var v = v_in;
-    if (p.has_bias != 0u) { v += bias[p.bias_off + col4]; }
+    if (p.has_bias != 0u) { v += bias_at(col4); }
+    v = act4(v);
+    if (p.has_res != 0u) { v += res_at(batch, row, col4); }
+    put(batch, row, col4, v);
+}
+
+// Y's vec4 at (row, col4), which put() stored: the activation applied, the residual added.
+fn finish(batch: u32, row: u32, col4: u32) {
+    if (row >= p.m || col4 >= p.np4) { return; }
     let yo = p.y_off + batch * p.sy + row * p.ldy;
-    let ro = p.r_off + batch * p.sr + row * p.ldr;
+    var v: vec4<f32>;
     if (YVEC) {
-        var o = vec4<f32>(epilogue_act(v.x), epilogue_act(v.y), epilogue_act(v.z), epilogue_act(v.w));
-        if (p.has_res != 0u) { o += res4[ro / 4u + col4]; }
-        y4[yo / 4u + col4] = o;
-        return;
+        v = y4[yo / 4u + col4];
+    } else {
+        let c = yo + 4u * col4;
+        let l = yo + p.n - 1u;
+        v = vec4<f32>(y[c], y[min(c + 1u, l)], y[min(c + 2u, l)], y[min(c + 3u, l)]);
     }
-    for (var i = 0u; i < 4u; i++) {
-        let c = col4 * 4u + i;
-        if (c < p.n) {
-            var o = epilogue_act(v[i]);
-            if (p.has_res != 0u) { o += res[ro + c]; }
-            y[yo + c] = o;
+    v = act4(v);
+    if (p.has_res != 0u) { v += res_at(batch, row, col4); }
+    put(batch, row, col4, v);
+}
+
+fn bias_at(col4: u32) -> vec4<f32> {
+    return bias[p.bias_off + min(col4, p.np4 - 1u)];
+}
+
+fn act4(v: vec4<f32>) -> vec4<f32> {
+    return vec4<f32>(epilogue_act(v.x), epilogue_act(v.y), epilogue_act(v.z), epilogue_act(v.w));
+}
+
+// The residual at (row, vec4 column col4); past M or N it reads values put() never stores.
+fn res_at(batch: u32, row: u32, col4: u32) -> vec4<f32> {
+    let ro = p.r_off + batch * p.sr + min(row, p.m - 1u) * p.ldr;
+    let c = min(col4, p.np4 - 1u);
+    if (YVEC) { return res4[ro / 4u + c]; }
+    let l = p.n - 1u;
+    return vec4<f32>(res[ro + min(4u * c, l)], res[ro + min(4u * c + 1u, l)], res[ro + min(4u * c + 2u, l)], res[ro + min(4u * c + 3u, l)]);
+}
+
+// Writes Y's vec4 at (row, col4), the columns that exist (col4 < Np/4 holds column 4·col4).
+fn put(batch: u32, row: u32, col4: u32, o: vec4<f32>) {
+    if (row < p.m && col4 < p.np4) {
+        let yo = p.y_off + batch * p.sy + row * p.ldy;
+        if (YVEC) {
+            y4[yo / 4u + col4] = o;
+        } else {
+            let c = yo + 4u * col4;
+            let n = yo + p.n;
+            y[c] = o.x;
+            if (c + 1u < n) { y[c + 1u] = o.y; }
+            if (c + 2u < n) { y[c + 2u] = o.z; }
+            if (c + 3u < n) { y[c + 3u] = o.w; }
         }
     }
 }
+
 

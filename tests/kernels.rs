@@ -16,9 +16,8 @@ fn variants() -> Vec<Variant> {
     if gpu().caps.subgroup.is_some() {
         v.push(Variant::Subgroup);
         v.push(Variant::Subgroup2);
-        v.push(Variant::Subgroup4); // f32 texture weights only (refusals tested)
-        // Subgroup8 too, where its larger unrolled body compiles for minutes on lavapipe at
-        // unaligned shapes: tested on texture weights below, refused on buffers here.
+        // Four and eight column groups: f32 texture weights only (refusals tested).
+        v.push(Variant::Subgroup4);
         v.push(Variant::Subgroup8);
     }
     v
@@ -47,12 +46,14 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                 let pw = PackedWeight::new_in(&gpu, "w", &w, k, n, layout, with_bias.then_some(&b[..]), false, texture).unwrap();
                 let rt = gpu.upload_f32("r", &r, &[m, n]).unwrap();
                 for v in variants() {
-                    // The activation is a specialization of the shared epilogue: the portable
-                    // kernels cover all five; the subgroup kernels, large to compile, cover none
-                    // and GELU (with a residual), the two- and four-column-group ones in one
-                    // layout (the four-column-group one on textures only).
+                    // The activation is a specialization of the shared epilogue (finish() in
+                    // matmul_common.wgsl, the same code in every kernel): the portable kernels
+                    // cover all five; the subgroup kernels, larger to compile, cover none, ReLU
+                    // (a run-time flag of ACT 0) and GELU (with a residual), the two-, four- and
+                    // eight-column-group ones in one layout (four and eight on textures only).
                     let wide = matches!(v, Variant::Subgroup4 | Variant::Subgroup8);
-                    if (v == Variant::Subgroup2 && (ai > 1 || layout == WeightLayout::InOut)) || (v == Variant::Subgroup && ai > 1) || (wide && (ai > 1 || layout == WeightLayout::InOut)) || (v == Variant::Subgroup8 && texture) {
+                    let other_act = matches!(act, Act::GeluTanh | Act::Tanh);
+                    if (v == Variant::Subgroup2 && (other_act || layout == WeightLayout::InOut)) || (v == Variant::Subgroup && other_act) || (wide && (other_act || layout == WeightLayout::InOut)) {
                         continue;
                     }
                     if wide && !texture {
@@ -521,13 +522,9 @@ fn texture_weights_in_every_block_arrangement_match_the_reference() {
         let want = reference::matmul(&x, &wr, Some(&b), None, m, k, n, WeightLayout::OutIn, Act::None);
         let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
         // f32 weights also at four and eight column groups per lane (Auto takes two at 150
-        // columns); those two sum every output in the same order: the same bits. Eight at 5
-        // rows only (one 8-row tile, unaligned K and N): at 24-row tiles and these unaligned
-        // sizes lavapipe takes a minute to compile it (the tuning test below runs 24-row tiles
-        // at aligned sizes, as the models do).
+        // columns); those two sum every output in the same order: the same bits.
         let forced = match (f16, gpu.caps.subgroup.is_some()) {
-            (false, true) if m <= 8 => vec![Variant::Auto, Variant::Subgroup4, Variant::Subgroup8],
-            (false, true) => vec![Variant::Auto, Variant::Subgroup4],
+            (false, true) => vec![Variant::Auto, Variant::Subgroup4, Variant::Subgroup8],
             _ => vec![Variant::Auto],
         };
         for shift in 0..3 {
@@ -837,10 +834,9 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
     }
     let plain = moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides { mm_no_xtex: true, ..gpu.overrides }), ..Default::default() }).unwrap();
     plain.set_poison(true);
-    // (M, K, N, f16, row stride of X, first row, variants); eight groups at one 8-row tile only
-    // (lavapipe compiles its 24-row tiles at unaligned sizes for a minute, see above).
+    // (M, K, N, f16, row stride of X, first row, variants).
     let cases: &[(usize, usize, usize, bool, usize, usize, &[Variant])] = &[
-        (45, 37, 150, false, 37, 0, &[Variant::Auto, Variant::Subgroup, Variant::Subgroup4]),
+        (45, 37, 150, false, 37, 0, &[Variant::Auto, Variant::Subgroup, Variant::Subgroup4, Variant::Subgroup8]),
         (20, 64, 150, false, 72, 3, &[Variant::Auto, Variant::Subgroup2]),
         (7, 40, 64, false, 40, 0, &[Variant::Subgroup8]),
         (30, 52, 365, true, 60, 2, &[Variant::Auto]),

@@ -293,7 +293,7 @@ pub fn portable_source(tm: u32, f16: bool) -> String {
     let fma: String = (0..tm)
         .map(|r| format!("{{ let a = load_x(xb, row0 + {r}u, k4); acc[{r}] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[{r}])))); }}\n        "))
         .collect();
-    let store: String = (0..tm).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]);\n    ")).collect();
+    let store = unrolled_epilogue(tm, 1);
     let s = format!("{MATMUL_COMMON}\n{}", PORTABLE.replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;")).replace("//@FMA", &fma).replace("//@STORE", &store));
     buffer_weight_source(s, f16)
 }
@@ -513,10 +513,24 @@ fn group_bodies(sg: u32, rpl: u32, groups: usize) -> (String, String, String) {
             fma.push_str(" }\n        ");
         }
     }
-    let store: String = (0..sg * rpl)
-        .map(|r| (0..groups).map(|g| format!("store(batch, row0 + {r}u, {}, {}[{r}]); ", COL[g], ACC[g])).collect::<String>() + "\n    ")
-        .collect();
-    (load, fma, store)
+    (load, fma, unrolled_epilogue(sg * rpl, groups))
+}
+
+/// The epilogue of a kernel whose `rows` × `groups` accumulators (ACC, at vec4 columns COL of
+/// rows row0 + r) are unrolled: the bias added and Y stored per accumulator, then the
+/// activation and the residual applied to Y in a loop over the rows (matmul_common.wgsl:
+/// `finish`), so that their code is inlined once per column group, not per accumulator.
+/// lavapipe inlines every call before it drops the dead ones: with store() per accumulator, a
+/// 40-row matmul_sg4 took 5–7 s to build and about 20 s more to compile; see BENCHMARKS.md.
+fn unrolled_epilogue(rows: u32, groups: usize) -> String {
+    let each = |f: &dyn Fn(u32, usize) -> String| -> String { (0..rows).map(|r| (0..groups).map(|g| f(r, g)).collect::<String>() + "\n    ").collect() };
+    let biases: String = (0..groups).map(|g| format!("let bias{g} = bias_at({});\n        ", COL[g])).collect();
+    let finish: String = (0..groups).map(|g| format!("finish(batch, row0 + r, {}); ", COL[g])).collect();
+    format!(
+        "if (p.has_bias != 0u) {{\n        {biases}{}}}\n    {}if (ACT != 0u || p.relu != 0u || p.has_res != 0u) {{\n        for (var r = 0u; r < {rows}u; r++) {{ {finish}}}\n    }}",
+        each(&|r, g| format!("{}[{r}] += bias{g}; ", ACC[g])),
+        each(&|r, g| format!("put(batch, row0 + {r}u, {}, {}[{r}]); ", COL[g], ACC[g])),
+    )
 }
 
 /// Column indices (col4.., clamped c..), accumulators and B loads of matmul_sg.wgsl with `groups`
@@ -653,7 +667,7 @@ pub fn portable_tex_source(tm: u32, wg: u32, sg: u32, f16: bool) -> String {
     } else {
         "let c = 2u * t;\n    return Bk(bitcast<vec4<f32>>(wtexel(c, k4, 0u)), bitcast<vec4<f32>>(wtexel(c, k4, 1u)), bitcast<vec4<f32>>(wtexel(c, k4, 2u)), bitcast<vec4<f32>>(wtexel(c, k4, 3u)),\n        bitcast<vec4<f32>>(wtexel(c + 1u, k4, 0u)), bitcast<vec4<f32>>(wtexel(c + 1u, k4, 1u)), bitcast<vec4<f32>>(wtexel(c + 1u, k4, 2u)), bitcast<vec4<f32>>(wtexel(c + 1u, k4, 3u)));"
     };
-    let store: String = (0..tm).map(|r| format!("store(batch, row0 + {r}u, col4, acc[{r}]); store(batch, row0 + {r}u, col4b, acc2[{r}]);\n    ")).collect();
+    let store = unrolled_epilogue(tm, 2);
     let kernel = PORTABLE_TEX
         .replace("const TM: u32 = 8u;", &format!("const TM: u32 = {tm}u;"))
         .replace("const SG: u32 = 8u;", &format!("const SG: u32 = {sg}u;"))
@@ -1011,6 +1025,20 @@ mod tests {
             for op in ["coopLoad", "coopStore", "coopMultiplyAdd", "coop_mat", "wgpu_cooperative_matrix;", "&cs["] {
                 assert!(!src.lines().filter(|l| !l.trim_start().starts_with("//")).any(|l| l.contains(op)), "sg {sg}: {op} left");
             }
+        }
+    }
+
+    #[test]
+    fn unrolled_kernels_inline_the_activation_and_residual_once_per_column_group() {
+        // lavapipe inlines every call before it drops dead code, so what the unrolled kernels
+        // call per accumulator sets their build time (BENCHMARKS.md, nineteenth set): a bias add
+        // and a store each, the rest in finish() per column group.
+        for (src, groups, accs) in [(subgroup4_texture_source(8, 5, 8), 4, 160), (subgroup_h16_source(8, 5, 8, true), 4, 160), (subgroup_source(8, 4, 64, false), 1, 32), (portable_tex_source(8, 8, 8, true), 2, 16), (portable_source(5, false), 1, 5)] {
+            let body = &src[src.find("fn main(").expect("a kernel")..];
+            assert_eq!(body.matches("finish(").count(), groups);
+            assert_eq!(body.matches("put(").count(), accs);
+            assert_eq!(body.matches("+= bias").count(), accs);
+            assert!(!body.contains("store(") && !body.contains("act4(") && !body.contains("res_at("));
         }
     }
 
