@@ -71,9 +71,7 @@ fn load_bk(i: u32, c: u32, k4: u32, j: u32) -> vec4<f32> {
 fn store(batch: u32, row: u32, col4: u32, v_in: vec4<f32>) {
     var v = v_in;
     if (p.has_bias != 0u) { v += bias_at(col4); }
-    v = act4(v);
-    if (p.has_res != 0u) { v += res_at(batch, row, col4); }
-    put(batch, row, col4, v);
+    put(batch, row, col4, act_res(batch, row, col4, v));
 }
 
 // Y's vec4 at (row, col4), which put() stored: the activation applied, the residual added.
@@ -88,9 +86,14 @@ fn finish(batch: u32, row: u32, col4: u32) {
         let l = yo + p.n - 1u;
         v = vec4<f32>(y[c], y[min(c + 1u, l)], y[min(c + 2u, l)], y[min(c + 3u, l)]);
     }
-    v = act4(v);
-    if (p.has_res != 0u) { v += res_at(batch, row, col4); }
-    put(batch, row, col4, v);
+    put(batch, row, col4, act_res(batch, row, col4, v));
+}
+
+// act(v) + R at (row, col4): what follows the bias in every kernel.
+fn act_res(batch: u32, row: u32, col4: u32, v: vec4<f32>) -> vec4<f32> {
+    var o = act4(v);
+    if (p.has_res != 0u) { o += res_at(batch, row, col4); }
+    return o;
 }
 
 fn bias_at(col4: u32) -> vec4<f32> {
@@ -126,5 +129,3 @@ fn put(batch: u32, row: u32, col4: u32, o: vec4<f32>) {
         }
     }
 }
-
-

@@ -1038,7 +1038,7 @@ mod tests {
             assert_eq!(body.matches("finish(").count(), groups);
             assert_eq!(body.matches("put(").count(), accs);
             assert_eq!(body.matches("+= bias").count(), accs);
-            assert!(!body.contains("store(") && !body.contains("act4(") && !body.contains("res_at("));
+            assert!(!body.contains("store(") && !body.contains("act4(") && !body.contains("act_res(") && !body.contains("res_at("));
         }
     }
 
