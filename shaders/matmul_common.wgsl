@@ -120,12 +120,15 @@ fn put(batch: u32, row: u32, col4: u32, o: vec4<f32>) {
         if (YVEC) {
             y4[yo / 4u + col4] = o;
         } else {
+            // Past N the components go to the row's last column, from w down to x, so the
+            // right value lands last and no store needs its own branch (which lavapipe
+            // builds and compiles for seconds in the unrolled kernels).
             let c = yo + 4u * col4;
-            let n = yo + p.n;
+            let l = yo + p.n - 1u;
+            y[min(c + 3u, l)] = o.w;
+            y[min(c + 2u, l)] = o.z;
+            y[min(c + 1u, l)] = o.y;
             y[c] = o.x;
-            if (c + 1u < n) { y[c + 1u] = o.y; }
-            if (c + 2u < n) { y[c + 2u] = o.z; }
-            if (c + 3u < n) { y[c + 3u] = o.w; }
         }
     }
 }
