@@ -61,7 +61,7 @@ fn text(v: &Value) -> Option<String> {
 /// An openpi ndarray of uint8 (H, W, 3) as an image.
 fn image_of(v: &Value, max_side: usize) -> std::result::Result<RgbImage, String> {
     let m = v.as_map().ok_or("`observation/image` is not an ndarray map")?;
-    if !get(m, "__ndarray__").is_some_and(|x| x.as_bool() == Some(true)) {
+    if get(m, "__ndarray__").is_none_or(|x| x.as_bool() != Some(true)) {
         return Err("`observation/image` is not an ndarray (no __ndarray__ flag)".into());
     }
     let dtype = get(m, "dtype").and_then(text).ok_or("ndarray without dtype")?;

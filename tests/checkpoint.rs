@@ -312,5 +312,5 @@ fn mutated_checkpoints_never_panic() {
             let _ = parse_safetensors(&mutate(&st_bytes, &mut rng));
         }
     }
-    assert!(matches!(torch::parse_torch(b"PK\x03\x04"), Err(_)));
+    assert!(torch::parse_torch(b"PK\x03\x04").is_err());
 }

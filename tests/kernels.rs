@@ -211,7 +211,7 @@ fn softmax_log_softmax_and_argmax_first_index() {
 fn run_attention(a: &mut Attention) -> Vec<f32> {
     let gpu = gpu();
     let mut kernels = vec![AttnKernel::Scalar];
-    if a.head_dim % 4 == 0 {
+    if a.head_dim.is_multiple_of(4) {
         kernels.push(AttnKernel::Vec4);
         if gpu.caps.subgroup.is_some() {
             kernels.extend([(1, 1), (2, 4), (4, 2), (1, 8)].map(|(queries, keys)| AttnKernel::SubgroupTile { queries, keys }));

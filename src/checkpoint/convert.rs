@@ -53,7 +53,7 @@ fn vit_stack(d: &Doc, p: &[&str]) -> Result<VitStack> {
 }
 
 fn check_heads(what: &str, v: &VitStack) -> Result<()> {
-    if v.heads == 0 || v.hidden % v.heads != 0 {
+    if v.heads == 0 || !v.hidden.is_multiple_of(v.heads) {
         return Err(Error::input(format!("{what}: hidden size {} is not divisible by {} heads", v.hidden, v.heads)));
     }
     if v.act != "gelu" && v.act != "gelu_new" && v.act != "relu" {
@@ -73,7 +73,7 @@ pub fn mae_config(dir: &Path) -> Result<(MaeConfig, Preprocess)> {
         patch_size: cfg.usize(&["patch_size"])?,
         channels: cfg.usize_or(&["num_channels"], 3)?,
     };
-    if mae.patch_size == 0 || mae.image_size % mae.patch_size != 0 || mae.channels != 3 {
+    if mae.patch_size == 0 || !mae.image_size.is_multiple_of(mae.patch_size) || mae.channels != 3 {
         return Err(Error::file(dir.join("config.json"), "image_size must be a multiple of patch_size, with 3 channels"));
     }
     let pp_path = dir.join("preprocessor_config.json");
@@ -142,11 +142,9 @@ fn tokenizer_config(y: &Doc, mae: MaeConfig, pre: Preprocess) -> Result<Tokenize
         encoder_stride: y.usize(&dp("encoder_stride"))?,
         num_patches: y.usize(&dp("num_patches"))?,
     };
-    for (k, want) in [("query_fusion_mode", "add")] {
-        let v = y.str_or(&dp(k), want)?;
-        if v != want {
-            return Err(Error::file(&y.path, format!("decoder.config.{k} = `{v}` is not supported (only `{want}`)")));
-        }
+    let fusion = y.str_or(&dp("query_fusion_mode"), "add")?;
+    if fusion != "add" {
+        return Err(Error::file(&y.path, format!("decoder.config.query_fusion_mode = `{fusion}` is not supported (only `add`)")));
     }
     if y.bool_or(&dp("use_mask_token"), false)? || y.bool_or(&dp("is_io_hidden_states"), false)? || y.has(&["hidden_state_decoder"]) {
         return Err(Error::file(&y.path, "decoder variants with mask tokens / hidden-state decoders are not supported"));
@@ -275,10 +273,10 @@ fn mae_tensors(dir: &Path, cfg: &MaeConfig, prefix: &str, into: &mut TensorMap) 
         into.insert(format!("{prefix}{key}"), t);
     }
     let pos = format!("{prefix}embeddings.position_embeddings");
-    if !into.contains_key(&pos) {
+    into.entry(pos).or_insert_with(|| {
         let g = cfg.image_size / cfg.patch_size;
-        into.insert(pos, HostTensor::from_f32(&[1, g * g + 1, cfg.vit.hidden], &mae_sincos(cfg.vit.hidden, g)));
-    }
+        HostTensor::from_f32(&[1, g * g + 1, cfg.vit.hidden], &mae_sincos(cfg.vit.hidden, g))
+    });
     Ok(())
 }
 

@@ -238,7 +238,7 @@ impl Graph {
     pub fn copy_to_texture(&mut self, src: &Tensor, row_bytes: u32, tex: &super::TextureWeights, width: u32, rows: u32) -> Result<()> {
         let offset = src.dtype.bytes(src.offset);
         let end = offset + row_bytes as u64 * rows.saturating_sub(1) as u64 + 16 * width as u64;
-        let r = if row_bytes % wgpu::COPY_BYTES_PER_ROW_ALIGNMENT != 0 || offset % 16 != 0 || (16 * width) > row_bytes {
+        let r = if !row_bytes.is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) || !offset.is_multiple_of(16) || (16 * width) > row_bytes {
             Err(Error::shape(format!("texture copy: rows of {row_bytes} bytes from byte {offset} (rows must be multiples of 256 bytes holding {width} texels, the start a multiple of 16)")))
         } else if end > src.buffer().size() {
             Err(Error::shape(format!("texture copy: {rows} rows of {row_bytes} bytes from byte {offset} pass the end of a {}-byte buffer", src.buffer().size())))

@@ -337,7 +337,7 @@ impl Gpu {
 
     /// Largest storage binding the device allows, in bytes.
     pub fn max_binding(&self) -> u64 {
-        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
     }
 
     /// Returns the first error the device reported since the last check (validation, out of

@@ -371,6 +371,14 @@ impl Gpu {
     }
 }
 
+impl Tensor {
+    /// The same buffer seen from `extra` elements further in, with a new shape (for writing
+    /// into a region of a larger tensor, e.g. rows 1.. of every sequence).
+    pub fn offset_view(&self, extra: usize, shape: &[usize]) -> Tensor {
+        Tensor { shape: shape.to_vec(), offset: self.offset + extra, ..self.clone() }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -380,13 +388,5 @@ mod tests {
         assert_eq!(bucket(17), 32);
         assert_eq!(bucket(1000), 1024);
         assert_eq!(bucket((1 << 20) + 1), 2 << 20);
-    }
-}
-
-impl Tensor {
-    /// The same buffer seen from `extra` elements further in, with a new shape (for writing
-    /// into a region of a larger tensor, e.g. rows 1.. of every sequence).
-    pub fn offset_view(&self, extra: usize, shape: &[usize]) -> Tensor {
-        Tensor { shape: shape.to_vec(), offset: self.offset + extra, ..self.clone() }
     }
 }

@@ -414,7 +414,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     let aligned = [words[4], words[5], words[6], words[7], words[8], words[9], words[10], words[11], words[12], words[13], words[14], words[15]]
         .iter()
         .all(|w| w % 4 == 0);
-    let vec_ok = d % 4 == 0 && d <= 256 && aligned;
+    let vec_ok = d.is_multiple_of(4) && d <= 256 && aligned;
     // Queries per lane and keys per tile by shape and device, unless the environment fixes them.
     let (o, device) = (g.gpu.overrides, g.gpu.kernel_device());
     let keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device));

@@ -139,7 +139,7 @@ impl TexLayout {
 /// f16 ones).
 pub fn weight_texture_wanted(gpu: &Gpu, k: usize, n: usize, f16: bool) -> bool {
     let ov = gpu.overrides;
-    let shape_ok = if f16 { pad4(n) % 16 == 0 && !(ov.mm_no_h8 || ov.mm_no_h16) } else { true };
+    let shape_ok = if f16 { pad4(n).is_multiple_of(16) && !(ov.mm_no_h8 || ov.mm_no_h16) } else { true };
     gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !ov.mm_no_tex && shape_ok && TexLayout::new(gpu, k, n, f16).is_some()
 }
 
@@ -227,7 +227,7 @@ impl PackedWeight {
 
     #[allow(clippy::too_many_arguments)]
     fn build(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool, tex: Option<TexLayout>) -> Result<Self> {
-        if tex.is_some() && f16 && pad4(n) % 16 != 0 {
+        if tex.is_some() && f16 && !pad4(n).is_multiple_of(16) {
             return Err(Error::shape(format!("`{name}`: an f16 texture weight needs N rounded up to 4 to be a multiple of 16 (N = {n})")));
         }
         let packed = pack_host(w, k, n, layout)?;
@@ -639,7 +639,7 @@ fn pack_x(g: &mut Graph, a: &MatmulArgs, xvec: f64) -> Result<Option<std::sync::
     }
     let t = g.gpu.scratch_texture(kp4, a.m)?;
     let row_bytes = 4 * a.ldx;
-    if a.w.k % 4 == 0 && row_bytes % 256 == 0 && a.x.offset % 4 == 0 && !g.gpu.overrides.mm_pack_x {
+    if a.w.k.is_multiple_of(4) && row_bytes.is_multiple_of(256) && a.x.offset.is_multiple_of(4) && !g.gpu.overrides.mm_pack_x {
         g.copy_to_texture(a.x, u32_of(row_bytes, "row stride")?, &t, kp4 as u32, u32_of(a.m, "M")?)?;
         return Ok(Some(t));
     }
@@ -708,7 +708,7 @@ pub fn subgroup_h16_source(sg: u32, rpl: u32, wg: u32, tex: bool) -> String {
 /// Whether the f16 kernel with 8 columns per lane can read this weight: Np % 8 == 0 and the
 /// weight and its batch stride start on 16-byte boundaries (both counted in vec4 columns).
 fn h8_fits(w: &PackedWeight, np4: usize, sb4: usize) -> bool {
-    w.f16 && np4 % 2 == 0 && (w.offset() / 4) % 2 == 0 && sb4 % 2 == 0
+    w.f16 && np4.is_multiple_of(2) && (w.offset() / 4).is_multiple_of(2) && sb4.is_multiple_of(2)
 }
 
 
@@ -737,7 +737,7 @@ pub struct MatmulArgs<'a> {
 pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     let (k, n) = (a.w.k, a.w.n);
     let np4 = pad4(n) / 4;
-    if a.sb % 4 != 0 || a.w.offset() % 4 != 0 {
+    if !a.sb.is_multiple_of(4) || !a.w.offset().is_multiple_of(4) {
         return Err(Error::shape("packed weight offsets must be multiples of 4"));
     }
     let sg = g.gpu.caps.subgroup;
@@ -802,14 +802,14 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             WeightStore::Buffer(_) => 0,
         },
     ];
-    let xvec = k % 4 == 0 && a.ldx % 4 == 0 && a.x.offset % 4 == 0 && (a.batch <= 1 || a.sx % 4 == 0);
+    let xvec = k % 4 == 0 && a.ldx.is_multiple_of(4) && a.x.offset.is_multiple_of(4) && (a.batch <= 1 || a.sx.is_multiple_of(4));
     // X loads sit in the inner loop and the activation would run masked for every output
     // whichever is chosen: both are specializations (ReLU, cheap, is not).
     let act = match a.epi.act {
         None | Some(Act::Relu) => 0, // ReLU is the run-time flag above
         Some(act) => act as u32,
     };
-    let aligned = |off: usize, ld: usize, stride: usize| off % 4 == 0 && ld % 4 == 0 && (a.batch <= 1 || stride % 4 == 0);
+    let aligned = |off: usize, ld: usize, stride: usize| off.is_multiple_of(4) && ld.is_multiple_of(4) && (a.batch <= 1 || stride.is_multiple_of(4));
     let yvec = n % 4 == 0 && aligned(a.y.offset, a.ldy, a.sy) && (a.epi.residual.is_none() || aligned(r_off, ldr, sr));
     let consts: [(&'static str, f64); 3] = [("XVEC", xvec as u32 as f64), ("ACT", act as f64), ("YVEC", yvec as u32 as f64)];
     let bias = a.w.bias.as_ref().map_or(Binding::None, Binding::T);
@@ -831,7 +831,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             let wg = subgroup_workgroup(&g.gpu, sg);
             let two = variant == Variant::Subgroup2 || (wide_ok && !ov.mm_no_sg2 && column_groups(np4, wg as usize, 2, None) == 2);
             if wide_ok && h8_fits(a.w, np4, a.sb / 4) && !ov.mm_no_h8 {
-                if np4 % 4 == 0 && !ov.mm_no_h16 {
+                if np4.is_multiple_of(4) && !ov.mm_no_h16 {
                     // 16 columns per lane: a workgroup of one subgroup covers 4·sg vec4 columns;
                     // the row tile is capped for the accumulators (H16_MAX_ROWS).
                     let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
@@ -930,7 +930,7 @@ fn with_x_texture<'a>(mut kd: KernelDesc, mut tb: Vec<Binding<'a>>, xt: Option<&
 fn record_tex_small(g: &mut Graph, a: &MatmulArgs, tm: u32, tb: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
     const WG: u32 = 8;
     // X is shared within a subgroup, so a workgroup must be whole subgroups.
-    let sg = g.gpu.caps.subgroup.filter(|&s| WG % s == 0).unwrap_or(0);
+    let sg = g.gpu.caps.subgroup.filter(|&s| WG.is_multiple_of(s)).unwrap_or(0);
     let f16 = a.w.f16;
     let kd = KernelDesc { name: "matmul_tex", source: generated("tex", &[tm as u64, WG as u64, sg as u64, f16 as u64], || portable_tex_source(tm, WG, sg, f16)), entry: "main", bindings: BINDINGS_TEX };
     g.dispatch(&kd, consts, &[], tb, &params(words), [groups(pad4(a.w.n) / 4, 2 * WG as usize), groups(a.m, tm as usize), a.batch as u32])

@@ -13,7 +13,7 @@ const SHUFFLE: KernelDesc = KernelDesc { name: "pixel_shuffle", source: SOURCE, 
 /// Image (B, C, H, W) → patches (B·(H/P)·(W/P), C·P·P) in Conv2d weight order [c, kh, kw].
 pub fn im2col(g: &mut Graph, img: &Tensor, patch: usize) -> Result<Tensor> {
     let s = &img.shape;
-    if s.len() != 4 || patch == 0 || s[2] % patch != 0 || s[3] % patch != 0 {
+    if s.len() != 4 || patch == 0 || !s[2].is_multiple_of(patch) || !s[3].is_multiple_of(patch) {
         return Err(Error::shape(format!("im2col: image {s:?} is not (B, C, H, W) with H, W multiples of {patch}")));
     }
     let (b, c, gh, gw) = (s[0], s[1], s[2] / patch, s[3] / patch);

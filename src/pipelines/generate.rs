@@ -178,7 +178,7 @@ pub fn greedy_decode_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, 
     let action_rows = if actions { Some(g.gpu.alloc(&[lay.steps * lay.chunk, hsz], DType::F32)?) } else { None };
     if kv_cache {
         let p0 = lay.pos(steps.start, 0) + 1;
-        let x = m.assemble(g, p, &idt, 1, p0)?;
+        let x = m.assemble(g, p, idt, 1, p0)?;
         let kv = m.kv_state(g, p, 1)?;
         let hid = m.forward_rows(g, p, &kv, &x, 0, p0)?;
         let mut row = m.pick_rows(g, &hid, 1, p0, p0 - 1, 1, 0, 1)?;
@@ -221,7 +221,7 @@ pub fn greedy_decode_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, 
     } else {
         for s in steps.clone() {
             for j in 0..nl {
-                let x = m.assemble(g, p, &idt, 1, lay.n)?;
+                let x = m.assemble(g, p, idt, 1, lay.n)?;
                 let kv = m.kv_state(g, p, 1)?;
                 let hid = m.forward_rows(g, p, &kv, &x, 0, lay.n)?;
                 let row = m.pick_rows(g, &hid, 1, lay.n, lay.pos(s, j), 1, 0, 1)?;
