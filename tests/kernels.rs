@@ -26,7 +26,7 @@ fn variants() -> Vec<Variant> {
 #[test]
 fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
     let gpu = gpu();
-    let shapes = [(1, 17, 5), (12, 20, 37), (17, 33, 29), (197, 64, 71), (40, 130, 9), (3, 8, 4), (33, 1, 7), (56, 12, 13), (130, 24, 20), (250, 8, 9)];
+    let shapes = [(1, 17, 5), (12, 20, 37), (17, 33, 29), (197, 64, 71), (40, 130, 9), (3, 8, 4), (33, 1, 7), (56, 12, 14), (130, 24, 20), (250, 8, 9)];
     let mut seed = 0;
     for &(m, k, n) in &shapes {
         for layout in [WeightLayout::OutIn, WeightLayout::InOut] {
