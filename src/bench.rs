@@ -12,6 +12,9 @@ use std::time::Instant;
 /// One benchmark result row.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct Row {
+    /// The stage or kernel (`moto bench --json` names it `stage`, with ms, gflops, dispatches
+    /// and adapter, so that runs compare by script).
+    #[serde(rename = "stage")]
     pub kernel: String,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub m: Option<usize>,
@@ -689,4 +692,22 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
     emit(row(gpu, "greedy 2-step decode, KV cache", with, None, format!("{:.1}x faster than full recompute", without / with)).with(c), &mut rows);
     emit(row(gpu, "greedy 2-step decode, no KV cache", without, Some(16.0 * gpt_flops(&pre.cfg, pp.layout.n, 0)), "16 full GPT passes (official flow)".into()), &mut rows);
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Row;
+
+    /// `--json` rows carry the keys a comparison script reads; absent values are left out.
+    #[test]
+    fn json_rows_name_stage_ms_gflops_dispatches_and_adapter() {
+        let r = Row { kernel: "mae (1 frame)".into(), ms: 2367.5, gflops: Some(52.0), dispatches: Some(172), adapter: "llvmpipe".into(), ..Row::default() };
+        let v: serde_json::Value = serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
+        assert_eq!(v["stage"], "mae (1 frame)");
+        assert_eq!(v["ms"], 2367.5);
+        assert_eq!(v["gflops"], 52.0);
+        assert_eq!(v["dispatches"], 172);
+        assert_eq!(v["adapter"], "llvmpipe");
+        assert!(v.get("kernel").is_none() && v.get("host_ms").is_none(), "{v}");
+    }
 }
