@@ -158,8 +158,8 @@ pub struct MainMatmul {
 struct RefMatmul {
     x: Tensor,
     w: PackedWeight,
-    /// Matmuls per timed submission (about 100 ms).
-    reps: usize,
+    /// ms of one matmul, measured once (sets how many make a submission of a given length).
+    est_ms: f64,
 }
 
 /// A stage timed against its reference matmul: median ms of the stage's runs, and the median
@@ -186,37 +186,48 @@ impl MainMatmul {
         MainMatmul { f16, refs: Default::default() }
     }
 
-    /// ms per matmul of one timed submission at `shape` (built and warmed up on first use).
-    fn matmul_ms(&mut self, gpu: &Arc<Gpu>, (m, k, n): (usize, usize, usize)) -> Result<f64> {
+    /// ms per matmul of one timed submission at `shape` lasting about `target_ms` (built and
+    /// warmed up on first use), and how many matmuls it ran.
+    fn matmul_ms(&mut self, gpu: &Arc<Gpu>, (m, k, n): (usize, usize, usize), target_ms: f64) -> Result<(f64, usize)> {
         let r = match self.refs.entry((m, k, n)) {
             std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
             std::collections::hash_map::Entry::Vacant(e) => {
                 let x = gpu.upload_f32("x", &random_vec(m * k, 1), &[m, k])?;
                 let w = PackedWeight::new_as(gpu, "w", &random_vec(k * n, 2), k, n, WeightLayout::OutIn, Some(&random_vec(n, 3)), self.f16)?;
-                let mut r = RefMatmul { x, w, reps: 1 };
+                let mut r = RefMatmul { x, w, est_ms: 1.0 };
                 submit_matmuls(gpu, &r, 1)?;
-                r.reps = reps_for(submit_matmuls(gpu, &r, 1)?, 100.0);
+                r.est_ms = submit_matmuls(gpu, &r, 1)?;
                 e.insert(r)
             }
         };
-        Ok(submit_matmuls(gpu, r, r.reps)? / r.reps as f64)
+        let reps = reps_for(r.est_ms, target_ms);
+        Ok((submit_matmuls(gpu, r, reps)?, reps))
     }
 
-    /// Times `stage` (`flops` per call) `runs` times after a warm-up call, each run followed by
-    /// one timed submission of the matmul at `shape`.
+    /// Times `stage` (`flops` per call) `runs` times after a warm-up call. Each run sits between
+    /// two timed submissions of the matmul at `shape`, each about a quarter of the stage's time
+    /// (100 ms to 2 s): the host's speed swings within seconds, and a ratio is only as good as
+    /// the two sides' sharing the same moments (one 100 ms matmul after each run read a GPT pass
+    /// at 72–98% of the matmul on the same build, BENCHMARKS.md twentieth set).
     pub fn paired(&mut self, gpu: &Arc<Gpu>, runs: usize, flops: f64, shape: (usize, usize, usize), mut stage: impl FnMut() -> Result<()>) -> Result<Paired> {
         let (m, k, n) = shape;
         let mm_flops = 2.0 * (m * k * n) as f64;
+        let side = |stage_ms: f64| (stage_ms / 4.0).clamp(100.0, 2000.0);
+        let t0 = Instant::now();
         stage()?;
+        let mut last = t0.elapsed().as_secs_f64() * 1e3; // with pipeline builds: capped by `side`
         let (mut ms, mut ratio, mut host) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..runs.max(1) {
+            let (before_ms, before_n) = self.matmul_ms(gpu, shape, side(last))?;
             let (t0, h0) = (Instant::now(), gpu.host_ms());
             stage()?;
             let t = t0.elapsed().as_secs_f64() * 1e3;
             host.push(gpu.host_ms() - h0);
-            let mm = self.matmul_ms(gpu, shape)?;
+            let (after_ms, after_n) = self.matmul_ms(gpu, shape, side(t))?;
+            let mm = (before_ms + after_ms) / (before_n + after_n) as f64;
             ms.push(t);
             ratio.push((flops / t) / (mm_flops / mm));
+            last = t;
         }
         Ok(Paired { ms: median(&mut ms), vs_matmul: median(&mut ratio), shape, host_ms: median(&mut host) })
     }
