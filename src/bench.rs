@@ -186,9 +186,9 @@ impl MainMatmul {
         MainMatmul { f16, refs: Default::default() }
     }
 
-    /// ms per matmul of one timed submission at `shape` lasting about `target_ms` (built and
-    /// warmed up on first use), and how many matmuls it ran.
-    fn matmul_ms(&mut self, gpu: &Arc<Gpu>, (m, k, n): (usize, usize, usize), target_ms: f64) -> Result<(f64, usize)> {
+    /// Wall ms of one timed submission of matmuls at `shape` lasting about `target_ms` (built
+    /// and warmed up on first use), and how many matmuls it ran.
+    fn time_matmuls(&mut self, gpu: &Arc<Gpu>, (m, k, n): (usize, usize, usize), target_ms: f64) -> Result<(f64, usize)> {
         let r = match self.refs.entry((m, k, n)) {
             std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
             std::collections::hash_map::Entry::Vacant(e) => {
@@ -218,12 +218,12 @@ impl MainMatmul {
         let mut last = t0.elapsed().as_secs_f64() * 1e3; // with pipeline builds: capped by `side`
         let (mut ms, mut ratio, mut host) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..runs.max(1) {
-            let (before_ms, before_n) = self.matmul_ms(gpu, shape, side(last))?;
+            let (before_ms, before_n) = self.time_matmuls(gpu, shape, side(last))?;
             let (t0, h0) = (Instant::now(), gpu.host_ms());
             stage()?;
             let t = t0.elapsed().as_secs_f64() * 1e3;
             host.push(gpu.host_ms() - h0);
-            let (after_ms, after_n) = self.matmul_ms(gpu, shape, side(t))?;
+            let (after_ms, after_n) = self.time_matmuls(gpu, shape, side(t))?;
             let mm = (before_ms + after_ms) / (before_n + after_n) as f64;
             ms.push(t);
             ratio.push((flops / t) / (mm_flops / mm));
