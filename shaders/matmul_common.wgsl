@@ -121,8 +121,9 @@ fn put(batch: u32, row: u32, col4: u32, o: vec4<f32>) {
             y4[yo / 4u + col4] = o;
         } else {
             // Past N the components go to the row's last column, from w down to x, so the
-            // right value lands last and no store needs its own branch (which lavapipe
-            // builds and compiles for seconds in the unrolled kernels).
+            // right value lands last and no store needs its own branch (lavapipe builds one
+            // per accumulator in the unrolled kernels: 241 against 173 ms for a 40-row
+            // matmul_sg4, BENCHMARKS.md twentieth set).
             let c = yo + 4u * col4;
             let l = yo + p.n - 1u;
             y[min(c + 3u, l)] = o.w;
