@@ -392,11 +392,11 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
         on_row(&r);
         rows.push(r);
     }
-    // The f32 texture kernels of four and eight column groups side by side, where eight are a
-    // choice (the measured cost picks between them per shape).
+    // The f32 texture kernels of two, four and eight column groups side by side, where eight
+    // are a choice (costs and padding pick between them per shape).
     if crate::ops::tune::sg8_applies(gpu) {
         for &(m, k, n) in &[(197, 1024, 1024), (233, 768, 3072)] {
-            for (v, label) in [(Variant::Subgroup4, "matmul (sg4)"), (Variant::Subgroup8, "matmul (sg8)")] {
+            for (v, label) in [(Variant::Subgroup2, "matmul (sg2)"), (Variant::Subgroup4, "matmul (sg4)"), (Variant::Subgroup8, "matmul (sg8)")] {
                 let r = matmul_row_as(gpu, (m, k, n), peak, runs, false, v, label)?;
                 on_row(&r);
                 rows.push(r);

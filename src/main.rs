@@ -332,8 +332,11 @@ fn info(cli: &Cli) -> moto::Result<()> {
         println!(
             "  matmul_sg8       {}",
             match cost {
-                Some(c) => format!("cost per column {c:.3} against {:.2} for matmul_sg4: {}", moto::ops::matmul::SG4_COST, if c < moto::ops::matmul::SG4_COST { "eight column groups where N pads alike" } else { "four column groups" }),
-                None => "not measured yet (four column groups)".into(),
+                Some(c) => {
+                    let (four, two) = (moto::ops::matmul::sg4_cost(!gpu.overrides.mm_no_xtex), moto::ops::matmul::SG2_COST);
+                    format!("cost per padded row and column {c:.3} against {four:.2} for matmul_sg4 and {two:.2} for matmul_sg2: {}", if c < four.min(two) { "eight column groups where they pad alike" } else { "fewer column groups" })
+                }
+                None => "not measured yet (fewer column groups)".into(),
             }
         );
     }

@@ -824,7 +824,8 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
     // On CPU adapters the subgroup matmuls with texture weights copy X into a scratch texture
     // first (gpu/scratch.rs): a queue copy where rows are whole texels 256 bytes apart, else
     // pack_x.wgsl. Against the same matmuls loading X from its buffer (MOTO_MM_NO_XTEX), on a
-    // second poisoned device: every bit equal, with X unaligned (K = 37), a view into a larger
+    // second poisoned device: every bit equal (both sum each output in the same order, whichever
+    // tile each picks), with X unaligned (K = 37), a view into a larger
     // tensor (row offset, row stride past K) and a bias and a residual; f32 weights at one,
     // two, four and eight column groups, f16 weights at 16 columns per lane.
     let gpu = gpu();
@@ -870,11 +871,16 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
             let (buf, kernels_buf, copies_buf) = run(&plain, v);
             let what = format!("{m}x{k}x{n} f16={f16} ldx {ldx} from row {first} {v:?}");
             assert!(kernels_buf.len() == 1 && kernels_buf[0].starts_with("matmul_sg") && copies_buf == 0, "{what}: {kernels_buf:?}");
-            if k % 4 == 0 && ldx % 64 == 0 {
-                assert_eq!((&kernels, copies), (&kernels_buf, 1), "{what}");
+            // Auto picks its tile by where X comes from (matmul::texture_rows_cap), so the two
+            // may run different kernels; a forced one runs the same.
+            let mm = if k % 4 == 0 && ldx % 64 == 0 {
+                assert_eq!((kernels.len(), copies), (1, 1), "{what}: {kernels:?}");
+                kernels[0]
             } else {
-                assert_eq!((kernels[0], &kernels[1..], copies), ("pack_x", &kernels_buf[..], 0), "{what}");
-            }
+                assert_eq!((kernels.len(), kernels[0], copies), (2, "pack_x", 0), "{what}: {kernels:?}");
+                kernels[1]
+            };
+            assert!(mm.starts_with("matmul_sg") && (v == Variant::Auto || mm == kernels_buf[0]), "{what}: {kernels:?} against {kernels_buf:?}");
             assert_close(&what, &tex, &want, 1e-5);
             assert!(tex.iter().zip(&buf).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: X from a texture changed bits");
         }

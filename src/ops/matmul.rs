@@ -405,7 +405,8 @@ pub fn max_tile_rows(device: wgpu::DeviceType) -> u32 {
 /// tile amortises the B loads over more rows (cost per row ≈ 1 + 8/TM, fitted on lavapipe:
 /// TM 64 runs about 1.13x faster per row than TM 32), padding M up to a multiple of TM wastes
 /// rows. M = 197 → TM 40 (200 rows) instead of 32 (224) or 64 (256); M = 16 (T5 tokens) → TM 16
-/// (at 9–16 rows 1.2–1.8x faster than a 32-row tile).
+/// (at 9–16 rows 1.2–1.8x faster than a 32-row tile). Where the f32 and f16 texture-weight
+/// kernels load X from the scratch texture, `max_rows` is far lower ([`X_TEXTURE_ROWS_PER_LANE`]).
 pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
     let hi = (max_rows / sg).max(1);
     (1..=hi)
@@ -437,7 +438,7 @@ pub fn subgroup_source(sg: u32, rpl: u32, wg: u32, f16: bool) -> String {
 /// padded column as measured on the adapter in use (tune.rs).
 pub fn column_groups(np4: usize, unit: usize, max: u32, cost8: Option<f64>) -> u32 {
     let cost = |g: u32, f: f64| (np4.div_ceil(g as usize * unit) * g as usize * unit) as f64 * f;
-    [(1, 1.0), (2, 0.82), (4, SG4_COST)]
+    [(1, 1.0), (2, SG2_COST), (4, SG4_COST)]
         .into_iter()
         .chain(cost8.map(|c| (8, c)))
         .filter(|&(g, _)| g <= max)
@@ -445,9 +446,79 @@ pub fn column_groups(np4: usize, unit: usize, max: u32, cost8: Option<f64>) -> u
         .map_or(1, |(g, _)| g)
 }
 
+/// Cost per padded column of two column groups per lane, relative to one (see
+/// [`column_groups`]); with X from the scratch texture too (per padded row and column, see
+/// [`X_TEXTURE_ROWS_PER_LANE`]).
+pub const SG2_COST: f64 = 0.82;
+
 /// Cost per padded column of four column groups per lane, relative to one (see
-/// [`column_groups`]); tune.rs measures eight against it.
+/// [`column_groups`]), where X is loaded from its buffer; tune.rs measures eight against it.
 pub const SG4_COST: f64 = 0.74;
+
+/// [`SG4_COST`] of the texture-weight kernels where X comes from the scratch texture, at
+/// [`X_TEXTURE_ROWS_PER_LANE`] (see there).
+pub const SG4_COST_X_TEXTURE: f64 = 0.90;
+
+/// Largest rows per lane of the f32 texture-weight subgroup kernels at one, two, four and
+/// eight column groups (and of matmul_sg_h16, four groups of f16 columns) where X comes from
+/// the scratch texture (gpu/scratch.rs). With X loads that cheap, a lane's accumulators
+/// decide, not how often a B texel is reused. On lavapipe (AMD EPYC host; one process, each
+/// tile in turn, best of four rounds) at six shapes from 197×1024×1024 to 2048³, two groups at
+/// 2 rows per lane ran 45.3–54.7 GFLOP/s and the tiles these replace (four groups at 5 rows,
+/// 40-row tiles) 38.0–40.5; one group at 4 rows 35.6–49.1, two at 3 rows 39.9–46.2, four at 1
+/// row 27.4–48.3, four at 2 rows 29.7–44.2, eight at 1 row 33.9–36.6. Per padded row and
+/// column, in another such run, two groups at 2 rows cost 0.79–0.90 of one group at 4 and four
+/// at 1 row 0.87–1.04. f16 weights at 16 columns per lane: 1 row 53.5–55.0, 5 rows 39.8–44.5.
+/// Loading X from its buffer, the older tiles stay ahead (four groups at 5 rows 25.3 GFLOP/s
+/// at 197×1024×4096 against 20.5 for two groups at 2): there [`H16_MAX_ROWS`] and
+/// [`SG8_MAX_ROWS`] hold. See BENCHMARKS.md, twenty-first set.
+pub const X_TEXTURE_ROWS_PER_LANE: [u32; 4] = [4, 2, 1, 1];
+
+/// Cost per padded column of four column groups of the f32 texture-weight kernels, by where X
+/// is loaded from.
+pub fn sg4_cost(x_texture: bool) -> f64 {
+    if x_texture {
+        SG4_COST_X_TEXTURE
+    } else {
+        SG4_COST
+    }
+}
+
+/// Largest row tile (rows) of the f32 texture-weight subgroup kernel at `groups` (1, 2, 4 or
+/// 8) column groups per lane, subgroup size `sg`, X from the scratch texture or its buffer,
+/// within `cap` rows.
+pub fn texture_rows_cap(groups: u32, sg: u32, x_texture: bool, cap: u32) -> u32 {
+    let rows = if x_texture {
+        sg * X_TEXTURE_ROWS_PER_LANE[groups.trailing_zeros().min(3) as usize]
+    } else {
+        match groups {
+            8 => SG8_MAX_ROWS,
+            4 => H16_MAX_ROWS,
+            _ => cap,
+        }
+    };
+    rows.min(cap)
+}
+
+/// Column groups per lane of an automatic f32 texture-weight subgroup matmul of `m` rows and
+/// N/4 = `np4` vec4 columns, workgroups of `wg` invocations, at most `max_groups` groups, eight
+/// a candidate at their measured cost `cost8` (tune.rs): the count of least cost per padded
+/// row·column × padded rows × padded columns, each at its row tile ([`texture_rows_cap`]);
+/// ties keep fewer groups.
+pub fn texture_column_groups(m: usize, np4: usize, sg: u32, wg: u32, max_groups: u32, cost8: Option<f64>, x_texture: bool, cap: u32) -> u32 {
+    let rpl = |g: u32| rows_per_lane(m, sg, texture_rows_cap(g, sg, x_texture, cap));
+    let cost = |g: u32, f: f64| {
+        let tm = (sg * rpl(g)) as usize;
+        let cols = g as usize * wg as usize;
+        (m.div_ceil(tm) * tm) as f64 * (np4.div_ceil(cols) * cols) as f64 * f
+    };
+    [(1, 1.0), (2, SG2_COST), (4, sg4_cost(x_texture))]
+        .into_iter()
+        .chain(cost8.map(|c| (8, c)))
+        .filter(|&(g, _)| g <= max_groups)
+        .min_by(|a, b| cost(a.0, a.1).total_cmp(&cost(b.0, b.1)))
+        .map_or(1, |(g, _)| g)
+}
 
 /// Source of the subgroup kernel with four column groups per lane (matmul_sg.wgsl; dispatched
 /// as "matmul_sg4") reading f32 weights from a texture.
@@ -460,17 +531,6 @@ pub fn subgroup4_texture_source(sg: u32, rpl: u32, wg: u32) -> String {
 /// groups, at a smaller row tile ([`SG8_MAX_ROWS`]).
 pub fn subgroup8_texture_source(sg: u32, rpl: u32, wg: u32) -> String {
     f32_texture_variant(&format!("{COMMON}\n{}", subgroup_groups_source(sg, rpl, wg, 8)))
-}
-
-/// The measured cost per column of matmul_sg8 (`cost8`, at a row count both kernels tile
-/// whole) at M rows: scaled by the rows its smaller tiles pad M to, against matmul_sg4's
-/// (M = 197: 216 rows in 24-row tiles, 200 in 40-row ones).
-pub fn sg8_cost_at(cost8: f64, m: usize, sg: u32, max_rows: u32) -> f64 {
-    let padded = |cap: u32| {
-        let tm = (sg * rows_per_lane(m, sg, cap.min(max_rows))) as usize;
-        m.div_ceil(tm) * tm
-    };
-    cost8 * padded(SG8_MAX_ROWS) as f64 / padded(H16_MAX_ROWS) as f64
 }
 
 /// Largest row tile of matmul_sg8: 8 column groups of 24 rows are 192 vec4 accumulators per
@@ -897,9 +957,10 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
     }
     match (variant, g.gpu.caps.subgroup) {
         (Variant::Subgroup | Variant::Subgroup2, Some(sg)) => {
-            let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
-            let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
+            // 16 f16 columns per lane are four column groups: their row tiles (texture_rows_cap).
             let xt = pack_x(g, a, consts[0].1)?;
+            let rpl = rows_per_lane(a.m, sg, texture_rows_cap(4, sg, xt.is_some(), max_tile_rows(g.gpu.kernel_device())));
+            let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
             let (kd, tb) = with_x_texture(KernelDesc { name: "matmul_sg_h16", source: "", entry: "main", bindings: BINDINGS_TEX }, tb, xt.as_deref(), ("h16t", &[sg as u64, rpl as u64]), || subgroup_h16_source(sg, rpl, sg, true));
             g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
         }
@@ -944,28 +1005,29 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
         (Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 | Variant::Subgroup8, Some(sg)) => {
             let wg = subgroup_workgroup(&g.gpu, sg);
             let ov = g.gpu.overrides;
+            let xt = pack_x(g, a, consts[0].1)?;
+            let xtex = xt.is_some();
+            let cap = max_tile_rows(g.gpu.kernel_device());
+            // Eight groups where the one-time measurement on this adapter found them cheaper,
+            // measured with X loaded as here.
+            let cost8 = super::tune::sg8_cost(&g.gpu).filter(|_| !ov.mm_no_sg8 && xtex != ov.mm_no_xtex);
             let column_groups = match variant {
                 Variant::Subgroup8 => 8,
                 Variant::Subgroup4 => 4,
                 Variant::Subgroup2 => 2,
                 _ if ov.mm_no_sg2 => 1,
-                _ if ov.mm_no_sg4 => column_groups(np4, wg as usize, 2, None),
-                // Eight groups where the one-time measurement on this adapter found them cheaper.
-                _ => column_groups(np4, wg as usize, 8, if ov.mm_no_sg8 { None } else { super::tune::sg8_cost(&g.gpu).map(|c| sg8_cost_at(c, a.m, sg, max_tile_rows(g.gpu.kernel_device()))) }),
+                _ => texture_column_groups(a.m, np4, sg, wg, if ov.mm_no_sg4 { 2 } else { 8 }, cost8, xtex, cap),
             };
-            let xt = pack_x(g, a, consts[0].1)?;
-            let cap = max_tile_rows(g.gpu.kernel_device());
-            // By column groups: kernel, source key, row-tile cap and source. The caps bound the
-            // accumulators per lane: 192 vec4 at 24 rows of eight groups, 160 at 40 rows of four
-            // (as in matmul_sg_h16).
+            // By column groups: kernel, source key and source; the row tile by where X comes
+            // from (texture_rows_cap).
             type Make = fn(u32, u32, u32) -> String;
-            let (name, key, rows_cap, make): (&'static str, &'static str, u32, Make) = match column_groups {
-                8 => ("matmul_sg8", "sg8t", SG8_MAX_ROWS.min(cap), subgroup8_texture_source),
-                4 => ("matmul_sg4", "sg4t", H16_MAX_ROWS.min(cap), subgroup4_texture_source),
-                2 => ("matmul_sg2", "sg2t", cap, |sg, rpl, wg| f32_texture_variant(&subgroup2_source(sg, rpl, wg, false))),
-                _ => ("matmul_sg", "sgt", cap, |sg, rpl, wg| f32_texture_variant(&subgroup_source(sg, rpl, wg, false))),
+            let (name, key, make): (&'static str, &'static str, Make) = match column_groups {
+                8 => ("matmul_sg8", "sg8t", subgroup8_texture_source),
+                4 => ("matmul_sg4", "sg4t", subgroup4_texture_source),
+                2 => ("matmul_sg2", "sg2t", |sg, rpl, wg| f32_texture_variant(&subgroup2_source(sg, rpl, wg, false))),
+                _ => ("matmul_sg", "sgt", |sg, rpl, wg| f32_texture_variant(&subgroup_source(sg, rpl, wg, false))),
             };
-            let rpl = rows_per_lane(a.m, sg, rows_cap);
+            let rpl = rows_per_lane(a.m, sg, texture_rows_cap(column_groups, sg, xtex, cap));
             let kd = KernelDesc { name, source: "", entry: "main", bindings: BINDINGS_TEX };
             let (kd, tb) = with_x_texture(kd, tb.to_vec(), xt.as_deref(), (key, &[sg as u64, rpl as u64, wg as u64]), || make(sg, rpl, wg));
             let grid = [groups(np4, column_groups as usize * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
@@ -1061,10 +1123,35 @@ mod tests {
         assert_eq!(column_groups(192, 8, 4, Some(0.6)), 4);
         assert_eq!(column_groups(200, 8, 8, Some(0.7)), 4);
         assert_eq!(column_groups(200, 8, 8, Some(0.6)), 8);
-        // Row padding: at 197 rows eight groups' 24-row tiles pad to 216, four's 40-row ones to
-        // 200; at 240 neither pads.
-        assert!((sg8_cost_at(0.6, 240, 8, 64) - 0.6).abs() < 1e-12);
-        assert!((sg8_cost_at(0.6, 197, 8, 64) - 0.6 * 216.0 / 200.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn texture_tiles_follow_where_x_is_loaded_from() {
+        let tiles = |m, np4, x_texture, cost8| {
+            let g = texture_column_groups(m, np4, 8, 8, 8, cost8, x_texture, 64);
+            (g, rows_per_lane(m, 8, texture_rows_cap(g, 8, x_texture, 64)))
+        };
+        // X from the scratch texture: two groups at 2 rows per lane (16-row tiles) at the
+        // models' shapes (MAE 197×·×1024, T5 16×·×768, the GPT 237×·×3072).
+        assert_eq!(tiles(197, 256, true, None), (2, 2));
+        assert_eq!(tiles(16, 192, true, None), (2, 2));
+        assert_eq!(tiles(237, 768, true, None), (2, 2));
+        // N = 120 (30 vec4 columns) pads to 32 at one group of 8, at two to 32 as well.
+        assert_eq!(tiles(197, 30, true, None), (2, 2));
+        // N = 36 (9 vec4): one group pads to 16 columns, two to 16, four to 32.
+        assert_eq!(tiles(64, 9, true, None), (2, 2));
+        // Eight groups (1 row per lane) only where measured cheaper than two per padded cell.
+        assert_eq!(tiles(197, 256, true, Some(0.80)).0, 8);
+        assert_eq!(tiles(197, 256, true, Some(0.90)).0, 2);
+        // X from its buffer: the earlier tiles, four groups at 5 rows per lane (40-row tiles).
+        assert_eq!(tiles(197, 256, false, None), (4, 5));
+        assert_eq!(tiles(240, 256, false, Some(0.6)), (8, 3));
+        // Row padding counts: at 197 rows eight groups' 24-row tiles pad to 216, four's 40-row
+        // ones to 200 (0.70 · 216 > 0.74 · 200); at 240 neither pads.
+        assert_eq!(tiles(197, 256, false, Some(0.70)).0, 4);
+        assert_eq!(tiles(240, 256, false, Some(0.70)).0, 8);
+        assert_eq!([1, 2, 4, 8].map(|g| texture_rows_cap(g, 8, true, 64)), [32, 16, 8, 8]);
+        assert_eq!([1, 2, 4, 8].map(|g| texture_rows_cap(g, 8, false, 64)), [64, 64, 40, 24]);
     }
 
     #[test]

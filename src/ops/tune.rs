@@ -5,18 +5,19 @@
 //! broadcasts per FMA of four) ran 1.09–1.46x faster than four on an AMD EPYC host, where the
 //! four-group kernel reached under 30% of the host's FMA peak. So the cost of eight groups is
 //! measured against four on the host itself, at a shape where neither pads, and the matmul
-//! picks per shape with its padding model ([`matmul::column_groups`]). Both kernels sum each
+//! picks per shape with its padding model ([`matmul::texture_column_groups`]). Both kernels sum each
 //! output in the same order, so the choice changes no bit of any output.
 
-use super::matmul::{self, Epilogue, PackedWeight, Variant, WeightLayout, SG4_COST};
+use super::matmul::{self, Epilogue, PackedWeight, Variant, WeightLayout};
 use crate::error::Result;
 use crate::gpu::Gpu;
 use std::sync::Arc;
 use std::time::Instant;
 
 /// What [`sg8_cost`] measures (the first part of its cache key), with X read from a scratch
-/// texture (gpu/scratch.rs): that cut the cost of an X row more for four groups than for eight.
-pub const SG8_COST: &str = "matmul_sg8 cost per column, X from a texture (matmul_sg4 = 0.74)";
+/// texture (gpu/scratch.rs), each kernel at its row tile there
+/// ([`matmul::X_TEXTURE_ROWS_PER_LANE`]).
+pub const SG8_COST: &str = "matmul_sg8 cost per padded row and column, X from a texture, 1 row per lane (matmul_sg4 = 0.90)";
 /// [`SG8_COST`] with X read from its buffer (`MOTO_MM_NO_XTEX`).
 pub const SG8_COST_X_BUFFER: &str = "matmul_sg8 cost per column (matmul_sg4 = 0.74)";
 
@@ -67,9 +68,10 @@ fn sg8_fits(gpu: &Gpu, n: usize) -> bool {
 }
 
 /// Times matmul_sg8 against matmul_sg4 at 240×1024×1024 (whole row tiles and column groups for
-/// both: 10 tiles of 24 rows, 6 of 40), fastest of seven alternating runs each after one to
-/// build and compile, and returns eight groups' cost per column: [`SG4_COST`] × t8 / t4. (Of
-/// three runs each, one process in six measured 0.50 where the others measured 0.73–0.77.)
+/// both: 30 tiles of 8 rows each with X from the scratch texture, else 10 of 24 and 6 of 40),
+/// fastest of seven alternating runs each after one to build and compile, and returns eight
+/// groups' cost per padded row and column: [`matmul::sg4_cost`] × t8 / t4. (Of three runs
+/// each, one process in six measured 0.50 where the others measured 0.73–0.77, X from buffers.)
 pub fn measure_sg8_cost(gpu: &Arc<Gpu>) -> Result<f64> {
     eprintln!("moto: timing the f32 matmul at four and eight column groups per lane on this adapter, once (on lavapipe mostly their compilation: up to a minute)");
     let (m, k, n) = (240, 1024, 1024);
@@ -91,5 +93,5 @@ pub fn measure_sg8_cost(gpu: &Arc<Gpu>) -> Result<f64> {
         t4 = t4.min(run(Variant::Subgroup4)?);
         t8 = t8.min(run(Variant::Subgroup8)?);
     }
-    Ok(SG4_COST * t8 / t4)
+    Ok(matmul::sg4_cost(!gpu.overrides.mm_no_xtex) * t8 / t4)
 }
