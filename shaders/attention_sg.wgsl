@@ -4,7 +4,7 @@
 // subgroupBroadcast hands them to the others (the matmul_sg trick: few loads per FMA on
 // CPU-emulated adapters), and each broadcast chunk then feeds the QPL queries of the lane
 // (lavapipe: a broadcast is a register shuffle per component, as dear as the FMAs it feeds
-// when QPL = 1). The key loop is uniform across the workgroup (masked keys contribute e = 0),
+// when QPL = 1). The key loop is uniform across the subgroup (masked keys contribute e = 0),
 // so every lane reaches every broadcast; a subgroup past the last query returns at once. Keys go in tiles of KT: the running max and the
 // rescale of the accumulators (one exp and D4 multiplies per query) happen once per tile, not
 // once per key. The host generates the unrolled bodies at the @ markers for the adapter's
@@ -31,10 +31,13 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     if (base >= p.nq) { return; }
     let first = base + lane;
     //@INIT
-    // Keys some lane of the workgroup may see: a bound uniform over the workgroup.
+    // Keys some lane of this subgroup may see: a bound uniform over the subgroup (its queries
+    // are base .. base + SG·QPL − 1), which is all the broadcasts need; no barrier spans the
+    // workgroup. Causal, the first subgroups of a workgroup so stop early (237 queries fit one
+    // workgroup of 8 subgroups: they walked all 237 keys each, now 32 to 237).
     var nk_all = p.nk;
     if (CAUSAL) {
-        nk_all = u32(clamp(i32((wg.x + 1u) * WG * QPL - 1u) + p.causal_off + 1, 0, i32(p.nk)));
+        nk_all = u32(clamp(i32(base + SG * QPL - 1u) + p.causal_off + 1, 0, i32(p.nk)));
     }
     // Keys past nk_all (the last tile's tail) are masked by key_term and read clamped to row nk − 1.
     for (var j0 = 0u; j0 < nk_all; j0 += KT) {

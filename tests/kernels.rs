@@ -283,7 +283,7 @@ fn attention_plain_causal_masks_and_batches() {
 #[test]
 fn attention_over_several_query_workgroups() {
     // 300 queries span several workgroups at every queries-per-lane setting (64, 128, 256 per
-    // workgroup), so the workgroup-uniform causal key bound and the slot indexing are exercised;
+    // workgroup), so the subgroup-uniform causal key bound and the slot indexing are exercised;
     // 1 and 5 queries (decoding) run in one-subgroup workgroups.
     let gpu = gpu();
     for (nq, nk, heads, d, causal) in [(300usize, 300usize, 2usize, 8usize, Some(0)), (150, 37, 3, 36, None), (70, 90, 1, 64, Some(20)), (1, 90, 2, 64, Some(89)), (5, 40, 3, 16, Some(35))] {
