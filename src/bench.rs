@@ -146,7 +146,8 @@ pub fn census(gpu: &Gpu, mut f: impl FnMut() -> Result<()>) -> Result<Census> {
     Ok(Census { dispatches, submissions, host_ms, matmul_share, profile })
 }
 
-/// The engine's matmul at a stage's main shape (M, K, N), random weights, timed in rounds
+/// The engine's matmul at a stage's main shape (M, K, N), random weights read from memory as
+/// a stage reads its own (see [`RefMatmul::w`]), timed in rounds
 /// paired with the stage's own runs: on a shared host the speed moves by up to 2x within
 /// minutes, so a ratio of two medians measured at different moments says little.
 pub struct MainMatmul {
@@ -157,10 +158,18 @@ pub struct MainMatmul {
 
 struct RefMatmul {
     x: Tensor,
-    w: PackedWeight,
+    /// Distinct weights of [`REF_WEIGHT_BYTES`] in all, used in turn: a stage reads each of its
+    /// weights once per call, from memory, so a reference that reuses one weight from the
+    /// host's caches would time a speed no stage can reach (16×768×3072 on lavapipe: 64.8
+    /// GFLOP/s with one weight, 56.0 cycling through 200 MB; BENCHMARKS.md twenty-first set).
+    w: Vec<PackedWeight>,
     /// ms of one matmul, measured once (sets how many make a submission of a given length).
     est_ms: f64,
 }
+
+/// Bytes of distinct weights a reference matmul cycles through: more than a host's last-level
+/// cache (32 MiB on the EPYC hosts measured), as a model's weights are.
+const REF_WEIGHT_BYTES: usize = 64 << 20;
 
 /// A stage timed against its reference matmul: median ms of the stage's runs, and the median
 /// over rounds of (stage GFLOP/s) / (matmul GFLOP/s) of the same round.
@@ -193,7 +202,10 @@ impl MainMatmul {
             std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
             std::collections::hash_map::Entry::Vacant(e) => {
                 let x = gpu.upload_f32("x", &random_vec(m * k, 1), &[m, k])?;
-                let w = PackedWeight::new_as(gpu, "w", &random_vec(k * n, 2), k, n, WeightLayout::OutIn, Some(&random_vec(n, 3)), self.f16)?;
+                let count = (REF_WEIGHT_BYTES / (k * n * if self.f16 { 2 } else { 4 })).max(1);
+                let w = (0..count)
+                    .map(|i| PackedWeight::new_as(gpu, "w", &random_vec(k * n, 2 + i as u64), k, n, WeightLayout::OutIn, Some(&random_vec(n, 3)), self.f16))
+                    .collect::<Result<_>>()?;
                 let mut r = RefMatmul { x, w, est_ms: 1.0 };
                 submit_matmuls(gpu, &r, 1)?;
                 r.est_ms = submit_matmuls(gpu, &r, 1)?;
@@ -236,8 +248,8 @@ impl MainMatmul {
 /// Wall ms of one submission of `reps` matmuls.
 fn submit_matmuls(gpu: &Arc<Gpu>, r: &RefMatmul, reps: usize) -> Result<f64> {
     let mut g = gpu.graph();
-    for _ in 0..reps {
-        matmul::matmul(&mut g, &r.x, &r.w, Epilogue::default())?;
+    for i in 0..reps {
+        matmul::matmul(&mut g, &r.x, &r.w[i % r.w.len()], Epilogue::default())?;
     }
     let t0 = Instant::now();
     g.submit()?;
