@@ -1008,15 +1008,17 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
             let xt = pack_x(g, a, consts[0].1)?;
             let xtex = xt.is_some();
             let cap = max_tile_rows(g.gpu.kernel_device());
-            // Eight groups where the one-time measurement on this adapter found them cheaper,
-            // measured with X loaded as here.
-            let cost8 = super::tune::sg8_cost(&g.gpu).filter(|_| !ov.mm_no_sg8 && xtex != ov.mm_no_xtex);
             let column_groups = match variant {
                 Variant::Subgroup8 => 8,
                 Variant::Subgroup4 => 4,
                 Variant::Subgroup2 => 2,
                 _ if ov.mm_no_sg2 => 1,
-                _ => texture_column_groups(a.m, np4, sg, wg, if ov.mm_no_sg4 { 2 } else { 8 }, cost8, xtex, cap),
+                _ => {
+                    // Eight groups where the one-time measurement on this adapter found them
+                    // cheaper, measured with X loaded as here.
+                    let cost8 = (!ov.mm_no_sg8 && xtex != ov.mm_no_xtex).then(|| super::tune::sg8_cost(&g.gpu)).flatten();
+                    texture_column_groups(a.m, np4, sg, wg, if ov.mm_no_sg4 { 2 } else { 8 }, cost8, xtex, cap)
+                }
             };
             // By column groups: kernel, source key and source; the row tile by where X comes
             // from (texture_rows_cap).
