@@ -4,7 +4,7 @@
 mod common;
 use common::*;
 use moto::gpu::DType;
-use moto::ops::attention::{self, AttnKernel, Attention, Mask, RelBias};
+use moto::ops::attention::{self, AttnKernel, Attention, Mask, RelBias, View};
 use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout};
 use moto::ops::{beam, elementwise, embed, norm, patch, reference, softmax, vq};
 use moto::Error;
@@ -233,7 +233,52 @@ fn run_attention(a: &mut Attention) -> Vec<f32> {
         }
         results.push(r);
     }
+    if gpu.caps.subgroup.is_some() && a.head_dim.is_multiple_of(4) {
+        kv_in_one_tensor(a, &results[0]);
+    }
     results.swap_remove(0)
+}
+
+/// Runs the subgroup kernel on `a` with K and V moved into one tensor, rows [k | v], 4
+/// elements into its buffer, as a fused QKV projection holds them: on CPU adapters the kernel
+/// then reads them from a texture copy (a queue copy where the rows are 256-byte multiples,
+/// else pack_x.wgsl), which this checks ran. `want` is the scalar kernel's result. (K and V
+/// views of one tensor already, as fused QKV tests hold them, run that way in the loop above.)
+fn kv_in_one_tensor(a: &Attention, want: &[f32]) {
+    let gpu = gpu();
+    let (k, v) = (a.k, a.v);
+    let w = a.heads * a.head_dim;
+    if !(k.off == 0 && v.off == 0 && k.ld == w && v.ld == w && k.bs == a.nk * w && v.bs == a.nk * w) {
+        return; // already views of a fused tensor
+    }
+    let mut g = gpu.graph();
+    let (hk, hv) = (g.read(k.t), g.read(v.t));
+    let out = g.submit().unwrap();
+    let (kh, vh) = (out.f32(hk), out.f32(hv));
+    let rows = a.batch * a.nk;
+    let mut kv = vec![0.0f32; 4];
+    for r in 0..rows {
+        kv.extend_from_slice(&kh[r * w..(r + 1) * w]);
+        kv.extend_from_slice(&vh[r * w..(r + 1) * w]);
+    }
+    let buf = gpu.upload_f32("kv", &kv, &[kv.len()]).unwrap();
+    let kvt = buf.offset_view(4, &[rows, 2 * w]);
+    let queue_copy = (8 * w).is_multiple_of(256);
+    let k = View { t: &kvt, off: 0, ld: 2 * w, bs: a.nk * 2 * w };
+    let v = View { t: &kvt, off: w, ld: 2 * w, bs: a.nk * 2 * w };
+    let texture = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture;
+    for (queries, keys) in [(1, 1), (4, 1), (2, 4)] {
+        let a = Attention { k, v, kernel: AttnKernel::SubgroupTile { queries, keys }, ..*a };
+        let mut g = gpu.graph();
+        let o = attention::attention(&mut g, &a).unwrap();
+        if texture {
+            let (copies, dispatches) = (g.copy_count(), g.dispatch_count());
+            assert_eq!((copies, dispatches), if queue_copy { (1, 1) } else { (0, 2) }, "K and V copied into a texture ({} floats per row)", 2 * w);
+        }
+        let h = g.read(&o);
+        let got = g.submit().unwrap().f32(h);
+        assert_close(&format!("attention, K and V in one tensor of rows {}, kernel {:?}", 2 * w, a.kernel), &got, want, 1e-5);
+    }
 }
 
 #[test]

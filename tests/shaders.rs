@@ -13,8 +13,8 @@ fn every_shader_parses_and_validates() {
             .validate(&module)
             .unwrap_or_else(|e| panic!("{name}: {e:?}"));
     }
-    // No kernel file may escape validation: the *common.wgsl files and attention_vec4_rows.wgsl are
-    // prepended to others and matmul_texel.wgsl is spliced into the texture-weight matmuls;
+    // No kernel file may escape validation: the *common.wgsl files and attention_vec4_rows.wgsl and
+    // attention_tex_rows.wgsl are prepended to others and matmul_texel.wgsl is spliced into the texture-weight matmuls;
     // peak.wgsl is the benchmark probe and validated here too.
     let peak = include_str!("../shaders/peak.wgsl");
     let m = naga::front::wgsl::parse_str(peak).expect("peak.wgsl parses");
@@ -26,6 +26,8 @@ fn every_shader_parses_and_validates() {
     seen.insert("matmul_texel.wgsl".into());
     seen.insert("attention_common.wgsl".into());
     seen.insert("attention_vec4_rows.wgsl".into());
+    assert!(sources.iter().any(|(n, s)| n.starts_with("attention_sg") && s.contains("var kt: texture_storage_2d")), "attention_tex_rows.wgsl is validated in the subgroup attention");
+    seen.insert("attention_tex_rows.wgsl".into());
     seen.insert("norm_common.wgsl".into());
     seen.insert("norm_f32.wgsl".into());
     seen.insert("norm_vec4.wgsl".into());

@@ -92,6 +92,9 @@ pub struct KernelOverrides {
     pub attn_qpl: Option<u32>,
     /// `MOTO_ATTN_KT=1|2|4|8`: keys per tile of the subgroup attention.
     pub attn_kt: Option<u32>,
+    /// `MOTO_ATTN_NO_TEX`: the subgroup attention reads K and V from their buffers on CPU
+    /// adapters too, instead of a scratch texture copy.
+    pub attn_no_tex: bool,
     /// `MOTO_KERNELS_FOR=cpu|gpu`: choose kernels as for that kind of adapter (tile sizes,
     /// textures, workgroup shapes), whatever the adapter is. Tests run a GPU's choices on
     /// lavapipe this way, so the paths a real GPU takes are checked against the fixtures.
@@ -126,6 +129,7 @@ impl KernelOverrides {
             mm_coop: on("MOTO_MM_COOP"),
             attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
             attn_kt: std::env::var("MOTO_ATTN_KT").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4, 8].contains(n)),
+            attn_no_tex: on("MOTO_ATTN_NO_TEX"),
             kernels_for: std::env::var("MOTO_KERNELS_FOR").ok().as_deref().and_then(parse_kernels_for),
         }
     }

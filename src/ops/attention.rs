@@ -8,16 +8,24 @@ const ATTN_COMMON: &str = include_str!("../../shaders/attention_common.wgsl");
 const SOURCE: &str = include_str!("../../shaders/attention.wgsl");
 const SOURCE4: &str = include_str!("../../shaders/attention4.wgsl");
 const SOURCE_VEC4_ROWS: &str = include_str!("../../shaders/attention_vec4_rows.wgsl");
+const SOURCE_TEX_ROWS: &str = include_str!("../../shaders/attention_tex_rows.wgsl");
 const SOURCE_SG: &str = include_str!("../../shaders/attention_sg.wgsl");
 const SOURCE_DEC: &str = include_str!("../../shaders/attention_dec.wgsl");
 
 /// Key u of a tile (`j{u}`, read at row `jl{u}`, clamped to the keys there are) and its row of
-/// `k` or `v`: lane chunks lane, lane + SG, … into `kr{u}_{r}` or `vr{u}_{r}`.
-fn load_row(which: char, u: u32, kr: u32, sg: u32) -> String {
+/// `k` or `v`: lane chunks lane, lane + SG, … into `kr{u}_{r}` or `vr{u}_{r}`. From a buffer
+/// (`tex` false) the row is a vec4 index; from a texture, a texel row (`kbr` / `vbr`: the
+/// sequence's first, see attention_tex_rows.wgsl).
+fn load_row(which: char, u: u32, kr: u32, sg: u32, tex: bool) -> String {
     let mut s = if which == 'k' { format!("let j{u} = j0 + {u}u; let jl{u} = min(j{u}, p.nk - 1u);\n        ") } else { String::new() };
-    s += &format!("let {which}b{u} = (p.{which}_off + kv_batch(b, jl{u}, p.{which}_bs) + jl{u} * p.{which}_ld + h * p.d) / 4u;\n        ");
+    if tex {
+        s += &format!("let {which}b{u} = p.{which}t_row + select({which}br, 0u, jl{u} < p.kv_shared) + jl{u};\n        ");
+    } else {
+        s += &format!("let {which}b{u} = (p.{which}_off + kv_batch(b, jl{u}, p.{which}_bs) + jl{u} * p.{which}_ld + h * p.d) / 4u;\n        ");
+    }
+    let h = if tex { "h, " } else { "" };
     for r in 0..kr {
-        s += &format!("let {which}r{u}_{r} = chunk_{which}({which}b{u}, lane + {}u);\n        ", r * sg);
+        s += &format!("let {which}r{u}_{r} = chunk_{which}({which}b{u}, {h}lane + {}u);\n        ", r * sg);
     }
     s
 }
@@ -52,12 +60,14 @@ fn tile_softmax(t: &str, kt: u32) -> String {
 }
 
 /// Source of the subgroup kernel for subgroup size `sg`, head dim 4·d4, `qpl` queries per
-/// lane, `kt` keys per tile and workgroups of `wg` invocations (unrolled bodies; slot t of a
-/// lane holds `q{t}`, `acc{t}`, `mx{t}`, `l{t}`; key u of a tile is `j{u}`, its score `s{t}_{u}`).
-pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32) -> String {
+/// lane, `kt` keys per tile and workgroups of `wg` invocations, K and V read from buffers or
+/// (`tex`) from a texture copy (unrolled bodies; slot t of a lane holds `q{t}`, `acc{t}`,
+/// `mx{t}`, `l{t}`; key u of a tile is `j{u}`, its score `s{t}_{u}`).
+pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, tex: bool) -> String {
     let kr = d4.div_ceil(sg);
     let ts = 0..qpl;
-    let init: String = ts
+    let rows = if tex { "let kbr = b * (p.k_bs / p.k_ld);\n    let vbr = b * (p.v_bs / p.v_ld);\n    " } else { "" };
+    let init: String = std::iter::once(rows.to_string()).chain(ts
         .clone()
         .map(|t| {
             format!(
@@ -68,7 +78,7 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32) -> String {
                  var mx{t} = -3.0e38;\n    var l{t} = 0.0;\n    ",
                 t * sg
             )
-        })
+        }))
         .collect();
     // For every chunk c of a loaded row: broadcast it from its lane once, then update each query.
     let per_chunk = |regs: &str, update: &dyn Fn(u32, u32) -> String| -> String {
@@ -81,7 +91,7 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32) -> String {
     };
     let mut tile = String::new();
     for u in 0..kt {
-        tile += &load_row('k', u, kr, sg);
+        tile += &load_row('k', u, kr, sg, tex);
         for t in ts.clone() {
             tile += &format!("var sv{t}_{u} = vec4<f32>(0.0);\n        ");
         }
@@ -97,7 +107,7 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32) -> String {
         tile += &tile_softmax(&t.to_string(), kt);
     }
     for u in 0..kt {
-        tile += &load_row('v', u, kr, sg);
+        tile += &load_row('v', u, kr, sg, tex);
         tile += &per_chunk(&format!("vr{u}"), &|t, c| {
             let prev = if u == 0 { format!("acc{t}[{c}] * corr{t}") } else { format!("acc{t}[{c}]") };
             format!("acc{t}[{c}] = fma(vec4<f32>(e{t}_{u}), ch, {prev}); ")
@@ -111,8 +121,9 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32) -> String {
             )
         })
         .collect();
+    let rows = if tex { SOURCE_TEX_ROWS } else { SOURCE_VEC4_ROWS };
     specialize(
-        format!("{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{SOURCE_SG}"),
+        format!("{ATTN_COMMON}\n{rows}\n{SOURCE_SG}"),
         &[("SG", sg), ("D4", d4), ("KR", kr), ("QPL", qpl), ("WG", wg), ("KT", kt)],
         &[("//@INIT", &init), ("//@TILE", &tile), ("//@STORE", &store)],
     )
@@ -139,7 +150,7 @@ pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32) -> String {
     let tile = |seqs: &[u32], limit: &str| -> String {
         let mut s = String::new();
         for u in 0..kt {
-            s += &load_row('k', u, kr, sg);
+            s += &load_row('k', u, kr, sg, false);
             for &t in seqs {
                 let dots: Vec<String> = rs.clone().map(|r| format!("dot(q{t}_{r}, kr{u}_{r})")).collect();
                 s += &format!(
@@ -152,7 +163,7 @@ pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32) -> String {
             s += &tile_softmax(&t.to_string(), kt);
         }
         for u in 0..kt {
-            s += &load_row('v', u, kr, sg);
+            s += &load_row('v', u, kr, sg, false);
             for &t in seqs {
                 for r in rs.clone() {
                     let prev = if u == 0 { format!("acc{t}_{r} * corr{t}") } else { format!("acc{t}_{r}") };
@@ -182,6 +193,8 @@ pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32) -> String {
 }
 
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
+/// The subgroup kernel reading K and V from a texture (attention_tex_rows.wgsl).
+const BINDINGS_TEX: &[BindKind] = &[BindKind::Read, BindKind::TextureU32, BindKind::TextureU32, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 
 /// Source with the private head-dim arrays sized `maxd`.
 pub fn source(maxd: u32) -> String {
@@ -361,7 +374,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         Some(Mask::Additive { t, ld, bs }) => (1, Some(t), ld, bs),
         Some(Mask::Keep { t, ld, bs }) => (2, Some(t), ld, bs),
     };
-    let words: Vec<u32> = vec![
+    let mut words: Vec<u32> = vec![
         u32_of(a.nq, "Nq")?,
         u32_of(a.nk, "Nk")?,
         d as u32,
@@ -389,6 +402,10 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         a.rel.map_or(0, |r| (r.t.offset + r.buckets * r.heads) as u32),
         a.rel.map_or(0, |r| r.center as u32),
         u32_of(a.shared_keys, "shared keys")?,
+        0, // kt_col, kt_row, vt_col, vt_row: set where K and V are read from a texture
+        0,
+        0,
+        0,
     ];
     if let Some(r) = a.rel {
         if r.heads != a.heads || a.nq > r.center + 1 || r.t.numel() < r.buckets * r.heads + r.center + a.nk {
@@ -417,8 +434,10 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     let vec_ok = d.is_multiple_of(4) && d <= 256 && aligned;
     // Queries per lane and keys per tile by shape and device, unless the environment fixes them.
     let (o, device) = (g.gpu.overrides, g.gpu.kernel_device());
-    let keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device));
-    let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.caps.subgroup.unwrap_or(1), device)), keys };
+    let kv_tex = kv_texture_shape(&g.gpu, a);
+    let keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, false));
+    let tile_keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, kv_tex.is_some()));
+    let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.caps.subgroup.unwrap_or(1), device)), keys: tile_keys };
     let kernel = match (a.kernel, g.gpu.caps.subgroup) {
         (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => AttnKernel::Decode { keys, together: decode_together(a.batch, a.shared_keys, device) },
         (AttnKernel::Auto, Some(_)) if vec_ok => tile,
@@ -436,8 +455,17 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             // Every subgroup of a workgroup walks all its keys, so a few queries (T5's 16, say)
             // get as few subgroups as hold them (1, 2 or 4), not 64 lanes mostly walking for nothing.
             let wg = workgroup_size(a.nq, sg, qpl);
-            let kd = KernelDesc { name: "attention_sg", source: generated("attention_sg", &[sg as u64, d as u64, qpl as u64, kt as u64, wg as u64], || source_sg(sg, (d / 4) as u32, qpl, kt, wg)), entry: "main", bindings: BINDINGS };
-            return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, (wg * qpl) as usize), a.heads as u32, a.batch as u32]);
+            let grid = [groups(a.nq, (wg * qpl) as usize), a.heads as u32, a.batch as u32];
+            if let Some((tex, cols_rows)) = kv_tex.map(|shape| kv_texture(g, a, shape)).transpose()? {
+                let kd = KernelDesc { name: "attention_sg", source: generated("attention_sg", &[sg as u64, d as u64, qpl as u64, kt as u64, wg as u64, 1], || source_sg(sg, (d / 4) as u32, qpl, kt, wg, true)), entry: "main", bindings: BINDINGS_TEX };
+                let mut binds = binds;
+                binds[1] = Binding::Tex(&tex.view);
+                binds[2] = Binding::Tex(&tex.view);
+                words[27..31].copy_from_slice(&cols_rows);
+                return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
+            }
+            let kd = KernelDesc { name: "attention_sg", source: generated("attention_sg", &[sg as u64, d as u64, qpl as u64, kt as u64, wg as u64, 0], || source_sg(sg, (d / 4) as u32, qpl, kt, wg, false)), entry: "main", bindings: BINDINGS };
+            return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
         }
         AttnKernel::Decode { keys, together } => {
             let sg = g.gpu.caps.subgroup.filter(|_| vec_ok).ok_or_else(|| Error::shape("decoding attention needs a fixed subgroup size and aligned vec4 rows"))?;
@@ -457,6 +485,38 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         _ => KernelDesc { name: "attention", source: generated("attention", &[maxd as u64], || source(maxd)), entry: "main", bindings: BINDINGS },
     };
     g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, 64), a.heads as u32, a.batch as u32])
+}
+
+/// On CPU adapters, the shape (texels per row, rows) of the scratch texture that the subgroup
+/// kernel reads K and V from: a copy of the tensor holding them, one texel row per tensor row
+/// (see attention_tex_rows.wgsl for why). None where K and V are not rows of one tensor with a
+/// whole number of rows per sequence, where the texture would pass the adapter's limits, or
+/// with `MOTO_ATTN_NO_TEX`: K and V are then read from their buffers.
+fn kv_texture_shape(gpu: &Gpu, a: &Attention) -> Option<(usize, usize)> {
+    let (k, v, ld) = (a.k, a.v, a.k.ld);
+    let same = k.t.buffer() == v.t.buffer() && k.t.offset == v.t.offset && v.ld == ld;
+    let whole_rows = ld > 0 && ld.is_multiple_of(4) && k.t.numel().is_multiple_of(ld) && (a.batch <= 1 || (k.bs.is_multiple_of(ld) && v.bs.is_multiple_of(ld)));
+    let (width, rows) = (ld / 4, k.t.numel() / ld.max(1));
+    let on = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !gpu.overrides.attn_no_tex;
+    (on && same && whole_rows && gpu.texture_fits(width, rows)).then_some((width, rows))
+}
+
+/// Copies the tensor holding K and V into a scratch texture of `shape` (a queue copy where
+/// its rows are 256-byte multiples, else pack_x.wgsl); returns it and the parameters that place
+/// K and V in it (the first texel column and row of each).
+fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize)) -> Result<(std::sync::Arc<crate::gpu::TextureWeights>, [u32; 4])> {
+    let (t, ld) = (a.k.t, a.k.ld);
+    let tex = g.gpu.scratch_texture(width, rows)?;
+    if (4 * ld).is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize) && t.offset.is_multiple_of(4) {
+        g.copy_to_texture(t, u32_of(4 * ld, "row stride")?, &tex, width as u32, rows as u32)?;
+    } else {
+        let words = [u32_of(rows, "rows")?, ld as u32, width as u32, ld as u32, u32_of(t.offset, "offset")?];
+        let xvec = t.offset.is_multiple_of(4) as u32 as f64;
+        g.dispatch(&super::matmul::PACK_X, &[("XVEC", xvec)], &[], &[Binding::T(t), Binding::T(t), Binding::Tex(&tex.view)], &params(&words), [groups(width, 64), rows as u32, 1])?;
+    }
+    let place = |view: View| [((view.off % ld) / 4) as u32, (view.off / ld) as u32];
+    let ([kc, kr], [vc, vr]) = (place(a.k), place(a.v));
+    Ok((tex, [kc, kr, vc, vr]))
 }
 
 /// Queries per lane of the subgroup kernel for `nq` queries on a `device` with subgroups of
@@ -482,12 +542,15 @@ pub fn workgroup_size(nq: usize, sg: u32, qpl: u32) -> u32 {
     (subgroups * sg).min(64.max(sg))
 }
 
-/// Keys per tile of the subgroup kernel for `nk` keys on a `device`. On CPU adapters a tile of
-/// KEYS_PER_TILE_CPU keys saves per query one exp and D4 multiplies of the accumulators for
-/// every key but one. GPUs keep one key per tile (their registers are fewer). `MOTO_ATTN_KT=1|2|4|8`
-/// overrides the choice.
-pub fn keys_per_tile(nk: usize, device: wgpu::DeviceType) -> u32 {
-    if device != wgpu::DeviceType::Cpu {
+/// Keys per tile of the subgroup kernel for `nk` keys on a `device`, K and V read from buffers
+/// or (`texture`) from a texture. On CPU adapters, from buffers, a tile of KEYS_PER_TILE_CPU
+/// keys saves per query one exp and D4 multiplies of the accumulators for every key but one.
+/// From a texture a tile of one key runs faster (its rows are cheap to load, and fewer of them
+/// stay live: 12 heads × 403 and × 237, d 64, settings alternating in one process on lavapipe,
+/// best of 7: 18.3 against 22.4 ms and 7.0 against 9.4). GPUs keep one key per tile (their
+/// registers are fewer). `MOTO_ATTN_KT=1|2|4|8` overrides the choice.
+pub fn keys_per_tile(nk: usize, device: wgpu::DeviceType, texture: bool) -> u32 {
+    if device != wgpu::DeviceType::Cpu || texture {
         return 1;
     }
     // A tile past the last key only costs masked work: keep it within the keys there are.
@@ -549,7 +612,7 @@ mod tests {
 
     #[test]
     fn generated_sources_carry_their_constants() {
-        let sg = super::source_sg(16, 5, 4, 2, 32);
+        let sg = super::source_sg(16, 5, 4, 2, 32, false);
         for c in ["const SG: u32 = 16u;", "const D4: u32 = 5u;", "const KR: u32 = 1u;", "const QPL: u32 = 4u;", "const WG: u32 = 32u;", "const KT: u32 = 2u;"] {
             assert!(sg.contains(c), "{c}");
         }
@@ -570,8 +633,9 @@ mod tests {
     #[test]
     fn key_tiles_stay_within_the_keys() {
         let cpu = wgpu::DeviceType::Cpu;
-        assert_eq!([1, 2, 3, 4, 5, 240].map(|n| keys_per_tile(n, cpu)), [1, 2, 2, 4, 4, 4]);
-        assert_eq!(keys_per_tile(240, wgpu::DeviceType::DiscreteGpu), 1);
+        assert_eq!([1, 2, 3, 4, 5, 240].map(|n| keys_per_tile(n, cpu, false)), [1, 2, 2, 4, 4, 4]);
+        assert_eq!(keys_per_tile(240, cpu, true), 1);
+        assert_eq!(keys_per_tile(240, wgpu::DeviceType::DiscreteGpu, false), 1);
     }
 
     #[test]
