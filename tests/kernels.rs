@@ -867,41 +867,47 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
 #[test]
 fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
     // On CPU adapters the subgroup matmuls with texture weights copy X into a scratch texture
-    // first (gpu/scratch.rs): a queue copy where rows are whole texels 256 bytes apart, else
-    // pack_x.wgsl. Against the same matmuls loading X from its buffer (MOTO_MM_NO_XTEX), on a
-    // second poisoned device: every bit equal (both sum each output in the same order, whichever
-    // tile each picks), with X unaligned (K = 37), a view into a larger
-    // tensor (row offset, row stride past K) and a bias and a residual; f32 weights at one,
-    // two, four and eight column groups, f16 weights at 16 columns per lane.
+    // first (gpu/scratch.rs), and the residual into one of its own, then apply the epilogue to
+    // the accumulators (matmul::direct_epilogue_variant): a queue copy where rows are whole
+    // texels 256 bytes apart, else pack_x.wgsl. Against the same matmuls loading X from its
+    // buffer (MOTO_MM_NO_XTEX; their epilogue stores Y, then reads it back with the residual), on
+    // a second poisoned device: every bit equal (both sum each output in the same order,
+    // whichever tile each picks), with X unaligned (K = 37), a view into a larger tensor (row
+    // offset, row stride past K), a bias and a residual, GELU with and without one; f32 weights
+    // at one, two, four and eight column groups, f16 weights at 16 columns per lane.
     let gpu = gpu();
-    if gpu.kernel_device() != wgpu::DeviceType::Cpu || !gpu.caps.storage_texture || gpu.caps.subgroup.is_none() || gpu.overrides.mm_no_xtex {
+    if gpu.kernel_device() != wgpu::DeviceType::Cpu || !gpu.caps.storage_texture || gpu.caps.subgroup.is_none() || gpu.overrides.mm_no_xtex || gpu.overrides.mm_no_rtex {
         eprintln!("skipped: {} does not run the texture-weight subgroup matmuls", gpu.adapter_name());
         return;
     }
     let plain = moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides { mm_no_xtex: true, ..gpu.overrides }), ..Default::default() }).unwrap();
     plain.set_poison(true);
-    // (M, K, N, f16, row stride of X, first row, variants).
-    let cases: &[(usize, usize, usize, bool, usize, usize, &[Variant])] = &[
-        (45, 37, 150, false, 37, 0, &[Variant::Auto, Variant::Subgroup, Variant::Subgroup4, Variant::Subgroup8]),
-        (20, 64, 150, false, 72, 3, &[Variant::Auto, Variant::Subgroup2]),
-        (7, 40, 64, false, 40, 0, &[Variant::Subgroup8]),
-        (30, 52, 365, true, 60, 2, &[Variant::Auto]),
+    // (M, K, N, f16, row stride of X, first row, GELU, residual, variants).
+    type Case = (usize, usize, usize, bool, usize, usize, bool, bool, &'static [Variant]);
+    let cases: &[Case] = &[
+        (45, 37, 150, false, 37, 0, false, true, &[Variant::Auto, Variant::Subgroup, Variant::Subgroup4, Variant::Subgroup8]),
+        (20, 64, 150, false, 72, 3, true, true, &[Variant::Auto, Variant::Subgroup2]),
+        (7, 40, 64, false, 40, 0, false, true, &[Variant::Subgroup8]),
+        (30, 52, 365, true, 60, 2, true, false, &[Variant::Auto]),
         // Queue copies: 64 floats are 256 bytes; rows 128 floats apart from row 3 on.
-        (21, 64, 150, false, 64, 0, &[Variant::Auto]),
-        (33, 64, 365, true, 128, 3, &[Variant::Auto]),
+        (21, 64, 150, false, 64, 0, true, false, &[Variant::Auto]),
+        (33, 64, 365, true, 128, 3, false, true, &[Variant::Auto]),
+        (17, 128, 192, false, 128, 0, true, true, &[Variant::Auto, Variant::Subgroup4]),
     ];
-    for &(m, k, n, f16, ldx, first, variants) in cases {
+    for &(m, k, n, f16, ldx, first, gelu, with_res, variants) in cases {
         let x = rand_vec((first + m) * ldx, 81);
         let w = rand_vec(k * n, 82);
         let b = rand_vec(n, 83);
         let r = rand_vec(m * n, 84);
+        let act = if gelu { Act::Gelu } else { Act::None };
         let run = |dev: &std::sync::Arc<moto::Gpu>, v: Variant| {
             let pw = PackedWeight::new_in(dev, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, true).unwrap();
             let xt = dev.upload_f32("x", &x, &[first + m, ldx]).unwrap();
             let rt = dev.upload_f32("r", &r, &[m, n]).unwrap();
             let y = dev.alloc(&[m, n], DType::F32).unwrap();
             let mut g = dev.graph();
-            let args = MatmulArgs { x: &xt.offset_view(first * ldx, &[m, ldx]), w: &pw, y: &y, m, batch: 1, ldx, ldy: n, sx: 0, sb: 0, sy: 0, ldr: n, sr: 0, epi: Epilogue { act: None, residual: Some(&rt) }, variant: v };
+            let epi = Epilogue { act: gelu.then_some(Act::Gelu), residual: with_res.then_some(&rt) };
+            let args = MatmulArgs { x: &xt.offset_view(first * ldx, &[m, ldx]), w: &pw, y: &y, m, batch: 1, ldx, ldy: n, sx: 0, sb: 0, sy: 0, ldr: n, sr: 0, epi, variant: v };
             matmul::record(&mut g, &args).unwrap();
             let copies = g.copy_count();
             let h = g.read(&y);
@@ -910,24 +916,24 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
         };
         let xr: Vec<f32> = (0..m).flat_map(|i| x[(first + i) * ldx..][..k].to_vec()).collect();
         let wr: Vec<f32> = if f16 { w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() } else { w.clone() };
-        let want = reference::matmul(&xr, &wr, Some(&b), Some(&r), m, k, n, WeightLayout::OutIn, Act::None);
+        let want = reference::matmul(&xr, &wr, Some(&b), with_res.then_some(&r[..]), m, k, n, WeightLayout::OutIn, act);
+        // X, then the residual: queued where their rows are whole texels 256 bytes apart.
+        let (x_queued, r_queued) = (k % 4 == 0 && ldx % 64 == 0, n % 64 == 0);
+        let packs = !x_queued as usize + (with_res && !r_queued) as usize;
+        let queued = x_queued as usize + (with_res && r_queued) as usize;
         for &v in variants {
             let (tex, kernels, copies) = run(&gpu, v);
             let (buf, kernels_buf, copies_buf) = run(&plain, v);
-            let what = format!("{m}x{k}x{n} f16={f16} ldx {ldx} from row {first} {v:?}");
+            let what = format!("{m}x{k}x{n} f16={f16} ldx {ldx} from row {first} GELU {gelu} residual {with_res} {v:?}");
             assert!(kernels_buf.len() == 1 && kernels_buf[0].starts_with("matmul_sg") && copies_buf == 0, "{what}: {kernels_buf:?}");
             // Auto picks its tile by where X comes from (matmul::texture_rows_cap), so the two
             // may run different kernels; a forced one runs the same.
-            let mm = if k % 4 == 0 && ldx % 64 == 0 {
-                assert_eq!((kernels.len(), copies), (1, 1), "{what}: {kernels:?}");
-                kernels[0]
-            } else {
-                assert_eq!((kernels.len(), kernels[0], copies), (2, "pack_x", 0), "{what}: {kernels:?}");
-                kernels[1]
-            };
+            assert_eq!((kernels.len(), copies), (packs + 1, queued), "{what}: {kernels:?}");
+            assert!(kernels[..packs].iter().all(|k| *k == "pack_x"), "{what}: {kernels:?}");
+            let mm = kernels[packs];
             assert!(mm.starts_with("matmul_sg") && (v == Variant::Auto || mm == kernels_buf[0]), "{what}: {kernels:?} against {kernels_buf:?}");
             assert_close(&what, &tex, &want, 1e-5);
-            assert!(tex.iter().zip(&buf).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: X from a texture changed bits");
+            assert!(tex.iter().zip(&buf).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: X and the residual from textures changed bits");
         }
     }
 }

@@ -14,6 +14,7 @@ pub mod tuning;
 pub use adapter::{describe_adapter, list_adapters, AdapterSpec};
 pub use graph::{Binding, Graph, KernelTime, Outputs, ReadHandle};
 pub use pipeline::{BindKind, KernelDesc};
+pub use scratch::Scratch;
 pub use tensor::{DType, Tensor, TextureWeights};
 
 use crate::error::{Error, Result};
@@ -77,6 +78,9 @@ pub struct KernelOverrides {
     /// `MOTO_MM_NO_XTEX`: the subgroup matmuls with texture weights load X from its buffer
     /// instead of a scratch texture copy (see scratch.rs).
     pub mm_no_xtex: bool,
+    /// `MOTO_MM_NO_RTEX`: those kernels read the residual from its buffer instead of a scratch
+    /// texture copy.
+    pub mm_no_rtex: bool,
     /// `MOTO_MM_PACK_X`: X is copied into that texture by a kernel (pack_x.wgsl) even where the
     /// queue could copy it.
     pub mm_pack_x: bool,
@@ -123,6 +127,7 @@ impl KernelOverrides {
             mm_no_sg4: on("MOTO_MM_NO_SG4"),
             mm_no_sg8: on("MOTO_MM_NO_SG8"),
             mm_no_xtex: on("MOTO_MM_NO_XTEX"),
+            mm_no_rtex: on("MOTO_MM_NO_RTEX"),
             mm_pack_x: on("MOTO_MM_PACK_X"),
             tune_off: std::env::var("MOTO_TUNE").is_ok_and(|v| v == "0"),
             mm_no_splitk: on("MOTO_MM_NO_SPLITK"),

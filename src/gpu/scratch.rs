@@ -1,5 +1,5 @@
-//! Scratch textures that a matmul's X is copied into on CPU adapters (see ops/matmul.rs,
-//! `pack_x.wgsl`).
+//! Scratch textures that a matmul's X and residual, and the tensor an attention reads K and V
+//! from, are copied into on CPU adapters (see ops/matmul.rs, ops/attention.rs, `pack_x.wgsl`).
 //!
 //! lavapipe loads a storage buffer one lane and one 4-byte word at a time, each load a
 //! bounds-checked branch that goes through the stack, while it fetches a texel as one 16-byte
@@ -10,10 +10,10 @@
 //! models' matmuls) the queue copies it instead, which ran 1.07–1.14x faster again in single
 //! matmuls.
 //!
-//! One texture per width (K/4 texels) is kept and reused by every matmul of that width: the
-//! copy into it and the matmul that reads it are recorded back to back, and a queue runs its
-//! dispatches in order with a barrier between a write and a read. It grows to the most rows
-//! asked for.
+//! One texture per use ([`Scratch`]) and width (K/4 texels for X) is kept and reused by every
+//! kernel of that width: the copy into it and the kernel that reads it are recorded back to
+//! back, and a queue runs its dispatches in order with a barrier between a write and a read.
+//! It grows to the most rows asked for.
 
 use super::tensor::TextureWeights;
 use super::Gpu;
@@ -24,16 +24,26 @@ use std::sync::{Arc, Mutex};
 /// Rows a scratch texture is rounded up to, so that nearby row counts share one.
 const ROWS: usize = 64;
 
+/// What a scratch texture holds: one kernel may read two at once (a matmul's X and its
+/// residual), so each use has textures of its own.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Scratch {
+    /// A matmul's X, or the tensor an attention reads K and V from.
+    Input,
+    /// A matmul's residual.
+    Residual,
+}
+
 #[derive(Default)]
 pub(crate) struct ScratchTextures {
-    by_width: Mutex<HashMap<usize, (usize, Arc<TextureWeights>)>>,
+    by_width: Mutex<HashMap<(Scratch, usize), (usize, Arc<TextureWeights>)>>,
 }
 
 impl ScratchTextures {
     /// Bytes held by the kept textures.
     pub(crate) fn bytes(&self) -> u64 {
         let map = self.by_width.lock().unwrap_or_else(|p| p.into_inner());
-        map.iter().map(|(w, (h, _))| (w * h * 16) as u64).sum()
+        map.iter().map(|((_, w), (h, _))| (w * h * 16) as u64).sum()
     }
 }
 
@@ -44,6 +54,11 @@ impl Gpu {
     /// In poison mode (tests) each call gets a fresh one filled with NaN, so a texel the
     /// writing kernel misses shows up in the result.
     pub fn scratch_texture(&self, width: usize, rows: usize) -> Result<Arc<TextureWeights>> {
+        self.scratch_texture_for(Scratch::Input, width, rows)
+    }
+
+    /// [`Gpu::scratch_texture`] for `use_`: textures of different uses are never the same one.
+    pub fn scratch_texture_for(&self, use_: Scratch, width: usize, rows: usize) -> Result<Arc<TextureWeights>> {
         let height = rows.div_ceil(ROWS) * ROWS;
         let height = if self.texture_fits(width, height) { height } else { rows };
         if !self.texture_fits(width, height) {
@@ -56,13 +71,13 @@ impl Gpu {
             return Ok(Arc::new(self.upload_texture_u32x4("scratch (poisoned)", &bytes, width, height)?));
         }
         let mut map = self.scratch.by_width.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some((h, t)) = map.get(&width) {
+        if let Some((h, t)) = map.get(&(use_, width)) {
             if *h >= height {
                 return Ok(t.clone());
             }
         }
         let t = Arc::new(self.empty_texture_u32x4("scratch", width, height, wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST)?);
-        map.insert(width, (height, t.clone()));
+        map.insert((use_, width), (height, t.clone()));
         Ok(t)
     }
 }

@@ -45,8 +45,17 @@ fn specialize(mut src: String, consts: &[(&str, u32)], bodies: &[(&str, &str)]) 
 
 /// Online softmax over a tile of `kt` scores `s{t}_{u}` (kept where `ok{t}_{u}`) of query slot
 /// `t`: one new running max `mx{t}`, the factor `corr{t}` that rescales what came before, the
-/// keys' weights `e{t}_{u}` and the running sum `l{t}`.
+/// keys' weights `e{t}_{u}` and the running sum `l{t}`. A tile of one key takes one exp, not
+/// two: of the factor and the weight, one is 1 and the other exp(−|s − mx|) (1.02x on lavapipe
+/// at 12 heads × 403 and × 197, alternating in one process).
 fn tile_softmax(t: &str, kt: u32) -> String {
+    if kt == 1 {
+        return format!(
+            "let up{t} = ok{t}_0 && s{t}_0 > mx{t}; let x{t} = exp(-abs(s{t}_0 - mx{t}));\n        \
+             let corr{t} = select(1.0, x{t}, up{t}); let e{t}_0 = select(select(0.0, x{t}, ok{t}_0), 1.0, up{t}); mx{t} = select(mx{t}, s{t}_0, up{t});\n        \
+             l{t} = l{t} * corr{t} + e{t}_0;\n        "
+        );
+    }
     let mut s = format!("var m_new{t} = mx{t};\n        ");
     for u in 0..kt {
         s += &format!("m_new{t} = select(m_new{t}, max(m_new{t}, s{t}_{u}), ok{t}_{u});\n        ");
@@ -437,7 +446,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     let kv_tex = kv_texture_shape(&g.gpu, a);
     let keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, false));
     let tile_keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, kv_tex.is_some()));
-    let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.caps.subgroup.unwrap_or(1), device)), keys: tile_keys };
+    let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.caps.subgroup.unwrap_or(1), device, kv_tex.is_some())), keys: tile_keys };
     let kernel = match (a.kernel, g.gpu.caps.subgroup) {
         (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => AttnKernel::Decode { keys, together: decode_together(a.batch, a.shared_keys, device) },
         (AttnKernel::Auto, Some(_)) if vec_ok => tile,
@@ -520,19 +529,24 @@ fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize)) -> Re
 }
 
 /// Queries per lane of the subgroup kernel for `nq` queries on a `device` with subgroups of
-/// `sg` lanes. On CPU adapters (lavapipe) each broadcast K/V chunk costs about as much as the
-/// FMAs of one query it feeds, so a subgroup's cost grows as 1 + QPL while it covers sg·QPL
-/// queries (subgroups past the last query return at once): the choice minimises
-/// ⌈nq / sg·QPL⌉·(1 + QPL). At sg 8 that gives 2 for 9–16 queries and 4 from 17 on; measured
-/// against 1 query per lane (12 heads, d 64): 1.09x at 16 queries (QPL 2), 1.24x at 50, 1.46x
-/// at 100 and 1.61x at 197 (QPL 4). GPUs keep one query per lane: its 2·D4 vec4 registers are
-/// already many. `MOTO_ATTN_QPL=1|2|4` overrides the choice (for A/B runs; read at device open).
-pub fn queries_per_lane(nq: usize, sg: u32, device: wgpu::DeviceType) -> u32 {
+/// `sg` lanes, K and V read from buffers or (`texture`) from a texture. On CPU adapters
+/// (lavapipe) each broadcast K/V chunk costs about as much as the FMAs of one query it feeds,
+/// so a subgroup's cost grows as 1 + QPL while it covers sg·QPL queries (subgroups past the
+/// last query return at once): the choice minimises ⌈nq / sg·QPL⌉·(1 + QPL). At sg 8 that
+/// gives 2 for 9–16 queries and 4 from 17 on; measured against 1 query per lane (12 heads, d
+/// 64): 1.09x at 16 queries (QPL 2), 1.24x at 50, 1.46x at 100 and 1.61x at 197 (QPL 4). From
+/// a texture, K/V rows are cheaper and the lane's registers the limit (a query holds 2·D4 vec4):
+/// 2 queries per lane at most, which ran faster than 4 at every count from 16 to 403 queries
+/// (403: 15.9 against 17.5 ms; 237: 5.8 against 7.6, settings alternating in one process).
+/// GPUs keep one query per lane: its 2·D4 vec4 registers are already many. `MOTO_ATTN_QPL=1|2|4`
+/// overrides the choice (for A/B runs; read at device open).
+pub fn queries_per_lane(nq: usize, sg: u32, device: wgpu::DeviceType, texture: bool) -> u32 {
     if device != wgpu::DeviceType::Cpu {
         return 1;
     }
     let cost = |q: u32| nq.div_ceil((sg * q).max(1) as usize) * (1 + q as usize);
-    [1u32, 2, 4].into_iter().min_by_key(|&q| (cost(q), q)).unwrap_or(1)
+    let best = [1u32, 2, 4].into_iter().min_by_key(|&q| (cost(q), q)).unwrap_or(1);
+    if texture { best.min(2) } else { best }
 }
 
 /// Invocations per workgroup of the subgroup kernel: 64, or fewer subgroups (1, 2 or 4) where
@@ -597,9 +611,10 @@ mod tests {
     #[test]
     fn queries_per_lane_follow_the_cost_model() {
         let cpu = wgpu::DeviceType::Cpu;
-        assert_eq!([1, 8, 9, 16, 17, 50, 100, 197, 403].map(|n| queries_per_lane(n, 8, cpu)), [1, 1, 2, 2, 4, 4, 4, 4, 4]);
-        assert_eq!([16, 32, 33, 64].map(|n| queries_per_lane(n, 32, cpu)), [1, 1, 2, 2]);
-        assert_eq!(queries_per_lane(403, 32, wgpu::DeviceType::DiscreteGpu), 1);
+        assert_eq!([1, 8, 9, 16, 17, 50, 100, 197, 403].map(|n| queries_per_lane(n, 8, cpu, false)), [1, 1, 2, 2, 4, 4, 4, 4, 4]);
+        assert_eq!([1, 8, 9, 16, 17, 403].map(|n| queries_per_lane(n, 8, cpu, true)), [1, 1, 2, 2, 2, 2]);
+        assert_eq!([16, 32, 33, 64].map(|n| queries_per_lane(n, 32, cpu, false)), [1, 1, 2, 2]);
+        assert_eq!(queries_per_lane(403, 32, wgpu::DeviceType::DiscreteGpu, false), 1);
     }
 
     #[test]

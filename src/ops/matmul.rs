@@ -23,6 +23,8 @@ const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, 
 const BINDINGS_TEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32];
 /// BINDINGS_TEX plus X's scratch texture (binding 9; the params move to 10).
 const BINDINGS_XTEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32, BindKind::TextureU32];
+/// BINDINGS_XTEX and the residual's scratch texture (binding 10).
+const BINDINGS_XRTEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32, BindKind::TextureU32, BindKind::TextureU32];
 
 /// Epilogue activation, applied after the bias and before the residual add.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -586,12 +588,22 @@ fn unrolled_epilogue(rows: u32, groups: usize) -> String {
     let each = |f: &dyn Fn(u32, usize) -> String| -> String { (0..rows).map(|r| (0..groups).map(|g| f(r, g)).collect::<String>() + "\n    ").collect() };
     let biases: String = (0..groups).map(|g| format!("let bias{g} = bias_at({});\n        ", COL[g])).collect();
     let finish: String = (0..groups).map(|g| format!("finish(batch, row0 + r, {}); ", COL[g])).collect();
+    let acts: String = (0..rows).flat_map(|r| (0..groups).map(move |g| format!("{a}[{r}] = act4({a}[{r}]); ", a = ACC[g]))).collect();
+    let res: String = (0..rows).flat_map(|r| (0..groups).map(move |g| format!("{}[{r}] += res_at(batch, row0 + {r}u, {}); ", ACC[g], COL[g]))).collect();
     format!(
-        "if (p.has_bias != 0u) {{\n        {biases}{}}}\n    {}if (ACT != 0u || p.relu != 0u || p.has_res != 0u) {{\n        for (var r = 0u; r < {rows}u; r++) {{ {finish}}}\n    }}",
+        "if (p.has_bias != 0u) {{\n        {biases}{}}}\n    \
+         {DIRECT}if (ACT != 0u || p.relu != 0u) {{ {acts}}}\n    {DIRECT}if (p.has_res != 0u) {{ {res}}}\n    \
+         {}if ({FINISH}) {{\n        for (var r = 0u; r < {rows}u; r++) {{ {finish}}}\n    }}",
         each(&|r, g| format!("{}[{r}] += bias{g}; ", ACC[g])),
         each(&|r, g| format!("put(batch, row0 + {r}u, {}, {}[{r}]); ", COL[g], ACC[g])),
     )
 }
+
+/// Markers of [`unrolled_epilogue`] that [`direct_epilogue_variant`] switches: two
+/// commented-out lines applying the activation and adding the residual to every accumulator
+/// before it is stored, and the condition of the loop that otherwise reads Y back to do so.
+const DIRECT: &str = "//@DIRECT ";
+const FINISH: &str = "ACT != 0u || p.relu != 0u || p.has_res != 0u /*@FINISH*/";
 
 /// Column indices (col4.., clamped c..), accumulators and B loads of matmul_sg.wgsl with `groups`
 /// column groups per lane (the other kernels declare theirs).
@@ -681,6 +693,62 @@ pub fn x_texture_variant(src: &str) -> String {
     let start = src.find("fn load_x(").expect("matmul_common.wgsl defines load_x");
     let end = start + src[start..].find("\n}").expect("load_x ends") + 2;
     format!("{}{LOAD_X}{}", &src[..start], &src[end..]).replace(TEX_PARAMS, XT)
+}
+
+/// `src` (an [`x_texture_variant`]) with the epilogue applied to the accumulators before they
+/// are stored, the residual read from the scratch texture `rt` (binding 10, params at 11) that
+/// [`pack_residual`] fills (without a residual another texture is bound there, unread). The
+/// unrolled epilogue otherwise stores Y, then reads it back and the residual in a loop over the
+/// rows (`finish`): two buffer loads per output, which lavapipe runs a lane and a word at a
+/// time. Inlined per accumulator instead, the residual loads read from a buffer made lavapipe
+/// compile for many seconds (40-row tiles, see unrolled_epilogue); from a texture a load is
+/// one texel fetch, and the row tiles where X is a texture hold 32 accumulators per lane.
+/// Cold weights, one process, alternating (BENCHMARKS.md, twenty-second set): with a residual
+/// 197×1024×1024 45.8 → 55.7 GFLOP/s, 403×768×768 47.9 → 58.8, 403×3072×768 36.4 → 56.7,
+/// about the speed without one.
+pub fn direct_epilogue_variant(src: &str) -> String {
+    const XT_PARAMS: &str = "@group(0) @binding(10) var<uniform> p: Params;";
+    const RT: &str = "@group(0) @binding(10) var rt: texture_storage_2d<rgba32uint, read>;\n@group(0) @binding(11) var<uniform> p: Params;";
+    const RES_AT: &str = "fn res_at(batch: u32, row: u32, col4: u32) -> vec4<f32> {\n    return bitcast<vec4<f32>>(textureLoad(rt, vec2<u32>(min(col4, p.np4 - 1u), min(row, p.m - 1u))));\n}";
+    let start = src.find("fn res_at(").expect("matmul_common.wgsl defines res_at");
+    let end = start + src[start..].find("\n}").expect("res_at ends") + 2;
+    format!("{}{RES_AT}{}", &src[..start], &src[end..]).replace(XT_PARAMS, RT).replace(DIRECT, "").replace(FINISH, "false")
+}
+
+/// Copies a matmul's residual (M rows of N values) into a scratch texture of its own, texel
+/// (c, row) = R[row, 4c .. 4c + 3], zero past N, for a kernel that reads X from a texture (`xt`
+/// there) and applies its epilogue directly ([`direct_epilogue_variant`]). A queue copy where
+/// the rows are whole texels 256 bytes apart, else pack_x.wgsl. None without a residual, for
+/// batched problems, past the texture limits or with `MOTO_MM_NO_RTEX`.
+fn pack_residual(g: &mut Graph, a: &MatmulArgs, xt: bool) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
+    let Some(r) = a.epi.residual else { return Ok(None) };
+    let np4 = pad4(a.w.n) / 4;
+    if !xt || g.gpu.overrides.mm_no_rtex || a.batch > 1 || !g.gpu.texture_fits(np4, a.m) {
+        return Ok(None);
+    }
+    let t = g.gpu.scratch_texture_for(crate::gpu::Scratch::Residual, np4, a.m)?;
+    let row_bytes = 4 * a.ldr;
+    // A row stride below N (0: one row added to every row) is pack_x.wgsl's too.
+    if a.w.n.is_multiple_of(4) && a.ldr >= a.w.n && row_bytes.is_multiple_of(256) && r.offset.is_multiple_of(4) && !g.gpu.overrides.mm_pack_x {
+        g.copy_to_texture(r, u32_of(row_bytes, "row stride")?, &t, np4 as u32, u32_of(a.m, "M")?)?;
+        return Ok(Some(t));
+    }
+    let words = [u32_of(a.m, "M")?, u32_of(a.w.n, "N")?, np4 as u32, u32_of(a.ldr, "row stride")?, u32_of(r.offset, "offset")?];
+    let xvec = (a.w.n.is_multiple_of(4) && a.ldr.is_multiple_of(4) && r.offset.is_multiple_of(4)) as u32 as f64;
+    g.dispatch(&PACK_X, &[("XVEC", xvec)], &[], &[Binding::T(r), Binding::T(r), Binding::Tex(&t.view)], &params(&words), [groups(np4, 64), a.m as u32, 1])?;
+    Ok(Some(t))
+}
+
+/// The texture bound as `rt` where the epilogue is applied directly
+/// ([`direct_epilogue_variant`]): X from the texture `xt` and the residual, if any, from `rt`
+/// (else `xt`, which the kernel then does not read). None (the epilogue loop) with a residual
+/// that is not in a texture, or with `MOTO_MM_NO_RTEX`.
+fn direct_epilogue_texture<'a>(g: &Graph, a: &MatmulArgs, xt: Option<&'a crate::gpu::TextureWeights>, rt: Option<&'a crate::gpu::TextureWeights>) -> Option<&'a crate::gpu::TextureWeights> {
+    let xt = xt.filter(|_| !g.gpu.overrides.mm_no_rtex)?;
+    match (a.epi.residual, rt) {
+        (None, _) => Some(xt),
+        (Some(_), rt) => rt,
+    }
 }
 
 /// Copies X into a scratch texture for a subgroup kernel that reads its weight from a
@@ -959,9 +1027,11 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
         (Variant::Subgroup | Variant::Subgroup2, Some(sg)) => {
             // 16 f16 columns per lane are four column groups: their row tiles (texture_rows_cap).
             let xt = pack_x(g, a, consts[0].1)?;
+            let rt = pack_residual(g, a, xt.is_some())?;
+            let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
             let rpl = rows_per_lane(a.m, sg, texture_rows_cap(4, sg, xt.is_some(), max_tile_rows(g.gpu.kernel_device())));
             let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
-            let (kd, tb) = with_x_texture(KernelDesc { name: "matmul_sg_h16", source: "", entry: "main", bindings: BINDINGS_TEX }, tb, xt.as_deref(), ("h16t", &[sg as u64, rpl as u64]), || subgroup_h16_source(sg, rpl, sg, true));
+            let (kd, tb) = with_x_texture(KernelDesc { name: "matmul_sg_h16", source: "", entry: "main", bindings: BINDINGS_TEX }, tb, xt.as_deref(), rt, ("h16t", &[sg as u64, rpl as u64]), || subgroup_h16_source(sg, rpl, sg, true));
             g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
         }
         _ => unreachable!("variant resolved and checked by record"),
@@ -970,16 +1040,33 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
 
 /// `kd` with its generated source (cached under `key`, made by `make`), bound to `tb`; with a
 /// scratch texture `xt`, the source that loads X from it ([`x_texture_variant`]) and `xt`
-/// bound after the weight.
-fn with_x_texture<'a>(mut kd: KernelDesc, mut tb: Vec<Binding<'a>>, xt: Option<&'a crate::gpu::TextureWeights>, key: (&'static str, &[u64]), make: impl FnOnce() -> String) -> (KernelDesc, Vec<Binding<'a>>) {
+/// bound after the weight; with `rt` too, the epilogue applied directly, the residual read
+/// from `rt` ([`direct_epilogue_variant`]), bound after `xt`.
+fn with_x_texture<'a>(
+    mut kd: KernelDesc,
+    mut tb: Vec<Binding<'a>>,
+    xt: Option<&'a crate::gpu::TextureWeights>,
+    rt: Option<&'a crate::gpu::TextureWeights>,
+    key: (&'static str, &[u64]),
+    make: impl FnOnce() -> String,
+) -> (KernelDesc, Vec<Binding<'a>>) {
     // A fixed-size key: this runs for every recorded matmul.
     let n = key.1.len();
-    let mut args = [0u64; 4];
+    let mut args = [0u64; 5];
     args[..n].copy_from_slice(key.1);
-    args[n] = xt.is_some() as u64;
-    kd.source = generated(key.0, &args[..=n], || if xt.is_some() { x_texture_variant(&make()) } else { make() });
+    let rt = rt.filter(|_| xt.is_some());
+    args[n] = xt.is_some() as u64 + rt.is_some() as u64;
+    kd.source = generated(key.0, &args[..=n], || match (xt, rt) {
+        (Some(_), Some(_)) => direct_epilogue_variant(&x_texture_variant(&make())),
+        (Some(_), None) => x_texture_variant(&make()),
+        _ => make(),
+    });
     if let Some(t) = xt {
         kd.bindings = BINDINGS_XTEX;
+        tb.push(Binding::Tex(&t.view));
+    }
+    if let Some(t) = rt {
+        kd.bindings = BINDINGS_XRTEX;
         tb.push(Binding::Tex(&t.view));
     }
     (kd, tb)
@@ -1006,6 +1093,8 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
             let wg = subgroup_workgroup(&g.gpu, sg);
             let ov = g.gpu.overrides;
             let xt = pack_x(g, a, consts[0].1)?;
+            let rt = pack_residual(g, a, xt.is_some())?;
+            let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
             let xtex = xt.is_some();
             let cap = max_tile_rows(g.gpu.kernel_device());
             let column_groups = match variant {
@@ -1031,7 +1120,7 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
             };
             let rpl = rows_per_lane(a.m, sg, texture_rows_cap(column_groups, sg, xtex, cap));
             let kd = KernelDesc { name, source: "", entry: "main", bindings: BINDINGS_TEX };
-            let (kd, tb) = with_x_texture(kd, tb.to_vec(), xt.as_deref(), (key, &[sg as u64, rpl as u64, wg as u64]), || make(sg, rpl, wg));
+            let (kd, tb) = with_x_texture(kd, tb.to_vec(), xt.as_deref(), rt, (key, &[sg as u64, rpl as u64, wg as u64]), || make(sg, rpl, wg));
             let grid = [groups(np4, column_groups as usize * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
             g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
         }
@@ -1096,14 +1185,23 @@ mod tests {
     fn unrolled_kernels_inline_the_activation_and_residual_once_per_column_group() {
         // lavapipe inlines every call before it drops dead code, so what the unrolled kernels
         // call per accumulator sets their build time (BENCHMARKS.md, nineteenth set): a bias add
-        // and a store each, the rest in finish() per column group.
+        // and a store each, the rest in finish() per column group (the direct lines commented
+        // out; direct_epilogue_variant, for kernels with X and the residual in textures, turns
+        // them on and drops the finishing loop).
         for (src, groups, accs) in [(subgroup4_texture_source(8, 5, 8), 4, 160), (subgroup_h16_source(8, 5, 8, true), 4, 160), (subgroup_source(8, 4, 64, false), 1, 32), (portable_tex_source(8, 8, 8, true), 2, 16), (portable_source(5, false), 1, 5)] {
-            let body = &src[src.find("fn main(").expect("a kernel")..];
+            let body: String = src[src.find("fn main(").expect("a kernel")..].lines().filter(|l| !l.trim_start().starts_with("//@DIRECT")).collect::<Vec<_>>().join("\n");
             assert_eq!(body.matches("finish(").count(), groups);
             assert_eq!(body.matches("put(").count(), accs);
             assert_eq!(body.matches("+= bias").count(), accs);
             assert!(!body.contains("store(") && !body.contains("act4(") && !body.contains("act_res(") && !body.contains("res_at("));
         }
+        // The direct epilogue: the activation and the residual per accumulator, no loop.
+        let src = direct_epilogue_variant(&x_texture_variant(&f32_texture_variant(&subgroup2_source(8, 2, 8, false))));
+        let body = &src[src.find("fn main(").expect("a kernel")..];
+        let accs = 2 * 16;
+        assert_eq!([body.matches("act4(").count(), body.matches("res_at(").count(), body.matches("put(").count()], [accs; 3]);
+        assert!(!body.contains("finish(") || body.contains("if (false)"), "no loop reads Y back");
+        assert!(src.contains("var rt: texture_storage_2d") && !src.contains("res4["), "the residual is read from its texture");
     }
 
     #[test]

@@ -60,6 +60,8 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("matmul_sg.wgsl (4 column groups, weight and X textures)", matmul::x_texture_variant(&matmul::subgroup4_texture_source(8, 5, 8))),
         ("matmul_sg.wgsl (8 column groups, weight and X textures)", matmul::x_texture_variant(&matmul::subgroup8_texture_source(8, 3, 8))),
         ("matmul_sg_h16.wgsl (weight and X textures)", matmul::x_texture_variant(&matmul::subgroup_h16_source(8, 5, 8, true))),
+        ("matmul_sg.wgsl (4 column groups, weight, X and residual textures, epilogue per accumulator)", matmul::direct_epilogue_variant(&matmul::x_texture_variant(&matmul::subgroup4_texture_source(8, 1, 8)))),
+        ("matmul_sg_h16.wgsl (weight, X and residual textures, epilogue per accumulator)", matmul::direct_epilogue_variant(&matmul::x_texture_variant(&matmul::subgroup_h16_source(8, 1, 8, true)))),
         ("pack_x.wgsl", matmul::PACK_X.source.to_string()),
         ("matmul_tiled.wgsl", matmul::tiled_source(4, false)),
         ("matmul_tiled.wgsl (1 row per invocation, f16 weights)", matmul::tiled_source(1, true)),
