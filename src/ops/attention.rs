@@ -511,18 +511,12 @@ fn kv_texture_shape(gpu: &Gpu, a: &Attention) -> Option<(usize, usize)> {
 }
 
 /// Copies the tensor holding K and V into a scratch texture of `shape` (a queue copy where
-/// its rows are 256-byte multiples, else pack_x.wgsl); returns it and the parameters that place
+/// its rows are 256-byte multiples, else pack_x.wgsl: matmul::fill_scratch); returns it and the parameters that place
 /// K and V in it (the first texel column and row of each).
 fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize)) -> Result<(std::sync::Arc<crate::gpu::TextureWeights>, [u32; 4])> {
     let (t, ld) = (a.k.t, a.k.ld);
     let tex = g.gpu.scratch_texture(width, rows)?;
-    if (4 * ld).is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize) && t.offset.is_multiple_of(4) {
-        g.copy_to_texture(t, u32_of(4 * ld, "row stride")?, &tex, width as u32, rows as u32)?;
-    } else {
-        let words = [u32_of(rows, "rows")?, ld as u32, width as u32, ld as u32, u32_of(t.offset, "offset")?];
-        let xvec = t.offset.is_multiple_of(4) as u32 as f64;
-        g.dispatch(&super::matmul::PACK_X, &[("XVEC", xvec)], &[], &[Binding::T(t), Binding::T(t), Binding::Tex(&tex.view)], &params(&words), [groups(width, 64), rows as u32, 1])?;
-    }
+    super::matmul::fill_scratch(g, t, rows, ld, ld, &tex)?;
     let place = |view: View| [((view.off % ld) / 4) as u32, (view.off / ld) as u32];
     let ([kc, kr], [vc, vr]) = (place(a.k), place(a.v));
     Ok((tex, [kc, kr, vc, vr]))

@@ -690,9 +690,15 @@ pub fn x_texture_variant(src: &str) -> String {
     const TEX_PARAMS: &str = "@group(0) @binding(9) var<uniform> p: Params;";
     const XT: &str = "@group(0) @binding(9) var xt: texture_storage_2d<rgba32uint, read>;\n@group(0) @binding(10) var<uniform> p: Params;";
     const LOAD_X: &str = "fn load_x(base: u32, row_in: u32, k4: u32) -> vec4<f32> {\n    let row = min(row_in, p.m - 1u); // rows past M compute values that are never stored\n    return bitcast<vec4<f32>>(textureLoad(xt, vec2<u32>(k4, row)));\n}";
-    let start = src.find("fn load_x(").expect("matmul_common.wgsl defines load_x");
-    let end = start + src[start..].find("\n}").expect("load_x ends") + 2;
-    format!("{}{LOAD_X}{}", &src[..start], &src[end..]).replace(TEX_PARAMS, XT)
+    replace_fn(src, "load_x", LOAD_X).replace(TEX_PARAMS, XT)
+}
+
+/// `src` with the WGSL function `name` (its definition up to the first line that is a lone
+/// `}`) replaced by `def`.
+fn replace_fn(src: &str, name: &str, def: &str) -> String {
+    let start = src.find(&format!("fn {name}(")).unwrap_or_else(|| panic!("the source defines {name}"));
+    let end = start + src[start..].find("\n}").unwrap_or_else(|| panic!("{name} ends")) + 2;
+    format!("{}{def}{}", &src[..start], &src[end..])
 }
 
 /// `src` (an [`x_texture_variant`]) with the epilogue applied to the accumulators before they
@@ -710,9 +716,7 @@ pub fn direct_epilogue_variant(src: &str) -> String {
     const XT_PARAMS: &str = "@group(0) @binding(10) var<uniform> p: Params;";
     const RT: &str = "@group(0) @binding(10) var rt: texture_storage_2d<rgba32uint, read>;\n@group(0) @binding(11) var<uniform> p: Params;";
     const RES_AT: &str = "fn res_at(batch: u32, row: u32, col4: u32) -> vec4<f32> {\n    return bitcast<vec4<f32>>(textureLoad(rt, vec2<u32>(min(col4, p.np4 - 1u), min(row, p.m - 1u))));\n}";
-    let start = src.find("fn res_at(").expect("matmul_common.wgsl defines res_at");
-    let end = start + src[start..].find("\n}").expect("res_at ends") + 2;
-    format!("{}{RES_AT}{}", &src[..start], &src[end..]).replace(XT_PARAMS, RT).replace(DIRECT, "").replace(FINISH, "false")
+    replace_fn(src, "res_at", RES_AT).replace(XT_PARAMS, RT).replace(DIRECT, "").replace(FINISH, "false")
 }
 
 /// Copies a matmul's residual (M rows of N values) into a scratch texture of its own, texel
@@ -727,16 +731,24 @@ fn pack_residual(g: &mut Graph, a: &MatmulArgs, xt: bool) -> Result<Option<std::
         return Ok(None);
     }
     let t = g.gpu.scratch_texture_for(crate::gpu::Scratch::Residual, np4, a.m)?;
-    let row_bytes = 4 * a.ldr;
-    // A row stride below N (0: one row added to every row) is pack_x.wgsl's too.
-    if a.w.n.is_multiple_of(4) && a.ldr >= a.w.n && row_bytes.is_multiple_of(256) && r.offset.is_multiple_of(4) && !g.gpu.overrides.mm_pack_x {
-        g.copy_to_texture(r, u32_of(row_bytes, "row stride")?, &t, np4 as u32, u32_of(a.m, "M")?)?;
-        return Ok(Some(t));
-    }
-    let words = [u32_of(a.m, "M")?, u32_of(a.w.n, "N")?, np4 as u32, u32_of(a.ldr, "row stride")?, u32_of(r.offset, "offset")?];
-    let xvec = (a.w.n.is_multiple_of(4) && a.ldr.is_multiple_of(4) && r.offset.is_multiple_of(4)) as u32 as f64;
-    g.dispatch(&PACK_X, &[("XVEC", xvec)], &[], &[Binding::T(r), Binding::T(r), Binding::Tex(&t.view)], &params(&words), [groups(np4, 64), a.m as u32, 1])?;
+    fill_scratch(g, r, a.m, a.w.n, a.ldr, &t)?;
     Ok(Some(t))
+}
+
+/// Copies `rows` rows of `cols` values of `src` (row stride `ld`, from the tensor's offset) into
+/// the scratch texture `t`, texel (c, row) = values 4c .. 4c + 3, zero past `cols`: by the queue
+/// where the rows are whole texels 256 bytes apart (a memcpy on lavapipe; the compute pass is
+/// split there), else by pack_x.wgsl (`MOTO_MM_PACK_X=1`: always).
+pub(crate) fn fill_scratch(g: &mut Graph, src: &Tensor, rows: usize, cols: usize, ld: usize, t: &crate::gpu::TextureWeights) -> Result<()> {
+    let width = pad4(cols) / 4;
+    let row_bytes = 4 * ld;
+    // A row stride below the row (0: one row for every row) is pack_x.wgsl's too.
+    if cols.is_multiple_of(4) && ld >= cols && row_bytes.is_multiple_of(256) && src.offset.is_multiple_of(4) && !g.gpu.overrides.mm_pack_x {
+        return g.copy_to_texture(src, u32_of(row_bytes, "row stride")?, t, width as u32, u32_of(rows, "rows")?);
+    }
+    let words = [u32_of(rows, "rows")?, u32_of(cols, "columns")?, width as u32, u32_of(ld, "row stride")?, u32_of(src.offset, "offset")?];
+    let xvec = (cols.is_multiple_of(4) && ld.is_multiple_of(4) && src.offset.is_multiple_of(4)) as u32 as f64;
+    g.dispatch(&PACK_X, &[("XVEC", xvec)], &[], &[Binding::T(src), Binding::T(src), Binding::Tex(&t.view)], &params(&words), [groups(width, 64), rows as u32, 1])
 }
 
 /// The texture bound as `rt` where the epilogue is applied directly
@@ -760,19 +772,13 @@ fn direct_epilogue_texture<'a>(g: &Graph, a: &MatmulArgs, xt: Option<&'a crate::
 /// 197×4096×1024 and f16 197×1024×1024 (AMD EPYC host). In the released policy step the two
 /// were a wash on the GPU side (best 3505 against 3523 ms) and the copies, which split the
 /// compute pass, cost about 0.7 ms of host time (BENCHMARKS.md, eighteenth set).
-fn pack_x(g: &mut Graph, a: &MatmulArgs, xvec: f64) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
+fn pack_x(g: &mut Graph, a: &MatmulArgs) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
     let kp4 = pad4(a.w.k) / 4;
     if g.gpu.overrides.mm_no_xtex || a.batch > 1 || !g.gpu.texture_fits(kp4, a.m) {
         return Ok(None);
     }
     let t = g.gpu.scratch_texture(kp4, a.m)?;
-    let row_bytes = 4 * a.ldx;
-    if a.w.k.is_multiple_of(4) && row_bytes.is_multiple_of(256) && a.x.offset.is_multiple_of(4) && !g.gpu.overrides.mm_pack_x {
-        g.copy_to_texture(a.x, u32_of(row_bytes, "row stride")?, &t, kp4 as u32, u32_of(a.m, "M")?)?;
-        return Ok(Some(t));
-    }
-    let words = [u32_of(a.m, "M")?, u32_of(a.w.k, "K")?, kp4 as u32, u32_of(a.ldx, "row stride")?, u32_of(a.x.offset, "offset")?];
-    g.dispatch(&PACK_X, &[("XVEC", xvec)], &[], &[Binding::T(a.x), Binding::T(a.x), Binding::Tex(&t.view)], &params(&words), [groups(kp4, 64), a.m as u32, 1])?;
+    fill_scratch(g, a.x, a.m, a.w.k, a.ldx, &t)?;
     Ok(Some(t))
 }
 
@@ -1026,7 +1032,7 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
     match (variant, g.gpu.caps.subgroup) {
         (Variant::Subgroup | Variant::Subgroup2, Some(sg)) => {
             // 16 f16 columns per lane are four column groups: their row tiles (texture_rows_cap).
-            let xt = pack_x(g, a, consts[0].1)?;
+            let xt = pack_x(g, a)?;
             let rt = pack_residual(g, a, xt.is_some())?;
             let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
             let rpl = rows_per_lane(a.m, sg, texture_rows_cap(4, sg, xt.is_some(), max_tile_rows(g.gpu.kernel_device())));
@@ -1092,7 +1098,7 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
         (Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 | Variant::Subgroup8, Some(sg)) => {
             let wg = subgroup_workgroup(&g.gpu, sg);
             let ov = g.gpu.overrides;
-            let xt = pack_x(g, a, consts[0].1)?;
+            let xt = pack_x(g, a)?;
             let rt = pack_residual(g, a, xt.is_some())?;
             let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
             let xtex = xt.is_some();
