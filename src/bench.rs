@@ -355,11 +355,11 @@ fn layernorm_row(gpu: &Arc<Gpu>, rows: usize, d: usize, runs: usize) -> Result<R
 }
 
 fn attention_row(gpu: &Arc<Gpu>, heads: usize, n: usize, d: usize, peak: f64, runs: usize) -> Result<Row> {
+    // A fused QKV projection (N, 3·H·d), read in place as the models' attention reads it (on
+    // CPU adapters K and V through a texture copy, which the time includes).
     let w = heads * d;
-    let q: Tensor = gpu.upload_f32("q", &random_vec(n * w, 7), &[1, n, w])?;
-    let k = gpu.upload_f32("k", &random_vec(n * w, 8), &[1, n, w])?;
-    let v = gpu.upload_f32("v", &random_vec(n * w, 9), &[1, n, w])?;
-    let a = Attention::new(&q, &k, &v, 1, heads, 1.0 / (d as f32).sqrt());
+    let qkv: Tensor = gpu.upload_f32("qkv", &random_vec(n * 3 * w, 7), &[n, 3 * w])?;
+    let a = Attention::fused_qkv(&qkv, 1, n, heads, d, 1.0 / (d as f32).sqrt());
     let ms = time_graph(gpu, runs, 5, |g| attention::attention(g, &a).map(drop))?;
     let flops = 4.0 * (n * n * d * heads) as f64;
     let gflops = flops / (ms * 1e6);
