@@ -34,9 +34,12 @@ pub enum Scratch {
     Residual,
 }
 
+/// Kept textures by use and width (texels): their height (rows) and the texture.
+type ByWidth = HashMap<(Scratch, usize), (usize, Arc<TextureWeights>)>;
+
 #[derive(Default)]
 pub(crate) struct ScratchTextures {
-    by_width: Mutex<HashMap<(Scratch, usize), (usize, Arc<TextureWeights>)>>,
+    by_width: Mutex<ByWidth>,
 }
 
 impl ScratchTextures {
