@@ -139,7 +139,7 @@ fn gelu_erf_is_accurate_to_1e7() {
 #[test]
 fn layer_norm_and_rms_norm_match_reference() {
     let gpu = gpu();
-    for &(rows, d, eps) in &[(7, 1000, 1e-12f32), (197, 37, 1e-5), (1, 3, 1e-6), (65, 64, 1e-12), (9, 5, 1e-5)] {
+    for &(rows, d, eps) in &[(7, 1000, 1e-12f32), (197, 37, 1e-5), (1, 3, 1e-6), (65, 64, 1e-12), (203, 96, 1e-6), (9, 5, 1e-5)] {
         // Offset the values so a one-pass E[x²]−E[x]² variance would lose precision.
         let x: Vec<f32> = rand_vec(rows * d, d as u64).iter().map(|v| v + 30.0).collect();
         let gm: Vec<f32> = rand_vec(d, 1).iter().map(|v| 1.0 + 0.1 * v).collect();
@@ -147,7 +147,8 @@ fn layer_norm_and_rms_norm_match_reference() {
         let xt = gpu.upload_f32("x", &x, &[rows, d]).unwrap();
         let gt = gpu.upload_f32("g", &gm, &[d]).unwrap();
         let btt = gpu.upload_f32("b", &bt, &[d]).unwrap();
-        // Auto is the subgroup kernel (one row per subgroup) where the subgroup size is fixed, with
+        // (65 and 203 rows: 4 and 8 rows per subgroup on CPU adapters, the last workgroup partly
+        // filled.) Auto is the subgroup kernel (one row per subgroup) where the subgroup size is fixed, with
         // vec4 rows held in registers where the width is a multiple of 4; SubgroupPasses reads
         // them from the buffer in each pass; Scalar is the same with f32 loads.
         let mut bits = vec![];

@@ -23,12 +23,19 @@ const MAX_CHUNKS_PER_LANE: usize = 64;
 /// `nr` chunks of the row once, into named values, and take both statistics and the output
 /// from there, where the three passes of norm_sg.wgsl read the row three times (on lavapipe
 /// each storage-buffer load is a per-lane, per-word bounds-checked loop, so loads set a norm's
-/// cost). The sums run in the same order (the same bits). Unrolled by the host for the
-/// adapter's fixed subgroup size: lavapipe would index a local array per lane, through memory.
-pub fn source_sg_rows(nr: u32) -> String {
-    let mut b = String::from("var s = E(0.0);\n    ");
+/// cost). Each subgroup normalizes `rps` consecutive rows with γ and β loaded once
+/// ([`rows_per_subgroup`]). The sums run in the same order (the same bits). Unrolled by the
+/// host for the adapter's fixed subgroup size: lavapipe would index a local array per lane,
+/// through memory.
+pub fn source_sg_rows(nr: u32, rps: u32) -> String {
+    // γ and β once per subgroup, for its `rps` rows.
+    let mut b = String::from("let df = f32(p.d);\n    ");
     for r in 0..nr {
-        b += &format!("let i{r} = lane + {r}u * sg; var x{r} = E(0.0); if (i{r} < p.n) {{ x{r} = x[xo + i{r}]; }} s += x{r};\n    ");
+        b += &format!("let i{r} = lane + {r}u * sg; let g{r} = gamma[p.g_off + min(i{r}, p.n - 1u)]; var bt{r} = E(0.0); if (!RMS) {{ bt{r} = beta[p.b_off + min(i{r}, p.n - 1u)]; }}\n    ");
+    }
+    b += &format!("for (var rr = 0u; rr < {rps}u; rr++) {{\n    let row = unit * {rps}u + rr;\n    if (row >= p.rows) {{ return; }} // uniform per subgroup\n    let xo = p.x_off + row * p.ldx;\n    let yo = p.y_off + row * p.ldy;\n    var s = E(0.0);\n    ");
+    for r in 0..nr {
+        b += &format!("var x{r} = E(0.0); if (i{r} < p.n) {{ x{r} = x[xo + i{r}]; }} s += x{r};\n    ");
     }
     b += "var mean = 0.0;\n    if (!RMS) { mean = subgroupAdd(hsum(s)) / df; }\n    var q = E(0.0);\n    ";
     for r in 0..nr {
@@ -37,12 +44,13 @@ pub fn source_sg_rows(nr: u32) -> String {
     }
     b += "let inv = 1.0 / sqrt(subgroupAdd(hsum(q)) / df + p.eps);\n    ";
     for r in 0..nr {
-        b += &format!("if (i{r} < p.n) {{ var v = c{r} * inv * gamma[p.g_off + i{r}]; if (!RMS) {{ v += beta[p.b_off + i{r}]; }} y[yo + i{r}] = v; }}\n    ");
+        b += &format!("if (i{r} < p.n) {{ var v = c{r} * inv * g{r}; if (!RMS) {{ v += bt{r}; }} y[yo + i{r}] = v; }}\n    ");
     }
+    b += "}";
     let src = SOURCE_SG_VEC4;
-    let start = src.find("    var mean = 0.0;").expect("norm_sg.wgsl computes the mean");
+    let start = src.find("    let row = (wg.x").expect("norm_sg.wgsl finds its row");
     let end = src.find("write_row(xo, yo, mean, inv, lane, sg);").expect("norm_sg.wgsl writes the row") + "write_row(xo, yo, mean, inv, lane, sg);".len();
-    format!("{}    {}{}", &src[..start], b.trim_end(), &src[end..])
+    format!("{}    let unit = (wg.x + wg.y * 65535u) * nsg + sgid;\n    {}{}", &src[..start], b, &src[end..])
 }
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 const fn kernel(name: &'static str, source: &'static str) -> KernelDesc {
@@ -75,6 +83,21 @@ pub(crate) fn row_groups(rows: usize) -> [u32; 3] {
     [x, rows.div_ceil(65535) as u32, 1]
 }
 
+/// Rows each subgroup of the register-row kernel normalizes, for `rows` rows in workgroups of
+/// `nsg` subgroups on a `device`: on CPU adapters up to MAX_ROWS_PER_SUBGROUP, loading γ and
+/// β once for all of them (lavapipe: a norm's cost is its loads, and γ and β are two of every
+/// three), while at least two workgroups remain (one per core). Alternating in one process
+/// (LayerNorm, d 768 or 1024, 197–403 rows) 4 rows ran 1.8–1.9x faster than 1, and 8 rows
+/// 1.9–2.2x. GPUs keep one row per subgroup (more subgroups to spread).
+pub fn rows_per_subgroup(rows: usize, nsg: u32, device: wgpu::DeviceType) -> u32 {
+    if device != wgpu::DeviceType::Cpu {
+        return 1;
+    }
+    (rows / (2 * nsg as usize).max(1)).clamp(1, MAX_ROWS_PER_SUBGROUP) as u32
+}
+
+const MAX_ROWS_PER_SUBGROUP: usize = 8;
+
 /// Records LayerNorm (RMSNorm with `rms`) of `x` with the chosen kernel.
 pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, eps: f32, rms: bool, kernel: NormKernel) -> Result<Tensor> {
     let d = x.cols();
@@ -105,10 +128,12 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
             let grid = row_groups(rows.div_ceil((64 / sg) as usize));
             let nr = (d / 4).div_ceil(sg as usize);
             if kernel == NormKernel::Auto && vec4 && nr <= MAX_CHUNKS_PER_LANE {
+                let rps = rows_per_subgroup(rows, 64 / sg, g.gpu.kernel_device());
+                let grid = row_groups(rows.div_ceil((64 / sg * rps) as usize));
                 // Row held in registers: x read once instead of three times (lavapipe on an AMD
                 // EPYC host, best of 24 submissions of 20: 1.39–1.41x at 197×1024, 1.25x at 403×768).
                 let nr = nr as u32;
-                let kd = KernelDesc { name: "norm_sg_rows", source: super::generated("norm_sg_rows", &[nr as u64], || source_sg_rows(nr)), entry: "main", bindings: BINDINGS };
+                let kd = KernelDesc { name: "norm_sg_rows", source: super::generated("norm_sg_rows", &[nr as u64, rps as u64], || source_sg_rows(nr, rps)), entry: "main", bindings: BINDINGS };
                 g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid)?
             } else {
                 g.dispatch(&KERNELS[1][vec4 as usize], &consts, &[], &binds, &params(&words), grid)?
@@ -127,4 +152,17 @@ pub fn layer_norm(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: &Tensor, eps:
 /// y = x/sqrt(mean(x²) + eps)·γ per row (T5LayerNorm).
 pub fn rms_norm(g: &mut Graph, x: &Tensor, gamma: &Tensor, eps: f32) -> Result<Tensor> {
     record(g, x, gamma, None, eps, true, NormKernel::Auto)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::rows_per_subgroup;
+
+    #[test]
+    fn subgroups_take_several_rows_on_cpus_while_two_workgroups_remain() {
+        let cpu = wgpu::DeviceType::Cpu;
+        // Workgroups of 8 subgroups: 16 rows or fewer keep one row each, 197 rows take 8.
+        assert_eq!([1, 16, 31, 32, 64, 197, 4096].map(|r| rows_per_subgroup(r, 8, cpu)), [1, 1, 1, 2, 4, 8, 8]);
+        assert_eq!(rows_per_subgroup(197, 8, wgpu::DeviceType::DiscreteGpu), 1);
+    }
 }
