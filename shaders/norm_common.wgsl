@@ -6,7 +6,7 @@
 struct Params {
     rows: u32, d: u32, x_off: u32, y_off: u32,
     ldx: u32, ldy: u32, eps: f32, g_off: u32,
-    b_off: u32, n: u32, _p1: u32, _p2: u32,
+    b_off: u32, n: u32, rps: u32, _p2: u32, // rps: rows per subgroup (register-row kernel)
 }
 
 @group(0) @binding(0) var<storage, read> x: array<E>;

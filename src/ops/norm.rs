@@ -23,17 +23,17 @@ const MAX_CHUNKS_PER_LANE: usize = 64;
 /// `nr` chunks of the row once, into named values, and take both statistics and the output
 /// from there, where the three passes of norm_sg.wgsl read the row three times (on lavapipe
 /// each storage-buffer load is a per-lane, per-word bounds-checked loop, so loads set a norm's
-/// cost). Each subgroup normalizes `rps` consecutive rows with γ and β loaded once
-/// ([`rows_per_subgroup`]). The sums run in the same order (the same bits). Unrolled by the
-/// host for the adapter's fixed subgroup size: lavapipe would index a local array per lane,
-/// through memory.
-pub fn source_sg_rows(nr: u32, rps: u32) -> String {
-    // γ and β once per subgroup, for its `rps` rows.
+/// cost). Each subgroup normalizes `p.rps` consecutive rows with γ and β loaded once
+/// ([`rows_per_subgroup`]; a parameter, so every row count shares the pipeline). The sums run
+/// in the same order (the same bits). Unrolled by the host for the adapter's fixed subgroup
+/// size: lavapipe would index a local array per lane, through memory.
+pub fn source_sg_rows(nr: u32) -> String {
+    // γ and β once per subgroup, for its p.rps rows.
     let mut b = String::from("let df = f32(p.d);\n    ");
     for r in 0..nr {
         b += &format!("let i{r} = lane + {r}u * sg; let g{r} = gamma[p.g_off + min(i{r}, p.n - 1u)]; var bt{r} = E(0.0); if (!RMS) {{ bt{r} = beta[p.b_off + min(i{r}, p.n - 1u)]; }}\n    ");
     }
-    b += &format!("for (var rr = 0u; rr < {rps}u; rr++) {{\n    let row = unit * {rps}u + rr;\n    if (row >= p.rows) {{ return; }} // uniform per subgroup\n    let xo = p.x_off + row * p.ldx;\n    let yo = p.y_off + row * p.ldy;\n    var s = E(0.0);\n    ");
+    b += "for (var rr = 0u; rr < p.rps; rr++) {\n    let row = unit * p.rps + rr;\n    if (row >= p.rows) { return; } // uniform per subgroup\n    let xo = p.x_off + row * p.ldx;\n    let yo = p.y_off + row * p.ldy;\n    var s = E(0.0);\n    ";
     for r in 0..nr {
         b += &format!("var x{r} = E(0.0); if (i{r} < p.n) {{ x{r} = x[xo + i{r}]; }} s += x{r};\n    ");
     }
@@ -109,7 +109,7 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
     // vec4 elements where the row width and every offset allow (y starts at 0).
     let vec4 = kernel != NormKernel::Scalar && [d, x.offset, gamma.offset, beta.map_or(0, |b| b.offset)].iter().all(|v| v % 4 == 0);
     let e = if vec4 { 4 } else { 1 };
-    let words = [
+    let mut words = [
         u32_of(rows, "rows")?,
         u32_of(d, "d")?,
         (x.offset / e) as u32,
@@ -120,6 +120,7 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
         (gamma.offset / e) as u32,
         beta.map_or(0, |b| b.offset / e) as u32,
         (d / e) as u32,
+        1, // rows per subgroup: set for the register-row kernel
     ];
     let binds = [Binding::T(x), Binding::T(gamma), beta.map_or(Binding::None, Binding::T), Binding::T(&y)];
     let consts = [("RMS", rms as u32 as f64)];
@@ -130,10 +131,11 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
             if kernel == NormKernel::Auto && vec4 && nr <= MAX_CHUNKS_PER_LANE {
                 let rps = rows_per_subgroup(rows, 64 / sg, g.gpu.kernel_device());
                 let grid = row_groups(rows.div_ceil((64 / sg * rps) as usize));
+                words[10] = rps;
                 // Row held in registers: x read once instead of three times (lavapipe on an AMD
                 // EPYC host, best of 24 submissions of 20: 1.39–1.41x at 197×1024, 1.25x at 403×768).
                 let nr = nr as u32;
-                let kd = KernelDesc { name: "norm_sg_rows", source: super::generated("norm_sg_rows", &[nr as u64, rps as u64], || source_sg_rows(nr, rps)), entry: "main", bindings: BINDINGS };
+                let kd = KernelDesc { name: "norm_sg_rows", source: super::generated("norm_sg_rows", &[nr as u64], || source_sg_rows(nr)), entry: "main", bindings: BINDINGS };
                 g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid)?
             } else {
                 g.dispatch(&KERNELS[1][vec4 as usize], &consts, &[], &binds, &params(&words), grid)?
