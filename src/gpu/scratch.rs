@@ -1,5 +1,5 @@
 //! Scratch textures that a matmul's X and residual, and the tensor an attention reads K and V
-//! from, are copied into on CPU adapters (see ops/matmul.rs, ops/attention.rs, `pack_x.wgsl`).
+//! from, are copied into on CPU adapters (see ops/matmul/scratch.rs, ops/attention.rs, `pack_x.wgsl`).
 //!
 //! lavapipe loads a storage buffer one lane and one 4-byte word at a time, each load a
 //! bounds-checked branch that goes through the stack, while it fetches a texel as one 16-byte

@@ -1,0 +1,235 @@
+//! Tile choices of the subgroup kernels: row tiles, column groups per lane and workgroup
+//! sizes, by adapter type and shape (costs measured on lavapipe; see BENCHMARKS.md).
+
+use crate::gpu::Gpu;
+
+/// Rows per invocation of the tiled kernel for M rows: the smallest tile (16·TR rows) that
+/// holds M, up to 64 rows.
+pub fn tiled_rows(m: usize) -> u32 {
+    match m {
+        0..=16 => 1,
+        17..=32 => 2,
+        _ => 4,
+    }
+}
+
+/// Whether the adapter runs the tiled kernel: 256 invocations and 16 KiB of workgroup memory
+/// per workgroup (WebGPU's defaults; some downlevel adapters offer a little less).
+pub fn tiled_fits(l: &wgpu::Limits) -> bool {
+    l.max_compute_invocations_per_workgroup >= 256 && l.max_compute_workgroup_size_x >= 256 && l.max_compute_workgroup_storage_size >= 16 * 1024
+}
+
+/// Largest row tile by device type: CPU adapters (lavapipe) keep accumulators in cached stack
+/// memory and gain from tiles up to 64 rows; on GPUs a lane's accumulators are registers, so
+/// tiles stay at 32 rows (32 vec4 = 128 registers per lane).
+pub fn max_tile_rows(device: wgpu::DeviceType) -> u32 {
+    match device {
+        wgpu::DeviceType::Cpu => 64,
+        _ => 32,
+    }
+}
+
+/// Rows loaded per lane (row tile TM = sg·rpl) of the subgroup kernel for M rows: a larger
+/// tile amortises the B loads over more rows (cost per row ≈ 1 + 8/TM, fitted on lavapipe:
+/// TM 64 runs about 1.13x faster per row than TM 32), padding M up to a multiple of TM wastes
+/// rows. M = 197 → TM 40 (200 rows) instead of 32 (224) or 64 (256); M = 16 (T5 tokens) → TM 16
+/// (at 9–16 rows 1.2–1.8x faster than a 32-row tile). Where the f32 and f16 texture-weight
+/// kernels load X from the scratch texture, `max_rows` is far lower ([`X_TEXTURE_ROWS_PER_LANE`]).
+pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
+    let hi = (max_rows / sg).max(1);
+    (1..=hi)
+        .min_by(|&a, &b| {
+            let cost = |r: u32| {
+                let tm = (sg * r) as f64;
+                (m as f64 / tm).ceil() * tm * (1.0 + 8.0 / tm)
+            };
+            cost(a).total_cmp(&cost(b)).then(b.cmp(&a))
+        })
+        .unwrap_or(1)
+}
+
+/// Column groups per lane (1, 2 or 4, at most `max`) of the f32 subgroup kernels for N/4 =
+/// `np4` vec4 columns, a workgroup covering `unit` vec4 columns per group. Each doubling halves
+/// the X broadcasts per FMA, but a workgroup then covers twice the columns, so N pads further
+/// (with 64-wide workgroups two groups would pad N = 768 by a third). Relative cost per padded
+/// column on lavapipe: two groups 0.82 of one (about 1.2x); four 0.74 with texture weights
+/// (one process, same outputs to the bit: 1.06–1.15x over two at eight shapes from 16×768×3072
+/// to 197×4096×1024, 1.30x at 2048³, 0.96–1.08x at 237×768×2304). Ties keep fewer groups.
+/// Eight groups (f32 texture weights, matmul_sg8) are a candidate at `cost8`, their cost per
+/// padded column as measured on the adapter in use (tune.rs).
+pub fn column_groups(np4: usize, unit: usize, max: u32, cost8: Option<f64>) -> u32 {
+    let cost = |g: u32, f: f64| (np4.div_ceil(g as usize * unit) * g as usize * unit) as f64 * f;
+    [(1, 1.0), (2, SG2_COST), (4, SG4_COST)]
+        .into_iter()
+        .chain(cost8.map(|c| (8, c)))
+        .filter(|&(g, _)| g <= max)
+        .min_by(|a, b| cost(a.0, a.1).total_cmp(&cost(b.0, b.1)))
+        .map_or(1, |(g, _)| g)
+}
+
+/// Cost per padded column of two column groups per lane, relative to one (see
+/// [`column_groups`]); with X from the scratch texture too (per padded row and column, see
+/// [`X_TEXTURE_ROWS_PER_LANE`]).
+pub const SG2_COST: f64 = 0.82;
+
+/// Cost per padded column of four column groups per lane, relative to one (see
+/// [`column_groups`]), where X is loaded from its buffer; tune.rs measures eight against it.
+pub const SG4_COST: f64 = 0.74;
+
+/// [`SG4_COST`] of the texture-weight kernels where X comes from the scratch texture, at
+/// [`X_TEXTURE_ROWS_PER_LANE`] (see there).
+pub const SG4_COST_X_TEXTURE: f64 = 0.90;
+
+/// Largest rows per lane of the f32 texture-weight subgroup kernels at one, two, four and
+/// eight column groups (and of matmul_sg_h16, four groups of f16 columns) where X comes from
+/// the scratch texture (gpu/scratch.rs). With X loads that cheap, a lane's accumulators
+/// decide, not how often a B texel is reused. On lavapipe (AMD EPYC host; one process, each
+/// tile in turn, best of four rounds) at six shapes from 197×1024×1024 to 2048³, two groups at
+/// 2 rows per lane ran 45.3–54.7 GFLOP/s and the tiles these replace (four groups at 5 rows,
+/// 40-row tiles) 38.0–40.5; one group at 4 rows 35.6–49.1, two at 3 rows 39.9–46.2, four at 1
+/// row 27.4–48.3, four at 2 rows 29.7–44.2, eight at 1 row 33.9–36.6. Per padded row and
+/// column, in another such run, two groups at 2 rows cost 0.79–0.90 of one group at 4 and four
+/// at 1 row 0.87–1.04. f16 weights at 16 columns per lane: 1 row 53.5–55.0, 5 rows 39.8–44.5.
+/// Loading X from its buffer, the older tiles stay ahead (four groups at 5 rows 25.3 GFLOP/s
+/// at 197×1024×4096 against 20.5 for two groups at 2): there [`H16_MAX_ROWS`] and
+/// [`SG8_MAX_ROWS`] hold. See BENCHMARKS.md, twenty-first set.
+pub const X_TEXTURE_ROWS_PER_LANE: [u32; 4] = [4, 2, 1, 1];
+
+/// Cost per padded column of four column groups of the f32 texture-weight kernels, by where X
+/// is loaded from.
+pub fn sg4_cost(x_texture: bool) -> f64 {
+    if x_texture {
+        SG4_COST_X_TEXTURE
+    } else {
+        SG4_COST
+    }
+}
+
+/// Largest row tile (rows) of the f32 texture-weight subgroup kernel at `groups` (1, 2, 4 or
+/// 8) column groups per lane, subgroup size `sg`, X from the scratch texture or its buffer,
+/// within `cap` rows.
+pub fn texture_rows_cap(groups: u32, sg: u32, x_texture: bool, cap: u32) -> u32 {
+    let rows = if x_texture {
+        sg * X_TEXTURE_ROWS_PER_LANE[groups.trailing_zeros().min(3) as usize]
+    } else {
+        match groups {
+            8 => SG8_MAX_ROWS,
+            4 => H16_MAX_ROWS,
+            _ => cap,
+        }
+    };
+    rows.min(cap)
+}
+
+/// Column groups per lane of an automatic f32 texture-weight subgroup matmul of `m` rows and
+/// N/4 = `np4` vec4 columns, workgroups of `wg` invocations, at most `max_groups` groups, eight
+/// a candidate at their measured cost `cost8` (tune.rs): the count of least cost per padded
+/// row·column × padded rows × padded columns, each at its row tile ([`texture_rows_cap`]);
+/// ties keep fewer groups.
+pub fn texture_column_groups(m: usize, np4: usize, sg: u32, wg: u32, max_groups: u32, cost8: Option<f64>, x_texture: bool, cap: u32) -> u32 {
+    let rpl = |g: u32| rows_per_lane(m, sg, texture_rows_cap(g, sg, x_texture, cap));
+    let cost = |g: u32, f: f64| {
+        let tm = (sg * rpl(g)) as usize;
+        let cols = g as usize * wg as usize;
+        (m.div_ceil(tm) * tm) as f64 * (np4.div_ceil(cols) * cols) as f64 * f
+    };
+    [(1, 1.0), (2, SG2_COST), (4, sg4_cost(x_texture))]
+        .into_iter()
+        .chain(cost8.map(|c| (8, c)))
+        .filter(|&(g, _)| g <= max_groups)
+        .min_by(|a, b| cost(a.0, a.1).total_cmp(&cost(b.0, b.1)))
+        .map_or(1, |(g, _)| g)
+}
+
+/// Largest row tile of matmul_sg8: 8 column groups of 24 rows are 192 vec4 accumulators per
+/// lane. On lavapipe on an AMD EPYC host (one process, each setting in turn), 24-row tiles ran
+/// 29.0–33.5 GFLOP/s at five shapes from 197×1024×1024 to 403×768×768, 32-row tiles 29.8–33.0,
+/// 16-row tiles 20.4–32.0, and matmul_sg4 at 40 rows 22.9–27.9.
+pub const SG8_MAX_ROWS: u32 = 24;
+
+/// Workgroup size of the subgroup matmuls: one subgroup on CPU adapters, where a workgroup runs
+/// on one thread with its subgroups one after another, so a smaller workgroup only cuts the
+/// columns finer (more workgroups to share out between threads, less padding of N); 64
+/// invocations on GPUs.
+pub(super) fn subgroup_workgroup(gpu: &Gpu, sg: u32) -> u32 {
+    if gpu.kernel_device() == wgpu::DeviceType::Cpu && !gpu.overrides.mm_wg64 {
+        sg
+    } else {
+        64.max(sg)
+    }
+}
+
+/// Largest row tile of the 16-columns-per-lane kernels (matmul_sg_h16, and matmul_sg4 for f32
+/// weights): 4 column groups of 40 rows are 160 vec4 accumulators per lane. On lavapipe
+/// (interleaved A/B, same outputs to the bit) matmul_sg_h16 at 40 rows ran 1.03–1.14x faster
+/// than matmul_sg_h8 at 197, 237 and 2048 rows, while its own 48- and 64-row tiles ran
+/// 0.86–0.98x and 32 rows 0.90–1.03x; matmul_sg4 at 32 and 48 rows ran 0.90–1.05x of 40, at 64
+/// rows 0.68–1.03x.
+pub const H16_MAX_ROWS: u32 = 40;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn row_tiles_follow_the_padding_cost_model() {
+        let cpu = max_tile_rows(wgpu::DeviceType::Cpu);
+        assert_eq!(rows_per_lane(197, 8, cpu), 5); // 40-row tiles: 200 rows instead of 224 / 256
+        assert_eq!(rows_per_lane(2048, 8, cpu), 8);
+        assert_eq!(rows_per_lane(56, 8, cpu), 7);
+        assert_eq!(rows_per_lane(16, 8, cpu), 2);
+        assert_eq!(rows_per_lane(9, 8, cpu), 2);
+        assert_eq!(rows_per_lane(197, 32, max_tile_rows(wgpu::DeviceType::DiscreteGpu)), 1);
+        assert_eq!(rows_per_lane(197, 64, cpu), 1);
+    }
+
+    #[test]
+    fn column_groups_weigh_padding() {
+        // One-subgroup workgroups (8 vec4 columns): N = 768 takes 4, N = 30 one, N = 150 two.
+        assert_eq!(column_groups(192, 8, 4, None), 4);
+        assert_eq!(column_groups(8, 8, 4, None), 1);
+        assert_eq!(column_groups(38, 8, 4, None), 2);
+        // 64-wide workgroups: N = 768 would pad by a third at two groups; N = 1024 does not.
+        assert_eq!(column_groups(192, 64, 2, None), 1);
+        assert_eq!(column_groups(256, 64, 2, None), 2);
+        assert_eq!(column_groups(192, 8, 2, None), 2);
+        assert_eq!(column_groups(192, 8, 1, None), 1);
+        // Eight groups: only where measured cheaper, and where N pads no worse than it gains
+        // (N = 768 pads to none at 64 vec4 columns per workgroup; N = 800 to 896 columns at
+        // four groups, 1024 at eight).
+        assert_eq!(column_groups(192, 8, 8, Some(0.6)), 8);
+        assert_eq!(column_groups(192, 8, 8, Some(0.8)), 4);
+        assert_eq!(column_groups(192, 8, 4, Some(0.6)), 4);
+        assert_eq!(column_groups(200, 8, 8, Some(0.7)), 4);
+        assert_eq!(column_groups(200, 8, 8, Some(0.6)), 8);
+    }
+
+    #[test]
+    fn texture_tiles_follow_where_x_is_loaded_from() {
+        let tiles = |m, np4, x_texture, cost8| {
+            let g = texture_column_groups(m, np4, 8, 8, 8, cost8, x_texture, 64);
+            (g, rows_per_lane(m, 8, texture_rows_cap(g, 8, x_texture, 64)))
+        };
+        // X from the scratch texture: two groups at 2 rows per lane (16-row tiles) at the
+        // models' shapes (MAE 197×·×1024, T5 16×·×768, the GPT 237×·×3072).
+        assert_eq!(tiles(197, 256, true, None), (2, 2));
+        assert_eq!(tiles(16, 192, true, None), (2, 2));
+        assert_eq!(tiles(237, 768, true, None), (2, 2));
+        // N = 120 (30 vec4 columns) pads to 32 at one group of 8, at two to 32 as well.
+        assert_eq!(tiles(197, 30, true, None), (2, 2));
+        // N = 36 (9 vec4): one group pads to 16 columns, two to 16, four to 32.
+        assert_eq!(tiles(64, 9, true, None), (2, 2));
+        // Eight groups (1 row per lane) only where measured cheaper than two per padded cell.
+        assert_eq!(tiles(197, 256, true, Some(0.80)).0, 8);
+        assert_eq!(tiles(197, 256, true, Some(0.90)).0, 2);
+        // X from its buffer: the earlier tiles, four groups at 5 rows per lane (40-row tiles).
+        assert_eq!(tiles(197, 256, false, None), (4, 5));
+        assert_eq!(tiles(240, 256, false, Some(0.6)), (8, 3));
+        // Row padding counts: at 197 rows eight groups' 24-row tiles pad to 216, four's 40-row
+        // ones to 200 (0.70 · 216 > 0.74 · 200); at 240 neither pads.
+        assert_eq!(tiles(197, 256, false, Some(0.70)).0, 4);
+        assert_eq!(tiles(240, 256, false, Some(0.70)).0, 8);
+        assert_eq!([1, 2, 4, 8].map(|g| texture_rows_cap(g, 8, true, 64)), [32, 16, 8, 8]);
+        assert_eq!([1, 2, 4, 8].map(|g| texture_rows_cap(g, 8, false, 64)), [64, 64, 40, 24]);
+    }
+}
