@@ -3,7 +3,14 @@
 // lane issues RPL + 4 loads for 32·TM FMAs (matmul_sg2 with f16 weights needs RPL + 8). The
 // host prepends matmul_common.wgsl with B declared as array<vec4<u32>> and the lo / hi unpack
 // helpers (needs Np % 8 == 0 and a 16-byte aligned weight offset) and generates the unrolled
-// body as for matmul_sg.wgsl with two column groups.
+// body as for matmul_sg.wgsl with two column groups. Where the weight is a texture (CPU
+// adapters), the host binds it as `bt` and swaps the body of `wload` (TEX_LOAD), as for
+// matmul_sg_h16.wgsl.
+
+// Weight word (8 halves) of lane pair qc in k row 4·k4 + j; bo = that pair's word in row 4·k4.
+fn wload(bo: u32, np8: u32, qc: u32, k4: u32, j: u32) -> vec4<u32> {
+    return b[bo + j * np8]; // W_LOAD
+}
 
 const SG: u32 = 8u;  // subgroup size (host substitutes)
 const RPL: u32 = 4u; // rows loaded per lane (host substitutes)
@@ -29,10 +36,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     var acc2: array<vec4<f32>, TM>;
     for (var k4 = 0u; k4 < kp4; k4++) {
         let bo = bb + k4 * 4u * np8 + qc;
-        let w0 = b[bo];
-        let w1 = b[bo + np8];
-        let w2 = b[bo + 2u * np8];
-        let w3 = b[bo + 3u * np8];
+        let w0 = wload(bo, np8, qc, k4, 0u);
+        let w1 = wload(bo, np8, qc, k4, 1u);
+        let w2 = wload(bo, np8, qc, k4, 2u);
+        let w3 = wload(bo, np8, qc, k4, 3u);
         let b0 = lo(w0); let e0 = hi(w0);
         let b1 = lo(w1); let e1 = hi(w1);
         let b2 = lo(w2); let e2 = hi(w2);

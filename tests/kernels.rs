@@ -571,6 +571,8 @@ fn texture_weights_in_every_block_arrangement_match_the_reference() {
         // columns); those two sum every output in the same order: the same bits.
         let forced = match (f16, gpu.caps.subgroup.is_some()) {
             (false, true) => vec![Variant::Auto, Variant::Subgroup4, Variant::Subgroup8],
+            // f16: 8 columns per lane (matmul_sg_h8) and whichever Auto takes.
+            (true, true) => vec![Variant::Auto, Variant::Subgroup2],
             _ => vec![Variant::Auto],
         };
         for shift in 0..3 {
@@ -601,7 +603,8 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     // On CPU adapters N = 200 and 1030 (Np % 8 == 0, Np % 16 != 0) run the 8-columns-per-lane
     // f16 kernel (matmul_sg_h8), N = 29, 30, 61, 64 and 365 (Np % 16 == 0; 365: 46 texels, three texture blocks) the 16-column one
     // (matmul_sg_h16), at row tiles of 8 to 40 rows. Weights with Np % 16 == 0 also run from a
-    // texture (matmul_sg_h16 and, for the portable variants, matmul_tex). Even N adds a
+    // texture (matmul_sg_h8 or matmul_sg_h16, matmul_sg_h8 for Subgroup2, and matmul_tex for the
+    // portable variants). Even N adds a
     // residual; N % 4 == 0 stores whole vec4s.
     let textures = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && default_choices(&gpu);
     for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 365), (9, 20, 64)] {
@@ -875,7 +878,7 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
     // a second poisoned device: every bit equal (both sum each output in the same order,
     // whichever tile each picks), with X unaligned (K = 37), a view into a larger tensor (row
     // offset, row stride past K), a bias and a residual, GELU with and without one; f32 weights
-    // at one, two, four and eight column groups, f16 weights at 16 columns per lane.
+    // at one, two, four and eight column groups, f16 weights at 8 and 16 columns per lane.
     let gpu = gpu();
     if gpu.kernel_device() != wgpu::DeviceType::Cpu || !gpu.caps.storage_texture || gpu.caps.subgroup.is_none() || gpu.overrides.mm_no_xtex || gpu.overrides.mm_no_rtex {
         eprintln!("skipped: {} does not run the texture-weight subgroup matmuls", gpu.adapter_name());
@@ -889,10 +892,10 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
         (45, 37, 150, false, 37, 0, false, true, &[Variant::Auto, Variant::Subgroup, Variant::Subgroup4, Variant::Subgroup8]),
         (20, 64, 150, false, 72, 3, true, true, &[Variant::Auto, Variant::Subgroup2]),
         (7, 40, 64, false, 40, 0, false, true, &[Variant::Subgroup8]),
-        (30, 52, 365, true, 60, 2, true, false, &[Variant::Auto]),
+        (30, 52, 365, true, 60, 2, true, false, &[Variant::Auto, Variant::Subgroup2]),
         // Queue copies: 64 floats are 256 bytes; rows 128 floats apart from row 3 on.
         (21, 64, 150, false, 64, 0, true, false, &[Variant::Auto]),
-        (33, 64, 365, true, 128, 3, false, true, &[Variant::Auto]),
+        (33, 64, 365, true, 128, 3, false, true, &[Variant::Auto, Variant::Subgroup2]),
         (17, 128, 192, false, 128, 0, true, true, &[Variant::Auto, Variant::Subgroup4]),
     ];
     for &(m, k, n, f16, ldx, first, gelu, with_res, variants) in cases {

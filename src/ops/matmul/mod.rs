@@ -252,9 +252,10 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     }
 }
 
-/// Records a matmul whose weight is a texture (one matrix): f16 weights run the 16-column
-/// subgroup kernel, f32 weights the f32 subgroup kernels with texture loads, and both run
-/// matmul_tex.wgsl for the portable variant (1–8 row tiles).
+/// Records a matmul whose weight is a texture (one matrix): f16 weights run the 8- or
+/// 16-column subgroup kernel ([`f16_texture_column_groups`]), f32 weights the f32 subgroup
+/// kernels with texture loads, and both run matmul_tex.wgsl for the portable variant (1–8 row
+/// tiles).
 fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::TextureView, binds: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
     if a.sb != 0 {
         return Err(Error::shape("a texture weight holds one matrix: its batch stride must be 0"));
@@ -270,13 +271,23 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
     }
     match (variant, g.gpu.caps.subgroup) {
         (Variant::Subgroup | Variant::Subgroup2, Some(sg)) => {
-            // 16 f16 columns per lane are four column groups: their row tiles (texture_rows_cap).
+            // 8 f16 columns per lane (matmul_sg_h8) are two column groups, 16 (matmul_sg_h16)
+            // four: their row tiles (texture_rows_cap).
             let xt = pack_x(g, a)?;
             let rt = pack_residual(g, a, xt.is_some())?;
             let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
-            let rpl = rows_per_lane(a.m, sg, texture_rows_cap(4, sg, xt.is_some(), max_tile_rows(g.gpu.kernel_device())));
-            let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
-            let (kd, tb) = with_x_texture(KernelDesc { name: "matmul_sg_h16", source: "", entry: "main", bindings: BINDINGS_TEX }, tb, xt.as_deref(), rt, ("h16t", &[sg as u64, rpl as u64]), || subgroup_h16_source(sg, rpl, sg, true));
+            let cap = max_tile_rows(g.gpu.kernel_device());
+            let column_groups = match variant {
+                Variant::Subgroup2 => 2,
+                _ => f16_texture_column_groups(a.m, np4, sg, xt.is_some(), cap),
+            };
+            let rpl = rows_per_lane(a.m, sg, texture_rows_cap(column_groups, sg, xt.is_some(), cap));
+            let grid = [groups(np4, column_groups as usize * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
+            let (kd, tb) = if column_groups == 2 {
+                with_x_texture(KernelDesc { name: "matmul_sg_h8", source: "", entry: "main", bindings: BINDINGS_TEX }, tb, xt.as_deref(), rt, ("h8t", &[sg as u64, rpl as u64]), || subgroup_h8_texture_source(sg, rpl, sg))
+            } else {
+                with_x_texture(KernelDesc { name: "matmul_sg_h16", source: "", entry: "main", bindings: BINDINGS_TEX }, tb, xt.as_deref(), rt, ("h16t", &[sg as u64, rpl as u64]), || subgroup_h16_source(sg, rpl, sg, true))
+            };
             g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
         }
         _ => unreachable!("variant resolved and checked by record"),

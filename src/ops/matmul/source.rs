@@ -353,6 +353,13 @@ pub fn subgroup_h8_source(sg: u32, rpl: u32, wg: u32) -> String {
     packed_f16_source(SUBGROUP_H8, sg, rpl, wg, 2, false)
 }
 
+/// [`subgroup_h8_source`] reading a texture weight (binding 8, params at 9): a lane's texel per
+/// k row holds its 8 columns.
+pub fn subgroup_h8_texture_source(sg: u32, rpl: u32, wg: u32) -> String {
+    let kernel = SUBGROUP_H8.replace("return b[bo + j * np8]; // W_LOAD", "return wtexel(qc, k4, j); // TEX_LOAD");
+    packed_f16_source(&kernel, sg, rpl, wg, 2, true)
+}
+
 /// Source of the f16-weight kernel with 16 columns per lane (matmul_sg_h16.wgsl) for workgroups
 /// of `wg` invocations; with `tex` it reads a texture weight (binding 8, params at 9).
 pub fn subgroup_h16_source(sg: u32, rpl: u32, wg: u32, tex: bool) -> String {

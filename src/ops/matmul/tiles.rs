@@ -141,6 +141,40 @@ pub fn texture_column_groups(m: usize, np4: usize, sg: u32, wg: u32, max_groups:
         .map_or(1, |(g, _)| g)
 }
 
+/// Cost per padded row and column of matmul_sg_h8 (8 f16 columns per lane, 16-row tiles)
+/// relative to matmul_sg_h16 (16 columns, 8-row tiles), both reading X from the scratch
+/// texture: per 4 k steps and 512 FMAs a lane of the first fetches 2 X texels and 4 weight
+/// texels and unpacks 16 words, of the second 1, 8 and 32. On lavapipe (AMD EPYC host, one
+/// process, the two alternating, every output bit equal), the median per-round ratio of h8 to
+/// h16 GFLOP/s over 12–30 rounds was 1.08–1.17 at 237×768×3072, 16×768×3072, 237×3072×768 and
+/// 12×768×2304, where both tiles pad alike; 1.03 at 403×768×768 (416 rows against 408), 1.00
+/// at 2048³, and 0.98 at 197×1024×1024 and 1.00–1.07 at 197×4096×1024 (208 rows against 200).
+/// In the f16 model stages, alternating: the GPT pass (237 rows) ran faster with h8 in 6 of 8
+/// rounds (median 1.08x), MAE-L (197 rows) slower in 6 of 8. 0.965 puts 197 rows on h16's
+/// side and the others on h8's.
+pub const H8_COST_X_TEXTURE: f64 = 0.965;
+
+/// Column groups per lane of an automatic f16 texture-weight subgroup matmul of `m` rows and
+/// N/4 = `np4` vec4 columns (a multiple of 4): 2 (matmul_sg_h8) or 4 (matmul_sg_h16), by padded
+/// rows × padded columns × [`H8_COST_X_TEXTURE`] where X comes from the scratch texture; 4
+/// where it is loaded from its buffer (there the 40-row matmul_sg_h16 ran 1.03–1.14x faster
+/// than matmul_sg_h8, see [`H16_MAX_ROWS`]).
+pub fn f16_texture_column_groups(m: usize, np4: usize, sg: u32, x_texture: bool, cap: u32) -> u32 {
+    if !x_texture {
+        return 4;
+    }
+    let cost = |g: u32, f: f64| {
+        let tm = (sg * rows_per_lane(m, sg, texture_rows_cap(g, sg, true, cap))) as usize;
+        let cols = g as usize * sg as usize;
+        (m.div_ceil(tm) * tm) as f64 * (np4.div_ceil(cols) * cols) as f64 * f
+    };
+    if cost(2, H8_COST_X_TEXTURE) < cost(4, 1.0) {
+        2
+    } else {
+        4
+    }
+}
+
 /// Largest row tile of matmul_sg8: 8 column groups of 24 rows are 192 vec4 accumulators per
 /// lane. On lavapipe on an AMD EPYC host (one process, each setting in turn), 24-row tiles ran
 /// 29.0–33.5 GFLOP/s at five shapes from 197×1024×1024 to 403×768×768, 32-row tiles 29.8–33.0,
@@ -202,6 +236,22 @@ mod tests {
         assert_eq!(column_groups(192, 8, 4, Some(0.6)), 4);
         assert_eq!(column_groups(200, 8, 8, Some(0.7)), 4);
         assert_eq!(column_groups(200, 8, 8, Some(0.6)), 8);
+    }
+
+    #[test]
+    fn f16_texture_tiles_weigh_padding() {
+        // 237 rows pad alike (240) at 16- and 8-row tiles: 8 columns per lane.
+        assert_eq!(f16_texture_column_groups(237, 768, 8, true, 64), 2);
+        // 197 rows: 208 against 200, 4% more, past the 3.5% h8 saves per padded cell; 403
+        // rows: 416 against 408, 2% more.
+        assert_eq!(f16_texture_column_groups(197, 256, 8, true, 64), 4);
+        assert_eq!(f16_texture_column_groups(403, 192, 8, true, 64), 2);
+        // 17 rows: 32 against 24.
+        assert_eq!(f16_texture_column_groups(17, 256, 8, true, 64), 4);
+        // N = 48 vec4 columns: 16 per workgroup at 8 columns per lane, 32 at 16 (pads to 64).
+        assert_eq!(f16_texture_column_groups(17, 48, 8, true, 64), 2);
+        // X from its buffer: 16 columns per lane.
+        assert_eq!(f16_texture_column_groups(237, 768, 8, false, 64), 4);
     }
 
     #[test]
