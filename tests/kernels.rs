@@ -423,6 +423,7 @@ fn t5_bias_case(d: usize) {
 fn embedding_gather_and_id_range_check() {
     let gpu = gpu();
     // d = 21: the f32 kernel; d = 24 with 4-aligned windows: the vec4 kernel.
+    #[allow(clippy::single_range_in_vec_init)] // a list of one window
     for (d, windows) in [(21usize, vec![4..13]), (24, vec![4..16, 5..13, 0..24])] {
         let vocab = 37;
         let table = rand_vec(vocab * d, 31);
@@ -701,6 +702,7 @@ fn profiled_submission_times_every_dispatch_and_returns_the_same_outputs() {
     assert!(times.iter().all(|t| t.ms >= 0.0 && t.ms.is_finite()));
 }
 
+#[allow(clippy::too_many_arguments)]
 fn run_beam(rows: usize, c: usize, k: usize, hist_len: usize, pos: usize, logits: &[f32], scores: &[f32], hist: &[u32], pick: beam::Pick) -> (Vec<f32>, Vec<u32>, Vec<u32>, Vec<u32>) {
     let gpu = gpu();
     let lt = gpu.upload_f32("logits", logits, &[rows, c]).unwrap();

@@ -95,7 +95,7 @@ pub fn decode(gpu: &Arc<Gpu>, model: &Path, frame: &Path, ids: &str, out: &Path,
     let m = LatentMotionTokenizer::load(gpu, model)?;
     let ids = parse_ids(ids, m.cfg.decoder.query_num, m.cfg.codebook_size)?;
     let cond = RgbImage::load(frame)?.preprocess(&m.cfg.preprocess)?;
-    let next = m.decode(&[cond.clone()], &[ids.clone()])?.remove(0);
+    let next = m.decode(std::slice::from_ref(&cond), std::slice::from_ref(&ids))?.remove(0);
     let img = to_rgb8(&next, &m.cfg.preprocess)?;
     if let Some(p) = dump {
         let s = m.image_size();

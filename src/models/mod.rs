@@ -15,6 +15,7 @@ use crate::ops::elementwise::{copy_box, CopyBox};
 
 /// Copies `src` rows (n per batch, batch stride `src_bs`, 0 = broadcast) into rows
 /// `at..at+n` of every sequence of `dst` (B sequences of `seq` rows of width `w`).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn place_rows(g: &mut Graph, src: &Tensor, src_off: usize, src_bs: usize, dst: &Tensor, batch: usize, seq: usize, at: usize, n: usize, w: usize) -> Result<()> {
     copy_box(
         g,

@@ -423,6 +423,7 @@ impl MotoGpt {
 
     /// Rows `slots` (positions within each sequence) of hidden (B·r rows, sequences of r rows),
     /// gathered into (B·len(slots), h).
+    #[allow(clippy::too_many_arguments)]
     pub fn pick_rows(&self, g: &mut Graph, hidden: &Tensor, batch: usize, r: usize, first: usize, count: usize, step_stride: usize, steps: usize) -> Result<Tensor> {
         let hsz = self.cfg.hidden_size;
         let out = g.gpu.alloc(&[batch * steps * count, hsz], DType::F32)?;

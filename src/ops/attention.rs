@@ -276,6 +276,7 @@ pub fn t5_bucket(rel: i64, num_buckets: usize, max_distance: usize, bidirectiona
 impl RelBias {
     /// Uploads `table` ((buckets, heads) row-major, i.e. `relative_attention_bias.weight`) with a
     /// bucket LUT covering queries 0..nq and keys 0..nk.
+    #[allow(clippy::too_many_arguments)]
     pub fn t5(gpu: &Gpu, table: &[f32], buckets: usize, heads: usize, max_distance: usize, nq: usize, nk: usize, bidirectional: bool) -> Result<Self> {
         if table.len() != buckets * heads {
             return Err(Error::shape(format!("relative bias table has {} values, expected {buckets}x{heads}", table.len())));

@@ -66,7 +66,8 @@ pub fn select(g: &mut Graph, logits: &Tensor, scores: &Tensor, hist: &Tensor, po
     let (sample, inv_temp, top_k, top_p, seed, stream) = match pick {
         Pick::Best => (false, 1.0, 0, 1.0, 0, 0),
         Pick::Sample { temperature, top_k, top_p, seed, stream } => {
-            if !(temperature > 0.0) || !(top_p > 0.0 && top_p <= 1.0) {
+            // Written to refuse NaN too.
+            if temperature.is_nan() || temperature <= 0.0 || top_p.is_nan() || top_p <= 0.0 || top_p > 1.0 {
                 return Err(Error::input("temperature must be > 0 and top-p in (0, 1]"));
             }
             (true, 1.0 / temperature, top_k.min(c), top_p, seed, stream)

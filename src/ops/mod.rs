@@ -27,7 +27,8 @@ pub(crate) fn generated(name: &'static str, args: &[u64], make: impl FnOnce() ->
     use std::collections::HashMap;
     use std::sync::{Mutex, OnceLock};
     // A fixed-size key: looked up on every dispatch, so no formatting or allocation.
-    static CACHE: OnceLock<Mutex<HashMap<(&'static str, [u64; 6]), &'static str>>> = OnceLock::new();
+    type Sources = HashMap<(&'static str, [u64; 6]), &'static str>;
+    static CACHE: OnceLock<Mutex<Sources>> = OnceLock::new();
     let mut key = [u64::MAX; 6];
     assert!(args.len() <= key.len(), "a generated kernel takes at most 6 parameters");
     key[..args.len()].copy_from_slice(args);

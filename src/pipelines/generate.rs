@@ -351,6 +351,7 @@ pub struct Generated {
 /// The official generation loop (latent_motion_generation.py): from `frame`, Moto-GPT decodes
 /// `sequence_length` steps per context, each decoded into the next frame by the tokenizer's
 /// decoder; the last predicted frame becomes the next context. Returns `n_frames` frames.
+#[allow(clippy::too_many_arguments)]
 pub fn generate(gpt: &MotoGpt, tok: &LatentMotionTokenizer, frame: &[f32], instruction: &str, n_frames: usize, decoding: &Decoding, kv_cache: bool, mut on_frame: impl FnMut(usize)) -> Result<Vec<Generated>> {
     if tok.image_size() != gpt.image_size() || tok.cfg.codebook_size != gpt.cfg.codebook_size || tok.cfg.decoder.query_num != gpt.cfg.per_latent_motion_len {
         return Err(Error::input("the tokenizer and the Moto-GPT do not fit each other (image size, codebook or tokens per step differ)"));

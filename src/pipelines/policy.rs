@@ -84,8 +84,8 @@ impl Ensemble {
             }
         }
         for (j, row) in chunk.iter().enumerate().take(k) {
-            for c in 0..d {
-                self.a[at(0, j) * d + c] = row[c] as f64;
+            for (a, &v) in self.a[at(0, j) * d..][..d].iter_mut().zip(row) {
+                *a = v as f64;
             }
             self.m[at(0, j)] = true;
         }
@@ -94,8 +94,8 @@ impl Ensemble {
         for i in 0..k {
             if self.m[at(i, 0)] {
                 n += 1.0;
-                for c in 0..d {
-                    out[c] += self.a[at(i, 0) * d + c];
+                for (o, &a) in out.iter_mut().zip(&self.a[at(i, 0) * d..][..d]) {
+                    *o += a;
                 }
             }
         }

@@ -126,6 +126,7 @@ pub fn texture_rows_cap(groups: u32, sg: u32, x_texture: bool, cap: u32) -> u32 
 /// a candidate at their measured cost `cost8` (tune.rs): the count of least cost per padded
 /// row·column × padded rows × padded columns, each at its row tile ([`texture_rows_cap`]);
 /// ties keep fewer groups.
+#[allow(clippy::too_many_arguments)]
 pub fn texture_column_groups(m: usize, np4: usize, sg: u32, wg: u32, max_groups: u32, cost8: Option<f64>, x_texture: bool, cap: u32) -> u32 {
     let rpl = |g: u32| rows_per_lane(m, sg, texture_rows_cap(g, sg, x_texture, cap));
     let cost = |g: u32, f: f64| {
