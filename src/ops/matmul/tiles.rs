@@ -121,6 +121,15 @@ pub fn texture_rows_cap(groups: u32, sg: u32, x_texture: bool, cap: u32) -> u32 
     rows.min(cap)
 }
 
+/// Padded rows × padded vec4 columns of a texture-weight subgroup matmul of `m` rows and
+/// `np4` vec4 columns at `groups` column groups per lane, workgroups of `wg` invocations, its
+/// row tile by [`texture_rows_cap`].
+fn padded_cells(m: usize, np4: usize, sg: u32, wg: u32, groups: u32, x_texture: bool, cap: u32) -> f64 {
+    let tm = (sg * rows_per_lane(m, sg, texture_rows_cap(groups, sg, x_texture, cap))) as usize;
+    let cols = groups as usize * wg as usize;
+    (m.div_ceil(tm) * tm) as f64 * (np4.div_ceil(cols) * cols) as f64
+}
+
 /// Column groups per lane of an automatic f32 texture-weight subgroup matmul of `m` rows and
 /// N/4 = `np4` vec4 columns, workgroups of `wg` invocations, at most `max_groups` groups, eight
 /// a candidate at their measured cost `cost8` (tune.rs): the count of least cost per padded
@@ -128,12 +137,7 @@ pub fn texture_rows_cap(groups: u32, sg: u32, x_texture: bool, cap: u32) -> u32 
 /// ties keep fewer groups.
 #[allow(clippy::too_many_arguments)]
 pub fn texture_column_groups(m: usize, np4: usize, sg: u32, wg: u32, max_groups: u32, cost8: Option<f64>, x_texture: bool, cap: u32) -> u32 {
-    let rpl = |g: u32| rows_per_lane(m, sg, texture_rows_cap(g, sg, x_texture, cap));
-    let cost = |g: u32, f: f64| {
-        let tm = (sg * rpl(g)) as usize;
-        let cols = g as usize * wg as usize;
-        (m.div_ceil(tm) * tm) as f64 * (np4.div_ceil(cols) * cols) as f64 * f
-    };
+    let cost = |g: u32, f: f64| padded_cells(m, np4, sg, wg, g, x_texture, cap) * f;
     [(1, 1.0), (2, SG2_COST), (4, sg4_cost(x_texture))]
         .into_iter()
         .chain(cost8.map(|c| (8, c)))
@@ -164,12 +168,8 @@ pub fn f16_texture_column_groups(m: usize, np4: usize, sg: u32, x_texture: bool,
     if !x_texture {
         return 4;
     }
-    let cost = |g: u32, f: f64| {
-        let tm = (sg * rows_per_lane(m, sg, texture_rows_cap(g, sg, true, cap))) as usize;
-        let cols = g as usize * sg as usize;
-        (m.div_ceil(tm) * tm) as f64 * (np4.div_ceil(cols) * cols) as f64 * f
-    };
-    if cost(2, H8_COST_X_TEXTURE) < cost(4, 1.0) {
+    // One-subgroup workgroups (CPU adapters).
+    if padded_cells(m, np4, sg, sg, 2, true, cap) * H8_COST_X_TEXTURE < padded_cells(m, np4, sg, sg, 4, true, cap) {
         2
     } else {
         4
