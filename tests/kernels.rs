@@ -605,10 +605,10 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     // f16 kernel (matmul_sg_h8), N = 29, 30, 61, 64 and 365 (Np % 16 == 0; 365: 46 texels, three texture blocks) the 16-column one
     // (matmul_sg_h16), at row tiles of 8 to 40 rows. Weights with Np % 16 == 0 also run from a
     // texture (matmul_sg_h8 or matmul_sg_h16, matmul_sg_h8 for Subgroup2, and matmul_tex for the
-    // portable variants). Even N adds a
+    // portable variants); K = 37 leaves a partial k step. Even N adds a
     // residual; N % 4 == 0 stores whole vec4s.
     let textures = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && default_choices(&gpu);
-    for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 365), (9, 20, 64)] {
+    for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 365), (9, 20, 64), (45, 37, 64)] {
         let x = rand_vec(m * k, 91);
         let w = rand_vec(k * n, 92);
         let b = rand_vec(n, 93);
