@@ -880,13 +880,18 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
     // a second poisoned device: every bit equal (both sum each output in the same order,
     // whichever tile each picks), with X unaligned (K = 37), a view into a larger tensor (row
     // offset, row stride past K), a bias and a residual, GELU with and without one; f32 weights
-    // at one, two, four and eight column groups, f16 weights at 8 and 16 columns per lane.
-    let gpu = gpu();
-    if gpu.kernel_device() != wgpu::DeviceType::Cpu || !gpu.caps.storage_texture || gpu.caps.subgroup.is_none() || gpu.overrides.mm_no_xtex || gpu.overrides.mm_no_rtex {
-        eprintln!("skipped: {} does not run the texture-weight subgroup matmuls", gpu.adapter_name());
+    // at one, two, four and eight column groups, f16 weights at 8 and 16 columns per lane. Both
+    // devices run each matmul in one dispatch (MOTO_MM_NO_TAIL; the rows past the last whole
+    // tile apart: matmul_tail_rows_run_apart_with_the_same_bits).
+    let shared = gpu();
+    if shared.kernel_device() != wgpu::DeviceType::Cpu || !shared.caps.storage_texture || shared.caps.subgroup.is_none() || shared.overrides.mm_no_xtex || shared.overrides.mm_no_rtex {
+        eprintln!("skipped: {} does not run the texture-weight subgroup matmuls", shared.adapter_name());
         return;
     }
-    let plain = moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides { mm_no_xtex: true, ..gpu.overrides }), ..Default::default() }).unwrap();
+    let one_dispatch = moto::gpu::KernelOverrides { mm_no_tail: true, ..shared.overrides };
+    let gpu = moto::Gpu::new(&moto::GpuOptions { overrides: Some(one_dispatch), ..Default::default() }).unwrap();
+    let plain = moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides { mm_no_xtex: true, ..one_dispatch }), ..Default::default() }).unwrap();
+    gpu.set_poison(true);
     plain.set_poison(true);
     // (M, K, N, f16, row stride of X, first row, GELU, residual, variants).
     type Case = (usize, usize, usize, bool, usize, usize, bool, bool, &'static [Variant]);
@@ -941,5 +946,61 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
             assert_close(&what, &tex, &want, 1e-5);
             assert!(tex.iter().zip(&buf).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: X and the residual from textures changed bits");
         }
+    }
+}
+
+#[test]
+fn matmul_tail_rows_run_apart_with_the_same_bits() {
+    // On CPU adapters a texture-weight matmul whose last row tile would be at most half full
+    // runs those rows apart in matmul_tex (matmul::tail_rows). Against one dispatch
+    // (MOTO_MM_NO_TAIL) on a second poisoned device: every bit equal (both kernels sum each
+    // output in the same order), with a bias, GELU and a residual, X a view from row 2 with a
+    // row stride past K, f32 and f16 weights; and against the f64 reference.
+    let shared = gpu();
+    if shared.kernel_device() != wgpu::DeviceType::Cpu || !shared.caps.storage_texture || shared.caps.subgroup != Some(8) || shared.overrides.mm_no_tail {
+        eprintln!("skipped: {} does not split matmul row tiles (8-lane subgroups, texture weights)", shared.adapter_name());
+        return;
+    }
+    let whole = moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides { mm_no_tail: true, ..shared.overrides }), ..Default::default() }).unwrap();
+    whole.set_poison(true);
+    // (M, K, N, f16, variant, kernels with the tail apart); two column groups take 16-row tiles
+    // where X is a texture.
+    type Case = (usize, usize, usize, bool, Variant, &'static [&'static str]);
+    let cases: &[Case] = &[
+        (20, 64, 150, false, Variant::Subgroup2, &["matmul_sg2", "matmul_tex"]),
+        // Four column groups: 8-row tiles, 3 rows past 32.
+        (35, 44, 64, false, Variant::Subgroup4, &["matmul_sg4", "matmul_tex"]),
+        (21, 52, 365, true, Variant::Subgroup2, &["matmul_sg_h8", "matmul_tex"]),
+        // 13 rows past 16, 5 past 8: padded, one dispatch.
+        (29, 64, 150, false, Variant::Subgroup2, &["matmul_sg2"]),
+        (37, 44, 64, false, Variant::Subgroup4, &["matmul_sg4"]),
+    ];
+    for &(m, k, n, f16, v, kernels) in cases {
+        let ldx = k + 3;
+        let x = rand_vec((2 + m) * ldx, 61);
+        let w = rand_vec(k * n, 62);
+        let b = rand_vec(n, 63);
+        let r = rand_vec(m * n, 64);
+        let run = |dev: &std::sync::Arc<moto::Gpu>| {
+            let pw = PackedWeight::new_in(dev, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, true).unwrap();
+            let xt = dev.upload_f32("x", &x, &[2 + m, ldx]).unwrap();
+            let rt = dev.upload_f32("r", &r, &[m, n]).unwrap();
+            let y = dev.alloc(&[m, n], DType::F32).unwrap();
+            let mut g = dev.graph();
+            let epi = Epilogue { act: Some(Act::Gelu), residual: Some(&rt) };
+            let args = MatmulArgs { x: &xt.offset_view(2 * ldx, &[m, ldx]), w: &pw, y: &y, m, batch: 1, ldx, ldy: n, sx: 0, sb: 0, sy: 0, ldr: n, sr: 0, epi, variant: v };
+            matmul::record(&mut g, &args).unwrap();
+            let h = g.read(&y);
+            let (out, times) = g.submit_profiled().unwrap();
+            (out.f32(h), times.iter().map(|t| t.label).filter(|&l| l != "pack_x").collect::<Vec<_>>())
+        };
+        let what = format!("{m}x{k}x{n} f16={f16} {v:?}");
+        let ((split, labels), (one, one_labels)) = (run(&shared), run(&whole));
+        assert_eq!(labels, kernels, "{what}");
+        assert_eq!(one_labels, kernels[..1], "{what}: MOTO_MM_NO_TAIL");
+        let xr: Vec<f32> = (0..m).flat_map(|i| x[(2 + i) * ldx..][..k].to_vec()).collect();
+        let wr: Vec<f32> = if f16 { w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() } else { w.clone() };
+        assert_close(&what, &split, &reference::matmul(&xr, &wr, Some(&b), Some(&r), m, k, n, WeightLayout::OutIn, Act::Gelu), 1e-5);
+        assert!(split.iter().zip(&one).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: the tail apart changed bits");
     }
 }

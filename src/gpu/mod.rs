@@ -84,6 +84,8 @@ pub struct KernelOverrides {
     /// `MOTO_MM_PACK_X`: X is copied into that texture by a kernel (pack_x.wgsl) even where the
     /// queue could copy it.
     pub mm_pack_x: bool,
+    /// `MOTO_MM_NO_TAIL`: no matmul runs the rows past its last whole row tile apart.
+    pub mm_no_tail: bool,
     /// `MOTO_TUNE=0`: measure no kernel choice and read none from the cache file; every choice
     /// keeps its default (see tuning.rs).
     pub tune_off: bool,
@@ -129,6 +131,7 @@ impl KernelOverrides {
             mm_no_xtex: on("MOTO_MM_NO_XTEX"),
             mm_no_rtex: on("MOTO_MM_NO_RTEX"),
             mm_pack_x: on("MOTO_MM_PACK_X"),
+            mm_no_tail: on("MOTO_MM_NO_TAIL"),
             tune_off: std::env::var("MOTO_TUNE").is_ok_and(|v| v == "0"),
             mm_no_splitk: on("MOTO_MM_NO_SPLITK"),
             mm_coop: on("MOTO_MM_COOP"),

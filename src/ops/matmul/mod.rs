@@ -9,7 +9,7 @@ mod weight;
 
 pub(crate) use scratch::fill_scratch;
 pub use scratch::PACK_X;
-use scratch::{direct_epilogue_texture, pack_residual, pack_x};
+use scratch::{direct_epilogue_texture, pack_residual, pack_x, x_texture_fits};
 pub use source::*;
 pub use tiles::*;
 pub use weight::*;
@@ -87,6 +87,7 @@ fn h8_fits(w: &PackedWeight, np4: usize, sb4: usize) -> bool {
 }
 
 /// Full description of one matmul dispatch over `batch` independent problems.
+#[derive(Clone, Copy)]
 pub struct MatmulArgs<'a> {
     pub x: &'a Tensor,
     pub w: &'a PackedWeight,
@@ -273,15 +274,19 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
         (Variant::Subgroup | Variant::Subgroup2, Some(sg)) => {
             // 8 f16 columns per lane (matmul_sg_h8) are two column groups, 16 (matmul_sg_h16)
             // four: their row tiles (texture_rows_cap).
-            let xt = pack_x(g, a)?;
-            let rt = pack_residual(g, a, xt.is_some())?;
-            let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
+            let xtex = x_texture_fits(g, a);
             let cap = max_tile_rows(g.gpu.kernel_device());
             let column_groups = match variant {
                 Variant::Subgroup2 => 2,
-                _ => f16_texture_column_groups(a.m, np4, sg, xt.is_some(), cap),
+                _ => f16_texture_column_groups(a.m, np4, sg, xtex, cap),
             };
-            let rpl = rows_per_lane(a.m, sg, texture_rows_cap(column_groups, sg, xt.is_some(), cap));
+            let rpl = rows_per_lane(a.m, sg, texture_rows_cap(column_groups, sg, xtex, cap));
+            if let Some(tail) = tail_rows(g, a, (sg * rpl) as usize) {
+                return record_tail_apart(g, a, tail);
+            }
+            let xt = pack_x(g, a)?;
+            let rt = pack_residual(g, a, xt.is_some())?;
+            let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
             let grid = [groups(np4, column_groups as usize * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
             let (kd, tb) = if column_groups == 2 {
                 with_x_texture(KernelDesc { name: "matmul_sg_h8", source: "", entry: "main", bindings: BINDINGS_TEX }, tb, xt.as_deref(), rt, ("h8t", &[sg as u64, rpl as u64]), || subgroup_h8_texture_source(sg, rpl, sg))
@@ -348,10 +353,7 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
         (Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 | Variant::Subgroup8, Some(sg)) => {
             let wg = subgroup_workgroup(&g.gpu, sg);
             let ov = g.gpu.overrides;
-            let xt = pack_x(g, a)?;
-            let rt = pack_residual(g, a, xt.is_some())?;
-            let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
-            let xtex = xt.is_some();
+            let xtex = x_texture_fits(g, a);
             let cap = max_tile_rows(g.gpu.kernel_device());
             let column_groups = match variant {
                 Variant::Subgroup8 => 8,
@@ -375,6 +377,12 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
                 _ => ("matmul_sg", "sgt", |sg, rpl, wg| f32_texture_variant(&subgroup_source(sg, rpl, wg, false))),
             };
             let rpl = rows_per_lane(a.m, sg, texture_rows_cap(column_groups, sg, xtex, cap));
+            if let Some(tail) = tail_rows(g, a, (sg * rpl) as usize) {
+                return record_tail_apart(g, a, tail);
+            }
+            let xt = pack_x(g, a)?;
+            let rt = pack_residual(g, a, xt.is_some())?;
+            let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
             let kd = KernelDesc { name, source: "", entry: "main", bindings: BINDINGS_TEX };
             let (kd, tb) = with_x_texture(kd, tb.to_vec(), xt.as_deref(), rt, (key, &[sg as u64, rpl as u64, wg as u64]), || make(sg, rpl, wg));
             let grid = [groups(np4, column_groups as usize * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
@@ -382,6 +390,30 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
         }
         _ => unreachable!("variant resolved and checked by record"),
     }
+}
+
+/// Rows of `a` past its last whole row tile of `tm` rows to run apart, in matmul_tex (1–8 rows
+/// per invocation, no padding): where they would fill at most half of that tile, so the
+/// padding would cost more than the tail kernel, which runs each row about half as fast.
+/// Against one dispatch with the last tile padded (one process, alternating, median of 16
+/// per-round ratios, AMD EPYC host): 1.026x at 197×1024×4096 and 1.036x at 197×4096×1024
+/// (16-row tiles plus 5 rows), 1.016x at 196×768×3072 (plus 4), 1.020x at 403×768×768
+/// (plus 3). One problem only; `MOTO_MM_NO_TAIL=1` turns it off.
+fn tail_rows(g: &Graph, a: &MatmulArgs, tm: usize) -> Option<usize> {
+    let tail = a.m % tm;
+    (a.batch <= 1 && a.m > tm && (1..=(tm / 2).min(8)).contains(&tail) && !g.gpu.overrides.mm_no_tail).then_some(tail)
+}
+
+/// Records `a` as two matmuls: its first M − `tail` rows, then its last `tail` rows (X, Y and
+/// the residual viewed from that row on; a residual of row stride 0 is one row for all).
+fn record_tail_apart(g: &mut Graph, a: &MatmulArgs, tail: usize) -> Result<()> {
+    let head = a.m - tail;
+    record(g, &MatmulArgs { m: head, ..*a })?;
+    let x = a.x.offset_view(head * a.ldx, &[tail, a.ldx]);
+    let y = a.y.offset_view(head * a.ldy, &[tail, a.ldy]);
+    let r = a.epi.residual.map(|r| r.offset_view(head * a.ldr, &[tail, a.ldr]));
+    let epi = Epilogue { residual: r.as_ref(), ..a.epi };
+    record(g, &MatmulArgs { x: &x, y: &y, m: tail, epi, variant: Variant::Auto, ..*a })
 }
 
 /// Y (.., N) = act(X (.., K)·W + b) + R, X contiguous; returns a new pooled tensor.

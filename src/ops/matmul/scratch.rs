@@ -52,6 +52,11 @@ pub(super) fn direct_epilogue_texture<'a>(g: &Graph, a: &MatmulArgs, xt: Option<
     }
 }
 
+/// Whether [`pack_x`] copies X into a scratch texture for `a`.
+pub(super) fn x_texture_fits(g: &Graph, a: &MatmulArgs) -> bool {
+    !g.gpu.overrides.mm_no_xtex && a.batch <= 1 && g.gpu.texture_fits(pad4(a.w.k) / 4, a.m)
+}
+
 /// Copies X into a scratch texture for a subgroup kernel that reads its weight from a
 /// texture, where one holds it (one problem, M rows and K/4 texels within the texture limit,
 /// not turned off with `MOTO_MM_NO_XTEX`): see gpu/scratch.rs for why. Rows of whole texels
@@ -62,11 +67,10 @@ pub(super) fn direct_epilogue_texture<'a>(g: &Graph, a: &MatmulArgs, xt: Option<
 /// were a wash on the GPU side (best 3505 against 3523 ms) and the copies, which split the
 /// compute pass, cost about 0.7 ms of host time (BENCHMARKS.md, eighteenth set).
 pub(super) fn pack_x(g: &mut Graph, a: &MatmulArgs) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
-    let kp4 = pad4(a.w.k) / 4;
-    if g.gpu.overrides.mm_no_xtex || a.batch > 1 || !g.gpu.texture_fits(kp4, a.m) {
+    if !x_texture_fits(g, a) {
         return Ok(None);
     }
-    let t = g.gpu.scratch_texture(kp4, a.m)?;
+    let t = g.gpu.scratch_texture(pad4(a.w.k) / 4, a.m)?;
     fill_scratch(g, a.x, a.m, a.w.k, a.ldx, &t)?;
     Ok(Some(t))
 }
