@@ -281,19 +281,12 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
                 _ => f16_texture_column_groups(a.m, np4, sg, xtex, cap),
             };
             let rpl = rows_per_lane(a.m, sg, texture_rows_cap(column_groups, sg, xtex, cap));
-            if let Some(tail) = tail_rows(g, a, (sg * rpl) as usize) {
-                return record_tail_apart(g, a, tail);
-            }
-            let xt = pack_x(g, a)?;
-            let rt = pack_residual(g, a, xt.is_some())?;
-            let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
-            let grid = [groups(np4, column_groups as usize * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
-            let (kd, tb) = if column_groups == 2 {
-                with_x_texture(KernelDesc { name: "matmul_sg_h8", source: "", entry: "main", bindings: BINDINGS_TEX }, tb, xt.as_deref(), rt, ("h8t", &[sg as u64, rpl as u64]), || subgroup_h8_texture_source(sg, rpl, sg))
+            let tile = TextureTile { sg, rpl, wg: sg, groups: column_groups };
+            if column_groups == 2 {
+                record_texture_tile(g, a, tile, tb, consts, words, ("matmul_sg_h8", "h8t"), || subgroup_h8_texture_source(sg, rpl, sg))
             } else {
-                with_x_texture(KernelDesc { name: "matmul_sg_h16", source: "", entry: "main", bindings: BINDINGS_TEX }, tb, xt.as_deref(), rt, ("h16t", &[sg as u64, rpl as u64]), || subgroup_h16_source(sg, rpl, sg, true))
-            };
-            g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
+                record_texture_tile(g, a, tile, tb, consts, words, ("matmul_sg_h16", "h16t"), || subgroup_h16_source(sg, rpl, sg, true))
+            }
         }
         _ => unreachable!("variant resolved and checked by record"),
     }
@@ -377,19 +370,39 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
                 _ => ("matmul_sg", "sgt", |sg, rpl, wg| f32_texture_variant(&subgroup_source(sg, rpl, wg, false))),
             };
             let rpl = rows_per_lane(a.m, sg, texture_rows_cap(column_groups, sg, xtex, cap));
-            if let Some(tail) = tail_rows(g, a, (sg * rpl) as usize) {
-                return record_tail_apart(g, a, tail);
-            }
-            let xt = pack_x(g, a)?;
-            let rt = pack_residual(g, a, xt.is_some())?;
-            let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
-            let kd = KernelDesc { name, source: "", entry: "main", bindings: BINDINGS_TEX };
-            let (kd, tb) = with_x_texture(kd, tb.to_vec(), xt.as_deref(), rt, (key, &[sg as u64, rpl as u64, wg as u64]), || make(sg, rpl, wg));
-            let grid = [groups(np4, column_groups as usize * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
-            g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
+            let tile = TextureTile { sg, rpl, wg, groups: column_groups };
+            record_texture_tile(g, a, tile, tb.to_vec(), consts, words, (name, key), || make(sg, rpl, wg))
         }
         _ => unreachable!("variant resolved and checked by record"),
     }
+}
+
+/// The tile of a texture-weight subgroup matmul: subgroup size, rows loaded per lane (row tile
+/// sg·rpl), workgroup size and column groups per lane.
+#[derive(Clone, Copy)]
+struct TextureTile {
+    sg: u32,
+    rpl: u32,
+    wg: u32,
+    groups: u32,
+}
+
+/// Records the texture-weight subgroup kernel `name` (its source made by `make`, cached under
+/// `key` and the tile) for `a` at `tile`, bound to `tb`: its tail rows apart where
+/// [`tail_rows`] says so, X and the residual copied into scratch textures where they fit.
+#[allow(clippy::too_many_arguments)]
+fn record_texture_tile(g: &mut Graph, a: &MatmulArgs, tile: TextureTile, tb: Vec<Binding>, consts: &[(&'static str, f64)], words: &[u32], (name, key): (&'static str, &'static str), make: impl FnOnce() -> String) -> Result<()> {
+    let TextureTile { sg, rpl, wg, groups: column_groups } = tile;
+    if let Some(tail) = tail_rows(g, a, (sg * rpl) as usize) {
+        return record_tail_apart(g, a, tail);
+    }
+    let xt = pack_x(g, a)?;
+    let rt = pack_residual(g, a, xt.is_some())?;
+    let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
+    let kd = KernelDesc { name, source: "", entry: "main", bindings: BINDINGS_TEX };
+    let (kd, tb) = with_x_texture(kd, tb, xt.as_deref(), rt, (key, &[sg as u64, rpl as u64, wg as u64]), make);
+    let grid = [groups(pad4(a.w.n) / 4, column_groups as usize * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
+    g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
 }
 
 /// Rows of `a` past its last whole row tile of `tm` rows to run apart, in matmul_tex (1–8 rows
