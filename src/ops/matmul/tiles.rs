@@ -58,12 +58,17 @@ pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
 /// Eight groups (f32 texture weights, matmul_sg8) are a candidate at `cost8`, their cost per
 /// padded column as measured on the adapter in use (tune.rs).
 pub fn column_groups(np4: usize, unit: usize, max: u32, cost8: Option<f64>) -> u32 {
-    let cost = |g: u32, f: f64| (np4.div_ceil(g as usize * unit) * g as usize * unit) as f64 * f;
-    [(1, 1.0), (2, SG2_COST), (4, SG4_COST)]
+    cheapest_groups(SG4_COST, cost8, max, |g| (np4.div_ceil(g as usize * unit) * g as usize * unit) as f64)
+}
+
+/// The column groups per lane (1, 2, 4, or 8 where `cost8` is given; at most `max`) of least
+/// `cells(groups)` × cost per cell (1, [`SG2_COST`], `sg4`, `cost8`); ties keep fewer groups.
+fn cheapest_groups(sg4: f64, cost8: Option<f64>, max: u32, cells: impl Fn(u32) -> f64) -> u32 {
+    [(1, 1.0), (2, SG2_COST), (4, sg4)]
         .into_iter()
         .chain(cost8.map(|c| (8, c)))
         .filter(|&(g, _)| g <= max)
-        .min_by(|a, b| cost(a.0, a.1).total_cmp(&cost(b.0, b.1)))
+        .min_by(|a, b| (cells(a.0) * a.1).total_cmp(&(cells(b.0) * b.1)))
         .map_or(1, |(g, _)| g)
 }
 
@@ -137,13 +142,7 @@ fn padded_cells(m: usize, np4: usize, sg: u32, wg: u32, groups: u32, x_texture: 
 /// ties keep fewer groups.
 #[allow(clippy::too_many_arguments)]
 pub fn texture_column_groups(m: usize, np4: usize, sg: u32, wg: u32, max_groups: u32, cost8: Option<f64>, x_texture: bool, cap: u32) -> u32 {
-    let cost = |g: u32, f: f64| padded_cells(m, np4, sg, wg, g, x_texture, cap) * f;
-    [(1, 1.0), (2, SG2_COST), (4, sg4_cost(x_texture))]
-        .into_iter()
-        .chain(cost8.map(|c| (8, c)))
-        .filter(|&(g, _)| g <= max_groups)
-        .min_by(|a, b| cost(a.0, a.1).total_cmp(&cost(b.0, b.1)))
-        .map_or(1, |(g, _)| g)
+    cheapest_groups(sg4_cost(x_texture), cost8, max_groups, |g| padded_cells(m, np4, sg, wg, g, x_texture, cap))
 }
 
 /// Cost per padded row and column of matmul_sg_h8 (8 f16 columns per lane, 16-row tiles)
