@@ -465,9 +465,15 @@ pub fn format_row(r: &Row) -> String {
 
 /// FLOPs of a ViT stack over `b` sequences of `n` tokens (matmuls + QKᵀ + PV).
 pub fn vit_flops(v: &crate::config::VitStack, b: usize, n: usize) -> f64 {
+    vit_flops_keep(v, b, n, n)
+}
+
+/// [`vit_flops`] with the last layer computing only `keep` rows per sequence (QKV over all n).
+pub fn vit_flops_keep(v: &crate::config::VitStack, b: usize, n: usize, keep: usize) -> f64 {
     let (h, f) = (v.hidden as f64, v.intermediate as f64);
-    let n = n as f64;
-    v.layers as f64 * b as f64 * (2.0 * n * h * 4.0 * h + 4.0 * n * h * f + 4.0 * n * n * h)
+    let layer = |n: f64, q: f64| 6.0 * n * h * h + 2.0 * q * h * h + 4.0 * q * h * f + 4.0 * q * n * h;
+    let (n, keep) = (n as f64, keep as f64);
+    b as f64 * (v.layers.saturating_sub(1) as f64 * layer(n, n) + if v.layers > 0 { layer(n, keep) } else { 0.0 })
 }
 
 /// FLOPs of the MAE on one frame: the ViT over the patches and [CLS], and the patch embedding.
@@ -549,10 +555,10 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(
     let feats = m.image_encoder.forward(&mut g, &pair)?;
     g.submit()?;
     let mf = &cfg.m_former;
-    let mf_flops = vit_flops(&mf.vit, 1, m.m_former.seq_len()) + 2.0 * (2 * t * mf.input_hidden * mf.vit.hidden) as f64;
+    let mf_flops = vit_flops_keep(&mf.vit, 1, m.m_former.seq_len(), mf.query_num) + 2.0 * (2 * t * mf.input_hidden * mf.vit.hidden) as f64;
     let mf_main = (m.m_former.seq_len(), mf.vit.hidden, mf.vit.intermediate);
     let mut r = stage_row(gpu, &mut mm, "tokenizer.m_former+vq (1 pair)", mf_flops, runs, mf_main, |g| {
-        let o = m.m_former.forward(g, &feats, 2)?;
+        let o = m.m_former.forward(g, &feats, 2, false)?;
         let z = m.vq_down_0.forward(g, &o.queries, Some(Act::Tanh), None)?;
         let z = m.vq_down_2.forward(g, &z, None, None)?;
         vq::nearest(g, &z, &m.codebook, false).map(drop)
@@ -596,9 +602,18 @@ fn row(gpu: &Gpu, stage: &str, ms: f64, flops: Option<f64>, note: String) -> Row
 
 /// GPT-trunk FLOPs for one pass over N tokens (moto-architecture.md §9).
 pub fn gpt_flops(c: &crate::config::MotoGptConfig, n: usize, lang: usize) -> f64 {
+    gpt_flops_keep(c, n, lang, n)
+}
+
+/// [`gpt_flops`] with the last layer computing only the last `keep` rows past their keys and
+/// values (`MotoGpt::forward_rows_keep`).
+pub fn gpt_flops_keep(c: &crate::config::MotoGptConfig, n: usize, lang: usize, keep: usize) -> f64 {
     let g = &c.gpt;
-    let (e, f, n) = (g.n_embd as f64, g.n_inner as f64, n as f64);
-    let trunk = g.n_layer as f64 * (2.0 * n * e * 4.0 * e + 4.0 * n * e * f + 4.0 * n * n * e);
+    let (e, f) = (g.n_embd as f64, g.n_inner as f64);
+    // Query q of n attends to at most n keys; causal masking is not subtracted (as before).
+    let layer = |n: f64, q: f64| 6.0 * n * e * e + 2.0 * q * e * e + 4.0 * q * e * f + 4.0 * q * n * e;
+    let (nf, kf) = (n as f64, keep as f64);
+    let trunk = g.n_layer.saturating_sub(1) as f64 * layer(nf, nf) + if g.n_layer > 0 { layer(nf, kf) } else { 0.0 };
     let embeds = 2.0 * (lang * c.lang_feat_dim * c.hidden_size + (c.mae.num_patches() + 1) * c.patch_feat_dim * c.hidden_size) as f64;
     trunk + embeds
 }
@@ -684,13 +699,14 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
     let n = p.layout.n;
     let zeros = vec![0u32; m.cfg.sequence_length * m.cfg.per_latent_motion_len];
     let pass = || full_forward(m, &p, &zeros, false).map(drop);
-    let flops = gpt_flops(&m.cfg, n, 0) - 2.0 * ((m.cfg.mae.num_patches() + 1) * m.cfg.patch_feat_dim * m.cfg.hidden_size) as f64;
+    let flops = gpt_flops_keep(&m.cfg, n, 0, n - p.layout.n_cond) - 2.0 * ((m.cfg.mae.num_patches() + 1) * m.cfg.patch_feat_dim * m.cfg.hidden_size) as f64;
     let pr = mm.paired(gpu, runs, flops, (n, m.cfg.gpt.n_embd, m.cfg.gpt.n_inner), pass)?;
     let mut r = row(gpu, "gpt pass (RT-1 layout)", pr.ms, Some(flops), format!("N = {n}")).with(census(gpu, pass)?);
     pr.apply(&mut r);
     emit(r, &mut rows);
     let step = || policy.step_in(&mut Default::default(), &frame, instruction).map(drop);
-    let step_flops = mae_flops + gpt_flops(&m.cfg, p.layout.n_cond + 6, l);
+    let acts = m.cfg.sequence_length * m.cfg.chunk_size;
+    let step_flops = mae_flops + gpt_flops_keep(&m.cfg, p.layout.n_cond + acts, l, acts);
     let pr = mm.paired(gpu, runs, step_flops, mae_main, step)?;
     let mut r = row(gpu, "policy step (MLMP 1)", pr.ms, Some(step_flops), "T5 cached per instruction; latent slots left out".into()).with(census(gpu, step)?);
     pr.apply(&mut r);
@@ -720,6 +736,25 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
 #[cfg(test)]
 mod tests {
     use super::Row;
+
+    #[test]
+    fn a_kept_last_layer_counts_only_the_rows_it_computes() {
+        use crate::config::presets;
+        let close = |a: f64, b: f64| assert!((a - b).abs() <= 1e-12 * b, "{a} vs {b}");
+        let v = presets::tokenizer().m_former.vit;
+        let (h, f, l) = (v.hidden as f64, v.intermediate as f64, v.layers as f64);
+        // Per layer: QKV over all n rows; attention output, FFN and QKᵀ/PV over the q rows.
+        let layer = |n: f64, q: f64| 2.0 * n * h * 3.0 * h + 2.0 * q * h * h + 2.0 * 2.0 * q * h * f + 2.0 * 2.0 * q * n * h;
+        close(super::vit_flops_keep(&v, 2, 403, 8), 2.0 * ((l - 1.0) * layer(403.0, 403.0) + layer(403.0, 8.0)));
+        close(super::vit_flops(&v, 1, 197), l * layer(197.0, 197.0));
+        let c = presets::moto_gpt(true, 3);
+        let g = &c.gpt;
+        let (e, fi) = (g.n_embd as f64, g.n_inner as f64);
+        let gl = |n: f64, q: f64| 2.0 * n * e * 3.0 * e + 2.0 * q * e * e + 4.0 * q * e * fi + 4.0 * q * n * e;
+        let embeds = super::gpt_flops(&c, 237, 12) - g.n_layer as f64 * gl(237.0, 237.0);
+        close(super::gpt_flops_keep(&c, 237, 12, 24), (g.n_layer as f64 - 1.0) * gl(237.0, 237.0) + gl(237.0, 24.0) + embeds);
+        assert!(super::gpt_flops_keep(&c, 237, 12, 24) < super::gpt_flops(&c, 237, 12));
+    }
 
     /// `--json` rows carry the keys a comparison script reads; absent values are left out.
     #[test]

@@ -72,6 +72,33 @@ fn pretrained_teacher_forcing_matches() {
 }
 
 #[test]
+fn a_last_layer_over_the_read_rows_only_matches_the_full_pass() {
+    let m = gpt("moto_gpt_pretrained");
+    let p = m.prepare(&frame(&m, "f000"), INSTR, false).unwrap();
+    let (n, h) = (p.layout.n, m.cfg.hidden_size);
+    let idt = m.upload_ids(&vec![3; p.layout.steps * m.cfg.per_latent_motion_len]).unwrap();
+    let mut g = m.gpu.graph();
+    let x = m.assemble(&mut g, &p, &idt, 1, n).unwrap();
+    let (kv_full, kv_keep) = (m.kv_state(&g, &p, 1).unwrap(), m.kv_state(&g, &p, 1).unwrap());
+    let full = m.forward_rows(&mut g, &p, &kv_full, &x, 0, n).unwrap();
+    // An awkward count, from the middle of a step, and a single row (decoding's prefix).
+    let keeps = [7, 1];
+    let parts: Vec<_> = keeps.iter().map(|&k| m.forward_rows_keep(&mut g, &p, &kv_keep, &x, 0, n, k).unwrap()).collect();
+    let hf = g.read(&full);
+    let hp: Vec<_> = parts.iter().map(|t| g.read(t)).collect();
+    let kvs = (g.read(&kv_full.qkv[kv_full.qkv.len() - 1]), g.read(&kv_keep.qkv[kv_keep.qkv.len() - 1]));
+    let out = g.submit().unwrap();
+    let f = out.f32(hf);
+    for (&k, &hk) in keeps.iter().zip(&hp) {
+        assert_close(&format!("last {k} rows"), &out.f32(hk), &f[(n - k) * h..], 1e-5);
+    }
+    assert_close("last layer's keys and values", &out.f32(kvs.1), &out.f32(kvs.0), 1e-6);
+    for bad in [0, n + 1] {
+        assert!(m.forward_rows_keep(&mut m.gpu.graph(), &p, &kv_keep, &x, 0, n, bad).is_err(), "keep {bad}");
+    }
+}
+
+#[test]
 fn greedy_and_beam_ids_match_and_kv_cache_equals_full_recompute() {
     let m = gpt("moto_gpt_pretrained");
     let ex = "expected/moto_gpt_pretrained.safetensors";

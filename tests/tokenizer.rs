@@ -56,6 +56,32 @@ fn tokenize_matches_official_stage_by_stage() {
 }
 
 #[test]
+fn m_former_query_only_last_layer_matches_the_full_pass_and_the_ids() {
+    let m = model();
+    let fr = frames();
+    let ex = "expected/tokenizer.safetensors";
+    let (want_ids, _) = fixture_int(ex, &format!("{CLIP}.pairs.indices"));
+    let got: Vec<i64> = m.tokenize(&fr).unwrap().iter().flatten().map(|&v| v as i64).collect();
+    assert_eq!(got, want_ids, "ids of the query-only path");
+    // Three frames: two pairs, so the kept rows stride by a whole sequence.
+    let s = m.image_size();
+    let gpu = gpu();
+    let px = gpu.upload_f32("px", &fr[..3].concat(), &[3, m.cfg.mae.channels, s, s]).unwrap();
+    let mut g = gpu.graph();
+    let mae = m.image_encoder.forward(&mut g, &px).unwrap();
+    let full = m.m_former.forward(&mut g, &mae, 3, true).unwrap();
+    let fast = m.m_former.forward(&mut g, &mae, 3, false).unwrap();
+    assert!(fast.last_hidden_state.is_none());
+    let (a, b) = (g.read(&full.queries), g.read(&fast.queries));
+    let out = g.submit().unwrap();
+    let (full_q, fast_q) = (out.f32(a), out.f32(b));
+    assert_close("query-only last layer", &fast_q, &full_q, 1e-5);
+    let want = fixture_f32(ex, &format!("{CLIP}.pairs.mformer_queries")).0;
+    assert_close("query-only queries", &fast_q, &want[..fast_q.len()], 1e-4);
+    assert!(m.m_former.forward(&mut gpu.graph(), &mae, 4, false).is_err(), "4 frames of features for 3");
+}
+
+#[test]
 fn decode_matches_official_in_normalized_space_and_uint8() {
     let m = model();
     let fr = frames();

@@ -5,9 +5,9 @@
 
 use super::place_rows;
 use crate::config::MFormerConfig;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::gpu::{DType, Gpu, Graph, Tensor};
-use crate::nn::vit::VitEncoder;
+use crate::nn::vit::{first_rows, VitEncoder};
 use crate::nn::{Linear, Norm, Weights};
 use crate::ops::elementwise;
 use crate::ops::matmul::WeightLayout;
@@ -25,8 +25,8 @@ pub struct MFormer {
 
 /// What the M-Former computes for a batch of pairs.
 pub struct MFormerOut {
-    /// Final-LayerNorm output (B·seq, hidden).
-    pub last_hidden_state: Tensor,
+    /// Final-LayerNorm output (B·seq, hidden), when asked for (`full`).
+    pub last_hidden_state: Option<Tensor>,
     /// The first `query_num` rows of every sequence (B·query_num, hidden).
     pub queries: Tensor,
 }
@@ -54,9 +54,13 @@ impl MFormer {
     }
 
     /// `frames`: MAE output (F·T, in) of F frames of T tokens; pairs are (frame k, frame k+1)
-    /// for k in 0..F−1, so every frame is encoded and projected once.
-    pub fn forward(&self, g: &mut Graph, frames: &Tensor, num_frames: usize) -> Result<MFormerOut> {
+    /// for k in 0..F−1, so every frame is encoded and projected once. Without `full`, the last
+    /// layer computes only the query slots (the motion features are all a tokenizer reads).
+    pub fn forward(&self, g: &mut Graph, frames: &Tensor, num_frames: usize, full: bool) -> Result<MFormerOut> {
         let (q, t, h) = (self.cfg.query_num, self.cfg.num_patches, self.cfg.vit.hidden);
+        if num_frames < 2 || frames.rows() != num_frames * t {
+            return Err(Error::shape(format!("M-Former over {num_frames} frames of {t} tokens, input {:?}", frames.shape)));
+        }
         let b = num_frames - 1;
         let seq = self.seq_len();
         let proj = self.projection.forward(g, frames, None, None)?;
@@ -66,15 +70,13 @@ impl MFormer {
         place_rows(g, &self.sep_token, 0, 0, &s, b, seq, q + t, 1, h)?;
         place_rows(g, &proj, t * h, t * h, &s, b, seq, q + t + 1, t, h)?;
         let s = elementwise::add(g, &s, &self.position_and_type)?;
+        if !full {
+            let enc = self.encoder.forward_keep(g, &s, b, seq, q)?;
+            return Ok(MFormerOut { last_hidden_state: None, queries: self.layernorm.forward(g, &enc)? });
+        }
         let enc = self.encoder.forward(g, &s, b, seq)?;
         let out = self.layernorm.forward(g, &enc)?;
-        let queries = g.gpu.alloc(&[b * q, h], DType::F32)?;
-        elementwise::copy_box(
-            g,
-            &out,
-            &queries,
-            &elementwise::CopyBox { n: [1, b, q, h], src_strides: [0, seq * h, h, 1], src_off: 0, dst_strides: [0, q * h, h, 1], dst_off: 0 },
-        )?;
-        Ok(MFormerOut { last_hidden_state: out, queries })
+        let queries = first_rows(g, &out, b, seq, q)?;
+        Ok(MFormerOut { last_hidden_state: Some(out), queries })
     }
 }

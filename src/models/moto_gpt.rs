@@ -378,6 +378,15 @@ impl MotoGpt {
     /// GPT over rows [start, start + r) of every sequence (x: (B·r, h)), reading keys and values
     /// of rows [0, start + r) from `kv`; returns ln_f(hidden) of the new rows (B·r, h).
     pub fn forward_rows(&self, g: &mut Graph, p: &Prepared, kv: &KvState, x: &Tensor, start: usize, r: usize) -> Result<Tensor> {
+        self.forward_rows_keep(g, p, kv, x, start, r, r)
+    }
+
+    /// [`Self::forward_rows`] whose last layer computes only the last `keep` rows (one
+    /// sequence): every row's keys and values still go into `kv`, but the rows nobody reads (a
+    /// pass's condition tokens) skip that layer's attention, projection, LayerNorm and MLP.
+    /// Returns ln_f(hidden) of rows [start + r − keep, start + r), (keep, h).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_rows_keep(&self, g: &mut Graph, p: &Prepared, kv: &KvState, x: &Tensor, start: usize, r: usize, keep: usize) -> Result<Tensor> {
         let hsz = self.cfg.hidden_size;
         let heads = self.cfg.gpt.n_head;
         let (n, b) = (p.layout.n, kv.batch);
@@ -387,10 +396,13 @@ impl MotoGpt {
         if b > 1 && start < kv.shared_prefix {
             return Err(Error::shape(format!("forward rows from {start}: rows below {} are shared by the {b} sequences", kv.shared_prefix)));
         }
+        if keep == 0 || keep > r || (keep < r && b > 1) {
+            return Err(Error::shape(format!("forward rows keeping the last {keep} of {r} rows of {b} sequences")));
+        }
         let d = hsz / heads;
         let mut x = x.clone();
-        let mask = p.mask.offset_view(start * n, &[r, n]);
-        for (blk, qkv) in self.h.iter().zip(&kv.qkv) {
+        let layers = self.h.len();
+        for (i, (blk, qkv)) in self.h.iter().zip(&kv.qkv).enumerate() {
             let a = blk.ln_1.forward(g, &x)?;
             let w = &blk.c_attn.w;
             let rows = qkv.offset_view(start * 3 * hsz, &[r * b, 3 * hsz]);
@@ -401,19 +413,24 @@ impl MotoGpt {
                 g,
                 &MatmulArgs { x: &a, w, y: &rows, m, batch, ldx: hsz, ldy, sx: r * hsz, sb: 0, sy: n * 3 * hsz, ldr: 0, sr: 0, epi: Epilogue::default(), variant: Variant::Auto },
             )?;
+            // The rows this layer computes past its keys and values: [q0, start + r).
+            let nq = if i + 1 == layers { keep } else { r };
+            let q0 = start + r - nq;
             let view = |off: usize| View { t: qkv, off, ld: 3 * hsz, bs: n * 3 * hsz };
+            let mask = p.mask.offset_view(q0 * n, &[nq, n]);
             let mut att = Attention::new(qkv, qkv, qkv, b, heads, 1.0 / (d as f32).sqrt());
-            att.q = view(start * 3 * hsz);
+            att.q = view(q0 * 3 * hsz);
             att.k = view(hsz);
             att.v = view(2 * hsz);
-            att.nq = r;
+            att.nq = nq;
             att.nk = start + r;
             att.head_dim = d;
-            att.causal = Some(start as i32);
+            att.causal = Some(q0 as i32);
             att.mask = Some(Mask::Keep { t: &mask, ld: n, bs: 0 });
             att.shared_keys = kv.shared_prefix;
-            let ctx = attention::attention(g, &att)?.reshape(&[b * r, hsz])?;
-            let hid = blk.c_proj.forward(g, &ctx, None, Some(&x))?;
+            let ctx = attention::attention(g, &att)?.reshape(&[b * nq, hsz])?;
+            let res = if nq == r { x } else { x.rows_view(r - nq, nq)? };
+            let hid = blk.c_proj.forward(g, &ctx, None, Some(&res))?;
             let m = blk.ln_2.forward(g, &hid)?;
             let f = blk.c_fc.forward(g, &m, Some(self.act), None)?;
             x = blk.mlp_c_proj.forward(g, &f, None, Some(&hid))?;

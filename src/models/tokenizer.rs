@@ -156,13 +156,13 @@ impl LatentMotionTokenizer {
         let pixels = self.upload_frames(frames)?;
         let mut g = self.gpu.graph();
         let mae = self.image_encoder.forward(&mut g, &pixels)?;
-        let mf = self.m_former.forward(&mut g, &mae, f)?;
+        let mf = self.m_former.forward(&mut g, &mae, f, dump)?;
         let zd = self.vq_down_0.forward(&mut g, &mf.queries, Some(Act::Tanh), None)?;
         let zd = self.vq_down_2.forward(&mut g, &zd, None, None)?;
         let v = vq::nearest(&mut g, &zd, &self.codebook, dump)?;
         let h_ids = g.read(&v.ids);
         let handles = dump.then(|| {
-            [g.read(&pixels), g.read(&mae), g.read(&mf.last_hidden_state), g.read(&mf.queries), g.read(&zd), g.read(v.dist.as_ref().unwrap_or(&v.ids))]
+            [g.read(&pixels), g.read(&mae), g.read(mf.last_hidden_state.as_ref().unwrap_or(&mf.queries)), g.read(&mf.queries), g.read(&zd), g.read(v.dist.as_ref().unwrap_or(&v.ids))]
         });
         let out = g.submit()?;
         let raw = out.u32(h_ids);

@@ -3,8 +3,9 @@
 
 use super::{act_of, Linear, Norm, Weights};
 use crate::config::VitStack;
-use crate::error::Result;
-use crate::gpu::{Gpu, Graph, Tensor};
+use crate::error::{Error, Result};
+use crate::gpu::{DType, Gpu, Graph, Tensor};
+use crate::ops::elementwise::{copy_box, CopyBox};
 use crate::ops::attention::{self, Attention};
 use crate::ops::matmul::{Act, WeightLayout};
 
@@ -46,20 +47,41 @@ impl VitEncoder {
 
     /// x: (B·N, hidden) → (B·N, hidden), full bidirectional attention within each of B sequences.
     pub fn forward(&self, g: &mut Graph, x: &Tensor, batch: usize, n: usize) -> Result<Tensor> {
+        self.forward_keep(g, x, batch, n, n)
+    }
+
+    /// [`Self::forward`] whose last layer computes only the first `keep` rows of each sequence
+    /// (their keys and values still span all n rows): (B·keep, hidden). A reader of a few rows
+    /// (the M-Former's queries) skips the rest's attention output, LayerNorm and FFN there.
+    pub fn forward_keep(&self, g: &mut Graph, x: &Tensor, batch: usize, n: usize, keep: usize) -> Result<Tensor> {
+        if keep == 0 || keep > n || x.rows() != batch * n {
+            return Err(Error::shape(format!("ViT over {batch} x {n} rows keeping {keep}, input {:?}", x.shape)));
+        }
         let h = self.hidden;
         let d = h / self.heads;
         let scale = 1.0 / (d as f32).sqrt();
         let mut x = x.clone();
-        for l in &self.layers {
+        for (i, l) in self.layers.iter().enumerate() {
+            let rows = if i + 1 == self.layers.len() { keep } else { n };
             let a = l.layernorm_before.forward(g, &x)?;
             let qkv = l.qkv.forward(g, &a, None, None)?;
-            let att = Attention::fused_qkv(&qkv, batch, n, self.heads, d, scale);
-            let ctx = attention::attention(g, &att)?.reshape(&[batch * n, h])?;
-            let hid = l.attention_output.forward(g, &ctx, None, Some(&x))?;
+            let mut att = Attention::fused_qkv(&qkv, batch, n, self.heads, d, scale);
+            att.nq = rows;
+            let ctx = attention::attention(g, &att)?.reshape(&[batch * rows, h])?;
+            let res = if rows == n { x } else { first_rows(g, &x, batch, n, rows)? };
+            let hid = l.attention_output.forward(g, &ctx, None, Some(&res))?;
             let b = l.layernorm_after.forward(g, &hid)?;
             let f = l.intermediate.forward(g, &b, Some(self.act), None)?;
             x = l.output.forward(g, &f, None, Some(&hid))?;
         }
         Ok(x)
     }
+}
+
+/// Rows [0, keep) of each of B sequences of n rows of x (B·n, h), gathered into (B·keep, h).
+pub fn first_rows(g: &mut Graph, x: &Tensor, batch: usize, n: usize, keep: usize) -> Result<Tensor> {
+    let h = x.cols();
+    let out = g.gpu.alloc(&[batch * keep, h], DType::F32)?;
+    copy_box(g, x, &out, &CopyBox { n: [1, batch, keep, h], src_strides: [0, n * h, h, 1], src_off: 0, dst_strides: [0, keep * h, h, 1], dst_off: 0 })?;
+    Ok(out)
 }

@@ -73,16 +73,18 @@ pub fn full_forward_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, d
     let nl = m.cfg.per_latent_motion_len;
     let x = m.assemble(g, p, idt, 1, lay.n)?;
     let kv = m.kv_state(g, p, 1)?;
-    let hid = m.forward_rows(g, p, &kv, &x, 0, lay.n)?;
+    // Every row read lies past the condition tokens; a dump keeps them all.
+    let first = if dump { 0 } else { lay.pos(0, 0).min(lay.n - 1) };
+    let hid = m.forward_rows_keep(g, p, &kv, &x, 0, lay.n, lay.n - first)?;
     let logits = if lay.n_lat > 0 {
-        let rows = m.pick_rows(g, &hid, 1, lay.n, lay.pos(0, 0), nl, lay.n_tok, lay.steps)?;
+        let rows = m.pick_rows(g, &hid, 1, lay.n - first, lay.pos(0, 0) - first, nl, lay.n_tok, lay.steps)?;
         let l = m.latent_logits(g, &rows)?;
         Some(g.read(&l))
     } else {
         None
     };
     let act = if lay.chunk > 0 {
-        let rows = m.pick_rows(g, &hid, 1, lay.n, lay.pos(0, lay.n_lat), lay.chunk, lay.n_tok, lay.steps)?;
+        let rows = m.pick_rows(g, &hid, 1, lay.n - first, lay.pos(0, lay.n_lat) - first, lay.chunk, lay.n_tok, lay.steps)?;
         let (arm, grip) = m.action_head(g, &rows)?;
         Some((g.read(&arm), g.read(&grip)))
     } else {
@@ -180,8 +182,8 @@ pub fn greedy_decode_in(m: &MotoGpt, g: &mut Graph, p: &Prepared, idt: &Tensor, 
         let p0 = lay.pos(steps.start, 0) + 1;
         let x = m.assemble(g, p, idt, 1, p0)?;
         let kv = m.kv_state(g, p, 1)?;
-        let hid = m.forward_rows(g, p, &kv, &x, 0, p0)?;
-        let mut row = m.pick_rows(g, &hid, 1, p0, p0 - 1, 1, 0, 1)?;
+        // Only the prefix's last row (the latent query) is read past its keys and values.
+        let mut row = m.forward_rows_keep(g, p, &kv, &x, 0, p0, 1)?;
         for s in steps.clone() {
             let mut last = None;
             for j in 0..nl {
@@ -287,8 +289,10 @@ pub fn search_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &
         Mode::Full { .. } => (m.kv_state(&g, p, 1)?, lay.n),
     };
     let x = m.assemble(&mut g, p, &idt, 1, rows0)?;
-    let hid = m.forward_rows(&mut g, p, &kv1, &x, 0, rows0)?;
-    let row = m.pick_rows(&mut g, &hid, 1, rows0, lay.pos(s, 0), 1, 0, 1)?;
+    // With the cache, only the prefix's last row (the latent query) is read.
+    let keep = if kv_cache { 1 } else { rows0 };
+    let hid = m.forward_rows_keep(&mut g, p, &kv1, &x, 0, rows0, keep)?;
+    let row = m.pick_rows(&mut g, &hid, 1, keep, lay.pos(s, 0) - (rows0 - keep), 1, 0, 1)?;
     let l = m.latent_logits(&mut g, &row)?;
     let zero = m.gpu.input_f32("beam_scores", &[0.0], &[1])?;
     let empty = m.gpu.input_u32("beam_hist", &vec![0; nl], &[1, nl])?;
