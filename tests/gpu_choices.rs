@@ -61,6 +61,30 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
 }
 
 #[test]
+fn the_tiled_row_tile_override_holds_at_every_row_count() {
+    // 20 rows take 32-row tiles and 197 rows 64-row ones; MOTO_MM_TILED_ROWS=1 gives both one
+    // pipeline of 16-row tiles, with outputs that match the reference.
+    let (k, n) = (64, 136);
+    let w = rand_vec(k * n, 5);
+    let pipelines = |tr: Option<u32>| {
+        let g = Gpu::new(&GpuOptions { overrides: Some(KernelOverrides { mm_tiled_rows: tr, ..for_kind(wgpu::DeviceType::DiscreteGpu) }), ..Default::default() }).unwrap();
+        g.set_poison(true);
+        let pw = PackedWeight::new(&g, "w", &w, k, n, WeightLayout::OutIn, None).unwrap();
+        for m in [20, 197] {
+            let x = rand_vec(m * k, m as u64);
+            let mut graph = g.graph();
+            let y = matmul::matmul(&mut graph, &g.upload_f32("x", &x, &[m, k]).unwrap(), &pw, Epilogue::default()).unwrap();
+            let h = graph.read(&y);
+            let got = graph.submit().unwrap().f32(h);
+            let want = moto::ops::reference::matmul(&x, &w, None, None, m, k, n, WeightLayout::OutIn, matmul::Act::None);
+            assert_close(&format!("tiled rows {tr:?}, {m} rows"), &got, &want, 1e-5);
+        }
+        g.pipeline_count()
+    };
+    assert_eq!(pipelines(None), pipelines(Some(1)) + 1, "one tiled pipeline fewer with the override");
+}
+
+#[test]
 fn tokenizer_matches_with_gpu_choices() {
     let g = gpu_choices();
     let m = LatentMotionTokenizer::load(&g, &converted("latent_motion_tokenizer")).unwrap();

@@ -91,6 +91,10 @@ pub struct KernelOverrides {
     pub tune_off: bool,
     /// `MOTO_MM_NO_SPLITK`: GPUs run matmuls of 1–16 rows in the tiled kernel too.
     pub mm_no_splitk: bool,
+    /// `MOTO_MM_TILED_ROWS=1|2|4`: rows per invocation of GPUs' tiled matmul above 16 rows
+    /// (16, 32 or 64-row tiles) whatever the row count (an A/B of occupancy: at 197 rows, 64-row
+    /// tiles give a 1024-column matmul 64 workgroups, 16-row tiles 208).
+    pub mm_tiled_rows: Option<u32>,
     /// `MOTO_MM_COOP`: open the device with cooperative matrices where the adapter has 16×16×16
     /// f16 → f32 ones, and run matmuls of more than 16 rows on them (X rounded to f16).
     pub mm_coop: bool,
@@ -135,6 +139,7 @@ impl KernelOverrides {
             tune_off: std::env::var("MOTO_TUNE").is_ok_and(|v| v == "0"),
             mm_no_splitk: on("MOTO_MM_NO_SPLITK"),
             mm_coop: on("MOTO_MM_COOP"),
+            mm_tiled_rows: std::env::var("MOTO_MM_TILED_ROWS").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
             attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
             attn_kt: std::env::var("MOTO_ATTN_KT").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4, 8].contains(n)),
             attn_no_tex: on("MOTO_ATTN_NO_TEX"),

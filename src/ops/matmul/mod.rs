@@ -122,7 +122,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                 1..=16 if !g.gpu.overrides.mm_no_splitk => Variant::SplitK(a.m as u32),
                 // Tensor cores where asked for (an X row tile below 17 rows would be mostly padding).
                 17.. if g.gpu.caps.coop => Variant::Coop,
-                _ => Variant::Tiled(tiled_rows(a.m)),
+                _ => Variant::Tiled(g.gpu.overrides.mm_tiled_rows.unwrap_or_else(|| tiled_rows(a.m))),
             }
         }
         Variant::Auto => match sg {
