@@ -63,6 +63,8 @@ fn m_former_query_only_last_layer_matches_the_full_pass_and_the_ids() {
     let (want_ids, _) = fixture_int(ex, &format!("{CLIP}.pairs.indices"));
     let got: Vec<i64> = m.tokenize(&fr).unwrap().iter().flatten().map(|&v| v as i64).collect();
     assert_eq!(got, want_ids, "ids of the query-only path");
+    let features = m.motion_features(&fr).unwrap();
+    assert_close("motion features", &features, &fixture_f32(ex, &format!("{CLIP}.pairs.mformer_queries")).0, 1e-4);
     // Three frames: two pairs, so the kept rows stride by a whole sequence.
     let s = m.image_size();
     let gpu = gpu();

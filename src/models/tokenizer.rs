@@ -45,6 +45,16 @@ pub struct EncodeDump {
     pub distances: Vec<f32>,
 }
 
+/// What an encode reads back besides the ids.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Reads {
+    Ids,
+    /// The pre-VQ motion features (`EncodeDump::queries` alone).
+    Features,
+    /// Every intermediate tensor (`--dump`).
+    Dump,
+}
+
 pub struct Encoded {
     /// One row of `query_num` ids per consecutive pair.
     pub ids: Vec<Vec<u8>>,
@@ -124,6 +134,11 @@ impl LatentMotionTokenizer {
 
     /// [`Self::encode`], calling `progress(pairs done, pairs total)` after every window.
     pub fn encode_with_progress(&self, frames: &[Vec<f32>], dump: bool, progress: &mut dyn FnMut(usize, usize)) -> Result<Encoded> {
+        self.encode_reading(frames, if dump { Reads::Dump } else { Reads::Ids }, progress)
+    }
+
+    fn encode_reading(&self, frames: &[Vec<f32>], reads: Reads, progress: &mut dyn FnMut(usize, usize)) -> Result<Encoded> {
+        let dump = reads != Reads::Ids;
         if frames.len() < 2 {
             return Err(Error::input(format!("tokenizing needs at least two frames, got {}", frames.len())));
         }
@@ -134,7 +149,7 @@ impl LatentMotionTokenizer {
         while start + 1 < frames.len() {
             let end = (start + win).min(frames.len());
             let chunk: Vec<&[f32]> = frames[start..end].iter().map(Vec::as_slice).collect();
-            let (chunk_ids, chunk_dump) = self.encode_window(&chunk, dump, start > 0)?;
+            let (chunk_ids, chunk_dump) = self.encode_window(&chunk, reads, start > 0)?;
             ids.extend(chunk_ids);
             if let (Some(d), Some(c)) = (d.as_mut(), chunk_dump) {
                 d.pixels.extend(c.pixels);
@@ -150,9 +165,10 @@ impl LatentMotionTokenizer {
         Ok(Encoded { ids, dump: d })
     }
 
-    fn encode_window(&self, frames: &[&[f32]], dump: bool, skip_first: bool) -> Result<(Vec<Vec<u8>>, Option<EncodeDump>)> {
+    fn encode_window(&self, frames: &[&[f32]], reads: Reads, skip_first: bool) -> Result<(Vec<Vec<u8>>, Option<EncodeDump>)> {
         let f = frames.len();
         let q = self.cfg.m_former.query_num;
+        let dump = reads == Reads::Dump;
         let pixels = self.upload_frames(frames)?;
         let mut g = self.gpu.graph();
         let mae = self.image_encoder.forward(&mut g, &pixels)?;
@@ -161,12 +177,16 @@ impl LatentMotionTokenizer {
         let zd = self.vq_down_2.forward(&mut g, &zd, None, None)?;
         let v = vq::nearest(&mut g, &zd, &self.codebook, dump)?;
         let h_ids = g.read(&v.ids);
+        let h_queries = (reads == Reads::Features).then(|| g.read(&mf.queries));
         let handles = dump.then(|| {
             [g.read(&pixels), g.read(&mae), g.read(mf.last_hidden_state.as_ref().unwrap_or(&mf.queries)), g.read(&mf.queries), g.read(&zd), g.read(v.dist.as_ref().unwrap_or(&v.ids))]
         });
         let out = g.submit()?;
         let raw = out.u32(h_ids);
         let ids = raw.chunks(q).map(|c| c.iter().map(|&i| i as u8).collect()).collect();
+        if let Some(h) = h_queries {
+            return Ok((ids, Some(EncodeDump { queries: out.f32(h), ..Default::default() })));
+        }
         let dump = handles.map(|h| {
             // A window after the first repeats its first frame: keep each frame once.
             let (px, mae_rows) = (self.frame_len(), (self.cfg.mae.num_patches() + 1) * self.cfg.mae.vit.hidden);
@@ -188,9 +208,10 @@ impl LatentMotionTokenizer {
         Ok(self.encode(frames, false)?.ids)
     }
 
-    /// Pre-VQ motion features (F − 1, query_num, hidden), for users who want embeddings.
+    /// Pre-VQ motion features (F − 1, query_num, hidden), for users who want embeddings (only
+    /// these come back; the M-Former's last layer runs its query slots alone).
     pub fn motion_features(&self, frames: &[Vec<f32>]) -> Result<Vec<f32>> {
-        Ok(self.encode(frames, true)?.dump.map(|d| d.queries).unwrap_or_default())
+        Ok(self.encode_reading(frames, Reads::Features, &mut |_, _| {})?.dump.map(|d| d.queries).unwrap_or_default())
     }
 
     /// Predicted next frames (normalized, unclamped) for each (condition frame, ids) pair.
