@@ -51,8 +51,9 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
     assert!(pw.buffer().is_some(), "GPU choices keep f32 weights in buffers");
     if g.caps.storage_texture && g.caps.f16 && g.caps.subgroup.is_some() {
         // (Above 8 rows X goes to a scratch texture first: at K = 64, rows of 256 bytes, by a
-        // queue copy, which is no dispatch. 197 rows are 12 tiles of 16 and 5 rows apart.)
-        assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::Cpu)), ["matmul_sg2", "matmul_tex", "matmul_sg_h8", "matmul_tex", "matmul_tex"], "CPU choices");
+        // queue copy, which is no dispatch. 197 rows are 12 tiles of 16 and 5 rows apart, in
+        // one 8-row tile of the same kernel; 1 row runs matmul_tex.)
+        assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::Cpu)), ["matmul_sg2", "matmul_sg2", "matmul_sg_h8", "matmul_sg_h8", "matmul_tex"], "CPU choices");
         // MOTO_MM_NO_TILED: the kernels GPUs ran before the tiled one (one column group per
         // lane, f16 weights 4 per load, 1 row in the portable kernel).
         let old = KernelOverrides { mm_no_tiled: true, ..for_kind(wgpu::DeviceType::DiscreteGpu) };

@@ -405,10 +405,10 @@ fn record_texture_tile(g: &mut Graph, a: &MatmulArgs, tile: TextureTile, tb: Vec
     g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
 }
 
-/// Rows of `a` past its last whole row tile of `tm` rows to run apart, in matmul_tex (1–8 rows
-/// per invocation, no padding): where they would fill at most half of that tile, so the
-/// padding would cost more than the tail kernel, which runs each row about half as fast.
-/// Against one dispatch with the last tile padded (one process, alternating, median of 16
+/// Rows of `a` past its last whole row tile of `tm` rows to run apart (in matmul_tex, or at
+/// [`TAIL_SUBGROUP_MIN_ROWS`] rows and more in one 8-row tile of the subgroup kernel): where
+/// they would fill at most half of that tile, so the padding would cost more than the tail's
+/// second dispatch. With every tail in matmul_tex, against one dispatch with the last tile padded (one process, alternating, median of 16
 /// per-round ratios, AMD EPYC host): 1.026x at 197×1024×4096 and 1.036x at 197×4096×1024
 /// (16-row tiles plus 5 rows), 1.016x at 196×768×3072 (plus 4), 1.020x at 403×768×768
 /// (plus 3). One problem only; `MOTO_MM_NO_TAIL=1` turns it off.
@@ -426,7 +426,9 @@ fn record_tail_apart(g: &mut Graph, a: &MatmulArgs, tail: usize) -> Result<()> {
     let y = a.y.offset_view(head * a.ldy, &[tail, a.ldy]);
     let r = a.epi.residual.map(|r| r.offset_view(head * a.ldr, &[tail, a.ldr]));
     let epi = Epilogue { residual: r.as_ref(), ..a.epi };
-    record(g, &MatmulArgs { x: &x, y: &y, m: tail, epi, variant: Variant::Auto, ..*a })
+    let sg = g.gpu.caps.subgroup.unwrap_or(0);
+    let variant = if tail >= TAIL_SUBGROUP_MIN_ROWS && (1..=8).contains(&sg) { Variant::Subgroup } else { Variant::Auto };
+    record(g, &MatmulArgs { x: &x, y: &y, m: tail, epi, variant, ..*a })
 }
 
 /// Y (.., N) = act(X (.., K)·W + b) + R, X contiguous; returns a new pooled tensor.
