@@ -240,7 +240,7 @@ fn run_attention(a: &mut Attention) -> Vec<f32> {
     results.swap_remove(0)
 }
 
-/// Runs the subgroup kernel on `a` with K and V moved into one tensor, rows [k | v], 4
+/// Runs the subgroup and decoding kernels on `a` with K and V moved into one tensor, rows [k | v], 4
 /// elements into its buffer, as a fused QKV projection holds them: on CPU adapters the kernel
 /// then reads them from a texture copy (a queue copy where the rows are 256-byte multiples,
 /// else pack_x.wgsl), which this checks ran. `want` is the scalar kernel's result. (K and V
@@ -268,14 +268,20 @@ fn kv_in_one_tensor(a: &Attention, want: &[f32]) {
     let k = View { t: &kvt, off: 0, ld: 2 * w, bs: a.nk * 2 * w };
     let v = View { t: &kvt, off: w, ld: 2 * w, bs: a.nk * 2 * w };
     let texture = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture;
-    for (queries, keys) in [(1, 1), (4, 1), (2, 4)] {
-        let a = Attention { k, v, kernel: AttnKernel::SubgroupTile { queries, keys }, ..*a };
+    let mut kernels: Vec<AttnKernel> = [(1, 1), (4, 1), (2, 4)].map(|(queries, keys)| AttnKernel::SubgroupTile { queries, keys }).into();
+    kernels.push(AttnKernel::Decode { keys: 1, together: false });
+    if a.batch <= attention::DECODE_MAX_TOGETHER {
+        kernels.push(AttnKernel::Decode { keys: 2, together: true });
+    }
+    for kernel in kernels {
+        let a = Attention { k, v, kernel, ..*a };
         let mut g = gpu.graph();
         let o = attention::attention(&mut g, &a).unwrap();
-        if texture {
-            let (copies, dispatches) = (g.copy_count(), g.dispatch_count());
-            assert_eq!((copies, dispatches), if queue_copy { (1, 1) } else { (0, 2) }, "K and V copied into a texture ({} floats per row)", 2 * w);
-        }
+        // Sequences decoded together (beams) read K and V from their buffers.
+        let copied = texture && kernel != (AttnKernel::Decode { keys: 2, together: true });
+        let (copies, dispatches) = (g.copy_count(), g.dispatch_count());
+        let want_counts = if !copied { (0, 1) } else if queue_copy { (1, 1) } else { (0, 2) };
+        assert_eq!((copies, dispatches), want_counts, "{kernel:?}: K and V copied into a texture ({} floats per row): {copied}", 2 * w);
         let h = g.read(&o);
         let got = g.submit().unwrap().f32(h);
         assert_close(&format!("attention, K and V in one tensor of rows {}, kernel {:?}", 2 * w, a.kernel), &got, want, 1e-5);

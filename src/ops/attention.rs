@@ -143,7 +143,7 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, tex: bool) -> Str
 /// (1, or all of them, which share a key prefix). Sequence t of a workgroup holds the lane's
 /// query chunk r (chunk lane + r·SG) in `q{t}_{r}`, its output in `acc{t}_{r}`; key u of a
 /// tile is `j{u}`, its score `s{t}_{u}`.
-pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32) -> String {
+pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32, tex: bool) -> String {
     let kr = d4.div_ceil(sg);
     let rs = 0..kr;
     let ts = 0..nb;
@@ -158,8 +158,11 @@ pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32) -> String {
     // `limit` bounds the keys it may count.
     let tile = |seqs: &[u32], limit: &str| -> String {
         let mut s = String::new();
+        if tex {
+            s += "let kbr = b * (p.k_bs / p.k_ld); let vbr = b * (p.v_bs / p.v_ld);\n        ";
+        }
         for u in 0..kt {
-            s += &load_row('k', u, kr, sg, false);
+            s += &load_row('k', u, kr, sg, tex);
             for &t in seqs {
                 let dots: Vec<String> = rs.clone().map(|r| format!("dot(q{t}_{r}, kr{u}_{r})")).collect();
                 s += &format!(
@@ -172,7 +175,7 @@ pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32) -> String {
             s += &tile_softmax(&t.to_string(), kt);
         }
         for u in 0..kt {
-            s += &load_row('v', u, kr, sg, false);
+            s += &load_row('v', u, kr, sg, tex);
             for &t in seqs {
                 for r in rs.clone() {
                     let prev = if u == 0 { format!("acc{t}_{r} * corr{t}") } else { format!("acc{t}_{r}") };
@@ -194,8 +197,9 @@ pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32) -> String {
             std::iter::once(oo).chain(rs.clone().map(move |r| format!("if (lane + {o}u < D4) {{ o[oo{t} + lane + {o}u] = acc{t}_{r} * inv{t}; }}\n    ", o = r * sg)))
         })
         .collect();
+    let rows = if tex { SOURCE_TEX_ROWS } else { SOURCE_VEC4_ROWS };
     specialize(
-        format!("{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{SOURCE_DEC}"),
+        format!("{ATTN_COMMON}\n{rows}\n{SOURCE_DEC}"),
         &[("SG", sg), ("D4", d4), ("KR", kr), ("KT", kt), ("NB", nb)],
         &[("//@INIT", &init), ("//@SHARED", &shared), ("//@OWN", &own), ("//@STORE", &store)],
     )
@@ -445,11 +449,14 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     // Queries per lane and keys per tile by shape and device, unless the environment fixes them.
     let (o, device) = (g.gpu.overrides, g.gpu.kernel_device());
     let kv_tex = kv_texture_shape(&g.gpu, a);
-    let keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, false));
-    let tile_keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, kv_tex.is_some()));
-    let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.caps.subgroup.unwrap_or(1), device, kv_tex.is_some())), keys: tile_keys };
+    let keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, kv_tex.is_some()));
+    let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.caps.subgroup.unwrap_or(1), device, kv_tex.is_some())), keys };
     let kernel = match (a.kernel, g.gpu.caps.subgroup) {
-        (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => AttnKernel::Decode { keys, together: decode_together(a.batch, a.shared_keys, device) },
+        (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => {
+            let together = decode_together(a.batch, a.shared_keys, device);
+            // (Sequences decoded together read K and V from their buffers, below.)
+            AttnKernel::Decode { keys: o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, kv_tex.is_some() && !together)), together }
+        }
         (AttnKernel::Auto, Some(_)) if vec_ok => tile,
         (AttnKernel::Auto, _) if vec_ok => AttnKernel::Vec4,
         (AttnKernel::Auto, _) => AttnKernel::Scalar,
@@ -486,9 +493,23 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
                 return Err(Error::shape(format!("decoding attention serves 1 to {DECODE_MAX_TOGETHER} sequences together, got {}", a.batch)));
             }
             let nb = if together { a.batch as u32 } else { 1 };
-            let kd = KernelDesc { name: "attention_dec", source: generated("attention_dec", &[sg as u64, d as u64, keys as u64, nb as u64], || source_dec(sg, (d / 4) as u32, keys, nb)), entry: "main", bindings: BINDINGS };
             let nq = u32::try_from(a.nq).ok().filter(|&n| n <= g.gpu.limits.max_compute_workgroups_per_dimension).ok_or_else(|| Error::shape(format!("decoding attention over {} queries", a.nq)))?;
-            return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [nq, a.heads as u32, a.batch as u32 / nb]);
+            let grid = [nq, a.heads as u32, a.batch as u32 / nb];
+            // K and V from a texture copy, as the subgroup kernel reads them (greedy KV steps of
+            // the released GPT on lavapipe, alternating in one process: median 1.13–1.14x over
+            // buffers), except for sequences that share a prefix (beams): their copy holds
+            // every sequence's rows where the kernel reads one prefix and a few rows of each
+            // (a beam-5 step ran 0.90x with it).
+            if let Some((tex, cols_rows)) = kv_tex.filter(|_| !together).map(|shape| kv_texture(g, a, shape)).transpose()? {
+                let kd = KernelDesc { name: "attention_dec", source: generated("attention_dec", &[sg as u64, d as u64, keys as u64, nb as u64, 1], || source_dec(sg, (d / 4) as u32, keys, nb, true)), entry: "main", bindings: BINDINGS_TEX };
+                let mut binds = binds;
+                binds[1] = Binding::Tex(&tex.view);
+                binds[2] = Binding::Tex(&tex.view);
+                words[27..31].copy_from_slice(&cols_rows);
+                return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
+            }
+            let kd = KernelDesc { name: "attention_dec", source: generated("attention_dec", &[sg as u64, d as u64, keys as u64, nb as u64, 0], || source_dec(sg, (d / 4) as u32, keys, nb, false)), entry: "main", bindings: BINDINGS };
+            return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
         }
         AttnKernel::Vec4 if vec_ok => KernelDesc { name: "attention4", source: generated("attention4", &[d as u64], || source4((d / 4) as u32)), entry: "main", bindings: BINDINGS },
         AttnKernel::Vec4 => return Err(Error::shape("vec4 attention needs a head dim that is a multiple of 4 and aligned rows")),
@@ -511,11 +532,15 @@ fn kv_texture_shape(gpu: &Gpu, a: &Attention) -> Option<(usize, usize)> {
     (on && same && whole_rows && gpu.texture_fits(width, rows)).then_some((width, rows))
 }
 
-/// Copies the tensor holding K and V into a scratch texture of `shape` (a queue copy where
-/// its rows are 256-byte multiples, else pack_x.wgsl: matmul::fill_scratch); returns it and the parameters that place
-/// K and V in it (the first texel column and row of each).
+/// Copies the rows of the tensor holding K and V up to the last key row read (a queue copy
+/// where its rows are 256-byte multiples, else pack_x.wgsl: matmul::fill_scratch) into a
+/// scratch texture of `shape`; returns it and the parameters that place K and V in it (the
+/// first texel column and row of each). A KV-cache step reads its keys so far, not the
+/// cache's every row.
 fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize)) -> Result<(std::sync::Arc<crate::gpu::TextureWeights>, [u32; 4])> {
     let (t, ld) = (a.k.t, a.k.ld);
+    let last = |view: View| view.off / ld + a.batch.saturating_sub(1) * (view.bs / ld) + a.nk;
+    let rows = rows.min(last(a.k).max(last(a.v)));
     let tex = g.gpu.scratch_texture(width, rows)?;
     super::matmul::fill_scratch(g, t, rows, ld, ld, &tex)?;
     let place = |view: View| [((view.off % ld) / 4) as u32, (view.off / ld) as u32];
@@ -551,7 +576,7 @@ pub fn workgroup_size(nq: usize, sg: u32, qpl: u32) -> u32 {
     (subgroups * sg).min(64.max(sg))
 }
 
-/// Keys per tile of the subgroup kernel for `nk` keys on a `device`, K and V read from buffers
+/// Keys per tile of the subgroup and decoding kernels for `nk` keys on a `device`, K and V read from buffers
 /// or (`texture`) from a texture. On CPU adapters, from buffers, a tile of KEYS_PER_TILE_CPU
 /// keys saves per query one exp and D4 multiplies of the accumulators for every key but one.
 /// From a texture a tile of one key runs faster (its rows are cheap to load, and fewer of them
@@ -626,7 +651,7 @@ mod tests {
         for c in ["const SG: u32 = 16u;", "const D4: u32 = 5u;", "const KR: u32 = 1u;", "const QPL: u32 = 4u;", "const WG: u32 = 32u;", "const KT: u32 = 2u;"] {
             assert!(sg.contains(c), "{c}");
         }
-        let dec = super::source_dec(32, 16, 4, 5);
+        let dec = super::source_dec(32, 16, 4, 5, false);
         for c in ["const SG: u32 = 32u;", "const KT: u32 = 4u;", "const NB: u32 = 5u;"] {
             assert!(dec.contains(c), "{c}");
         }
