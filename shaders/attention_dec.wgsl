@@ -7,8 +7,8 @@
 // With NB > 1 one workgroup serves the query of every sequence (beams): the key rows of their
 // shared prefix are then loaded once for all, where the loads, not the FMAs, cost the most.
 // The host generates the unrolled bodies at the @ markers for the adapter's subgroup size, and
-// prepends the row loads: from buffers (attention_vec4_rows.wgsl) or, on CPU adapters for one
-// sequence per workgroup, from a texture copy of the KV cache's rows so far (attention_tex_rows.wgsl).
+// prepends the row loads: from buffers (attention_vec4_rows.wgsl) or, on CPU adapters, from a
+// texture copy of the KV cache's rows so far (attention_tex_rows.wgsl).
 
 const SG: u32 = 8u;  // subgroup size = workgroup size (host substitutes)
 const D4: u32 = 16u; // head dim / 4 (host substitutes)

@@ -277,11 +277,16 @@ fn kv_in_one_tensor(a: &Attention, want: &[f32]) {
         let a = Attention { k, v, kernel, ..*a };
         let mut g = gpu.graph();
         let o = attention::attention(&mut g, &a).unwrap();
-        // Sequences decoded together (beams) read K and V from their buffers.
-        let copied = texture && kernel != (AttnKernel::Decode { keys: 2, together: true });
-        let (copies, dispatches) = (g.copy_count(), g.dispatch_count());
-        let want_counts = if !copied { (0, 1) } else if queue_copy { (1, 1) } else { (0, 2) };
-        assert_eq!((copies, dispatches), want_counts, "{kernel:?}: K and V copied into a texture ({} floats per row): {copied}", 2 * w);
+        // Sequences decoded together (beams) copy sequence 0's rows and each other one's past
+        // the shared prefix, by the queue only (else they read K and V from their buffers).
+        let together = kernel == (AttnKernel::Decode { keys: 2, together: true });
+        let want_counts = match (texture, together, queue_copy) {
+            (false, ..) | (true, true, false) => (0, 1),
+            (true, true, true) => (1 + (a.batch - 1) * (a.shared_keys < a.nk) as usize, 1),
+            (true, false, true) => (1, 1),
+            (true, false, false) => (0, 2),
+        };
+        assert_eq!((g.copy_count(), g.dispatch_count()), want_counts, "{kernel:?}: K and V copied into a texture ({} floats per row)", 2 * w);
         let h = g.read(&o);
         let got = g.submit().unwrap().f32(h);
         assert_close(&format!("attention, K and V in one tensor of rows {}, kernel {:?}", 2 * w, a.kernel), &got, want, 1e-5);

@@ -45,13 +45,15 @@ struct TexCopy {
     texture: wgpu::Texture,
     width: u32,
     rows: u32,
+    /// First texture row written.
+    dst_row: u32,
 }
 
 impl TexCopy {
     fn encode(&self, encoder: &mut wgpu::CommandEncoder) {
         encoder.copy_buffer_to_texture(
             wgpu::TexelCopyBufferInfo { buffer: &self.buffer, layout: wgpu::TexelCopyBufferLayout { offset: self.offset, bytes_per_row: Some(self.row_bytes), rows_per_image: None } },
-            wgpu::TexelCopyTextureInfo { texture: &self.texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+            wgpu::TexelCopyTextureInfo { texture: &self.texture, mip_level: 0, origin: wgpu::Origin3d { x: 0, y: self.dst_row, z: 0 }, aspect: wgpu::TextureAspect::All },
             wgpu::Extent3d { width: self.width, height: self.rows, depth_or_array_layers: 1 },
         );
     }
@@ -231,19 +233,22 @@ impl Graph {
     }
 
     /// Records a copy of `rows` rows of `width` 16-byte texels from `src`'s buffer, starting at
-    /// `src`'s offset with rows `row_bytes` apart, into `tex` at its origin, to run after the
-    /// dispatches recorded so far and before those recorded next (the compute pass is split
-    /// there). `row_bytes` must be a multiple of 256 and the offset of 16 (wgpu's rules for
-    /// buffer-to-texture copies). Errors are kept for `submit`, as with [`Graph::dispatch`].
-    pub fn copy_to_texture(&mut self, src: &Tensor, row_bytes: u32, tex: &super::TextureWeights, width: u32, rows: u32) -> Result<()> {
+    /// `src`'s offset with rows `row_bytes` apart, into `tex` from texel row `dst_row` on, to
+    /// run after the dispatches recorded so far and before those recorded next (the compute
+    /// pass is split there). `row_bytes` must be a multiple of 256 and the offset of 16 (wgpu's
+    /// rules for buffer-to-texture copies). Errors are kept for `submit`, as with [`Graph::dispatch`].
+    pub fn copy_to_texture(&mut self, src: &Tensor, row_bytes: u32, tex: &super::TextureWeights, width: u32, rows: u32, dst_row: u32) -> Result<()> {
         let offset = src.dtype.bytes(src.offset);
         let end = offset + row_bytes as u64 * rows.saturating_sub(1) as u64 + 16 * width as u64;
+        let size = tex.texture.size();
         let r = if !row_bytes.is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) || !offset.is_multiple_of(16) || (16 * width) > row_bytes {
             Err(Error::shape(format!("texture copy: rows of {row_bytes} bytes from byte {offset} (rows must be multiples of 256 bytes holding {width} texels, the start a multiple of 16)")))
         } else if end > src.buffer().size() {
             Err(Error::shape(format!("texture copy: {rows} rows of {row_bytes} bytes from byte {offset} pass the end of a {}-byte buffer", src.buffer().size())))
+        } else if width > size.width || dst_row as u64 + rows as u64 > size.height as u64 {
+            Err(Error::shape(format!("texture copy: {rows} rows of {width} texels from row {dst_row} pass a {}x{} texture", size.width, size.height)))
         } else {
-            self.copies.push(TexCopy { before: self.dispatches.len(), buffer: src.buffer().clone(), offset, row_bytes, texture: tex.texture.clone(), width, rows });
+            self.copies.push(TexCopy { before: self.dispatches.len(), buffer: src.buffer().clone(), offset, row_bytes, texture: tex.texture.clone(), width, rows, dst_row });
             Ok(())
         };
         self.keep_error(r)

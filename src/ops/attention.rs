@@ -454,8 +454,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     let kernel = match (a.kernel, g.gpu.caps.subgroup) {
         (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => {
             let together = decode_together(a.batch, a.shared_keys, device);
-            // (Sequences decoded together read K and V from their buffers, below.)
-            AttnKernel::Decode { keys: o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, kv_tex.is_some() && !together)), together }
+            AttnKernel::Decode { keys: o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, decode_texture(g, a, kv_tex, together).is_some())), together }
         }
         (AttnKernel::Auto, Some(_)) if vec_ok => tile,
         (AttnKernel::Auto, _) if vec_ok => AttnKernel::Vec4,
@@ -473,7 +472,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             // get as few subgroups as hold them (1, 2 or 4), not 64 lanes mostly walking for nothing.
             let wg = workgroup_size(a.nq, sg, qpl);
             let grid = [groups(a.nq, (wg * qpl) as usize), a.heads as u32, a.batch as u32];
-            if let Some((tex, cols_rows)) = kv_tex.map(|shape| kv_texture(g, a, shape)).transpose()? {
+            if let Some((tex, cols_rows)) = kv_tex.map(|shape| kv_texture(g, a, shape, false)).transpose()? {
                 let kd = KernelDesc { name: "attention_sg", source: generated("attention_sg", &[sg as u64, d as u64, qpl as u64, kt as u64, wg as u64, 1], || source_sg(sg, (d / 4) as u32, qpl, kt, wg, true)), entry: "main", bindings: BINDINGS_TEX };
                 let mut binds = binds;
                 binds[1] = Binding::Tex(&tex.view);
@@ -495,12 +494,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             let nb = if together { a.batch as u32 } else { 1 };
             let nq = u32::try_from(a.nq).ok().filter(|&n| n <= g.gpu.limits.max_compute_workgroups_per_dimension).ok_or_else(|| Error::shape(format!("decoding attention over {} queries", a.nq)))?;
             let grid = [nq, a.heads as u32, a.batch as u32 / nb];
-            // K and V from a texture copy, as the subgroup kernel reads them (greedy KV steps of
-            // the released GPT on lavapipe, alternating in one process: median 1.13–1.14x over
-            // buffers), except for sequences that share a prefix (beams): their copy holds
-            // every sequence's rows where the kernel reads one prefix and a few rows of each
-            // (a beam-5 step ran 0.90x with it).
-            if let Some((tex, cols_rows)) = kv_tex.filter(|_| !together).map(|shape| kv_texture(g, a, shape)).transpose()? {
+            if let Some((tex, cols_rows)) = decode_texture(g, a, kv_tex, together).map(|shape| kv_texture(g, a, shape, together)).transpose()? {
                 let kd = KernelDesc { name: "attention_dec", source: generated("attention_dec", &[sg as u64, d as u64, keys as u64, nb as u64, 1], || source_dec(sg, (d / 4) as u32, keys, nb, true)), entry: "main", bindings: BINDINGS_TEX };
                 let mut binds = binds;
                 binds[1] = Binding::Tex(&tex.view);
@@ -532,17 +526,48 @@ fn kv_texture_shape(gpu: &Gpu, a: &Attention) -> Option<(usize, usize)> {
     (on && same && whole_rows && gpu.texture_fits(width, rows)).then_some((width, rows))
 }
 
-/// Copies the rows of the tensor holding K and V up to the last key row read (a queue copy
-/// where its rows are 256-byte multiples, else pack_x.wgsl: matmul::fill_scratch) into a
-/// scratch texture of `shape`; returns it and the parameters that place K and V in it (the
-/// first texel column and row of each). A KV-cache step reads its keys so far, not the
-/// cache's every row.
-fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize)) -> Result<(std::sync::Arc<crate::gpu::TextureWeights>, [u32; 4])> {
+/// The texture shape the decoding kernel reads K and V from (see [`kv_texture_shape`]), or None
+/// for its buffers. Sequences decoded `together` (beams) read one shared prefix and a few rows
+/// of their own: a texture only where those rows can be copied apart ([`kv_rows_apart`]), as a
+/// copy of every sequence's rows costs more than it saves (a beam-5 step ran 0.90x with one).
+/// From the texture, against buffers, on lavapipe, the released GPT, alternating in one
+/// process: greedy KV steps median 1.13–1.14x faster; a beam-5 step 1.25x (10 rounds, 1.02–1.68),
+/// its decoding attention 159 → 53–66 ms of GPU time.
+fn decode_texture(g: &Graph, a: &Attention, kv_tex: Option<(usize, usize)>, together: bool) -> Option<(usize, usize)> {
+    kv_tex.filter(|_| !together || kv_rows_apart(g, a))
+}
+
+/// Whether K's and V's rows of each sequence can be queue-copied into a texture apart: rows
+/// of 256-byte multiples at 16-byte offsets, K and V in the same rows.
+fn kv_rows_apart(g: &Graph, a: &Attention) -> bool {
+    let ld = a.k.ld;
+    super::matmul::queue_copies(g, ld, ld) && a.k.t.offset.is_multiple_of(4) && a.k.off / ld == a.v.off / ld && a.k.bs == a.v.bs
+}
+
+/// Copies the rows of the tensor holding K and V that the kernel reads into a scratch texture
+/// of `shape`, each to its own texel row (queue copies where rows are 256-byte multiples, else
+/// pack_x.wgsl: matmul::fill_scratch); returns it and the parameters that place K and V in it
+/// (the first texel column and row of each). A KV-cache step reads its keys so far, not the
+/// cache's every row; sequences decoded `together` (beams, [`kv_rows_apart`]) sequence 0's and
+/// then each other sequence's rows past the shared prefix.
+fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize), together: bool) -> Result<(std::sync::Arc<crate::gpu::TextureWeights>, [u32; 4])> {
     let (t, ld) = (a.k.t, a.k.ld);
     let last = |view: View| view.off / ld + a.batch.saturating_sub(1) * (view.bs / ld) + a.nk;
     let rows = rows.min(last(a.k).max(last(a.v)));
     let tex = g.gpu.scratch_texture(width, rows)?;
-    super::matmul::fill_scratch(g, t, rows, ld, ld, &tex)?;
+    if together {
+        let (first, per_seq) = (a.k.off / ld, a.k.bs / ld);
+        for b in 0..a.batch {
+            let from = first + b * per_seq + if b == 0 { 0 } else { a.shared_keys.min(a.nk) };
+            let n = first + b * per_seq + a.nk - from;
+            if n > 0 {
+                let src = t.offset_view(from * ld, &[n, ld]);
+                g.copy_to_texture(&src, u32_of(4 * ld, "row stride")?, &tex, width as u32, u32_of(n, "rows")?, u32_of(from, "row")?)?;
+            }
+        }
+    } else {
+        super::matmul::fill_scratch(g, t, rows, ld, ld, &tex)?;
+    }
     let place = |view: View| [((view.off % ld) / 4) as u32, (view.off / ld) as u32];
     let ([kc, kr], [vc, vr]) = (place(a.k), place(a.v));
     Ok((tex, [kc, kr, vc, vr]))

@@ -7,7 +7,7 @@ mod source;
 mod tiles;
 mod weight;
 
-pub(crate) use scratch::fill_scratch;
+pub(crate) use scratch::{fill_scratch, queue_copies};
 pub use scratch::PACK_X;
 use scratch::{direct_epilogue_texture, pack_residual, pack_x, x_texture_fits};
 pub use source::*;

@@ -24,6 +24,12 @@ pub(super) fn pack_residual(g: &mut Graph, a: &MatmulArgs, xt: bool) -> Result<O
     Ok(Some(t))
 }
 
+/// Whether rows of `cols` f32 `ld` apart go into a texture by queue copies (whole texels,
+/// rows of 256-byte multiples; not with `MOTO_MM_PACK_X`), the row offsets then multiples of 4.
+pub(crate) fn queue_copies(g: &Graph, cols: usize, ld: usize) -> bool {
+    cols.is_multiple_of(4) && ld >= cols && (4 * ld).is_multiple_of(256) && !g.gpu.overrides.mm_pack_x
+}
+
 /// Copies `rows` rows of `cols` values of `src` (row stride `ld`, from the tensor's offset) into
 /// the scratch texture `t`, texel (c, row) = values 4c .. 4c + 3, zero past `cols`: by the queue
 /// where the rows are whole texels 256 bytes apart (a memcpy on lavapipe; the compute pass is
@@ -32,8 +38,8 @@ pub(crate) fn fill_scratch(g: &mut Graph, src: &Tensor, rows: usize, cols: usize
     let width = pad4(cols) / 4;
     let row_bytes = 4 * ld;
     // A row stride below the row (0: one row for every row) is pack_x.wgsl's too.
-    if cols.is_multiple_of(4) && ld >= cols && row_bytes.is_multiple_of(256) && src.offset.is_multiple_of(4) && !g.gpu.overrides.mm_pack_x {
-        return g.copy_to_texture(src, u32_of(row_bytes, "row stride")?, t, width as u32, u32_of(rows, "rows")?);
+    if queue_copies(g, cols, ld) && src.offset.is_multiple_of(4) {
+        return g.copy_to_texture(src, u32_of(row_bytes, "row stride")?, t, width as u32, u32_of(rows, "rows")?, 0);
     }
     let words = [u32_of(rows, "rows")?, u32_of(cols, "columns")?, width as u32, u32_of(ld, "row stride")?, u32_of(src.offset, "offset")?];
     let xvec = (cols.is_multiple_of(4) && ld.is_multiple_of(4) && src.offset.is_multiple_of(4)) as u32 as f64;
