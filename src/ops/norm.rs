@@ -26,10 +26,12 @@ const MAX_CHUNKS_PER_LANE: usize = 64;
 /// cost). Each subgroup normalizes `p.rps` consecutive rows with γ and β loaded once
 /// ([`rows_per_subgroup`]; a parameter, so every row count shares the pipeline). The sums run
 /// in the same order (the same bits). Unrolled by the host for the adapter's fixed subgroup
-/// size: lavapipe would index a local array per lane, through memory.
-pub fn source_sg_rows(nr: u32) -> String {
-    // γ and β once per subgroup, for its p.rps rows.
-    let mut b = String::from("let df = f32(p.d);\n    ");
+/// size: lavapipe would index a local array per lane, through memory. Workgroups of `wg`
+/// invocations (64, or one subgroup for a few rows on CPU adapters).
+pub fn source_sg_rows(nr: u32, wg: u32) -> String {
+    // γ and β once per subgroup, for its p.rps rows; a subgroup past the last row loads nothing
+    // (lavapipe, a 1-row LayerNorm 768 wide in 64-invocation workgroups: 117 → 44–59 µs).
+    let mut b = String::from("if (unit * p.rps >= p.rows) { return; } // uniform per subgroup\n    let df = f32(p.d);\n    ");
     for r in 0..nr {
         b += &format!("let i{r} = lane + {r}u * sg; let g{r} = gamma[p.g_off + min(i{r}, p.n - 1u)]; var bt{r} = E(0.0); if (!RMS) {{ bt{r} = beta[p.b_off + min(i{r}, p.n - 1u)]; }}\n    ");
     }
@@ -50,7 +52,8 @@ pub fn source_sg_rows(nr: u32) -> String {
     let src = SOURCE_SG_VEC4;
     let start = src.find("    let row = (wg.x").expect("norm_sg.wgsl finds its row");
     let end = src.find("write_row(xo, yo, mean, inv, lane, sg);").expect("norm_sg.wgsl writes the row") + "write_row(xo, yo, mean, inv, lane, sg);".len();
-    format!("{}    let unit = (wg.x + wg.y * 65535u) * nsg + sgid;\n    {}{}", &src[..start], b, &src[end..])
+    let head = src[..start].replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+    format!("{head}    let unit = (wg.x + wg.y * 65535u) * nsg + sgid;\n    {}{}", b, &src[end..])
 }
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
 const fn kernel(name: &'static str, source: &'static str) -> KernelDesc {
@@ -129,13 +132,20 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
             let grid = row_groups(rows.div_ceil((64 / sg) as usize));
             let nr = (d / 4).div_ceil(sg as usize);
             if kernel == NormKernel::Auto && vec4 && nr <= MAX_CHUNKS_PER_LANE {
-                let rps = rows_per_subgroup(rows, 64 / sg, g.gpu.kernel_device());
-                let grid = row_groups(rows.div_ceil((64 / sg * rps) as usize));
+                // Fewer rows than a workgroup's subgroups (decoding, beams): on CPU adapters,
+                // which run a workgroup on one thread, one-subgroup workgroups of a row each, so
+                // the rows spread over the threads (lavapipe, 400 per submission, 768 wide: 5
+                // rows 111–119 → 73–76 µs, 1 row 44–59 → 37–44 µs).
+                let small = g.gpu.kernel_device() == wgpu::DeviceType::Cpu && rows < (64 / sg) as usize;
+                let nsg = if small { 1 } else { 64 / sg };
+                let rps = if small { 1 } else { rows_per_subgroup(rows, nsg, g.gpu.kernel_device()) };
+                let grid = row_groups(rows.div_ceil((nsg * rps) as usize));
                 words[10] = rps;
                 // Row held in registers: x read once instead of three times (lavapipe on an AMD
                 // EPYC host, best of 24 submissions of 20: 1.39–1.41x at 197×1024, 1.25x at 403×768).
                 let nr = nr as u32;
-                let kd = KernelDesc { name: "norm_sg_rows", source: super::generated("norm_sg_rows", &[nr as u64], || source_sg_rows(nr)), entry: "main", bindings: BINDINGS };
+                let wg = nsg * sg;
+                let kd = KernelDesc { name: "norm_sg_rows", source: super::generated("norm_sg_rows", &[nr as u64, wg as u64], || source_sg_rows(nr, wg)), entry: "main", bindings: BINDINGS };
                 g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid)?
             } else {
                 g.dispatch(&KERNELS[1][vec4 as usize], &consts, &[], &binds, &params(&words), grid)?
