@@ -388,7 +388,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         Some(Mask::Additive { t, ld, bs }) => (1, Some(t), ld, bs),
         Some(Mask::Keep { t, ld, bs }) => (2, Some(t), ld, bs),
     };
-    let mut words: Vec<u32> = vec![
+    let words: Vec<u32> = vec![
         u32_of(a.nq, "Nq")?,
         u32_of(a.nk, "Nk")?,
         d as u32,
@@ -472,16 +472,10 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             // get as few subgroups as hold them (1, 2 or 4), not 64 lanes mostly walking for nothing.
             let wg = workgroup_size(a.nq, sg, qpl);
             let grid = [groups(a.nq, (wg * qpl) as usize), a.heads as u32, a.batch as u32];
-            if let Some((tex, cols_rows)) = kv_tex.map(|shape| kv_texture(g, a, shape, false)).transpose()? {
-                let kd = KernelDesc { name: "attention_sg", source: generated("attention_sg", &[sg as u64, d as u64, qpl as u64, kt as u64, wg as u64, 1], || source_sg(sg, (d / 4) as u32, qpl, kt, wg, true)), entry: "main", bindings: BINDINGS_TEX };
-                let mut binds = binds;
-                binds[1] = Binding::Tex(&tex.view);
-                binds[2] = Binding::Tex(&tex.view);
-                words[27..31].copy_from_slice(&cols_rows);
-                return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
-            }
-            let kd = KernelDesc { name: "attention_sg", source: generated("attention_sg", &[sg as u64, d as u64, qpl as u64, kt as u64, wg as u64, 0], || source_sg(sg, (d / 4) as u32, qpl, kt, wg, false)), entry: "main", bindings: BINDINGS };
-            return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
+            let kv = kv_tex.map(|shape| kv_texture(g, a, shape, false)).transpose()?;
+            let key = [sg as u64, d as u64, qpl as u64, kt as u64, wg as u64, kv.is_some() as u64];
+            let kd = KernelDesc { name: "attention_sg", source: generated("attention_sg", &key, || source_sg(sg, (d / 4) as u32, qpl, kt, wg, kv.is_some())), entry: "main", bindings: BINDINGS };
+            return dispatch_kv(g, kd, kv.as_ref(), binds, words, &consts, grid);
         }
         AttnKernel::Decode { keys, together } => {
             let sg = g.gpu.caps.subgroup.filter(|_| vec_ok).ok_or_else(|| Error::shape("decoding attention needs a fixed subgroup size and aligned vec4 rows"))?;
@@ -494,22 +488,28 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             let nb = if together { a.batch as u32 } else { 1 };
             let nq = u32::try_from(a.nq).ok().filter(|&n| n <= g.gpu.limits.max_compute_workgroups_per_dimension).ok_or_else(|| Error::shape(format!("decoding attention over {} queries", a.nq)))?;
             let grid = [nq, a.heads as u32, a.batch as u32 / nb];
-            if let Some((tex, cols_rows)) = decode_texture(g, a, kv_tex, together).map(|shape| kv_texture(g, a, shape, together)).transpose()? {
-                let kd = KernelDesc { name: "attention_dec", source: generated("attention_dec", &[sg as u64, d as u64, keys as u64, nb as u64, 1], || source_dec(sg, (d / 4) as u32, keys, nb, true)), entry: "main", bindings: BINDINGS_TEX };
-                let mut binds = binds;
-                binds[1] = Binding::Tex(&tex.view);
-                binds[2] = Binding::Tex(&tex.view);
-                words[27..31].copy_from_slice(&cols_rows);
-                return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
-            }
-            let kd = KernelDesc { name: "attention_dec", source: generated("attention_dec", &[sg as u64, d as u64, keys as u64, nb as u64, 0], || source_dec(sg, (d / 4) as u32, keys, nb, false)), entry: "main", bindings: BINDINGS };
-            return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
+            let kv = decode_texture(g, a, kv_tex, together).map(|shape| kv_texture(g, a, shape, together)).transpose()?;
+            let key = [sg as u64, d as u64, keys as u64, nb as u64, kv.is_some() as u64];
+            let kd = KernelDesc { name: "attention_dec", source: generated("attention_dec", &key, || source_dec(sg, (d / 4) as u32, keys, nb, kv.is_some())), entry: "main", bindings: BINDINGS };
+            return dispatch_kv(g, kd, kv.as_ref(), binds, words, &consts, grid);
         }
         AttnKernel::Vec4 if vec_ok => KernelDesc { name: "attention4", source: generated("attention4", &[d as u64], || source4((d / 4) as u32)), entry: "main", bindings: BINDINGS },
         AttnKernel::Vec4 => return Err(Error::shape("vec4 attention needs a head dim that is a multiple of 4 and aligned rows")),
         _ => KernelDesc { name: "attention", source: generated("attention", &[maxd as u64], || source(maxd)), entry: "main", bindings: BINDINGS },
     };
     g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, 64), a.heads as u32, a.batch as u32])
+}
+
+/// Dispatches the subgroup or decoding kernel `kd` (its source made for `kv`): with `kv`, the
+/// texture copy of K and V and its placement, bound in place of K's and V's buffers.
+fn dispatch_kv<'a>(g: &mut Graph, mut kd: KernelDesc, kv: Option<&'a (std::sync::Arc<crate::gpu::TextureWeights>, [u32; 4])>, mut binds: [Binding<'a>; 7], mut words: Vec<u32>, consts: &[(&'static str, f64)], grid: [u32; 3]) -> Result<()> {
+    if let Some((tex, cols_rows)) = kv {
+        kd.bindings = BINDINGS_TEX;
+        binds[1] = Binding::Tex(&tex.view);
+        binds[2] = Binding::Tex(&tex.view);
+        words[27..31].copy_from_slice(cols_rows);
+    }
+    g.dispatch(&kd, consts, &[], &binds, &params(&words), grid)
 }
 
 /// On CPU adapters, the shape (texels per row, rows) of the scratch texture that the subgroup
