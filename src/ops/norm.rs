@@ -99,6 +99,20 @@ pub fn rows_per_subgroup(rows: usize, nsg: u32, device: wgpu::DeviceType) -> u32
     (rows / (2 * nsg as usize).max(1)).clamp(1, MAX_ROWS_PER_SUBGROUP) as u32
 }
 
+/// Subgroups per workgroup and rows per subgroup of the register-row kernel for `rows` rows,
+/// subgroups of `sg` lanes, on a `device`: 64-invocation workgroups at [`rows_per_subgroup`];
+/// on CPU adapters, which run a workgroup on one thread, fewer rows than those subgroups
+/// (decoding, beams) take one-subgroup workgroups of a row each, so the rows spread over the
+/// threads (lavapipe, 400 per submission, 768 wide: 5 rows 111–119 → 73–76 µs, 1 row 44–59 →
+/// 37–44 µs).
+pub fn row_tile(rows: usize, sg: u32, device: wgpu::DeviceType) -> (u32, u32) {
+    let nsg = (64 / sg).max(1);
+    if device == wgpu::DeviceType::Cpu && rows < nsg as usize {
+        return (1, 1);
+    }
+    (nsg, rows_per_subgroup(rows, nsg, device))
+}
+
 const MAX_ROWS_PER_SUBGROUP: usize = 8;
 
 /// Records LayerNorm (RMSNorm with `rms`) of `x` with the chosen kernel.
@@ -132,13 +146,7 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
             let grid = row_groups(rows.div_ceil((64 / sg) as usize));
             let nr = (d / 4).div_ceil(sg as usize);
             if kernel == NormKernel::Auto && vec4 && nr <= MAX_CHUNKS_PER_LANE {
-                // Fewer rows than a workgroup's subgroups (decoding, beams): on CPU adapters,
-                // which run a workgroup on one thread, one-subgroup workgroups of a row each, so
-                // the rows spread over the threads (lavapipe, 400 per submission, 768 wide: 5
-                // rows 111–119 → 73–76 µs, 1 row 44–59 → 37–44 µs).
-                let small = g.gpu.kernel_device() == wgpu::DeviceType::Cpu && rows < (64 / sg) as usize;
-                let nsg = if small { 1 } else { 64 / sg };
-                let rps = if small { 1 } else { rows_per_subgroup(rows, nsg, g.gpu.kernel_device()) };
+                let (nsg, rps) = row_tile(rows, sg, g.gpu.kernel_device());
                 let grid = row_groups(rows.div_ceil((nsg * rps) as usize));
                 words[10] = rps;
                 // Row held in registers: x read once instead of three times (lavapipe on an AMD
@@ -168,7 +176,7 @@ pub fn rms_norm(g: &mut Graph, x: &Tensor, gamma: &Tensor, eps: f32) -> Result<T
 
 #[cfg(test)]
 mod tests {
-    use super::rows_per_subgroup;
+    use super::{row_tile, rows_per_subgroup};
 
     #[test]
     fn subgroups_take_several_rows_on_cpus_while_two_workgroups_remain() {
@@ -176,5 +184,14 @@ mod tests {
         // Workgroups of 8 subgroups: 16 rows or fewer keep one row each, 197 rows take 8.
         assert_eq!([1, 16, 31, 32, 64, 197, 4096].map(|r| rows_per_subgroup(r, 8, cpu)), [1, 1, 1, 2, 4, 8, 8]);
         assert_eq!(rows_per_subgroup(197, 8, wgpu::DeviceType::DiscreteGpu), 1);
+    }
+
+    #[test]
+    fn a_few_rows_take_one_subgroup_workgroups_on_cpus() {
+        let (cpu, gpu) = (wgpu::DeviceType::Cpu, wgpu::DeviceType::DiscreteGpu);
+        // 8-lane subgroups: 8 per 64-invocation workgroup, so up to 7 rows go one per workgroup.
+        assert_eq!([1, 5, 7, 8, 197].map(|r| row_tile(r, 8, cpu)), [(1, 1), (1, 1), (1, 1), (8, 1), (8, 8)]);
+        assert_eq!([1, 5, 197].map(|r| row_tile(r, 8, gpu)), [(8, 1), (8, 1), (8, 1)]);
+        assert_eq!(row_tile(1, 32, gpu), (2, 1));
     }
 }
