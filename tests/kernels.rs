@@ -613,7 +613,7 @@ fn texture_weights_in_every_block_arrangement_match_the_reference() {
 fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     let gpu = gpu();
     // On CPU adapters N = 200 and 1030 (Np % 8 == 0, Np % 16 != 0) run the 8-columns-per-lane
-    // f16 kernel (matmul_sg_h8), N = 29, 30, 61, 64 and 365 (Np % 16 == 0; 365: 46 texels, three texture blocks) the 16-column one
+    // f16 kernel (matmul_sg_h8), N = 29, 30, 61, 64 and 365 (Np % 16 == 0; 365: 46 texels, six texture blocks of 8) the 16-column one
     // (matmul_sg_h16), at row tiles of 8 to 40 rows. Weights with Np % 16 == 0 also run from a
     // texture (matmul_sg_h8 or matmul_sg_h16, matmul_sg_h8 for Subgroup2, and matmul_tex for the
     // portable variants); K = 37 leaves a partial k step. Even N adds a

@@ -24,6 +24,11 @@ const COOP: &str = include_str!("../../../shaders/matmul_coop.wgsl");
 
 const TEXEL: &str = include_str!("../../../shaders/matmul_texel.wgsl");
 
+/// The texel fetch of matmul_texel.wgsl for f16 weights: their blocks are 8 texels wide.
+fn texel_f16() -> String {
+    TEXEL.replace("const TB_SHIFT: u32 = 4u;", "const TB_SHIFT: u32 = 3u;")
+}
+
 const PARAMS_BINDING: &str = "@group(0) @binding(8) var<uniform> p: Params;";
 
 /// A buffer-weight kernel's full text: the shared helpers, then `src`, turned into its f16-weight
@@ -266,7 +271,7 @@ fn hi(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.z), unpack
         .replace("var<storage, read> b: array<vec4<f32>>; // B_DECL", "var<storage, read> b: array<vec4<u32>>; // B_DECL")
         .replace("return b[i]; // B_LOAD", "return vec4<f32>(f32(i)); // B_LOAD: unused, the kernel loads B itself");
     if tex {
-        common = common.replace(PARAMS_BINDING, TEXEL);
+        common = common.replace(PARAMS_BINDING, &texel_f16());
     }
     format!("{common}\n{UNPACK}")
 }

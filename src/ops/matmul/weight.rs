@@ -39,19 +39,35 @@ fn texels_per_row(n: usize, f16: bool) -> usize {
     pad4(n) / if f16 { 8 } else { 4 }
 }
 
-/// Texel columns per block of a texture weight: the widest strip one workgroup reads
-/// (matmul_sg2 and matmul_sg_h16 on 8-lane subgroups).
-const TEX_BLOCK: usize = 16;
+/// Columns per block of a texture weight: the strip one 8-lane workgroup of matmul_tex.wgsl
+/// (8 columns a lane), matmul_sg2 (f32) and matmul_sg_h8 (f16) reads; matmul_sg_h16 reads two
+/// blocks, matmul_sg4 / matmul_sg8 two and four.
+const TEX_BLOCK_COLUMNS: usize = 64;
 
-/// Where a texture weight's texels lie: blocks of [`TEX_BLOCK`] texel columns, each stored as
-/// Kp/4 texture rows of its 4 k rows side by side (64 texels, 1 KiB), so that a workgroup walks
-/// its column strip through memory in order. Row-major, a strip is 256 bytes every row pitch
-/// (several KiB): lavapipe's textures are linear, and at 16 rows with the weights read once
-/// (T5, decoding) the cache prefetchers did not follow that stride. 2^`shift` blocks sit side by
-/// side per texture row where Kp/4 rows per block would pass the adapter's height limit.
+/// Texel columns per block: 16 (f32, 4 floats a texel) or 8 (f16, 8 halves a texel).
+fn tex_block(f16: bool) -> usize {
+    TEX_BLOCK_COLUMNS / if f16 { 8 } else { 4 }
+}
+
+/// Where a texture weight's texels lie: blocks of [`TEX_BLOCK_COLUMNS`] columns, each stored as
+/// Kp/4 texture rows of its 4 k rows side by side (1 KiB f32, 512 B f16), so that a workgroup
+/// walks its column strip through memory in order. Row-major, a strip is 256 bytes every row
+/// pitch (several KiB): lavapipe's textures are linear, and at 16 rows with the weights read
+/// once (T5, decoding) the cache prefetchers did not follow that stride. Nor did they follow
+/// half a block: f16 blocks of 16 texels, of which the 1-row kernel's workgroup reads 8, read
+/// 5.6–6.3 GB/s from memory where 8-texel blocks read 11.0–11.5 (1x768x3072, weights cycled).
+/// Each block has one texture row of padding after its Kp/4: blocks K·64 (f16) or K·128 (f32)
+/// bytes apart sit a multiple of 4 KiB apart whenever K % 32 == 0, and matmul_sg_h16 reading
+/// two such blocks at once ran 0.76–0.80x as fast (197x1024x4096, weight in the host's caches)
+/// as with the padding row. 2^`shift` blocks sit side by side per texture row where the rows
+/// per block would pass the adapter's height limit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct TexLayout {
+    /// Texel columns per block ([`tex_block`]).
+    pub block: usize,
     pub shift: u32,
+    /// Texture rows per block: Kp/4 and one of padding.
+    pub block_rows: usize,
     pub width: usize,
     pub height: usize,
 }
@@ -59,25 +75,25 @@ pub struct TexLayout {
 impl TexLayout {
     /// The layout of a K x N weight, if the adapter's texture limit allows one.
     pub fn new(gpu: &Gpu, k: usize, n: usize, f16: bool) -> Option<Self> {
-        let blocks = texels_per_row(n, f16).div_ceil(TEX_BLOCK);
+        let blocks = texels_per_row(n, f16).div_ceil(tex_block(f16));
         (0..=blocks.next_power_of_two().trailing_zeros()).map(|shift| Self::with_shift(k, n, f16, shift)).find(|l| gpu.texture_fits(l.width, l.height))
     }
 
     fn with_shift(k: usize, n: usize, f16: bool, shift: u32) -> Self {
-        let blocks = texels_per_row(n, f16).div_ceil(TEX_BLOCK);
-        TexLayout { shift, width: (4 * TEX_BLOCK) << shift, height: blocks.div_ceil(1 << shift) * (pad4(k) / 4) }
+        let blocks = texels_per_row(n, f16).div_ceil(tex_block(f16));
+        let block_rows = pad4(k) / 4 + 1;
+        TexLayout { block: tex_block(f16), shift, block_rows, width: (4 * tex_block(f16)) << shift, height: blocks.div_ceil(1 << shift) * block_rows }
     }
 
     /// `texels` (row-major (Kp, texels_per_row), 4 words each) in this layout, zero padded.
     fn arrange(&self, texels: &[[u32; 4]], row: usize) -> Vec<[u32; 4]> {
         let mut out = vec![[0u32; 4]; self.width * self.height];
-        let kq = texels.len() / row / 4;
         let per = 1usize << self.shift;
         for (r, line) in texels.chunks_exact(row).enumerate() {
             for (t, &v) in line.iter().enumerate() {
-                let blk = t / TEX_BLOCK;
-                let x = (blk % per) * 4 * TEX_BLOCK + (r % 4) * TEX_BLOCK + t % TEX_BLOCK;
-                let y = (blk / per) * kq + r / 4;
+                let (blk, tb) = (t / self.block, self.block);
+                let x = (blk % per) * 4 * tb + (r % 4) * tb + t % tb;
+                let y = (blk / per) * self.block_rows + r / 4;
                 out[y * self.width + x] = v;
             }
         }
