@@ -24,7 +24,7 @@ fn matmul_kernels(ov: KernelOverrides) -> Vec<&'static str> {
     let w = rand_vec(k * n, 2);
     let run = || {
         let mut graph = g.graph();
-        for (m, f16) in [(197, false), (197, true), (1, false)] {
+        for (m, f16) in [(197, false), (197, true), (1, false), (2, false), (3, false), (5, true)] {
             let x = g.upload_f32("x", &rand_vec(m * k, 1), &[m, k])?;
             let pw = PackedWeight::new_as(&g, "w", &w, k, n, WeightLayout::OutIn, None, f16)?;
             let y = matmul::matmul(&mut graph, &x, &pw, Epilogue::default())?;
@@ -44,20 +44,21 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
         return;
     }
     // A GPU keeps weights in buffers and runs the tiled kernel, split-K at 1–16 rows.
-    assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::DiscreteGpu)), ["matmul_tiled", "matmul_tiled", "matmul_splitk"]);
+    assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::DiscreteGpu)), ["matmul_tiled", "matmul_tiled", "matmul_splitk", "matmul_splitk", "matmul_splitk", "matmul_splitk"]);
     let tiled_only = KernelOverrides { mm_no_splitk: true, ..for_kind(wgpu::DeviceType::DiscreteGpu) };
-    assert_eq!(matmul_kernels(tiled_only), ["matmul_tiled"; 3], "MOTO_MM_NO_SPLITK");
+    assert_eq!(matmul_kernels(tiled_only), ["matmul_tiled"; 6], "MOTO_MM_NO_SPLITK");
     let pw = PackedWeight::new(&g, "w", &rand_vec(6 * 10, 1), 6, 10, WeightLayout::OutIn, None).unwrap();
     assert!(pw.buffer().is_some(), "GPU choices keep f32 weights in buffers");
     if g.caps.storage_texture && g.caps.f16 && g.caps.subgroup.is_some() {
         // (Above 8 rows X goes to a scratch texture first: at K = 64, rows of 256 bytes, by a
         // queue copy, which is no dispatch. 197 rows are 12 tiles of 16 and 5 rows apart, in
-        // one 8-row tile of the same kernel; 1 row runs matmul_tex.)
-        assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::Cpu)), ["matmul_sg2", "matmul_sg2", "matmul_sg_h8", "matmul_sg_h8", "matmul_tex"], "CPU choices");
+        // one 8-row tile of the same kernel; 1 and 2 rows run matmul_tex, 3 to 8 rows one 8-row
+        // tile of the subgroup kernel: matmul::SUBGROUP_MIN_ROWS.)
+        assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::Cpu)), ["matmul_sg2", "matmul_sg2", "matmul_sg_h8", "matmul_sg_h8", "matmul_tex", "matmul_tex", "matmul_sg2", "matmul_sg_h8"], "CPU choices");
         // MOTO_MM_NO_TILED: the kernels GPUs ran before the tiled one (one column group per
         // lane, f16 weights 4 per load, 1 row in the portable kernel).
         let old = KernelOverrides { mm_no_tiled: true, ..for_kind(wgpu::DeviceType::DiscreteGpu) };
-        assert_eq!(matmul_kernels(old), ["matmul_sg", "matmul_sg", "matmul"], "GPU choices without the tiled kernel");
+        assert_eq!(matmul_kernels(old), ["matmul_sg", "matmul_sg", "matmul", "matmul", "matmul", "matmul"], "GPU choices without the tiled kernel");
     }
 }
 

@@ -963,8 +963,8 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
 #[test]
 fn matmul_tail_rows_run_apart_with_the_same_bits() {
     // On CPU adapters a texture-weight matmul whose last row tile would be at most half full
-    // runs those rows apart (matmul::tail_rows): 1–3 rows in matmul_tex, 4–8 in one 8-row
-    // tile of the subgroup kernel (matmul::TAIL_SUBGROUP_MIN_ROWS). Against one dispatch
+    // runs those rows apart (matmul::tail_rows): 1–2 rows in matmul_tex, 3–8 in one 8-row
+    // tile of the subgroup kernel (matmul::SUBGROUP_MIN_ROWS). Against one dispatch
     // (MOTO_MM_NO_TAIL) on a second poisoned device: every bit equal (both kernels sum each
     // output in the same order), with a bias, GELU and a residual, X a view from row 2 with a
     // row stride past K, f32 and f16 weights; and against the f64 reference.
@@ -982,10 +982,12 @@ fn matmul_tail_rows_run_apart_with_the_same_bits() {
         (18, 64, 150, false, Variant::Subgroup2, &["matmul_sg2", "matmul_tex"]),
         (20, 64, 150, false, Variant::Subgroup2, &["matmul_sg2", "matmul_sg2"]),
         (24, 64, 150, false, Variant::Subgroup2, &["matmul_sg2", "matmul_sg2"]),
-        // Four column groups: 8-row tiles, 3 rows past 32.
-        (35, 44, 64, false, Variant::Subgroup4, &["matmul_sg4", "matmul_tex"]),
+        // Four column groups: 8-row tiles, 3 rows past 32 (the tail at two column groups).
+        (35, 44, 64, false, Variant::Subgroup4, &["matmul_sg4", "matmul_sg2"]),
+        (33, 44, 64, false, Variant::Subgroup4, &["matmul_sg4", "matmul_tex"]),
         (21, 52, 365, true, Variant::Subgroup2, &["matmul_sg_h8", "matmul_sg_h8"]),
-        (19, 52, 365, true, Variant::Subgroup2, &["matmul_sg_h8", "matmul_tex"]),
+        (19, 52, 365, true, Variant::Subgroup2, &["matmul_sg_h8", "matmul_sg_h8"]),
+        (17, 52, 365, true, Variant::Subgroup2, &["matmul_sg_h8", "matmul_tex"]),
         // 13 rows past 16, 5 past 8: padded, one dispatch.
         (29, 64, 150, false, Variant::Subgroup2, &["matmul_sg2"]),
         (37, 44, 64, false, Variant::Subgroup4, &["matmul_sg4"]),

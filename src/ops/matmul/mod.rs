@@ -129,6 +129,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             Some(_) if a.m > 8 => Variant::Subgroup,
             // One row tile of exactly M rows: every padded row costs its X loads and FMAs
             // (M = 5 beams: TM 5 ran 1.25–1.4x faster than TM 8 on lavapipe).
+            // Texture weights (CPU adapters): one row tile of the subgroup kernel (SUBGROUP_MIN_ROWS).
+            Some(s) if a.m >= SUBGROUP_MIN_ROWS && s <= 8 && a.w.buffer().is_none() => Variant::Subgroup,
             _ => Variant::Portable(a.m.clamp(1, 8) as u32),
         },
         v => v,
@@ -405,8 +407,8 @@ fn record_texture_tile(g: &mut Graph, a: &MatmulArgs, tile: TextureTile, tb: Vec
     g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
 }
 
-/// Rows of `a` past its last whole row tile of `tm` rows to run apart (in matmul_tex, or at
-/// [`TAIL_SUBGROUP_MIN_ROWS`] rows and more in one 8-row tile of the subgroup kernel): where
+/// Rows of `a` past its last whole row tile of `tm` rows to run apart (as any matmul of so few
+/// rows: in matmul_tex, or from [`SUBGROUP_MIN_ROWS`] rows in one row tile of the subgroup kernel): where
 /// they would fill at most half of that tile, so the padding would cost more than the tail's
 /// second dispatch. With every tail in matmul_tex, against one dispatch with the last tile padded (one process, alternating, median of 16
 /// per-round ratios, AMD EPYC host): 1.026x at 197×1024×4096 and 1.036x at 197×4096×1024
@@ -426,9 +428,7 @@ fn record_tail_apart(g: &mut Graph, a: &MatmulArgs, tail: usize) -> Result<()> {
     let y = a.y.offset_view(head * a.ldy, &[tail, a.ldy]);
     let r = a.epi.residual.map(|r| r.offset_view(head * a.ldr, &[tail, a.ldr]));
     let epi = Epilogue { residual: r.as_ref(), ..a.epi };
-    let sg = g.gpu.caps.subgroup.unwrap_or(0);
-    let variant = if tail >= TAIL_SUBGROUP_MIN_ROWS && (1..=8).contains(&sg) { Variant::Subgroup } else { Variant::Auto };
-    record(g, &MatmulArgs { x: &x, y: &y, m: tail, epi, variant, ..*a })
+    record(g, &MatmulArgs { x: &x, y: &y, m: tail, epi, variant: Variant::Auto, ..*a })
 }
 
 /// Y (.., N) = act(X (.., K)·W + b) + R, X contiguous; returns a new pooled tensor.

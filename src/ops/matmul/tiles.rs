@@ -175,17 +175,18 @@ pub fn f16_texture_column_groups(m: usize, np4: usize, sg: u32, x_texture: bool,
     }
 }
 
-/// Fewest tail rows of a texture-weight matmul (see `tail_rows`) that run in the subgroup
-/// kernel, in one 8-row tile on 8-lane subgroups, rather than in matmul_tex, whose time grows
-/// with every row it runs. A tail reads the weight its head dispatch has just read, from the
-/// host's caches; with a weight held there, on lavapipe (AMD EPYC host, one process, the two
-/// alternating, median of 6 per-round ratios, the X copy included) matmul_tex over the
-/// subgroup kernel ran 1.53–1.66 at 5 rows of 768×3072 to 4096×1024 (f16 weights 1.39–2.05),
-/// 2.49 at 8 rows, 1.40 at 4, 0.99 at 3 and 0.82 at 2. Whole matmuls of 4–8 rows read their
-/// weight from memory and stay on matmul_tex: in the beam-5 KV step (5 rows a matmul) the
-/// subgroup kernel gained nothing (median of 6 per-round ratios 0.98; profiled, 622 ms in its
-/// 388 small matmuls against matmul_tex's 489 ms).
-pub const TAIL_SUBGROUP_MIN_ROWS: usize = 4;
+/// Fewest rows of an automatic texture-weight matmul on subgroups of up to 8 lanes (CPU
+/// adapters) that run in one row tile of the subgroup kernel rather than in matmul_tex, whose
+/// time grows with every row it runs; the rows past a long matmul's last row tile (see
+/// `tail_rows`) alike. On lavapipe (AMD EPYC host, best of 3 rounds; 768×3072 and 3072×768,
+/// the weight read from memory or from the host's caches alike), matmul_tex over the subgroup
+/// kernel: 2 rows 0.53–0.88 (f32) and 0.60–0.82 (f16), 3 rows 1.04–1.14 and 1.08–1.23, 4 rows
+/// 1.32–1.38 and 1.39–1.74, 8 rows 1.95–2.37 and 2.11–2.52. The beam-5 KV step (5 rows a
+/// matmul), alternating, median of 8 per-round ratios: 1.11 (f32) and 1.15 (f16), its 5-row
+/// matmuls' GPU time 348 → about 200 ms and 356 → 189 ms. (Before the texture layout's
+/// padding row and 8-texel f16 blocks the whole matmuls of 4–8 rows, read from memory, gained
+/// nothing: 0.98 in that step.)
+pub const SUBGROUP_MIN_ROWS: usize = 3;
 
 /// Largest row tile of matmul_sg8: 8 column groups of 24 rows are 192 vec4 accumulators per
 /// lane. On lavapipe on an AMD EPYC host (one process, each setting in turn), 24-row tiles ran
