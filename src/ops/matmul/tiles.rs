@@ -178,10 +178,11 @@ pub fn f16_texture_column_groups(m: usize, np4: usize, sg: u32, x_texture: bool,
 /// Fewest rows of an automatic texture-weight matmul on subgroups of up to 8 lanes (CPU
 /// adapters) that run in one row tile of the subgroup kernel rather than in matmul_tex, whose
 /// time grows with every row it runs; the rows past a long matmul's last row tile (see
-/// `tail_rows`) alike. On lavapipe (AMD EPYC host, best of 3 rounds; 768×3072 and 3072×768,
-/// the weight read from memory or from the host's caches alike), matmul_tex over the subgroup
-/// kernel: 2 rows 0.53–0.88 (f32) and 0.60–0.82 (f16), 3 rows 1.04–1.14 and 1.08–1.23, 4 rows
-/// 1.32–1.38 and 1.39–1.74, 8 rows 1.95–2.37 and 2.11–2.52. The beam-5 KV step (5 rows a
+/// `tail_rows`) alike. On lavapipe (AMD EPYC host; 768×3072 and 3072×768 with a bias, weights
+/// read from memory; one process, the two alternating, median of 8 per-round ratios),
+/// matmul_tex over the subgroup kernel: 2 rows 0.90, 0.92 (f32) and 0.86, 0.87 (f16); 3 rows
+/// 1.10, 1.10 and 1.13, 1.07; 4 rows 1.33, 1.33 and 1.43, 1.43; 8 rows (best of 3) 1.95–2.37
+/// and 2.11–2.52. The beam-5 KV step (5 rows a
 /// matmul), alternating, median of 8 per-round ratios: 1.11 (f32) and 1.15 (f16), its 5-row
 /// matmuls' GPU time 348 → about 200 ms and 356 → 189 ms. (Before the texture layout's
 /// padding row and 8-texel f16 blocks the whole matmuls of 4–8 rows, read from memory, gained
