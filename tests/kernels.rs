@@ -139,7 +139,7 @@ fn gelu_erf_is_accurate_to_1e7() {
 #[test]
 fn layer_norm_and_rms_norm_match_reference() {
     let gpu = gpu();
-    for &(rows, d, eps) in &[(7, 1000, 1e-12f32), (197, 37, 1e-5), (1, 3, 1e-6), (65, 64, 1e-12), (203, 96, 1e-6), (9, 5, 1e-5)] {
+    for &(rows, d, eps) in &[(7, 1000, 1e-12f32), (197, 37, 1e-5), (1, 3, 1e-6), (65, 64, 1e-12), (203, 96, 1e-6), (9, 5, 1e-5), (30, 128, 1e-5)] {
         // Offset the values so a one-pass E[x²]−E[x]² variance would lose precision.
         let x: Vec<f32> = rand_vec(rows * d, d as u64).iter().map(|v| v + 30.0).collect();
         let gm: Vec<f32> = rand_vec(d, 1).iter().map(|v| 1.0 + 0.1 * v).collect();
@@ -147,10 +147,12 @@ fn layer_norm_and_rms_norm_match_reference() {
         let xt = gpu.upload_f32("x", &x, &[rows, d]).unwrap();
         let gt = gpu.upload_f32("g", &gm, &[d]).unwrap();
         let btt = gpu.upload_f32("b", &bt, &[d]).unwrap();
-        // (65 and 203 rows: 4 and 8 rows per subgroup on CPU adapters, the last workgroup partly
-        // filled.) Auto is the subgroup kernel (one row per subgroup) where the subgroup size is fixed, with
-        // vec4 rows held in registers where the width is a multiple of 4; SubgroupPasses reads
-        // them from the buffer in each pass; Scalar is the same with f32 loads.
+        // (65 and 203 rows: 8 rows per one-subgroup workgroup on CPU adapters, the last
+        // workgroup partly filled; 7 rows: 3 per workgroup.) Auto is the subgroup kernel where
+        // the subgroup size is fixed, with vec4 rows held in registers where the width is a
+        // multiple of 4, read on CPU adapters from a queue copy of the rows into a texture
+        // where rows are 256-byte multiples (64 floats here); SubgroupPasses reads them from the
+        // buffer in each pass; Scalar is the same with f32 loads.
         let mut bits = vec![];
         for kernel in [norm::NormKernel::Auto, norm::NormKernel::SubgroupPasses, norm::NormKernel::Workgroup, norm::NormKernel::Scalar] {
             let mut g = gpu.graph();
@@ -167,12 +169,13 @@ fn layer_norm_and_rms_norm_match_reference() {
     }
     // Width a multiple of 4 but the rows (or γ, β) 1–3 elements into their buffers: the vec4
     // loads would read the wrong elements, so these take the f32 loads.
-    let (rows, d) = (5, 64);
-    let x: Vec<f32> = rand_vec(rows * d + 3, 7).iter().map(|v| v + 30.0).collect();
+    let (rows, d) = (17, 64);
+    let x: Vec<f32> = rand_vec(rows * d + 4, 7).iter().map(|v| v + 30.0).collect();
     let p = rand_vec(2 * d + 3, 8);
-    let xt = gpu.upload_f32("x", &x, &[rows * d + 3]).unwrap();
+    let xt = gpu.upload_f32("x", &x, &[rows * d + 4]).unwrap();
     let pt = gpu.upload_f32("p", &p, &[2 * d + 3]).unwrap();
-    for (xo, go, bo) in [(1, 0, 0), (3, 0, 0), (0, 1, 0), (0, 0, 2), (2, 3, 1)] {
+    // (x 4 floats in: vec4 loads, on CPU adapters from a texture copy starting there.)
+    for (xo, go, bo) in [(1, 0, 0), (3, 0, 0), (0, 1, 0), (0, 0, 2), (2, 3, 1), (4, 0, 0)] {
         let (xv, gv, bv) = (xt.offset_view(xo, &[rows, d]), pt.offset_view(go, &[d]), pt.offset_view(d + bo, &[d]));
         let want = reference::norm(&x[xo..xo + rows * d], &p[go..go + d], Some(&p[d + bo..d + bo + d]), d, 1e-5);
         let mut g = gpu.graph();

@@ -105,6 +105,9 @@ pub struct KernelOverrides {
     /// `MOTO_ATTN_NO_TEX`: the subgroup attention reads K and V from their buffers on CPU
     /// adapters too, instead of a scratch texture copy.
     pub attn_no_tex: bool,
+    /// `MOTO_NORM_NO_TEX`: the register-row norm reads its rows from their buffer on CPU
+    /// adapters too, instead of a scratch texture copy.
+    pub norm_no_tex: bool,
     /// `MOTO_KERNELS_FOR=cpu|gpu`: choose kernels as for that kind of adapter (tile sizes,
     /// textures, workgroup shapes), whatever the adapter is. Tests run a GPU's choices on
     /// lavapipe this way, so the paths a real GPU takes are checked against the fixtures.
@@ -143,6 +146,7 @@ impl KernelOverrides {
             attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
             attn_kt: std::env::var("MOTO_ATTN_KT").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4, 8].contains(n)),
             attn_no_tex: on("MOTO_ATTN_NO_TEX"),
+            norm_no_tex: on("MOTO_NORM_NO_TEX"),
             kernels_for: std::env::var("MOTO_KERNELS_FOR").ok().as_deref().and_then(parse_kernels_for),
         }
     }

@@ -32,6 +32,8 @@ pub enum Scratch {
     Input,
     /// A matmul's residual.
     Residual,
+    /// The rows a norm reads.
+    Norm,
 }
 
 /// Kept textures by use and width (texels): their height (rows) and the texture.

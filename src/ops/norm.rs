@@ -28,7 +28,9 @@ const MAX_CHUNKS_PER_LANE: usize = 64;
 /// in the same order (the same bits). Unrolled by the host for the adapter's fixed subgroup
 /// size: lavapipe would index a local array per lane, through memory. Workgroups of `wg`
 /// invocations (64, or one subgroup for a few rows on CPU adapters).
-pub fn source_sg_rows(nr: u32, wg: u32) -> String {
+/// With `tex`, the rows are read from the scratch texture `xt` (binding 4, the params at 5)
+/// that [`record`] copies them into: lavapipe fetches a texel in one 16-byte load per lane.
+pub fn source_sg_rows(nr: u32, wg: u32, tex: bool) -> String {
     // γ and β once per subgroup, for its p.rps rows; a subgroup past the last row loads nothing
     // (lavapipe, a 1-row LayerNorm 768 wide in 64-invocation workgroups: 117 → 44–59 µs).
     let mut b = String::from("if (unit * p.rps >= p.rows) { return; } // uniform per subgroup\n    let df = f32(p.d);\n    ");
@@ -37,7 +39,8 @@ pub fn source_sg_rows(nr: u32, wg: u32) -> String {
     }
     b += "for (var rr = 0u; rr < p.rps; rr++) {\n    let row = unit * p.rps + rr;\n    if (row >= p.rows) { return; } // uniform per subgroup\n    let xo = p.x_off + row * p.ldx;\n    let yo = p.y_off + row * p.ldy;\n    var s = E(0.0);\n    ";
     for r in 0..nr {
-        b += &format!("var x{r} = E(0.0); if (i{r} < p.n) {{ x{r} = x[xo + i{r}]; }} s += x{r};\n    ");
+        let load = if tex { format!("bitcast<vec4<f32>>(textureLoad(xt, vec2<u32>(i{r}, row)))") } else { format!("x[xo + i{r}]") };
+        b += &format!("var x{r} = E(0.0); if (i{r} < p.n) {{ x{r} = {load}; }} s += x{r};\n    ");
     }
     b += "var mean = 0.0;\n    if (!RMS) { mean = subgroupAdd(hsum(s)) / df; }\n    var q = E(0.0);\n    ";
     for r in 0..nr {
@@ -52,10 +55,16 @@ pub fn source_sg_rows(nr: u32, wg: u32) -> String {
     let src = SOURCE_SG_VEC4;
     let start = src.find("    let row = (wg.x").expect("norm_sg.wgsl finds its row");
     let end = src.find("write_row(xo, yo, mean, inv, lane, sg);").expect("norm_sg.wgsl writes the row") + "write_row(xo, yo, mean, inv, lane, sg);".len();
-    let head = src[..start].replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+    let mut head = src[..start].replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
+    if tex {
+        head = head.replace(PARAMS_BINDING, "@group(0) @binding(4) var xt: texture_storage_2d<rgba32uint, read>;\n@group(0) @binding(5) var<uniform> p: Params;");
+    }
     format!("{head}    let unit = (wg.x + wg.y * 65535u) * nsg + sgid;\n    {}{}", b, &src[end..])
 }
+const PARAMS_BINDING: &str = "@group(0) @binding(4) var<uniform> p: Params;";
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
+/// BINDINGS and the rows' scratch texture.
+const BINDINGS_TEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32];
 const fn kernel(name: &'static str, source: &'static str) -> KernelDesc {
     KernelDesc { name, source, entry: "main", bindings: BINDINGS }
 }
@@ -100,16 +109,19 @@ pub fn rows_per_subgroup(rows: usize, nsg: u32, device: wgpu::DeviceType) -> u32
 }
 
 /// Subgroups per workgroup and rows per subgroup of the register-row kernel for `rows` rows,
-/// subgroups of `sg` lanes, on a `device`: 64-invocation workgroups at [`rows_per_subgroup`];
-/// on CPU adapters, which run a workgroup on one thread, fewer rows than those subgroups
-/// (decoding, beams) take one-subgroup workgroups of a row each, so the rows spread over the
-/// threads (lavapipe, 400 per submission, 768 wide: 5 rows 111–119 → 73–76 µs, 1 row 44–59 →
-/// 37–44 µs).
+/// subgroups of `sg` lanes, on a `device`: 64-invocation workgroups at [`rows_per_subgroup`]
+/// on GPUs. CPU adapters run a workgroup on one thread, its subgroups one after another, so
+/// there each workgroup is one subgroup, normalizing up to 8 rows with γ and β loaded once
+/// while at least two workgroups remain (lavapipe, rows read from a texture, 50 per
+/// submission, against 8-subgroup workgroups: 16×768 171–177 → 73–90 µs, 197×1024 589–592 →
+/// 466–552 µs, 5×768 92–112 → 76–90 µs, 237×768 and 1×768 alike; before, with the rows read
+/// from their buffer, 1 row 44–59 → 37–44 µs and 5 rows 111–119 → 73–76 µs at 400 per
+/// submission).
 pub fn row_tile(rows: usize, sg: u32, device: wgpu::DeviceType) -> (u32, u32) {
-    let nsg = (64 / sg).max(1);
-    if device == wgpu::DeviceType::Cpu && rows < nsg as usize {
-        return (1, 1);
+    if device == wgpu::DeviceType::Cpu {
+        return (1, rows_per_subgroup(rows, 1, device));
     }
+    let nsg = (64 / sg).max(1);
     (nsg, rows_per_subgroup(rows, nsg, device))
 }
 
@@ -153,7 +165,14 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
                 // EPYC host, best of 24 submissions of 20: 1.39–1.41x at 197×1024, 1.25x at 403×768).
                 let nr = nr as u32;
                 let wg = nsg * sg;
-                let kd = KernelDesc { name: "norm_sg_rows", source: super::generated("norm_sg_rows", &[nr as u64, wg as u64], || source_sg_rows(nr, wg)), entry: "main", bindings: BINDINGS };
+                let xt = rows_texture(g, x, rows, d)?;
+                let tex = xt.is_some();
+                let source = super::generated("norm_sg_rows", &[nr as u64, wg as u64, tex as u64], || source_sg_rows(nr, wg, tex));
+                let kd = KernelDesc { name: "norm_sg_rows", source, entry: "main", bindings: if tex { BINDINGS_TEX } else { BINDINGS } };
+                let mut binds = binds.to_vec();
+                if let Some(t) = &xt {
+                    binds.push(Binding::Tex(&t.view));
+                }
                 g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid)?
             } else {
                 g.dispatch(&KERNELS[1][vec4 as usize], &consts, &[], &binds, &params(&words), grid)?
@@ -162,6 +181,30 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
         _ => g.dispatch(&KERNELS[0][vec4 as usize], &consts, &[], &binds, &params(&words), row_groups(rows))?,
     }
     Ok(y)
+}
+
+/// Rows up to which a norm reads its buffer on CPU adapters (see [`rows_texture`]): on lavapipe,
+/// 400 (1, 5 rows) or 200 (16) per submission, from a texture against from the buffer: 1×768
+/// 56–63 against 36 µs, 5×768 85–92 against 62–71, 16×768 81–91 against 81; 197×1024 473–478
+/// against 1054–1061 and 237×768 415–424 against 938–944 (50 per submission).
+const TEXTURE_MIN_ROWS: usize = 16;
+
+/// On CPU adapters, `x`'s `rows` rows of `d` floats (contiguous, vec4-aligned) copied by the
+/// queue into a scratch texture for the register-row kernel to read, where rows are 256-byte
+/// multiples (d % 64 == 0: 768 and 1024) and the texture limit allows. A storage-buffer load on
+/// lavapipe is a bounds-checked loop over the lanes for each word: a 197×1024 vec4 read took
+/// 725 µs from a buffer, 34 µs to copy into a texture and 183 µs to read from it (AMD EPYC
+/// host), and that LayerNorm 1362 → 568 µs. Other widths read their buffer: pack_x.wgsl,
+/// which would fill the texture, reads the buffer the same way. So do [`TEXTURE_MIN_ROWS`]
+/// rows and fewer, where the copy costs more than it saves.
+fn rows_texture(g: &mut Graph, x: &Tensor, rows: usize, d: usize) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
+    let gpu = &g.gpu;
+    if rows <= TEXTURE_MIN_ROWS || gpu.kernel_device() != wgpu::DeviceType::Cpu || !gpu.caps.storage_texture || gpu.overrides.norm_no_tex || !super::matmul::queue_copies(g, d, d) || !gpu.texture_fits(d / 4, rows) {
+        return Ok(None);
+    }
+    let t = gpu.scratch_texture_for(crate::gpu::Scratch::Norm, d / 4, rows)?;
+    super::matmul::fill_scratch(g, x, rows, d, d, &t)?;
+    Ok(Some(t))
 }
 
 /// y = (x − mean)/sqrt(var + eps)·γ + β per row.
@@ -187,10 +230,10 @@ mod tests {
     }
 
     #[test]
-    fn a_few_rows_take_one_subgroup_workgroups_on_cpus() {
+    fn cpus_take_one_subgroup_workgroups() {
         let (cpu, gpu) = (wgpu::DeviceType::Cpu, wgpu::DeviceType::DiscreteGpu);
-        // 8-lane subgroups: 8 per 64-invocation workgroup, so up to 7 rows go one per workgroup.
-        assert_eq!([1, 5, 7, 8, 197].map(|r| row_tile(r, 8, cpu)), [(1, 1), (1, 1), (1, 1), (8, 1), (8, 8)]);
+        // One subgroup per workgroup on CPU adapters, half the rows each up to 8.
+        assert_eq!([1, 5, 7, 8, 16, 197].map(|r| row_tile(r, 8, cpu)), [(1, 1), (1, 2), (1, 3), (1, 4), (1, 8), (1, 8)]);
         assert_eq!([1, 5, 197].map(|r| row_tile(r, 8, gpu)), [(8, 1), (8, 1), (8, 1)]);
         assert_eq!(row_tile(1, 32, gpu), (2, 1));
     }
