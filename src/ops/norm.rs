@@ -183,11 +183,11 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
     Ok(y)
 }
 
-/// Rows up to which a norm reads its buffer on CPU adapters (see [`rows_texture`]): on lavapipe,
+/// Fewest rows a norm reads from a texture copy on CPU adapters (see [`rows_texture`]): on lavapipe,
 /// 400 (1, 5 rows) or 200 (16) per submission, from a texture against from the buffer: 1×768
 /// 56–63 against 36 µs, 5×768 85–92 against 62–71, 16×768 81–91 against 81; 197×1024 473–478
 /// against 1054–1061 and 237×768 415–424 against 938–944 (50 per submission).
-const TEXTURE_MIN_ROWS: usize = 16;
+const TEXTURE_MIN_ROWS: usize = 17;
 
 /// On CPU adapters, `x`'s `rows` rows of `d` floats (contiguous, vec4-aligned) copied by the
 /// queue into a scratch texture for the register-row kernel to read, where rows are 256-byte
@@ -195,11 +195,11 @@ const TEXTURE_MIN_ROWS: usize = 16;
 /// lavapipe is a bounds-checked loop over the lanes for each word: a 197×1024 vec4 read took
 /// 725 µs from a buffer, 34 µs to copy into a texture and 183 µs to read from it (AMD EPYC
 /// host), and that LayerNorm 1362 → 568 µs. Other widths read their buffer: pack_x.wgsl,
-/// which would fill the texture, reads the buffer the same way. So do [`TEXTURE_MIN_ROWS`]
-/// rows and fewer, where the copy costs more than it saves.
+/// which would fill the texture, reads the buffer the same way. So do fewer rows than
+/// [`TEXTURE_MIN_ROWS`], where the copy costs more than it saves.
 fn rows_texture(g: &mut Graph, x: &Tensor, rows: usize, d: usize) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
     let gpu = &g.gpu;
-    if rows <= TEXTURE_MIN_ROWS || gpu.kernel_device() != wgpu::DeviceType::Cpu || !gpu.caps.storage_texture || gpu.overrides.norm_no_tex || !super::matmul::queue_copies(g, d, d) || !gpu.texture_fits(d / 4, rows) {
+    if rows < TEXTURE_MIN_ROWS || gpu.kernel_device() != wgpu::DeviceType::Cpu || !gpu.caps.storage_texture || gpu.overrides.norm_no_tex || !super::matmul::queue_copies(g, d, d) || !gpu.texture_fits(d / 4, rows) {
         return Ok(None);
     }
     let t = gpu.scratch_texture_for(crate::gpu::Scratch::Norm, d / 4, rows)?;

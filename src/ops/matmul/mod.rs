@@ -127,10 +127,10 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
         }
         Variant::Auto => match sg {
             Some(_) if a.m > 8 => Variant::Subgroup,
-            // One row tile of exactly M rows: every padded row costs its X loads and FMAs
-            // (M = 5 beams: TM 5 ran 1.25–1.4x faster than TM 8 on lavapipe).
             // Texture weights (CPU adapters): one row tile of the subgroup kernel (SUBGROUP_MIN_ROWS).
             Some(s) if a.m >= SUBGROUP_MIN_ROWS && s <= 8 && a.w.buffer().is_none() => Variant::Subgroup,
+            // One row tile of exactly M rows: every padded row costs its X loads and FMAs
+            // (M = 5 beams, buffer weights: TM 5 ran 1.25–1.4x faster than TM 8 on lavapipe).
             _ => Variant::Portable(a.m.clamp(1, 8) as u32),
         },
         v => v,

@@ -58,7 +58,7 @@ fn tex_block(f16: bool) -> usize {
 /// 5.6–6.3 GB/s from memory where 8-texel blocks read 11.0–11.5 (1x768x3072, weights cycled).
 /// Each block has one texture row of padding after its Kp/4: blocks K·64 (f16) or K·128 (f32)
 /// bytes apart sit a multiple of 4 KiB apart whenever K % 32 == 0, and matmul_sg_h16 reading
-/// two such blocks at once ran 0.76–0.80x as fast (197x1024x4096, weight in the host's caches)
+/// two such blocks at once ran 0.76–0.82x as fast (40–197 rows, weights cycled or in cache)
 /// as with the padding row. 2^`shift` blocks sit side by side per texture row where the rows
 /// per block would pass the adapter's height limit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
