@@ -9,7 +9,7 @@
 @group(0) @binding(9) var<uniform> p: Params;
 
 const TB_SHIFT: u32 = 4u; // log2 of the texels per block: 4 (f32) or 3 (f16); the host substitutes
-const BLOCK_PAD: u32 = 1u; // texture rows of padding after each block's Kp/4 (matmul::TexLayout)
+const BLOCK_PAD: u32 = 1u; // padding rows after each block's Kp/4 (matmul::TexLayout); the host substitutes
 
 // Texel column t of k row 4·k4 + j.
 fn wtexel(t: u32, k4: u32, j: u32) -> vec4<u32> {

@@ -24,9 +24,13 @@ const COOP: &str = include_str!("../../../shaders/matmul_coop.wgsl");
 
 const TEXEL: &str = include_str!("../../../shaders/matmul_texel.wgsl");
 
-/// The texel fetch of matmul_texel.wgsl for f16 weights: their blocks are 8 texels wide.
-fn texel_f16() -> String {
-    TEXEL.replace("const TB_SHIFT: u32 = 4u;", "const TB_SHIFT: u32 = 3u;")
+/// The texel fetch of matmul_texel.wgsl for the texture layout of f16 or f32 weights (their
+/// block width and padding rows, from matmul::TexLayout).
+fn texel(f16: bool) -> String {
+    let shift = super::weight::tex_block(f16).trailing_zeros();
+    TEXEL
+        .replace("const TB_SHIFT: u32 = 4u;", &format!("const TB_SHIFT: u32 = {shift}u;"))
+        .replace("const BLOCK_PAD: u32 = 1u;", &format!("const BLOCK_PAD: u32 = {}u;", super::weight::TEX_BLOCK_PAD_ROWS))
 }
 
 const PARAMS_BINDING: &str = "@group(0) @binding(8) var<uniform> p: Params;";
@@ -271,7 +275,7 @@ fn hi(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.z), unpack
         .replace("var<storage, read> b: array<vec4<f32>>; // B_DECL", "var<storage, read> b: array<vec4<u32>>; // B_DECL")
         .replace("return b[i]; // B_LOAD", "return vec4<f32>(f32(i)); // B_LOAD: unused, the kernel loads B itself");
     if tex {
-        common = common.replace(PARAMS_BINDING, &texel_f16());
+        common = common.replace(PARAMS_BINDING, &texel(true));
     }
     format!("{common}\n{UNPACK}")
 }
@@ -279,7 +283,7 @@ fn hi(w: vec4<u32>) -> vec4<f32> { return vec4<f32>(unpack2x16float(w.z), unpack
 /// `src` (a portable or subgroup f32-weight kernel) reading its weight from the texture `bt`
 /// (binding 8, params at 9) instead of the buffer.
 pub(super) fn f32_texture_variant(src: &str) -> String {
-    src.replace(PARAMS_BINDING, TEXEL)
+    src.replace(PARAMS_BINDING, &texel(false))
         .replace("return load_b(i); // BK_LOAD", "return bitcast<vec4<f32>>(wtexel(c, k4, j)); // BK_LOAD")
 }
 
@@ -348,7 +352,7 @@ pub fn portable_tex_source(tm: u32, wg: u32, sg: u32, f16: bool) -> String {
         .replace("//@CHUNK", &chunk)
         .replace("//@FMA", &fma)
         .replace("//@STORE", &store);
-    let common = if f16 { f16_words_common(true) } else { MATMUL_COMMON.replace(PARAMS_BINDING, TEXEL) };
+    let common = if f16 { f16_words_common(true) } else { MATMUL_COMMON.replace(PARAMS_BINDING, &texel(false)) };
     format!("{COMMON}\n{common}\n{kernel}")
 }
 

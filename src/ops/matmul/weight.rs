@@ -44,8 +44,11 @@ fn texels_per_row(n: usize, f16: bool) -> usize {
 /// blocks, matmul_sg4 / matmul_sg8 two and four.
 const TEX_BLOCK_COLUMNS: usize = 64;
 
+/// Texture rows of padding after each block's Kp/4 (see [`TexLayout`]).
+pub(super) const TEX_BLOCK_PAD_ROWS: usize = 1;
+
 /// Texel columns per block: 16 (f32, 4 floats a texel) or 8 (f16, 8 halves a texel).
-fn tex_block(f16: bool) -> usize {
+pub(super) fn tex_block(f16: bool) -> usize {
     TEX_BLOCK_COLUMNS / if f16 { 8 } else { 4 }
 }
 
@@ -81,7 +84,7 @@ impl TexLayout {
 
     fn with_shift(k: usize, n: usize, f16: bool, shift: u32) -> Self {
         let blocks = texels_per_row(n, f16).div_ceil(tex_block(f16));
-        let block_rows = pad4(k) / 4 + 1;
+        let block_rows = pad4(k) / 4 + TEX_BLOCK_PAD_ROWS;
         TexLayout { block: tex_block(f16), shift, block_rows, width: (4 * tex_block(f16)) << shift, height: blocks.div_ceil(1 << shift) * block_rows }
     }
 
