@@ -918,6 +918,10 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
         (21, 64, 150, false, 64, 0, true, false, &[Variant::Auto]),
         (33, 64, 365, true, 128, 3, false, true, &[Variant::Auto, Variant::Subgroup2]),
         (17, 128, 192, false, 128, 0, true, true, &[Variant::Auto, Variant::Subgroup4]),
+        // Rows of 1024 floats (4 KiB) go into textures a cache line wider (gpu/scratch.rs): X
+        // and the residual queued, and X packed from rows 1030 floats apart.
+        (9, 1024, 1024, false, 1024, 0, false, true, &[Variant::Auto]),
+        (5, 1024, 80, true, 1030, 1, true, false, &[Variant::Auto]),
     ];
     for &(m, k, n, f16, ldx, first, gelu, with_res, variants) in cases {
         let x = rand_vec((first + m) * ldx, 81);

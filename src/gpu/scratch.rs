@@ -13,7 +13,8 @@
 //! One texture per use ([`Scratch`]) and width (K/4 texels for X) is kept and reused by every
 //! kernel of that width: the copy into it and the kernel that reads it are recorded back to
 //! back, and a queue runs its dispatches in order with a barrier between a write and a read.
-//! It grows to the most rows asked for.
+//! It grows to the most rows asked for. Rows a multiple of 4 KiB long get a cache line of
+//! padding ([`padded_width`]).
 
 use super::tensor::TextureWeights;
 use super::Gpu;
@@ -23,6 +24,17 @@ use std::sync::{Arc, Mutex};
 
 /// Rows a scratch texture is rounded up to, so that nearby row counts share one.
 const ROWS: usize = 64;
+
+/// The width (texels) to allocate for rows of `width` texels where their stride would be a
+/// multiple of 4 KiB (K = 1024, 3072, 4096: lavapipe lays a texture's rows out linearly), with
+/// one 64-byte cache line more. The subgroup matmuls load a row of X per lane at the same
+/// column, so rows 4 KiB apart fall in one L1 set and evict each other; one line more gives
+/// each row a set of its own. Matmuls on lavapipe (f32, AMD EPYC host, alternating in one
+/// process, median of 6): 197×1024×1024 1.08–1.12x, 197×1024×4096 1.08–1.12x, 197×4096×1024
+/// 1.10–1.13x, 197×3072×768 1.13x; 768-wide rows (3 KiB) padded alike were 0.98–1.03x.
+fn padded_width(width: usize) -> Option<usize> {
+    (width > 0 && (16 * width).is_multiple_of(4096)).then_some(width + 4)
+}
 
 /// What a scratch texture holds: one kernel may read two at once (a matmul's X and its
 /// residual), so each use has textures of its own.
@@ -64,6 +76,7 @@ impl Gpu {
 
     /// [`Gpu::scratch_texture`] for `use_`: textures of different uses are never the same one.
     pub fn scratch_texture_for(&self, use_: Scratch, width: usize, rows: usize) -> Result<Arc<TextureWeights>> {
+        let width = padded_width(width).filter(|&w| self.texture_fits(w, 1)).unwrap_or(width);
         let height = rows.div_ceil(ROWS) * ROWS;
         let height = if self.texture_fits(width, height) { height } else { rows };
         if !self.texture_fits(width, height) {
@@ -84,5 +97,19 @@ impl Gpu {
         let t = Arc::new(self.empty_texture_u32x4("scratch", width, height, wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST)?);
         map.insert((use_, width), (height, t.clone()));
         Ok(t)
+    }
+}
+
+
+#[cfg(test)]
+mod tests {
+    use super::padded_width;
+
+    #[test]
+    fn rows_a_multiple_of_4_kib_long_get_one_cache_line_more() {
+        assert_eq!(padded_width(256), Some(260)); // K = 1024 floats
+        assert_eq!(padded_width(768), Some(772)); // 12 KiB: a fused QKV row of 16 heads of 64
+        assert_eq!(padded_width(192), None); // K = 768: 3 KiB
+        assert_eq!(padded_width(0), None);
     }
 }
