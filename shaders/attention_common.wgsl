@@ -10,8 +10,10 @@ struct Params {
     scale: f32, causal_off: i32, m_off: u32, m_ld: u32,
     m_bs: u32, pad_off: u32, pad_bs: u32, rel_nb: u32,
     rel_lut_off: u32, rel_center: i32, kv_shared: u32,
-    // Texture rows (attention_tex_rows.wgsl): K's and V's first texel column and row.
-    kt_col: u32, kt_row: u32, vt_col: u32, vt_row: u32, _p1: u32,
+    // Texture rows (attention_tex_rows.wgsl): K's, V's and (where Q is in the same rows) Q's
+    // first texel column and row.
+    kt_col: u32, kt_row: u32, vt_col: u32, vt_row: u32, qt_col: u32, qt_row: u32,
+    _p1: u32, _p2: u32, _p3: u32,
 }
 
 // Batch offset of key / value row j of sequence b (batch stride bs).

@@ -4,7 +4,8 @@
 // (texel c of a row = elements 4c .. 4c + 3), as the subgroup matmuls do with X. lavapipe
 // loads a storage buffer a lane and a word at a time, but a texel as one 16-byte load per lane
 // (see gpu/scratch.rs). K's row j of sequence b is texel row kt_row + b·(k_bs / k_ld) + j, from
-// texel column kt_col + h·D4 on (V alike).
+// texel column kt_col + h·D4 on (V alike; Q too where its rows are in that tensor, a fused QKV
+// projection: the subgroup kernel then loads its queries from kt at qt_col, qt_row).
 
 @group(0) @binding(0) var<storage, read> q: array<vec4<f32>>;
 @group(0) @binding(1) var kt: texture_storage_2d<rgba32uint, read>;

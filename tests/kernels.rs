@@ -361,19 +361,26 @@ fn attention_over_several_query_workgroups() {
 
 #[test]
 fn attention_reads_a_fused_qkv_projection_in_place() {
-    // (N, 3·H·d) rows [q | k | v], as a fused QKV matmul or GPT-2 c_attn writes them.
+    // (B, N, 3·H·d) rows [q | k | v], as a fused QKV matmul or GPT-2 c_attn writes them. On CPU
+    // adapters the subgroup kernel reads Q, K and V from one texture copy of these rows: two
+    // sequences place each one's rows apart, and 16 heads of 64 make rows 12 KiB long, which the
+    // scratch texture pads (gpu/scratch.rs).
     let gpu = gpu();
-    let (n, heads, d) = (23, 4, 16);
-    let w = heads * d;
-    let qkv = rand_vec(n * 3 * w, 11);
-    let t = gpu.upload_f32("qkv", &qkv, &[n, 3 * w]).unwrap();
-    let mut a = Attention::fused_qkv(&t, 1, n, heads, d, 1.0);
-    a.causal = Some(0);
-    let got = run_attention(&mut a);
-    let split = |o: usize| -> Vec<f32> { (0..n).flat_map(|i| qkv[i * 3 * w + o..i * 3 * w + o + w].to_vec()).collect() };
-    let mk = reference::AttnMasking { causal: Some(0), additive: None, keep: None, key_keep: None, bias: None };
-    let want = reference::attention(&split(0), &split(w), &split(2 * w), n, n, heads, d, 1.0, &mk);
-    assert_close("attention on fused qkv", &got, &want, 1e-5);
+    for (b, n, heads, d, causal) in [(1usize, 23usize, 4usize, 16usize, Some(0)), (2, 37, 16, 64, None), (2, 19, 3, 20, Some(0))] {
+        let w = heads * d;
+        let qkv = rand_vec(b * n * 3 * w, 11);
+        let t = gpu.upload_f32("qkv", &qkv, &[b * n, 3 * w]).unwrap();
+        let mut a = Attention::fused_qkv(&t, b, n, heads, d, 0.7);
+        a.causal = causal;
+        let got = run_attention(&mut a);
+        let mk = reference::AttnMasking { causal: causal.map(|c| c as i64), additive: None, keep: None, key_keep: None, bias: None };
+        let mut want = Vec::new();
+        for bi in 0..b {
+            let split = |o: usize| -> Vec<f32> { (0..n).flat_map(|i| qkv[(bi * n + i) * 3 * w + o..][..w].to_vec()).collect() };
+            want.extend(reference::attention(&split(0), &split(w), &split(2 * w), n, n, heads, d, 0.7, &mk));
+        }
+        assert_close(&format!("attention on fused qkv, {b} x {n} rows of {heads} heads of {d}"), &got, &want, 1e-5);
+    }
 }
 
 #[test]

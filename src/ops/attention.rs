@@ -68,22 +68,41 @@ fn tile_softmax(t: &str, kt: u32) -> String {
     s + &format!("l{t} = l{t} * corr{t} + ({});\n        ", sum.join(" + "))
 }
 
+/// Where the subgroup kernel reads its rows: Q, K and V from their buffers, K and V from a
+/// texture copy of the tensor holding them, or Q too (its rows in that tensor: fused QKV).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Rows {
+    Buffers = 0,
+    KVTexture = 1,
+    QKVTexture = 2,
+}
+
 /// Source of the subgroup kernel for subgroup size `sg`, head dim 4·d4, `qpl` queries per
-/// lane, `kt` keys per tile and workgroups of `wg` invocations, K and V read from buffers or
-/// (`tex`) from a texture copy (unrolled bodies; slot t of a lane holds `q{t}`, `acc{t}`,
-/// `mx{t}`, `l{t}`; key u of a tile is `j{u}`, its score `s{t}_{u}`).
-pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, tex: bool) -> String {
+/// lane, `kt` keys per tile and workgroups of `wg` invocations, reading `rows` as given
+/// (unrolled bodies; slot t of a lane holds `q{t}`, `acc{t}`, `mx{t}`, `l{t}`; key u of a
+/// tile is `j{u}`, its score `s{t}_{u}`).
+pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, rows: Rows) -> String {
     let kr = d4.div_ceil(sg);
     let ts = 0..qpl;
-    let rows = if tex { "let kbr = b * (p.k_bs / p.k_ld);\n    let vbr = b * (p.v_bs / p.v_ld);\n    " } else { "" };
-    let init: String = std::iter::once(rows.to_string()).chain(ts
+    let tex = rows != Rows::Buffers;
+    let batch_rows = match rows {
+        Rows::Buffers => "",
+        Rows::KVTexture => "let kbr = b * (p.k_bs / p.k_ld);\n    let vbr = b * (p.v_bs / p.v_ld);\n    ",
+        Rows::QKVTexture => "let kbr = b * (p.k_bs / p.k_ld);\n    let vbr = b * (p.v_bs / p.v_ld);\n    let qbr = b * (p.q_bs / p.q_ld);\n    ",
+    };
+    let init: String = std::iter::once(batch_rows.to_string()).chain(ts
         .clone()
         .map(|t| {
+            let load = if rows == Rows::QKVTexture {
+                format!("bitcast<vec4<f32>>(textureLoad(kt, vec2<u32>(p.qt_col + h * D4 + c, p.qt_row + qbr + c{t})))")
+            } else {
+                format!("q[qo{t} + c]")
+            };
             format!(
                 "let i{t} = first + {}u;\n    let live{t} = i{t} < p.nq;\n    let c{t} = min(i{t}, p.nq - 1u);\n    \
                  let qo{t} = (p.q_off + b * p.q_bs + c{t} * p.q_ld + h * p.d) / 4u;\n    \
                  var q{t}: array<vec4<f32>, D4>;\n    var acc{t}: array<vec4<f32>, D4>;\n    \
-                 for (var c = 0u; c < D4; c++) {{ q{t}[c] = q[qo{t} + c] * p.scale; acc{t}[c] = vec4<f32>(0.0); }}\n    \
+                 for (var c = 0u; c < D4; c++) {{ q{t}[c] = {load} * p.scale; acc{t}[c] = vec4<f32>(0.0); }}\n    \
                  var mx{t} = -3.0e38;\n    var l{t} = 0.0;\n    ",
                 t * sg
             )
@@ -416,8 +435,13 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         a.rel.map_or(0, |r| (r.t.offset + r.buckets * r.heads) as u32),
         a.rel.map_or(0, |r| r.center as u32),
         u32_of(a.shared_keys, "shared keys")?,
-        0, // kt_col, kt_row, vt_col, vt_row: set where K and V are read from a texture
+        0, // kt_col, kt_row, vt_col, vt_row, qt_col, qt_row: set where K, V (and Q) are read from a texture
         0,
+        0,
+        0,
+        0,
+        0,
+        0, // padding to a multiple of 16 bytes
         0,
         0,
     ];
@@ -472,9 +496,15 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             // get as few subgroups as hold them (1, 2 or 4), not 64 lanes mostly walking for nothing.
             let wg = workgroup_size(a.nq, sg, qpl);
             let grid = [groups(a.nq, (wg * qpl) as usize), a.heads as u32, a.batch as u32];
-            let kv = kv_tex.map(|shape| kv_texture(g, a, shape, false)).transpose()?;
-            let key = [sg as u64, d as u64, qpl as u64, kt as u64, wg as u64, kv.is_some() as u64];
-            let kd = KernelDesc { name: "attention_sg", source: generated("attention_sg", &key, || source_sg(sg, (d / 4) as u32, qpl, kt, wg, kv.is_some())), entry: "main", bindings: BINDINGS };
+            let q_tex = kv_tex.is_some() && q_in_kv_rows(a);
+            let kv = kv_tex.map(|shape| kv_texture(g, a, shape, false, q_tex)).transpose()?;
+            let rows = match (&kv, q_tex) {
+                (Some(_), true) => Rows::QKVTexture,
+                (Some(_), false) => Rows::KVTexture,
+                _ => Rows::Buffers,
+            };
+            let key = [sg as u64, d as u64, qpl as u64, kt as u64, wg as u64, rows as u64];
+            let kd = KernelDesc { name: "attention_sg", source: generated("attention_sg", &key, || source_sg(sg, (d / 4) as u32, qpl, kt, wg, rows)), entry: "main", bindings: BINDINGS };
             return dispatch_kv(g, kd, kv.as_ref(), binds, words, &consts, grid);
         }
         AttnKernel::Decode { keys, together } => {
@@ -488,7 +518,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             let nb = if together { a.batch as u32 } else { 1 };
             let nq = u32::try_from(a.nq).ok().filter(|&n| n <= g.gpu.limits.max_compute_workgroups_per_dimension).ok_or_else(|| Error::shape(format!("decoding attention over {} queries", a.nq)))?;
             let grid = [nq, a.heads as u32, a.batch as u32 / nb];
-            let kv = decode_texture(g, a, kv_tex, together).map(|shape| kv_texture(g, a, shape, together)).transpose()?;
+            let kv = decode_texture(g, a, kv_tex, together).map(|shape| kv_texture(g, a, shape, together, false)).transpose()?;
             let key = [sg as u64, d as u64, keys as u64, nb as u64, kv.is_some() as u64];
             let kd = KernelDesc { name: "attention_dec", source: generated("attention_dec", &key, || source_dec(sg, (d / 4) as u32, keys, nb, kv.is_some())), entry: "main", bindings: BINDINGS };
             return dispatch_kv(g, kd, kv.as_ref(), binds, words, &consts, grid);
@@ -501,13 +531,13 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
 }
 
 /// Dispatches the subgroup or decoding kernel `kd` (its source made for `kv`): with `kv`, the
-/// texture copy of K and V and its placement, bound in place of K's and V's buffers.
-fn dispatch_kv<'a>(g: &mut Graph, mut kd: KernelDesc, kv: Option<&'a (std::sync::Arc<crate::gpu::TextureWeights>, [u32; 4])>, mut binds: [Binding<'a>; 7], mut words: Vec<u32>, consts: &[(&'static str, f64)], grid: [u32; 3]) -> Result<()> {
+/// texture copy of K and V (and maybe Q) and its placement, bound in place of K's and V's buffers.
+fn dispatch_kv<'a>(g: &mut Graph, mut kd: KernelDesc, kv: Option<&'a (std::sync::Arc<crate::gpu::TextureWeights>, [u32; 6])>, mut binds: [Binding<'a>; 7], mut words: Vec<u32>, consts: &[(&'static str, f64)], grid: [u32; 3]) -> Result<()> {
     if let Some((tex, cols_rows)) = kv {
         kd.bindings = BINDINGS_TEX;
         binds[1] = Binding::Tex(&tex.view);
         binds[2] = Binding::Tex(&tex.view);
-        words[27..31].copy_from_slice(cols_rows);
+        words[27..33].copy_from_slice(cols_rows);
     }
     g.dispatch(&kd, consts, &[], &binds, &params(&words), grid)
 }
@@ -524,6 +554,17 @@ fn kv_texture_shape(gpu: &Gpu, a: &Attention) -> Option<(usize, usize)> {
     let (width, rows) = (ld / 4, k.t.numel() / ld.max(1));
     let on = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !gpu.overrides.attn_no_tex;
     (on && same && whole_rows && gpu.texture_fits(width, rows)).then_some((width, rows))
+}
+
+/// Whether the subgroup kernel can read Q from the texture copy of K and V ([`kv_texture`]):
+/// Q in rows of the same tensor (fused QKV projections), a whole number of rows per sequence.
+/// lavapipe reads a buffer a lane and a word at a time (see attention_tex_rows.wgsl): with Q
+/// from the texture the kernel ran 1.07x (403 queries, 12 heads of 64), 1.15x (196 and 197
+/// queries, 12 and 16 heads) and 1.22x (237, causal) faster (median of 8, alternating).
+fn q_in_kv_rows(a: &Attention) -> bool {
+    let (q, k, ld) = (a.q, a.k, a.k.ld);
+    let same_rows = q.t.buffer() == k.t.buffer() && q.t.offset == k.t.offset && q.ld == ld && (a.batch <= 1 || q.bs.is_multiple_of(ld));
+    same_rows && q.off / ld + a.batch.saturating_sub(1) * (q.bs / ld) + a.nq <= k.t.numel() / ld
 }
 
 /// The texture shape the decoding kernel reads K and V from (see [`kv_texture_shape`]), or None
@@ -546,14 +587,15 @@ fn kv_rows_apart(g: &Graph, a: &Attention) -> bool {
 
 /// Copies the rows of the tensor holding K and V that the kernel reads into a scratch texture
 /// of `shape`, each to its own texel row (queue copies where rows are 256-byte multiples, else
-/// pack_x.wgsl: matmul::fill_scratch); returns it and the parameters that place K and V in it
-/// (the first texel column and row of each). A KV-cache step reads its keys so far, not the
+/// pack_x.wgsl: matmul::fill_scratch); returns it and the parameters that place K, V and,
+/// `with_q` ([`q_in_kv_rows`]), Q in it (the first texel column and row of each). A KV-cache step reads its keys so far, not the
 /// cache's every row; sequences decoded `together` (beams, [`kv_rows_apart`]) sequence 0's and
 /// then each other sequence's rows past the shared prefix.
-fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize), together: bool) -> Result<(std::sync::Arc<crate::gpu::TextureWeights>, [u32; 4])> {
+fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize), together: bool, with_q: bool) -> Result<(std::sync::Arc<crate::gpu::TextureWeights>, [u32; 6])> {
     let (t, ld) = (a.k.t, a.k.ld);
-    let last = |view: View| view.off / ld + a.batch.saturating_sub(1) * (view.bs / ld) + a.nk;
-    let rows = rows.min(last(a.k).max(last(a.v)));
+    let last = |view: View, n: usize| view.off / ld + a.batch.saturating_sub(1) * (view.bs / ld) + n;
+    let q_last = if with_q { last(a.q, a.nq) } else { 0 };
+    let rows = rows.min(last(a.k, a.nk).max(last(a.v, a.nk)).max(q_last));
     let tex = g.gpu.scratch_texture(width, rows)?;
     if together {
         let (first, per_seq) = (a.k.off / ld, a.k.bs / ld);
@@ -570,7 +612,8 @@ fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize), toget
     }
     let place = |view: View| [((view.off % ld) / 4) as u32, (view.off / ld) as u32];
     let ([kc, kr], [vc, vr]) = (place(a.k), place(a.v));
-    Ok((tex, [kc, kr, vc, vr]))
+    let [qc, qr] = if with_q { place(a.q) } else { [0, 0] };
+    Ok((tex, [kc, kr, vc, vr, qc, qr]))
 }
 
 /// Queries per lane of the subgroup kernel for `nq` queries on a `device` with subgroups of
@@ -672,7 +715,7 @@ mod tests {
 
     #[test]
     fn generated_sources_carry_their_constants() {
-        let sg = super::source_sg(16, 5, 4, 2, 32, false);
+        let sg = super::source_sg(16, 5, 4, 2, 32, super::Rows::Buffers);
         for c in ["const SG: u32 = 16u;", "const D4: u32 = 5u;", "const KR: u32 = 1u;", "const QPL: u32 = 4u;", "const WG: u32 = 32u;", "const KT: u32 = 2u;"] {
             assert!(sg.contains(c), "{c}");
         }
