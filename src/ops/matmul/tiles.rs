@@ -149,14 +149,14 @@ pub fn texture_column_groups(m: usize, np4: usize, sg: u32, wg: u32, max_groups:
 /// relative to matmul_sg_h16 (16 columns, 8-row tiles), both reading X from the scratch
 /// texture: per 4 k steps and 512 FMAs a lane of the first fetches 2 X texels and 4 weight
 /// texels and unpacks 16 words, of the second 1, 8 and 32. On lavapipe (AMD EPYC host, one
-/// process, the two alternating, every output bit equal), the median per-round ratio of h8 to
-/// h16 GFLOP/s over 12–30 rounds was 1.08–1.17 at 237×768×3072, 16×768×3072, 237×3072×768 and
-/// 12×768×2304, where both tiles pad alike; 1.03 at 403×768×768 (416 rows against 408), 1.00
-/// at 2048³, and 0.98 at 197×1024×1024 and 1.00–1.07 at 197×4096×1024 (208 rows against 200).
-/// In the f16 model stages, alternating: the GPT pass (237 rows) ran faster with h8 in 6 of 8
-/// rounds (median 1.08x), MAE-L (197 rows) slower in 6 of 8. 0.965 puts 197 rows on h16's
-/// side and the others on h8's.
-pub const H8_COST_X_TEXTURE: f64 = 0.965;
+/// process, the two alternating, every output bit equal; X's rows 4 KiB apart padded, see
+/// gpu/scratch.rs), the median per-round ratio of h8 to h16 GFLOP/s over 6 rounds was
+/// 1.06–1.10 at 197×1024×1024, 197×4096×1024, 197×1024×4096, 233×768×3072, 403×768×768,
+/// 16×768×3072 and 2048³, and MAE-L (f16) ran 1.09x faster with h8 at its 197 rows. (Before
+/// that padding, h16 held even at K = 1024 and 2048, where h8's 16 X rows per subgroup share
+/// one cache set and h16's 8 do not.) h8 pads more rows at a few row counts (17: 32 rows
+/// against 24), where this cost keeps h16.
+pub const H8_COST_X_TEXTURE: f64 = 0.93;
 
 /// Column groups per lane of an automatic f16 texture-weight subgroup matmul of `m` rows and
 /// N/4 = `np4` vec4 columns (a multiple of 4): 2 (matmul_sg_h8) or 4 (matmul_sg_h16), by padded
@@ -256,9 +256,9 @@ mod tests {
     fn f16_texture_tiles_weigh_padding() {
         // 237 rows pad alike (240) at 16- and 8-row tiles: 8 columns per lane.
         assert_eq!(f16_texture_column_groups(237, 768, 8, true, 64), 2);
-        // 197 rows: 208 against 200, 4% more, past the 3.5% h8 saves per padded cell; 403
+        // 197 rows: 208 against 200, 4% more, under the 7% h8 saves per padded cell; 403
         // rows: 416 against 408, 2% more.
-        assert_eq!(f16_texture_column_groups(197, 256, 8, true, 64), 4);
+        assert_eq!(f16_texture_column_groups(197, 256, 8, true, 64), 2);
         assert_eq!(f16_texture_column_groups(403, 192, 8, true, 64), 2);
         // 17 rows: 32 against 24.
         assert_eq!(f16_texture_column_groups(17, 256, 8, true, 64), 4);
