@@ -508,6 +508,35 @@ fn elementwise_and_copies() {
 }
 
 #[test]
+fn queue_buffer_copies_run_in_order_and_refuse_bad_ones() {
+    // A copy of 37 floats from a view at float 5 into a view at float 3 of a NaN-poisoned
+    // buffer, between a kernel that writes the source and one that reads the copy: the rest of
+    // the target stays as it was, and the second kernel sees the copied values.
+    let gpu = gpu();
+    let a = rand_vec(50, 91);
+    let at = gpu.upload_f32("a", &a, &[50]).unwrap();
+    let dst = gpu.upload_f32("dst", &[f32::NAN; 44], &[44]).unwrap();
+    let mut g = gpu.graph();
+    let src = elementwise::scale(&mut g, &at, 2.0).unwrap();
+    g.copy_buffer(&src.offset_view(5, &[37]), &dst.offset_view(3, &[37]), 37).unwrap();
+    let back = elementwise::scale(&mut g, &dst, 0.5).unwrap();
+    let (hd, hb) = (g.read(&dst), g.read(&back));
+    let out = g.submit().unwrap();
+    let (d, b) = (out.f32(hd), out.f32(hb));
+    assert!(d[..3].iter().chain(&d[40..]).all(|v| v.is_nan()), "outside the copy: {d:?}");
+    assert_eq!(d[3..40], a[5..42].iter().map(|v| v * 2.0).collect::<Vec<_>>()[..]);
+    assert_eq!(b[3..40], a[5..42]);
+    // Past the end, within one buffer, across dtypes: refused, and the graph with them.
+    let ids = gpu.upload_u32("ids", &[1; 8], &[8]).unwrap();
+    for bad in [(&at, &dst, 45), (&at, &at.offset_view(10, &[10]), 4), (&ids, &dst, 4)] {
+        let mut g = gpu.graph();
+        let err = g.copy_buffer(bad.0, bad.1, bad.2).unwrap_err();
+        assert!(err.to_string().contains("buffer copy"), "{err}");
+        assert!(g.submit().is_err());
+    }
+}
+
+#[test]
 fn im2col_and_pixel_shuffle_match_reference() {
     let gpu = gpu();
     let (b, c, h, w, p) = (2, 3, 48, 32, 16);

@@ -34,28 +34,33 @@ struct Dispatch {
     label: &'static str,
 }
 
-/// A buffer-to-texture copy, encoded between the passes of the dispatches recorded before and
-/// after it (see [`Graph::copy_to_texture`]).
-struct TexCopy {
+/// A queue copy out of a buffer, encoded between the passes of the dispatches recorded before
+/// and after it (see [`Graph::copy_to_texture`], [`Graph::copy_buffer`]).
+struct QueuedCopy {
     /// Dispatches recorded before it.
     before: usize,
     buffer: wgpu::Buffer,
     offset: u64,
-    row_bytes: u32,
-    texture: wgpu::Texture,
-    width: u32,
-    rows: u32,
-    /// First texture row written.
-    dst_row: u32,
+    to: CopyTarget,
 }
 
-impl TexCopy {
+enum CopyTarget {
+    /// `rows` rows of `width` texels, `row_bytes` apart in the buffer, from texture row `dst_row` on.
+    Texture { texture: wgpu::Texture, row_bytes: u32, width: u32, rows: u32, dst_row: u32 },
+    /// `size` bytes from byte `offset` of another buffer on.
+    Buffer { buffer: wgpu::Buffer, offset: u64, size: u64 },
+}
+
+impl QueuedCopy {
     fn encode(&self, encoder: &mut wgpu::CommandEncoder) {
-        encoder.copy_buffer_to_texture(
-            wgpu::TexelCopyBufferInfo { buffer: &self.buffer, layout: wgpu::TexelCopyBufferLayout { offset: self.offset, bytes_per_row: Some(self.row_bytes), rows_per_image: None } },
-            wgpu::TexelCopyTextureInfo { texture: &self.texture, mip_level: 0, origin: wgpu::Origin3d { x: 0, y: self.dst_row, z: 0 }, aspect: wgpu::TextureAspect::All },
-            wgpu::Extent3d { width: self.width, height: self.rows, depth_or_array_layers: 1 },
-        );
+        match &self.to {
+            CopyTarget::Texture { texture, row_bytes, width, rows, dst_row } => encoder.copy_buffer_to_texture(
+                wgpu::TexelCopyBufferInfo { buffer: &self.buffer, layout: wgpu::TexelCopyBufferLayout { offset: self.offset, bytes_per_row: Some(*row_bytes), rows_per_image: None } },
+                wgpu::TexelCopyTextureInfo { texture, mip_level: 0, origin: wgpu::Origin3d { x: 0, y: *dst_row, z: 0 }, aspect: wgpu::TextureAspect::All },
+                wgpu::Extent3d { width: *width, height: *rows, depth_or_array_layers: 1 },
+            ),
+            CopyTarget::Buffer { buffer, offset, size } => encoder.copy_buffer_to_buffer(&self.buffer, self.offset, buffer, *offset, *size),
+        }
     }
 }
 
@@ -118,7 +123,7 @@ pub struct Graph {
     resources: Vec<Resource>,
     params: Vec<u8>,
     pending: Vec<PendingKernel>,
-    copies: Vec<TexCopy>,
+    copies: Vec<QueuedCopy>,
     reads: Vec<Tensor>,
     error: Option<Error>,
     /// When recording began (host time per forward, see `Gpu::host_ms`).
@@ -227,7 +232,7 @@ impl Graph {
         Ok(())
     }
 
-    /// Number of buffer-to-texture copies recorded so far.
+    /// Number of queue copies (into textures or buffers) recorded so far.
     pub fn copy_count(&self) -> usize {
         self.copies.len()
     }
@@ -248,8 +253,33 @@ impl Graph {
         } else if width > size.width || dst_row as u64 + rows as u64 > size.height as u64 {
             Err(Error::shape(format!("texture copy: {rows} rows of {width} texels from row {dst_row} pass a {}x{} texture", size.width, size.height)))
         } else {
-            self.copies.push(TexCopy { before: self.dispatches.len(), buffer: src.buffer().clone(), offset, row_bytes, texture: tex.texture.clone(), width, rows, dst_row });
+            let to = CopyTarget::Texture { texture: tex.texture.clone(), row_bytes, width, rows, dst_row };
+            self.copies.push(QueuedCopy { before: self.dispatches.len(), buffer: src.buffer().clone(), offset, to });
             Ok(())
+        };
+        self.keep_error(r)
+    }
+
+    /// Records a copy of the first `n` elements of `src` (from its offset) over those of `dst`,
+    /// a tensor of the same dtype in another buffer, to run between the dispatches recorded so
+    /// far and those recorded next (the compute pass is split there): a memcpy on lavapipe,
+    /// where a kernel reads a buffer at about 1 GB/s. Errors are kept for `submit`.
+    pub fn copy_buffer(&mut self, src: &Tensor, dst: &Tensor, n: usize) -> Result<()> {
+        let r = if src.dtype != dst.dtype || n > src.numel() || n > dst.numel() {
+            Err(Error::shape(format!("buffer copy of {n} elements from {:?} {:?} into {:?} {:?}", src.dtype, src.shape, dst.dtype, dst.shape)))
+        } else if src.buffer() == dst.buffer() {
+            Err(Error::shape("buffer copy within one buffer"))
+        } else {
+            let (offset, size) = (src.dtype.bytes(src.offset), src.dtype.bytes(n));
+            if size > 0 && (offset % wgpu::COPY_BUFFER_ALIGNMENT != 0 || dst.dtype.bytes(dst.offset) % wgpu::COPY_BUFFER_ALIGNMENT != 0 || size % wgpu::COPY_BUFFER_ALIGNMENT != 0) {
+                Err(Error::shape(format!("buffer copy of {size} bytes from byte {offset}: offsets and size must be multiples of 4 bytes")))
+            } else {
+                if size > 0 {
+                    let to = CopyTarget::Buffer { buffer: dst.buffer().clone(), offset: dst.dtype.bytes(dst.offset), size };
+                    self.copies.push(QueuedCopy { before: self.dispatches.len(), buffer: src.buffer().clone(), offset, to });
+                }
+                Ok(())
+            }
         };
         self.keep_error(r)
     }

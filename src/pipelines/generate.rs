@@ -298,9 +298,13 @@ pub fn search_step(m: &MotoGpt, p: &Prepared, ids: &[u32], s: usize, decoding: &
     let empty = m.gpu.input_u32("beam_hist", &vec![0; nl], &[1, nl])?;
     let mut beams = beam::select(&mut g, &l, &zero, &empty, 0, k, pick(0))?;
     if let Mode::Cache { cur, next } = &mut mode {
-        // A gather of sequence 0 (vec4 loads) copies faster than the strided-box copy.
-        let first = m.gpu.input_u32("first_sequence", &[0], &[1])?;
-        reorder_kv(&mut g, &cur.first_sequence(), &next.first_sequence(), &first, lay.n, 0..p0)?;
+        // The shared prefix is sequence 0's first p0 rows, contiguous in each layer's tensor:
+        // a queue copy (a memcpy on lavapipe, where a gather kernel took 2.1 ms a layer for the
+        // released GPT's 230 rows, reading its buffer at about 1 GB/s; the beam-5 step ran
+        // 1.07x faster, median of 10 alternating rounds).
+        for (src, dst) in cur.qkv.iter().zip(&next.qkv) {
+            g.copy_buffer(src, dst, p0 * src.cols())?;
+        }
         cur.shared_prefix = p0;
         next.shared_prefix = p0;
     }
