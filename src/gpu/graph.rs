@@ -271,7 +271,8 @@ impl Graph {
             Err(Error::shape("buffer copy within one buffer"))
         } else {
             let (offset, size) = (src.dtype.bytes(src.offset), src.dtype.bytes(n));
-            if size > 0 && (offset % wgpu::COPY_BUFFER_ALIGNMENT != 0 || dst.dtype.bytes(dst.offset) % wgpu::COPY_BUFFER_ALIGNMENT != 0 || size % wgpu::COPY_BUFFER_ALIGNMENT != 0) {
+            let aligned = |v: u64| v.is_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
+            if size > 0 && !(aligned(offset) && aligned(dst.dtype.bytes(dst.offset)) && aligned(size)) {
                 Err(Error::shape(format!("buffer copy of {size} bytes from byte {offset}: offsets and size must be multiples of 4 bytes")))
             } else {
                 if size > 0 {
