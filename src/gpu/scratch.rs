@@ -100,7 +100,6 @@ impl Gpu {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::padded_width;
