@@ -85,12 +85,11 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, rows: Rows) -> St
     let kr = d4.div_ceil(sg);
     let ts = 0..qpl;
     let tex = rows != Rows::Buffers;
-    let batch_rows = match rows {
-        Rows::Buffers => "",
-        Rows::KVTexture => "let kbr = b * (p.k_bs / p.k_ld);\n    let vbr = b * (p.v_bs / p.v_ld);\n    ",
-        Rows::QKVTexture => "let kbr = b * (p.k_bs / p.k_ld);\n    let vbr = b * (p.v_bs / p.v_ld);\n    let qbr = b * (p.q_bs / p.q_ld);\n    ",
-    };
-    let init: String = std::iter::once(batch_rows.to_string()).chain(ts
+    // The batch's first texel row of K, V and (from the texture too) Q.
+    let kv_rows = if tex { "let kbr = b * (p.k_bs / p.k_ld);\n    let vbr = b * (p.v_bs / p.v_ld);\n    " } else { "" };
+    let q_rows = if rows == Rows::QKVTexture { "let qbr = b * (p.q_bs / p.q_ld);\n    " } else { "" };
+    let batch_rows = format!("{kv_rows}{q_rows}");
+    let init: String = std::iter::once(batch_rows).chain(ts
         .clone()
         .map(|t| {
             let load = if rows == Rows::QKVTexture {
