@@ -53,8 +53,16 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
         // (Above 8 rows X goes to a scratch texture first: at K = 64, rows of 256 bytes, by a
         // queue copy, which is no dispatch. 197 rows are 12 tiles of 16 and 5 rows apart, in
         // one 8-row tile of the same kernel; 1 and 2 rows run matmul_tex, 3 to 8 rows one 8-row
-        // tile of the subgroup kernel: matmul::SUBGROUP_MIN_ROWS.)
-        assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::Cpu)), ["matmul_sg2", "matmul_sg2", "matmul_sg_h8", "matmul_sg_h8", "matmul_tex", "matmul_tex", "matmul_sg2", "matmul_sg_h8"], "CPU choices");
+        // tile of the subgroup kernel: matmul::SUBGROUP_MIN_ROWS. On subgroups of 16 lanes,
+        // llvmpipe's at 512-bit vectors, a row tile is 16 rows, mostly padding for a few: the
+        // 5-row tail of 197 and 3 or 5 rows run matmul_tex; N = 192 (48 vec4 columns) takes one
+        // column group per lane, three subgroups, where two groups would pad it to 64.)
+        let cpu = if g.caps.subgroup.is_some_and(|s| s <= 8) {
+            ["matmul_sg2", "matmul_sg2", "matmul_sg_h8", "matmul_sg_h8", "matmul_tex", "matmul_tex", "matmul_sg2", "matmul_sg_h8"]
+        } else {
+            ["matmul_sg", "matmul_tex", "matmul_sg_h8", "matmul_tex", "matmul_tex", "matmul_tex", "matmul_tex", "matmul_tex"]
+        };
+        assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::Cpu)), cpu, "CPU choices");
         // MOTO_MM_NO_TILED: the kernels GPUs ran before the tiled one (one column group per
         // lane, f16 weights 4 per load, 1 row in the portable kernel).
         let old = KernelOverrides { mm_no_tiled: true, ..for_kind(wgpu::DeviceType::DiscreteGpu) };

@@ -915,7 +915,14 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     };
     let (eight, kernels8) = run(&second);
     let (four, kernels4) = run(&third);
-    assert_eq!((kernels8, kernels4), (vec!["pack_x", "matmul_sg8"], vec!["pack_x", "matmul_sg4"]));
+    // (On 16-lane subgroups the 37 rows are a 32-row tile and a tail of 5 in matmul_tex, and
+    // the higher cost there picks two groups, whose tile pads fewer rows.)
+    let four_groups = if second.caps.subgroup.is_some_and(|s| s <= 8) { "matmul_sg4" } else { "matmul_sg2" };
+    let main_kernels = |k: &[&'static str]| {
+        assert!(k[2..].iter().all(|t| *t == "matmul_tex"), "{k:?}: only the tail rows apart");
+        k[..2].to_vec()
+    };
+    assert_eq!((main_kernels(&kernels8), main_kernels(&kernels4)), (vec!["pack_x", "matmul_sg8"], vec!["pack_x", four_groups]));
     assert!(eight.iter().zip(&four).all(|(a, b)| a.to_bits() == b.to_bits()));
     assert_close("matmul at the tuned kernel", &eight, &reference::matmul(&x, &w, None, None, m, k, n, WeightLayout::OutIn, Act::None), 1e-5);
 }
@@ -957,7 +964,8 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
         // Rows of 1024 floats (4 KiB) go into textures a cache line wider (gpu/scratch.rs): X
         // and the residual queued, and X packed from rows 1030 floats apart.
         (9, 1024, 1024, false, 1024, 0, false, true, &[Variant::Auto]),
-        (5, 1024, 80, true, 1030, 1, true, false, &[Variant::Auto]),
+        // (Subgroup: on 16-lane subgroups Auto runs 5 rows in matmul_tex.)
+        (5, 1024, 80, true, 1030, 1, true, false, &[Variant::Subgroup]),
     ];
     for &(m, k, n, f16, ldx, first, gelu, with_res, variants) in cases {
         let x = rand_vec((first + m) * ldx, 81);
@@ -991,12 +999,13 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
             let (buf, kernels_buf, copies_buf) = run(&plain, v);
             let what = format!("{m}x{k}x{n} f16={f16} ldx {ldx} from row {first} GELU {gelu} residual {with_res} {v:?}");
             assert!(kernels_buf.len() == 1 && kernels_buf[0].starts_with("matmul_sg") && copies_buf == 0, "{what}: {kernels_buf:?}");
-            // Auto picks its tile by where X comes from (matmul::texture_rows_cap), so the two
-            // may run different kernels; a forced one runs the same.
+            // Auto and Subgroup pick their tile and column groups by where X comes from
+            // (matmul::texture_rows_cap), so the two may run different kernels; a forced
+            // column-group count runs the same.
             assert_eq!((kernels.len(), copies), (packs + 1, queued), "{what}: {kernels:?}");
             assert!(kernels[..packs].iter().all(|k| *k == "pack_x"), "{what}: {kernels:?}");
             let mm = kernels[packs];
-            assert!(mm.starts_with("matmul_sg") && (v == Variant::Auto || mm == kernels_buf[0]), "{what}: {kernels:?} against {kernels_buf:?}");
+            assert!(mm.starts_with("matmul_sg") && (matches!(v, Variant::Auto | Variant::Subgroup) || mm == kernels_buf[0]), "{what}: {kernels:?} against {kernels_buf:?}");
             assert_close(&what, &tex, &want, 1e-5);
             assert!(tex.iter().zip(&buf).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: X and the residual from textures changed bits");
         }

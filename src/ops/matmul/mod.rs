@@ -329,15 +329,17 @@ fn with_x_texture<'a>(
 }
 
 /// The small-M kernel (matmul_tex.wgsl) for a texture weight, f16 or f32, `tm` rows per
-/// invocation, in workgroups of 8 invocations (64 columns): lavapipe runs a workgroup on one
-/// thread, and N = 768 then splits into 12 of them.
+/// invocation, in workgroups of 8 invocations (64 columns) or one subgroup where it is wider:
+/// lavapipe runs a workgroup on one thread, and N = 768 then splits into 12 of them (6 at
+/// 16-lane subgroups, where a workgroup of 8 would leave half of each vector idle and X
+/// unshared).
 fn record_tex_small(g: &mut Graph, a: &MatmulArgs, tm: u32, tb: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
-    const WG: u32 = 8;
-    // X is shared within a subgroup, so a workgroup must be whole subgroups.
-    let sg = g.gpu.caps.subgroup.filter(|&s| WG.is_multiple_of(s)).unwrap_or(0);
+    // X is shared within a subgroup, so a workgroup is whole subgroups (sizes are powers of 2).
+    let sg = g.gpu.caps.subgroup.unwrap_or(0);
+    let wg = sg.max(8);
     let f16 = a.w.f16;
-    let kd = KernelDesc { name: "matmul_tex", source: generated("tex", &[tm as u64, WG as u64, sg as u64, f16 as u64], || portable_tex_source(tm, WG, sg, f16)), entry: "main", bindings: BINDINGS_TEX };
-    g.dispatch(&kd, consts, &[], tb, &params(words), [groups(pad4(a.w.n) / 4, 2 * WG as usize), groups(a.m, tm as usize), a.batch as u32])
+    let kd = KernelDesc { name: "matmul_tex", source: generated("tex", &[tm as u64, wg as u64, sg as u64, f16 as u64], || portable_tex_source(tm, wg, sg, f16)), entry: "main", bindings: BINDINGS_TEX };
+    g.dispatch(&kd, consts, &[], tb, &params(words), [groups(pad4(a.w.n) / 4, 2 * wg as usize), groups(a.m, tm as usize), a.batch as u32])
 }
 
 /// [`record_texture`] for f32 weights at subgroup row tiles: the subgroup kernels (two column
