@@ -2,6 +2,8 @@
 //! (MOTO_ADAPTER picks another; MOTO_BENCH_QUICK=1 skips 2048³).
 
 fn main() {
+    // Before lavapipe loads, as the moto binary does.
+    moto::gpu::cpu_vectors::prefer_native_width();
     let gpu = match moto::Gpu::new(&moto::GpuOptions::default()) {
         Ok(g) => g,
         Err(e) => {

@@ -290,6 +290,9 @@ fn info(cli: &Cli) -> moto::Result<()> {
     }
     println!("  driver       {} {}", i.driver, i.driver_info);
     println!("  subgroups    {}..{} lanes", i.subgroup_min_size, i.subgroup_max_size);
+    if let (wgpu::DeviceType::Cpu, Some(w)) = (i.device_type, VECTOR_WIDTH.get()) {
+        println!("  vectors      {w}");
+    }
     let l = &gpu.limits;
     println!("limits:");
     println!("  max_buffer_size                   {}", l.max_buffer_size);
@@ -474,12 +477,18 @@ fn print_row(r: &moto::bench::Row, json: bool) {
     }
 }
 
+/// What `main` chose for llvmpipe's vector width (see moto::gpu::cpu_vectors), for `moto info`.
+static VECTOR_WIDTH: std::sync::OnceLock<moto::gpu::cpu_vectors::WidthChoice> = std::sync::OnceLock::new();
+
 fn main() -> ExitCode {
     // Mesa's window-system probing complains on headless machines without it; set before any
     // thread exists.
     if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
         std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
     }
+    // Before lavapipe loads: 512-bit vectors where this CPU runs them at full rate.
+    let width = moto::gpu::cpu_vectors::prefer_native_width();
+    let _ = VECTOR_WIDTH.set(width);
     let cli = Cli::parse();
     match run(&cli) {
         Ok(()) => ExitCode::SUCCESS,

@@ -3,6 +3,7 @@
 
 mod adapter;
 mod bind;
+pub mod cpu_vectors;
 mod graph;
 mod inputs;
 mod pipeline;

@@ -1,0 +1,146 @@
+//! llvmpipe's vector width. lavapipe compiles every kernel for `LP_NATIVE_VECTOR_WIDTH` bits,
+//! which it reads once per process, when the driver loads: 256 by default on AVX hosts
+//! (subgroups of 8 lanes), 512 where asked (subgroups of 16). On a core that runs 512-bit
+//! arithmetic at full rate (AMD Zen 5), 512 bits ran the released model stages 1.3–1.6x faster
+//! (BENCHMARKS.md, twenty-eighth set); on one that splits it into two 256-bit halves (Zen 4) it
+//! ran slower (sixteenth set). [`prefer_native_width`] asks for 512 bits where a short probe
+//! finds them twice as fast, unless the variable is set already.
+
+/// The variable llvmpipe reads.
+pub const VAR: &str = "LP_NATIVE_VECTOR_WIDTH";
+
+/// Fewest 512-bit over 256-bit FLOP/s for which the wide vectors pay: a core that executes
+/// 512-bit FMAs natively gives about 2, one that splits them about 1.
+const WIDE_MIN_RATIO: f64 = 1.5;
+
+/// What [`prefer_native_width`] did.
+#[derive(Clone, Debug, PartialEq)]
+pub enum WidthChoice {
+    /// The variable was set before (by the user): left as it is.
+    Set(String),
+    /// Set to 512: this CPU's 512-bit FMAs ran at `ratio` times the 256-bit FLOP rate.
+    Wide { ratio: f64 },
+    /// Left unset (llvmpipe's default): no AVX-512, or 512-bit FMAs at only `ratio` times the
+    /// 256-bit rate.
+    Default { ratio: Option<f64> },
+}
+
+impl std::fmt::Display for WidthChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            WidthChoice::Set(v) => write!(f, "{VAR}={v} (set by the environment)"),
+            WidthChoice::Wide { ratio } => write!(f, "{VAR}=512: 512-bit FMAs ran {ratio:.2}x the 256-bit FLOP rate here ({VAR}=256 keeps llvmpipe's default)"),
+            WidthChoice::Default { ratio: Some(r) } => write!(f, "llvmpipe's default: 512-bit FMAs ran only {r:.2}x the 256-bit FLOP rate here"),
+            WidthChoice::Default { ratio: None } => write!(f, "llvmpipe's default: no AVX-512 here"),
+        }
+    }
+}
+
+/// Sets `LP_NATIVE_VECTOR_WIDTH=512` where it is unset and this CPU runs 512-bit FMAs at
+/// least [`WIDE_MIN_RATIO`] times as fast as 256-bit ones (a probe of about a millisecond).
+/// It only acts before lavapipe loads, so call it first thing in `main`, before any other
+/// thread exists (it changes the environment) and before any [`Gpu`](crate::Gpu) or
+/// adapter list; the `moto` binary and the benchmarks do. GPUs ignore the variable.
+pub fn prefer_native_width() -> WidthChoice {
+    let choice = decide(std::env::var_os(VAR).map(|v| v.to_string_lossy().into_owned()), wide_fma_ratio);
+    if matches!(choice, WidthChoice::Wide { .. }) {
+        std::env::set_var(VAR, "512");
+    }
+    choice
+}
+
+/// The choice for a variable already `set` (or not) and the probe `ratio`, run only if needed.
+fn decide(set: Option<String>, ratio: impl FnOnce() -> Option<f64>) -> WidthChoice {
+    if let Some(v) = set {
+        return WidthChoice::Set(v);
+    }
+    match ratio() {
+        Some(ratio) if ratio >= WIDE_MIN_RATIO => WidthChoice::Wide { ratio },
+        ratio => WidthChoice::Default { ratio },
+    }
+}
+
+/// 512-bit over 256-bit FMA FLOP/s on this core (best of 5 runs each), or None without AVX-512.
+pub fn wide_fma_ratio() -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            const ITERS: usize = 100_000;
+            let best = |f: &dyn Fn() -> f32| {
+                (0..5)
+                    .map(|_| {
+                        let t0 = std::time::Instant::now();
+                        std::hint::black_box(f());
+                        t0.elapsed().as_secs_f64()
+                    })
+                    .fold(f64::INFINITY, f64::min)
+            };
+            // SAFETY: the features each function enables were detected above.
+            let t256 = best(&|| unsafe { x86::fma256(std::hint::black_box(ITERS)) });
+            let t512 = best(&|| unsafe { x86::fma512(std::hint::black_box(ITERS)) });
+            // The same count of instructions; a 512-bit one does twice the FLOPs.
+            return Some(2.0 * t256 / t512.max(1e-9));
+        }
+    }
+    None
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+    use std::hint::black_box;
+
+    /// Chains of dependent FMAs: 12 cover 2 pipes × 4–6 cycles of latency.
+    const CHAINS: usize = 12;
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn fma256(iters: usize) -> f32 {
+        // Values the compiler cannot see, so that it keeps every FMA.
+        let (m, a) = (_mm256_set1_ps(black_box(0.999_9)), _mm256_set1_ps(black_box(1e-4)));
+        let mut acc = [_mm256_set1_ps(black_box(0.5)); CHAINS];
+        for _ in 0..iters {
+            for x in acc.iter_mut() {
+                *x = _mm256_fmadd_ps(*x, m, a);
+            }
+        }
+        let mut out = [0f32; 8];
+        _mm256_storeu_ps(out.as_mut_ptr(), acc.iter().fold(_mm256_setzero_ps(), |s, &x| _mm256_add_ps(s, x)));
+        out.iter().sum()
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn fma512(iters: usize) -> f32 {
+        let (m, a) = (_mm512_set1_ps(black_box(0.999_9)), _mm512_set1_ps(black_box(1e-4)));
+        let mut acc = [_mm512_set1_ps(black_box(0.5)); CHAINS];
+        for _ in 0..iters {
+            for x in acc.iter_mut() {
+                *x = _mm512_fmadd_ps(*x, m, a);
+            }
+        }
+        _mm512_reduce_add_ps(acc.iter().fold(_mm512_setzero_ps(), |s, &x| _mm512_add_ps(s, x)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_probe_reads_a_rate_ratio_where_there_is_avx512() {
+        match wide_fma_ratio() {
+            // Between a split 512-bit unit (about 1) and a full one (about 2), with noise.
+            Some(r) => assert!(r > 0.3 && r < 4.0, "{r}"),
+            None => eprintln!("no AVX-512 here"),
+        }
+    }
+
+    #[test]
+    fn a_set_width_wins_and_only_a_full_rate_core_goes_wide() {
+        let never = || -> Option<f64> { panic!("no probe where the variable is set") };
+        assert_eq!(decide(Some("256".into()), never), WidthChoice::Set("256".into()));
+        assert_eq!(decide(None, || Some(1.97)), WidthChoice::Wide { ratio: 1.97 });
+        assert_eq!(decide(None, || Some(1.02)), WidthChoice::Default { ratio: Some(1.02) });
+        assert_eq!(decide(None, || None), WidthChoice::Default { ratio: None });
+        assert!(WidthChoice::Wide { ratio: 1.97 }.to_string().contains("LP_NATIVE_VECTOR_WIDTH=256 keeps"));
+    }
+}
