@@ -296,20 +296,44 @@ fn reps_for(est_ms: f64, target_ms: f64) -> usize {
     ((target_ms / est_ms.max(1e-3)).ceil() as usize).clamp(1, 200)
 }
 
-/// GFLOP/s of the FMA probe: the adapter's arithmetic ceiling for f32.
-pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
+/// Source of the FMA probe (peak.wgsl) with `chains` vec4 chains of `depth` nested FMAs each.
+pub fn peak_source(chains: usize, depth: usize) -> String {
     const SRC: &str = include_str!("../shaders/peak.wgsl");
-    const K: KernelDesc = KernelDesc { name: "peak", source: SRC, entry: "main", bindings: &[BindKind::ReadWrite] };
+    let body: String = (0..chains)
+        .map(|c| {
+            let chain = (0..depth).fold(format!("a[{c}]"), |e, _| format!("fma({e}, m, k)"));
+            format!("a[{c}] = {chain};\n        ")
+        })
+        .collect();
+    let line = SRC.lines().find(|l| l.ends_with("//@BODY")).expect("peak.wgsl marks its body");
+    SRC.replace(line.trim_start(), body.trim_end()).replace("const CHAINS: u32 = 8u;", &format!("const CHAINS: u32 = {chains}u;"))
+}
+
+/// Chains × depth of the probe shapes; [`peak_gflops`] reports the fastest. On llvmpipe (Zen 5
+/// host, 2 cores) 8 × 8 read 268–284 GFLOP/s, 16 × 8 291–293, 32 × 4 375–377, at 256- and
+/// 512-bit vectors alike.
+pub const PEAK_SHAPES: [(usize, usize); 3] = [(8, 8), (16, 8), (32, 4)];
+
+/// GFLOP/s of the FMA probe: the adapter's arithmetic ceiling for f32, the fastest of the
+/// [`PEAK_SHAPES`] (best of 5 runs each).
+pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
     let threads = 64 * 256;
-    let iters = 1024u32; // loop trips; each makes 8 FMAs on each of 8 vec4 chains
+    let iters = 1024u32; // loop trips
     let out = gpu.alloc(&[threads * 4], DType::F32)?;
     let p = crate::ops::params(&[iters]);
-    // Best of several runs: the ceiling is what the adapter can do on a quiet moment.
-    let mut best = f64::INFINITY;
-    for _ in 0..5 {
-        best = best.min(time_graph(gpu, 1, 1, |g| g.dispatch(&K, &[], &[], &[Binding::T(&out)], &p, [256, 1, 1]))?);
+    let mut peak = 0f64;
+    for (chains, depth) in PEAK_SHAPES {
+        let source = crate::ops::generated("peak", &[chains as u64, depth as u64], || peak_source(chains, depth));
+        let k = KernelDesc { name: "peak", source, entry: "main", bindings: &[BindKind::ReadWrite] };
+        // Best of several runs: the ceiling is what the adapter can do on a quiet moment.
+        let mut best = f64::INFINITY;
+        for _ in 0..5 {
+            best = best.min(time_graph(gpu, 1, 1, |g| g.dispatch(&k, &[], &[], &[Binding::T(&out)], &p, [256, 1, 1]))?);
+        }
+        let flops = 2.0 * 4.0 * (chains * depth) as f64 * iters as f64 * threads as f64; // 2 FLOPs · vec4
+        peak = peak.max(flops / (best * 1e6));
     }
-    Ok(2.0 * 4.0 * 8.0 * 8.0 * iters as f64 * threads as f64 / (best * 1e6)) // 2 FLOPs · vec4 · 8 chains · 8 FMAs
+    Ok(peak)
 }
 
 pub const MATMUL_SHAPES: &[(usize, usize, usize)] =
