@@ -60,26 +60,32 @@ fn decide(set: Option<String>, ratio: impl FnOnce() -> Option<f64>) -> WidthChoi
     }
 }
 
-/// 512-bit over 256-bit FMA FLOP/s on this core (best of 5 runs each), or None without AVX-512.
+/// 512-bit over 256-bit FMA FLOP/s on this core, or None without AVX-512.
 pub fn wide_fma_ratio() -> Option<f64> {
+    fma_gflops().map(|[narrow, wide]| wide / narrow)
+}
+
+/// GFLOP/s of one thread's 256-bit and 512-bit FMAs (best of 5 runs each), or None without
+/// AVX-512.
+pub fn fma_gflops() -> Option<[f64; 2]> {
     #[cfg(target_arch = "x86_64")]
     {
         if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
             const ITERS: usize = 100_000;
-            let best = |f: &dyn Fn() -> f32| {
-                (0..5)
+            let gflops = |lanes: usize, f: &dyn Fn() -> f32| {
+                let best = (0..5)
                     .map(|_| {
                         let t0 = std::time::Instant::now();
                         std::hint::black_box(f());
                         t0.elapsed().as_secs_f64()
                     })
-                    .fold(f64::INFINITY, f64::min)
+                    .fold(f64::INFINITY, f64::min);
+                (2 * lanes * x86::CHAINS * ITERS) as f64 / best.max(1e-9) / 1e9
             };
             // SAFETY: the features each function enables were detected above.
-            let t256 = best(&|| unsafe { x86::fma256(std::hint::black_box(ITERS)) });
-            let t512 = best(&|| unsafe { x86::fma512(std::hint::black_box(ITERS)) });
-            // The same count of instructions; a 512-bit one does twice the FLOPs.
-            return Some(2.0 * t256 / t512.max(1e-9));
+            let narrow = gflops(8, &|| unsafe { x86::fma256(std::hint::black_box(ITERS)) });
+            let wide = gflops(16, &|| unsafe { x86::fma512(std::hint::black_box(ITERS)) });
+            return Some([narrow, wide]);
         }
     }
     None
@@ -91,7 +97,7 @@ mod x86 {
     use std::hint::black_box;
 
     /// Chains of dependent FMAs: 12 cover 2 pipes × 4–6 cycles of latency.
-    const CHAINS: usize = 12;
+    pub const CHAINS: usize = 12;
 
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn fma256(iters: usize) -> f32 {
@@ -126,10 +132,11 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_probe_reads_a_rate_ratio_where_there_is_avx512() {
-        match wide_fma_ratio() {
-            // Between a split 512-bit unit (about 1) and a full one (about 2), with noise.
-            Some(r) => assert!(r > 0.3 && r < 4.0, "{r}"),
+    fn the_probe_times_real_fmas_where_there_is_avx512() {
+        match fma_gflops() {
+            // One core: above 1 GFLOP/s, and far below what folded-away FMAs would read (one
+            // run of the folded probe took well under a microsecond).
+            Some(rates) => assert!(rates.iter().all(|&r| r > 1.0 && r < 1000.0), "{rates:?}"),
             None => eprintln!("no AVX-512 here"),
         }
     }
