@@ -1,7 +1,7 @@
 //! llvmpipe's vector width. lavapipe compiles every kernel for `LP_NATIVE_VECTOR_WIDTH` bits,
 //! which it reads once per process, when the driver loads: 256 by default on AVX hosts
 //! (subgroups of 8 lanes), 512 where asked (subgroups of 16). On a core that runs 512-bit
-//! arithmetic at full rate (AMD Zen 5), 512 bits ran the released model stages 1.3–1.6x faster
+//! arithmetic at full rate (AMD Zen 5), 512 bits ran the released model stages 1.2–1.7x faster
 //! (BENCHMARKS.md, twenty-eighth set); on one that splits it into two 256-bit halves (Zen 4) it
 //! ran slower (sixteenth set). [`prefer_native_width`] asks for 512 bits where a short probe
 //! finds them twice as fast, unless the variable is set already.
@@ -37,7 +37,7 @@ impl std::fmt::Display for WidthChoice {
 }
 
 /// Sets `LP_NATIVE_VECTOR_WIDTH=512` where it is unset and this CPU runs 512-bit FMAs at
-/// least [`WIDE_MIN_RATIO`] times as fast as 256-bit ones (a probe of about a millisecond).
+/// least [`WIDE_MIN_RATIO`] times as fast as 256-bit ones (a probe of 1–2 ms).
 /// It only acts before lavapipe loads, so call it first thing in `main`, before any other
 /// thread exists (it changes the environment) and before any [`Gpu`](crate::Gpu) or
 /// adapter list; the `moto` binary and the benchmarks do. GPUs ignore the variable.
