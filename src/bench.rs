@@ -411,7 +411,7 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
     }];
     on_row(&rows[0]);
     // Kernel choices measured on this adapter (ops/tune.rs), as a model load makes them.
-    crate::ops::tune::prepare(gpu, 4096);
+    crate::ops::tune::prepare(gpu, 4096, 403);
     for &(m, k, n) in MATMUL_SHAPES {
         if quick && m == 2048 {
             continue;

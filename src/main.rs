@@ -326,22 +326,34 @@ fn info(cli: &Cli) -> moto::Result<()> {
     for p in &gpu.coop_offered {
         println!("    {}x{}x{} {:?} x {:?} -> {:?}{}", p.m_size, p.n_size, p.k_size, p.ab_type, p.ab_type, p.cr_type, if p.saturating_accumulation { " (saturating)" } else { "" });
     }
-    if moto::ops::tune::sg8_applies(&gpu) {
+    let (sg8, qpl) = (moto::ops::tune::sg8_applies(&gpu), moto::ops::tune::attn_qpl_applies(&gpu));
+    if sg8 || qpl {
         let file = moto::gpu::tuning::cache_file();
         let where_ = file.as_ref().map_or("no cache folder".to_string(), |f| f.display().to_string());
         println!("kernel choices measured on this adapter (at the first model load; {where_}; MOTO_TUNE=0 keeps the defaults):");
         // Read from the cache only: `info` measures nothing.
-        let cost = (!gpu.overrides.tune_off).then(|| gpu.tuned_stored(file.as_deref(), moto::ops::tune::sg8_what(&gpu))).flatten();
-        println!(
-            "  matmul_sg8       {}",
-            match cost {
-                Some(c) => {
-                    let (four, two) = (moto::ops::matmul::sg4_cost(!gpu.overrides.mm_no_xtex), moto::ops::matmul::SG2_COST);
-                    format!("cost per padded row and column {c:.3} against {four:.2} for matmul_sg4 and {two:.2} for matmul_sg2: {}", if c < four.min(two) { "eight column groups where they pad alike" } else { "fewer column groups" })
+        let stored = |what: &str| (!gpu.overrides.tune_off).then(|| gpu.tuned_stored(file.as_deref(), what)).flatten();
+        if qpl {
+            println!(
+                "  attention_sg     {}",
+                match stored(moto::ops::tune::ATTN_QPL) {
+                    Some(r) => format!("2 queries per lane took {r:.2}x the time of 4: up to {} per lane, K and V from a texture", if r > 1.0 { 4 } else { 2 }),
+                    None => "not measured yet (up to 2 queries per lane, K and V from a texture)".into(),
                 }
-                None => "not measured yet (fewer column groups)".into(),
-            }
-        );
+            );
+        }
+        if sg8 {
+            println!(
+                "  matmul_sg8       {}",
+                match stored(moto::ops::tune::sg8_what(&gpu)) {
+                    Some(c) => {
+                        let (four, two) = (moto::ops::matmul::sg4_cost(!gpu.overrides.mm_no_xtex), moto::ops::matmul::SG2_COST);
+                        format!("cost per padded row and column {c:.3} against {four:.2} for matmul_sg4 and {two:.2} for matmul_sg2: {}", if c < four.min(two) { "eight column groups where they pad alike" } else { "fewer column groups" })
+                    }
+                    None => "not measured yet (fewer column groups)".into(),
+                }
+            );
+        }
     }
     Ok(())
 }

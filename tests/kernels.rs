@@ -884,9 +884,9 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("cache/tuning.json");
     // Too narrow a model measures nothing; a wide one measures once and keeps it.
-    assert_eq!(tune::prepare_in(&first, Some(&file), 200), None);
+    assert_eq!(tune::prepare_in(&first, Some(&file), 200, 0), None);
     assert!(!file.exists());
-    let cost = tune::prepare_in(&first, Some(&file), 3072).expect("measured");
+    let cost = tune::prepare_in(&first, Some(&file), 3072, 0).expect("measured");
     assert!(cost > 0.0 && cost.is_finite(), "{cost}");
     let kept: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
     let key = first.tuning_key(tune::sg8_what(&first));
@@ -895,7 +895,7 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     // A later device reads the file instead of measuring (this value was never measured).
     std::fs::write(&file, serde_json::json!({ &key: 0.5 }).to_string()).unwrap();
     let second = open();
-    assert_eq!(tune::prepare_in(&second, Some(&file), 3072), Some(0.5));
+    assert_eq!(tune::prepare_in(&second, Some(&file), 3072, 0), Some(0.5));
     assert_eq!(tune::sg8_cost(&second), Some(0.5));
     // The cost decides the kernel of an automatic f32 texture matmul (N = 1024: no column group
     // count pads); both give the same bits.
@@ -925,6 +925,60 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     assert_eq!((main_kernels(&kernels8), main_kernels(&kernels4)), (vec!["pack_x", "matmul_sg8"], vec!["pack_x", four_groups]));
     assert!(eight.iter().zip(&four).all(|(a, b)| a.to_bits() == b.to_bits()));
     assert_close("matmul at the tuned kernel", &eight, &reference::matmul(&x, &w, None, None, m, k, n, WeightLayout::OutIn, Act::None), 1e-5);
+}
+
+#[test]
+fn attention_queries_per_lane_follow_the_measured_time_which_is_kept_on_disk() {
+    use moto::ops::tune;
+    let open = || moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides::default()), ..Default::default() }).unwrap();
+    let first = open();
+    if !tune::attn_qpl_applies(&first) {
+        eprintln!("skipped: {} does not read attention K and V from a texture", first.adapter_name());
+        return;
+    }
+    let sg = first.caps.subgroup.unwrap() as usize;
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("tuning.json");
+    // Attentions of at most two subgroups' worth of queries never take 4 per lane: nothing is
+    // measured for such a model. A longer one measures once and keeps t2 / t4.
+    tune::prepare_in(&first, Some(&file), 0, 2 * sg);
+    assert!(!file.exists());
+    assert_eq!(tune::attn_texture_qpl(&first), 2, "the default before any measurement");
+    tune::prepare_in(&first, Some(&file), 0, 2 * sg + 1);
+    let kept: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+    let key = first.tuning_key(tune::ATTN_QPL);
+    let ratio = kept[&key].as_f64().expect("kept");
+    assert!(ratio > 0.1 && ratio < 10.0, "{ratio}");
+    assert_eq!(tune::attn_texture_qpl(&first), if ratio > 1.0 { 4 } else { 2 });
+    // Later devices read the file; the value decides, and both choices give the same bits
+    // (each query sums over the keys in the same order), on poisoned outputs.
+    let with = |r: f64| {
+        std::fs::write(&file, serde_json::json!({ &key: r }).to_string()).unwrap();
+        let gpu = open();
+        tune::prepare_in(&gpu, Some(&file), 0, 300);
+        gpu.set_poison(true);
+        gpu
+    };
+    let (four, two) = (with(1.25), with(0.8));
+    assert_eq!((tune::attn_texture_qpl(&four), tune::attn_texture_qpl(&two)), (4, 2));
+    // 100 queries take 4 per lane where allowed (at 8 or 16 lanes), else 2.
+    let (heads, n, d) = (3, 100, 16);
+    let lanes = sg as u32;
+    let cpu = wgpu::DeviceType::Cpu;
+    assert_eq!([4, 2].map(|m| attention::queries_per_lane(n, lanes, cpu, Some(m))), [4, 2]);
+    let qkv = rand_vec(n * 3 * heads * d, 91);
+    let run = |gpu: &std::sync::Arc<moto::Gpu>| {
+        let t = gpu.upload_f32("qkv", &qkv, &[n, 3 * heads * d]).unwrap();
+        let mut g = gpu.graph();
+        let o = attention::attention(&mut g, &Attention::fused_qkv(&t, 1, n, heads, d, 0.25)).unwrap();
+        let h = g.read(&o);
+        g.submit().unwrap().f32(h)
+    };
+    let (a, b) = (run(&four), run(&two));
+    assert!(a.iter().all(|v| v.is_finite()) && a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "4 and 2 queries per lane differ");
+    // The measurement itself: a ratio within reason (the hosts seen read 0.8–1.3).
+    let measured = tune::measure_attn_qpl(&first).unwrap();
+    assert!(measured > 0.3 && measured < 3.0, "{measured}");
 }
 
 #[test]

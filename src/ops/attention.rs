@@ -473,7 +473,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     let (o, device) = (g.gpu.overrides, g.gpu.kernel_device());
     let kv_tex = kv_texture_shape(&g.gpu, a);
     let keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, kv_tex.is_some()));
-    let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.caps.subgroup.unwrap_or(1), device, kv_tex.is_some())), keys };
+    let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.caps.subgroup.unwrap_or(1), device, kv_tex.is_some().then(|| super::tune::attn_texture_qpl(&g.gpu)))), keys };
     let kernel = match (a.kernel, g.gpu.caps.subgroup) {
         (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => {
             let together = decode_together(a.batch, a.shared_keys, device);
@@ -623,17 +623,18 @@ fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize), toget
 /// gives 2 for 9–16 queries and 4 from 17 on; measured against 1 query per lane (12 heads, d
 /// 64): 1.09x at 16 queries (QPL 2), 1.24x at 50, 1.46x at 100 and 1.61x at 197 (QPL 4). From
 /// a texture, K/V rows are cheaper and the lane's registers the limit (a query holds 2·D4 vec4):
-/// 2 queries per lane at most, which ran faster than 4 at every count from 16 to 403 queries
-/// (403: 15.9 against 17.5 ms; 237: 5.8 against 7.6, settings alternating in one process).
-/// GPUs keep one query per lane: its 2·D4 vec4 registers are already many. `MOTO_ATTN_QPL=1|2|4`
-/// overrides the choice (for A/B runs; read at device open).
-pub fn queries_per_lane(nq: usize, sg: u32, device: wgpu::DeviceType, texture: bool) -> u32 {
+/// at most `texture_max` queries per lane, 2 or 4 as measured on the host (ops/tune.rs: on a Zen
+/// 3 EPYC host 2 ran faster than 4 at every count from 16 to 403 queries, 403: 15.9 against
+/// 17.5 ms; on a Zen 5 one 4 ran 1.09–1.23x faster from 41 to 403). GPUs keep one query per
+/// lane: its 2·D4 vec4 registers are already many. `MOTO_ATTN_QPL=1|2|4` overrides the choice
+/// (for A/B runs; read at device open).
+pub fn queries_per_lane(nq: usize, sg: u32, device: wgpu::DeviceType, texture_max: Option<u32>) -> u32 {
     if device != wgpu::DeviceType::Cpu {
         return 1;
     }
     let cost = |q: u32| nq.div_ceil((sg * q).max(1) as usize) * (1 + q as usize);
     let best = [1u32, 2, 4].into_iter().min_by_key(|&q| (cost(q), q)).unwrap_or(1);
-    if texture { best.min(2) } else { best }
+    texture_max.map_or(best, |m| best.min(m))
 }
 
 /// Invocations per workgroup of the subgroup kernel: 64, or fewer subgroups (1, 2 or 4) where
@@ -698,10 +699,11 @@ mod tests {
     #[test]
     fn queries_per_lane_follow_the_cost_model() {
         let cpu = wgpu::DeviceType::Cpu;
-        assert_eq!([1, 8, 9, 16, 17, 50, 100, 197, 403].map(|n| queries_per_lane(n, 8, cpu, false)), [1, 1, 2, 2, 4, 4, 4, 4, 4]);
-        assert_eq!([1, 8, 9, 16, 17, 403].map(|n| queries_per_lane(n, 8, cpu, true)), [1, 1, 2, 2, 2, 2]);
-        assert_eq!([16, 32, 33, 64].map(|n| queries_per_lane(n, 32, cpu, false)), [1, 1, 2, 2]);
-        assert_eq!(queries_per_lane(403, 32, wgpu::DeviceType::DiscreteGpu, false), 1);
+        assert_eq!([1, 8, 9, 16, 17, 50, 100, 197, 403].map(|n| queries_per_lane(n, 8, cpu, None)), [1, 1, 2, 2, 4, 4, 4, 4, 4]);
+        assert_eq!([1, 8, 9, 16, 17, 403].map(|n| queries_per_lane(n, 8, cpu, Some(2))), [1, 1, 2, 2, 2, 2]);
+        assert_eq!([1, 16, 17, 32, 33, 197, 403].map(|n| queries_per_lane(n, 16, cpu, Some(4))), [1, 1, 2, 2, 4, 4, 4]);
+        assert_eq!([16, 32, 33, 64].map(|n| queries_per_lane(n, 32, cpu, None)), [1, 1, 2, 2]);
+        assert_eq!(queries_per_lane(403, 32, wgpu::DeviceType::DiscreteGpu, None), 1);
     }
 
     #[test]
