@@ -975,7 +975,11 @@ fn attention_queries_per_lane_follow_the_measured_time_which_is_kept_on_disk() {
         g.submit().unwrap().f32(h)
     };
     let (a, b) = (run(&four), run(&two));
-    assert!(a.iter().all(|v| v.is_finite()) && a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "4 and 2 queries per lane differ");
+    let w = heads * d;
+    let split = |o: usize| -> Vec<f32> { (0..n).flat_map(|i| qkv[i * 3 * w + o..][..w].to_vec()).collect() };
+    let mk = reference::AttnMasking { causal: None, additive: None, keep: None, key_keep: None, bias: None };
+    assert_close("attention at 4 queries per lane", &a, &reference::attention(&split(0), &split(w), &split(2 * w), n, n, heads, d, 0.25, &mk), 1e-5);
+    assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "4 and 2 queries per lane differ");
     // The measurement itself: a ratio within reason (the hosts seen read 0.8–1.3).
     let measured = tune::measure_attn_qpl(&first).unwrap();
     assert!(measured > 0.3 && measured < 3.0, "{measured}");
