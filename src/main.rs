@@ -293,6 +293,9 @@ fn info(cli: &Cli) -> moto::Result<()> {
     if let (wgpu::DeviceType::Cpu, Some(w)) = (i.device_type, VECTOR_WIDTH.get()) {
         println!("  vectors      {w}");
     }
+    if i.device_type == wgpu::DeviceType::Cpu {
+        println!("  threads      {}", gpu.pinned);
+    }
     let l = &gpu.limits;
     println!("limits:");
     println!("  max_buffer_size                   {}", l.max_buffer_size);

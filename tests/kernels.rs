@@ -928,6 +928,33 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
 }
 
 #[test]
+fn a_cpu_adapters_compute_threads_are_pinned_one_per_cpu() {
+    // lavapipe's compute threads, left to the scheduler, ran on one CPU for most dispatches of
+    // a 2-vCPU VM (gpu/cpu_threads.rs): a device on a CPU adapter pins them round-robin.
+    // A device of its own, alive while its threads are read (tests open devices side by side:
+    // a thread of another device opened in the same moment may be among them, and end early).
+    let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
+    let p = &gpu.pinned;
+    if gpu.info.device_type != wgpu::DeviceType::Cpu || !cfg!(target_os = "linux") || p.skipped == Some("one CPU") || p.skipped == Some("MOTO_NO_PIN") {
+        eprintln!("skipped: {} ({p})", gpu.adapter_name());
+        return;
+    }
+    assert!(p.skipped.is_none() && !p.threads.is_empty() && p.cpus >= 2, "{p:?}");
+    let allowed = |tid: u32| -> Option<String> {
+        let status = std::fs::read_to_string(format!("/proc/self/task/{tid}/status")).ok()?;
+        Some(status.lines().find_map(|l| l.strip_prefix("Cpus_allowed_list:"))?.trim().to_string())
+    };
+    let cpus: Vec<String> = p.threads.iter().filter_map(|&t| allowed(t)).collect();
+    assert!(!cpus.is_empty() && cpus.iter().all(|c| c.parse::<usize>().is_ok()), "each thread on one CPU: {cpus:?}");
+    let distinct: std::collections::BTreeSet<&String> = cpus.iter().collect();
+    assert!(distinct.len() >= cpus.len().min(2), "not all on one CPU: {cpus:?}");
+    // The thread that opened the device is not among them.
+    let me = std::fs::read_link("/proc/thread-self").unwrap();
+    let me: u32 = me.file_name().unwrap().to_str().unwrap().parse().unwrap();
+    assert!(!p.threads.contains(&me));
+}
+
+#[test]
 fn attention_queries_per_lane_follow_the_measured_time_which_is_kept_on_disk() {
     use moto::ops::tune;
     let open = || moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides::default()), ..Default::default() }).unwrap();

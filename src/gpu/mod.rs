@@ -3,6 +3,7 @@
 
 mod adapter;
 mod bind;
+pub mod cpu_threads;
 pub mod cpu_vectors;
 mod graph;
 mod inputs;
@@ -163,6 +164,8 @@ pub struct Gpu {
     /// Cooperative-matrix configurations the adapter reports (`moto info` lists them).
     pub coop_offered: Vec<wgpu::CooperativeMatrixProperties>,
     pub overrides: KernelOverrides,
+    /// On CPU adapters, the driver's compute threads pinned one per CPU (see cpu_threads.rs).
+    pub pinned: cpu_threads::Pinned,
     pub(crate) pipelines: PipelineCache,
     pub(crate) pool: Arc<BufferPool>,
     /// Per-call input and readback buffers kept across calls, and the graphs being recorded
@@ -228,6 +231,8 @@ impl Gpu {
     }
 
     async fn new_async(opts: &GpuOptions) -> Result<Arc<Gpu>> {
+        // Threads before the driver starts its own (see cpu_threads.rs).
+        let threads_before = cpu_threads::threads();
         let spec_text = opts.adapter.clone().or_else(|| std::env::var("MOTO_ADAPTER").ok());
         let spec = AdapterSpec::parse(spec_text.as_deref().unwrap_or(""))?;
         let adapter = adapter::pick(&spec).await?;
@@ -302,6 +307,11 @@ impl Gpu {
                 *lost.lock().unwrap_or_else(|p| p.into_inner()) = Some(why);
             });
         }
+        let pinned = if info.device_type == wgpu::DeviceType::Cpu {
+            cpu_threads::pin_new_workers(&threads_before)
+        } else {
+            cpu_threads::Pinned { skipped: Some("not a CPU adapter"), ..Default::default() }
+        };
         let dummy = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("dummy"),
             size: 256,
@@ -316,6 +326,7 @@ impl Gpu {
             caps: Caps { f16, subgroup, timestamp: ts, storage_texture, coop },
             coop_offered,
             overrides,
+            pinned,
             pipelines: PipelineCache::default(),
             pool: Arc::new(BufferPool::default()),
             inputs: Default::default(),

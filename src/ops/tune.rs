@@ -118,11 +118,12 @@ pub fn measure_attn_qpl(gpu: &Arc<Gpu>) -> Result<f64> {
 }
 
 /// The time of `a` over that of `b` (each returns its run's seconds): one run of each to build
-/// and compile, then the median of seven ratios of runs side by side. On a host whose speed
-/// changes from one moment to the next (lavapipe on a 2-vCPU VM ran a kernel at 2.1 ms in one
-/// process and 4.2 ms in another, and a single run at half the time now and then), each ratio
-/// compares runs made at about the same speed: the fastest run of each, which one such
-/// outlier decides, measured 0.77–0.82 where the ratios of their pairs read 1.23–1.26.
+/// and compile, then the median of seven ratios of runs side by side. Where a run's speed
+/// changes from one run to the next (lavapipe's compute threads left to the scheduler on a
+/// 2-vCPU VM ran a kernel at 4.2 ms, with a run at 2.1–2.7 ms now and then; see
+/// gpu/cpu_threads.rs), each ratio compares runs made at about the same speed: the fastest
+/// run of each, which one such outlier decides, measured 0.77–0.82 where the ratios of their
+/// pairs read 1.23–1.26.
 fn time_ratio(mut a: impl FnMut() -> Result<f64>, mut b: impl FnMut() -> Result<f64>) -> Result<f64> {
     a()?;
     b()?;

@@ -1,0 +1,117 @@
+//! lavapipe's compute threads, one per CPU. llvmpipe runs a dispatch's workgroups on a pool of
+//! `LP_NUM_THREADS` threads (one per CPU by default) that sleep between dispatches. Linux wakes
+//! a sleeping thread on the CPU of the thread that wakes it, so on a 2-vCPU VM both workers
+//! woke on one CPU for most dispatches and a matmul ran at one thread's speed: 240×1024×1024
+//! took 5.71 ms (80-run medians over 11 s; one thread alone 6.0), and 2.97 ms from the moment
+//! the two workers were pinned to CPUs 0 and 1 (BENCHMARKS.md, twenty-ninth set). So where a
+//! [`Gpu`](super::Gpu) opens a CPU adapter, the compute threads its driver started are pinned
+//! round-robin to the CPUs this process may run on. `MOTO_NO_PIN=1` leaves them to the
+//! scheduler. Linux only; elsewhere nothing is pinned.
+
+use std::collections::BTreeSet;
+
+/// The variable that turns pinning off.
+pub const NO_PIN: &str = "MOTO_NO_PIN";
+
+/// This process's thread ids (empty where /proc is not readable).
+pub fn threads() -> BTreeSet<u32> {
+    std::fs::read_dir("/proc/self/task")
+        .map(|d| d.filter_map(|e| e.ok()?.file_name().to_str()?.parse().ok()).collect())
+        .unwrap_or_default()
+}
+
+fn name(tid: u32) -> String {
+    std::fs::read_to_string(format!("/proc/self/task/{tid}/comm")).map(|s| s.trim().to_string()).unwrap_or_default()
+}
+
+/// Of the threads started since `before` (ids and names, by id), llvmpipe's compute workers:
+/// as many as it has rasterizer threads (named `llvmpipe-N`, started just before them with the
+/// same count), the unnamed threads after the last of those (workers inherit the name of the
+/// thread that opened the device; the shader cache's thread is `<name>:disk$N`).
+fn compute_workers(new: &[(u32, String)]) -> Vec<u32> {
+    let rasterizers = new.iter().filter(|(_, n)| n.starts_with("llvmpipe-")).count();
+    let Some(last) = new.iter().filter(|(_, n)| n.starts_with("llvmpipe-")).map(|(t, _)| *t).max() else { return Vec::new() };
+    new.iter().filter(|(t, n)| *t > last && !n.starts_with("llvmpipe-") && !n.contains(':')).map(|(t, _)| *t).take(rasterizers).collect()
+}
+
+/// What [`pin_new_workers`] did.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Pinned {
+    /// Compute threads pinned (their ids), and the CPUs they were spread over.
+    pub threads: Vec<u32>,
+    pub cpus: usize,
+    /// Why nothing was pinned, where nothing was.
+    pub skipped: Option<&'static str>,
+}
+
+impl std::fmt::Display for Pinned {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.skipped {
+            Some(why) => write!(f, "left to the scheduler ({why})"),
+            None => write!(f, "{} compute threads pinned one per CPU over {} CPUs ({NO_PIN}=1 leaves them to the scheduler)", self.threads.len(), self.cpus),
+        }
+    }
+}
+
+/// Pins llvmpipe's compute threads started since `before` (see the module docs), unless
+/// `MOTO_NO_PIN` is set.
+pub fn pin_new_workers(before: &BTreeSet<u32>) -> Pinned {
+    if std::env::var(NO_PIN).is_ok_and(|v| v != "0" && !v.is_empty()) {
+        return Pinned { skipped: Some("MOTO_NO_PIN"), ..Pinned::default() };
+    }
+    let new: Vec<(u32, String)> = threads().difference(before).map(|&t| (t, name(t))).collect();
+    let workers = compute_workers(&new);
+    if workers.is_empty() {
+        return Pinned { skipped: Some("no compute threads found"), ..Pinned::default() };
+    }
+    pin(&workers)
+}
+
+#[cfg(target_os = "linux")]
+fn pin(workers: &[u32]) -> Pinned {
+    // SAFETY: cpu_set_t is plain data; sched_getaffinity fills it for this process (pid 0).
+    let mut allowed: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    if unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut allowed) } != 0 {
+        return Pinned { skipped: Some("the process's CPUs could not be read"), ..Pinned::default() };
+    }
+    // SAFETY: CPU_ISSET reads a bit of the set just filled, for indices within its size.
+    let cpus: Vec<usize> = (0..libc::CPU_SETSIZE as usize).filter(|&c| unsafe { libc::CPU_ISSET(c, &allowed) }).collect();
+    if cpus.len() < 2 {
+        return Pinned { skipped: Some("one CPU"), ..Pinned::default() };
+    }
+    let mut threads = Vec::new();
+    for (i, &tid) in workers.iter().enumerate() {
+        // SAFETY: a zeroed set with one bit set, passed with its size for a thread of this
+        // process; a thread that has ended since is an error, not undefined behaviour.
+        let mut one: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+        unsafe { libc::CPU_SET(cpus[i % cpus.len()], &mut one) };
+        if unsafe { libc::sched_setaffinity(tid as libc::pid_t, std::mem::size_of::<libc::cpu_set_t>(), &one) } == 0 {
+            threads.push(tid);
+        }
+    }
+    let skipped = threads.is_empty().then_some("the threads could not be pinned");
+    Pinned { threads, cpus: cpus.len().min(workers.len()), skipped }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn pin(_: &[u32]) -> Pinned {
+    Pinned { skipped: Some("not Linux"), ..Pinned::default() }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::compute_workers;
+
+    #[test]
+    fn the_workers_are_the_unnamed_threads_after_the_rasterizers() {
+        let t = |v: &[(u32, &str)]| v.iter().map(|&(t, n)| (t, n.to_string())).collect::<Vec<_>>();
+        // As one device opens: a queue thread, 2 rasterizers, 2 workers, the cache thread.
+        let one = t(&[(16, "moto"), (17, "llvmpipe-0"), (18, "llvmpipe-1"), (19, "moto"), (20, "moto"), (21, "moto:disk$0")]);
+        assert_eq!(compute_workers(&one), [19, 20]);
+        // No rasterizers (another driver): nothing.
+        assert!(compute_workers(&t(&[(5, "moto"), (6, "moto")])).is_empty());
+        // Another thread started later than the workers is not taken.
+        let more = t(&[(17, "llvmpipe-0"), (19, "w"), (30, "other")]);
+        assert_eq!(compute_workers(&more), [19]);
+    }
+}
