@@ -114,7 +114,7 @@ fn matmul_splitk_sums_every_k_slice() {
 }
 
 #[test]
-fn gelu_erf_is_accurate_to_1e7() {
+fn gelu_erf_is_accurate_to_a_few_ulps() {
     let gpu = gpu();
     let xs: Vec<f32> = (0..4001).map(|i| -10.0 + i as f32 * 0.005).collect();
     let n = xs.len();
@@ -124,16 +124,30 @@ fn gelu_erf_is_accurate_to_1e7() {
     let y = matmul::matmul(&mut g, &xt, &one, Epilogue { act: Some(Act::Gelu), residual: None }).unwrap();
     let h = g.read(&y);
     let got = g.submit().unwrap().f32(h);
-    let mut worst = 0f64;
+    let (mut worst, mut worst_rel) = (0f64, 0f64);
     for (&x, &yv) in xs.iter().zip(&got) {
         let want = reference::activate(x as f64, Act::Gelu);
-        // erf error ≤ 1e-7 gives ≤ 0.5·|x|·1e-7 in GELU, plus f32 rounding of the result.
+        // An erf error of 1e-7 gives 0.5·|x|·1e-7 in GELU, plus f32 rounding of the result.
         let tol = 0.5 * (x.abs() as f64) * 1e-7 + want.abs() * 2.4e-7 + 1e-12;
         let err = (yv as f64 - want).abs();
         worst = worst.max(err / tol);
         assert!(err <= tol, "gelu({x}) = {yv}, want {want}");
+        // Relative too, into the negative tail (GELU(-10) = 7.6e-23), against erfc: under 6e-7
+        // (about 5 ulps) from x = -2 on, then growing with the argument of exp (lavapipe: 1.2e-6
+        // at -3, 2.1e-6 at -5, 8.9e-6 at -10). The fdlibm erf this kernel had, returning
+        // 1 + erf, read 1.1e-5 at -3, 4e-2 at -5 and 0 below -5.5.
+        let rel = err / want.abs().max(f64::MIN_POSITIVE);
+        let bound = match x {
+            x if x >= -2.0 => 6e-7,
+            x if x >= -6.0 => 3e-6,
+            _ => 1e-5,
+        };
+        if x >= -2.0 {
+            worst_rel = worst_rel.max(rel);
+        }
+        assert!(rel <= bound, "gelu({x}) = {yv}, want {want}: relative error {rel:.2e}");
     }
-    eprintln!("gelu: worst error / tolerance = {worst:.3}");
+    eprintln!("gelu: worst error / tolerance = {worst:.3}, worst relative error from x = -2 {worst_rel:.2e}");
 }
 
 #[test]

@@ -10,7 +10,9 @@ pub fn erf(x: f64) -> f64 {
 pub fn activate(x: f64, act: Act) -> f64 {
     match act {
         Act::None => x,
-        Act::Gelu => 0.5 * x * (1.0 + erf(x / std::f64::consts::SQRT_2)),
+        // 1 + erf(x/√2) as erfc(−x/√2): the same value, but without the cancellation that
+        // leaves 1 + erf with no correct digit where erf is within 1e-16 of −1 (x < −8).
+        Act::Gelu => 0.5 * x * libm::erfc(-x / std::f64::consts::SQRT_2),
         Act::GeluTanh => 0.5 * x * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x)).tanh()),
         Act::Relu => x.max(0.0),
         Act::Tanh => x.tanh(),
