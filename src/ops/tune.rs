@@ -105,16 +105,21 @@ pub fn measure_attn_qpl(gpu: &Arc<Gpu>) -> Result<f64> {
     let w = heads * d;
     let qkv: Vec<f32> = (0..n * 3 * w).map(|i| ((i * 7919) % 997) as f32 / 997.0 - 0.5).collect();
     let qkv = gpu.upload_f32("tune.qkv", &qkv, &[n, 3 * w])?;
-    let run = |queries: u32| -> Result<f64> {
+    let run = |queries: u32| {
         let a = Attention { kernel: AttnKernel::SubgroupTile { queries, keys: 1 }, ..Attention::fused_qkv(&qkv, 1, n, heads, d, 0.125) };
-        let mut g = gpu.graph();
-        let o = attention::attention(&mut g, &a)?;
-        let h = g.read(&o.rows_view(0, 1)?);
-        let t = Instant::now();
-        g.submit()?.f32(h);
-        Ok(t.elapsed().as_secs_f64())
+        time_submission(gpu, |g| attention::attention(g, &a))
     };
     time_ratio(|| run(2), || run(4))
+}
+
+/// Seconds of one submission of what `record` records, up to reading back one row of its output.
+fn time_submission(gpu: &Arc<Gpu>, record: impl FnOnce(&mut crate::gpu::Graph) -> Result<crate::gpu::Tensor>) -> Result<f64> {
+    let mut g = gpu.graph();
+    let out = record(&mut g)?;
+    let h = g.read(&out.rows_view(0, 1)?);
+    let t = Instant::now();
+    g.submit()?.f32(h);
+    Ok(t.elapsed().as_secs_f64())
 }
 
 /// The time of `a` over that of `b` (each returns its run's seconds): one run of each to build
@@ -150,14 +155,7 @@ pub fn measure_sg8_cost(gpu: &Arc<Gpu>) -> Result<f64> {
     let w: Vec<f32> = (0..k * n).map(|i| ((i * 7919) % 997) as f32 / 997.0 - 0.5).collect();
     let pw = PackedWeight::new_in(gpu, "tune.w", &w, k, n, WeightLayout::OutIn, None, false, true)?;
     let x = gpu.upload_f32("tune.x", &vec![0.25; m * k], &[m, k])?;
-    let run = |v: Variant| -> Result<f64> {
-        let mut g = gpu.graph();
-        let y = matmul::matmul_variant(&mut g, &x, &pw, Epilogue::default(), v)?;
-        let h = g.read(&y.rows_view(0, 1)?);
-        let t = Instant::now();
-        g.submit()?.f32(h);
-        Ok(t.elapsed().as_secs_f64())
-    };
+    let run = |v: Variant| time_submission(gpu, |g| matmul::matmul_variant(g, &x, &pw, Epilogue::default(), v));
     run(Variant::Subgroup4)?;
     run(Variant::Subgroup8)?;
     let (mut t4, mut t8) = (f64::INFINITY, f64::INFINITY);
