@@ -738,16 +738,16 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
     let mut policy = policy;
     policy.opts.mlmp = 0;
     let step0 = || policy.step_in(&mut Default::default(), &frame, instruction).map(drop);
-    let ms = time_fn(runs.min(3), step0)?;
+    let ms = time_fn(runs, step0)?;
     emit(row(gpu, "policy step (MLMP 0: greedy latents, KV cache)", ms, None, "actions from the decoding rows".into()).with(census(gpu, step0)?), &mut rows);
     drop(policy);
     let pre = mk(false, 3)?;
     let pp = pre.prepare(&frame, instruction, false)?;
     let decode = |kv: bool| -> Result<f64> {
-        time_fn(runs.min(3), || greedy_steps(&pre, &pp, &zeros, 0..pre.cfg.sequence_length, kv).map(drop))
+        time_fn(runs, || greedy_steps(&pre, &pp, &zeros, 0..pre.cfg.sequence_length, kv).map(drop))
     };
     let beam_step = || decode_step(&pre, &pp, &zeros, 0, &Decoding::Beam(5), true).map(drop);
-    let beam = time_fn(runs.min(3), beam_step)?;
+    let beam = time_fn(runs, beam_step)?;
     emit(row(gpu, "beam-5 step, KV cache", beam, None, "selection on the GPU".into()).with(census(gpu, beam_step)?), &mut rows);
     let with = decode(true)?;
     let without = decode(false)?;
