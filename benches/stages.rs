@@ -1,21 +1,14 @@
 //! `cargo bench`: the model-stage tables of `moto bench tokenizer` and `moto bench gpt` on the
 //! default adapter (MOTO_ADAPTER picks another; MOTO_BENCH_F16=1 stores the weights as f16).
 
+mod common;
+
 fn main() {
-    // Before lavapipe loads, as the moto binary does.
-    moto::gpu::cpu_vectors::prefer_native_width();
-    let gpu = match moto::Gpu::new(&moto::GpuOptions::default()) {
-        Ok(g) => g,
-        Err(e) => {
-            eprintln!("error: {e}");
-            std::process::exit(1);
-        }
-    };
+    let gpu = common::open();
     println!("model stage benchmarks on {}", gpu.adapter_name());
     let f16 = std::env::var("MOTO_BENCH_F16").is_ok_and(|v| v == "1");
     let print = |r: &moto::bench::Row| println!("{}", moto::bench::format_row(r));
     if let Err(e) = moto::bench::tokenizer(&gpu, 5, f16, print).and_then(|_| moto::bench::gpt(&gpu, 5, f16, print)) {
-        eprintln!("error: {e}");
-        std::process::exit(1);
+        common::fail(e);
     }
 }

@@ -1,0 +1,17 @@
+//! Shared by the `cargo bench` targets: the default adapter opened as the moto binary opens it,
+//! and errors reported as the binary reports them.
+
+use std::sync::Arc;
+
+/// The default adapter (MOTO_ADAPTER picks another), llvmpipe's vector width chosen before it
+/// loads, as the moto binary does; exits with the error where none opens.
+pub fn open() -> Arc<moto::Gpu> {
+    moto::gpu::cpu_vectors::prefer_native_width();
+    moto::Gpu::new(&moto::GpuOptions::default()).unwrap_or_else(|e| fail(e))
+}
+
+/// Prints `e` and exits with status 1.
+pub fn fail(e: moto::Error) -> ! {
+    eprintln!("error: {e}");
+    std::process::exit(1)
+}
