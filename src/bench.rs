@@ -25,6 +25,10 @@ pub struct Row {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub shape: Option<String>,
     pub ms: f64,
+    /// Fastest and slowest of the timed runs whose median is `ms` (stage rows): how far this
+    /// host's speed moved during the row.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ms_range: Option<[f64; 2]>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gflops: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -175,6 +179,8 @@ const REF_WEIGHT_BYTES: usize = 64 << 20;
 /// over rounds of (stage GFLOP/s) / (matmul GFLOP/s) of the same round.
 pub struct Paired {
     pub ms: f64,
+    /// Fastest and slowest run.
+    pub range: [f64; 2],
     pub vs_matmul: f64,
     pub shape: (usize, usize, usize),
     /// Median host ms per run (see [`Row::host_ms`]).
@@ -187,6 +193,7 @@ impl Paired {
         r.main_matmul = Some(format!("{m}x{k}x{n}"));
         r.vs_matmul = Some(self.vs_matmul);
         r.host_ms = Some(self.host_ms);
+        r.ms_range = Some(self.range);
     }
 }
 
@@ -241,7 +248,7 @@ impl MainMatmul {
             ratio.push((flops / t) / (mm_flops / mm));
             last = t;
         }
-        Ok(Paired { ms: median(&mut ms), vs_matmul: median(&mut ratio), shape, host_ms: median(&mut host) })
+        Ok(Paired { range: range(&ms), ms: median(&mut ms), vs_matmul: median(&mut ratio), shape, host_ms: median(&mut host) })
     }
 }
 
@@ -259,6 +266,11 @@ fn submit_matmuls(gpu: &Arc<Gpu>, r: &RefMatmul, reps: usize) -> Result<f64> {
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
+}
+
+/// Smallest and largest of `v`.
+fn range(v: &[f64]) -> [f64; 2] {
+    v.iter().fold([f64::INFINITY, f64::NEG_INFINITY], |[lo, hi], &x| [lo.min(x), hi.max(x)])
 }
 
 /// Deterministic pseudo-random values in [-1, 1) (xorshift), so benchmarks need no RNG crate.
@@ -459,6 +471,9 @@ pub fn format_row(r: &Row) -> String {
         _ => String::new(),
     };
     let mut extra = r.peak_share.map_or(String::new(), |s| format!("{:5.1}% of FMA peak", s * 100.0));
+    if let Some([lo, hi]) = r.ms_range {
+        extra.push_str(&format!(" (runs {lo:.1}–{hi:.1} ms)"));
+    }
     if let Some(d) = r.dispatches {
         extra.push_str(&format!(" {d:4} dispatches"));
     }
@@ -600,8 +615,8 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(
     Ok(rows)
 }
 
-/// Median wall-clock ms of `runs` calls after one warm-up call.
-pub fn time_fn(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+/// Median wall-clock ms of `runs` calls after one warm-up call, and the fastest and slowest.
+pub fn time_fn(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, [f64; 2])> {
     f()?;
     let mut v = Vec::with_capacity(runs);
     for _ in 0..runs.max(1) {
@@ -609,7 +624,7 @@ pub fn time_fn(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
         f()?;
         v.push(t0.elapsed().as_secs_f64() * 1e3);
     }
-    Ok(median(&mut v))
+    Ok((median(&mut v), range(&v)))
 }
 
 fn row(gpu: &Gpu, stage: &str, ms: f64, flops: Option<f64>, note: String) -> Row {
@@ -738,22 +753,22 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
     let mut policy = policy;
     policy.opts.mlmp = 0;
     let step0 = || policy.step_in(&mut Default::default(), &frame, instruction).map(drop);
-    let ms = time_fn(runs, step0)?;
-    emit(row(gpu, "policy step (MLMP 0: greedy latents, KV cache)", ms, None, "actions from the decoding rows".into()).with(census(gpu, step0)?), &mut rows);
+    let (ms, spread) = time_fn(runs, step0)?;
+    emit(Row { ms_range: Some(spread), ..row(gpu, "policy step (MLMP 0: greedy latents, KV cache)", ms, None, "actions from the decoding rows".into()).with(census(gpu, step0)?) }, &mut rows);
     drop(policy);
     let pre = mk(false, 3)?;
     let pp = pre.prepare(&frame, instruction, false)?;
-    let decode = |kv: bool| -> Result<f64> {
+    let decode = |kv: bool| -> Result<(f64, [f64; 2])> {
         time_fn(runs, || greedy_steps(&pre, &pp, &zeros, 0..pre.cfg.sequence_length, kv).map(drop))
     };
     let beam_step = || decode_step(&pre, &pp, &zeros, 0, &Decoding::Beam(5), true).map(drop);
-    let beam = time_fn(runs, beam_step)?;
-    emit(row(gpu, "beam-5 step, KV cache", beam, None, "selection on the GPU".into()).with(census(gpu, beam_step)?), &mut rows);
-    let with = decode(true)?;
-    let without = decode(false)?;
+    let (beam, spread) = time_fn(runs, beam_step)?;
+    emit(Row { ms_range: Some(spread), ..row(gpu, "beam-5 step, KV cache", beam, None, "selection on the GPU".into()).with(census(gpu, beam_step)?) }, &mut rows);
+    let (with, with_spread) = decode(true)?;
+    let (without, without_spread) = decode(false)?;
     let c = census(gpu, || greedy_steps(&pre, &pp, &zeros, 0..pre.cfg.sequence_length, true).map(drop))?;
-    emit(row(gpu, "greedy 2-step decode, KV cache", with, None, format!("{:.1}x faster than full recompute", without / with)).with(c), &mut rows);
-    emit(row(gpu, "greedy 2-step decode, no KV cache", without, Some(16.0 * gpt_flops(&pre.cfg, pp.layout.n, 0)), "16 full GPT passes (official flow)".into()), &mut rows);
+    emit(Row { ms_range: Some(with_spread), ..row(gpu, "greedy 2-step decode, KV cache", with, None, format!("{:.1}x faster than full recompute", without / with)).with(c) }, &mut rows);
+    emit(Row { ms_range: Some(without_spread), ..row(gpu, "greedy 2-step decode, no KV cache", without, Some(16.0 * gpt_flops(&pre.cfg, pp.layout.n, 0)), "16 full GPT passes (official flow)".into()) }, &mut rows);
     Ok(rows)
 }
 
@@ -790,6 +805,19 @@ mod tests {
         assert_eq!(v["gflops"], 52.0);
         assert_eq!(v["dispatches"], 172);
         assert_eq!(v["adapter"], "llvmpipe");
-        assert!(v.get("kernel").is_none() && v.get("host_ms").is_none(), "{v}");
+        assert!(v.get("kernel").is_none() && v.get("host_ms").is_none() && v.get("ms_range").is_none(), "{v}");
+    }
+
+    /// A stage row gives the fastest and slowest of its runs beside their median.
+    #[test]
+    fn stage_rows_carry_the_range_of_their_runs() {
+        let runs = [812.0, 746.5, 790.25, 903.0, 760.0];
+        assert_eq!(super::range(&runs), [746.5, 903.0]);
+        let r = Row { kernel: "mae (1 frame)".into(), ms: super::median(&mut runs.clone()), ms_range: Some(super::range(&runs)), ..Row::default() };
+        assert_eq!(r.ms, 790.25);
+        let v: serde_json::Value = serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
+        assert_eq!(v["ms_range"], serde_json::json!([746.5, 903.0]));
+        let line = super::format_row(&r);
+        assert!(line.contains(" 790.2 ms ") && line.contains("(runs 746.5–903.0 ms)"), "{line}");
     }
 }
