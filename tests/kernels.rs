@@ -969,6 +969,26 @@ fn a_cpu_adapters_compute_threads_are_pinned_one_per_cpu() {
 }
 
 #[test]
+fn devices_opened_at_once_pin_their_own_threads() {
+    // Three devices opening in three threads: each pins the workers its driver started, none
+    // claims another's (while devices could open at the same moment, this failed 3 runs of 4:
+    // two devices claimed the same two threads, or one claimed three).
+    let opened: Vec<_> = (0..3).map(|_| std::thread::spawn(|| moto::Gpu::new(&moto::GpuOptions::default()).unwrap())).collect();
+    let gpus: Vec<_> = opened.into_iter().map(|h| h.join().unwrap()).collect();
+    if gpus[0].info.device_type != wgpu::DeviceType::Cpu || gpus.iter().any(|g| g.pinned.skipped.is_some()) {
+        eprintln!("skipped: {} ({})", gpus[0].adapter_name(), gpus[0].pinned);
+        return;
+    }
+    let counts: Vec<usize> = gpus.iter().map(|g| g.pinned.threads.len()).collect();
+    assert!(counts.iter().all(|&c| c == counts[0]), "threads pinned per device: {counts:?}");
+    let mut all: Vec<u32> = gpus.iter().flat_map(|g| g.pinned.threads.clone()).collect();
+    let n = all.len();
+    all.sort();
+    all.dedup();
+    assert_eq!(all.len(), n, "a thread pinned by two devices: {:?}", gpus.iter().map(|g| &g.pinned.threads).collect::<Vec<_>>());
+}
+
+#[test]
 fn attention_queries_per_lane_follow_the_measured_time_which_is_kept_on_disk() {
     use moto::ops::tune;
     let open = || moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides::default()), ..Default::default() }).unwrap();

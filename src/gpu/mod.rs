@@ -231,7 +231,8 @@ impl Gpu {
     }
 
     async fn new_async(opts: &GpuOptions) -> Result<Arc<Gpu>> {
-        // Threads before the driver starts its own (see cpu_threads.rs).
+        // Threads before the driver starts its own (see cpu_threads.rs), one device opening at a time.
+        let opening = cpu_threads::opening();
         let threads_before = cpu_threads::threads();
         let spec_text = opts.adapter.clone().or_else(|| std::env::var("MOTO_ADAPTER").ok());
         let spec = AdapterSpec::parse(spec_text.as_deref().unwrap_or(""))?;
@@ -312,6 +313,7 @@ impl Gpu {
         } else {
             cpu_threads::Pinned { skipped: Some("not a CPU adapter"), ..Default::default() }
         };
+        drop(opening);
         let dummy = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("dummy"),
             size: 256,
