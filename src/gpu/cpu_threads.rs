@@ -13,11 +13,12 @@ use std::collections::BTreeSet;
 /// The variable that turns pinning off.
 pub const NO_PIN: &str = "MOTO_NO_PIN";
 
-/// Held by [`Gpu::new`](super::Gpu::new) from its snapshot of the threads to the pinning: where
-/// two devices open at once in one process (the tests open them side by side), the threads new
-/// since the snapshot would be both drivers', and the workers picked out of them could be the
-/// other device's or a thread that names itself later (a shader-cache thread, which then widens
-/// its own affinity again: seen as a third "pinned" thread on CPUs 0-1).
+/// Held by [`Gpu::new`](super::Gpu::new) while it opens a device, from its snapshot of the
+/// threads to the pinning: where two devices open at once in one process (the tests open them
+/// side by side), the threads new since the snapshot would be both drivers', and the workers
+/// picked out of them could be the other device's or a thread that names itself later (a
+/// shader-cache thread, which then widens its own affinity again: seen as a third "pinned"
+/// thread on CPUs 0-1).
 pub fn opening() -> std::sync::MutexGuard<'static, ()> {
     static OPENING: std::sync::Mutex<()> = std::sync::Mutex::new(());
     OPENING.lock().unwrap_or_else(|e| e.into_inner())

@@ -227,12 +227,14 @@ fn env_off(name: &str) -> bool {
 impl Gpu {
     /// Opens the adapter chosen by `opts` (or `MOTO_ADAPTER`, or the best one present).
     pub fn new(opts: &GpuOptions) -> Result<Arc<Gpu>> {
+        // One device opening at a time: it tells its driver's threads by the ones new since
+        // its snapshot (see cpu_threads.rs).
+        let _opening = cpu_threads::opening();
         pollster::block_on(Self::new_async(opts))
     }
 
     async fn new_async(opts: &GpuOptions) -> Result<Arc<Gpu>> {
-        // Threads before the driver starts its own (see cpu_threads.rs), one device opening at a time.
-        let opening = cpu_threads::opening();
+        // Threads before the driver starts its own (see cpu_threads.rs).
         let threads_before = cpu_threads::threads();
         let spec_text = opts.adapter.clone().or_else(|| std::env::var("MOTO_ADAPTER").ok());
         let spec = AdapterSpec::parse(spec_text.as_deref().unwrap_or(""))?;
@@ -313,7 +315,6 @@ impl Gpu {
         } else {
             cpu_threads::Pinned { skipped: Some("not a CPU adapter"), ..Default::default() }
         };
-        drop(opening);
         let dummy = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("dummy"),
             size: 256,
