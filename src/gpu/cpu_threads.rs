@@ -25,24 +25,59 @@ pub fn opening() -> std::sync::MutexGuard<'static, ()> {
 }
 
 /// This process's thread ids (empty where /proc is not readable).
-pub fn threads() -> BTreeSet<u32> {
+fn threads() -> BTreeSet<u32> {
     std::fs::read_dir("/proc/self/task")
         .map(|d| d.filter_map(|e| e.ok()?.file_name().to_str()?.parse().ok()).collect())
         .unwrap_or_default()
+}
+
+/// The threads of this process before a driver starts its own, and a thread id given out just
+/// before them: ids are handed out in turn up to `pid_max` (32768 on the CI machines) and then
+/// from the bottom again, so the order in which threads started is their order counted from
+/// that id, not their order as numbers (a device opened as ids wrapped found one worker of two).
+pub struct Snapshot {
+    threads: BTreeSet<u32>,
+    mark: u32,
+}
+
+/// Takes a [`Snapshot`].
+pub fn snapshot() -> Snapshot {
+    Snapshot { mark: fresh_tid(), threads: threads() }
+}
+
+/// The id of a thread started and ended now (0 where unknown).
+fn fresh_tid() -> u32 {
+    std::thread::spawn(|| std::fs::read_link("/proc/thread-self").ok().and_then(|p| p.file_name()?.to_str()?.parse().ok()))
+        .join()
+        .ok()
+        .flatten()
+        .unwrap_or(0)
+}
+
+/// `ids` in the order they were handed out after `mark`, ids wrapping at `pid_max`.
+fn in_start_order(mut ids: Vec<(u32, String)>, mark: u32, pid_max: u32) -> Vec<(u32, String)> {
+    ids.sort_by_key(|(t, _)| (*t as u64 + pid_max as u64 - mark as u64) % pid_max.max(1) as u64);
+    ids
+}
+
+fn pid_max() -> u32 {
+    std::fs::read_to_string("/proc/sys/kernel/pid_max").ok().and_then(|s| s.trim().parse().ok()).unwrap_or(u32::MAX)
 }
 
 fn name(tid: u32) -> String {
     std::fs::read_to_string(format!("/proc/self/task/{tid}/comm")).map(|s| s.trim().to_string()).unwrap_or_default()
 }
 
-/// Of the threads started since `before` (ids and names, by id), llvmpipe's compute workers:
-/// as many as it has rasterizer threads (named `llvmpipe-N`, started just before them with the
-/// same count), the unnamed threads after the last of those (workers inherit the name of the
-/// thread that opened the device; the shader cache's thread is `<name>:disk$N`).
+/// Of the threads started since the snapshot (ids and names, in the order they started),
+/// llvmpipe's compute workers: as many as it has rasterizer threads (named `llvmpipe-N`,
+/// started just before them with the same count), the unnamed threads after the last of those
+/// (workers inherit the name of the thread that opened the device; the shader cache's thread
+/// is `<name>:disk$N`).
 fn compute_workers(new: &[(u32, String)]) -> Vec<u32> {
-    let rasterizers = new.iter().filter(|(_, n)| n.starts_with("llvmpipe-")).count();
-    let Some(last) = new.iter().filter(|(_, n)| n.starts_with("llvmpipe-")).map(|(t, _)| *t).max() else { return Vec::new() };
-    new.iter().filter(|(t, n)| *t > last && !n.starts_with("llvmpipe-") && !n.contains(':')).map(|(t, _)| *t).take(rasterizers).collect()
+    let rasterizer = |n: &String| n.starts_with("llvmpipe-");
+    let rasterizers = new.iter().filter(|(_, n)| rasterizer(n)).count();
+    let Some(last) = new.iter().rposition(|(_, n)| rasterizer(n)) else { return Vec::new() };
+    new[last + 1..].iter().filter(|(_, n)| !rasterizer(n) && !n.contains(':')).map(|(t, _)| *t).take(rasterizers).collect()
 }
 
 /// What [`pin_new_workers`] did.
@@ -66,12 +101,12 @@ impl std::fmt::Display for Pinned {
 
 /// Pins llvmpipe's compute threads started since `before` (see the module docs), unless
 /// `MOTO_NO_PIN` is set.
-pub fn pin_new_workers(before: &BTreeSet<u32>) -> Pinned {
+pub fn pin_new_workers(before: &Snapshot) -> Pinned {
     if std::env::var(NO_PIN).is_ok_and(|v| v != "0" && !v.is_empty()) {
         return Pinned { skipped: Some("MOTO_NO_PIN"), ..Pinned::default() };
     }
-    let new: Vec<(u32, String)> = threads().difference(before).map(|&t| (t, name(t))).collect();
-    let workers = compute_workers(&new);
+    let new: Vec<(u32, String)> = threads().difference(&before.threads).map(|&t| (t, name(t))).collect();
+    let workers = compute_workers(&in_start_order(new, before.mark, pid_max()));
     if workers.is_empty() {
         return Pinned { skipped: Some("no compute threads found"), ..Pinned::default() };
     }
@@ -111,7 +146,7 @@ fn pin(_: &[u32]) -> Pinned {
 
 #[cfg(test)]
 mod tests {
-    use super::compute_workers;
+    use super::{compute_workers, in_start_order};
 
     #[test]
     fn the_workers_are_the_unnamed_threads_after_the_rasterizers() {
@@ -124,5 +159,18 @@ mod tests {
         // Another thread started later than the workers is not taken.
         let more = t(&[(17, "llvmpipe-0"), (19, "w"), (30, "other")]);
         assert_eq!(compute_workers(&more), [19]);
+    }
+
+    #[test]
+    fn thread_ids_count_on_past_pid_max_from_the_bottom() {
+        let t = |v: &[(u32, &str)]| v.iter().map(|&(t, n)| (t, n.to_string())).collect::<Vec<_>>();
+        // Ids wrapped at 32768 between the rasterizers and the workers.
+        let new = t(&[(5, "moto"), (6, "moto"), (7, "moto:disk$0"), (32765, "moto"), (32766, "llvmpipe-0"), (32767, "llvmpipe-1")]);
+        let ordered = in_start_order(new, 32764, 32768);
+        assert_eq!(ordered.iter().map(|(t, _)| *t).collect::<Vec<_>>(), [32765, 32766, 32767, 5, 6, 7]);
+        assert_eq!(compute_workers(&ordered), [5, 6]);
+        // Without a wrap the order is the ids'.
+        let plain = in_start_order(t(&[(20, "moto"), (18, "llvmpipe-1"), (17, "llvmpipe-0"), (19, "moto")]), 16, 32768);
+        assert_eq!(compute_workers(&plain), [19, 20]);
     }
 }

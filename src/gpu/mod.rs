@@ -235,7 +235,7 @@ impl Gpu {
 
     async fn new_async(opts: &GpuOptions) -> Result<Arc<Gpu>> {
         // Threads before the driver starts its own (see cpu_threads.rs).
-        let threads_before = cpu_threads::threads();
+        let threads_before = cpu_threads::snapshot();
         let spec_text = opts.adapter.clone().or_else(|| std::env::var("MOTO_ADAPTER").ok());
         let spec = AdapterSpec::parse(spec_text.as_deref().unwrap_or(""))?;
         let adapter = adapter::pick(&spec).await?;
