@@ -64,6 +64,27 @@ fn pid_max() -> u32 {
     std::fs::read_to_string("/proc/sys/kernel/pid_max").ok().and_then(|s| s.trim().parse().ok()).unwrap_or(u32::MAX)
 }
 
+/// The threads started since `before`, once each has run (or after 500 ms): a rasterizer names
+/// itself `llvmpipe-N` when it first runs, and one still waiting for a CPU, under the opener's
+/// name, would pass for a compute worker (on a loaded host a device pinned one rasterizer and
+/// one worker in 4 of 10 openings).
+fn started_since(before: &Snapshot) -> Vec<u32> {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_millis(500);
+    loop {
+        let new: Vec<u32> = threads().difference(&before.threads).copied().collect();
+        if new.iter().all(|&t| has_run(t)) || std::time::Instant::now() >= deadline {
+            return new;
+        }
+        std::thread::sleep(std::time::Duration::from_micros(200));
+    }
+}
+
+/// Whether thread `tid` has been on a CPU (its schedstat: ns run, ns waited, time slices); one
+/// that has ended, or whose schedstat is not readable, counts as run.
+fn has_run(tid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/self/task/{tid}/schedstat")).map_or(true, |s| s.split_whitespace().nth(2).is_none_or(|n| n != "0"))
+}
+
 fn name(tid: u32) -> String {
     std::fs::read_to_string(format!("/proc/self/task/{tid}/comm")).map(|s| s.trim().to_string()).unwrap_or_default()
 }
@@ -105,7 +126,7 @@ pub fn pin_new_workers(before: &Snapshot) -> Pinned {
     if std::env::var(NO_PIN).is_ok_and(|v| v != "0" && !v.is_empty()) {
         return Pinned { skipped: Some("MOTO_NO_PIN"), ..Pinned::default() };
     }
-    let new: Vec<(u32, String)> = threads().difference(&before.threads).map(|&t| (t, name(t))).collect();
+    let new: Vec<(u32, String)> = started_since(before).into_iter().map(|t| (t, name(t))).collect();
     let workers = compute_workers(&in_start_order(new, before.mark, pid_max()));
     if workers.is_empty() {
         return Pinned { skipped: Some("no compute threads found"), ..Pinned::default() };
