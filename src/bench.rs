@@ -627,6 +627,11 @@ pub fn time_fn(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, [
     Ok((median(&mut v), range(&v)))
 }
 
+/// [`row`] for a stage timed by [`time_fn`]: its median and the range of its runs.
+fn timed_row(gpu: &Gpu, stage: &str, (ms, range): (f64, [f64; 2]), flops: Option<f64>, note: String) -> Row {
+    Row { ms_range: Some(range), ..row(gpu, stage, ms, flops, note) }
+}
+
 fn row(gpu: &Gpu, stage: &str, ms: f64, flops: Option<f64>, note: String) -> Row {
     Row {
         kernel: stage.into(),
@@ -753,8 +758,8 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
     let mut policy = policy;
     policy.opts.mlmp = 0;
     let step0 = || policy.step_in(&mut Default::default(), &frame, instruction).map(drop);
-    let (ms, spread) = time_fn(runs, step0)?;
-    emit(Row { ms_range: Some(spread), ..row(gpu, "policy step (MLMP 0: greedy latents, KV cache)", ms, None, "actions from the decoding rows".into()).with(census(gpu, step0)?) }, &mut rows);
+    let timed = time_fn(runs, step0)?;
+    emit(timed_row(gpu, "policy step (MLMP 0: greedy latents, KV cache)", timed, None, "actions from the decoding rows".into()).with(census(gpu, step0)?), &mut rows);
     drop(policy);
     let pre = mk(false, 3)?;
     let pp = pre.prepare(&frame, instruction, false)?;
@@ -762,13 +767,13 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
         time_fn(runs, || greedy_steps(&pre, &pp, &zeros, 0..pre.cfg.sequence_length, kv).map(drop))
     };
     let beam_step = || decode_step(&pre, &pp, &zeros, 0, &Decoding::Beam(5), true).map(drop);
-    let (beam, spread) = time_fn(runs, beam_step)?;
-    emit(Row { ms_range: Some(spread), ..row(gpu, "beam-5 step, KV cache", beam, None, "selection on the GPU".into()).with(census(gpu, beam_step)?) }, &mut rows);
-    let (with, with_spread) = decode(true)?;
-    let (without, without_spread) = decode(false)?;
+    let beam = time_fn(runs, beam_step)?;
+    emit(timed_row(gpu, "beam-5 step, KV cache", beam, None, "selection on the GPU".into()).with(census(gpu, beam_step)?), &mut rows);
+    let with = decode(true)?;
+    let without = decode(false)?;
     let c = census(gpu, || greedy_steps(&pre, &pp, &zeros, 0..pre.cfg.sequence_length, true).map(drop))?;
-    emit(Row { ms_range: Some(with_spread), ..row(gpu, "greedy 2-step decode, KV cache", with, None, format!("{:.1}x faster than full recompute", without / with)).with(c) }, &mut rows);
-    emit(Row { ms_range: Some(without_spread), ..row(gpu, "greedy 2-step decode, no KV cache", without, Some(16.0 * gpt_flops(&pre.cfg, pp.layout.n, 0)), "16 full GPT passes (official flow)".into()) }, &mut rows);
+    emit(timed_row(gpu, "greedy 2-step decode, KV cache", with, None, format!("{:.1}x faster than full recompute", without.0 / with.0)).with(c), &mut rows);
+    emit(timed_row(gpu, "greedy 2-step decode, no KV cache", without, Some(16.0 * gpt_flops(&pre.cfg, pp.layout.n, 0)), "16 full GPT passes (official flow)".into()), &mut rows);
     Ok(rows)
 }
 

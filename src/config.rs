@@ -57,6 +57,13 @@ pub struct MFormerConfig {
     pub num_patches: usize,
 }
 
+impl MFormerConfig {
+    /// Tokens of one pair: the queries, the first frame's tokens, a separator, the second's.
+    pub fn seq_len(&self) -> usize {
+        self.query_num + 2 * self.num_patches + 1
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DecoderConfig {
     pub vit: VitStack,

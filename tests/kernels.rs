@@ -889,8 +889,7 @@ fn beam_select_rejects_bad_sizes() {
 #[test]
 fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     use moto::ops::tune;
-    let open = || moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides::default()), ..Default::default() }).unwrap();
-    let first = open();
+    let first = own_default_gpu();
     if !tune::sg8_applies(&first) {
         eprintln!("skipped: {} does not run the f32 texture matmuls", first.adapter_name());
         return;
@@ -908,12 +907,12 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     assert_eq!(kept[&key].as_f64(), Some(cost));
     // A later device reads the file instead of measuring (this value was never measured).
     std::fs::write(&file, serde_json::json!({ &key: 0.5 }).to_string()).unwrap();
-    let second = open();
+    let second = own_default_gpu();
     assert_eq!(tune::prepare_in(&second, Some(&file), 3072, 0), Some(0.5));
     assert_eq!(tune::sg8_cost(&second), Some(0.5));
     // The cost decides the kernel of an automatic f32 texture matmul (N = 1024: no column group
     // count pads); both give the same bits.
-    let third = open();
+    let third = own_default_gpu();
     assert_eq!(third.tuned_in(None, tune::sg8_what(&third), || Ok(0.9)), Some(0.9));
     let (m, k, n) = (37, 40, 1024);
     let x = rand_vec(m * k, 5);
@@ -991,8 +990,7 @@ fn devices_opened_at_once_pin_their_own_threads() {
 #[test]
 fn attention_queries_per_lane_follow_the_measured_time_which_is_kept_on_disk() {
     use moto::ops::tune;
-    let open = || moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides::default()), ..Default::default() }).unwrap();
-    let first = open();
+    let first = own_default_gpu();
     if !tune::attn_qpl_applies(&first) {
         eprintln!("skipped: {} does not read attention K and V from a texture", first.adapter_name());
         return;
@@ -1015,7 +1013,7 @@ fn attention_queries_per_lane_follow_the_measured_time_which_is_kept_on_disk() {
     // (each query sums over the keys in the same order), on poisoned outputs.
     let with = |r: f64| {
         std::fs::write(&file, serde_json::json!({ &key: r }).to_string()).unwrap();
-        let gpu = open();
+        let gpu = own_default_gpu();
         tune::prepare_in(&gpu, Some(&file), 0, 300);
         gpu.set_poison(true);
         gpu

@@ -33,7 +33,7 @@ pub struct MFormerOut {
 
 impl MFormer {
     pub fn seq_len(&self) -> usize {
-        self.cfg.query_num + 2 * self.cfg.num_patches + 1
+        self.cfg.seq_len()
     }
 
     pub fn load(gpu: &Gpu, w: &Weights, cfg: &MFormerConfig) -> Result<Self> {

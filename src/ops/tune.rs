@@ -165,5 +165,3 @@ pub fn measure_sg8_cost(gpu: &Arc<Gpu>) -> Result<f64> {
     }
     Ok(matmul::sg4_cost(!gpu.overrides.mm_no_xtex) * t8 / t4)
 }
-
-

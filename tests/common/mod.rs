@@ -29,6 +29,12 @@ pub fn default_choices(gpu: &Gpu) -> bool {
     moto::gpu::KernelOverrides { tune_off: false, ..gpu.overrides } == Default::default()
 }
 
+/// A device of its own making the default kernel choices, whatever the environment asks for, and
+/// measuring them (ops/tune.rs) where a test asks it to.
+pub fn own_default_gpu() -> Arc<Gpu> {
+    Gpu::new(&GpuOptions { overrides: Some(moto::gpu::KernelOverrides::default()), ..Default::default() }).unwrap()
+}
+
 /// Kernel overrides making the choices of an adapter of `kind`.
 pub fn for_kind(kind: wgpu::DeviceType) -> moto::gpu::KernelOverrides {
     moto::gpu::KernelOverrides { kernels_for: Some(kind), ..Default::default() }
