@@ -38,17 +38,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     var l = 0.0;
     var nk = p.nk;
     if (CAUSAL) { nk = u32(clamp(i32(i) + p.causal_off + 1, 0, i32(p.nk))); }
-    let mrow = p.m_off + b * p.m_bs + i * p.m_ld;
     for (var j = 0u; j < nk; j++) {
-        if (PAD) { if (pad[p.pad_off + b * p.pad_bs + j] == 0u) { continue; } }
-        var add = 0.0;
-        if (MASK == 2u) { if (mask[mrow + j] == 0u) { continue; } }
-        if (MASK == 1u) { add = bitcast<f32>(mask[mrow + j]); }
-        if (REL) {
-            let idx = i32(j) - i32(i) + p.rel_center;
-            let bucket = bitcast<u32>(rel[p.rel_lut_off + u32(idx)]);
-            add += rel[bucket * p.heads + h];
-        }
+        // Masked keys (causal, padding, keep mask) are skipped; the rest get their additive term.
+        let term = key_term(i, j, h, b, true);
+        if (term.x == 0.0) { continue; }
+        let add = term.y;
         let ko = p.k_off + kv_batch(b, j, p.k_bs) + j * p.k_ld + h * d;
         var s = 0.0;
         for (var c = 0u; c < d; c++) { s = fma(qv[c], k[ko + c], s); }

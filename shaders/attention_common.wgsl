@@ -27,7 +27,7 @@ override PAD: bool = false;
 override REL: bool = false;
 
 // Whether query i (head h, batch b) may see key j (x: 1 or 0), and what is added to its score (y).
-// (The subgroup kernels call it; every attention kernel binds mask, pad and rel alike.)
+// (Every attention kernel calls it and binds mask, pad and rel alike.)
 fn key_term(i: u32, j: u32, h: u32, b: u32, live: bool) -> vec2<f32> {
     var my_nk = p.nk;
     if (CAUSAL) { my_nk = u32(clamp(i32(i) + p.causal_off + 1, 0, i32(p.nk))); }

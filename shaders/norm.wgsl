@@ -1,24 +1,8 @@
 // LayerNorm and RMSNorm over the last dim, one workgroup per row, statistics in f32.
 // LayerNorm: two passes (mean, then mean of squared deviations; never E[x²]−E[x]²),
 // y = (x − mean)/sqrt(var + eps)·γ + β. RMSNorm (T5): y = x/sqrt(mean(x²) + eps)·γ.
-// The host prepends norm_f32.wgsl or norm_vec4.wgsl (the element type) and norm_common.wgsl
-// (parameters, bindings, the passes over a row).
-
-const WG: u32 = 64u;
-
-var<workgroup> red: array<f32, WG>;
-
-fn reduce_sum(v: f32, lid: u32) -> f32 {
-    red[lid] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if (lid < s) { red[lid] += red[lid + s]; }
-        workgroupBarrier();
-    }
-    let r = red[0];
-    workgroupBarrier();
-    return r;
-}
+// The host prepends norm_f32.wgsl or norm_vec4.wgsl (the element type), norm_common.wgsl
+// (parameters, bindings, the passes over a row) and workgroup_sum.wgsl.
 
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {

@@ -1,7 +1,7 @@
 // Row-wise softmax, log-softmax and argmax-of-softmax, one workgroup per row.
 // argmax returns the first index of the largest probability (torch.argmax on ties).
 
-const WG: u32 = 64u;
+// The host prepends workgroup_sum.wgsl (WG, red, reduce_sum).
 
 struct Params {
     rows: u32, n: u32, x_off: u32, y_off: u32,
@@ -15,7 +15,6 @@ struct Params {
 
 override MODE: u32 = 0u; // 0 softmax, 1 log-softmax, 2 argmax
 
-var<workgroup> red: array<f32, WG>;
 var<workgroup> red_i: array<u32, WG>;
 
 fn reduce_max(v: f32, lid: u32) -> f32 {
@@ -23,18 +22,6 @@ fn reduce_max(v: f32, lid: u32) -> f32 {
     workgroupBarrier();
     for (var s = WG / 2u; s > 0u; s >>= 1u) {
         if (lid < s) { red[lid] = max(red[lid], red[lid + s]); }
-        workgroupBarrier();
-    }
-    let r = red[0];
-    workgroupBarrier();
-    return r;
-}
-
-fn reduce_sum(v: f32, lid: u32) -> f32 {
-    red[lid] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if (lid < s) { red[lid] += red[lid + s]; }
         workgroupBarrier();
     }
     let r = red[0];

@@ -13,7 +13,7 @@ fn every_shader_parses_and_validates() {
             .validate(&module)
             .unwrap_or_else(|e| panic!("{name}: {e:?}"));
     }
-    // No kernel file may escape validation: the *common.wgsl files and attention_vec4_rows.wgsl and
+    // No kernel file may escape validation: the *common.wgsl files, workgroup_sum.wgsl, attention_vec4_rows.wgsl and
     // attention_tex_rows.wgsl are prepended to others and matmul_texel.wgsl is spliced into the texture-weight matmuls;
     // peak.wgsl is the benchmark probe and validated here too, as the file and at each shape
     // the host generates (CHAINS chains of DEPTH FMAs each in the loop).
@@ -35,6 +35,8 @@ fn every_shader_parses_and_validates() {
     seen.insert("norm_common.wgsl".into());
     seen.insert("norm_f32.wgsl".into());
     seen.insert("norm_vec4.wgsl".into());
+    assert!(sources.iter().any(|(n, s)| *n == "softmax.wgsl" && s.contains("fn reduce_sum")), "workgroup_sum.wgsl is validated in softmax.wgsl");
+    seen.insert("workgroup_sum.wgsl".into());
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
     for entry in std::fs::read_dir(dir).unwrap() {
         let name = entry.unwrap().file_name().to_string_lossy().to_string();

@@ -5,15 +5,15 @@ use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
 /// A norm kernel over element type E: `$elem` (norm_f32.wgsl or norm_vec4.wgsl), then
-/// norm_common.wgsl, then the kernel.
+/// norm_common.wgsl, then `$files` (the kernel last).
 macro_rules! norm_source {
-    ($elem:literal, $kernel:literal) => {
-        concat!(include_str!(concat!("../../shaders/", $elem)), include_str!("../../shaders/norm_common.wgsl"), include_str!(concat!("../../shaders/", $kernel)))
+    ($elem:literal, $($files:literal),+) => {
+        concat!(include_str!(concat!("../../shaders/", $elem)), include_str!("../../shaders/norm_common.wgsl"), $(include_str!(concat!("../../shaders/", $files))),+)
     };
 }
-pub const SOURCE: &str = norm_source!("norm_f32.wgsl", "norm.wgsl");
+pub const SOURCE: &str = norm_source!("norm_f32.wgsl", "workgroup_sum.wgsl", "norm.wgsl");
 pub const SOURCE_SG: &str = norm_source!("norm_f32.wgsl", "norm_sg.wgsl");
-pub const SOURCE_VEC4: &str = norm_source!("norm_vec4.wgsl", "norm.wgsl");
+pub const SOURCE_VEC4: &str = norm_source!("norm_vec4.wgsl", "workgroup_sum.wgsl", "norm.wgsl");
 pub const SOURCE_SG_VEC4: &str = norm_source!("norm_vec4.wgsl", "norm_sg.wgsl");
 
 /// Most vec4 chunks per lane the register-row kernel holds (a row of 2048 floats at 8 lanes).

@@ -5,7 +5,7 @@ use super::{params, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
-pub const SOURCE: &str = include_str!("../../shaders/softmax.wgsl");
+pub const SOURCE: &str = concat!(include_str!("../../shaders/workgroup_sum.wgsl"), include_str!("../../shaders/softmax.wgsl"));
 const KERNEL: KernelDesc = KernelDesc { name: "softmax", source: SOURCE, entry: "main", bindings: &[BindKind::Read, BindKind::ReadWrite, BindKind::ReadWrite] };
 
 fn record(g: &mut Graph, x: &Tensor, mode: u32) -> Result<Tensor> {
