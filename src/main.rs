@@ -173,17 +173,8 @@ enum Cmd {
         frame: PathBuf,
         #[arg(long)]
         instruction: String,
-        /// Actions per call (test_chunk_size: 5 for RT-1 / SIMPLER, 8 for CALVIN); default all.
-        #[arg(long)]
-        chunk: Option<usize>,
-        /// Mask-latent-motion probability: 1 = one pass (official), 0 = decode latents first.
-        #[arg(long, default_value_t = 1)]
-        mlmp: u8,
-        /// Gripper mapped to ±1 by sign (CALVIN).
-        #[arg(long)]
-        binary_gripper: bool,
-        #[arg(long)]
-        no_kv_cache: bool,
+        #[command(flatten)]
+        policy: PolicyArgs,
         #[arg(long)]
         json: bool,
         #[arg(long)]
@@ -205,12 +196,8 @@ enum Cmd {
         api_key: Option<String>,
         #[arg(long, default_value_t = 32 << 20)]
         max_message_bytes: usize,
-        #[arg(long)]
-        chunk: Option<usize>,
-        #[arg(long, default_value_t = 1)]
-        mlmp: u8,
-        #[arg(long)]
-        binary_gripper: bool,
+        #[command(flatten)]
+        policy: PolicyArgs,
         /// Average every chunk's prediction for the current step (one action per request).
         #[arg(long)]
         temporal_ensemble: bool,
@@ -232,6 +219,30 @@ enum Cmd {
         #[arg(long, value_enum, default_value = "f32", global = true)]
         dtype: DTypeArg,
     },
+}
+
+/// The policy options `act` and `serve` share.
+#[derive(clap::Args)]
+struct PolicyArgs {
+    /// Actions per call (test_chunk_size: 5 for RT-1 / SIMPLER, 8 for CALVIN); default all.
+    #[arg(long)]
+    chunk: Option<usize>,
+    /// Mask-latent-motion probability: 1 = one pass (official), 0 = decode latents first.
+    #[arg(long, default_value_t = 1)]
+    mlmp: u8,
+    /// Gripper mapped to ±1 by sign (CALVIN).
+    #[arg(long)]
+    binary_gripper: bool,
+    /// With --mlmp 0: decode the latents by full recomputation (the official flow) instead of
+    /// the KV cache.
+    #[arg(long)]
+    no_kv_cache: bool,
+}
+
+impl PolicyArgs {
+    fn options(&self, temporal_ensemble: bool) -> moto::pipelines::policy::PolicyOptions {
+        moto::pipelines::policy::PolicyOptions { chunk: self.chunk, mlmp: self.mlmp, binary_gripper: self.binary_gripper, temporal_ensemble, kv_cache: !self.no_kv_cache }
+    }
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -415,19 +426,18 @@ fn run(cli: &Cli) -> moto::Result<()> {
             let gpu = open(cli)?;
             cli::gpt::score(&gpu, gpt, tokenizer, instruction, inputs, *json)
         }
-        Cmd::Act { model, frame, instruction, chunk, mlmp, binary_gripper, no_kv_cache, json, dump } => {
+        Cmd::Act { model, frame, instruction, policy, json, dump } => {
             let gpu = open(cli)?;
-            let opts = moto::pipelines::policy::PolicyOptions { chunk: *chunk, mlmp: *mlmp, binary_gripper: *binary_gripper, temporal_ensemble: false, kv_cache: !no_kv_cache };
+            let opts = policy.options(false);
             cli::gpt::act(&gpu, &cli::gpt::ActArgs { model, frame, instruction, opts, json: *json, dump: dump.as_deref() })
         }
-        Cmd::Serve { model, tokenizer, host, port, api_key, max_message_bytes, chunk, mlmp, binary_gripper, temporal_ensemble, warm_up } => {
+        Cmd::Serve { model, tokenizer, host, port, api_key, max_message_bytes, policy, temporal_ensemble, warm_up } => {
             let gpu = open(cli)?;
             let gpt = match tokenizer {
                 Some(t) => moto::models::moto_gpt::MotoGpt::load_with_tokenizer(&gpu, model, t)?,
                 None => moto::models::moto_gpt::MotoGpt::load(&gpu, model)?,
             };
-            let opts = moto::pipelines::policy::PolicyOptions { chunk: *chunk, mlmp: *mlmp, binary_gripper: *binary_gripper, temporal_ensemble: *temporal_ensemble, kv_cache: true };
-            let policy = moto::pipelines::policy::Policy::new(gpt, opts)?;
+            let policy = moto::pipelines::policy::Policy::new(gpt, policy.options(*temporal_ensemble))?;
             let t = std::time::Instant::now();
             if warm_up.is_empty() {
                 policy.warm_up()?;
