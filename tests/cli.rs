@@ -134,6 +134,12 @@ fn generate_score_act_from_the_command_line() {
     for k in ["t5.last_hidden_state", "stacked_inputs", "attention_mask", "gpt.last_hidden_state", "latent_logits", "actions"] {
         assert!(d.contains_key(k), "act dump lacks {k}");
     }
+    // MLMP 0: latents decoded first, by the official full recomputation here.
+    let (ok, out, err) = moto(&["act", "--model", &calvin, "--frame", &input("f000"), "--instruction", instr, "--chunk", "8", "--binary-gripper", "--mlmp", "0", "--no-kv-cache", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let got: Vec<f32> = v["actions"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32)).collect();
+    assert_close("act --mlmp 0 --no-kv-cache", &got, &fixture_f32("expected/moto_gpt_finetuned_calvin.safetensors", "mlmp0.step_action").0, 1e-4);
     let (ok, _, err) = moto(&["act", "--model", &gpt, "--frame", &input("f000"), "--instruction", instr]);
     assert!(!ok && err.contains("pre-trained"), "{err}");
     let (ok, _, err) = moto(&["act", "--model", &calvin, "--frame", &input("f000"), "--instruction", ""]);
