@@ -184,9 +184,9 @@ enum Cmd {
     Serve {
         #[arg(long)]
         model: PathBuf,
-        /// Folder whose tokenizer.json replaces the model folder's.
-        #[arg(long)]
-        tokenizer: Option<PathBuf>,
+        /// Folder whose tokenizer.json (the T5 text tokenizer) replaces the model folder's.
+        #[arg(long, alias = "tokenizer")]
+        text_tokenizer: Option<PathBuf>,
         #[arg(long, default_value = "127.0.0.1")]
         host: String,
         #[arg(long, default_value_t = 8000)]
@@ -431,9 +431,9 @@ fn run(cli: &Cli) -> moto::Result<()> {
             let opts = policy.options(false);
             cli::gpt::act(&gpu, &cli::gpt::ActArgs { model, frame, instruction, opts, json: *json, dump: dump.as_deref() })
         }
-        Cmd::Serve { model, tokenizer, host, port, api_key, max_message_bytes, policy, temporal_ensemble, warm_up } => {
+        Cmd::Serve { model, text_tokenizer, host, port, api_key, max_message_bytes, policy, temporal_ensemble, warm_up } => {
             let gpu = open(cli)?;
-            let gpt = match tokenizer {
+            let gpt = match text_tokenizer {
                 Some(t) => moto::models::moto_gpt::MotoGpt::load_with_tokenizer(&gpu, model, t)?,
                 None => moto::models::moto_gpt::MotoGpt::load(&gpu, model)?,
             };
