@@ -54,6 +54,10 @@ pub struct Row {
     pub main_matmul: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub vs_matmul: Option<f64>,
+    /// How many times faster than its baseline measured in the same run (the KV-cache decode
+    /// against the official full recompute).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub speedup: Option<f64>,
     /// GPU memory held (weights and inputs + activation pool) and peak host RSS, MiB.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gpu_mib: Option<f64>,
@@ -772,7 +776,9 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
     let with = decode(true)?;
     let without = decode(false)?;
     let c = census(gpu, || greedy_steps(&pre, &pp, &zeros, 0..pre.cfg.sequence_length, true).map(drop))?;
-    emit(timed_row(gpu, "greedy 2-step decode, KV cache", with, None, format!("{:.1}x faster than full recompute", without.0 / with.0)).with(c), &mut rows);
+    let speedup = without.0 / with.0;
+    let kv_row = timed_row(gpu, "greedy 2-step decode, KV cache", with, None, format!("{speedup:.1}x faster than full recompute")).with(c);
+    emit(Row { speedup: Some(speedup), ..kv_row }, &mut rows);
     emit(timed_row(gpu, "greedy 2-step decode, no KV cache", without, Some(16.0 * gpt_flops(&pre.cfg, pp.layout.n, 0)), "16 full GPT passes (official flow)".into()), &mut rows);
     Ok(rows)
 }
