@@ -51,6 +51,32 @@ impl AdapterSpec {
     }
 }
 
+/// The spec as `--adapter` takes it (backend, type and names joined by ':'; "any" when empty).
+impl std::fmt::Display for AdapterSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let backend = self.backend.map(|b| match b {
+            wgpu::Backend::Vulkan => "vulkan",
+            wgpu::Backend::Metal => "metal",
+            wgpu::Backend::Dx12 => "dx12",
+            wgpu::Backend::Gl => "gl",
+            _ => "other backend",
+        });
+        let dtype = self.device_type.map(|d| match d {
+            wgpu::DeviceType::DiscreteGpu => "discrete",
+            wgpu::DeviceType::IntegratedGpu => "integrated",
+            wgpu::DeviceType::VirtualGpu => "virtual",
+            wgpu::DeviceType::Cpu => "cpu",
+            wgpu::DeviceType::Other => "other type",
+        });
+        let parts: Vec<&str> = backend.into_iter().chain(dtype).chain(self.names.iter().map(String::as_str)).collect();
+        if parts.is_empty() {
+            f.write_str("any")
+        } else {
+            f.write_str(&parts.join(":"))
+        }
+    }
+}
+
 /// Hardware first: discrete, then integrated, virtual, CPU (lavapipe), other.
 fn rank(t: wgpu::DeviceType) -> u32 {
     match t {
@@ -82,7 +108,7 @@ pub(crate) async fn pick(spec: &AdapterSpec) -> Result<wgpu::Adapter> {
         detail: if seen.is_empty() {
             String::new()
         } else {
-            format!(" matching {spec:?} (present: {})", seen.join("; "))
+            format!(" matching `{spec}` (present: {})", seen.join("; "))
         },
     })
 }
@@ -104,5 +130,16 @@ mod tests {
         assert_eq!(s.device_type, Some(wgpu::DeviceType::Cpu));
         assert_eq!(s.names, vec!["foo".to_string()]);
         assert_eq!(AdapterSpec::parse("").unwrap(), AdapterSpec::default());
+    }
+
+    #[test]
+    fn spec_prints_as_it_is_given() {
+        for text in ["vulkan:discrete:rtx", "cpu:foo", "metal"] {
+            let spec = AdapterSpec::parse(text).unwrap();
+            assert_eq!(spec.to_string(), text);
+            assert_eq!(AdapterSpec::parse(&spec.to_string()).unwrap(), spec);
+        }
+        assert_eq!(AdapterSpec::default().to_string(), "any");
+        assert_eq!(AdapterSpec::parse("Discrete, VK").unwrap().to_string(), "vulkan:discrete");
     }
 }
