@@ -712,11 +712,12 @@ pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row))
     let (s, ch) = (m.image_size(), m.cfg.mae.channels);
     let frame = random_vec(ch * s * s, 11);
     emit(row(gpu, "policy build (random host weights: generate, pack, upload)", load_ms, None, String::new()), &mut rows);
-    // First call: every pipeline of the step is built (in parallel) and compiled by the driver.
-    let t0 = Instant::now();
+    // First call: every pipeline of the step is built (in parallel) and compiled by the driver,
+    // but those that earlier tables on this device built already (counted apart).
+    let (t0, cached) = (Instant::now(), gpu.pipeline_count());
     policy.step_in(&mut Default::default(), &frame, instruction)?;
-    let pipelines = gpu.pipeline_count();
-    emit(row(gpu, "policy first step (pipelines built + compiled)", t0.elapsed().as_secs_f64() * 1e3, None, format!("{pipelines} pipelines")), &mut rows);
+    let built = gpu.pipeline_count() - cached;
+    emit(row(gpu, "policy first step (pipelines built + compiled)", t0.elapsed().as_secs_f64() * 1e3, None, format!("{built} pipelines new, {cached} built before")), &mut rows);
     let ids = m.text.encode(instruction)?;
     let l = ids.len();
     let ones = vec![1u32; l];
