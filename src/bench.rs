@@ -93,7 +93,7 @@ pub fn peak_rss_mib() -> Option<f64> {
 }
 
 fn gpu_mib(gpu: &Gpu) -> f64 {
-    (gpu.uploaded_bytes() + gpu.pool_bytes()) as f64 / (1 << 20) as f64
+    (gpu.held_bytes() + gpu.pool_bytes()) as f64 / (1 << 20) as f64
 }
 
 /// Per-kernel totals of a profiled submission, largest first (printed with MOTO_PROFILE=1).

@@ -238,3 +238,20 @@ fn census_counts_dispatches_and_profiles_submissions_made_inside_a_pipeline() {
     assert!(gpu.profiled(|| generate::greedy_steps(&gpt, &p, &[9999; 16], 0..2, true)).is_err());
     assert!(!gpu.is_profiling());
 }
+
+#[test]
+fn held_memory_counts_a_models_weights_until_it_is_dropped() {
+    // `moto bench` reports weights + pool as the GPU memory in use: a dropped model's weights
+    // must leave that count (they did not while it counted every upload ever made).
+    let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
+    let before = gpu.held_bytes();
+    let dir = converted("latent_motion_tokenizer");
+    let tok = LatentMotionTokenizer::load(&gpu, &dir).unwrap();
+    let held = gpu.held_bytes() - before;
+    // At least every weight byte of the file (packed as f32, padded, plus derived tables).
+    let file = std::fs::metadata(dir.join("model.safetensors")).unwrap().len();
+    assert!(held as f64 >= 0.9 * file as f64, "{held} bytes held for a {file}-byte model");
+    check_tokenizer_fixture(&tok, 1e-4, "tokenizer whose memory is counted");
+    drop(tok);
+    assert_eq!(gpu.held_bytes(), before, "the dropped tokenizer's weights are still counted");
+}

@@ -186,8 +186,9 @@ pub struct Gpu {
     /// Test mode: every activation is a fresh buffer filled with NaN, so elements a kernel
     /// fails to write show up as NaN instead of stale values from the pool.
     pub(crate) poison: std::sync::atomic::AtomicBool,
-    /// Bytes of tensors uploaded with buffers of their own (weights, tables) or as textures.
-    pub(crate) uploaded: std::sync::atomic::AtomicU64,
+    /// Bytes of tensors uploaded with buffers of their own (weights, tables) or as textures,
+    /// while they live.
+    pub(crate) held: Arc<std::sync::atomic::AtomicU64>,
     /// Bytes of such uploads since the last submission, the bytes after which they are
     /// submitted, and how often that happened (see `Gpu::count_upload`).
     pub(crate) unflushed: std::sync::atomic::AtomicU64,
@@ -341,7 +342,7 @@ impl Gpu {
             error,
             lost,
             poison: Default::default(),
-            uploaded: Default::default(),
+            held: Default::default(),
             unflushed: Default::default(),
             upload_flush: (256u64 << 20).into(),
             upload_flushes: Default::default(),
@@ -465,8 +466,9 @@ impl Gpu {
         Ok((r?, times))
     }
 
-    /// Bytes ever uploaded into buffers of their own (weights and tables) or textures.
-    pub fn uploaded_bytes(&self) -> u64 {
-        self.uploaded.load(std::sync::atomic::Ordering::Relaxed)
+    /// Bytes uploaded into buffers of their own (weights and tables) or textures that are
+    /// still held: a dropped model's weights no longer count.
+    pub fn held_bytes(&self) -> u64 {
+        self.held.load(std::sync::atomic::Ordering::Relaxed)
     }
 }

@@ -79,6 +79,20 @@ impl BufferPool {
 pub(crate) struct Storage {
     pub(crate) buffer: wgpu::Buffer,
     home: Home,
+    /// An upload's bytes, counted while it lives.
+    _held: Option<Held>,
+}
+
+/// Bytes of an upload, counted in [`Gpu::held_bytes`] while it lives.
+pub(crate) struct Held {
+    bytes: u64,
+    counter: Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl Drop for Held {
+    fn drop(&mut self) {
+        self.counter.fetch_sub(self.bytes, std::sync::atomic::Ordering::Relaxed);
+    }
 }
 
 /// Where a buffer goes when its last tensor is dropped.
@@ -111,6 +125,8 @@ pub struct TextureWeights {
     /// The texture itself, for copies into it (scratch textures, see scratch.rs).
     pub(crate) texture: wgpu::Texture,
     binds: Arc<BindCache>,
+    /// Uploaded weights are counted while they live (scratch textures apart, see scratch.rs).
+    _held: Option<Held>,
 }
 
 impl std::fmt::Debug for TextureWeights {
@@ -182,10 +198,10 @@ impl Gpu {
             let size = padded(bytes);
             let nan = vec![0x7fc0_0000u32; (size / 4) as usize];
             let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some("poisoned"), contents: bytemuck::cast_slice(&nan), usage: USAGE });
-            return Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Own(self.binds.clone()) }), shape: shape.to_vec(), dtype, offset: 0 });
+            return Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Own(self.binds.clone()), _held: None }), shape: shape.to_vec(), dtype, offset: 0 });
         }
         let buffer = self.pool.take(&self.device, bytes);
-        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Pool(self.pool.clone()) }), shape: shape.to_vec(), dtype, offset: 0 })
+        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Pool(self.pool.clone()), _held: None }), shape: shape.to_vec(), dtype, offset: 0 })
     }
 
     pub(crate) fn check_size(&self, name: &str, bytes: u64) -> Result<()> {
@@ -218,7 +234,7 @@ impl Gpu {
             }
         }
         self.write_staged(&buffer, &data)?;
-        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Input(self.inputs.clone(), self.binds.clone()) }), shape: shape.to_vec(), dtype, offset: 0 })
+        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Input(self.inputs.clone(), self.binds.clone()), _held: None }), shape: shape.to_vec(), dtype, offset: 0 })
     }
 
     /// Writes `data` to the start of `buffer` before the next submission: through the
@@ -256,8 +272,8 @@ impl Gpu {
         self.check_lost()?;
         let data = self.padded_upload(name, bytes, shape, dtype)?;
         let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(name), contents: &data, usage: USAGE });
-        self.count_upload(data.len() as u64)?;
-        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Own(self.binds.clone()) }), shape: shape.to_vec(), dtype, offset: 0 })
+        let held = self.count_upload(data.len() as u64)?;
+        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Own(self.binds.clone()), _held: Some(held) }), shape: shape.to_vec(), dtype, offset: 0 })
     }
 
     /// Counts `bytes` of weights uploaded; once [`Gpu::set_upload_flush`]'s bytes (256 MiB by
@@ -266,16 +282,17 @@ impl Gpu {
     /// while the model loads, not all at its first forward. The released policy on lavapipe (2 cores): first step 12.1–14.1 s instead of
     /// 19.5–25.0 s, peak host RSS 4867–4888 MiB instead of 5109–6332, load time within its
     /// noise (8.7–20.6 s either way); waiting for each flush cost 6.4 s more in all (one run).
-    fn count_upload(&self, bytes: u64) -> Result<()> {
+    fn count_upload(&self, bytes: u64) -> Result<Held> {
         use std::sync::atomic::Ordering::Relaxed;
-        self.uploaded.fetch_add(bytes, Relaxed);
+        self.held.fetch_add(bytes, Relaxed);
+        let held = Held { bytes, counter: self.held.clone() };
         if self.unflushed.fetch_add(bytes, Relaxed) + bytes >= self.upload_flush.load(Relaxed) {
             self.unflushed.store(0, Relaxed);
             self.upload_flushes.fetch_add(1, Relaxed);
             self.queue_submit_empty();
             self.device.poll(wgpu::PollType::Poll).map_err(|e| Error::DeviceLost(e.to_string()))?;
         }
-        Ok(())
+        Ok(held)
     }
 
     /// `bytes` checked against `shape` and the binding limit, zero-padded to 16-byte words.
@@ -315,14 +332,14 @@ impl Gpu {
             wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(width as u32 * 16), rows_per_image: Some(height as u32) },
             size,
         );
-        self.count_upload(bytes.len() as u64)?;
-        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), texture, binds: self.binds.clone() })
+        let held = self.count_upload(bytes.len() as u64)?;
+        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), texture, binds: self.binds.clone(), _held: Some(held) })
     }
 
     /// A `width` x `height` Rgba32Uint texture with `usage`, its contents undefined.
     pub(crate) fn empty_texture_u32x4(&self, name: &str, width: usize, height: usize, usage: wgpu::TextureUsages) -> Result<TextureWeights> {
         let (texture, _) = self.create_texture_u32x4(name, width, height, usage)?;
-        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), texture, binds: self.binds.clone() })
+        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), texture, binds: self.binds.clone(), _held: None })
     }
 
     fn create_texture_u32x4(&self, name: &str, width: usize, height: usize, usage: wgpu::TextureUsages) -> Result<(wgpu::Texture, wgpu::Extent3d)> {
