@@ -988,6 +988,42 @@ fn devices_opened_at_once_pin_their_own_threads() {
 }
 
 #[test]
+fn a_device_opening_while_the_application_starts_threads_pins_only_its_drivers() {
+    // Another thread of the application keeps starting short-lived threads of its own name
+    // while a device opens: none of them is taken for one of the driver's workers (when the
+    // workers were told apart by start order alone, 1 run in 8 pinned two of those threads).
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let app = {
+        let stop = stop.clone();
+        std::thread::Builder::new()
+            .name("app-spawner".into())
+            .spawn(move || {
+                // Up to 64 alive at once, each for 5 ms: a new one every few µs.
+                let mut alive = std::collections::VecDeque::new();
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    alive.push_back(std::thread::spawn(|| std::thread::sleep(std::time::Duration::from_millis(5))));
+                    if alive.len() > 64 {
+                        let _ = alive.pop_front().map(|h| h.join());
+                    }
+                }
+                alive.into_iter().for_each(|h| drop(h.join()));
+            })
+            .unwrap()
+    };
+    let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
+    let names: Vec<String> = gpu.pinned.threads.iter().map(|t| std::fs::read_to_string(format!("/proc/self/task/{t}/comm")).unwrap_or_default().trim().to_string()).collect();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    app.join().unwrap();
+    if gpu.info.device_type != wgpu::DeviceType::Cpu || gpu.pinned.skipped.is_some() {
+        eprintln!("skipped: {} ({})", gpu.adapter_name(), gpu.pinned);
+        return;
+    }
+    let opener = std::fs::read_to_string("/proc/thread-self/comm").unwrap().trim().to_string();
+    assert!(names.iter().all(|n| *n == opener), "pinned threads named {names:?}, the opener {opener:?}");
+    assert!(!gpu.pinned.threads.is_empty());
+}
+
+#[test]
 fn attention_queries_per_lane_follow_the_measured_time_which_is_kept_on_disk() {
     use moto::ops::tune;
     let first = own_default_gpu();

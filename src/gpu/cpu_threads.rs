@@ -38,11 +38,14 @@ fn threads() -> BTreeSet<u32> {
 pub struct Snapshot {
     threads: BTreeSet<u32>,
     mark: u32,
+    /// The name of the thread taking it, which the driver's workers inherit.
+    opener: String,
 }
 
-/// Takes a [`Snapshot`].
+/// Takes a [`Snapshot`] on the thread that opens the device.
 pub fn snapshot() -> Snapshot {
-    Snapshot { mark: fresh_tid(), threads: threads() }
+    let opener = std::fs::read_to_string("/proc/thread-self/comm").map(|s| s.trim().to_string()).unwrap_or_default();
+    Snapshot { mark: fresh_tid(), threads: threads(), opener }
 }
 
 /// The id of a thread started and ended now (0 where unknown).
@@ -91,14 +94,17 @@ fn name(tid: u32) -> String {
 
 /// Of the threads started since the snapshot (ids and names, in the order they started),
 /// llvmpipe's compute workers: as many as it has rasterizer threads (named `llvmpipe-N`,
-/// started just before them with the same count), the unnamed threads after the last of those
-/// (workers inherit the name of the thread that opened the device; the shader cache's thread
-/// is `<name>:disk$N`).
-fn compute_workers(new: &[(u32, String)]) -> Vec<u32> {
+/// started just before them with the same count), the threads after the last of those that
+/// bear the name of the thread that opened the device, `opener`, as the workers inherit it
+/// (the shader cache's thread is `<name>:disk$N`; a thread that another thread of the
+/// application started meanwhile has that thread's name). An empty `opener` (not readable)
+/// matches any name but those.
+fn compute_workers(new: &[(u32, String)], opener: &str) -> Vec<u32> {
     let rasterizer = |n: &String| n.starts_with("llvmpipe-");
     let rasterizers = new.iter().filter(|(_, n)| rasterizer(n)).count();
     let Some(last) = new.iter().rposition(|(_, n)| rasterizer(n)) else { return Vec::new() };
-    new[last + 1..].iter().filter(|(_, n)| !rasterizer(n) && !n.contains(':')).map(|(t, _)| *t).take(rasterizers).collect()
+    let inherited = |n: &String| !rasterizer(n) && !n.contains(':') && (opener.is_empty() || n == opener);
+    new[last + 1..].iter().filter(|(_, n)| inherited(n)).map(|(t, _)| *t).take(rasterizers).collect()
 }
 
 /// What [`pin_new_workers`] did.
@@ -127,7 +133,7 @@ pub fn pin_new_workers(before: &Snapshot) -> Pinned {
         return Pinned { skipped: Some("MOTO_NO_PIN"), ..Pinned::default() };
     }
     let new: Vec<(u32, String)> = started_since(before).into_iter().map(|t| (t, name(t))).collect();
-    let workers = compute_workers(&in_start_order(new, before.mark, pid_max()));
+    let workers = compute_workers(&in_start_order(new, before.mark, pid_max()), &before.opener);
     if workers.is_empty() {
         return Pinned { skipped: Some("no compute threads found"), ..Pinned::default() };
     }
@@ -174,12 +180,19 @@ mod tests {
         let t = |v: &[(u32, &str)]| v.iter().map(|&(t, n)| (t, n.to_string())).collect::<Vec<_>>();
         // As one device opens: a queue thread, 2 rasterizers, 2 workers, the cache thread.
         let one = t(&[(16, "moto"), (17, "llvmpipe-0"), (18, "llvmpipe-1"), (19, "moto"), (20, "moto"), (21, "moto:disk$0")]);
-        assert_eq!(compute_workers(&one), [19, 20]);
+        assert_eq!(compute_workers(&one, "moto"), [19, 20]);
         // No rasterizers (another driver): nothing.
-        assert!(compute_workers(&t(&[(5, "moto"), (6, "moto")])).is_empty());
+        assert!(compute_workers(&t(&[(5, "moto"), (6, "moto")]), "moto").is_empty());
         // Another thread started later than the workers is not taken.
-        let more = t(&[(17, "llvmpipe-0"), (19, "w"), (30, "other")]);
-        assert_eq!(compute_workers(&more), [19]);
+        let more = t(&[(17, "llvmpipe-0"), (19, "w"), (30, "w")]);
+        assert_eq!(compute_workers(&more, "w"), [19]);
+        // A thread of the application's own, started between the rasterizers and the workers
+        // by another of its threads, is not taken for a worker.
+        let app = t(&[(17, "llvmpipe-0"), (18, "llvmpipe-1"), (19, "ros-spinner"), (20, "moto"), (21, "moto")]);
+        assert_eq!(compute_workers(&app, "moto"), [20, 21]);
+        // Where the opener's name could not be read, any name but the rasterizers' and the
+        // cache thread's.
+        assert_eq!(compute_workers(&one, ""), [19, 20]);
     }
 
     #[test]
@@ -189,9 +202,9 @@ mod tests {
         let new = t(&[(5, "moto"), (6, "moto"), (7, "moto:disk$0"), (32765, "moto"), (32766, "llvmpipe-0"), (32767, "llvmpipe-1")]);
         let ordered = in_start_order(new, 32764, 32768);
         assert_eq!(ordered.iter().map(|(t, _)| *t).collect::<Vec<_>>(), [32765, 32766, 32767, 5, 6, 7]);
-        assert_eq!(compute_workers(&ordered), [5, 6]);
+        assert_eq!(compute_workers(&ordered, "moto"), [5, 6]);
         // Without a wrap the order is the ids'.
         let plain = in_start_order(t(&[(20, "moto"), (18, "llvmpipe-1"), (17, "llvmpipe-0"), (19, "moto")]), 16, 32768);
-        assert_eq!(compute_workers(&plain), [19, 20]);
+        assert_eq!(compute_workers(&plain, "moto"), [19, 20]);
     }
 }
