@@ -46,14 +46,17 @@ fn read_file(path: &std::path::Path) -> serde_json::Map<String, serde_json::Valu
 }
 
 /// Adds `key` → `value` to the file (written to a temporary file and renamed, so a reader
-/// never sees half a file; two processes at once keep the later one's entry).
+/// never sees half a file; two saves at once keep the later one's entry).
 fn save(path: &std::path::Path, key: &str, value: f64) -> std::io::Result<()> {
     let mut map = read_file(path);
     map.insert(key.to_string(), serde_json::Value::from(value));
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir)?;
     }
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+    // One temporary name per save: two devices of one process may save at the same moment.
+    static SAVES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = SAVES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = path.with_extension(format!("tmp{}.{n}", std::process::id()));
     std::fs::write(&tmp, serde_json::to_vec_pretty(&serde_json::Value::Object(map))?)?;
     std::fs::rename(&tmp, path).inspect_err(|_| {
         let _ = std::fs::remove_file(&tmp);
@@ -129,6 +132,20 @@ mod tests {
         // for about one value in nine, this one among them).
         save(&f, "d", 0.41841029086093573).unwrap();
         assert_eq!(read_file(&f)["d"].as_f64().map(f64::to_bits), Some(0.41841029086093573f64.to_bits()));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn saves_at_the_same_moment_in_one_process_all_land_a_whole_file() {
+        // Devices of one process (the tests open them side by side) may save at once.
+        let dir = std::env::temp_dir().join(format!("moto-tuning-race-{}", std::process::id()));
+        let f = dir.join("tuning.json");
+        let results: Vec<std::io::Result<()>> = std::thread::scope(|s| {
+            let handles: Vec<_> = (0..8).map(|i| { let f = &f; s.spawn(move || (0..20).try_for_each(|j| save(f, &format!("k{i}.{j}"), j as f64))) }).collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        assert!(results.iter().all(|r| r.is_ok()), "{results:?}");
+        assert!(!read_file(&f).is_empty());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
