@@ -58,7 +58,8 @@ pub struct Row {
     /// against the official full recompute).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub speedup: Option<f64>,
-    /// GPU memory held (weights and inputs + activation pool) and peak host RSS, MiB.
+    /// GPU memory held (weights and inputs + activation pool) and peak host RSS since the
+    /// table began, MiB.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gpu_mib: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -82,6 +83,12 @@ impl Row {
     fn with(self, c: Census) -> Row {
         Row { dispatches: Some(c.dispatches), submissions: Some(c.submissions), host_ms: Some(c.host_ms), matmul_share: c.matmul_share, profile: c.profile, ..self }
     }
+}
+
+/// Starts the peak RSS count again from the current RSS (Linux: `5` into clear_refs), so that
+/// each table of a full `moto bench` reports its own peak, not an earlier table's.
+fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
 /// Peak resident set size of this process in MiB (Linux), if known.
@@ -571,6 +578,7 @@ pub fn tokenizer(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(
     use crate::config::{presets, Converted, Model, Sources, FORMAT_VERSION};
     use crate::models::tokenizer::LatentMotionTokenizer;
     use crate::ops::{matmul::Act, vq};
+    reset_peak_rss();
     let dtype = stage_dtype(gpu, f16);
     let cfg = presets::tokenizer();
     let conv = Converted {
@@ -680,6 +688,7 @@ pub fn tokenizer_path() -> Result<std::path::PathBuf> {
 /// greedy 2-step latent decode with and without the KV cache, at the released sizes with random
 /// weights (a 12-token instruction), stored as f16 with `f16` where the adapter can.
 pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row)) -> Result<Vec<Row>> {
+    reset_peak_rss();
     let dtype = stage_dtype(gpu, f16);
     use crate::config::{presets, Converted, Model, Sources, FORMAT_VERSION};
     use crate::models::moto_gpt::MotoGpt;
@@ -818,6 +827,25 @@ mod tests {
         assert_eq!(v["dispatches"], 172);
         assert_eq!(v["adapter"], "llvmpipe");
         assert!(v.get("kernel").is_none() && v.get("host_ms").is_none() && v.get("ms_range").is_none(), "{v}");
+    }
+
+    /// Each table's peak RSS starts from the RSS at its start, not from the process's peak.
+    #[test]
+    fn the_peak_rss_starts_again_with_each_table() {
+        super::reset_peak_rss();
+        let Some(start) = super::peak_rss_mib() else { return };
+        {
+            let big = vec![1u8; 256 << 20];
+            std::hint::black_box(&big);
+        }
+        let after = super::peak_rss_mib().unwrap();
+        if after < start + 200.0 {
+            eprintln!("skipped: /proc/self/clear_refs does not reset the peak here ({start} → {after} MiB)");
+            return;
+        }
+        super::reset_peak_rss();
+        let now = super::peak_rss_mib().unwrap();
+        assert!(now < after - 200.0, "peak {now} MiB after the reset, {after} before");
     }
 
     /// A stage row gives the fastest and slowest of its runs beside their median.
