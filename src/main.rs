@@ -32,7 +32,8 @@ enum Cmd {
         /// Sample clip (see weights/samples/instructions.json).
         #[arg(long)]
         clip: Option<String>,
-        /// Frames of the clip to use.
+        /// Frames of the clip to use (at least 3, so that the shuffled order the score compares
+        /// against differs from the real one).
         #[arg(long, default_value_t = 9)]
         frames: usize,
     },

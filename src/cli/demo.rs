@@ -50,7 +50,11 @@ pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
     let instruction = instructions.get(&clip).ok_or_else(|| Error::input(format!("unknown clip `{clip}`; available: {}", instructions.keys().cloned().collect::<Vec<_>>().join(", "))))?;
     let mut paths: Vec<PathBuf> = std::fs::read_dir(samples.join(&clip)).map_err(|e| Error::Io { path: samples.join(&clip), source: e })?.filter_map(|e| e.ok().map(|e| e.path())).collect();
     paths.sort();
-    paths.truncate(a.frames.max(2));
+    // Three frames at least: the shuffle below keeps the first and reverses the rest.
+    paths.truncate(a.frames.max(3));
+    if paths.len() < 3 {
+        return Err(Error::input(format!("clip `{clip}` has {} frames; the demo needs 3", paths.len())));
+    }
     std::fs::create_dir_all(a.out).map_err(|e| Error::Io { path: a.out.into(), source: e })?;
     let mut timing = serde_json::Map::new();
 
