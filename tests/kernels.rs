@@ -940,6 +940,17 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     assert_close("matmul at the tuned kernel", &eight, &reference::matmul(&x, &w, None, None, m, k, n, WeightLayout::OutIn, Act::None), 1e-5);
 }
 
+/// Whether `gpu` should have pinned its driver's threads (a CPU adapter on Linux with two CPUs
+/// or more, pinning not turned off); where not, says why the pinning test skips. Anything else
+/// that left the threads unpinned ("no compute threads found") fails the tests.
+fn pinning_expected(gpu: &moto::Gpu) -> bool {
+    let expected = gpu.info.device_type == wgpu::DeviceType::Cpu && cfg!(target_os = "linux") && !matches!(gpu.pinned.skipped, Some("one CPU") | Some("MOTO_NO_PIN"));
+    if !expected {
+        eprintln!("skipped: {} ({})", gpu.adapter_name(), gpu.pinned);
+    }
+    expected
+}
+
 #[test]
 fn a_cpu_adapters_compute_threads_are_pinned_one_per_cpu() {
     // lavapipe's compute threads, left to the scheduler, ran on one CPU for most dispatches of
@@ -948,8 +959,7 @@ fn a_cpu_adapters_compute_threads_are_pinned_one_per_cpu() {
     // a thread of another device opened in the same moment may be among them, and end early).
     let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
     let p = &gpu.pinned;
-    if gpu.info.device_type != wgpu::DeviceType::Cpu || !cfg!(target_os = "linux") || p.skipped == Some("one CPU") || p.skipped == Some("MOTO_NO_PIN") {
-        eprintln!("skipped: {} ({p})", gpu.adapter_name());
+    if !pinning_expected(&gpu) {
         return;
     }
     assert!(p.skipped.is_none() && !p.threads.is_empty() && p.cpus >= 2, "{p:?}");
@@ -974,10 +984,10 @@ fn devices_opened_at_once_pin_their_own_threads() {
     // two devices claimed the same two threads, or one claimed three).
     let opened: Vec<_> = (0..3).map(|_| std::thread::spawn(|| moto::Gpu::new(&moto::GpuOptions::default()).unwrap())).collect();
     let gpus: Vec<_> = opened.into_iter().map(|h| h.join().unwrap()).collect();
-    if gpus[0].info.device_type != wgpu::DeviceType::Cpu || gpus.iter().any(|g| g.pinned.skipped.is_some()) {
-        eprintln!("skipped: {} ({})", gpus[0].adapter_name(), gpus[0].pinned);
+    if !pinning_expected(&gpus[0]) {
         return;
     }
+    assert!(gpus.iter().all(|g| g.pinned.skipped.is_none()), "{:?}", gpus.iter().map(|g| &g.pinned).collect::<Vec<_>>());
     let counts: Vec<usize> = gpus.iter().map(|g| g.pinned.threads.len()).collect();
     assert!(counts.iter().all(|&c| c == counts[0]), "threads pinned per device: {counts:?}");
     let mut all: Vec<u32> = gpus.iter().flat_map(|g| g.pinned.threads.clone()).collect();
@@ -1014,13 +1024,12 @@ fn a_device_opening_while_the_application_starts_threads_pins_only_its_drivers()
     let names: Vec<String> = gpu.pinned.threads.iter().map(|t| std::fs::read_to_string(format!("/proc/self/task/{t}/comm")).unwrap_or_default().trim().to_string()).collect();
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     app.join().unwrap();
-    if gpu.info.device_type != wgpu::DeviceType::Cpu || gpu.pinned.skipped.is_some() {
-        eprintln!("skipped: {} ({})", gpu.adapter_name(), gpu.pinned);
+    if !pinning_expected(&gpu) {
         return;
     }
+    assert!(gpu.pinned.skipped.is_none() && !gpu.pinned.threads.is_empty(), "{:?}", gpu.pinned);
     let opener = std::fs::read_to_string("/proc/thread-self/comm").unwrap().trim().to_string();
     assert!(names.iter().all(|n| *n == opener), "pinned threads named {names:?}, the opener {opener:?}");
-    assert!(!gpu.pinned.threads.is_empty());
 }
 
 #[test]
