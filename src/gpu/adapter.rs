@@ -12,28 +12,30 @@ pub struct AdapterSpec {
     pub names: Vec<String>,
 }
 
+/// The backends by the names `--adapter` takes, the first of each the one it prints.
+const BACKENDS: &[(&[&str], wgpu::Backend)] = &[
+    (&["vulkan", "vk"], wgpu::Backend::Vulkan),
+    (&["metal"], wgpu::Backend::Metal),
+    (&["dx12", "d3d12"], wgpu::Backend::Dx12),
+    (&["gl", "gles", "opengl"], wgpu::Backend::Gl),
+];
+
+/// The device types by the name `--adapter` takes.
+const DEVICE_TYPES: &[(&str, wgpu::DeviceType)] = &[
+    ("discrete", wgpu::DeviceType::DiscreteGpu),
+    ("integrated", wgpu::DeviceType::IntegratedGpu),
+    ("virtual", wgpu::DeviceType::VirtualGpu),
+    ("cpu", wgpu::DeviceType::Cpu),
+];
+
 impl AdapterSpec {
     pub fn parse(text: &str) -> Result<Self> {
         let mut spec = AdapterSpec::default();
         for tok in text.split([':', ',']).map(str::trim).filter(|t| !t.is_empty()) {
             let low = tok.to_ascii_lowercase();
-            let backend = match low.as_str() {
-                "vulkan" | "vk" => Some(wgpu::Backend::Vulkan),
-                "metal" => Some(wgpu::Backend::Metal),
-                "dx12" | "d3d12" => Some(wgpu::Backend::Dx12),
-                "gl" | "gles" | "opengl" => Some(wgpu::Backend::Gl),
-                _ => None,
-            };
-            let dtype = match low.as_str() {
-                "discrete" => Some(wgpu::DeviceType::DiscreteGpu),
-                "integrated" => Some(wgpu::DeviceType::IntegratedGpu),
-                "virtual" => Some(wgpu::DeviceType::VirtualGpu),
-                "cpu" => Some(wgpu::DeviceType::Cpu),
-                _ => None,
-            };
-            if let Some(b) = backend {
+            if let Some(&(_, b)) = BACKENDS.iter().find(|(names, _)| names.contains(&low.as_str())) {
                 spec.backend = Some(b);
-            } else if let Some(d) = dtype {
+            } else if let Some(&(_, d)) = DEVICE_TYPES.iter().find(|(name, _)| *name == low) {
                 spec.device_type = Some(d);
             } else {
                 spec.names.push(low);
@@ -54,20 +56,9 @@ impl AdapterSpec {
 /// The spec as `--adapter` takes it (backend, type and names joined by ':'; "any" when empty).
 impl std::fmt::Display for AdapterSpec {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let backend = self.backend.map(|b| match b {
-            wgpu::Backend::Vulkan => "vulkan",
-            wgpu::Backend::Metal => "metal",
-            wgpu::Backend::Dx12 => "dx12",
-            wgpu::Backend::Gl => "gl",
-            _ => "other backend",
-        });
-        let dtype = self.device_type.map(|d| match d {
-            wgpu::DeviceType::DiscreteGpu => "discrete",
-            wgpu::DeviceType::IntegratedGpu => "integrated",
-            wgpu::DeviceType::VirtualGpu => "virtual",
-            wgpu::DeviceType::Cpu => "cpu",
-            wgpu::DeviceType::Other => "other type",
-        });
+        // Only the tables' values parse; a spec built by hand may hold another.
+        let backend = self.backend.map(|b| BACKENDS.iter().find(|e| e.1 == b).map_or("other backend", |e| e.0[0]));
+        let dtype = self.device_type.map(|d| DEVICE_TYPES.iter().find(|e| e.1 == d).map_or("other type", |e| e.0));
         let parts: Vec<&str> = backend.into_iter().chain(dtype).chain(self.names.iter().map(String::as_str)).collect();
         if parts.is_empty() {
             f.write_str("any")
