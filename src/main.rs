@@ -516,6 +516,15 @@ fn main() -> ExitCode {
     let width = moto::gpu::cpu_vectors::prefer_native_width();
     let _ = VECTOR_WIDTH.set(width);
     let cli = Cli::parse();
+    // Output piped into a reader that stops early (`moto info | head`) ends the process as it
+    // ends other Unix tools, not in a panic on the closed stdout. Not for the server, where a
+    // client gone mid-write must stay an error of that connection.
+    #[cfg(unix)]
+    if !matches!(cli.cmd, Cmd::Serve { .. }) {
+        // SAFETY: sets the disposition of one signal back to the default, before any thread
+        // the process starts for its work.
+        unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    }
     match run(&cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

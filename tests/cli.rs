@@ -177,3 +177,27 @@ fn video_inputs_need_ffmpeg_or_fail_clearly() {
     // Without ffmpeg on PATH the error says so; with it, ffmpeg rejects the file.
     assert!(err.contains("ffmpeg"), "{err}");
 }
+
+/// Output piped into a reader that closes early (`moto info | head -1`) ends the process
+/// quietly, as other Unix tools end, not in a panic on the closed stdout.
+#[cfg(unix)]
+#[test]
+fn a_reader_that_stops_early_ends_the_output_without_a_panic() {
+    use std::io::BufRead;
+    use std::os::unix::process::ExitStatusExt;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_moto"))
+        .arg("info")
+        .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut first).unwrap();
+    // The reader is gone; what `info` prints after its first line meets a closed pipe.
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(out.status.success() || out.status.signal() == Some(libc::SIGPIPE), "{:?}: {err}", out.status);
+    assert!(!first.is_empty());
+}
