@@ -688,13 +688,13 @@ pub fn tokenizer_path() -> Result<std::path::PathBuf> {
 /// greedy 2-step latent decode with and without the KV cache, at the released sizes with random
 /// weights (a 12-token instruction), stored as f16 with `f16` where the adapter can.
 pub fn gpt(gpu: &Arc<Gpu>, runs: usize, f16: bool, mut on_row: impl FnMut(&Row)) -> Result<Vec<Row>> {
-    reset_peak_rss();
-    let dtype = stage_dtype(gpu, f16);
     use crate::config::{presets, Converted, Model, Sources, FORMAT_VERSION};
     use crate::models::moto_gpt::MotoGpt;
     use crate::models::text::TextTokenizer;
     use crate::pipelines::generate::{decode_step, full_forward, greedy_steps, Decoding};
     use crate::pipelines::policy::{Policy, PolicyOptions};
+    reset_peak_rss();
+    let dtype = stage_dtype(gpu, f16);
     let tok_path = tokenizer_path()?;
     let mk = |act_pred: bool, chunk: usize| -> Result<MotoGpt> {
         let conv = Converted {
