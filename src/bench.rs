@@ -162,7 +162,7 @@ pub fn census(gpu: &Gpu, mut f: impl FnMut() -> Result<()>) -> Result<Census> {
 }
 
 /// The engine's matmul at a stage's main shape (M, K, N), random weights read from memory as
-/// a stage reads its own (see [`RefMatmul::w`]), timed in rounds
+/// a stage reads its own (see `RefMatmul::w`), timed in rounds
 /// paired with the stage's own runs: on a shared host the speed moves by up to 2x within
 /// minutes, so a ratio of two medians measured at different moments says little.
 pub struct MainMatmul {
@@ -526,7 +526,7 @@ pub fn vit_flops_keep(v: &crate::config::VitStack, b: usize, n: usize, keep: usi
     b as f64 * (v.layers.saturating_sub(1) as f64 * layer(n, n) + if v.layers > 0 { layer(n, keep) } else { 0.0 })
 }
 
-/// FLOPs of the MAE on one frame: the ViT over the patches and [CLS], and the patch embedding.
+/// FLOPs of the MAE on one frame: the ViT over the patches and `[CLS]`, and the patch embedding.
 pub fn mae_flops(c: &crate::config::MaeConfig) -> f64 {
     vit_flops(&c.vit, 1, c.num_patches() + 1) + 2.0 * (c.num_patches() * c.channels * c.patch_size.pow(2) * c.vit.hidden) as f64
 }

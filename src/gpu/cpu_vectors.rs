@@ -37,7 +37,7 @@ impl std::fmt::Display for WidthChoice {
 }
 
 /// Sets `LP_NATIVE_VECTOR_WIDTH=512` where it is unset and this CPU runs 512-bit FMAs at
-/// least [`WIDE_MIN_RATIO`] times as fast as 256-bit ones (a probe of 1–2 ms).
+/// least `WIDE_MIN_RATIO` times as fast as 256-bit ones (a probe of 1–2 ms).
 /// It only acts before lavapipe loads, so call it first thing in `main`, before any other
 /// thread exists (it changes the environment) and before any [`Gpu`](crate::Gpu) or
 /// adapter list; the `moto` binary and the benchmarks do. GPUs ignore the variable.

@@ -16,7 +16,7 @@ pub struct MFormer {
     pub cfg: MFormerConfig,
     pub latent_motion_token: Tensor,
     pub sep_token: Tensor,
-    /// position_embeddings + token_type_embeddings[0], (seq, hidden).
+    /// position_embeddings + `token_type_embeddings[0]`, (seq, hidden).
     pub position_and_type: Tensor,
     pub projection: Linear,
     pub encoder: VitEncoder,

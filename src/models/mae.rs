@@ -15,7 +15,7 @@ pub struct Mae {
     pub cfg: MaeConfig,
     /// Conv2d(3 → hidden, P, stride P) as a matmul over im2col rows.
     pub patch_embeddings: Linear,
-    /// cls_token + position_embeddings[0] (hidden).
+    /// cls_token + `position_embeddings[0]` (hidden).
     pub cls_pos: Tensor,
     /// position_embeddings[1..] (P, hidden).
     pub position_embeddings: Tensor,

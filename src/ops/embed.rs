@@ -25,7 +25,7 @@ pub fn check_ids(ids: &[u32], vocab: usize, what: &str) -> Result<()> {
     Ok(())
 }
 
-/// out (n, d) = table[ids]. `ids` is a u32 tensor on the GPU (host ids: check with [`check_ids`]).
+/// out (n, d) = `table[ids]`. `ids` is a u32 tensor on the GPU (host ids: check with [`check_ids`]).
 pub fn gather(g: &mut Graph, table: &Tensor, ids: &Tensor) -> Result<Tensor> {
     if table.shape.len() != 2 || ids.dtype != DType::U32 {
         return Err(Error::shape(format!("gather: table {:?}, ids {:?}", table.shape, ids.shape)));
@@ -41,7 +41,7 @@ pub fn gather_into(g: &mut Graph, table: &Tensor, ids: &Tensor, out: &Tensor) ->
     gather_window_into(g, table, ids, out, 0..d)
 }
 
-/// out[i, cols] = table[ids[i], cols] for a (vocab, d) table and an (n, d) output; the other
+/// `out[i, cols] = table[ids[i], cols]` for a (vocab, d) table and an (n, d) output; the other
 /// columns of `out` are left as they are (the beams' own KV rows after a prefix they share).
 pub fn gather_window_into(g: &mut Graph, table: &Tensor, ids: &Tensor, out: &Tensor, cols: std::ops::Range<usize>) -> Result<()> {
     let n = ids.numel();

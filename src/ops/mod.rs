@@ -1,5 +1,5 @@
 //! Kernels: one WGSL file per kernel family in `shaders/`, a thin dispatcher here that records it
-//! into a [`Graph`](crate::gpu::Graph), and a CPU reference (f64 accumulation) in [`reference`].
+//! into a [`Graph`](crate::gpu::Graph), and a CPU reference (f64 accumulation) in [`reference`](mod@reference).
 
 pub mod attention;
 pub mod beam;

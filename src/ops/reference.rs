@@ -245,7 +245,7 @@ pub fn top_k_top_p_filter(logits: &mut [f32], top_k: usize, top_p: f32) {
     }
 }
 
-/// Flat beam candidates: row b of `logits` (rows, C) as log_softmax + scores[b].
+/// Flat beam candidates: row b of `logits` (rows, C) as log_softmax + `scores[b]`.
 pub fn beam_candidates(logits: &[f32], scores: &[f32], c: usize) -> Vec<f32> {
     logits.chunks(c).zip(scores).flat_map(|(row, &sc)| log_softmax_f32(row).into_iter().map(move |v| v + sc)).collect()
 }

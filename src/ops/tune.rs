@@ -98,7 +98,7 @@ pub fn attn_texture_qpl(gpu: &Gpu) -> u32 {
 /// Times the subgroup attention at 2 and at 4 queries per lane over a fused QKV projection read
 /// from a texture, as the models' self-attention runs (12 heads of 64, 256 queries: whole
 /// subgroups at both for subgroups of up to 32 lanes, one key per tile as from a texture);
-/// returns t2 / t4 ([`time_ratio`]).
+/// returns t2 / t4 (`time_ratio`).
 pub fn measure_attn_qpl(gpu: &Arc<Gpu>) -> Result<f64> {
     use super::attention::{self, AttnKernel, Attention};
     let (heads, n, d) = (12, 256, 64);

@@ -17,7 +17,7 @@ pub struct VqOut {
     pub ids: Tensor,
     /// (M, C) squared distances when asked for.
     pub dist: Option<Tensor>,
-    /// (M, D) codebook rows E[id].
+    /// (M, D) codebook rows `E[id]`.
     pub codes: Tensor,
 }
 

@@ -288,7 +288,7 @@ pub(super) fn f32_texture_variant(src: &str) -> String {
 }
 
 /// `src` (a subgroup kernel reading its weight from a texture) loading X rows from the scratch
-/// texture `xt` (binding 9, params at 10) that [`pack_x`](super::scratch::pack_x) fills (a
+/// texture `xt` (binding 9, params at 10) that `pack_x` fills (a
 /// queue copy or pack_x.wgsl), instead of the buffer.
 pub fn x_texture_variant(src: &str) -> String {
     const TEX_PARAMS: &str = "@group(0) @binding(9) var<uniform> p: Params;";
@@ -307,7 +307,7 @@ fn replace_fn(src: &str, name: &str, def: &str) -> String {
 
 /// `src` (an [`x_texture_variant`]) with the epilogue applied to the accumulators before they are
 /// stored, the residual read from the scratch texture `rt` (binding 10, params at 11) that
-/// [`pack_residual`](super::scratch::pack_residual) fills (without a residual another texture is
+/// `pack_residual` fills (without a residual another texture is
 /// bound there, unread). The unrolled epilogue otherwise stores Y, then reads it back and the
 /// residual in a loop over the rows (`finish`): two buffer loads per output, which lavapipe runs a
 /// lane and a word at a time. Inlined per accumulator instead, the residual loads read from a

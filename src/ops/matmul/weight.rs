@@ -52,7 +52,7 @@ pub(super) fn tex_block(f16: bool) -> usize {
     TEX_BLOCK_COLUMNS / if f16 { 8 } else { 4 }
 }
 
-/// Where a texture weight's texels lie: blocks of [`TEX_BLOCK_COLUMNS`] columns, each stored as
+/// Where a texture weight's texels lie: blocks of `TEX_BLOCK_COLUMNS` columns, each stored as
 /// Kp/4 texture rows of its 4 k rows side by side (1 KiB f32, 512 B f16), so that a workgroup
 /// walks its column strip through memory in order. Row-major, a strip is 256 bytes every row
 /// pitch (several KiB): lavapipe's textures are linear, and at 16 rows with the weights read
@@ -66,7 +66,7 @@ pub(super) fn tex_block(f16: bool) -> usize {
 /// per block would pass the adapter's height limit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct TexLayout {
-    /// Texel columns per block ([`tex_block`]).
+    /// Texel columns per block (`tex_block`).
     pub block: usize,
     pub shift: u32,
     /// Texture rows per block: Kp/4 and one of padding.
