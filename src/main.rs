@@ -324,7 +324,10 @@ fn info(cli: &Cli) -> moto::Result<()> {
         "  SUBGROUP         {}",
         match c.subgroup {
             Some(s) => format!("yes (fixed size {s}: subgroup matmul)"),
-            None => "no (portable matmul)".into(),
+            None => match &gpu.subgroup_refused {
+                Some(why) => format!("off: {why} (portable matmul)"),
+                None => "no (portable matmul)".into(),
+            },
         }
     );
     println!("  TIMESTAMP_QUERY  {}", if c.timestamp { "yes" } else { "no" });

@@ -201,3 +201,37 @@ fn a_reader_that_stops_early_ends_the_output_without_a_panic() {
     assert!(out.status.success() || out.status.signal() == Some(libc::SIGPIPE), "{:?}: {err}", out.status);
     assert!(!first.is_empty());
 }
+
+/// lavapipe at `LP_NATIVE_VECTOR_WIDTH=1024` (Mesa 22.3) reports 32-lane subgroups and runs
+/// subgroups of 16, so kernels generated for 32 lanes leave outputs unwritten. The check at
+/// device open turns subgroups off where a dispatch sees another size than the driver reports,
+/// and the tokenizer's ids stay those of the fixtures whatever the driver does.
+#[test]
+fn a_driver_that_misreports_its_subgroup_size_still_gives_the_fixture_ids() {
+    let run = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_moto"))
+            .args(args)
+            .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+            .env("MOTO_TUNE", "0")
+            .env("LP_NATIVE_VECTOR_WIDTH", "1024")
+            .output()
+            .unwrap();
+        (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let (ok, info, err) = run(&["info"]);
+    assert!(ok, "{err}");
+    if !info.contains("llvmpipe (LLVM") || !info.contains("1024 bits") {
+        eprintln!("skipped: the adapter in use is not lavapipe at 1024 bits");
+        return;
+    }
+    let line = info.lines().find(|l| l.trim_start().starts_with("SUBGROUP")).unwrap_or_default().to_string();
+    eprintln!("{line}");
+    let model = converted("latent_motion_tokenizer").display().to_string();
+    let inputs = fixtures().join("inputs").display().to_string();
+    let (ok, out, err) = run(&["tokenize", "--model", &model, "--json", &inputs]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let got: Vec<i64> = v["pairs"].as_array().unwrap().iter().flat_map(|p| p["ids"].as_array().unwrap().iter().map(|x| x.as_i64().unwrap())).collect();
+    let (want, _) = fixture_int("expected/tokenizer.safetensors", "calvin_2786_2850.pairs.indices");
+    assert_eq!(got, want, "{line}");
+}

@@ -10,6 +10,7 @@ mod inputs;
 mod pipeline;
 mod scratch;
 mod staging;
+mod subgroup_probe;
 mod tensor;
 pub mod tuning;
 
@@ -17,6 +18,7 @@ pub use adapter::{describe_adapter, list_adapters, AdapterSpec};
 pub use graph::{Binding, Graph, KernelTime, Outputs, ReadHandle};
 pub use pipeline::{BindKind, KernelDesc};
 pub use scratch::Scratch;
+pub use subgroup_probe::source as subgroup_probe_source;
 pub use tensor::{DType, Tensor, TextureWeights};
 
 use crate::error::{Error, Result};
@@ -163,6 +165,9 @@ pub struct Gpu {
     pub caps: Caps,
     /// Cooperative-matrix configurations the adapter reports (`moto info` lists them).
     pub coop_offered: Vec<wgpu::CooperativeMatrixProperties>,
+    /// Why the kernels run without subgroups though the driver offers them at a fixed size:
+    /// a dispatch saw another size than it reports (see subgroup_probe.rs).
+    pub subgroup_refused: Option<String>,
     pub overrides: KernelOverrides,
     /// On CPU adapters, the driver's compute threads pinned one per CPU (see cpu_threads.rs).
     pub pinned: cpu_threads::Pinned,
@@ -291,8 +296,15 @@ impl Gpu {
             })
             .await
             .map_err(|e| Error::Device(e.to_string()))?;
-        let subgroup = (sg_on && info.subgroup_min_size == info.subgroup_max_size && info.subgroup_min_size >= 4 && info.subgroup_min_size <= 64)
+        let mut subgroup = (sg_on && info.subgroup_min_size == info.subgroup_max_size && info.subgroup_min_size >= 4 && info.subgroup_min_size <= 64)
             .then_some(info.subgroup_min_size);
+        let mut coop = coop;
+        let mut subgroup_refused = None;
+        if let Some(size) = subgroup {
+            if let Err(why) = subgroup_probe::check(&device, &queue, size).await {
+                (subgroup, coop, subgroup_refused) = (None, false, Some(why));
+            }
+        }
         let error = Arc::new(Mutex::new(None));
         let lost = Arc::new(Mutex::new(None));
         {
@@ -329,6 +341,7 @@ impl Gpu {
             limits,
             caps: Caps { f16, subgroup, timestamp: ts, storage_texture, coop },
             coop_offered,
+            subgroup_refused,
             overrides,
             pinned,
             pipelines: PipelineCache::default(),

@@ -94,6 +94,7 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("attention_dec.wgsl (subgroup 32, head dim 20, 2 keys per tile)", attention::source_dec(32, 5, 2, 1, false)),
         ("attention.wgsl", attention::source(64)),
         ("softmax.wgsl", softmax::SOURCE.to_string()),
+        ("subgroup_probe.wgsl", crate::gpu::subgroup_probe_source(64)),
         ("beam.wgsl", beam::SOURCE.to_string()),
         ("embed.wgsl", embed::SOURCE.to_string()),
         ("embed.wgsl (vec4 elements)", embed::source4()),
