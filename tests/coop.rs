@@ -90,7 +90,8 @@ fn check_batched(g: &Arc<Gpu>, v: Variant) {
 #[test]
 fn coop_kernel_with_emulated_fragments_matches_the_reference() {
     let g = gpu();
-    if !g.caps.f16 || g.caps.subgroup.is_none() {
+    // The emulation holds a 16 × 16 fragment in 8 to 64 lanes (lavapipe at 128 bits has 4).
+    if !g.caps.f16 || g.caps.subgroup.is_none_or(|s| ![8, 16, 32, 64].contains(&s)) {
         let err = matmul::matmul_variant(&mut g.graph(), &g.upload_f32("x", &[0.0; 8], &[1, 8]).unwrap(), &PackedWeight::new_in(&g, "w", &[0.0; 32], 8, 4, WeightLayout::InOut, None, false, false).unwrap(), Epilogue::default(), Variant::CoopEmulated).unwrap_err();
         assert!(err.to_string().contains("subgroup"), "{err}");
         return;

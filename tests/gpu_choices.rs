@@ -57,12 +57,14 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
         // llvmpipe's at 512-bit vectors, a row tile is 16 rows, mostly padding for a few: the
         // 5-row tail of 197 and 3 or 5 rows run matmul_tex; N = 192 (48 vec4 columns) takes one
         // column group per lane, three subgroups, where two groups would pad it to 64.)
-        let cpu = if g.caps.subgroup.is_some_and(|s| s <= 8) {
-            ["matmul_sg2", "matmul_sg2", "matmul_sg_h8", "matmul_sg_h8", "matmul_tex", "matmul_tex", "matmul_sg2", "matmul_sg_h8"]
-        } else {
-            ["matmul_sg", "matmul_tex", "matmul_sg_h8", "matmul_tex", "matmul_tex", "matmul_tex", "matmul_tex", "matmul_tex"]
-        };
-        assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::Cpu)), cpu, "CPU choices");
+        // The row tiles follow the lane count: the exact kernels are listed for llvmpipe's
+        // subgroups at 256- and 512-bit vectors; at other sizes CPU choices only run no GPU kernel.
+        let got = matmul_kernels(for_kind(wgpu::DeviceType::Cpu));
+        match g.caps.subgroup {
+            Some(8) => assert_eq!(got, ["matmul_sg2", "matmul_sg2", "matmul_sg_h8", "matmul_sg_h8", "matmul_tex", "matmul_tex", "matmul_sg2", "matmul_sg_h8"], "CPU choices"),
+            Some(16) => assert_eq!(got, ["matmul_sg", "matmul_tex", "matmul_sg_h8", "matmul_tex", "matmul_tex", "matmul_tex", "matmul_tex", "matmul_tex"], "CPU choices"),
+            _ => assert!(got.len() >= 6 && got.iter().all(|k| !k.starts_with("matmul_tiled") && !k.starts_with("matmul_splitk")), "CPU choices: {got:?}"),
+        }
         // MOTO_MM_NO_TILED: the kernels GPUs ran before the tiled one (one column group per
         // lane, f16 weights 4 per load, 1 row in the portable kernel).
         let old = KernelOverrides { mm_no_tiled: true, ..for_kind(wgpu::DeviceType::DiscreteGpu) };

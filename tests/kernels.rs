@@ -761,8 +761,10 @@ fn profiled_submission_times_every_dispatch_and_returns_the_same_outputs() {
     assert_eq!(out.f32(h), plain);
     assert_eq!(times.len(), n);
     // CPU adapters copy X into a scratch texture first (pack_x; see gpu/scratch.rs).
+    // The rows past the last whole row tile may run apart (a second matmul dispatch).
     let labels: Vec<&str> = times.iter().map(|t| t.label).filter(|&l| l != "pack_x").collect();
-    assert!(labels.len() == 2 && labels[0].starts_with("matmul") && labels[1] == "softmax", "{times:?}");
+    let (last, matmuls) = labels.split_last().unwrap();
+    assert!(*last == "softmax" && (1..=2).contains(&matmuls.len()) && matmuls.iter().all(|l| l.starts_with("matmul")), "{times:?}");
     assert!(times.iter().all(|t| t.ms >= 0.0 && t.ms.is_finite()));
 }
 
@@ -896,8 +898,10 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     }
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("cache/tuning.json");
-    // Too narrow a model measures nothing; a wide one measures once and keeps it.
-    assert_eq!(tune::prepare_in(&first, Some(&file), 200, 0), None);
+    // Too narrow a model (under 32 subgroups' worth of columns) measures nothing; a wide one
+    // measures once and keeps it.
+    let narrow = 32 * first.caps.subgroup.unwrap_or(8) as usize - 8;
+    assert_eq!(tune::prepare_in(&first, Some(&file), narrow, 0), None);
     assert!(!file.exists());
     let cost = tune::prepare_in(&first, Some(&file), 3072, 0).expect("measured");
     assert!(cost > 0.0 && cost.is_finite(), "{cost}");
@@ -929,13 +933,20 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     let (eight, kernels8) = run(&second);
     let (four, kernels4) = run(&third);
     // (On 16-lane subgroups the 37 rows are a 32-row tile and a tail of 5 in matmul_tex, and
-    // the higher cost there picks two groups, whose tile pads fewer rows.)
-    let four_groups = if second.caps.subgroup.is_some_and(|s| s <= 8) { "matmul_sg4" } else { "matmul_sg2" };
+    // the higher cost there picks two groups, whose tile pads fewer rows; other lane counts
+    // are not listed and may pick either.)
+    let fewer_groups: &[&str] = match second.caps.subgroup {
+        Some(8) => &["matmul_sg4"],
+        Some(16) => &["matmul_sg2"],
+        _ => &["matmul_sg2", "matmul_sg4"],
+    };
     let main_kernels = |k: &[&'static str]| {
         assert!(k[2..].iter().all(|t| *t == "matmul_tex"), "{k:?}: only the tail rows apart");
         k[..2].to_vec()
     };
-    assert_eq!((main_kernels(&kernels8), main_kernels(&kernels4)), (vec!["pack_x", "matmul_sg8"], vec!["pack_x", four_groups]));
+    assert_eq!(main_kernels(&kernels8), ["pack_x", "matmul_sg8"]);
+    let k4 = main_kernels(&kernels4);
+    assert!(k4[0] == "pack_x" && fewer_groups.contains(&k4[1]), "{k4:?}");
     assert!(eight.iter().zip(&four).all(|(a, b)| a.to_bits() == b.to_bits()));
     assert_close("matmul at the tuned kernel", &eight, &reference::matmul(&x, &w, None, None, m, k, n, WeightLayout::OutIn, Act::None), 1e-5);
 }
