@@ -166,18 +166,28 @@ enum Cmd {
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
     },
-    /// One policy step of a fine-tuned Moto-GPT: a chunk of actions (arm deltas + gripper; 7-D for the released models).
+    /// One policy step of a fine-tuned Moto-GPT: a chunk of actions (arm deltas + gripper; 7-D for the released models),
+    /// or with --episode the evaluation loop over an episode's frames, one action per frame.
     Act {
         #[arg(long)]
         model: PathBuf,
-        #[arg(long)]
-        frame: PathBuf,
+        /// The observation of one policy step (timed: first call and steady state).
+        #[arg(long, required_unless_present = "episode")]
+        frame: Option<PathBuf>,
+        /// An episode's observations in order (image files, a folder of frames, or a video), run
+        /// as the official evaluation loop runs them: a call returns a chunk of actions, which
+        /// the frames after it take one each until the chunk is used up and the next frame
+        /// calls again (every frame calls with --temporal-ensemble).
+        #[arg(long, num_args = 1.., conflicts_with_all = ["frame", "dump"])]
+        episode: Vec<PathBuf>,
         #[arg(long)]
         instruction: String,
         #[command(flatten)]
         policy: PolicyArgs,
         #[arg(long)]
         json: bool,
+        /// Write the step's intermediate tensors (T5 output, GPT inputs and mask, hidden states,
+        /// logits, actions) to this safetensors file.
         #[arg(long)]
         dump: Option<PathBuf>,
     },
@@ -199,9 +209,6 @@ enum Cmd {
         max_message_bytes: usize,
         #[command(flatten)]
         policy: PolicyArgs,
-        /// Average every chunk's prediction for the current step (one action per request).
-        #[arg(long)]
-        temporal_ensemble: bool,
         /// An instruction the clients will send (repeatable): the warm-up before serving
         /// builds the kernels of its length too and caches its T5 features, so its first
         /// request runs at full speed.
@@ -238,11 +245,15 @@ struct PolicyArgs {
     /// the KV cache.
     #[arg(long)]
     no_kv_cache: bool,
+    /// The official uniform temporal ensemble: each call returns one action, the mean of what
+    /// every chunk so far predicted for the current step (reset with the episode).
+    #[arg(long)]
+    temporal_ensemble: bool,
 }
 
 impl PolicyArgs {
-    fn options(&self, temporal_ensemble: bool) -> moto::pipelines::policy::PolicyOptions {
-        moto::pipelines::policy::PolicyOptions { chunk: self.chunk, mlmp: self.mlmp, binary_gripper: self.binary_gripper, temporal_ensemble, kv_cache: !self.no_kv_cache }
+    fn options(&self) -> moto::pipelines::policy::PolicyOptions {
+        moto::pipelines::policy::PolicyOptions { chunk: self.chunk, mlmp: self.mlmp, binary_gripper: self.binary_gripper, temporal_ensemble: self.temporal_ensemble, kv_cache: !self.no_kv_cache }
     }
 }
 
@@ -430,18 +441,21 @@ fn run(cli: &Cli) -> moto::Result<()> {
             let gpu = open(cli)?;
             cli::gpt::score(&gpu, gpt, tokenizer, instruction, inputs, *json)
         }
-        Cmd::Act { model, frame, instruction, policy, json, dump } => {
+        Cmd::Act { model, frame, episode, instruction, policy, json, dump } => {
             let gpu = open(cli)?;
-            let opts = policy.options(false);
-            cli::gpt::act(&gpu, &cli::gpt::ActArgs { model, frame, instruction, opts, json: *json, dump: dump.as_deref() })
+            let obs = match frame {
+                Some(f) => cli::gpt::Observations::Frame(f),
+                None => cli::gpt::Observations::Episode(episode),
+            };
+            cli::gpt::act(&gpu, &cli::gpt::ActArgs { model, obs, instruction, opts: policy.options(), json: *json, dump: dump.as_deref() })
         }
-        Cmd::Serve { model, text_tokenizer, host, port, api_key, max_message_bytes, policy, temporal_ensemble, warm_up } => {
+        Cmd::Serve { model, text_tokenizer, host, port, api_key, max_message_bytes, policy, warm_up } => {
             let gpu = open(cli)?;
             let gpt = match text_tokenizer {
                 Some(t) => moto::models::moto_gpt::MotoGpt::load_with_tokenizer(&gpu, model, t)?,
                 None => moto::models::moto_gpt::MotoGpt::load(&gpu, model)?,
             };
-            let policy = moto::pipelines::policy::Policy::new(gpt, policy.options(*temporal_ensemble))?;
+            let policy = moto::pipelines::policy::Policy::new(gpt, policy.options())?;
             let t = std::time::Instant::now();
             if warm_up.is_empty() {
                 policy.warm_up()?;

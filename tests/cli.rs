@@ -146,6 +146,48 @@ fn generate_score_act_from_the_command_line() {
     assert!(!ok && err.contains("empty"), "{err}");
 }
 
+/// `act --episode`: the evaluation loop over frames, against the official wrapper's outputs.
+#[test]
+fn act_runs_an_episode_as_the_evaluation_loop_does() {
+    let calvin = converted("moto_gpt_finetuned_calvin").display().to_string();
+    let instr = "pick up the red block";
+    let ex = "expected/moto_gpt_finetuned_calvin.safetensors";
+    let actions = |v: &serde_json::Value| -> Vec<Vec<f32>> {
+        v["steps"].as_array().unwrap().iter().map(|s| s["action"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()).collect()
+    };
+    // With the temporal ensemble every frame calls: the three calls of the fixture.
+    let (f0, f5, f10) = (input("f000"), input("f005"), input("f010"));
+    let (ok, out, err) = moto(&["act", "--model", &calvin, "--episode", &f0, &f5, &f10, "--instruction", instr, "--chunk", "8", "--binary-gripper", "--temporal-ensemble", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["calls"], 3);
+    let want: Vec<f32> = {
+        let bytes = std::fs::read(fixtures().join(ex)).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        bytemuck::pod_collect_to_vec::<u8, f64>(st.tensor("temporal_ensemble.actions").unwrap().data()).iter().map(|&x| x as f32).collect()
+    };
+    assert_close("act --episode --temporal-ensemble", &actions(&v).concat(), &want, 1e-4);
+    // Without it a call's chunk serves the frames after it: 5 frames at 2 actions per call
+    // call at frames 0, 2 and 4, and the first call's chunk is the fixture's first 2 actions.
+    let inputs = fixtures().join("inputs").display().to_string();
+    let (ok, out, err) = moto(&["act", "--model", &calvin, "--episode", &inputs, "--instruction", instr, "--chunk", "2", "--binary-gripper", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let calls: Vec<bool> = v["steps"].as_array().unwrap().iter().map(|s| s["call"].as_bool().unwrap()).collect();
+    assert_eq!(calls, [true, false, true, false, true]);
+    assert!(v["steps"][4]["frame"].as_str().unwrap().ends_with("f020.png"));
+    let step = fixture_f32(ex, "mlmp1.step_action").0;
+    assert_close("act --episode, first chunk", &actions(&v)[..2].concat(), &step[..14], 1e-4);
+    // Unreadable frames fail before anything runs; --frame and --episode exclude each other.
+    let tmp = tempfile::tempdir().unwrap();
+    let bad = tmp.path().join("bad.png");
+    std::fs::write(&bad, b"not a png").unwrap();
+    let (ok, out, err) = moto(&["act", "--model", &calvin, "--episode", &f0, bad.to_str().unwrap(), "--instruction", instr]);
+    assert!(!ok && err.contains("bad.png") && out.is_empty(), "{err}");
+    let (ok, _, err) = moto(&["act", "--model", &calvin, "--frame", &f0, "--episode", &f5, "--instruction", instr]);
+    assert!(!ok && err.contains("cannot be used with"), "{err}");
+}
+
 #[test]
 fn demo_runs_every_stage_on_the_shipped_models() {
     let tmp = tempfile::tempdir().unwrap();

@@ -114,33 +114,64 @@ pub fn score(gpu: &Arc<Gpu>, gpt: &Path, tokenizer: &Path, instruction: &str, in
     Ok(())
 }
 
+/// What `act` runs the policy on.
+pub enum Observations<'a> {
+    /// One observation: one policy call.
+    Frame(&'a Path),
+    /// An episode's observations in order (image files, folders, videos).
+    Episode(&'a [PathBuf]),
+}
+
 pub struct ActArgs<'a> {
     pub model: &'a Path,
-    pub frame: &'a Path,
+    pub obs: Observations<'a>,
     pub instruction: &'a str,
     pub opts: PolicyOptions,
     pub json: bool,
     pub dump: Option<&'a Path>,
 }
 
+fn action_line(a: &[f32]) -> String {
+    a.iter().map(|v| format!("{v:+.5}")).collect::<Vec<_>>().join(" ")
+}
+
 pub fn act(gpu: &Arc<Gpu>, a: &ActArgs) -> Result<()> {
+    // Frames are read and checked before the model loads: a bad one fails at once.
+    let (paths, frames) = match a.obs {
+        Observations::Frame(f) => (vec![f.to_path_buf()], vec![RgbImage::load(f)?]),
+        Observations::Episode(inputs) => {
+            let paths = expand_inputs(inputs)?;
+            let frames = load_frames(&paths)?;
+            (paths, frames)
+        }
+    };
     let t0 = Instant::now();
     let mut pol = Policy::load(gpu, a.model, a.opts.clone())?;
     let load_ms = ms(t0);
     let tw = Instant::now();
     pol.warm_up_for(&[a.instruction])?;
     let warm_ms = ms(tw);
-    let frame = RgbImage::load(a.frame)?.preprocess(&pol.gpt.cfg.preprocess)?;
+    let frames: Vec<Vec<f32>> = frames.iter().map(|f| f.preprocess(&pol.gpt.cfg.preprocess)).collect::<Result<_>>()?;
+    match a.obs {
+        Observations::Frame(_) => step_once(&mut pol, &frames[0], a, load_ms, warm_ms),
+        Observations::Episode(_) => run_episode(&mut pol, &paths, &frames, a, load_ms, warm_ms),
+    }
+}
+
+/// One policy call, timed twice from a fresh episode each (the first call, then steady state).
+fn step_once(pol: &mut Policy, frame: &[f32], a: &ActArgs, load_ms: f64, warm_ms: f64) -> Result<()> {
+    pol.reset();
     let t1 = Instant::now();
-    let first = pol.step(&frame, a.instruction)?;
+    let first = pol.step(frame, a.instruction)?;
     let first_ms = ms(t1);
+    pol.reset();
     let t2 = Instant::now();
-    let st = pol.step(&frame, a.instruction)?;
+    let st = pol.step(frame, a.instruction)?;
     let steady_ms = ms(t2);
     debug_assert_eq!(first.actions, st.actions);
     if let Some(p) = a.dump {
         let ids: Vec<u32> = if st.latent_ids.is_empty() { vec![0; pol.gpt.cfg.sequence_length * pol.gpt.cfg.per_latent_motion_len] } else { st.latent_ids.concat() };
-        dump_forward(&pol.gpt, &frame, a.instruction, &ids, a.opts.mlmp == 0, p)?;
+        dump_forward(&pol.gpt, frame, a.instruction, &ids, a.opts.mlmp == 0, p)?;
         let mut d = Dump::default();
         let k = st.actions.len();
         d.f32("actions", &[k, pol.gpt.cfg.act_dim], &st.actions.concat());
@@ -153,9 +184,43 @@ pub fn act(gpu: &Arc<Gpu>, a: &ActArgs) -> Result<()> {
         println!("{}", serde_json::json!({"actions": st.actions, "timing_ms": {"load": load_ms, "warm_up": warm_ms, "first_step": first_ms, "step": steady_ms}}));
     } else {
         for row in &st.actions {
-            println!("{}", row.iter().map(|v| format!("{v:+.5}")).collect::<Vec<_>>().join(" "));
+            println!("{}", action_line(row));
         }
         eprintln!("step {steady_ms} ms (first call {first_ms} ms; load {load_ms} ms + pipeline warm-up {warm_ms} ms)");
+    }
+    Ok(())
+}
+
+/// The evaluation loop over an episode: a call's chunk of actions serves the frames after it,
+/// one each, and the frame after the last of them calls again (the CALVIN and SIMPLER
+/// evaluations execute a whole chunk before the next call; with the temporal ensemble a call
+/// returns one action, so every frame calls).
+fn run_episode(pol: &mut Policy, paths: &[PathBuf], frames: &[Vec<f32>], a: &ActArgs, load_ms: f64, warm_ms: f64) -> Result<()> {
+    pol.reset();
+    let mut pending = std::collections::VecDeque::new();
+    let mut steps = Vec::with_capacity(frames.len());
+    let mut call_ms = Vec::new();
+    for frame in frames {
+        let call = pending.is_empty();
+        if call {
+            let t = Instant::now();
+            pending.extend(pol.step(frame, a.instruction)?.actions);
+            call_ms.push(ms(t));
+        }
+        let action = pending.pop_front().ok_or_else(|| Error::Gpu("a policy call returned no action".into()))?;
+        steps.push((call, action));
+    }
+    let mut sorted = call_ms.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    if a.json {
+        let rows: Vec<serde_json::Value> = paths.iter().zip(&steps).map(|(p, (call, act))| serde_json::json!({"frame": p.display().to_string(), "call": call, "action": act})).collect();
+        println!("{}", serde_json::json!({"steps": rows, "calls": call_ms.len(), "timing_ms": {"load": load_ms, "warm_up": warm_ms, "calls": call_ms, "median_call": median}}));
+    } else {
+        for (p, (call, act)) in paths.iter().zip(&steps) {
+            println!("{}{} {}", p.display(), if *call { " *" } else { "  " }, action_line(act));
+        }
+        eprintln!("{} frames, {} policy calls (marked *), median call {median} ms (load {load_ms} ms + pipeline warm-up {warm_ms} ms)", steps.len(), call_ms.len());
     }
     Ok(())
 }
