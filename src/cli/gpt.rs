@@ -200,6 +200,7 @@ fn run_episode(pol: &mut Policy, paths: &[PathBuf], frames: &[Vec<f32>], a: &Act
     let mut pending = std::collections::VecDeque::new();
     let mut steps = Vec::with_capacity(frames.len());
     let mut call_ms = Vec::new();
+    let pb = progress(frames.len(), false, "episode");
     for frame in frames {
         let call = pending.is_empty();
         if call {
@@ -209,6 +210,12 @@ fn run_episode(pol: &mut Policy, paths: &[PathBuf], frames: &[Vec<f32>], a: &Act
         }
         let action = pending.pop_front().ok_or_else(|| Error::Gpu("a policy call returned no action".into()))?;
         steps.push((call, action));
+        if let Some(pb) = &pb {
+            pb.inc(1);
+        }
+    }
+    if let Some(pb) = pb {
+        pb.finish_and_clear();
     }
     let mut sorted = call_ms.clone();
     sorted.sort_by(f64::total_cmp);
