@@ -141,6 +141,9 @@ pub fn act(gpu: &Arc<Gpu>, a: &ActArgs) -> Result<()> {
         Observations::Frame(f) => (vec![f.to_path_buf()], vec![RgbImage::load(f)?]),
         Observations::Episode(inputs) => {
             let paths = expand_inputs(inputs)?;
+            if paths.is_empty() {
+                return Err(Error::input("the episode has no frames"));
+            }
             let frames = load_frames(&paths)?;
             (paths, frames)
         }

@@ -11,6 +11,7 @@ const SOURCE: &str = include_str!("../../shaders/subgroup_probe.wgsl");
 pub fn source(wg: u32) -> String {
     SOURCE.replace("WG)", &format!("{wg})"))
 }
+
 /// u32 values each invocation writes (see the shader).
 const SEEN: usize = 4;
 
