@@ -152,9 +152,11 @@ fn policy_case(model: &str, test_chunk: usize, binary: bool) {
         let mut pol = Policy::new(MotoGpt::load(&gpu(), &converted(model)).unwrap(), PolicyOptions { chunk: Some(test_chunk), mlmp, binary_gripper: binary, ..Default::default() }).unwrap();
         let st = pol.step(&fr, INSTR).unwrap();
         if mlmp == 1 {
-            // The policy's MLMP 1 pass leaves the latent slots out; the full pass agrees.
-            assert_close("actions-only vs full arm", &st.arm, &out.arm, 1e-6);
-            assert_close("actions-only vs full gripper", &st.gripper, &out.gripper, 1e-6);
+            // The policy's MLMP 1 pass leaves the latent slots out; the full pass agrees, to the
+            // rounding of kernels that may differ with the row counts (GPU choices: split-K at
+            // 1–16 rows sums K in another order than the tiled kernel; 1.1e-6 measured).
+            assert_close("actions-only vs full arm", &st.arm, &out.arm, 1e-5);
+            assert_close("actions-only vs full gripper", &st.gripper, &out.gripper, 1e-5);
         }
         assert_close(&format!("{model} {key} step actions"), &st.actions.concat(), &fixture_f32(&ex, &format!("{key}.step_action")).0, 1e-4);
         if mlmp == 0 {

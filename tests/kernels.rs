@@ -74,7 +74,7 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
             }
         }
     }
-    let cpu = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && default_choices(&gpu);
+    let cpu = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !gpu.overrides.mm_no_tex;
     let pw = PackedWeight::new(&gpu, "w", &rand_vec(6 * 10, 1), 6, 10, WeightLayout::OutIn, None).unwrap();
     assert_eq!(pw.buffer().is_none(), cpu, "f32 weights are textures on CPU adapters only");
 }
@@ -281,10 +281,10 @@ fn kv_in_one_tensor(a: &Attention, want: &[f32]) {
     }
     let buf = gpu.upload_f32("kv", &kv, &[kv.len()]).unwrap();
     let kvt = buf.offset_view(4, &[rows, 2 * w]);
-    let queue_copy = (8 * w).is_multiple_of(256);
+    let queue_copy = (8 * w).is_multiple_of(256) && !gpu.overrides.mm_pack_x;
     let k = View { t: &kvt, off: 0, ld: 2 * w, bs: a.nk * 2 * w };
     let v = View { t: &kvt, off: w, ld: 2 * w, bs: a.nk * 2 * w };
-    let texture = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture;
+    let texture = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !gpu.overrides.attn_no_tex;
     let mut kernels: Vec<AttnKernel> = [(1, 1), (4, 1), (2, 4)].map(|(queries, keys)| AttnKernel::SubgroupTile { queries, keys }).into();
     kernels.push(AttnKernel::Decode { keys: 1, together: false });
     if a.batch <= attention::DECODE_MAX_TOGETHER {
@@ -671,7 +671,8 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     // texture (matmul_sg_h8 or matmul_sg_h16, matmul_sg_h8 for Subgroup2, and matmul_tex for the
     // portable variants); K = 37 leaves a partial k step. Even N adds a
     // residual; N % 4 == 0 stores whole vec4s.
-    let textures = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && default_choices(&gpu);
+    let ov = gpu.overrides;
+    let textures = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !(ov.mm_no_tex || ov.mm_no_h8 || ov.mm_no_h16);
     for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 365), (9, 20, 64), (45, 37, 64)] {
         let x = rand_vec(m * k, 91);
         let w = rand_vec(k * n, 92);
@@ -1195,8 +1196,8 @@ fn matmul_tail_rows_run_apart_with_the_same_bits() {
     // output in the same order), with a bias, GELU and a residual, X a view from row 2 with a
     // row stride past K, f32 and f16 weights; and against the f64 reference.
     let shared = gpu();
-    if shared.kernel_device() != wgpu::DeviceType::Cpu || !shared.caps.storage_texture || shared.caps.subgroup != Some(8) || shared.overrides.mm_no_tail {
-        eprintln!("skipped: {} does not split matmul row tiles (8-lane subgroups, texture weights)", shared.adapter_name());
+    if shared.kernel_device() != wgpu::DeviceType::Cpu || !shared.caps.storage_texture || shared.caps.subgroup != Some(8) || !default_choices(&shared) {
+        eprintln!("skipped: {} does not split matmul row tiles as listed (8-lane subgroups, texture weights, default kernel choices)", shared.adapter_name());
         return;
     }
     let whole = moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides { mm_no_tail: true, ..shared.overrides }), ..Default::default() }).unwrap();

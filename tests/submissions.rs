@@ -80,7 +80,7 @@ fn a_forward_run_again_reuses_its_bind_groups_and_matches_the_fixtures() {
         let (created, reused, dispatches) = (b1.created - b0.created, b1.reused - b0.reused, d1 - d0);
         eprintln!("run {run}: {dispatches} dispatches, {created} bind groups created, {reused} reused");
         assert_eq!(created + reused, dispatches, "one bind group per dispatch");
-        if run == 2 {
+        if run == 2 && b1.caching {
             // Once the pools hold every buffer the forwards need (the second run may still
             // create some, which shifts the lowest-first order), nothing misses: activations
             // and per-call inputs (frames, ids, masks) come back in the same buffers.
@@ -93,7 +93,7 @@ fn a_forward_run_again_reuses_its_bind_groups_and_matches_the_fixtures() {
     drop((tok, gpt, p, policies));
     let after = gpu.bind_groups().cached;
     eprintln!("cached bind groups: {before} with the models, {after} after dropping them");
-    assert!(after * 4 < before, "{after} of {before} cached bind groups outlived their models");
+    assert!(after * 4 < before || !gpu.bind_groups().caching, "{after} of {before} cached bind groups outlived their models");
 }
 
 #[test]
@@ -149,7 +149,8 @@ fn an_input_freed_while_a_graph_is_recorded_keeps_its_data_until_that_graph_runs
     let before = gpu.bind_groups();
     assert!(all(run(&twos), 6.0), "a reused input buffer holds the new input");
     let after = gpu.bind_groups();
-    assert_eq!((after.created - before.created, after.reused - before.reused), (0, 1), "the call made again binds the same buffers");
+    let want = if before.caching { (0, 1) } else { (1, 0) }; // MOTO_NO_BIND_CACHE: made anew
+    assert_eq!((after.created - before.created, after.reused - before.reused), want, "the call made again binds the same buffers");
 }
 
 #[test]

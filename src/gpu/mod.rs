@@ -218,6 +218,8 @@ pub struct BindGroupStats {
     pub created: u64,
     pub reused: u64,
     pub cached: usize,
+    /// Whether groups are kept for reuse at all (`MOTO_NO_BIND_CACHE` turns it off).
+    pub caching: bool,
 }
 
 /// The cooperative-matrix configuration matmul_coop.wgsl is written for.
@@ -450,7 +452,7 @@ impl Gpu {
     /// reuse nearly all of its own).
     pub fn bind_groups(&self) -> BindGroupStats {
         let b = self.binds.lock();
-        BindGroupStats { created: b.created, reused: b.reused, cached: b.cached() }
+        BindGroupStats { created: b.created, reused: b.reused, cached: b.cached(), caching: !b.off }
     }
 
     /// Chunks of staging memory made so far for inputs and kernel parameters (staging.rs);
