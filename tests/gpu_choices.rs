@@ -151,3 +151,23 @@ fn policy_matches_with_gpu_choices() {
         }
     }
 }
+
+/// Norms of narrow rows (at most one vec4 chunk per lane) in a GPU's 64-invocation
+/// workgroups write every row: with the `num_subgroups` builtin in the kernel, llvmpipe at 4-
+/// and 8-lane subgroups left the rows of subgroups 4–7 unwritten.
+#[test]
+fn narrow_norms_in_several_subgroups_write_every_row() {
+    let g = gpu_choices();
+    for &(rows, d) in &[(8, 4), (9, 8), (16, 16), (65, 32), (130, 20), (16, 64)] {
+        let x = rand_vec(rows * d, d as u64);
+        let (gm, bt) = (rand_vec(d, 1), rand_vec(d, 2));
+        let (xt, gt, btt) = (g.upload_f32("x", &x, &[rows, d]).unwrap(), g.upload_f32("g", &gm, &[d]).unwrap(), g.upload_f32("b", &bt, &[d]).unwrap());
+        let mut graph = g.graph();
+        let ln = moto::ops::norm::layer_norm(&mut graph, &xt, &gt, &btt, 1e-5).unwrap();
+        let rms = moto::ops::norm::rms_norm(&mut graph, &xt, &gt, 1e-6).unwrap();
+        let (h1, h2) = (graph.read(&ln), graph.read(&rms));
+        let out = graph.submit().unwrap();
+        assert_close(&format!("GPU choices: layernorm {rows}x{d}"), &out.f32(h1), &moto::ops::reference::norm(&x, &gm, Some(&bt), d, 1e-5), 1e-5);
+        assert_close(&format!("GPU choices: rmsnorm {rows}x{d}"), &out.f32(h2), &moto::ops::reference::norm(&x, &gm, None, d, 1e-6), 1e-5);
+    }
+}

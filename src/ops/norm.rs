@@ -26,11 +26,17 @@ const MAX_CHUNKS_PER_LANE: usize = 64;
 /// cost). Each subgroup normalizes `p.rps` consecutive rows with γ and β loaded once
 /// ([`rows_per_subgroup`]; a parameter, so every row count shares the pipeline). The sums run
 /// in the same order (the same bits). Unrolled by the host for the adapter's fixed subgroup
-/// size: lavapipe would index a local array per lane, through memory. Workgroups of `wg`
-/// invocations (64, or one subgroup for a few rows on CPU adapters).
+/// size: lavapipe would index a local array per lane, through memory. Workgroups of `nsg`
+/// subgroups of `sg` lanes (8 subgroups of 64 invocations, or one subgroup for a few rows on
+/// CPU adapters). The subgroups per workgroup are a constant of the source, not the
+/// `num_subgroups` builtin: with the builtin, llvmpipe (Mesa 22.3, 8- and 4-lane subgroups)
+/// compiled the one-chunk kernel (rows of at most 4·sg floats) at 8 subgroups so that
+/// subgroups 4–7 wrote nothing, where any change to the expression (`min(nsg, 8u)`) or to
+/// either early return compiled it right.
 /// With `tex`, the rows are read from the scratch texture `xt` (binding 4, the params at 5)
 /// that [`record`] copies them into: lavapipe fetches a texel in one 16-byte load per lane.
-pub fn source_sg_rows(nr: u32, wg: u32, tex: bool) -> String {
+pub fn source_sg_rows(nr: u32, nsg: u32, sg: u32, tex: bool) -> String {
+    let wg = nsg * sg;
     // γ and β once per subgroup, for its p.rps rows; a subgroup past the last row loads nothing
     // (lavapipe, a 1-row LayerNorm 768 wide in 64-invocation workgroups: 117 → 44–59 µs).
     let mut b = String::from("if (unit * p.rps >= p.rows) { return; } // uniform per subgroup\n    let df = f32(p.d);\n    ");
@@ -59,7 +65,7 @@ pub fn source_sg_rows(nr: u32, wg: u32, tex: bool) -> String {
     if tex {
         head = head.replace(PARAMS_BINDING, "@group(0) @binding(4) var xt: texture_storage_2d<rgba32uint, read>;\n@group(0) @binding(5) var<uniform> p: Params;");
     }
-    format!("{head}    let unit = (wg.x + wg.y * 65535u) * nsg + sgid;\n    {}{}", b, &src[end..])
+    format!("{head}    let unit = (wg.x + wg.y * 65535u) * {nsg}u + sgid;\n    {}{}", b, &src[end..])
 }
 const PARAMS_BINDING: &str = "@group(0) @binding(4) var<uniform> p: Params;";
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
@@ -164,10 +170,9 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
                 // Row held in registers: x read once instead of three times (lavapipe on an AMD
                 // EPYC host, best of 24 submissions of 20: 1.39–1.41x at 197×1024, 1.25x at 403×768).
                 let nr = nr as u32;
-                let wg = nsg * sg;
                 let xt = rows_texture(g, x, rows, d)?;
                 let tex = xt.is_some();
-                let source = super::generated("norm_sg_rows", &[nr as u64, wg as u64, tex as u64], || source_sg_rows(nr, wg, tex));
+                let source = super::generated("norm_sg_rows", &[nr as u64, nsg as u64, sg as u64, tex as u64], || source_sg_rows(nr, nsg, sg, tex));
                 let kd = KernelDesc { name: "norm_sg_rows", source, entry: "main", bindings: if tex { BINDINGS_TEX } else { BINDINGS } };
                 let mut binds = binds.to_vec();
                 if let Some(t) = &xt {
