@@ -8,7 +8,9 @@ fn main() {
     println!("model stage benchmarks on {}", gpu.adapter_name());
     let f16 = std::env::var("MOTO_BENCH_F16").is_ok_and(|v| v == "1");
     let print = |r: &moto::bench::Row| println!("{}", moto::bench::format_row(r));
-    if let Err(e) = moto::bench::tokenizer(&gpu, 5, f16, print).and_then(|_| moto::bench::gpt(&gpu, 5, f16, print)) {
+    if let Err(e) = moto::bench::tokenizer(&gpu, 5, f16, print)
+        .and_then(|_| moto::bench::gpt(&gpu, 5, f16, print))
+    {
         common::fail(e);
     }
 }

@@ -181,10 +181,20 @@ impl Converted {
         if !path.exists() {
             return Err(Error::file(dir, "not a converted moto model folder (no config.json); convert official checkpoints with `moto convert`"));
         }
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::Io { path: path.clone(), source: e })?;
-        let c: Converted = serde_json::from_str(&text).map_err(|e| Error::file(&path, format!("not a moto config: {e}")))?;
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::Io {
+            path: path.clone(),
+            source: e,
+        })?;
+        let c: Converted = serde_json::from_str(&text)
+            .map_err(|e| Error::file(&path, format!("not a moto config: {e}")))?;
         if c.format_version != FORMAT_VERSION {
-            return Err(Error::file(&path, format!("format version {} is not supported (expected {FORMAT_VERSION}); convert again", c.format_version)));
+            return Err(Error::file(
+                &path,
+                format!(
+                    "format version {} is not supported (expected {FORMAT_VERSION}); convert again",
+                    c.format_version
+                ),
+            ));
         }
         Ok(c)
     }
@@ -196,40 +206,88 @@ pub mod presets {
     use super::*;
 
     fn vit(hidden: usize, layers: usize, heads: usize, intermediate: usize) -> VitStack {
-        VitStack { hidden, layers, heads, intermediate, eps: 1e-12, act: "gelu".into() }
+        VitStack {
+            hidden,
+            layers,
+            heads,
+            intermediate,
+            eps: 1e-12,
+            act: "gelu".into(),
+        }
     }
 
     pub fn imagenet_224() -> Preprocess {
-        Preprocess { size: 224, mean: [0.485, 0.456, 0.406], std: [0.229, 0.224, 0.225] }
+        Preprocess {
+            size: 224,
+            mean: [0.485, 0.456, 0.406],
+            std: [0.229, 0.224, 0.225],
+        }
     }
 
     /// `facebook/vit-mae-large`.
     pub fn mae_large() -> MaeConfig {
-        MaeConfig { vit: vit(1024, 24, 16, 4096), image_size: 224, patch_size: 16, channels: 3 }
+        MaeConfig {
+            vit: vit(1024, 24, 16, 4096),
+            image_size: 224,
+            patch_size: 16,
+            channels: 3,
+        }
     }
 
     /// `latent_motion_tokenizer_trained_on_{oxe,calvin}`.
     pub fn tokenizer() -> TokenizerConfig {
         TokenizerConfig {
             mae: mae_large(),
-            m_former: MFormerConfig { vit: vit(768, 4, 12, 3072), query_num: 8, input_hidden: 1024, num_patches: 197 },
+            m_former: MFormerConfig {
+                vit: vit(768, 4, 12, 3072),
+                query_num: 8,
+                input_hidden: 1024,
+                num_patches: 197,
+            },
             codebook_size: 128,
             codebook_dim: 32,
-            decoder: DecoderConfig { vit: vit(768, 12, 12, 3072), query_num: 8, image_size: 224, patch_size: 16, channels: 3, encoder_stride: 16, num_patches: 196 },
+            decoder: DecoderConfig {
+                vit: vit(768, 12, 12, 3072),
+                query_num: 8,
+                image_size: 224,
+                patch_size: 16,
+                channels: 3,
+                encoder_stride: 16,
+                num_patches: 196,
+            },
             preprocess: imagenet_224(),
         }
     }
 
     /// `t5-base` encoder.
     pub fn t5_base() -> T5Config {
-        T5Config { d_model: 768, d_kv: 64, heads: 12, d_ff: 3072, layers: 12, vocab: 32128, buckets: 32, max_distance: 128, eps: 1e-6, feed_forward_proj: "relu".into() }
+        T5Config {
+            d_model: 768,
+            d_kv: 64,
+            heads: 12,
+            d_ff: 3072,
+            layers: 12,
+            vocab: 32128,
+            buckets: 32,
+            max_distance: 128,
+            eps: 1e-6,
+            feed_forward_proj: "relu".into(),
+        }
     }
 
     /// `moto_gpt_pretrained_on_*` (act_pred false) or `moto_gpt_finetuned_on_*` (true);
     /// chunk 3 for OXE / RT-1, 5 for CALVIN.
     pub fn moto_gpt(act_pred: bool, chunk_size: usize) -> MotoGptConfig {
         MotoGptConfig {
-            gpt: Gpt2Config { n_embd: 768, n_layer: 12, n_head: 12, n_inner: 3072, eps: 1e-5, act: "relu".into(), n_positions: 1024 },
+            gpt: Gpt2Config {
+                n_embd: 768,
+                n_layer: 12,
+                n_head: 12,
+                n_inner: 3072,
+                eps: 1e-5,
+                act: "relu".into(),
+                n_positions: 1024,
+            },
             hidden_size: 768,
             act_dim: 7,
             sequence_length: 2,

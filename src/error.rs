@@ -17,7 +17,11 @@ pub enum Error {
     Gpu(String),
 
     #[error("tensor `{name}` needs {bytes} bytes but the adapter allows at most {limit} bytes per storage binding")]
-    TooLarge { name: String, bytes: u64, limit: u64 },
+    TooLarge {
+        name: String,
+        bytes: u64,
+        limit: u64,
+    },
 
     #[error("shape error: {0}")]
     Shape(String),
@@ -29,7 +33,10 @@ pub enum Error {
     File { path: PathBuf, msg: String },
 
     #[error("I/O error on {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
@@ -42,6 +49,9 @@ impl Error {
         Error::Input(msg.into())
     }
     pub fn file(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
-        Error::File { path: path.into(), msg: msg.into() }
+        Error::File {
+            path: path.into(),
+            msg: msg.into(),
+        }
     }
 }

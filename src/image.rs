@@ -15,18 +15,37 @@ pub struct RgbImage {
 
 impl RgbImage {
     pub fn load(path: &Path) -> Result<RgbImage> {
-        let img = image::open(path).map_err(|e| Error::file(path, format!("cannot read image: {e}")))?;
+        let img =
+            image::open(path).map_err(|e| Error::file(path, format!("cannot read image: {e}")))?;
         let rgb = img.to_rgb8();
-        Ok(RgbImage { width: rgb.width() as usize, height: rgb.height() as usize, data: rgb.into_raw() })
+        Ok(RgbImage {
+            width: rgb.width() as usize,
+            height: rgb.height() as usize,
+            data: rgb.into_raw(),
+        })
     }
 
     /// Model input (3, size, size): /255, antialiased bicubic resize, (x − mean)/std.
     pub fn preprocess(&self, p: &Preprocess) -> Result<Vec<f32>> {
-        crate::ops::resize::preprocess_rgb8(&self.data, self.width, self.height, p.size, p.mean, p.std)
+        crate::ops::resize::preprocess_rgb8(
+            &self.data,
+            self.width,
+            self.height,
+            p.size,
+            p.mean,
+            p.std,
+        )
     }
 
     pub fn save_png(&self, path: &Path) -> Result<()> {
-        image::save_buffer(path, &self.data, self.width as u32, self.height as u32, image::ColorType::Rgb8).map_err(|e| Error::file(path, format!("cannot write PNG: {e}")))
+        image::save_buffer(
+            path,
+            &self.data,
+            self.width as u32,
+            self.height as u32,
+            image::ColorType::Rgb8,
+        )
+        .map_err(|e| Error::file(path, format!("cannot write PNG: {e}")))
     }
 }
 
@@ -35,7 +54,10 @@ impl RgbImage {
 pub fn to_rgb8(x: &[f32], p: &Preprocess) -> Result<RgbImage> {
     let s = p.size;
     if x.len() != 3 * s * s {
-        return Err(Error::shape(format!("image of {} values is not 3x{s}x{s}", x.len())));
+        return Err(Error::shape(format!(
+            "image of {} values is not 3x{s}x{s}",
+            x.len()
+        )));
     }
     let mut data = vec![0u8; 3 * s * s];
     for c in 0..3 {
@@ -44,12 +66,19 @@ pub fn to_rgb8(x: &[f32], p: &Preprocess) -> Result<RgbImage> {
             data[i * 3 + c] = (v * 255.0) as u8;
         }
     }
-    Ok(RgbImage { width: s, height: s, data })
+    Ok(RgbImage {
+        width: s,
+        height: s,
+        data,
+    })
 }
 
 /// Frames side by side (same heights), for comparison strips.
 pub fn hstack(frames: &[RgbImage]) -> Result<RgbImage> {
-    let h = frames.first().map(|f| f.height).ok_or_else(|| Error::input("no frames to stack"))?;
+    let h = frames
+        .first()
+        .map(|f| f.height)
+        .ok_or_else(|| Error::input("no frames to stack"))?;
     if frames.iter().any(|f| f.height != h) {
         return Err(Error::input("frames to stack differ in height"));
     }
@@ -58,33 +87,56 @@ pub fn hstack(frames: &[RgbImage]) -> Result<RgbImage> {
     let mut x0 = 0;
     for f in frames {
         for y in 0..h {
-            data[(y * w + x0) * 3..(y * w + x0 + f.width) * 3].copy_from_slice(&f.data[y * f.width * 3..(y + 1) * f.width * 3]);
+            data[(y * w + x0) * 3..(y * w + x0 + f.width) * 3]
+                .copy_from_slice(&f.data[y * f.width * 3..(y + 1) * f.width * 3]);
         }
         x0 += f.width;
     }
-    Ok(RgbImage { width: w, height: h, data })
+    Ok(RgbImage {
+        width: w,
+        height: h,
+        data,
+    })
 }
 
 /// Frames stacked top to bottom (same widths).
 pub fn vstack(rows: &[RgbImage]) -> Result<RgbImage> {
-    let w = rows.first().map(|f| f.width).ok_or_else(|| Error::input("no rows to stack"))?;
+    let w = rows
+        .first()
+        .map(|f| f.width)
+        .ok_or_else(|| Error::input("no rows to stack"))?;
     if rows.iter().any(|f| f.width != w) {
         return Err(Error::input("rows to stack differ in width"));
     }
-    Ok(RgbImage { width: w, height: rows.iter().map(|r| r.height).sum(), data: rows.iter().flat_map(|r| r.data.iter().copied()).collect() })
+    Ok(RgbImage {
+        width: w,
+        height: rows.iter().map(|r| r.height).sum(),
+        data: rows.iter().flat_map(|r| r.data.iter().copied()).collect(),
+    })
 }
 
 /// Writes an animated GIF (looping), `delay_ms` per frame.
 pub fn save_gif(path: &Path, frames: &[RgbImage], delay_ms: u32) -> Result<()> {
     use image::codecs::gif::{GifEncoder, Repeat};
-    let file = std::fs::File::create(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
+    let file = std::fs::File::create(path).map_err(|e| Error::Io {
+        path: path.into(),
+        source: e,
+    })?;
     let mut enc = GifEncoder::new_with_speed(file, 10);
-    enc.set_repeat(Repeat::Infinite).map_err(|e| Error::file(path, e.to_string()))?;
+    enc.set_repeat(Repeat::Infinite)
+        .map_err(|e| Error::file(path, e.to_string()))?;
     for f in frames {
-        let rgba: Vec<u8> = f.data.chunks_exact(3).flat_map(|p| [p[0], p[1], p[2], 255]).collect();
-        let buf = image::RgbaImage::from_raw(f.width as u32, f.height as u32, rgba).ok_or_else(|| Error::input("bad frame buffer"))?;
-        let frame = image::Frame::from_parts(buf, 0, 0, image::Delay::from_numer_denom_ms(delay_ms, 1));
-        enc.encode_frame(frame).map_err(|e| Error::file(path, format!("cannot write GIF: {e}")))?;
+        let rgba: Vec<u8> = f
+            .data
+            .chunks_exact(3)
+            .flat_map(|p| [p[0], p[1], p[2], 255])
+            .collect();
+        let buf = image::RgbaImage::from_raw(f.width as u32, f.height as u32, rgba)
+            .ok_or_else(|| Error::input("bad frame buffer"))?;
+        let frame =
+            image::Frame::from_parts(buf, 0, 0, image::Delay::from_numer_denom_ms(delay_ms, 1));
+        enc.encode_frame(frame)
+            .map_err(|e| Error::file(path, format!("cannot write GIF: {e}")))?;
     }
     Ok(())
 }
@@ -93,14 +145,25 @@ const VIDEO_EXT: &[&str] = &["mp4", "avi", "mov", "mkv", "webm", "m4v"];
 const IMAGE_EXT: &[&str] = &["png", "jpg", "jpeg", "bmp", "gif", "webp"];
 
 fn has_ext(p: &Path, exts: &[&str]) -> bool {
-    p.extension().and_then(|e| e.to_str()).is_some_and(|e| exts.contains(&e.to_ascii_lowercase().as_str()))
+    p.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| exts.contains(&e.to_ascii_lowercase().as_str()))
 }
 
 /// Decodes every frame of a video to PNGs in a fresh temporary folder with `ffmpeg`.
 fn video_frames(path: &Path) -> Result<Vec<PathBuf>> {
-    let dir = std::env::temp_dir().join(format!("moto-frames-{}-{}", std::process::id(), path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default()));
+    let dir = std::env::temp_dir().join(format!(
+        "moto-frames-{}-{}",
+        std::process::id(),
+        path.file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_default()
+    ));
     let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).map_err(|e| Error::Io { path: dir.clone(), source: e })?;
+    std::fs::create_dir_all(&dir).map_err(|e| Error::Io {
+        path: dir.clone(),
+        source: e,
+    })?;
     let status = std::process::Command::new("ffmpeg")
         .args(["-loglevel", "error", "-nostdin", "-i"])
         .arg(path)
@@ -110,7 +173,13 @@ fn video_frames(path: &Path) -> Result<Vec<PathBuf>> {
     if !status.success() {
         return Err(Error::file(path, "ffmpeg could not decode this video"));
     }
-    let mut frames: Vec<PathBuf> = std::fs::read_dir(&dir).map_err(|e| Error::Io { path: dir.clone(), source: e })?.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    let mut frames: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .map_err(|e| Error::Io {
+            path: dir.clone(),
+            source: e,
+        })?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
     frames.sort();
     Ok(frames)
 }
@@ -121,7 +190,14 @@ pub fn expand_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     for p in inputs {
         if p.is_dir() {
-            let mut v: Vec<PathBuf> = std::fs::read_dir(p).map_err(|e| Error::Io { path: p.clone(), source: e })?.filter_map(|e| e.ok().map(|e| e.path())).filter(|f| has_ext(f, IMAGE_EXT)).collect();
+            let mut v: Vec<PathBuf> = std::fs::read_dir(p)
+                .map_err(|e| Error::Io {
+                    path: p.clone(),
+                    source: e,
+                })?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| has_ext(f, IMAGE_EXT))
+                .collect();
             v.sort();
             if v.is_empty() {
                 return Err(Error::file(p, "no image files in this folder"));

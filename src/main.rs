@@ -8,7 +8,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "moto", version, about = "Moto robot-learning models on any GPU (wgpu + WGSL)")]
+#[command(
+    name = "moto",
+    version,
+    about = "Moto robot-learning models on any GPU (wgpu + WGSL)"
+)]
 struct Cli {
     /// Adapter to use: backend (vulkan, metal, dx12, gl), type (discrete, integrated, cpu) and/or a
     /// name substring, joined by ':' (e.g. `vulkan:llvmpipe`). Default: the best one present.
@@ -253,7 +257,13 @@ struct PolicyArgs {
 
 impl PolicyArgs {
     fn options(&self) -> moto::pipelines::policy::PolicyOptions {
-        moto::pipelines::policy::PolicyOptions { chunk: self.chunk, mlmp: self.mlmp, binary_gripper: self.binary_gripper, temporal_ensemble: self.temporal_ensemble, kv_cache: !self.no_kv_cache }
+        moto::pipelines::policy::PolicyOptions {
+            chunk: self.chunk,
+            mlmp: self.mlmp,
+            binary_gripper: self.binary_gripper,
+            temporal_ensemble: self.temporal_ensemble,
+            kv_cache: !self.no_kv_cache,
+        }
     }
 }
 
@@ -292,7 +302,10 @@ enum BenchWhat {
 }
 
 fn open(cli: &Cli) -> moto::Result<std::sync::Arc<Gpu>> {
-    let gpu = Gpu::new(&GpuOptions { adapter: cli.adapter.clone(), ..Default::default() })?;
+    let gpu = Gpu::new(&GpuOptions {
+        adapter: cli.adapter.clone(),
+        ..Default::default()
+    })?;
     eprintln!("adapter: {}", describe_adapter(&gpu.info));
     Ok(gpu)
 }
@@ -309,10 +322,16 @@ fn info(cli: &Cli) -> moto::Result<()> {
     println!("  backend      {:?}", i.backend);
     println!("  device type  {:?}", i.device_type);
     if gpu.kernel_device() != i.device_type {
-        println!("  kernels for  {:?} (MOTO_KERNELS_FOR)", gpu.kernel_device());
+        println!(
+            "  kernels for  {:?} (MOTO_KERNELS_FOR)",
+            gpu.kernel_device()
+        );
     }
     println!("  driver       {} {}", i.driver, i.driver_info);
-    println!("  subgroups    {}..{} lanes", i.subgroup_min_size, i.subgroup_max_size);
+    println!(
+        "  subgroups    {}..{} lanes",
+        i.subgroup_min_size, i.subgroup_max_size
+    );
     if let (wgpu::DeviceType::Cpu, Some(w)) = (i.device_type, VECTOR_WIDTH.get()) {
         println!("  vectors      {w}");
     }
@@ -322,12 +341,30 @@ fn info(cli: &Cli) -> moto::Result<()> {
     let l = &gpu.limits;
     println!("limits:");
     println!("  max_buffer_size                   {}", l.max_buffer_size);
-    println!("  max_storage_buffer_binding_size   {}", l.max_storage_buffer_binding_size);
-    println!("  max_storage_buffers_per_stage     {}", l.max_storage_buffers_per_shader_stage);
-    println!("  max_uniform_buffer_binding_size   {}", l.max_uniform_buffer_binding_size);
-    println!("  max_compute_workgroup_storage     {}", l.max_compute_workgroup_storage_size);
-    println!("  max_compute_invocations_per_wg    {}", l.max_compute_invocations_per_workgroup);
-    println!("  max_compute_workgroups_per_dim    {}", l.max_compute_workgroups_per_dimension);
+    println!(
+        "  max_storage_buffer_binding_size   {}",
+        l.max_storage_buffer_binding_size
+    );
+    println!(
+        "  max_storage_buffers_per_stage     {}",
+        l.max_storage_buffers_per_shader_stage
+    );
+    println!(
+        "  max_uniform_buffer_binding_size   {}",
+        l.max_uniform_buffer_binding_size
+    );
+    println!(
+        "  max_compute_workgroup_storage     {}",
+        l.max_compute_workgroup_storage_size
+    );
+    println!(
+        "  max_compute_invocations_per_wg    {}",
+        l.max_compute_invocations_per_workgroup
+    );
+    println!(
+        "  max_compute_workgroups_per_dim    {}",
+        l.max_compute_workgroups_per_dimension
+    );
     let c = &gpu.caps;
     println!("optional features in use (MOTO_NO_F16 / MOTO_NO_SUBGROUP / MOTO_NO_TIMESTAMP switch them off):");
     println!("  SHADER_F16       {}", if c.f16 { "yes" } else { "no" });
@@ -341,7 +378,10 @@ fn info(cli: &Cli) -> moto::Result<()> {
             },
         }
     );
-    println!("  TIMESTAMP_QUERY  {}", if c.timestamp { "yes" } else { "no" });
+    println!(
+        "  TIMESTAMP_QUERY  {}",
+        if c.timestamp { "yes" } else { "no" }
+    );
     let wanted = gpu.coop_offered.iter().any(moto::gpu::coop_16_f16_f32);
     println!(
         "  COOP_MATRIX      {}",
@@ -353,15 +393,37 @@ fn info(cli: &Cli) -> moto::Result<()> {
         }
     );
     for p in &gpu.coop_offered {
-        println!("    {}x{}x{} {:?} x {:?} -> {:?}{}", p.m_size, p.n_size, p.k_size, p.ab_type, p.ab_type, p.cr_type, if p.saturating_accumulation { " (saturating)" } else { "" });
+        println!(
+            "    {}x{}x{} {:?} x {:?} -> {:?}{}",
+            p.m_size,
+            p.n_size,
+            p.k_size,
+            p.ab_type,
+            p.ab_type,
+            p.cr_type,
+            if p.saturating_accumulation {
+                " (saturating)"
+            } else {
+                ""
+            }
+        );
     }
-    let (sg8, qpl) = (moto::ops::tune::sg8_applies(&gpu), moto::ops::tune::attn_qpl_applies(&gpu));
+    let (sg8, qpl) = (
+        moto::ops::tune::sg8_applies(&gpu),
+        moto::ops::tune::attn_qpl_applies(&gpu),
+    );
     if sg8 || qpl {
         let file = moto::gpu::tuning::cache_file();
-        let where_ = file.as_ref().map_or("no cache folder".to_string(), |f| f.display().to_string());
+        let where_ = file
+            .as_ref()
+            .map_or("no cache folder".to_string(), |f| f.display().to_string());
         println!("kernel choices measured on this adapter (at the first model load; {where_}; MOTO_TUNE=0 keeps the defaults):");
         // Read from the cache only: `info` measures nothing.
-        let stored = |what: &str| (!gpu.overrides.tune_off).then(|| gpu.tuned_stored(file.as_deref(), what)).flatten();
+        let stored = |what: &str| {
+            (!gpu.overrides.tune_off)
+                .then(|| gpu.tuned_stored(file.as_deref(), what))
+                .flatten()
+        };
         if qpl {
             println!(
                 "  attention_sg     {}",
@@ -376,7 +438,10 @@ fn info(cli: &Cli) -> moto::Result<()> {
                 "  matmul_sg8       {}",
                 match stored(moto::ops::tune::sg8_what(&gpu)) {
                     Some(c) => {
-                        let (four, two) = (moto::ops::matmul::sg4_cost(!gpu.overrides.mm_no_xtex), moto::ops::matmul::SG2_COST);
+                        let (four, two) = (
+                            moto::ops::matmul::sg4_cost(!gpu.overrides.mm_no_xtex),
+                            moto::ops::matmul::SG2_COST,
+                        );
                         format!("cost per padded row and column {c:.3} against {four:.2} for matmul_sg4 and {two:.2} for matmul_sg2: {}", if c < four.min(two) { "eight column groups where they pad alike" } else { "fewer column groups" })
                     }
                     None => "not measured yet (fewer column groups)".into(),
@@ -390,42 +455,143 @@ fn info(cli: &Cli) -> moto::Result<()> {
 fn run(cli: &Cli) -> moto::Result<()> {
     match &cli.cmd {
         Cmd::Info => info(cli),
-        Cmd::Demo { out, model_dir, clip, frames } => {
+        Cmd::Demo {
+            out,
+            model_dir,
+            clip,
+            frames,
+        } => {
             let gpu = open(cli)?;
-            cli::demo::demo(&gpu, &cli::demo::DemoArgs { out, model_dir: model_dir.as_deref(), clip: clip.as_deref(), frames: *frames })
+            cli::demo::demo(
+                &gpu,
+                &cli::demo::DemoArgs {
+                    out,
+                    model_dir: model_dir.as_deref(),
+                    clip: clip.as_deref(),
+                    frames: *frames,
+                },
+            )
         }
-        Cmd::Convert { official, mae, t5, out, dtype, force } => {
+        Cmd::Convert {
+            official,
+            mae,
+            t5,
+            out,
+            dtype,
+            force,
+        } => {
             use moto::checkpoint::convert::{convert, ConvertOptions, StoreDType};
             let dtype = match dtype {
                 DTypeArg::F32 => StoreDType::F32,
                 DTypeArg::F16 => StoreDType::F16,
             };
-            let r = convert(&ConvertOptions { official: official.clone(), mae: mae.clone(), t5: t5.clone(), out: out.clone(), dtype, force: *force })?;
-            println!("converted {} ({}): {} tensors, {} parameters -> {}", official.display(), r.kind, r.tensors, r.params, out.display());
+            let r = convert(&ConvertOptions {
+                official: official.clone(),
+                mae: mae.clone(),
+                t5: t5.clone(),
+                out: out.clone(),
+                dtype,
+                force: *force,
+            })?;
+            println!(
+                "converted {} ({}): {} tensors, {} parameters -> {}",
+                official.display(),
+                r.kind,
+                r.tensors,
+                r.params,
+                out.display()
+            );
             if !r.dropped.is_empty() {
-                println!("dropped {} causal-mask buffers (regenerated at run time)", r.dropped.len());
+                println!(
+                    "dropped {} causal-mask buffers (regenerated at run time)",
+                    r.dropped.len()
+                );
             }
             Ok(())
         }
-        Cmd::Tokenize { model, stride, json, dump, quiet, inputs } => {
+        Cmd::Tokenize {
+            model,
+            stride,
+            json,
+            dump,
+            quiet,
+            inputs,
+        } => {
             let gpu = open(cli)?;
-            cli::tokenizer::tokenize(&gpu, &cli::tokenizer::TokenizeArgs { model, stride: *stride, json: *json, inputs, dump: dump.as_deref(), quiet: *quiet })
+            cli::tokenizer::tokenize(
+                &gpu,
+                &cli::tokenizer::TokenizeArgs {
+                    model,
+                    stride: *stride,
+                    json: *json,
+                    inputs,
+                    dump: dump.as_deref(),
+                    quiet: *quiet,
+                },
+            )
         }
-        Cmd::Decode { model, frame, ids, out, dump } => {
+        Cmd::Decode {
+            model,
+            frame,
+            ids,
+            out,
+            dump,
+        } => {
             let gpu = open(cli)?;
             cli::tokenizer::decode(&gpu, model, frame, ids, out, dump.as_deref())
         }
-        Cmd::Imitate { model, demo, frame, out, frames_dir, stride, dump, quiet } => {
+        Cmd::Imitate {
+            model,
+            demo,
+            frame,
+            out,
+            frames_dir,
+            stride,
+            dump,
+            quiet,
+        } => {
             let gpu = open(cli)?;
             cli::tokenizer::imitate(
                 &gpu,
-                &cli::tokenizer::ImitateArgs { model, demo, frame, out, frames_dir: frames_dir.as_deref(), stride: *stride, dump: dump.as_deref(), quiet: *quiet },
+                &cli::tokenizer::ImitateArgs {
+                    model,
+                    demo,
+                    frame,
+                    out,
+                    frames_dir: frames_dir.as_deref(),
+                    stride: *stride,
+                    dump: dump.as_deref(),
+                    quiet: *quiet,
+                },
             )
         }
-        Cmd::Generate { gpt, tokenizer, frame, instruction, frames, beam, sample, temperature, top_k, top_p, seed, no_kv_cache, out, json, dump, quiet } => {
+        Cmd::Generate {
+            gpt,
+            tokenizer,
+            frame,
+            instruction,
+            frames,
+            beam,
+            sample,
+            temperature,
+            top_k,
+            top_p,
+            seed,
+            no_kv_cache,
+            out,
+            json,
+            dump,
+            quiet,
+        } => {
             use moto::pipelines::generate::Decoding;
             let decoding = if *sample {
-                Decoding::Sample { beams: beam.unwrap_or(1), temperature: *temperature, top_k: *top_k, top_p: *top_p, seed: *seed }
+                Decoding::Sample {
+                    beams: beam.unwrap_or(1),
+                    temperature: *temperature,
+                    top_k: *top_k,
+                    top_p: *top_p,
+                    seed: *seed,
+                }
             } else if let Some(k) = beam {
                 Decoding::Beam(*k)
             } else {
@@ -434,22 +600,67 @@ fn run(cli: &Cli) -> moto::Result<()> {
             let gpu = open(cli)?;
             cli::gpt::generate(
                 &gpu,
-                &cli::gpt::GenerateArgs { gpt, tokenizer, frame, instruction, frames: *frames, decoding, kv_cache: !no_kv_cache, out, json: *json, dump: dump.as_deref(), quiet: *quiet },
+                &cli::gpt::GenerateArgs {
+                    gpt,
+                    tokenizer,
+                    frame,
+                    instruction,
+                    frames: *frames,
+                    decoding,
+                    kv_cache: !no_kv_cache,
+                    out,
+                    json: *json,
+                    dump: dump.as_deref(),
+                    quiet: *quiet,
+                },
             )
         }
-        Cmd::Score { gpt, tokenizer, instruction, json, inputs } => {
+        Cmd::Score {
+            gpt,
+            tokenizer,
+            instruction,
+            json,
+            inputs,
+        } => {
             let gpu = open(cli)?;
             cli::gpt::score(&gpu, gpt, tokenizer, instruction, inputs, *json)
         }
-        Cmd::Act { model, frame, episode, instruction, policy, json, dump } => {
+        Cmd::Act {
+            model,
+            frame,
+            episode,
+            instruction,
+            policy,
+            json,
+            dump,
+        } => {
             let gpu = open(cli)?;
             let obs = match frame {
                 Some(f) => cli::gpt::Observations::Frame(f),
                 None => cli::gpt::Observations::Episode(episode),
             };
-            cli::gpt::act(&gpu, &cli::gpt::ActArgs { model, obs, instruction, opts: policy.options(), json: *json, dump: dump.as_deref() })
+            cli::gpt::act(
+                &gpu,
+                &cli::gpt::ActArgs {
+                    model,
+                    obs,
+                    instruction,
+                    opts: policy.options(),
+                    json: *json,
+                    dump: dump.as_deref(),
+                },
+            )
         }
-        Cmd::Serve { model, text_tokenizer, host, port, api_key, max_message_bytes, policy, warm_up } => {
+        Cmd::Serve {
+            model,
+            text_tokenizer,
+            host,
+            port,
+            api_key,
+            max_message_bytes,
+            policy,
+            warm_up,
+        } => {
             let gpu = open(cli)?;
             let gpt = match text_tokenizer {
                 Some(t) => moto::models::moto_gpt::MotoGpt::load_with_tokenizer(&gpu, model, t)?,
@@ -462,10 +673,23 @@ fn run(cli: &Cli) -> moto::Result<()> {
             } else {
                 policy.warm_up_for(&warm_up.iter().map(String::as_str).collect::<Vec<_>>())?;
             }
-            eprintln!("pipelines ready in {:.0} ms", t.elapsed().as_secs_f64() * 1e3);
-            let sopts = moto::server::ServerOptions { host: host.clone(), port: *port, api_key: api_key.clone(), max_message_bytes: *max_message_bytes, ..Default::default() };
+            eprintln!(
+                "pipelines ready in {:.0} ms",
+                t.elapsed().as_secs_f64() * 1e3
+            );
+            let sopts = moto::server::ServerOptions {
+                host: host.clone(),
+                port: *port,
+                api_key: api_key.clone(),
+                max_message_bytes: *max_message_bytes,
+                ..Default::default()
+            };
             let running = moto::server::start(policy, sopts)?;
-            println!("serving {} on ws://{} (GET /healthz for health)", model.display(), running.addr);
+            println!(
+                "serving {} on ws://{} (GET /healthz for health)",
+                model.display(),
+                running.addr
+            );
             let _ = running.thread.join();
             Ok(())
         }
@@ -473,7 +697,11 @@ fn run(cli: &Cli) -> moto::Result<()> {
             print!("{}", moto::checkpoint::inspect::inspect(dir)?);
             Ok(())
         }
-        Cmd::Bench { what: None, json, dtype } => {
+        Cmd::Bench {
+            what: None,
+            json,
+            dtype,
+        } => {
             moto::bench::tokenizer_path()?;
             let gpu = open(cli)?;
             if !json {
@@ -485,17 +713,32 @@ fn run(cli: &Cli) -> moto::Result<()> {
             moto::bench::gpt(&gpu, 5, f16, |r| print_row(r, *json))?;
             Ok(())
         }
-        Cmd::Bench { what: Some(BenchWhat::Tokenizer { json }), dtype, .. } => {
+        Cmd::Bench {
+            what: Some(BenchWhat::Tokenizer { json }),
+            dtype,
+            ..
+        } => {
             let gpu = open(cli)?;
-            moto::bench::tokenizer(&gpu, 5, matches!(dtype, DTypeArg::F16), |r| print_row(r, *json))?;
+            moto::bench::tokenizer(&gpu, 5, matches!(dtype, DTypeArg::F16), |r| {
+                print_row(r, *json)
+            })?;
             Ok(())
         }
-        Cmd::Bench { what: Some(BenchWhat::Gpt { json } | BenchWhat::Policy { json }), dtype, .. } => {
+        Cmd::Bench {
+            what: Some(BenchWhat::Gpt { json } | BenchWhat::Policy { json }),
+            dtype,
+            ..
+        } => {
             let gpu = open(cli)?;
-            moto::bench::gpt(&gpu, 5, matches!(dtype, DTypeArg::F16), |r| print_row(r, *json))?;
+            moto::bench::gpt(&gpu, 5, matches!(dtype, DTypeArg::F16), |r| {
+                print_row(r, *json)
+            })?;
             Ok(())
         }
-        Cmd::Bench { what: Some(BenchWhat::Kernels { json, quick }), .. } => {
+        Cmd::Bench {
+            what: Some(BenchWhat::Kernels { json, quick }),
+            ..
+        } => {
             let gpu = open(cli)?;
             if !json {
                 println!("kernel benchmarks on {}", gpu.adapter_name());
@@ -521,7 +764,8 @@ fn print_row(r: &moto::bench::Row, json: bool) {
 }
 
 /// What `main` chose for llvmpipe's vector width (see moto::gpu::cpu_vectors), for `moto info`.
-static VECTOR_WIDTH: std::sync::OnceLock<moto::gpu::cpu_vectors::WidthChoice> = std::sync::OnceLock::new();
+static VECTOR_WIDTH: std::sync::OnceLock<moto::gpu::cpu_vectors::WidthChoice> =
+    std::sync::OnceLock::new();
 
 fn main() -> ExitCode {
     // Mesa's window-system probing complains on headless machines without it; set before any

@@ -35,19 +35,38 @@ pub struct ServerOptions {
 
 impl Default for ServerOptions {
     fn default() -> Self {
-        ServerOptions { host: "127.0.0.1".into(), port: 8000, api_key: None, max_message_bytes: 32 << 20, max_image_side: 4096 }
+        ServerOptions {
+            host: "127.0.0.1".into(),
+            port: 8000,
+            api_key: None,
+            max_message_bytes: 32 << 20,
+            max_image_side: 4096,
+        }
     }
 }
 
 enum Job {
-    Infer { conn: u64, image: RgbImage, prompt: String, reply: mpsc::Sender<Result<(Vec<Vec<f32>>, f64)>> },
-    Reset { conn: u64 },
-    Closed { conn: u64 },
+    Infer {
+        conn: u64,
+        image: RgbImage,
+        prompt: String,
+        reply: mpsc::Sender<Result<(Vec<Vec<f32>>, f64)>>,
+    },
+    Reset {
+        conn: u64,
+    },
+    Closed {
+        conn: u64,
+    },
 }
 
 /// Reads a key of a msgpack map given as str or bin (openpi packs ndarray keys as bytes).
 fn get<'a>(m: &'a [(Value, Value)], key: &str) -> Option<&'a Value> {
-    m.iter().find(|(k, _)| k.as_str() == Some(key) || matches!(k, Value::Binary(b) if b == key.as_bytes())).map(|(_, v)| v)
+    m.iter()
+        .find(|(k, _)| {
+            k.as_str() == Some(key) || matches!(k, Value::Binary(b) if b == key.as_bytes())
+        })
+        .map(|(_, v)| v)
 }
 
 fn text(v: &Value) -> Option<String> {
@@ -60,41 +79,76 @@ fn text(v: &Value) -> Option<String> {
 
 /// An openpi ndarray of uint8 (H, W, 3) as an image.
 fn image_of(v: &Value, max_side: usize) -> std::result::Result<RgbImage, String> {
-    let m = v.as_map().ok_or("`observation/image` is not an ndarray map")?;
+    let m = v
+        .as_map()
+        .ok_or("`observation/image` is not an ndarray map")?;
     if get(m, "__ndarray__").is_none_or(|x| x.as_bool() != Some(true)) {
         return Err("`observation/image` is not an ndarray (no __ndarray__ flag)".into());
     }
-    let dtype = get(m, "dtype").and_then(text).ok_or("ndarray without dtype")?;
+    let dtype = get(m, "dtype")
+        .and_then(text)
+        .ok_or("ndarray without dtype")?;
     if !matches!(dtype.as_str(), "|u1" | "<u1" | "u1" | "uint8") {
-        return Err(format!("`observation/image` has dtype {dtype}, expected uint8 (|u1)"));
+        return Err(format!(
+            "`observation/image` has dtype {dtype}, expected uint8 (|u1)"
+        ));
     }
-    let shape: Vec<u64> = get(m, "shape").and_then(Value::as_array).ok_or("ndarray without shape")?.iter().map(|d| d.as_u64().ok_or("bad shape entry")).collect::<std::result::Result<_, _>>()?;
+    let shape: Vec<u64> = get(m, "shape")
+        .and_then(Value::as_array)
+        .ok_or("ndarray without shape")?
+        .iter()
+        .map(|d| d.as_u64().ok_or("bad shape entry"))
+        .collect::<std::result::Result<_, _>>()?;
     let (h, w) = match shape.as_slice() {
         [h, w, 3] => (*h as usize, *w as usize),
-        s => return Err(format!("`observation/image` has shape {s:?}, expected (H, W, 3)")),
+        s => {
+            return Err(format!(
+                "`observation/image` has shape {s:?}, expected (H, W, 3)"
+            ))
+        }
     };
     if h == 0 || w == 0 || h > max_side || w > max_side {
-        return Err(format!("image {w}x{h} is outside 1..={max_side} pixels per side"));
+        return Err(format!(
+            "image {w}x{h} is outside 1..={max_side} pixels per side"
+        ));
     }
     let data = match get(m, "data") {
         Some(Value::Binary(b)) => b.clone(),
         _ => return Err("ndarray without binary data".into()),
     };
     if data.len() != h * w * 3 {
-        return Err(format!("image data has {} bytes, shape says {}", data.len(), h * w * 3));
+        return Err(format!(
+            "image data has {} bytes, shape says {}",
+            data.len(),
+            h * w * 3
+        ));
     }
-    Ok(RgbImage { width: w, height: h, data })
+    Ok(RgbImage {
+        width: w,
+        height: h,
+        data,
+    })
 }
 
 /// An openpi ndarray (keys as bytes, like msgpack_numpy) of f32 rows.
 fn ndarray_f32(rows: &[Vec<f32>]) -> Value {
     let cols = rows.first().map_or(0, Vec::len);
-    let data: Vec<u8> = rows.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
+    let data: Vec<u8> = rows
+        .iter()
+        .flatten()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
     Value::Map(vec![
         (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
         (Value::Binary(b"data".to_vec()), Value::Binary(data)),
         (Value::Binary(b"dtype".to_vec()), Value::from("<f4")),
-        (Value::Binary(b"shape".to_vec()), Value::Array(vec![Value::from(rows.len() as u64), Value::from(cols as u64)])),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(vec![
+                Value::from(rows.len() as u64),
+                Value::from(cols as u64),
+            ]),
+        ),
     ])
 }
 
@@ -115,13 +169,29 @@ fn try_http(stream: &mut TcpStream) -> std::io::Result<bool> {
     }
     let mut sink = vec![0u8; n];
     stream.read_exact(&mut sink)?;
-    let (status, body) = if head.starts_with("get /healthz") { ("200 OK", "OK\n") } else { ("404 Not Found", "websocket endpoint; GET /healthz for health\n") };
+    let (status, body) = if head.starts_with("get /healthz") {
+        ("200 OK", "OK\n")
+    } else {
+        (
+            "404 Not Found",
+            "websocket endpoint; GET /healthz for health\n",
+        )
+    };
     write!(stream, "HTTP/1.1 {status}\r\ncontent-type: text/plain\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}", body.len())?;
     Ok(true)
 }
 
-fn handle(mut stream: TcpStream, conn: u64, jobs: mpsc::Sender<Job>, opts: Arc<ServerOptions>, metadata: Arc<Vec<u8>>) {
-    let peer = stream.peer_addr().map(|a| a.to_string()).unwrap_or_default();
+fn handle(
+    mut stream: TcpStream,
+    conn: u64,
+    jobs: mpsc::Sender<Job>,
+    opts: Arc<ServerOptions>,
+    metadata: Arc<Vec<u8>>,
+) {
+    let peer = stream
+        .peer_addr()
+        .map(|a| a.to_string())
+        .unwrap_or_default();
     if try_http(&mut stream).unwrap_or(true) {
         return;
     }
@@ -129,16 +199,24 @@ fn handle(mut stream: TcpStream, conn: u64, jobs: mpsc::Sender<Job>, opts: Arc<S
     let key = opts.api_key.clone();
     let auth = move |req: &tungstenite::handshake::server::Request, resp| {
         if let Some(k) = &key {
-            let ok = req.headers().get("authorization").and_then(|v| v.to_str().ok()).is_some_and(|v| v == format!("Api-Key {k}"));
+            let ok = req
+                .headers()
+                .get("authorization")
+                .and_then(|v| v.to_str().ok())
+                .is_some_and(|v| v == format!("Api-Key {k}"));
             if !ok {
-                let mut r = tungstenite::handshake::server::ErrorResponse::new(Some("missing or wrong API key\n".into()));
+                let mut r = tungstenite::handshake::server::ErrorResponse::new(Some(
+                    "missing or wrong API key\n".into(),
+                ));
                 *r.status_mut() = tungstenite::http::StatusCode::UNAUTHORIZED;
                 return Err(r);
             }
         }
         Ok(resp)
     };
-    let cfg = WebSocketConfig::default().max_message_size(Some(opts.max_message_bytes)).max_frame_size(Some(opts.max_message_bytes));
+    let cfg = WebSocketConfig::default()
+        .max_message_size(Some(opts.max_message_bytes))
+        .max_frame_size(Some(opts.max_message_bytes));
     let mut ws = match tungstenite::accept_hdr_with_config(stream, auth, Some(cfg)) {
         Ok(ws) => ws,
         Err(e) => {
@@ -152,7 +230,10 @@ fn handle(mut stream: TcpStream, conn: u64, jobs: mpsc::Sender<Job>, opts: Arc<S
     let fail = |ws: &mut tungstenite::WebSocket<TcpStream>, code: CloseCode, msg: String| {
         eprintln!("[serve] {peer}: {msg}");
         let _ = ws.send(Message::Text(msg.into()));
-        let _ = ws.close(Some(CloseFrame { code, reason: "bad request; see the previous frame".into() }));
+        let _ = ws.close(Some(CloseFrame {
+            code,
+            reason: "bad request; see the previous frame".into(),
+        }));
         let _ = ws.flush();
         // Drain until the client acknowledges the close.
         while ws.read().is_ok() {}
@@ -162,10 +243,19 @@ fn handle(mut stream: TcpStream, conn: u64, jobs: mpsc::Sender<Job>, opts: Arc<S
         let msg = match ws.read() {
             Ok(Message::Binary(b)) => b.to_vec(),
             Ok(Message::Text(t)) => t.as_bytes().to_vec(),
-            Ok(Message::Close(_)) | Err(tungstenite::Error::ConnectionClosed) | Err(tungstenite::Error::AlreadyClosed) => break,
+            Ok(Message::Close(_))
+            | Err(tungstenite::Error::ConnectionClosed)
+            | Err(tungstenite::Error::AlreadyClosed) => break,
             Ok(_) => continue,
             Err(tungstenite::Error::Capacity(e)) => {
-                fail(&mut ws, CloseCode::Size, format!("message too large: {e} (limit {} bytes, --max-message-bytes)", opts.max_message_bytes));
+                fail(
+                    &mut ws,
+                    CloseCode::Size,
+                    format!(
+                        "message too large: {e} (limit {} bytes, --max-message-bytes)",
+                        opts.max_message_bytes
+                    ),
+                );
                 drain_unread(ws.get_mut());
                 break;
             }
@@ -178,17 +268,31 @@ fn handle(mut stream: TcpStream, conn: u64, jobs: mpsc::Sender<Job>, opts: Arc<S
         let value = match rmpv::decode::read_value(&mut &msg[..]) {
             Ok(v) => v,
             Err(e) => {
-                fail(&mut ws, CloseCode::Unsupported, format!("request is not msgpack: {e}"));
+                fail(
+                    &mut ws,
+                    CloseCode::Unsupported,
+                    format!("request is not msgpack: {e}"),
+                );
                 break;
             }
         };
         let Some(map) = value.as_map() else {
-            fail(&mut ws, CloseCode::Unsupported, "request is not a msgpack map".into());
+            fail(
+                &mut ws,
+                CloseCode::Unsupported,
+                "request is not a msgpack map".into(),
+            );
             break;
         };
         if get(map, "reset").and_then(Value::as_bool) == Some(true) {
             let _ = jobs.send(Job::Reset { conn });
-            let _ = ws.send(Message::Binary(pack(&Value::Map(vec![(Value::from("reset"), Value::Boolean(true))])).into()));
+            let _ = ws.send(Message::Binary(
+                pack(&Value::Map(vec![(
+                    Value::from("reset"),
+                    Value::Boolean(true),
+                )]))
+                .into(),
+            ));
             eprintln!("[serve] {peer}: reset");
             continue;
         }
@@ -204,12 +308,24 @@ fn handle(mut stream: TcpStream, conn: u64, jobs: mpsc::Sender<Job>, opts: Arc<S
             }
         };
         let Some(prompt) = get(map, "prompt").and_then(text) else {
-            fail(&mut ws, CloseCode::Policy, "request has no string `prompt`".into());
+            fail(
+                &mut ws,
+                CloseCode::Policy,
+                "request has no string `prompt`".into(),
+            );
             break;
         };
         let (tx, rx) = mpsc::channel();
         let (w, h) = (image.width, image.height);
-        if jobs.send(Job::Infer { conn, image, prompt, reply: tx }).is_err() {
+        if jobs
+            .send(Job::Infer {
+                conn,
+                image,
+                prompt,
+                reply: tx,
+            })
+            .is_err()
+        {
             break;
         }
         match rx.recv() {
@@ -218,7 +334,10 @@ fn handle(mut stream: TcpStream, conn: u64, jobs: mpsc::Sender<Job>, opts: Arc<S
                 if let Some(p) = prev_total {
                     timing.push((Value::from("prev_total_ms"), Value::from(p)));
                 }
-                let reply = Value::Map(vec![(Value::from("actions"), ndarray_f32(&actions)), (Value::from("server_timing"), Value::Map(timing))]);
+                let reply = Value::Map(vec![
+                    (Value::from("actions"), ndarray_f32(&actions)),
+                    (Value::from("server_timing"), Value::Map(timing)),
+                ]);
                 if ws.send(Message::Binary(pack(&reply).into())).is_err() {
                     break;
                 }
@@ -241,9 +360,16 @@ fn worker(policy: Policy, jobs: mpsc::Receiver<Job>) {
     let mut episodes: HashMap<u64, Episode> = HashMap::new();
     for job in jobs {
         match job {
-            Job::Infer { conn, image, prompt, reply } => {
+            Job::Infer {
+                conn,
+                image,
+                prompt,
+                reply,
+            } => {
                 let t0 = Instant::now();
-                let r = image.preprocess(&policy.gpt.cfg.preprocess).and_then(|f| policy.step_in(episodes.entry(conn).or_default(), &f, &prompt));
+                let r = image
+                    .preprocess(&policy.gpt.cfg.preprocess)
+                    .and_then(|f| policy.step_in(episodes.entry(conn).or_default(), &f, &prompt));
                 let _ = reply.send(r.map(|s| (s.actions, t0.elapsed().as_secs_f64() * 1e3)));
             }
             Job::Reset { conn } => {
@@ -264,16 +390,38 @@ pub struct Running {
 
 /// Binds and starts serving in background threads.
 pub fn start(policy: Policy, opts: ServerOptions) -> Result<Running> {
-    let listener = TcpListener::bind((opts.host.as_str(), opts.port)).map_err(|e| Error::input(format!("cannot listen on {}:{}: {e}", opts.host, opts.port)))?;
-    let addr = listener.local_addr().map_err(|e| Error::input(e.to_string()))?;
+    let listener = TcpListener::bind((opts.host.as_str(), opts.port))
+        .map_err(|e| Error::input(format!("cannot listen on {}:{}: {e}", opts.host, opts.port)))?;
+    let addr = listener
+        .local_addr()
+        .map_err(|e| Error::input(e.to_string()))?;
     let c = &policy.gpt.cfg;
     let metadata = Value::Map(vec![
-        (Value::from("model_kind"), Value::from(if c.act_pred { "moto_gpt_finetuned" } else { "moto_gpt_pretrained" })),
+        (
+            Value::from("model_kind"),
+            Value::from(if c.act_pred {
+                "moto_gpt_finetuned"
+            } else {
+                "moto_gpt_pretrained"
+            }),
+        ),
         (Value::from("action_dim"), Value::from(c.act_dim as u64)),
-        (Value::from("chunk_size"), Value::from(policy.chunk() as u64)),
-        (Value::from("image_size"), Value::from(c.mae.image_size as u64)),
-        (Value::from("temporal_ensemble"), Value::Boolean(policy.opts.temporal_ensemble)),
-        (Value::from("binary_gripper"), Value::Boolean(policy.opts.binary_gripper)),
+        (
+            Value::from("chunk_size"),
+            Value::from(policy.chunk() as u64),
+        ),
+        (
+            Value::from("image_size"),
+            Value::from(c.mae.image_size as u64),
+        ),
+        (
+            Value::from("temporal_ensemble"),
+            Value::Boolean(policy.opts.temporal_ensemble),
+        ),
+        (
+            Value::from("binary_gripper"),
+            Value::Boolean(policy.opts.binary_gripper),
+        ),
     ]);
     let metadata = Arc::new(pack(&metadata));
     let (tx, rx) = mpsc::channel();
@@ -302,7 +450,16 @@ fn drain_unread(stream: &mut TcpStream) {
         match stream.read(&mut buf) {
             Ok(0) => break,
             Ok(_) => continue,
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut | std::io::ErrorKind::Interrupted) => continue,
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock
+                        | std::io::ErrorKind::TimedOut
+                        | std::io::ErrorKind::Interrupted
+                ) =>
+            {
+                continue
+            }
             Err(_) => break,
         }
     }

@@ -4,21 +4,35 @@
 mod common;
 use common::fixtures;
 use moto::checkpoint::convert::{convert, mae_sincos, ConvertOptions, StoreDType};
-use moto::checkpoint::{self, keys, parse_safetensors, pickle, torch, HostDType, HostTensor, TensorMap};
+use moto::checkpoint::{
+    self, keys, parse_safetensors, pickle, torch, HostDType, HostTensor, TensorMap,
+};
 
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
-const MODELS: [&str; 4] = ["latent_motion_tokenizer", "moto_gpt_pretrained", "moto_gpt_finetuned_rt1", "moto_gpt_finetuned_calvin"];
+const MODELS: [&str; 4] = [
+    "latent_motion_tokenizer",
+    "moto_gpt_pretrained",
+    "moto_gpt_finetuned_rt1",
+    "moto_gpt_finetuned_calvin",
+];
 
 fn official(name: &str) -> PathBuf {
     fixtures().join("official").join(name)
 }
 
 fn opts(model: &str, out: &Path) -> ConvertOptions {
-    ConvertOptions { official: official(model), mae: official("vit-mae"), t5: Some(official("t5")), out: out.into(), dtype: StoreDType::F32, force: false }
+    ConvertOptions {
+        official: official(model),
+        mae: official("vit-mae"),
+        t5: Some(official("t5")),
+        out: out.into(),
+        dtype: StoreDType::F32,
+        force: false,
+    }
 }
 
 fn st(path: &Path) -> TensorMap {
@@ -36,7 +50,11 @@ fn every_fixture_converts_bit_for_bit() {
         let got = st(&out.join("model.safetensors"));
         let reference = st(&fixtures().join(format!("official-tensors/{model}.safetensors")));
         let gpt = model.starts_with("moto_gpt");
-        let mae_prefix = if gpt { "model_vision." } else { "image_encoder." };
+        let mae_prefix = if gpt {
+            "model_vision."
+        } else {
+            "image_encoder."
+        };
         let mut expected_keys = 0;
         for (k, t) in &reference {
             if keys::is_causal_buffer(k) {
@@ -44,25 +62,41 @@ fn every_fixture_converts_bit_for_bit() {
                 continue;
             }
             expected_keys += 1;
-            assert_eq!(got.get(k), Some(t), "{model}: `{k}` differs from the official tensor");
+            assert_eq!(
+                got.get(k),
+                Some(t),
+                "{model}: `{k}` differs from the official tensor"
+            );
         }
         for (k, t) in &mae_ref {
             if let Some(enc) = k.strip_prefix("vit.") {
                 expected_keys += 1;
-                assert_eq!(got.get(&format!("{mae_prefix}{enc}")), Some(t), "{model}: MAE `{k}`");
+                assert_eq!(
+                    got.get(&format!("{mae_prefix}{enc}")),
+                    Some(t),
+                    "{model}: MAE `{k}`"
+                );
             }
         }
         if gpt {
             for (k, t) in &t5_ref {
                 if k == "shared.weight" || k.starts_with("encoder.") {
                     expected_keys += 1;
-                    assert_eq!(got.get(&format!("model_lang.{k}")), Some(t), "{model}: T5 `{k}`");
+                    assert_eq!(
+                        got.get(&format!("model_lang.{k}")),
+                        Some(t),
+                        "{model}: T5 `{k}`"
+                    );
                 }
             }
             assert_eq!(report.dropped.len(), 3);
             assert!(out.join("tokenizer.json").exists());
         }
-        assert_eq!(got.len(), expected_keys, "{model}: unexpected extra tensors");
+        assert_eq!(
+            got.len(),
+            expected_keys,
+            "{model}: unexpected extra tensors"
+        );
         // The converted folder loads with its key check, and its config says where parts came from.
         let (conv, loaded) = checkpoint::load_converted(&out).unwrap();
         assert_eq!(loaded.len(), got.len());
@@ -77,20 +111,35 @@ fn regenerated_mae_position_table_equals_the_stored_one() {
     let (cfg, _) = moto::checkpoint::convert::mae_config(&official("vit-mae")).unwrap();
     let regen = mae_sincos(cfg.vit.hidden, cfg.image_size / cfg.patch_size);
     assert_eq!(regen.len(), stored.len());
-    assert!(regen.iter().zip(&stored).all(|(a, b)| a.to_bits() == b.to_bits()), "sin-cos table differs");
+    assert!(
+        regen
+            .iter()
+            .zip(&stored)
+            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        "sin-cos table differs"
+    );
 }
 
 #[test]
 fn f16_folders_store_half_and_load_as_f32() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("lmt16");
-    convert(&ConvertOptions { dtype: StoreDType::F16, ..opts("latent_motion_tokenizer", &out) }).unwrap();
+    convert(&ConvertOptions {
+        dtype: StoreDType::F16,
+        ..opts("latent_motion_tokenizer", &out)
+    })
+    .unwrap();
     let raw = st(&out.join("model.safetensors"));
     assert!(raw.values().all(|t| t.dtype == HostDType::F16));
     let reference = st(&fixtures().join("official-tensors/latent_motion_tokenizer.safetensors"));
     let (_, loaded) = checkpoint::load_converted(&out).unwrap();
     let k = "vector_quantizer.embedding.weight";
-    let want: Vec<f32> = reference[k].to_f32().unwrap().iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
+    let want: Vec<f32> = reference[k]
+        .to_f32()
+        .unwrap()
+        .iter()
+        .map(|&v| half::f16::from_f32(v).to_f32())
+        .collect();
     assert_eq!(loaded[k].to_f32().unwrap(), want);
     assert_eq!(loaded[k].dtype, HostDType::F32);
 }
@@ -110,7 +159,8 @@ fn zip_entries(path: &Path) -> Vec<(String, Vec<u8>)> {
 
 fn write_zip(path: &Path, entries: &[(String, Vec<u8>)]) {
     let mut w = zip::ZipWriter::new(std::fs::File::create(path).unwrap());
-    let o = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let o =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     for (n, d) in entries {
         w.start_file(n.as_str(), o).unwrap();
         w.write_all(d).unwrap();
@@ -119,7 +169,11 @@ fn write_zip(path: &Path, entries: &[(String, Vec<u8>)]) {
 }
 
 /// A copy of an official folder whose `pytorch_model.bin` went through `edit`.
-fn edited_official(tmp: &Path, model: &str, edit: impl FnOnce(&mut Vec<(String, Vec<u8>)>)) -> PathBuf {
+fn edited_official(
+    tmp: &Path,
+    model: &str,
+    edit: impl FnOnce(&mut Vec<(String, Vec<u8>)>),
+) -> PathBuf {
     let dir = tmp.join(format!("{model}-edited"));
     std::fs::create_dir_all(&dir).unwrap();
     std::fs::copy(official(model).join("config.yaml"), dir.join("config.yaml")).unwrap();
@@ -130,13 +184,20 @@ fn edited_official(tmp: &Path, model: &str, edit: impl FnOnce(&mut Vec<(String, 
 }
 
 fn replace(hay: &[u8], from: &[u8], to: &[u8]) -> Vec<u8> {
-    let pos = hay.windows(from.len()).position(|w| w == from).expect("pattern present");
+    let pos = hay
+        .windows(from.len())
+        .position(|w| w == from)
+        .expect("pattern present");
     [&hay[..pos], to, &hay[pos + from.len()..]].concat()
 }
 
 fn convert_err(o: &ConvertOptions) -> String {
     let e = convert(o).unwrap_err();
-    assert!(!o.out.exists(), "a failed conversion left {}", o.out.display());
+    assert!(
+        !o.out.exists(),
+        "a failed conversion left {}",
+        o.out.display()
+    );
     if let Some(parent) = o.out.parent() {
         for entry in std::fs::read_dir(parent).unwrap() {
             let n = entry.unwrap().file_name().to_string_lossy().to_string();
@@ -147,7 +208,10 @@ fn convert_err(o: &ConvertOptions) -> String {
 }
 
 fn expect(msg: &str, needle: &str) {
-    assert!(msg.contains(needle), "error `{msg}` should mention `{needle}`");
+    assert!(
+        msg.contains(needle),
+        "error `{msg}` should mention `{needle}`"
+    );
 }
 
 #[test]
@@ -162,37 +226,81 @@ fn corrupt_checkpoints_give_clear_errors_and_no_output() {
     std::fs::create_dir_all(&d).unwrap();
     std::fs::copy(official(model).join("config.yaml"), d.join("config.yaml")).unwrap();
     std::fs::write(d.join("pytorch_model.bin"), &bin[..bin.len() / 2]).unwrap();
-    expect(&convert_err(&ConvertOptions { official: d.clone(), ..opts(model, &out) }), "pytorch_model.bin");
+    expect(
+        &convert_err(&ConvertOptions {
+            official: d.clone(),
+            ..opts(model, &out)
+        }),
+        "pytorch_model.bin",
+    );
     // Not a zip at all / legacy pickle.
     std::fs::write(d.join("pytorch_model.bin"), b"hello").unwrap();
-    expect(&convert_err(&ConvertOptions { official: d.clone(), ..opts(model, &out) }), "not a torch zip checkpoint");
+    expect(
+        &convert_err(&ConvertOptions {
+            official: d.clone(),
+            ..opts(model, &out)
+        }),
+        "not a torch zip checkpoint",
+    );
     std::fs::write(d.join("pytorch_model.bin"), b"\x80\x02}q\x00.").unwrap();
-    expect(&convert_err(&ConvertOptions { official: d.clone(), ..opts(model, &out) }), "legacy");
+    expect(
+        &convert_err(&ConvertOptions {
+            official: d.clone(),
+            ..opts(model, &out)
+        }),
+        "legacy",
+    );
 
     // A pickle calling a global outside the allow-list.
     let dir = edited_official(tmp.path(), model, |e| {
         let pkl = e.iter_mut().find(|(n, _)| n.ends_with("data.pkl")).unwrap();
         pkl.1 = replace(&pkl.1, b"collections\nOrderedDict\n", b"os\nsystem\n");
     });
-    expect(&convert_err(&ConvertOptions { official: dir, ..opts(model, &out) }), "os.system is not allowed");
+    expect(
+        &convert_err(&ConvertOptions {
+            official: dir,
+            ..opts(model, &out)
+        }),
+        "os.system is not allowed",
+    );
 
     // An opcode outside the subset (INST) in place of a GLOBAL.
     let dir = edited_official(tmp.path(), model, |e| {
         let pkl = e.iter_mut().find(|(n, _)| n.ends_with("data.pkl")).unwrap();
         pkl.1 = replace(&pkl.1, b"ctorch\nFloatStorage\n", b"itorch\nFloatStorage\n");
     });
-    expect(&convert_err(&ConvertOptions { official: dir, ..opts(model, &out) }), "opcode 0x69");
+    expect(
+        &convert_err(&ConvertOptions {
+            official: dir,
+            ..opts(model, &out)
+        }),
+        "opcode 0x69",
+    );
 
     // A storage entry missing from the archive.
-    let dir = edited_official(tmp.path(), model, |e| e.retain(|(n, _)| !n.ends_with("/data/3")));
-    expect(&convert_err(&ConvertOptions { official: dir, ..opts(model, &out) }), "data/3");
+    let dir = edited_official(tmp.path(), model, |e| {
+        e.retain(|(n, _)| !n.ends_with("/data/3"))
+    });
+    expect(
+        &convert_err(&ConvertOptions {
+            official: dir,
+            ..opts(model, &out)
+        }),
+        "data/3",
+    );
 
     // A storage shorter than its tensor.
     let dir = edited_official(tmp.path(), model, |e| {
         let s = e.iter_mut().find(|(n, _)| n.ends_with("/data/0")).unwrap();
         s.1.truncate(s.1.len() / 2);
     });
-    expect(&convert_err(&ConvertOptions { official: dir, ..opts(model, &out) }), "bytes, expected");
+    expect(
+        &convert_err(&ConvertOptions {
+            official: dir,
+            ..opts(model, &out)
+        }),
+        "bytes, expected",
+    );
 }
 
 /// An MAE folder whose safetensors went through `edit`.
@@ -215,11 +323,17 @@ fn missing_extra_misshapen_and_mistyped_keys_are_all_listed() {
     let model = "latent_motion_tokenizer";
     let mae = edited_mae(tmp.path(), "mae-bad", |t| {
         t.remove("vit.layernorm.bias");
-        t.insert("vit.extra.weight".into(), HostTensor::from_f32(&[2], &[1.0, 2.0]));
+        t.insert(
+            "vit.extra.weight".into(),
+            HostTensor::from_f32(&[2], &[1.0, 2.0]),
+        );
         let w = t.get_mut("vit.layernorm.weight").unwrap();
         w.shape = vec![w.numel() / 2, 2];
     });
-    let msg = convert_err(&ConvertOptions { mae, ..opts(model, &out) });
+    let msg = convert_err(&ConvertOptions {
+        mae,
+        ..opts(model, &out)
+    });
     expect(&msg, "3 key problem(s)");
     expect(&msg, "missing `image_encoder.layernorm.bias`");
     expect(&msg, "unexpected `image_encoder.extra.weight`");
@@ -228,9 +342,16 @@ fn missing_extra_misshapen_and_mistyped_keys_are_all_listed() {
     let mae = edited_mae(tmp.path(), "mae-int", |t| {
         let w = t.get_mut("vit.layernorm.weight").unwrap();
         let n = w.numel();
-        *w = HostTensor { dtype: HostDType::I64, shape: w.shape.clone(), data: vec![0; n * 8] };
+        *w = HostTensor {
+            dtype: HostDType::I64,
+            shape: w.shape.clone(),
+            data: vec![0; n * 8],
+        };
     });
-    let msg = convert_err(&ConvertOptions { mae, ..opts(model, &out) });
+    let msg = convert_err(&ConvertOptions {
+        mae,
+        ..opts(model, &out)
+    });
     expect(&msg, "has dtype I64, expected floating point");
 
     // A converted folder whose safetensors lost a key is refused at load, before any GPU work.
@@ -244,7 +365,10 @@ fn missing_extra_misshapen_and_mistyped_keys_are_all_listed() {
     // Truncated safetensors.
     let bytes = std::fs::read(good.join("model.safetensors")).unwrap();
     std::fs::write(good.join("model.safetensors"), &bytes[..bytes.len() - 100]).unwrap();
-    expect(&checkpoint::load_converted(&good).unwrap_err().to_string(), "not a valid safetensors file");
+    expect(
+        &checkpoint::load_converted(&good).unwrap_err().to_string(),
+        "not a valid safetensors file",
+    );
 }
 
 #[test]
@@ -256,28 +380,68 @@ fn config_and_folder_errors() {
     let d = tmp.path().join("unknown");
     std::fs::create_dir_all(&d).unwrap();
     std::fs::write(d.join("config.yaml"), "_target_: some.other.Model\n").unwrap();
-    std::fs::copy(official(model).join("pytorch_model.bin"), d.join("pytorch_model.bin")).unwrap();
-    expect(&convert_err(&ConvertOptions { official: d, ..opts(model, &out) }), "unknown model kind `some.other.Model`");
+    std::fs::copy(
+        official(model).join("pytorch_model.bin"),
+        d.join("pytorch_model.bin"),
+    )
+    .unwrap();
+    expect(
+        &convert_err(&ConvertOptions {
+            official: d,
+            ..opts(model, &out)
+        }),
+        "unknown model kind `some.other.Model`",
+    );
     // Missing encoders.
-    expect(&convert_err(&ConvertOptions { mae: tmp.path().join("nope"), ..opts(model, &out) }), "MAE folder not found");
-    expect(&convert_err(&ConvertOptions { t5: None, ..opts(model, &out) }), "needs --t5");
-    expect(&convert_err(&ConvertOptions { t5: Some(tmp.path().join("nope")), ..opts(model, &out) }), "T5 folder not found");
+    expect(
+        &convert_err(&ConvertOptions {
+            mae: tmp.path().join("nope"),
+            ..opts(model, &out)
+        }),
+        "MAE folder not found",
+    );
+    expect(
+        &convert_err(&ConvertOptions {
+            t5: None,
+            ..opts(model, &out)
+        }),
+        "needs --t5",
+    );
+    expect(
+        &convert_err(&ConvertOptions {
+            t5: Some(tmp.path().join("nope")),
+            ..opts(model, &out)
+        }),
+        "T5 folder not found",
+    );
     // An encoder that does not fit the model (the T5 config of another width).
     let t5 = tmp.path().join("t5-wide");
     std::fs::create_dir_all(&t5).unwrap();
     for f in ["model.safetensors", "tokenizer.json"] {
         std::fs::copy(official("t5").join(f), t5.join(f)).unwrap();
     }
-    let cfg = std::fs::read_to_string(official("t5").join("config.json")).unwrap().replace("\"d_model\": 56", "\"d_model\": 64");
+    let cfg = std::fs::read_to_string(official("t5").join("config.json"))
+        .unwrap()
+        .replace("\"d_model\": 56", "\"d_model\": 64");
     std::fs::write(t5.join("config.json"), cfg).unwrap();
-    expect(&convert_err(&ConvertOptions { t5: Some(t5), ..opts(model, &out) }), "do not fit");
+    expect(
+        &convert_err(&ConvertOptions {
+            t5: Some(t5),
+            ..opts(model, &out)
+        }),
+        "do not fit",
+    );
     // An existing output folder is refused unless --force, and --force replaces it whole.
     std::fs::create_dir_all(&out).unwrap();
     std::fs::write(out.join("keep.txt"), "old").unwrap();
     let e = convert(&opts(model, &out)).unwrap_err().to_string();
     expect(&e, "already exists");
     assert!(out.join("keep.txt").exists());
-    convert(&ConvertOptions { force: true, ..opts(model, &out) }).unwrap();
+    convert(&ConvertOptions {
+        force: true,
+        ..opts(model, &out)
+    })
+    .unwrap();
     assert!(!out.join("keep.txt").exists() && out.join("model.safetensors").exists());
 }
 
@@ -285,7 +449,11 @@ fn config_and_folder_errors() {
 fn mutated_checkpoints_never_panic() {
     // A small fuzz run in the test suite (the cargo-fuzz target in fuzz/ goes further).
     let bin = std::fs::read(official("moto_gpt_finetuned_rt1").join("pytorch_model.bin")).unwrap();
-    let pkl = zip_entries(&official("moto_gpt_finetuned_rt1").join("pytorch_model.bin")).into_iter().find(|(n, _)| n.ends_with("data.pkl")).unwrap().1;
+    let pkl = zip_entries(&official("moto_gpt_finetuned_rt1").join("pytorch_model.bin"))
+        .into_iter()
+        .find(|(n, _)| n.ends_with("data.pkl"))
+        .unwrap()
+        .1;
     let st_bytes = std::fs::read(official("t5").join("model.safetensors")).unwrap();
     let mut rng = SmallRng::seed_from_u64(5);
     for i in 0..600 {

@@ -7,8 +7,17 @@ use std::path::Path;
 use std::process::Command;
 
 fn moto(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_moto")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).env("MOTO_TUNE", "0").output().unwrap();
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+    let out = Command::new(env!("CARGO_BIN_EXE_moto"))
+        .args(args)
+        .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+        .env("MOTO_TUNE", "0")
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
 }
 
 /// A GPT benchmark whose shipped tokenizer is not found fails at once, naming MOTO_WEIGHTS.
@@ -16,15 +25,31 @@ fn moto(args: &[&str]) -> (bool, String, String) {
 fn bench_without_the_shipped_weights_fails_first() {
     let tmp = tempfile::tempdir().unwrap();
     for args in [&["bench", "gpt"][..], &["bench"][..]] {
-        let out = Command::new(env!("CARGO_BIN_EXE_moto")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).env("MOTO_TUNE", "0").env("MOTO_WEIGHTS", tmp.path()).output().unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_moto"))
+            .args(args)
+            .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+            .env("MOTO_TUNE", "0")
+            .env("MOTO_WEIGHTS", tmp.path())
+            .output()
+            .unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success() && err.contains("MOTO_WEIGHTS") && err.contains("tokenizer.json"), "{args:?}: {err}");
-        assert!(out.stdout.is_empty(), "{args:?} printed rows before failing");
+        assert!(
+            !out.status.success() && err.contains("MOTO_WEIGHTS") && err.contains("tokenizer.json"),
+            "{args:?}: {err}"
+        );
+        assert!(
+            out.stdout.is_empty(),
+            "{args:?} printed rows before failing"
+        );
     }
 }
 
 fn input(f: &str) -> String {
-    fixtures().join("inputs").join(format!("calvin_2786_2850_{f}.png")).display().to_string()
+    fixtures()
+        .join("inputs")
+        .join(format!("calvin_2786_2850_{f}.png"))
+        .display()
+        .to_string()
 }
 
 #[test]
@@ -33,17 +58,48 @@ fn tokenize_decode_imitate_from_the_command_line() {
     let tmp = tempfile::tempdir().unwrap();
     let inputs = fixtures().join("inputs").display().to_string();
     let dump = tmp.path().join("dump.safetensors");
-    let (ok, out, err) = moto(&["tokenize", "--model", &model, "--json", "--dump", dump.to_str().unwrap(), &inputs]);
+    let (ok, out, err) = moto(&[
+        "tokenize",
+        "--model",
+        &model,
+        "--json",
+        "--dump",
+        dump.to_str().unwrap(),
+        &inputs,
+    ]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let pairs = v["pairs"].as_array().unwrap();
     assert_eq!(pairs.len(), 4);
-    let (want, _) = fixture_int("expected/tokenizer.safetensors", "calvin_2786_2850.pairs.indices");
-    let got: Vec<i64> = pairs.iter().flat_map(|p| p["ids"].as_array().unwrap().iter().map(|x| x.as_i64().unwrap())).collect();
+    let (want, _) = fixture_int(
+        "expected/tokenizer.safetensors",
+        "calvin_2786_2850.pairs.indices",
+    );
+    let got: Vec<i64> = pairs
+        .iter()
+        .flat_map(|p| {
+            p["ids"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_i64().unwrap())
+        })
+        .collect();
     assert_eq!(got, want);
-    assert!(pairs[0]["from"].as_str().unwrap().ends_with("f000.png") && pairs[0]["to"].as_str().unwrap().ends_with("f005.png"));
+    assert!(
+        pairs[0]["from"].as_str().unwrap().ends_with("f000.png")
+            && pairs[0]["to"].as_str().unwrap().ends_with("f005.png")
+    );
     let d = moto::checkpoint::read_safetensors(&dump).unwrap();
-    for k in ["pixels", "mae.last_hidden_state", "m_former.last_hidden_state", "m_former.queries", "vq_down", "vq.distances", "ids"] {
+    for k in [
+        "pixels",
+        "mae.last_hidden_state",
+        "m_former.last_hidden_state",
+        "m_former.queries",
+        "vq_down",
+        "vq.distances",
+        "ids",
+    ] {
         assert!(d.contains_key(k), "dump lacks {k}");
     }
     // Plain output, with a stride: frames 0, 10, 20 → two pairs.
@@ -53,16 +109,49 @@ fn tokenize_decode_imitate_from_the_command_line() {
     assert_eq!(out.lines().next().unwrap().split(' ').count(), 8);
 
     let png = tmp.path().join("next.png");
-    let ids = want[..8].iter().map(|v| v.to_string()).collect::<Vec<_>>().join(",");
-    let (ok, _, err) = moto(&["decode", "--model", &model, "--frame", &input("f000"), "--ids", &ids, "--out", png.to_str().unwrap()]);
+    let ids = want[..8]
+        .iter()
+        .map(|v| v.to_string())
+        .collect::<Vec<_>>()
+        .join(",");
+    let (ok, _, err) = moto(&[
+        "decode",
+        "--model",
+        &model,
+        "--frame",
+        &input("f000"),
+        "--ids",
+        &ids,
+        "--out",
+        png.to_str().unwrap(),
+    ]);
     assert!(ok, "{err}");
     let got = moto::image::RgbImage::load(&png).unwrap();
-    let want_png = moto::image::RgbImage::load(&fixtures().join("expected/png/calvin_2786_2850_recons_k0.png")).unwrap();
-    assert!(got.data.iter().zip(&want_png.data).all(|(a, b)| (*a as i32 - *b as i32).abs() <= 1));
+    let want_png = moto::image::RgbImage::load(
+        &fixtures().join("expected/png/calvin_2786_2850_recons_k0.png"),
+    )
+    .unwrap();
+    assert!(got
+        .data
+        .iter()
+        .zip(&want_png.data)
+        .all(|(a, b)| (*a as i32 - *b as i32).abs() <= 1));
 
     let gif = tmp.path().join("imitate.gif");
     let frames = tmp.path().join("frames");
-    let (ok, _, err) = moto(&["imitate", "--model", &model, "--demo", &inputs, "--frame", &input("f005"), "--out", gif.to_str().unwrap(), "--frames-dir", frames.to_str().unwrap()]);
+    let (ok, _, err) = moto(&[
+        "imitate",
+        "--model",
+        &model,
+        "--demo",
+        &inputs,
+        "--frame",
+        &input("f005"),
+        "--out",
+        gif.to_str().unwrap(),
+        "--frames-dir",
+        frames.to_str().unwrap(),
+    ]);
     assert!(ok, "{err}");
     assert!(gif.exists());
     assert_eq!(std::fs::read_dir(&frames).unwrap().count(), 5);
@@ -71,8 +160,15 @@ fn tokenize_decode_imitate_from_the_command_line() {
 fn assert_fails(args: &[&str], needle: &str, not_written: &Path) {
     let (ok, _, err) = moto(args);
     assert!(!ok, "{args:?} should fail");
-    assert!(err.contains(needle), "stderr `{err}` should mention `{needle}`");
-    assert!(!not_written.exists(), "{} was written", not_written.display());
+    assert!(
+        err.contains(needle),
+        "stderr `{err}` should mention `{needle}`"
+    );
+    assert!(
+        !not_written.exists(),
+        "{} was written",
+        not_written.display()
+    );
 }
 
 #[test]
@@ -83,20 +179,106 @@ fn command_line_errors_exit_non_zero_and_write_nothing() {
     let out = tmp.path().join("out.png");
     let o = out.to_str().unwrap();
     let f0 = input("f000");
-    assert_fails(&["decode", "--model", &model, "--frame", &f0, "--ids", "1,2,3,4,5,6,7,128", "--out", o], "out of the codebook range", &out);
-    assert_fails(&["decode", "--model", &model, "--frame", &f0, "--ids", "1,2,3", "--out", o], "needs 8 ids", &out);
-    assert_fails(&["decode", "--model", &gpt, "--frame", &f0, "--ids", "1,2,3,4,5,6,7,8", "--out", o], "not a latent motion tokenizer", &out);
+    assert_fails(
+        &[
+            "decode",
+            "--model",
+            &model,
+            "--frame",
+            &f0,
+            "--ids",
+            "1,2,3,4,5,6,7,128",
+            "--out",
+            o,
+        ],
+        "out of the codebook range",
+        &out,
+    );
+    assert_fails(
+        &[
+            "decode", "--model", &model, "--frame", &f0, "--ids", "1,2,3", "--out", o,
+        ],
+        "needs 8 ids",
+        &out,
+    );
+    assert_fails(
+        &[
+            "decode",
+            "--model",
+            &gpt,
+            "--frame",
+            &f0,
+            "--ids",
+            "1,2,3,4,5,6,7,8",
+            "--out",
+            o,
+        ],
+        "not a latent motion tokenizer",
+        &out,
+    );
     let bad = tmp.path().join("bad.png");
     std::fs::write(&bad, b"not an image").unwrap();
-    assert_fails(&["decode", "--model", &model, "--frame", bad.to_str().unwrap(), "--ids", "1,2,3,4,5,6,7,8", "--out", o], "cannot read image", &out);
-    assert_fails(&["tokenize", "--model", &model, &f0], "at least two frames", &out);
+    assert_fails(
+        &[
+            "decode",
+            "--model",
+            &model,
+            "--frame",
+            bad.to_str().unwrap(),
+            "--ids",
+            "1,2,3,4,5,6,7,8",
+            "--out",
+            o,
+        ],
+        "cannot read image",
+        &out,
+    );
+    assert_fails(
+        &["tokenize", "--model", &model, &f0],
+        "at least two frames",
+        &out,
+    );
     // Frames of different sizes in one call.
     let small = tmp.path().join("small.png");
-    moto::image::RgbImage { width: 20, height: 10, data: vec![9; 600] }.save_png(&small).unwrap();
-    assert_fails(&["tokenize", "--model", &model, &f0, small.to_str().unwrap()], "share a size", &out);
+    moto::image::RgbImage {
+        width: 20,
+        height: 10,
+        data: vec![9; 600],
+    }
+    .save_png(&small)
+    .unwrap();
+    assert_fails(
+        &["tokenize", "--model", &model, &f0, small.to_str().unwrap()],
+        "share a size",
+        &out,
+    );
     let gif = tmp.path().join("x.gif");
-    assert_fails(&["imitate", "--model", &model, "--demo", &f0, "--frame", &f0, "--out", gif.to_str().unwrap()], "at least two frames", &gif);
-    assert_fails(&["tokenize", "--model", tmp.path().to_str().unwrap(), &f0, &f0], "not a converted moto model folder", &out);
+    assert_fails(
+        &[
+            "imitate",
+            "--model",
+            &model,
+            "--demo",
+            &f0,
+            "--frame",
+            &f0,
+            "--out",
+            gif.to_str().unwrap(),
+        ],
+        "at least two frames",
+        &gif,
+    );
+    assert_fails(
+        &[
+            "tokenize",
+            "--model",
+            tmp.path().to_str().unwrap(),
+            &f0,
+            &f0,
+        ],
+        "not a converted moto model folder",
+        &out,
+    );
 }
 
 #[test]
@@ -107,42 +289,170 @@ fn generate_score_act_from_the_command_line() {
     let tmp = tempfile::tempdir().unwrap();
     let gif = tmp.path().join("gen.gif");
     let instr = "pick up the red block";
-    let (ok, out, err) = moto(&["generate", "--gpt", &gpt, "--tokenizer", &tok, "--frame", &input("f000"), "--instruction", instr, "--frames", "4", "--out", gif.to_str().unwrap(), "--json"]);
+    let (ok, out, err) = moto(&[
+        "generate",
+        "--gpt",
+        &gpt,
+        "--tokenizer",
+        &tok,
+        "--frame",
+        &input("f000"),
+        "--instruction",
+        instr,
+        "--frames",
+        "4",
+        "--out",
+        gif.to_str().unwrap(),
+        "--json",
+    ]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    let (want, _) = fixture_int("expected/generation.safetensors", "greedy.latent_motion_ids");
-    let got: Vec<i64> = v["ids"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_i64().unwrap())).collect();
+    let (want, _) = fixture_int(
+        "expected/generation.safetensors",
+        "greedy.latent_motion_ids",
+    );
+    let got: Vec<i64> = v["ids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_i64().unwrap()))
+        .collect();
     assert_eq!(got, want);
     assert!(v["timing_ms"]["generate"].as_f64().is_some() && gif.exists());
 
     let inputs = fixtures().join("inputs").display().to_string();
-    let (ok, out, err) = moto(&["score", "--gpt", &gpt, "--tokenizer", &tok, "--instruction", instr, "--json", &inputs]);
+    let (ok, out, err) = moto(&[
+        "score",
+        "--gpt",
+        &gpt,
+        "--tokenizer",
+        &tok,
+        "--instruction",
+        instr,
+        "--json",
+        &inputs,
+    ]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["ids"].as_array().unwrap().len(), 4);
     assert_eq!(v["per_token"][0].as_array().unwrap().len(), 8);
-    let total: f64 = v["per_step"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).sum();
+    let total: f64 = v["per_step"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .sum();
     assert!((total - v["total"].as_f64().unwrap()).abs() < 1e-3);
 
     let dump = tmp.path().join("act.safetensors");
-    let (ok, out, err) = moto(&["act", "--model", &calvin, "--frame", &input("f000"), "--instruction", instr, "--chunk", "8", "--binary-gripper", "--json", "--dump", dump.to_str().unwrap()]);
+    let (ok, out, err) = moto(&[
+        "act",
+        "--model",
+        &calvin,
+        "--frame",
+        &input("f000"),
+        "--instruction",
+        instr,
+        "--chunk",
+        "8",
+        "--binary-gripper",
+        "--json",
+        "--dump",
+        dump.to_str().unwrap(),
+    ]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    let got: Vec<f32> = v["actions"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32)).collect();
-    assert_close("act --json", &got, &fixture_f32("expected/moto_gpt_finetuned_calvin.safetensors", "mlmp1.step_action").0, 1e-4);
+    let got: Vec<f32> = v["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| {
+            r.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap() as f32)
+        })
+        .collect();
+    assert_close(
+        "act --json",
+        &got,
+        &fixture_f32(
+            "expected/moto_gpt_finetuned_calvin.safetensors",
+            "mlmp1.step_action",
+        )
+        .0,
+        1e-4,
+    );
     let d = moto::checkpoint::read_safetensors(&dump).unwrap();
-    for k in ["t5.last_hidden_state", "stacked_inputs", "attention_mask", "gpt.last_hidden_state", "latent_logits", "actions"] {
+    for k in [
+        "t5.last_hidden_state",
+        "stacked_inputs",
+        "attention_mask",
+        "gpt.last_hidden_state",
+        "latent_logits",
+        "actions",
+    ] {
         assert!(d.contains_key(k), "act dump lacks {k}");
     }
     // MLMP 0: latents decoded first, by the official full recomputation here.
-    let (ok, out, err) = moto(&["act", "--model", &calvin, "--frame", &input("f000"), "--instruction", instr, "--chunk", "8", "--binary-gripper", "--mlmp", "0", "--no-kv-cache", "--json"]);
+    let (ok, out, err) = moto(&[
+        "act",
+        "--model",
+        &calvin,
+        "--frame",
+        &input("f000"),
+        "--instruction",
+        instr,
+        "--chunk",
+        "8",
+        "--binary-gripper",
+        "--mlmp",
+        "0",
+        "--no-kv-cache",
+        "--json",
+    ]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    let got: Vec<f32> = v["actions"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32)).collect();
-    assert_close("act --mlmp 0 --no-kv-cache", &got, &fixture_f32("expected/moto_gpt_finetuned_calvin.safetensors", "mlmp0.step_action").0, 1e-4);
-    let (ok, _, err) = moto(&["act", "--model", &gpt, "--frame", &input("f000"), "--instruction", instr]);
+    let got: Vec<f32> = v["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| {
+            r.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap() as f32)
+        })
+        .collect();
+    assert_close(
+        "act --mlmp 0 --no-kv-cache",
+        &got,
+        &fixture_f32(
+            "expected/moto_gpt_finetuned_calvin.safetensors",
+            "mlmp0.step_action",
+        )
+        .0,
+        1e-4,
+    );
+    let (ok, _, err) = moto(&[
+        "act",
+        "--model",
+        &gpt,
+        "--frame",
+        &input("f000"),
+        "--instruction",
+        instr,
+    ]);
     assert!(!ok && err.contains("pre-trained"), "{err}");
-    let (ok, _, err) = moto(&["act", "--model", &calvin, "--frame", &input("f000"), "--instruction", ""]);
+    let (ok, _, err) = moto(&[
+        "act",
+        "--model",
+        &calvin,
+        "--frame",
+        &input("f000"),
+        "--instruction",
+        "",
+    ]);
     assert!(!ok && err.contains("empty"), "{err}");
 }
 
@@ -153,38 +463,119 @@ fn act_runs_an_episode_as_the_evaluation_loop_does() {
     let instr = "pick up the red block";
     let ex = "expected/moto_gpt_finetuned_calvin.safetensors";
     let actions = |v: &serde_json::Value| -> Vec<Vec<f32>> {
-        v["steps"].as_array().unwrap().iter().map(|s| s["action"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()).collect()
+        v["steps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| {
+                s["action"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap() as f32)
+                    .collect()
+            })
+            .collect()
     };
     // With the temporal ensemble every frame calls: the three calls of the fixture.
     let (f0, f5, f10) = (input("f000"), input("f005"), input("f010"));
-    let (ok, out, err) = moto(&["act", "--model", &calvin, "--episode", &f0, &f5, &f10, "--instruction", instr, "--chunk", "8", "--binary-gripper", "--temporal-ensemble", "--json"]);
+    let (ok, out, err) = moto(&[
+        "act",
+        "--model",
+        &calvin,
+        "--episode",
+        &f0,
+        &f5,
+        &f10,
+        "--instruction",
+        instr,
+        "--chunk",
+        "8",
+        "--binary-gripper",
+        "--temporal-ensemble",
+        "--json",
+    ]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["calls"], 3);
     let want: Vec<f32> = {
         let bytes = std::fs::read(fixtures().join(ex)).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        bytemuck::pod_collect_to_vec::<u8, f64>(st.tensor("temporal_ensemble.actions").unwrap().data()).iter().map(|&x| x as f32).collect()
+        bytemuck::pod_collect_to_vec::<u8, f64>(
+            st.tensor("temporal_ensemble.actions").unwrap().data(),
+        )
+        .iter()
+        .map(|&x| x as f32)
+        .collect()
     };
-    assert_close("act --episode --temporal-ensemble", &actions(&v).concat(), &want, 1e-4);
+    assert_close(
+        "act --episode --temporal-ensemble",
+        &actions(&v).concat(),
+        &want,
+        1e-4,
+    );
     // Without it a call's chunk serves the frames after it: 5 frames at 2 actions per call
     // call at frames 0, 2 and 4, and the first call's chunk is the fixture's first 2 actions.
     let inputs = fixtures().join("inputs").display().to_string();
-    let (ok, out, err) = moto(&["act", "--model", &calvin, "--episode", &inputs, "--instruction", instr, "--chunk", "2", "--binary-gripper", "--json"]);
+    let (ok, out, err) = moto(&[
+        "act",
+        "--model",
+        &calvin,
+        "--episode",
+        &inputs,
+        "--instruction",
+        instr,
+        "--chunk",
+        "2",
+        "--binary-gripper",
+        "--json",
+    ]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    let calls: Vec<bool> = v["steps"].as_array().unwrap().iter().map(|s| s["call"].as_bool().unwrap()).collect();
+    let calls: Vec<bool> = v["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["call"].as_bool().unwrap())
+        .collect();
     assert_eq!(calls, [true, false, true, false, true]);
-    assert!(v["steps"][4]["frame"].as_str().unwrap().ends_with("f020.png"));
+    assert!(v["steps"][4]["frame"]
+        .as_str()
+        .unwrap()
+        .ends_with("f020.png"));
     let step = fixture_f32(ex, "mlmp1.step_action").0;
-    assert_close("act --episode, first chunk", &actions(&v)[..2].concat(), &step[..14], 1e-4);
+    assert_close(
+        "act --episode, first chunk",
+        &actions(&v)[..2].concat(),
+        &step[..14],
+        1e-4,
+    );
     // Unreadable frames fail before anything runs; --frame and --episode exclude each other.
     let tmp = tempfile::tempdir().unwrap();
     let bad = tmp.path().join("bad.png");
     std::fs::write(&bad, b"not a png").unwrap();
-    let (ok, out, err) = moto(&["act", "--model", &calvin, "--episode", &f0, bad.to_str().unwrap(), "--instruction", instr]);
+    let (ok, out, err) = moto(&[
+        "act",
+        "--model",
+        &calvin,
+        "--episode",
+        &f0,
+        bad.to_str().unwrap(),
+        "--instruction",
+        instr,
+    ]);
     assert!(!ok && err.contains("bad.png") && out.is_empty(), "{err}");
-    let (ok, _, err) = moto(&["act", "--model", &calvin, "--frame", &f0, "--episode", &f5, "--instruction", instr]);
+    let (ok, _, err) = moto(&[
+        "act",
+        "--model",
+        &calvin,
+        "--frame",
+        &f0,
+        "--episode",
+        &f5,
+        "--instruction",
+        instr,
+    ]);
     assert!(!ok && err.contains("cannot be used with"), "{err}");
 }
 
@@ -195,16 +586,26 @@ fn demo_runs_every_stage_on_the_shipped_models() {
     let (ok, stdout, err) = moto(&["demo", "--out", out.to_str().unwrap(), "--frames", "5"]);
     assert!(ok, "{err}");
     assert!(stdout.contains("wrote"), "{stdout}");
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["tokenizer_ids"].as_array().unwrap().len(), 4);
     assert_eq!(summary["generated_ids"].as_array().unwrap().len(), 4);
-    assert!(summary["policy"]["note"].as_str().unwrap().contains("random weights"));
+    assert!(summary["policy"]["note"]
+        .as_str()
+        .unwrap()
+        .contains("random weights"));
     // The trained demo GPT finds the real order of the clip more plausible than a shuffled one.
-    assert!(summary["score"]["real_total"].as_f64().unwrap() > summary["score"]["shuffled_total"].as_f64().unwrap());
+    assert!(
+        summary["score"]["real_total"].as_f64().unwrap()
+            > summary["score"]["shuffled_total"].as_f64().unwrap()
+    );
     for k in ["strip", "gif"] {
         assert!(std::path::Path::new(summary["outputs"][k].as_str().unwrap()).exists());
     }
-    let strip = moto::image::RgbImage::load(std::path::Path::new(summary["outputs"]["strip"].as_str().unwrap())).unwrap();
+    let strip = moto::image::RgbImage::load(std::path::Path::new(
+        summary["outputs"]["strip"].as_str().unwrap(),
+    ))
+    .unwrap();
     assert_eq!((strip.width, strip.height), (5 * 192, 3 * 192));
 }
 
@@ -235,12 +636,18 @@ fn a_reader_that_stops_early_ends_the_output_without_a_panic() {
         .spawn()
         .unwrap();
     let mut first = String::new();
-    std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut first).unwrap();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut first)
+        .unwrap();
     // The reader is gone; what `info` prints after its first line meets a closed pipe.
     let out = child.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!err.contains("panicked"), "{err}");
-    assert!(out.status.success() || out.status.signal() == Some(libc::SIGPIPE), "{:?}: {err}", out.status);
+    assert!(
+        out.status.success() || out.status.signal() == Some(libc::SIGPIPE),
+        "{:?}: {err}",
+        out.status
+    );
     assert!(!first.is_empty());
 }
 
@@ -258,7 +665,11 @@ fn a_driver_that_misreports_its_subgroup_size_still_gives_the_fixture_ids() {
             .env("LP_NATIVE_VECTOR_WIDTH", "1024")
             .output()
             .unwrap();
-        (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
     };
     let (ok, info, err) = run(&["info"]);
     assert!(ok, "{err}");
@@ -266,14 +677,32 @@ fn a_driver_that_misreports_its_subgroup_size_still_gives_the_fixture_ids() {
         eprintln!("skipped: the adapter in use is not lavapipe at 1024 bits");
         return;
     }
-    let line = info.lines().find(|l| l.trim_start().starts_with("SUBGROUP")).unwrap_or_default().to_string();
+    let line = info
+        .lines()
+        .find(|l| l.trim_start().starts_with("SUBGROUP"))
+        .unwrap_or_default()
+        .to_string();
     eprintln!("{line}");
     let model = converted("latent_motion_tokenizer").display().to_string();
     let inputs = fixtures().join("inputs").display().to_string();
     let (ok, out, err) = run(&["tokenize", "--model", &model, "--json", &inputs]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    let got: Vec<i64> = v["pairs"].as_array().unwrap().iter().flat_map(|p| p["ids"].as_array().unwrap().iter().map(|x| x.as_i64().unwrap())).collect();
-    let (want, _) = fixture_int("expected/tokenizer.safetensors", "calvin_2786_2850.pairs.indices");
+    let got: Vec<i64> = v["pairs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|p| {
+            p["ids"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_i64().unwrap())
+        })
+        .collect();
+    let (want, _) = fixture_int(
+        "expected/tokenizer.safetensors",
+        "calvin_2786_2850.pairs.indices",
+    );
     assert_eq!(got, want, "{line}");
 }

@@ -11,7 +11,10 @@ fn env_names(dir: &Path, out: &mut Vec<String>) {
         } else if path.extension().is_some_and(|e| e == "rs") {
             let text = std::fs::read_to_string(&path).unwrap();
             for (at, _) in text.match_indices("\"MOTO_") {
-                let name: String = text[at + 1..].chars().take_while(|c| c.is_ascii_uppercase() || c.is_ascii_digit() || *c == '_').collect();
+                let name: String = text[at + 1..]
+                    .chars()
+                    .take_while(|c| c.is_ascii_uppercase() || c.is_ascii_digit() || *c == '_')
+                    .collect();
                 out.push(name);
             }
         }
@@ -26,8 +29,14 @@ fn the_readme_names_every_environment_variable_the_crate_reads() {
     env_names(&root.join("benches"), &mut names);
     names.sort();
     names.dedup();
-    assert!(names.len() >= 20 && names.iter().any(|n| n == "MOTO_ADAPTER"), "found only {names:?}");
+    assert!(
+        names.len() >= 20 && names.iter().any(|n| n == "MOTO_ADAPTER"),
+        "found only {names:?}"
+    );
     let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
-    let missing: Vec<_> = names.iter().filter(|n| !readme.contains(&format!("`{n}"))).collect();
+    let missing: Vec<_> = names
+        .iter()
+        .filter(|n| !readme.contains(&format!("`{n}")))
+        .collect();
     assert!(missing.is_empty(), "README.md does not name {missing:?}");
 }

@@ -8,23 +8,34 @@
 mod common;
 use common::*;
 use moto::checkpoint::convert::StoreDType;
+use moto::gpu::KernelOverrides;
 use moto::models::moto_gpt::MotoGpt;
-use moto::ops::matmul::{self, Epilogue, PackedWeight, WeightLayout};
 use moto::models::tokenizer::LatentMotionTokenizer;
+use moto::ops::matmul::{self, Epilogue, PackedWeight, WeightLayout};
 use moto::pipelines::generate::{self, Decoding};
 use moto::pipelines::policy::{Policy, PolicyOptions};
-use moto::gpu::KernelOverrides;
 use moto::{Gpu, GpuOptions};
 
 /// The kernels run by matmuls of 197 rows (f32 and f16 weights) and of 1 row, on a device
 /// of its own (profiling collects every submission of its device).
 fn matmul_kernels(ov: KernelOverrides) -> Vec<&'static str> {
-    let g = Gpu::new(&GpuOptions { overrides: Some(ov), ..Default::default() }).unwrap();
+    let g = Gpu::new(&GpuOptions {
+        overrides: Some(ov),
+        ..Default::default()
+    })
+    .unwrap();
     let (k, n) = (64, 192);
     let w = rand_vec(k * n, 2);
     let run = || {
         let mut graph = g.graph();
-        for (m, f16) in [(197, false), (197, true), (1, false), (2, false), (3, false), (5, true)] {
+        for (m, f16) in [
+            (197, false),
+            (197, true),
+            (1, false),
+            (2, false),
+            (3, false),
+            (5, true),
+        ] {
             let x = g.upload_f32("x", &rand_vec(m * k, 1), &[m, k])?;
             let pw = PackedWeight::new_as(&g, "w", &w, k, n, WeightLayout::OutIn, None, f16)?;
             let y = matmul::matmul(&mut graph, &x, &pw, Epilogue::default())?;
@@ -44,11 +55,40 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
         return;
     }
     // A GPU keeps weights in buffers and runs the tiled kernel, split-K at 1–16 rows.
-    assert_eq!(matmul_kernels(for_kind(wgpu::DeviceType::DiscreteGpu)), ["matmul_tiled", "matmul_tiled", "matmul_splitk", "matmul_splitk", "matmul_splitk", "matmul_splitk"]);
-    let tiled_only = KernelOverrides { mm_no_splitk: true, ..for_kind(wgpu::DeviceType::DiscreteGpu) };
-    assert_eq!(matmul_kernels(tiled_only), ["matmul_tiled"; 6], "MOTO_MM_NO_SPLITK");
-    let pw = PackedWeight::new(&g, "w", &rand_vec(6 * 10, 1), 6, 10, WeightLayout::OutIn, None).unwrap();
-    assert!(pw.buffer().is_some(), "GPU choices keep f32 weights in buffers");
+    assert_eq!(
+        matmul_kernels(for_kind(wgpu::DeviceType::DiscreteGpu)),
+        [
+            "matmul_tiled",
+            "matmul_tiled",
+            "matmul_splitk",
+            "matmul_splitk",
+            "matmul_splitk",
+            "matmul_splitk"
+        ]
+    );
+    let tiled_only = KernelOverrides {
+        mm_no_splitk: true,
+        ..for_kind(wgpu::DeviceType::DiscreteGpu)
+    };
+    assert_eq!(
+        matmul_kernels(tiled_only),
+        ["matmul_tiled"; 6],
+        "MOTO_MM_NO_SPLITK"
+    );
+    let pw = PackedWeight::new(
+        &g,
+        "w",
+        &rand_vec(6 * 10, 1),
+        6,
+        10,
+        WeightLayout::OutIn,
+        None,
+    )
+    .unwrap();
+    assert!(
+        pw.buffer().is_some(),
+        "GPU choices keep f32 weights in buffers"
+    );
     if g.caps.storage_texture && g.caps.f16 && g.caps.subgroup.is_some() {
         // (Above 8 rows X goes to a scratch texture first: at K = 64, rows of 256 bytes, by a
         // queue copy, which is no dispatch. 197 rows are 12 tiles of 16 and 5 rows apart, in
@@ -61,14 +101,60 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
         // subgroups at 256- and 512-bit vectors; at other sizes CPU choices only run no GPU kernel.
         let got = matmul_kernels(for_kind(wgpu::DeviceType::Cpu));
         match g.caps.subgroup {
-            Some(8) => assert_eq!(got, ["matmul_sg2", "matmul_sg2", "matmul_sg_h8", "matmul_sg_h8", "matmul_tex", "matmul_tex", "matmul_sg2", "matmul_sg_h8"], "CPU choices"),
-            Some(16) => assert_eq!(got, ["matmul_sg", "matmul_tex", "matmul_sg_h8", "matmul_tex", "matmul_tex", "matmul_tex", "matmul_tex", "matmul_tex"], "CPU choices"),
-            _ => assert!(got.len() >= 6 && got.iter().all(|k| !k.starts_with("matmul_tiled") && !k.starts_with("matmul_splitk")), "CPU choices: {got:?}"),
+            Some(8) => assert_eq!(
+                got,
+                [
+                    "matmul_sg2",
+                    "matmul_sg2",
+                    "matmul_sg_h8",
+                    "matmul_sg_h8",
+                    "matmul_tex",
+                    "matmul_tex",
+                    "matmul_sg2",
+                    "matmul_sg_h8"
+                ],
+                "CPU choices"
+            ),
+            Some(16) => assert_eq!(
+                got,
+                [
+                    "matmul_sg",
+                    "matmul_tex",
+                    "matmul_sg_h8",
+                    "matmul_tex",
+                    "matmul_tex",
+                    "matmul_tex",
+                    "matmul_tex",
+                    "matmul_tex"
+                ],
+                "CPU choices"
+            ),
+            _ => assert!(
+                got.len() >= 6
+                    && got
+                        .iter()
+                        .all(|k| !k.starts_with("matmul_tiled") && !k.starts_with("matmul_splitk")),
+                "CPU choices: {got:?}"
+            ),
         }
         // MOTO_MM_NO_TILED: the kernels GPUs ran before the tiled one (one column group per
         // lane, f16 weights 4 per load, 1 row in the portable kernel).
-        let old = KernelOverrides { mm_no_tiled: true, ..for_kind(wgpu::DeviceType::DiscreteGpu) };
-        assert_eq!(matmul_kernels(old), ["matmul_sg", "matmul_sg", "matmul", "matmul", "matmul", "matmul"], "GPU choices without the tiled kernel");
+        let old = KernelOverrides {
+            mm_no_tiled: true,
+            ..for_kind(wgpu::DeviceType::DiscreteGpu)
+        };
+        assert_eq!(
+            matmul_kernels(old),
+            [
+                "matmul_sg",
+                "matmul_sg",
+                "matmul",
+                "matmul",
+                "matmul",
+                "matmul"
+            ],
+            "GPU choices without the tiled kernel"
+        );
     }
 }
 
@@ -79,21 +165,48 @@ fn the_tiled_row_tile_override_holds_at_every_row_count() {
     let (k, n) = (64, 136);
     let w = rand_vec(k * n, 5);
     let pipelines = |tr: Option<u32>| {
-        let g = Gpu::new(&GpuOptions { overrides: Some(KernelOverrides { mm_tiled_rows: tr, ..for_kind(wgpu::DeviceType::DiscreteGpu) }), ..Default::default() }).unwrap();
+        let g = Gpu::new(&GpuOptions {
+            overrides: Some(KernelOverrides {
+                mm_tiled_rows: tr,
+                ..for_kind(wgpu::DeviceType::DiscreteGpu)
+            }),
+            ..Default::default()
+        })
+        .unwrap();
         g.set_poison(true);
         let pw = PackedWeight::new(&g, "w", &w, k, n, WeightLayout::OutIn, None).unwrap();
         for m in [20, 197] {
             let x = rand_vec(m * k, m as u64);
             let mut graph = g.graph();
-            let y = matmul::matmul(&mut graph, &g.upload_f32("x", &x, &[m, k]).unwrap(), &pw, Epilogue::default()).unwrap();
+            let y = matmul::matmul(
+                &mut graph,
+                &g.upload_f32("x", &x, &[m, k]).unwrap(),
+                &pw,
+                Epilogue::default(),
+            )
+            .unwrap();
             let h = graph.read(&y);
             let got = graph.submit().unwrap().f32(h);
-            let want = moto::ops::reference::matmul(&x, &w, None, None, m, k, n, WeightLayout::OutIn, matmul::Act::None);
+            let want = moto::ops::reference::matmul(
+                &x,
+                &w,
+                None,
+                None,
+                m,
+                k,
+                n,
+                WeightLayout::OutIn,
+                matmul::Act::None,
+            );
             assert_close(&format!("tiled rows {tr:?}, {m} rows"), &got, &want, 1e-5);
         }
         g.pipeline_count()
     };
-    assert_eq!(pipelines(None), pipelines(Some(1)) + 1, "one tiled pipeline fewer with the override");
+    assert_eq!(
+        pipelines(None),
+        pipelines(Some(1)) + 1,
+        "one tiled pipeline fewer with the override"
+    );
 }
 
 #[test]
@@ -112,7 +225,14 @@ fn check_decoding(m: &MotoGpt, fr: &[f32], tol: f64, what: &str) {
     let mut ids = vec![0u32; 16];
     for s in 0..2 {
         let st = generate::decode_step(m, &p, &ids, s, &Decoding::Beam(3), true).unwrap();
-        assert_eq!(st.ids, ids_of(ex, &format!("beam3.buffer_len{}.latent_motion_id_preds", s + 1)), "{what}: beam step {s}");
+        assert_eq!(
+            st.ids,
+            ids_of(
+                ex,
+                &format!("beam3.buffer_len{}.latent_motion_id_preds", s + 1)
+            ),
+            "{what}: beam step {s}"
+        );
         ids[s * 8..(s + 1) * 8].copy_from_slice(&st.ids);
     }
 }
@@ -141,12 +261,33 @@ fn policy_matches_with_gpu_choices() {
     for (mlmp, key) in [(1u8, "mlmp1"), (0, "mlmp0")] {
         let m = MotoGpt::load(&g, &converted(model)).unwrap();
         let fr = clip_frames(&m.cfg.preprocess, &["f000"]);
-        let mut pol = Policy::new(m, PolicyOptions { chunk: Some(8), mlmp, binary_gripper: true, ..Default::default() }).unwrap();
+        let mut pol = Policy::new(
+            m,
+            PolicyOptions {
+                chunk: Some(8),
+                mlmp,
+                binary_gripper: true,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let st = pol.step(&fr[0], INSTR).unwrap();
-        assert_close(&format!("GPU choices: {key} actions"), &st.actions.concat(), &fixture_f32(&ex, &format!("{key}.step_action")).0, 1e-4);
+        assert_close(
+            &format!("GPU choices: {key} actions"),
+            &st.actions.concat(),
+            &fixture_f32(&ex, &format!("{key}.step_action")).0,
+            1e-4,
+        );
         if mlmp == 0 {
             for s in 0..2 {
-                assert_eq!(st.latent_ids[s], ids_of(&ex, &format!("mlmp0.buffer_len{}.latent_motion_id_preds", s + 1)), "GPU choices: MLMP 0 ids step {s}");
+                assert_eq!(
+                    st.latent_ids[s],
+                    ids_of(
+                        &ex,
+                        &format!("mlmp0.buffer_len{}.latent_motion_id_preds", s + 1)
+                    ),
+                    "GPU choices: MLMP 0 ids step {s}"
+                );
             }
         }
     }
@@ -161,13 +302,27 @@ fn narrow_norms_in_several_subgroups_write_every_row() {
     for &(rows, d) in &[(8, 4), (9, 8), (16, 16), (65, 32), (130, 20), (16, 64)] {
         let x = rand_vec(rows * d, d as u64);
         let (gm, bt) = (rand_vec(d, 1), rand_vec(d, 2));
-        let (xt, gt, btt) = (g.upload_f32("x", &x, &[rows, d]).unwrap(), g.upload_f32("g", &gm, &[d]).unwrap(), g.upload_f32("b", &bt, &[d]).unwrap());
+        let (xt, gt, btt) = (
+            g.upload_f32("x", &x, &[rows, d]).unwrap(),
+            g.upload_f32("g", &gm, &[d]).unwrap(),
+            g.upload_f32("b", &bt, &[d]).unwrap(),
+        );
         let mut graph = g.graph();
         let ln = moto::ops::norm::layer_norm(&mut graph, &xt, &gt, &btt, 1e-5).unwrap();
         let rms = moto::ops::norm::rms_norm(&mut graph, &xt, &gt, 1e-6).unwrap();
         let (h1, h2) = (graph.read(&ln), graph.read(&rms));
         let out = graph.submit().unwrap();
-        assert_close(&format!("GPU choices: layernorm {rows}x{d}"), &out.f32(h1), &moto::ops::reference::norm(&x, &gm, Some(&bt), d, 1e-5), 1e-5);
-        assert_close(&format!("GPU choices: rmsnorm {rows}x{d}"), &out.f32(h2), &moto::ops::reference::norm(&x, &gm, None, d, 1e-6), 1e-5);
+        assert_close(
+            &format!("GPU choices: layernorm {rows}x{d}"),
+            &out.f32(h1),
+            &moto::ops::reference::norm(&x, &gm, Some(&bt), d, 1e-5),
+            1e-5,
+        );
+        assert_close(
+            &format!("GPU choices: rmsnorm {rows}x{d}"),
+            &out.f32(h2),
+            &moto::ops::reference::norm(&x, &gm, None, d, 1e-6),
+            1e-5,
+        );
     }
 }

@@ -4,7 +4,7 @@
 mod common;
 use common::*;
 use moto::gpu::DType;
-use moto::ops::attention::{self, AttnKernel, Attention, Mask, RelBias, View};
+use moto::ops::attention::{self, Attention, AttnKernel, Mask, RelBias, View};
 use moto::ops::matmul::{self, Act, Epilogue, MatmulArgs, PackedWeight, Variant, WeightLayout};
 use moto::ops::{beam, elementwise, embed, norm, patch, reference, softmax, vq};
 use moto::Error;
@@ -12,7 +12,18 @@ use moto::Error;
 const ACTS: [Act; 5] = [Act::None, Act::Gelu, Act::GeluTanh, Act::Relu, Act::Tanh];
 
 fn variants() -> Vec<Variant> {
-    let mut v = vec![Variant::Portable(1), Variant::Portable(2), Variant::Portable(5), Variant::Portable(8), Variant::Tiled(1), Variant::Tiled(2), Variant::Tiled(4), Variant::SplitK(1), Variant::SplitK(3), Variant::SplitK(16)];
+    let mut v = vec![
+        Variant::Portable(1),
+        Variant::Portable(2),
+        Variant::Portable(5),
+        Variant::Portable(8),
+        Variant::Tiled(1),
+        Variant::Tiled(2),
+        Variant::Tiled(4),
+        Variant::SplitK(1),
+        Variant::SplitK(3),
+        Variant::SplitK(16),
+    ];
     if gpu().caps.subgroup.is_some() {
         v.push(Variant::Subgroup);
         v.push(Variant::Subgroup2);
@@ -26,7 +37,18 @@ fn variants() -> Vec<Variant> {
 #[test]
 fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
     let gpu = gpu();
-    let shapes = [(1, 17, 5), (12, 20, 37), (17, 33, 29), (197, 64, 71), (40, 130, 9), (3, 8, 4), (33, 1, 7), (56, 12, 14), (130, 24, 20), (250, 8, 9)];
+    let shapes = [
+        (1, 17, 5),
+        (12, 20, 37),
+        (17, 33, 29),
+        (197, 64, 71),
+        (40, 130, 9),
+        (3, 8, 4),
+        (33, 1, 7),
+        (56, 12, 14),
+        (130, 24, 20),
+        (250, 8, 9),
+    ];
     let mut seed = 0;
     for &(m, k, n) in &shapes {
         for layout in [WeightLayout::OutIn, WeightLayout::InOut] {
@@ -38,12 +60,33 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                 let r = rand_vec(m * n, seed + 300);
                 let with_bias = ai % 2 == 0;
                 let with_res = ai % 3 == 1;
-                let want = reference::matmul(&x, &w, with_bias.then_some(&b[..]), with_res.then_some(&r[..]), m, k, n, layout, act);
+                let want = reference::matmul(
+                    &x,
+                    &w,
+                    with_bias.then_some(&b[..]),
+                    with_res.then_some(&r[..]),
+                    m,
+                    k,
+                    n,
+                    layout,
+                    act,
+                );
                 let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
                 // Weights alternate between a buffer and a texture (CPU adapters hold f32
                 // weights as textures; the buffer kernels are what GPUs run).
                 let texture = ai % 2 == 1 && gpu.caps.storage_texture;
-                let pw = PackedWeight::new_in(&gpu, "w", &w, k, n, layout, with_bias.then_some(&b[..]), false, texture).unwrap();
+                let pw = PackedWeight::new_in(
+                    &gpu,
+                    "w",
+                    &w,
+                    k,
+                    n,
+                    layout,
+                    with_bias.then_some(&b[..]),
+                    false,
+                    texture,
+                )
+                .unwrap();
                 let rt = gpu.upload_f32("r", &r, &[m, n]).unwrap();
                 for v in variants() {
                     // The activation is a specialization of the shared epilogue (finish() in
@@ -53,11 +96,21 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                     // eight-column-group ones in one layout (four and eight on textures only).
                     let wide = matches!(v, Variant::Subgroup4 | Variant::Subgroup8);
                     let other_act = matches!(act, Act::GeluTanh | Act::Tanh);
-                    if (v == Variant::Subgroup2 && (other_act || layout == WeightLayout::InOut)) || (v == Variant::Subgroup && other_act) || (wide && (other_act || layout == WeightLayout::InOut)) {
+                    if (v == Variant::Subgroup2 && (other_act || layout == WeightLayout::InOut))
+                        || (v == Variant::Subgroup && other_act)
+                        || (wide && (other_act || layout == WeightLayout::InOut))
+                    {
                         continue;
                     }
                     if wide && !texture {
-                        let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), v).unwrap_err();
+                        let err = matmul::matmul_variant(
+                            &mut gpu.graph(),
+                            &xt,
+                            &pw,
+                            Epilogue::default(),
+                            v,
+                        )
+                        .unwrap_err();
                         assert!(err.to_string().contains("texture"), "{err}");
                         continue;
                     }
@@ -65,7 +118,10 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                         continue; // the GPU kernels read buffer weights (refusals tested below)
                     }
                     let mut g = gpu.graph();
-                    let epi = Epilogue { act: Some(act), residual: with_res.then_some(&rt) };
+                    let epi = Epilogue {
+                        act: Some(act),
+                        residual: with_res.then_some(&rt),
+                    };
                     let y = matmul::matmul_variant(&mut g, &xt, &pw, epi, v).unwrap();
                     let h = g.read(&y);
                     let got = g.submit().unwrap().f32(h);
@@ -74,9 +130,24 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
             }
         }
     }
-    let cpu = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !gpu.overrides.mm_no_tex;
-    let pw = PackedWeight::new(&gpu, "w", &rand_vec(6 * 10, 1), 6, 10, WeightLayout::OutIn, None).unwrap();
-    assert_eq!(pw.buffer().is_none(), cpu, "f32 weights are textures on CPU adapters only");
+    let cpu = gpu.kernel_device() == wgpu::DeviceType::Cpu
+        && gpu.caps.storage_texture
+        && !gpu.overrides.mm_no_tex;
+    let pw = PackedWeight::new(
+        &gpu,
+        "w",
+        &rand_vec(6 * 10, 1),
+        6,
+        10,
+        WeightLayout::OutIn,
+        None,
+    )
+    .unwrap();
+    assert_eq!(
+        pw.buffer().is_none(),
+        cpu,
+        "f32 weights are textures on CPU adapters only"
+    );
 }
 
 #[test]
@@ -85,7 +156,10 @@ fn matmul_batched_with_strides() {
     let (batch, m, k, n) = (3, 19, 24, 13);
     let x = rand_vec(batch * m * k, 7);
     let ws: Vec<Vec<f32>> = (0..batch).map(|i| rand_vec(k * n, 70 + i as u64)).collect();
-    for v in variants().into_iter().filter(|&v| !matches!(v, Variant::Subgroup4 | Variant::Subgroup8)) {
+    for v in variants()
+        .into_iter()
+        .filter(|&v| !matches!(v, Variant::Subgroup4 | Variant::Subgroup8))
+    {
         let (got, want) = batched_matmul(&gpu, v, &x, &ws, m, k, n);
         assert_close(&format!("batched matmul {v:?}"), &got, &want, 1e-5);
     }
@@ -96,19 +170,64 @@ fn matmul_batched_with_strides() {
 #[test]
 fn matmul_splitk_sums_every_k_slice() {
     let gpu = gpu();
-    for &(m, k, n, tm) in &[(1, 300, 37, 1), (16, 520, 70, 16), (7, 257, 9, 3), (3, 6, 40, 4)] {
+    for &(m, k, n, tm) in &[
+        (1, 300, 37, 1),
+        (16, 520, 70, 16),
+        (7, 257, 9, 3),
+        (3, 6, 40, 4),
+    ] {
         let x = rand_vec(m * k, 21);
         let w = rand_vec(k * n, 22);
         let b = rand_vec(n, 23);
         let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
         for f16 in [false, true] {
-            let wr: Vec<f32> = if f16 { w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() } else { w.clone() };
-            let pw = PackedWeight::new_in(&gpu, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, false).unwrap();
+            let wr: Vec<f32> = if f16 {
+                w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect()
+            } else {
+                w.clone()
+            };
+            let pw = PackedWeight::new_in(
+                &gpu,
+                "w",
+                &w,
+                k,
+                n,
+                WeightLayout::OutIn,
+                Some(&b),
+                f16,
+                false,
+            )
+            .unwrap();
             let mut g = gpu.graph();
-            let y = matmul::matmul_variant(&mut g, &xt, &pw, Epilogue { act: Some(Act::Relu), residual: None }, Variant::SplitK(tm)).unwrap();
+            let y = matmul::matmul_variant(
+                &mut g,
+                &xt,
+                &pw,
+                Epilogue {
+                    act: Some(Act::Relu),
+                    residual: None,
+                },
+                Variant::SplitK(tm),
+            )
+            .unwrap();
             let h = g.read(&y);
             let got = g.submit().unwrap().f32(h);
-            assert_close(&format!("split-K matmul {m}x{k}x{n} TM {tm} f16={f16}"), &got, &reference::matmul(&x, &wr, Some(&b), None, m, k, n, WeightLayout::OutIn, Act::Relu), 1e-5);
+            assert_close(
+                &format!("split-K matmul {m}x{k}x{n} TM {tm} f16={f16}"),
+                &got,
+                &reference::matmul(
+                    &x,
+                    &wr,
+                    Some(&b),
+                    None,
+                    m,
+                    k,
+                    n,
+                    WeightLayout::OutIn,
+                    Act::Relu,
+                ),
+                1e-5,
+            );
         }
     }
 }
@@ -121,7 +240,16 @@ fn gelu_erf_is_accurate_to_a_few_ulps() {
     let xt = gpu.upload_f32("x", &xs, &[n, 1]).unwrap();
     let one = PackedWeight::new(&gpu, "one", &[1.0], 1, 1, WeightLayout::OutIn, None).unwrap();
     let mut g = gpu.graph();
-    let y = matmul::matmul(&mut g, &xt, &one, Epilogue { act: Some(Act::Gelu), residual: None }).unwrap();
+    let y = matmul::matmul(
+        &mut g,
+        &xt,
+        &one,
+        Epilogue {
+            act: Some(Act::Gelu),
+            residual: None,
+        },
+    )
+    .unwrap();
     let h = g.read(&y);
     let got = g.submit().unwrap().f32(h);
     let (mut worst, mut worst_rel) = (0f64, 0f64);
@@ -145,7 +273,10 @@ fn gelu_erf_is_accurate_to_a_few_ulps() {
         if x >= -2.0 {
             worst_rel = worst_rel.max(rel);
         }
-        assert!(rel <= bound, "gelu({x}) = {yv}, want {want}: relative error {rel:.2e}");
+        assert!(
+            rel <= bound,
+            "gelu({x}) = {yv}, want {want}: relative error {rel:.2e}"
+        );
     }
     eprintln!("gelu: worst error / tolerance = {worst:.3}, worst relative error from x = -2 {worst_rel:.2e}");
 }
@@ -153,9 +284,20 @@ fn gelu_erf_is_accurate_to_a_few_ulps() {
 #[test]
 fn layer_norm_and_rms_norm_match_reference() {
     let gpu = gpu();
-    for &(rows, d, eps) in &[(7, 1000, 1e-12f32), (197, 37, 1e-5), (1, 3, 1e-6), (65, 64, 1e-12), (203, 96, 1e-6), (9, 5, 1e-5), (30, 128, 1e-5)] {
+    for &(rows, d, eps) in &[
+        (7, 1000, 1e-12f32),
+        (197, 37, 1e-5),
+        (1, 3, 1e-6),
+        (65, 64, 1e-12),
+        (203, 96, 1e-6),
+        (9, 5, 1e-5),
+        (30, 128, 1e-5),
+    ] {
         // Offset the values so a one-pass E[x²]−E[x]² variance would lose precision.
-        let x: Vec<f32> = rand_vec(rows * d, d as u64).iter().map(|v| v + 30.0).collect();
+        let x: Vec<f32> = rand_vec(rows * d, d as u64)
+            .iter()
+            .map(|v| v + 30.0)
+            .collect();
         let gm: Vec<f32> = rand_vec(d, 1).iter().map(|v| 1.0 + 0.1 * v).collect();
         let bt = rand_vec(d, 2);
         let xt = gpu.upload_f32("x", &x, &[rows, d]).unwrap();
@@ -168,18 +310,39 @@ fn layer_norm_and_rms_norm_match_reference() {
         // where rows are 256-byte multiples (64 floats here); SubgroupPasses reads them from the
         // buffer in each pass; Scalar is the same with f32 loads.
         let mut bits = vec![];
-        for kernel in [norm::NormKernel::Auto, norm::NormKernel::SubgroupPasses, norm::NormKernel::Workgroup, norm::NormKernel::Scalar] {
+        for kernel in [
+            norm::NormKernel::Auto,
+            norm::NormKernel::SubgroupPasses,
+            norm::NormKernel::Workgroup,
+            norm::NormKernel::Scalar,
+        ] {
             let mut g = gpu.graph();
             let ln = norm::record(&mut g, &xt, &gt, Some(&btt), eps, false, kernel).unwrap();
             let rms = norm::record(&mut g, &xt, &gt, None, eps, true, kernel).unwrap();
             let (h1, h2) = (g.read(&ln), g.read(&rms));
             let out = g.submit().unwrap();
-            assert_close(&format!("layernorm {rows}x{d} eps {eps} {kernel:?}"), &out.f32(h1), &reference::norm(&x, &gm, Some(&bt), d, eps as f64), 1e-5);
-            assert_close(&format!("rmsnorm {rows}x{d} {kernel:?}"), &out.f32(h2), &reference::norm(&x, &gm, None, d, eps as f64), 1e-5);
-            bits.push([out.f32(h1), out.f32(h2)].map(|v| v.iter().map(|f| f.to_bits()).collect::<Vec<u32>>()));
+            assert_close(
+                &format!("layernorm {rows}x{d} eps {eps} {kernel:?}"),
+                &out.f32(h1),
+                &reference::norm(&x, &gm, Some(&bt), d, eps as f64),
+                1e-5,
+            );
+            assert_close(
+                &format!("rmsnorm {rows}x{d} {kernel:?}"),
+                &out.f32(h2),
+                &reference::norm(&x, &gm, None, d, eps as f64),
+                1e-5,
+            );
+            bits.push(
+                [out.f32(h1), out.f32(h2)]
+                    .map(|v| v.iter().map(|f| f.to_bits()).collect::<Vec<u32>>()),
+            );
         }
         // The register-row kernel sums in the same order as the one that reads the row per pass.
-        assert!(bits[0] == bits[1], "layernorm {rows}x{d}: Auto and SubgroupPasses differ in bits");
+        assert!(
+            bits[0] == bits[1],
+            "layernorm {rows}x{d}: Auto and SubgroupPasses differ in bits"
+        );
     }
     // Width a multiple of 4 but the rows (or γ, β) 1–3 elements into their buffers: the vec4
     // loads would read the wrong elements, so these take the f32 loads.
@@ -189,13 +352,44 @@ fn layer_norm_and_rms_norm_match_reference() {
     let xt = gpu.upload_f32("x", &x, &[rows * d + 4]).unwrap();
     let pt = gpu.upload_f32("p", &p, &[2 * d + 3]).unwrap();
     // (x 4 floats in: vec4 loads, on CPU adapters from a texture copy starting there.)
-    for (xo, go, bo) in [(1, 0, 0), (3, 0, 0), (0, 1, 0), (0, 0, 2), (2, 3, 1), (4, 0, 0)] {
-        let (xv, gv, bv) = (xt.offset_view(xo, &[rows, d]), pt.offset_view(go, &[d]), pt.offset_view(d + bo, &[d]));
-        let want = reference::norm(&x[xo..xo + rows * d], &p[go..go + d], Some(&p[d + bo..d + bo + d]), d, 1e-5);
+    for (xo, go, bo) in [
+        (1, 0, 0),
+        (3, 0, 0),
+        (0, 1, 0),
+        (0, 0, 2),
+        (2, 3, 1),
+        (4, 0, 0),
+    ] {
+        let (xv, gv, bv) = (
+            xt.offset_view(xo, &[rows, d]),
+            pt.offset_view(go, &[d]),
+            pt.offset_view(d + bo, &[d]),
+        );
+        let want = reference::norm(
+            &x[xo..xo + rows * d],
+            &p[go..go + d],
+            Some(&p[d + bo..d + bo + d]),
+            d,
+            1e-5,
+        );
         let mut g = gpu.graph();
-        let ln = norm::record(&mut g, &xv, &gv, Some(&bv), 1e-5, false, norm::NormKernel::Auto).unwrap();
+        let ln = norm::record(
+            &mut g,
+            &xv,
+            &gv,
+            Some(&bv),
+            1e-5,
+            false,
+            norm::NormKernel::Auto,
+        )
+        .unwrap();
         let h = g.read(&ln);
-        assert_close(&format!("layernorm {rows}x{d}, offsets x {xo} γ {go} β {bo}"), &g.submit().unwrap().f32(h), &want, 1e-5);
+        assert_close(
+            &format!("layernorm {rows}x{d}, offsets x {xo} γ {go} β {bo}"),
+            &g.submit().unwrap().f32(h),
+            &want,
+            1e-5,
+        );
     }
 }
 
@@ -203,7 +397,10 @@ fn layer_norm_and_rms_norm_match_reference() {
 fn softmax_log_softmax_and_argmax_first_index() {
     let gpu = gpu();
     for &(rows, n) in &[(5, 128), (3, 1), (9, 257)] {
-        let mut x: Vec<f32> = rand_vec(rows * n, n as u64).iter().map(|v| v * 8.0).collect();
+        let mut x: Vec<f32> = rand_vec(rows * n, n as u64)
+            .iter()
+            .map(|v| v * 8.0)
+            .collect();
         if n > 2 {
             // Row 0: an exact tie for the maximum at columns 1 and 2: the first must win.
             x[1] = 50.0;
@@ -216,8 +413,18 @@ fn softmax_log_softmax_and_argmax_first_index() {
         let am = softmax::argmax(&mut g, &xt).unwrap();
         let (h1, h2, h3) = (g.read(&s), g.read(&ls), g.read(&am));
         let out = g.submit().unwrap();
-        assert_close("softmax", &out.f32(h1), &reference::softmax(&x, n, false), 1e-5);
-        assert_close("log_softmax", &out.f32(h2), &reference::softmax(&x, n, true), 1e-5);
+        assert_close(
+            "softmax",
+            &out.f32(h1),
+            &reference::softmax(&x, n, false),
+            1e-5,
+        );
+        assert_close(
+            "log_softmax",
+            &out.f32(h2),
+            &reference::softmax(&x, n, true),
+            1e-5,
+        );
         assert_eq!(out.u32(h3), reference::argmax(&x, n));
         if n > 2 {
             assert_eq!(out.u32(h3)[0], 1);
@@ -232,10 +439,19 @@ fn run_attention(a: &mut Attention) -> Vec<f32> {
     if a.head_dim.is_multiple_of(4) {
         kernels.push(AttnKernel::Vec4);
         if gpu.caps.subgroup.is_some() {
-            kernels.extend([(1, 1), (2, 4), (4, 2), (1, 8)].map(|(queries, keys)| AttnKernel::SubgroupTile { queries, keys }));
-            kernels.extend([1, 4].map(|keys| AttnKernel::Decode { keys, together: false }));
+            kernels.extend(
+                [(1, 1), (2, 4), (4, 2), (1, 8)]
+                    .map(|(queries, keys)| AttnKernel::SubgroupTile { queries, keys }),
+            );
+            kernels.extend([1, 4].map(|keys| AttnKernel::Decode {
+                keys,
+                together: false,
+            }));
             if a.batch <= attention::DECODE_MAX_TOGETHER {
-                kernels.extend([1, 4].map(|keys| AttnKernel::Decode { keys, together: true }));
+                kernels.extend([1, 4].map(|keys| AttnKernel::Decode {
+                    keys,
+                    together: true,
+                }));
             }
         }
     }
@@ -247,7 +463,12 @@ fn run_attention(a: &mut Attention) -> Vec<f32> {
         let h = g.read(&o);
         let r = g.submit().unwrap().f32(h);
         if let Some(first) = results.first() {
-            assert_close(&format!("attention kernel {k:?} vs scalar"), &r, first, 1e-5);
+            assert_close(
+                &format!("attention kernel {k:?} vs scalar"),
+                &r,
+                first,
+                1e-5,
+            );
         }
         results.push(r);
     }
@@ -266,7 +487,8 @@ fn kv_in_one_tensor(a: &Attention, want: &[f32]) {
     let gpu = gpu();
     let (k, v) = (a.k, a.v);
     let w = a.heads * a.head_dim;
-    if !(k.off == 0 && v.off == 0 && k.ld == w && v.ld == w && k.bs == a.nk * w && v.bs == a.nk * w) {
+    if !(k.off == 0 && v.off == 0 && k.ld == w && v.ld == w && k.bs == a.nk * w && v.bs == a.nk * w)
+    {
         return; // already views of a fused tensor
     }
     let mut g = gpu.graph();
@@ -282,13 +504,33 @@ fn kv_in_one_tensor(a: &Attention, want: &[f32]) {
     let buf = gpu.upload_f32("kv", &kv, &[kv.len()]).unwrap();
     let kvt = buf.offset_view(4, &[rows, 2 * w]);
     let queue_copy = (8 * w).is_multiple_of(256) && !gpu.overrides.mm_pack_x;
-    let k = View { t: &kvt, off: 0, ld: 2 * w, bs: a.nk * 2 * w };
-    let v = View { t: &kvt, off: w, ld: 2 * w, bs: a.nk * 2 * w };
-    let texture = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !gpu.overrides.attn_no_tex;
-    let mut kernels: Vec<AttnKernel> = [(1, 1), (4, 1), (2, 4)].map(|(queries, keys)| AttnKernel::SubgroupTile { queries, keys }).into();
-    kernels.push(AttnKernel::Decode { keys: 1, together: false });
+    let k = View {
+        t: &kvt,
+        off: 0,
+        ld: 2 * w,
+        bs: a.nk * 2 * w,
+    };
+    let v = View {
+        t: &kvt,
+        off: w,
+        ld: 2 * w,
+        bs: a.nk * 2 * w,
+    };
+    let texture = gpu.kernel_device() == wgpu::DeviceType::Cpu
+        && gpu.caps.storage_texture
+        && !gpu.overrides.attn_no_tex;
+    let mut kernels: Vec<AttnKernel> = [(1, 1), (4, 1), (2, 4)]
+        .map(|(queries, keys)| AttnKernel::SubgroupTile { queries, keys })
+        .into();
+    kernels.push(AttnKernel::Decode {
+        keys: 1,
+        together: false,
+    });
     if a.batch <= attention::DECODE_MAX_TOGETHER {
-        kernels.push(AttnKernel::Decode { keys: 2, together: true });
+        kernels.push(AttnKernel::Decode {
+            keys: 2,
+            together: true,
+        });
     }
     for kernel in kernels {
         let a = Attention { k, v, kernel, ..*a };
@@ -296,17 +538,35 @@ fn kv_in_one_tensor(a: &Attention, want: &[f32]) {
         let o = attention::attention(&mut g, &a).unwrap();
         // Sequences decoded together (beams) copy sequence 0's rows and each other one's past
         // the shared prefix, by the queue only (else they read K and V from their buffers).
-        let together = kernel == (AttnKernel::Decode { keys: 2, together: true });
+        let together = kernel
+            == (AttnKernel::Decode {
+                keys: 2,
+                together: true,
+            });
         let want_counts = match (texture, together, queue_copy) {
             (false, ..) | (true, true, false) => (0, 1),
             (true, true, true) => (1 + (a.batch - 1) * (a.shared_keys < a.nk) as usize, 1),
             (true, false, true) => (1, 1),
             (true, false, false) => (0, 2),
         };
-        assert_eq!((g.copy_count(), g.dispatch_count()), want_counts, "{kernel:?}: K and V copied into a texture ({} floats per row)", 2 * w);
+        assert_eq!(
+            (g.copy_count(), g.dispatch_count()),
+            want_counts,
+            "{kernel:?}: K and V copied into a texture ({} floats per row)",
+            2 * w
+        );
         let h = g.read(&o);
         let got = g.submit().unwrap().f32(h);
-        assert_close(&format!("attention, K and V in one tensor of rows {}, kernel {:?}", 2 * w, a.kernel), &got, want, 1e-5);
+        assert_close(
+            &format!(
+                "attention, K and V in one tensor of rows {}, kernel {:?}",
+                2 * w,
+                a.kernel
+            ),
+            &got,
+            want,
+            1e-5,
+        );
     }
 }
 
@@ -318,10 +578,21 @@ fn attention_plain_causal_masks_and_batches() {
     let q = rand_vec(b * nq * w, 1);
     let k = rand_vec(b * nk * w, 2);
     let v = rand_vec(b * nk * w, 3);
-    let (qt, kt, vt) = (gpu.upload_f32("q", &q, &[b, nq, w]).unwrap(), gpu.upload_f32("k", &k, &[b, nk, w]).unwrap(), gpu.upload_f32("v", &v, &[b, nk, w]).unwrap());
+    let (qt, kt, vt) = (
+        gpu.upload_f32("q", &q, &[b, nq, w]).unwrap(),
+        gpu.upload_f32("k", &k, &[b, nk, w]).unwrap(),
+        gpu.upload_f32("v", &v, &[b, nk, w]).unwrap(),
+    );
     let scale = 1.0 / (d as f32).sqrt();
-    let add: Vec<f32> = rand_vec(nq * nk, 4).iter().map(|&r| if r > 0.6 { -10000.0 } else { r }).collect();
-    let keep: Vec<u32> = rand_vec(nq * nk, 5).iter().enumerate().map(|(i, &r)| (i % nk == 0 || r > -0.3) as u32).collect();
+    let add: Vec<f32> = rand_vec(nq * nk, 4)
+        .iter()
+        .map(|&r| if r > 0.6 { -10000.0 } else { r })
+        .collect();
+    let keep: Vec<u32> = rand_vec(nq * nk, 5)
+        .iter()
+        .enumerate()
+        .map(|(i, &r)| (i % nk == 0 || r > -0.3) as u32)
+        .collect();
     let key_keep: Vec<u32> = (0..b * nk).map(|j| (j % 7 != 3) as u32).collect();
     let addt = gpu.upload_f32("add", &add, &[nq, nk]).unwrap();
     let keept = gpu.upload_u32("keep", &keep, &[nq, nk]).unwrap();
@@ -330,8 +601,26 @@ fn attention_plain_causal_masks_and_batches() {
     let cases: Vec<Case> = vec![
         ("plain", None, None, false),
         ("causal offset 16", Some(16), None, false),
-        ("additive", None, Some(Mask::Additive { t: &addt, ld: nk, bs: 0 }), false),
-        ("keep + key padding + causal", Some(20), Some(Mask::Keep { t: &keept, ld: nk, bs: 0 }), true),
+        (
+            "additive",
+            None,
+            Some(Mask::Additive {
+                t: &addt,
+                ld: nk,
+                bs: 0,
+            }),
+            false,
+        ),
+        (
+            "keep + key padding + causal",
+            Some(20),
+            Some(Mask::Keep {
+                t: &keept,
+                ld: nk,
+                bs: 0,
+            }),
+            true,
+        ),
     ];
     for (name, causal, mask, pad) in cases {
         let mut a = Attention::new(&qt, &kt, &vt, b, heads, scale);
@@ -348,7 +637,17 @@ fn attention_plain_causal_masks_and_batches() {
                 key_keep: pad.then_some(&key_keep[bi * nk..(bi + 1) * nk]),
                 bias: None,
             };
-            want.extend(reference::attention(&q[bi * nq * w..][..nq * w], &k[bi * nk * w..][..nk * w], &v[bi * nk * w..][..nk * w], nq, nk, heads, d, scale as f64, &mk));
+            want.extend(reference::attention(
+                &q[bi * nq * w..][..nq * w],
+                &k[bi * nk * w..][..nk * w],
+                &v[bi * nk * w..][..nk * w],
+                nq,
+                nk,
+                heads,
+                d,
+                scale as f64,
+                &mk,
+            ));
         }
         assert_close(&format!("attention {name}"), &got, &want, 1e-5);
     }
@@ -360,16 +659,41 @@ fn attention_over_several_query_workgroups() {
     // workgroup), so the subgroup-uniform causal key bound and the slot indexing are exercised;
     // 1 and 5 queries (decoding) run in one-subgroup workgroups.
     let gpu = gpu();
-    for (nq, nk, heads, d, causal) in [(300usize, 300usize, 2usize, 8usize, Some(0)), (150, 37, 3, 36, None), (70, 90, 1, 64, Some(20)), (1, 90, 2, 64, Some(89)), (5, 40, 3, 16, Some(35))] {
+    for (nq, nk, heads, d, causal) in [
+        (300usize, 300usize, 2usize, 8usize, Some(0)),
+        (150, 37, 3, 36, None),
+        (70, 90, 1, 64, Some(20)),
+        (1, 90, 2, 64, Some(89)),
+        (5, 40, 3, 16, Some(35)),
+    ] {
         let w = heads * d;
-        let (q, k, v) = (rand_vec(nq * w, 31), rand_vec(nk * w, 32), rand_vec(nk * w, 33));
-        let (qt, kt, vt) = (gpu.upload_f32("q", &q, &[1, nq, w]).unwrap(), gpu.upload_f32("k", &k, &[1, nk, w]).unwrap(), gpu.upload_f32("v", &v, &[1, nk, w]).unwrap());
+        let (q, k, v) = (
+            rand_vec(nq * w, 31),
+            rand_vec(nk * w, 32),
+            rand_vec(nk * w, 33),
+        );
+        let (qt, kt, vt) = (
+            gpu.upload_f32("q", &q, &[1, nq, w]).unwrap(),
+            gpu.upload_f32("k", &k, &[1, nk, w]).unwrap(),
+            gpu.upload_f32("v", &v, &[1, nk, w]).unwrap(),
+        );
         let mut a = Attention::new(&qt, &kt, &vt, 1, heads, 0.3);
         a.causal = causal;
         let got = run_attention(&mut a);
-        let mk = reference::AttnMasking { causal: causal.map(|c| c as i64), additive: None, keep: None, key_keep: None, bias: None };
+        let mk = reference::AttnMasking {
+            causal: causal.map(|c| c as i64),
+            additive: None,
+            keep: None,
+            key_keep: None,
+            bias: None,
+        };
         let want = reference::attention(&q, &k, &v, nq, nk, heads, d, 0.3, &mk);
-        assert_close(&format!("attention nq {nq} nk {nk} d {d}"), &got, &want, 1e-5);
+        assert_close(
+            &format!("attention nq {nq} nk {nk} d {d}"),
+            &got,
+            &want,
+            1e-5,
+        );
     }
 }
 
@@ -380,20 +704,49 @@ fn attention_reads_a_fused_qkv_projection_in_place() {
     // sequences place each one's rows apart, and 16 heads of 64 make rows 12 KiB long, which the
     // scratch texture pads (gpu/scratch.rs).
     let gpu = gpu();
-    for (b, n, heads, d, causal) in [(1usize, 23usize, 4usize, 16usize, Some(0)), (2, 37, 16, 64, None), (2, 19, 3, 20, Some(0))] {
+    for (b, n, heads, d, causal) in [
+        (1usize, 23usize, 4usize, 16usize, Some(0)),
+        (2, 37, 16, 64, None),
+        (2, 19, 3, 20, Some(0)),
+    ] {
         let w = heads * d;
         let qkv = rand_vec(b * n * 3 * w, 11);
         let t = gpu.upload_f32("qkv", &qkv, &[b * n, 3 * w]).unwrap();
         let mut a = Attention::fused_qkv(&t, b, n, heads, d, 0.7);
         a.causal = causal;
         let got = run_attention(&mut a);
-        let mk = reference::AttnMasking { causal: causal.map(|c| c as i64), additive: None, keep: None, key_keep: None, bias: None };
+        let mk = reference::AttnMasking {
+            causal: causal.map(|c| c as i64),
+            additive: None,
+            keep: None,
+            key_keep: None,
+            bias: None,
+        };
         let mut want = Vec::new();
         for bi in 0..b {
-            let split = |o: usize| -> Vec<f32> { (0..n).flat_map(|i| qkv[(bi * n + i) * 3 * w + o..][..w].to_vec()).collect() };
-            want.extend(reference::attention(&split(0), &split(w), &split(2 * w), n, n, heads, d, 0.7, &mk));
+            let split = |o: usize| -> Vec<f32> {
+                (0..n)
+                    .flat_map(|i| qkv[(bi * n + i) * 3 * w + o..][..w].to_vec())
+                    .collect()
+            };
+            want.extend(reference::attention(
+                &split(0),
+                &split(w),
+                &split(2 * w),
+                n,
+                n,
+                heads,
+                d,
+                0.7,
+                &mk,
+            ));
         }
-        assert_close(&format!("attention on fused qkv, {b} x {n} rows of {heads} heads of {d}"), &got, &want, 1e-5);
+        assert_close(
+            &format!("attention on fused qkv, {b} x {n} rows of {heads} heads of {d}"),
+            &got,
+            &want,
+            1e-5,
+        );
     }
 }
 
@@ -413,8 +766,14 @@ fn attention_reads_a_shared_prefix_from_the_first_sequence() {
             k[bi * nk * w..][..shared * w].fill(f32::NAN);
             v[bi * nk * w..][..shared * w].fill(f32::NAN);
         }
-        let (qt, kt, vt) = (gpu.upload_f32("q", &q, &[b, nq, w]).unwrap(), gpu.upload_f32("k", &k, &[b, nk, w]).unwrap(), gpu.upload_f32("v", &v, &[b, nk, w]).unwrap());
-        let key_keep: Vec<u32> = (0..b * nk).map(|j| (j % nk % (3 + j / nk) != 1) as u32).collect();
+        let (qt, kt, vt) = (
+            gpu.upload_f32("q", &q, &[b, nq, w]).unwrap(),
+            gpu.upload_f32("k", &k, &[b, nk, w]).unwrap(),
+            gpu.upload_f32("v", &v, &[b, nk, w]).unwrap(),
+        );
+        let key_keep: Vec<u32> = (0..b * nk)
+            .map(|j| (j % nk % (3 + j / nk) != 1) as u32)
+            .collect();
         let kkt = gpu.upload_u32("kk", &key_keep, &[b, nk]).unwrap();
         let mut a = Attention::new(&qt, &kt, &vt, b, heads, 0.2);
         a.causal = Some((nk - nq) as i32);
@@ -423,11 +782,38 @@ fn attention_reads_a_shared_prefix_from_the_first_sequence() {
         let got = run_attention(&mut a);
         let mut want = Vec::new();
         for bi in 0..b {
-            let own = |x: &[f32]| -> Vec<f32> { [&x[..shared * w], &x[bi * nk * w + shared * w..(bi + 1) * nk * w]].concat() };
-            let mk = reference::AttnMasking { causal: Some((nk - nq) as i64), additive: None, keep: None, key_keep: Some(&key_keep[bi * nk..(bi + 1) * nk]), bias: None };
-            want.extend(reference::attention(&q[bi * nq * w..][..nq * w], &own(&k), &own(&v), nq, nk, heads, d, 0.2, &mk));
+            let own = |x: &[f32]| -> Vec<f32> {
+                [
+                    &x[..shared * w],
+                    &x[bi * nk * w + shared * w..(bi + 1) * nk * w],
+                ]
+                .concat()
+            };
+            let mk = reference::AttnMasking {
+                causal: Some((nk - nq) as i64),
+                additive: None,
+                keep: None,
+                key_keep: Some(&key_keep[bi * nk..(bi + 1) * nk]),
+                bias: None,
+            };
+            want.extend(reference::attention(
+                &q[bi * nq * w..][..nq * w],
+                &own(&k),
+                &own(&v),
+                nq,
+                nk,
+                heads,
+                d,
+                0.2,
+                &mk,
+            ));
         }
-        assert_close(&format!("attention with a shared prefix, {nq} queries"), &got, &want, 1e-5);
+        assert_close(
+            &format!("attention with a shared prefix, {nq} queries"),
+            &got,
+            &want,
+            1e-5,
+        );
     }
 }
 
@@ -442,16 +828,37 @@ fn t5_bias_case(d: usize) {
     let gpu = gpu();
     let (n, heads, buckets) = (19, 4, 32);
     let w = heads * d;
-    let (q, k, v) = (rand_vec(n * w, 21), rand_vec(n * w, 22), rand_vec(n * w, 23));
+    let (q, k, v) = (
+        rand_vec(n * w, 21),
+        rand_vec(n * w, 22),
+        rand_vec(n * w, 23),
+    );
     let table = rand_vec(buckets * heads, 24);
     let rel = RelBias::t5(&gpu, &table, buckets, heads, 128, n, n, true).unwrap();
-    let (qt, kt, vt) = (gpu.upload_f32("q", &q, &[1, n, w]).unwrap(), gpu.upload_f32("k", &k, &[1, n, w]).unwrap(), gpu.upload_f32("v", &v, &[1, n, w]).unwrap());
+    let (qt, kt, vt) = (
+        gpu.upload_f32("q", &q, &[1, n, w]).unwrap(),
+        gpu.upload_f32("k", &k, &[1, n, w]).unwrap(),
+        gpu.upload_f32("v", &v, &[1, n, w]).unwrap(),
+    );
     let mut a = Attention::new(&qt, &kt, &vt, 1, heads, 1.0);
     a.rel = Some(&rel);
     let got = run_attention(&mut a);
-    let bias = |h: usize, i: usize, j: usize| table[attention::t5_bucket(j as i64 - i as i64, buckets, 128, true) * heads + h];
-    let mk = reference::AttnMasking { causal: None, additive: None, keep: None, key_keep: None, bias: Some(&bias) };
-    assert_close("attention + T5 bias", &got, &reference::attention(&q, &k, &v, n, n, heads, d, 1.0, &mk), 1e-5);
+    let bias = |h: usize, i: usize, j: usize| {
+        table[attention::t5_bucket(j as i64 - i as i64, buckets, 128, true) * heads + h]
+    };
+    let mk = reference::AttnMasking {
+        causal: None,
+        additive: None,
+        keep: None,
+        key_keep: None,
+        bias: Some(&bias),
+    };
+    assert_close(
+        "attention + T5 bias",
+        &got,
+        &reference::attention(&q, &k, &v, n, n, heads, d, 1.0, &mk),
+        1e-5,
+    );
 }
 
 #[test]
@@ -470,7 +877,10 @@ fn embedding_gather_and_id_range_check() {
         let y = embed::gather(&mut g, &tt, &it).unwrap();
         let h = g.read(&y);
         let got = g.submit().unwrap().f32(h);
-        let want: Vec<f32> = ids.iter().flat_map(|&i| table[i as usize * d..(i as usize + 1) * d].to_vec()).collect();
+        let want: Vec<f32> = ids
+            .iter()
+            .flat_map(|&i| table[i as usize * d..(i as usize + 1) * d].to_vec())
+            .collect();
         assert_eq!(got, want, "gather, d = {d}");
         // A window of columns: those follow the ids, the rest of `out` keeps its values.
         for w in windows {
@@ -482,16 +892,23 @@ fn embedding_gather_and_id_range_check() {
             let got = g.submit().unwrap().f32(h);
             let mut want = base.clone();
             for (r, &i) in ids.iter().enumerate() {
-                want[r * d + w.start..r * d + w.end].copy_from_slice(&table[i as usize * d + w.start..i as usize * d + w.end]);
+                want[r * d + w.start..r * d + w.end]
+                    .copy_from_slice(&table[i as usize * d + w.start..i as usize * d + w.end]);
             }
             assert_eq!(got, want, "window {w:?} of d = {d}");
         }
         let out = gpu.alloc(&[ids.len(), d], DType::F32).unwrap();
         let mut g = gpu.graph();
-        assert!(embed::gather_window_into(&mut g, &tt, &it, &out, 4..d + 1).is_err(), "a window past the row is refused");
+        assert!(
+            embed::gather_window_into(&mut g, &tt, &it, &out, 4..d + 1).is_err(),
+            "a window past the row is refused"
+        );
     }
     let err = embed::check_ids(&[1, 37], 37, "latent ids").unwrap_err();
-    assert!(matches!(err, Error::Input(_)) && err.to_string().contains("37"), "{err}");
+    assert!(
+        matches!(err, Error::Input(_)) && err.to_string().contains("37"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -509,16 +926,30 @@ fn elementwise_and_copies() {
     let cat = elementwise::concat_rows(&mut g, &[&sl, &at]).unwrap();
     let x4 = at.reshape(&[1, r, c, 1]).unwrap();
     let perm = elementwise::permute4(&mut g, &x4, [0, 2, 1, 3]).unwrap();
-    let hs: Vec<_> = [&sum, &sc, &sl, &cat, &perm].iter().map(|t| g.read(t)).collect();
+    let hs: Vec<_> = [&sum, &sc, &sl, &cat, &perm]
+        .iter()
+        .map(|t| g.read(t))
+        .collect();
     let out = g.submit().unwrap();
     let want_sum: Vec<f32> = a.iter().enumerate().map(|(i, v)| v + row[i % c]).collect();
     assert_eq!(out.f32(hs[0]), want_sum);
-    assert_eq!(out.f32(hs[1]), a.iter().map(|v| v * 0.125).collect::<Vec<_>>());
+    assert_eq!(
+        out.f32(hs[1]),
+        a.iter().map(|v| v * 0.125).collect::<Vec<_>>()
+    );
     assert_eq!(out.f32(hs[2]), a[3 * c..8 * c].to_vec());
     assert_eq!(out.f32(hs[3]), [&a[3 * c..8 * c], &a[..]].concat());
-    let want_t: Vec<f32> = (0..c).flat_map(|j| (0..r).map(move |i| (i, j))).map(|(i, j)| a[i * c + j]).collect();
+    let want_t: Vec<f32> = (0..c)
+        .flat_map(|j| (0..r).map(move |i| (i, j)))
+        .map(|(i, j)| a[i * c + j])
+        .collect();
     assert_eq!(out.f32(hs[4]), want_t);
-    assert!(elementwise::add(&mut gpu.graph(), &at, &gpu.upload_f32("bad", &[1.0; 3], &[3]).unwrap()).is_err());
+    assert!(elementwise::add(
+        &mut gpu.graph(),
+        &at,
+        &gpu.upload_f32("bad", &[1.0; 3], &[3]).unwrap()
+    )
+    .is_err());
 }
 
 #[test]
@@ -532,17 +963,28 @@ fn queue_buffer_copies_run_in_order_and_refuse_bad_ones() {
     let dst = gpu.upload_f32("dst", &[f32::NAN; 44], &[44]).unwrap();
     let mut g = gpu.graph();
     let src = elementwise::scale(&mut g, &at, 2.0).unwrap();
-    g.copy_buffer(&src.offset_view(5, &[37]), &dst.offset_view(3, &[37]), 37).unwrap();
+    g.copy_buffer(&src.offset_view(5, &[37]), &dst.offset_view(3, &[37]), 37)
+        .unwrap();
     let back = elementwise::scale(&mut g, &dst, 0.5).unwrap();
     let (hd, hb) = (g.read(&dst), g.read(&back));
     let out = g.submit().unwrap();
     let (d, b) = (out.f32(hd), out.f32(hb));
-    assert!(d[..3].iter().chain(&d[40..]).all(|v| v.is_nan()), "outside the copy: {d:?}");
-    assert_eq!(d[3..40], a[5..42].iter().map(|v| v * 2.0).collect::<Vec<_>>()[..]);
+    assert!(
+        d[..3].iter().chain(&d[40..]).all(|v| v.is_nan()),
+        "outside the copy: {d:?}"
+    );
+    assert_eq!(
+        d[3..40],
+        a[5..42].iter().map(|v| v * 2.0).collect::<Vec<_>>()[..]
+    );
     assert_eq!(b[3..40], a[5..42]);
     // Past the end, within one buffer, across dtypes: refused, and the graph with them.
     let ids = gpu.upload_u32("ids", &[1; 8], &[8]).unwrap();
-    for bad in [(&at, &dst, 45), (&at, &at.offset_view(10, &[10]), 4), (&ids, &dst, 4)] {
+    for bad in [
+        (&at, &dst, 45),
+        (&at, &at.offset_view(10, &[10]), 4),
+        (&ids, &dst, 4),
+    ] {
         let mut g = gpu.graph();
         let err = g.copy_buffer(bad.0, bad.1, bad.2).unwrap_err();
         assert!(err.to_string().contains("buffer copy"), "{err}");
@@ -558,7 +1000,9 @@ fn im2col_and_pixel_shuffle_match_reference() {
     let it = gpu.upload_f32("img", &img, &[b, c, h, w]).unwrap();
     let (gh, gw, r, oc) = (3, 2, 4, 3);
     let toks = rand_vec(b * gh * gw * oc * r * r, 52);
-    let tt = gpu.upload_f32("tok", &toks, &[b, gh * gw, oc * r * r]).unwrap();
+    let tt = gpu
+        .upload_f32("tok", &toks, &[b, gh * gw, oc * r * r])
+        .unwrap();
     let mut g = gpu.graph();
     let cols = patch::im2col(&mut g, &it, p).unwrap();
     let img2 = patch::pixel_shuffle(&mut g, &tt, b, oc, gh, gw, r).unwrap();
@@ -566,8 +1010,17 @@ fn im2col_and_pixel_shuffle_match_reference() {
     let out = g.submit().unwrap();
     assert_eq!(cols.shape, vec![b * (h / p) * (w / p), c * p * p]);
     assert_eq!(out.f32(h1), reference::im2col(&img, b, c, h, w, p));
-    assert_eq!(out.f32(h2), reference::pixel_shuffle(&toks, b, oc, gh, gw, r));
-    assert!(patch::im2col(&mut gpu.graph(), &gpu.upload_f32("odd", &[0.0; 3 * 17 * 16], &[1, 3, 17, 16]).unwrap(), 16).is_err());
+    assert_eq!(
+        out.f32(h2),
+        reference::pixel_shuffle(&toks, b, oc, gh, gw, r)
+    );
+    assert!(patch::im2col(
+        &mut gpu.graph(),
+        &gpu.upload_f32("odd", &[0.0; 3 * 17 * 16], &[1, 3, 17, 16])
+            .unwrap(),
+        16
+    )
+    .is_err());
 }
 
 #[test]
@@ -585,7 +1038,11 @@ fn vq_nearest_code_with_ties_takes_the_first_index() {
     let et = gpu.upload_f32("e", &e, &[c, d]).unwrap();
     let mut g = gpu.graph();
     let out = vq::nearest(&mut g, &zt, &et, true).unwrap();
-    let (hi, hd, hc) = (g.read(&out.ids), g.read(out.dist.as_ref().unwrap()), g.read(&out.codes));
+    let (hi, hd, hc) = (
+        g.read(&out.ids),
+        g.read(out.dist.as_ref().unwrap()),
+        g.read(&out.codes),
+    );
     let res = g.submit().unwrap();
     let (want_ids, want_dist) = reference::vq(&z, &e, d);
     let ids = res.u32(hi);
@@ -594,11 +1051,22 @@ fn vq_nearest_code_with_ties_takes_the_first_index() {
     // Distances are differences of O(10) sums: compare against the scale of the terms.
     let scale = z.iter().chain(&e).map(|v| v * v).sum::<f32>() / m as f32;
     let dist = res.f32(hd);
-    let worst = dist.iter().zip(&want_dist).map(|(a, b)| ((a - b) as f64).abs()).fold(0.0, f64::max) / scale as f64;
-    assert!(worst < 1e-5, "vq distances off by {worst:.3e} of the term scale");
+    let worst = dist
+        .iter()
+        .zip(&want_dist)
+        .map(|(a, b)| ((a - b) as f64).abs())
+        .fold(0.0, f64::max)
+        / scale as f64;
+    assert!(
+        worst < 1e-5,
+        "vq distances off by {worst:.3e} of the term scale"
+    );
     let codes = res.f32(hc);
     for (i, &id) in ids.iter().enumerate() {
-        assert_eq!(&codes[i * d..(i + 1) * d], &e[id as usize * d..(id as usize + 1) * d]);
+        assert_eq!(
+            &codes[i * d..(i + 1) * d],
+            &e[id as usize * d..(id as usize + 1) * d]
+        );
     }
 }
 
@@ -610,7 +1078,8 @@ fn oversized_tensors_are_refused_with_a_clear_error() {
     let err = gpu.alloc(&[rows, 1024], DType::F32).unwrap_err();
     assert!(matches!(err, Error::TooLarge { .. }), "{err}");
     assert!(err.to_string().contains(&limit.to_string()), "{err}");
-    let err = matmul::PackedWeight::new(&gpu, "w", &[0.0; 6], 2, 4, WeightLayout::OutIn, None).unwrap_err();
+    let err = matmul::PackedWeight::new(&gpu, "w", &[0.0; 6], 2, 4, WeightLayout::OutIn, None)
+        .unwrap_err();
     assert!(matches!(err, Error::Shape(_)), "{err}");
 }
 
@@ -625,12 +1094,31 @@ fn texture_weights_in_every_block_arrangement_match_the_reference() {
         eprintln!("skipped: the adapter has no read-only storage textures");
         return;
     }
-    for &(m, k, n, f16) in &[(20, 37, 150, false), (5, 37, 150, false), (20, 44, 365, true), (3, 44, 365, true)] {
+    for &(m, k, n, f16) in &[
+        (20, 37, 150, false),
+        (5, 37, 150, false),
+        (20, 44, 365, true),
+        (3, 44, 365, true),
+    ] {
         let x = rand_vec(m * k, 71);
         let w = rand_vec(k * n, 72);
         let b = rand_vec(n, 73);
-        let wr: Vec<f32> = if f16 { w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() } else { w.clone() };
-        let want = reference::matmul(&x, &wr, Some(&b), None, m, k, n, WeightLayout::OutIn, Act::None);
+        let wr: Vec<f32> = if f16 {
+            w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect()
+        } else {
+            w.clone()
+        };
+        let want = reference::matmul(
+            &x,
+            &wr,
+            Some(&b),
+            None,
+            m,
+            k,
+            n,
+            WeightLayout::OutIn,
+            Act::None,
+        );
         let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
         // f32 weights also at four and eight column groups per lane (Auto takes two at 150
         // columns); those two sum every output in the same order: the same bits.
@@ -641,24 +1129,57 @@ fn texture_weights_in_every_block_arrangement_match_the_reference() {
             _ => vec![Variant::Auto],
         };
         for shift in 0..3 {
-            let pw = PackedWeight::new_texture_shifted(&gpu, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, shift).unwrap();
+            let pw = PackedWeight::new_texture_shifted(
+                &gpu,
+                "w",
+                &w,
+                k,
+                n,
+                WeightLayout::OutIn,
+                Some(&b),
+                f16,
+                shift,
+            )
+            .unwrap();
             let mut four = None;
             for &v in &forced {
                 let mut g = gpu.graph();
                 let y = matmul::matmul_variant(&mut g, &xt, &pw, Epilogue::default(), v).unwrap();
                 let h = g.read(&y);
                 let got = g.submit().unwrap().f32(h);
-                assert_close(&format!("texture matmul {m}x{k}x{n} f16={f16} shift {shift} {v:?}"), &got, &want, 1e-5);
+                assert_close(
+                    &format!("texture matmul {m}x{k}x{n} f16={f16} shift {shift} {v:?}"),
+                    &got,
+                    &want,
+                    1e-5,
+                );
                 match v {
                     Variant::Subgroup4 => four = Some(got),
-                    Variant::Subgroup8 => assert!(four.as_ref().is_some_and(|f| f.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits())), "{m}x{k}x{n}: eight column groups differ from four"),
+                    Variant::Subgroup8 => assert!(
+                        four.as_ref().is_some_and(|f| f
+                            .iter()
+                            .zip(&got)
+                            .all(|(a, b)| a.to_bits() == b.to_bits())),
+                        "{m}x{k}x{n}: eight column groups differ from four"
+                    ),
                     _ => {}
                 }
             }
         }
     }
     // 2^12 blocks side by side are 262144 texels wide: past any adapter's limit, refused.
-    let err = PackedWeight::new_texture_shifted(&gpu, "w", &rand_vec(8 * 16, 1), 8, 16, WeightLayout::OutIn, None, false, 12).unwrap_err();
+    let err = PackedWeight::new_texture_shifted(
+        &gpu,
+        "w",
+        &rand_vec(8 * 16, 1),
+        8,
+        16,
+        WeightLayout::OutIn,
+        None,
+        false,
+        12,
+    )
+    .unwrap_err();
     assert!(matches!(err, Error::TooLarge { .. }), "{err}");
 }
 
@@ -672,8 +1193,21 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     // portable variants); K = 37 leaves a partial k step. Even N adds a
     // residual; N % 4 == 0 stores whole vec4s.
     let ov = gpu.overrides;
-    let textures = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !(ov.mm_no_tex || ov.mm_no_h8 || ov.mm_no_h16);
-    for &(m, k, n) in &[(1, 40, 12), (37, 96, 50), (197, 64, 30), (45, 52, 29), (70, 36, 200), (20, 12, 1030), (45, 52, 61), (130, 36, 365), (9, 20, 64), (45, 37, 64)] {
+    let textures = gpu.kernel_device() == wgpu::DeviceType::Cpu
+        && gpu.caps.storage_texture
+        && !(ov.mm_no_tex || ov.mm_no_h8 || ov.mm_no_h16);
+    for &(m, k, n) in &[
+        (1, 40, 12),
+        (37, 96, 50),
+        (197, 64, 30),
+        (45, 52, 29),
+        (70, 36, 200),
+        (20, 12, 1030),
+        (45, 52, 61),
+        (130, 36, 365),
+        (9, 20, 64),
+        (45, 37, 64),
+    ] {
         let x = rand_vec(m * k, 91);
         let w = rand_vec(k * n, 92);
         let b = rand_vec(n, 93);
@@ -682,12 +1216,41 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
         let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
         let rt = gpu.upload_f32("r", &r, &[m, n]).unwrap();
         let tex_fits = n.div_ceil(4) % 4 == 0;
-        let pw = PackedWeight::new_as(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true).unwrap();
-        assert_eq!(pw.buffer().is_none(), textures && tex_fits, "{k}x{n} weight held as a texture");
+        let pw = PackedWeight::new_as(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true)
+            .unwrap();
+        assert_eq!(
+            pw.buffer().is_none(),
+            textures && tex_fits,
+            "{k}x{n} weight held as a texture"
+        );
         let res = (n % 2 == 0).then_some(&r[..]);
-        let mut stores = vec![PackedWeight::new_in(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true, false).unwrap()];
+        let mut stores = vec![PackedWeight::new_in(
+            &gpu,
+            "w16",
+            &w,
+            k,
+            n,
+            WeightLayout::InOut,
+            Some(&b),
+            true,
+            false,
+        )
+        .unwrap()];
         if tex_fits && gpu.caps.storage_texture {
-            stores.push(PackedWeight::new_in(&gpu, "w16", &w, k, n, WeightLayout::InOut, Some(&b), true, true).unwrap());
+            stores.push(
+                PackedWeight::new_in(
+                    &gpu,
+                    "w16",
+                    &w,
+                    k,
+                    n,
+                    WeightLayout::InOut,
+                    Some(&b),
+                    true,
+                    true,
+                )
+                .unwrap(),
+            );
         }
         for pw in &stores {
             for v in variants() {
@@ -695,37 +1258,119 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
                     continue;
                 }
                 if matches!(v, Variant::Subgroup4 | Variant::Subgroup8) {
-                    let err = matmul::matmul_variant(&mut gpu.graph(), &xt, pw, Epilogue::default(), v).unwrap_err();
-                    assert!(err.to_string().contains("f32 weights from a texture"), "f16: {err}");
+                    let err =
+                        matmul::matmul_variant(&mut gpu.graph(), &xt, pw, Epilogue::default(), v)
+                            .unwrap_err();
+                    assert!(
+                        err.to_string().contains("f32 weights from a texture"),
+                        "f16: {err}"
+                    );
                     continue;
                 }
                 let mut g = gpu.graph();
-                let y = matmul::matmul_variant(&mut g, &xt, pw, Epilogue { act: Some(Act::Gelu), residual: res.map(|_| &rt) }, v).unwrap();
+                let y = matmul::matmul_variant(
+                    &mut g,
+                    &xt,
+                    pw,
+                    Epilogue {
+                        act: Some(Act::Gelu),
+                        residual: res.map(|_| &rt),
+                    },
+                    v,
+                )
+                .unwrap();
                 let h = g.read(&y);
                 let got = g.submit().unwrap().f32(h);
                 // Against the f16-rounded weights: only f32 accumulation differs.
-                let what = format!("f16 matmul {m}x{k}x{n} {v:?} texture {}", pw.buffer().is_none());
-                assert_close(&what, &got, &reference::matmul(&x, &w16, Some(&b), res, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-5);
-                assert_close("f16 vs f32 weights", &got, &reference::matmul(&x, &w, Some(&b), res, m, k, n, WeightLayout::InOut, Act::Gelu), 1e-2);
+                let what = format!(
+                    "f16 matmul {m}x{k}x{n} {v:?} texture {}",
+                    pw.buffer().is_none()
+                );
+                assert_close(
+                    &what,
+                    &got,
+                    &reference::matmul(
+                        &x,
+                        &w16,
+                        Some(&b),
+                        res,
+                        m,
+                        k,
+                        n,
+                        WeightLayout::InOut,
+                        Act::Gelu,
+                    ),
+                    1e-5,
+                );
+                assert_close(
+                    "f16 vs f32 weights",
+                    &got,
+                    &reference::matmul(
+                        &x,
+                        &w,
+                        Some(&b),
+                        res,
+                        m,
+                        k,
+                        n,
+                        WeightLayout::InOut,
+                        Act::Gelu,
+                    ),
+                    1e-2,
+                );
             }
         }
     }
     // A texture weight is f16 with Np % 16 == 0, and holds one matrix.
-    let err = PackedWeight::new_in(&gpu, "w", &rand_vec(8 * 12, 1), 8, 12, WeightLayout::InOut, None, true, true).unwrap_err();
+    let err = PackedWeight::new_in(
+        &gpu,
+        "w",
+        &rand_vec(8 * 12, 1),
+        8,
+        12,
+        WeightLayout::InOut,
+        None,
+        true,
+        true,
+    )
+    .unwrap_err();
     assert!(matches!(err, Error::Shape(_)), "{err}");
-    let xt = gpu.upload_f32("x", &rand_vec(2 * 3 * 8, 2), &[6, 8]).unwrap();
+    let xt = gpu
+        .upload_f32("x", &rand_vec(2 * 3 * 8, 2), &[6, 8])
+        .unwrap();
     // A portable row tile outside 1..=8 is refused whichever way the weight is held.
     for texture in [false, gpu.caps.storage_texture] {
-        let pw = PackedWeight::new_in(&gpu, "w", &rand_vec(8 * 16, 1), 8, 16, WeightLayout::InOut, None, true, texture).unwrap();
-        let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), Variant::Portable(9)).unwrap_err();
+        let pw = PackedWeight::new_in(
+            &gpu,
+            "w",
+            &rand_vec(8 * 16, 1),
+            8,
+            16,
+            WeightLayout::InOut,
+            None,
+            true,
+            texture,
+        )
+        .unwrap();
+        let err = matmul::matmul_variant(
+            &mut gpu.graph(),
+            &xt,
+            &pw,
+            Epilogue::default(),
+            Variant::Portable(9),
+        )
+        .unwrap_err();
         assert!(matches!(err, Error::Shape(_)), "{err}");
         for v in [Variant::Tiled(3), Variant::SplitK(0), Variant::SplitK(17)] {
-            let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), v).unwrap_err();
+            let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), v)
+                .unwrap_err();
             assert!(matches!(err, Error::Shape(_)), "{v:?}: {err}");
         }
         if texture {
             for v in [Variant::Tiled(4), Variant::SplitK(4)] {
-                let err = matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), v).unwrap_err();
+                let err =
+                    matmul::matmul_variant(&mut gpu.graph(), &xt, &pw, Epilogue::default(), v)
+                        .unwrap_err();
                 assert!(err.to_string().contains("buffer"), "{v:?}: {err}");
             }
         }
@@ -733,10 +1378,40 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
     if !gpu.caps.storage_texture {
         return; // the adapter holds no texture weights
     }
-    let pw = PackedWeight::new_in(&gpu, "w", &rand_vec(8 * 16, 1), 8, 16, WeightLayout::InOut, None, true, true).unwrap();
+    let pw = PackedWeight::new_in(
+        &gpu,
+        "w",
+        &rand_vec(8 * 16, 1),
+        8,
+        16,
+        WeightLayout::InOut,
+        None,
+        true,
+        true,
+    )
+    .unwrap();
     let y = gpu.alloc(&[6, 16], DType::F32).unwrap();
     let mut g = gpu.graph();
-    let err = matmul::record(&mut g, &MatmulArgs { x: &xt, w: &pw, y: &y, m: 3, batch: 2, ldx: 8, ldy: 16, sx: 24, sb: 128, sy: 48, ldr: 0, sr: 0, epi: Epilogue::default(), variant: Variant::Auto }).unwrap_err();
+    let err = matmul::record(
+        &mut g,
+        &MatmulArgs {
+            x: &xt,
+            w: &pw,
+            y: &y,
+            m: 3,
+            batch: 2,
+            ldx: 8,
+            ldy: 16,
+            sx: 24,
+            sb: 128,
+            sy: 48,
+            ldr: 0,
+            sr: 0,
+            epi: Epilogue::default(),
+            variant: Variant::Auto,
+        },
+    )
+    .unwrap_err();
     assert!(matches!(err, Error::Shape(_)), "{err}");
 }
 
@@ -745,7 +1420,16 @@ fn profiled_submission_times_every_dispatch_and_returns_the_same_outputs() {
     let gpu = gpu();
     let x = rand_vec(33 * 40, 101);
     let xt = gpu.upload_f32("x", &x, &[33, 40]).unwrap();
-    let w = PackedWeight::new(&gpu, "w", &rand_vec(40 * 24, 102), 40, 24, WeightLayout::OutIn, None).unwrap();
+    let w = PackedWeight::new(
+        &gpu,
+        "w",
+        &rand_vec(40 * 24, 102),
+        40,
+        24,
+        WeightLayout::OutIn,
+        None,
+    )
+    .unwrap();
     let record = |g: &mut moto::Graph| {
         let y = matmul::matmul(g, &xt, &w, Epilogue::default()).unwrap();
         softmax::softmax(g, &y).unwrap()
@@ -763,14 +1447,33 @@ fn profiled_submission_times_every_dispatch_and_returns_the_same_outputs() {
     assert_eq!(times.len(), n);
     // CPU adapters copy X into a scratch texture first (pack_x; see gpu/scratch.rs).
     // The rows past the last whole row tile may run apart (a second matmul dispatch).
-    let labels: Vec<&str> = times.iter().map(|t| t.label).filter(|&l| l != "pack_x").collect();
+    let labels: Vec<&str> = times
+        .iter()
+        .map(|t| t.label)
+        .filter(|&l| l != "pack_x")
+        .collect();
     let (last, matmuls) = labels.split_last().unwrap();
-    assert!(*last == "softmax" && (1..=2).contains(&matmuls.len()) && matmuls.iter().all(|l| l.starts_with("matmul")), "{times:?}");
+    assert!(
+        *last == "softmax"
+            && (1..=2).contains(&matmuls.len())
+            && matmuls.iter().all(|l| l.starts_with("matmul")),
+        "{times:?}"
+    );
     assert!(times.iter().all(|t| t.ms >= 0.0 && t.ms.is_finite()));
 }
 
 #[allow(clippy::too_many_arguments)]
-fn run_beam(rows: usize, c: usize, k: usize, hist_len: usize, pos: usize, logits: &[f32], scores: &[f32], hist: &[u32], pick: beam::Pick) -> (Vec<f32>, Vec<u32>, Vec<u32>, Vec<u32>) {
+fn run_beam(
+    rows: usize,
+    c: usize,
+    k: usize,
+    hist_len: usize,
+    pos: usize,
+    logits: &[f32],
+    scores: &[f32],
+    hist: &[u32],
+    pick: beam::Pick,
+) -> (Vec<f32>, Vec<u32>, Vec<u32>, Vec<u32>) {
     let gpu = gpu();
     let lt = gpu.upload_f32("logits", logits, &[rows, c]).unwrap();
     let st = gpu.upload_f32("scores", scores, &[rows]).unwrap();
@@ -791,18 +1494,46 @@ fn beam_select_matches_the_reference_top_k_with_histories() {
         let logits: Vec<f32> = rand_vec(rows * c, seed).iter().map(|v| v * 6.0).collect();
         let scores: Vec<f32> = rand_vec(rows, seed + 10).iter().map(|v| v - 3.0).collect();
         let hist: Vec<u32> = (0..rows * hist_len).map(|i| (i * 7 % c) as u32).collect();
-        let (sc, hs, tok, par) = run_beam(rows, c, k, hist_len, pos, &logits, &scores, &hist, beam::Pick::Best);
+        let (sc, hs, tok, par) = run_beam(
+            rows,
+            c,
+            k,
+            hist_len,
+            pos,
+            &logits,
+            &scores,
+            &hist,
+            beam::Pick::Best,
+        );
         let want = reference::top_candidates(&reference::beam_candidates(&logits, &scores, c), k);
         for (b, &(i, v)) in want.iter().enumerate() {
-            assert_eq!((tok[b] as usize, par[b] as usize), (i % c, i / c), "beam {b} of rows {rows} C {c}");
-            assert!((sc[b] - v).abs() <= 1e-5 * v.abs().max(1.0), "score {} vs {v}", sc[b]);
+            assert_eq!(
+                (tok[b] as usize, par[b] as usize),
+                (i % c, i / c),
+                "beam {b} of rows {rows} C {c}"
+            );
+            assert!(
+                (sc[b] - v).abs() <= 1e-5 * v.abs().max(1.0),
+                "score {} vs {v}",
+                sc[b]
+            );
             let mut h = hist[(i / c) * hist_len..(i / c + 1) * hist_len].to_vec();
             h[pos] = (i % c) as u32;
             assert_eq!(&hs[b * hist_len..(b + 1) * hist_len], &h[..]);
         }
     }
     // Ties: equal logits keep the lowest flat index first.
-    let (_, _, tok, par) = run_beam(2, 4, 5, 1, 0, &[1.0; 8], &[0.0, 0.0], &[0, 0], beam::Pick::Best);
+    let (_, _, tok, par) = run_beam(
+        2,
+        4,
+        5,
+        1,
+        0,
+        &[1.0; 8],
+        &[0.0, 0.0],
+        &[0, 0],
+        beam::Pick::Best,
+    );
     assert_eq!((tok, par), (vec![0, 1, 2, 3, 0], vec![0, 0, 0, 0, 1]));
 }
 
@@ -824,20 +1555,42 @@ fn beam_sampling_draws_from_the_filtered_distribution() {
     let cand = reference::beam_candidates(&filtered, &scores, c);
     let allowed = cand.iter().filter(|v| v.is_finite()).count();
     assert!(allowed >= k, "the case must leave at least k candidates");
-    let pick = |seed| beam::Pick::Sample { temperature, top_k, top_p, seed, stream: 0 };
+    let pick = |seed| beam::Pick::Sample {
+        temperature,
+        top_k,
+        top_p,
+        seed,
+        stream: 0,
+    };
     let mut seen = std::collections::HashSet::new();
     for seed in 0..6 {
         let (sc, _, tok, par) = run_beam(rows, c, k, 1, 0, &logits, &scores, &[0; 3], pick(seed));
-        let flat: Vec<usize> = tok.iter().zip(&par).map(|(&t, &p)| p as usize * c + t as usize).collect();
+        let flat: Vec<usize> = tok
+            .iter()
+            .zip(&par)
+            .map(|(&t, &p)| p as usize * c + t as usize)
+            .collect();
         for (b, &i) in flat.iter().enumerate() {
-            assert!(cand[i].is_finite(), "seed {seed}: drew filtered-out candidate {i}");
-            assert!((sc[b] - cand[i]).abs() <= 1e-5 * cand[i].abs().max(1.0), "seed {seed}: score {} vs {}", sc[b], cand[i]);
+            assert!(
+                cand[i].is_finite(),
+                "seed {seed}: drew filtered-out candidate {i}"
+            );
+            assert!(
+                (sc[b] - cand[i]).abs() <= 1e-5 * cand[i].abs().max(1.0),
+                "seed {seed}: score {} vs {}",
+                sc[b],
+                cand[i]
+            );
             if b > 0 {
                 assert!(sc[b - 1] >= sc[b], "seed {seed}: picks not sorted by score");
             }
         }
         let distinct: std::collections::HashSet<_> = flat.iter().collect();
-        assert_eq!(distinct.len(), k, "seed {seed}: draws must be without replacement");
+        assert_eq!(
+            distinct.len(),
+            k,
+            "seed {seed}: draws must be without replacement"
+        );
         seen.insert(flat);
         let again = run_beam(rows, c, k, 1, 0, &logits, &scores, &[0; 3], pick(seed));
         assert_eq!(again.2, tok, "seed {seed}: same seed, same draws");
@@ -850,7 +1603,10 @@ fn beam_sampling_frequencies_follow_the_probabilities() {
     // One row, 4 ids: draw 1 of them under 2000 seeds (temperature 0.5) and compare the frequencies with softmax.
     let logits = [0.0f32, 1.0, -0.5, 0.6];
     let scaled: Vec<f32> = logits.iter().map(|v| v / 0.5).collect();
-    let probs: Vec<f32> = reference::log_softmax_f32(&scaled).iter().map(|v| v.exp()).collect();
+    let probs: Vec<f32> = reference::log_softmax_f32(&scaled)
+        .iter()
+        .map(|v| v.exp())
+        .collect();
     let gpu = gpu();
     let lt = gpu.upload_f32("logits", &logits, &[1, 4]).unwrap();
     let st = gpu.upload_f32("scores", &[0.0], &[1]).unwrap();
@@ -859,7 +1615,22 @@ fn beam_sampling_frequencies_follow_the_probabilities() {
     let n = 2000;
     let handles: Vec<_> = (0..n)
         .map(|seed| {
-            let b = beam::select(&mut g, &lt, &st, &ht, 0, 1, beam::Pick::Sample { temperature: 0.5, top_k: 0, top_p: 1.0, seed, stream: 3 }).unwrap();
+            let b = beam::select(
+                &mut g,
+                &lt,
+                &st,
+                &ht,
+                0,
+                1,
+                beam::Pick::Sample {
+                    temperature: 0.5,
+                    top_k: 0,
+                    top_p: 1.0,
+                    seed,
+                    stream: 3,
+                },
+            )
+            .unwrap();
             g.read(&b.tok)
         })
         .collect();
@@ -872,7 +1643,11 @@ fn beam_sampling_frequencies_follow_the_probabilities() {
         let f = cnt as f32 / n as f32;
         // 3.5 standard deviations of a binomial frequency (the seeds are fixed: no flakes).
         let tol = 3.5 * (probs[i] * (1.0 - probs[i]) / n as f32).sqrt();
-        assert!((f - probs[i]).abs() <= tol, "id {i}: frequency {f} vs probability {} (counts {counts:?})", probs[i]);
+        assert!(
+            (f - probs[i]).abs() <= tol,
+            "id {i}: frequency {f} vs probability {} (counts {counts:?})",
+            probs[i]
+        );
     }
 }
 
@@ -883,10 +1658,25 @@ fn beam_select_rejects_bad_sizes() {
     let st = gpu.upload_f32("scores", &[0.0; 2], &[2]).unwrap();
     let ht = gpu.upload_u32("hist", &[0; 2], &[2, 1]).unwrap();
     let mut g = gpu.graph();
-    assert!(matches!(beam::select(&mut g, &lt, &st, &ht, 0, 9, beam::Pick::Best), Err(Error::Input(_))));
-    assert!(matches!(beam::select(&mut g, &lt, &st, &ht, 1, 2, beam::Pick::Best), Err(Error::Shape(_))));
-    let bad_t = beam::Pick::Sample { temperature: 0.0, top_k: 0, top_p: 1.0, seed: 0, stream: 0 };
-    assert!(matches!(beam::select(&mut g, &lt, &st, &ht, 0, 2, bad_t), Err(Error::Input(_))));
+    assert!(matches!(
+        beam::select(&mut g, &lt, &st, &ht, 0, 9, beam::Pick::Best),
+        Err(Error::Input(_))
+    ));
+    assert!(matches!(
+        beam::select(&mut g, &lt, &st, &ht, 1, 2, beam::Pick::Best),
+        Err(Error::Shape(_))
+    ));
+    let bad_t = beam::Pick::Sample {
+        temperature: 0.0,
+        top_k: 0,
+        top_p: 1.0,
+        seed: 0,
+        stream: 0,
+    };
+    assert!(matches!(
+        beam::select(&mut g, &lt, &st, &ht, 0, 2, bad_t),
+        Err(Error::Input(_))
+    ));
 }
 
 #[test]
@@ -894,7 +1684,10 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     use moto::ops::tune;
     let first = own_default_gpu();
     if !tune::sg8_applies(&first) {
-        eprintln!("skipped: {} does not run the f32 texture matmuls", first.adapter_name());
+        eprintln!(
+            "skipped: {} does not run the f32 texture matmuls",
+            first.adapter_name()
+        );
         return;
     }
     let dir = tempfile::tempdir().unwrap();
@@ -918,7 +1711,10 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
     // The cost decides the kernel of an automatic f32 texture matmul (N = 1024: no column group
     // count pads); both give the same bits.
     let third = own_default_gpu();
-    assert_eq!(third.tuned_in(None, tune::sg8_what(&third), || Ok(0.9)), Some(0.9));
+    assert_eq!(
+        third.tuned_in(None, tune::sg8_what(&third), || Ok(0.9)),
+        Some(0.9)
+    );
     let (m, k, n) = (37, 40, 1024);
     let x = rand_vec(m * k, 5);
     let w = rand_vec(k * n, 6);
@@ -929,7 +1725,10 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
         let y = matmul::matmul(&mut g, &xt, &pw, Epilogue::default()).unwrap();
         let h = g.read(&y);
         let (out, times) = g.submit_profiled().unwrap();
-        (out.f32(h), times.iter().map(|t| t.label).collect::<Vec<_>>())
+        (
+            out.f32(h),
+            times.iter().map(|t| t.label).collect::<Vec<_>>(),
+        )
     };
     let (eight, kernels8) = run(&second);
     let (four, kernels4) = run(&third);
@@ -942,21 +1741,34 @@ fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
         _ => &["matmul_sg2", "matmul_sg4"],
     };
     let main_kernels = |k: &[&'static str]| {
-        assert!(k[2..].iter().all(|t| *t == "matmul_tex"), "{k:?}: only the tail rows apart");
+        assert!(
+            k[2..].iter().all(|t| *t == "matmul_tex"),
+            "{k:?}: only the tail rows apart"
+        );
         k[..2].to_vec()
     };
     assert_eq!(main_kernels(&kernels8), ["pack_x", "matmul_sg8"]);
     let k4 = main_kernels(&kernels4);
     assert!(k4[0] == "pack_x" && fewer_groups.contains(&k4[1]), "{k4:?}");
-    assert!(eight.iter().zip(&four).all(|(a, b)| a.to_bits() == b.to_bits()));
-    assert_close("matmul at the tuned kernel", &eight, &reference::matmul(&x, &w, None, None, m, k, n, WeightLayout::OutIn, Act::None), 1e-5);
+    assert!(eight
+        .iter()
+        .zip(&four)
+        .all(|(a, b)| a.to_bits() == b.to_bits()));
+    assert_close(
+        "matmul at the tuned kernel",
+        &eight,
+        &reference::matmul(&x, &w, None, None, m, k, n, WeightLayout::OutIn, Act::None),
+        1e-5,
+    );
 }
 
 /// Whether `gpu` should have pinned its driver's threads (a CPU adapter on Linux with two CPUs
 /// or more, pinning not turned off); where not, says why the pinning test skips. Anything else
 /// that left the threads unpinned ("no compute threads found") fails the tests.
 fn pinning_expected(gpu: &moto::Gpu) -> bool {
-    let expected = gpu.info.device_type == wgpu::DeviceType::Cpu && cfg!(target_os = "linux") && !matches!(gpu.pinned.skipped, Some("one CPU") | Some("MOTO_NO_PIN"));
+    let expected = gpu.info.device_type == wgpu::DeviceType::Cpu
+        && cfg!(target_os = "linux")
+        && !matches!(gpu.pinned.skipped, Some("one CPU") | Some("MOTO_NO_PIN"));
     if !expected {
         eprintln!("skipped: {} ({})", gpu.adapter_name(), gpu.pinned);
     }
@@ -974,15 +1786,30 @@ fn a_cpu_adapters_compute_threads_are_pinned_one_per_cpu() {
     if !pinning_expected(&gpu) {
         return;
     }
-    assert!(p.skipped.is_none() && !p.threads.is_empty() && p.cpus >= 2, "{p:?}");
+    assert!(
+        p.skipped.is_none() && !p.threads.is_empty() && p.cpus >= 2,
+        "{p:?}"
+    );
     let allowed = |tid: u32| -> Option<String> {
         let status = std::fs::read_to_string(format!("/proc/self/task/{tid}/status")).ok()?;
-        Some(status.lines().find_map(|l| l.strip_prefix("Cpus_allowed_list:"))?.trim().to_string())
+        Some(
+            status
+                .lines()
+                .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))?
+                .trim()
+                .to_string(),
+        )
     };
     let cpus: Vec<String> = p.threads.iter().filter_map(|&t| allowed(t)).collect();
-    assert!(!cpus.is_empty() && cpus.iter().all(|c| c.parse::<usize>().is_ok()), "each thread on one CPU: {cpus:?}");
+    assert!(
+        !cpus.is_empty() && cpus.iter().all(|c| c.parse::<usize>().is_ok()),
+        "each thread on one CPU: {cpus:?}"
+    );
     let distinct: std::collections::BTreeSet<&String> = cpus.iter().collect();
-    assert!(distinct.len() >= cpus.len().min(2), "not all on one CPU: {cpus:?}");
+    assert!(
+        distinct.len() >= cpus.len().min(2),
+        "not all on one CPU: {cpus:?}"
+    );
     // The thread that opened the device is not among them.
     let me = std::fs::read_link("/proc/thread-self").unwrap();
     let me: u32 = me.file_name().unwrap().to_str().unwrap().parse().unwrap();
@@ -994,19 +1821,33 @@ fn devices_opened_at_once_pin_their_own_threads() {
     // Three devices opening in three threads: each pins the workers its driver started, none
     // claims another's (while devices could open at the same moment, this failed 3 runs of 4:
     // two devices claimed the same two threads, or one claimed three).
-    let opened: Vec<_> = (0..3).map(|_| std::thread::spawn(|| moto::Gpu::new(&moto::GpuOptions::default()).unwrap())).collect();
+    let opened: Vec<_> = (0..3)
+        .map(|_| std::thread::spawn(|| moto::Gpu::new(&moto::GpuOptions::default()).unwrap()))
+        .collect();
     let gpus: Vec<_> = opened.into_iter().map(|h| h.join().unwrap()).collect();
     if !pinning_expected(&gpus[0]) {
         return;
     }
-    assert!(gpus.iter().all(|g| g.pinned.skipped.is_none()), "{:?}", gpus.iter().map(|g| &g.pinned).collect::<Vec<_>>());
+    assert!(
+        gpus.iter().all(|g| g.pinned.skipped.is_none()),
+        "{:?}",
+        gpus.iter().map(|g| &g.pinned).collect::<Vec<_>>()
+    );
     let counts: Vec<usize> = gpus.iter().map(|g| g.pinned.threads.len()).collect();
-    assert!(counts.iter().all(|&c| c == counts[0]), "threads pinned per device: {counts:?}");
+    assert!(
+        counts.iter().all(|&c| c == counts[0]),
+        "threads pinned per device: {counts:?}"
+    );
     let mut all: Vec<u32> = gpus.iter().flat_map(|g| g.pinned.threads.clone()).collect();
     let n = all.len();
     all.sort();
     all.dedup();
-    assert_eq!(all.len(), n, "a thread pinned by two devices: {:?}", gpus.iter().map(|g| &g.pinned.threads).collect::<Vec<_>>());
+    assert_eq!(
+        all.len(),
+        n,
+        "a thread pinned by two devices: {:?}",
+        gpus.iter().map(|g| &g.pinned.threads).collect::<Vec<_>>()
+    );
 }
 
 #[test]
@@ -1023,7 +1864,9 @@ fn a_device_opening_while_the_application_starts_threads_pins_only_its_drivers()
                 // Up to 64 alive at once, each for 5 ms: a new one every few µs.
                 let mut alive = std::collections::VecDeque::new();
                 while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                    alive.push_back(std::thread::spawn(|| std::thread::sleep(std::time::Duration::from_millis(5))));
+                    alive.push_back(std::thread::spawn(|| {
+                        std::thread::sleep(std::time::Duration::from_millis(5))
+                    }));
                     if alive.len() > 64 {
                         let _ = alive.pop_front().map(|h| h.join());
                     }
@@ -1033,15 +1876,35 @@ fn a_device_opening_while_the_application_starts_threads_pins_only_its_drivers()
             .unwrap()
     };
     let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
-    let names: Vec<String> = gpu.pinned.threads.iter().map(|t| std::fs::read_to_string(format!("/proc/self/task/{t}/comm")).unwrap_or_default().trim().to_string()).collect();
+    let names: Vec<String> = gpu
+        .pinned
+        .threads
+        .iter()
+        .map(|t| {
+            std::fs::read_to_string(format!("/proc/self/task/{t}/comm"))
+                .unwrap_or_default()
+                .trim()
+                .to_string()
+        })
+        .collect();
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     app.join().unwrap();
     if !pinning_expected(&gpu) {
         return;
     }
-    assert!(gpu.pinned.skipped.is_none() && !gpu.pinned.threads.is_empty(), "{:?}", gpu.pinned);
-    let opener = std::fs::read_to_string("/proc/thread-self/comm").unwrap().trim().to_string();
-    assert!(names.iter().all(|n| *n == opener), "pinned threads named {names:?}, the opener {opener:?}");
+    assert!(
+        gpu.pinned.skipped.is_none() && !gpu.pinned.threads.is_empty(),
+        "{:?}",
+        gpu.pinned
+    );
+    let opener = std::fs::read_to_string("/proc/thread-self/comm")
+        .unwrap()
+        .trim()
+        .to_string();
+    assert!(
+        names.iter().all(|n| *n == opener),
+        "pinned threads named {names:?}, the opener {opener:?}"
+    );
 }
 
 #[test]
@@ -1049,7 +1912,10 @@ fn attention_queries_per_lane_follow_the_measured_time_which_is_kept_on_disk() {
     use moto::ops::tune;
     let first = own_default_gpu();
     if !tune::attn_qpl_applies(&first) {
-        eprintln!("skipped: {} does not read attention K and V from a texture", first.adapter_name());
+        eprintln!(
+            "skipped: {} does not read attention K and V from a texture",
+            first.adapter_name()
+        );
         return;
     }
     let sg = first.caps.subgroup.unwrap() as usize;
@@ -1059,13 +1925,20 @@ fn attention_queries_per_lane_follow_the_measured_time_which_is_kept_on_disk() {
     // measured for such a model. A longer one measures once and keeps t2 / t4.
     tune::prepare_in(&first, Some(&file), 0, 2 * sg);
     assert!(!file.exists());
-    assert_eq!(tune::attn_texture_qpl(&first), 2, "the default before any measurement");
+    assert_eq!(
+        tune::attn_texture_qpl(&first),
+        2,
+        "the default before any measurement"
+    );
     tune::prepare_in(&first, Some(&file), 0, 2 * sg + 1);
     let kept: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
     let key = first.tuning_key(tune::ATTN_QPL);
     let ratio = kept[&key].as_f64().expect("kept");
     assert!(ratio > 0.1 && ratio < 10.0, "{ratio}");
-    assert_eq!(tune::attn_texture_qpl(&first), if ratio > 1.0 { 4 } else { 2 });
+    assert_eq!(
+        tune::attn_texture_qpl(&first),
+        if ratio > 1.0 { 4 } else { 2 }
+    );
     // Later devices read the file; the value decides, and both choices give the same bits
     // (each query sums over the keys in the same order), on poisoned outputs.
     let with = |r: f64| {
@@ -1076,26 +1949,61 @@ fn attention_queries_per_lane_follow_the_measured_time_which_is_kept_on_disk() {
         gpu
     };
     let (four, two) = (with(1.25), with(0.8));
-    assert_eq!((tune::attn_texture_qpl(&four), tune::attn_texture_qpl(&two)), (4, 2));
+    assert_eq!(
+        (tune::attn_texture_qpl(&four), tune::attn_texture_qpl(&two)),
+        (4, 2)
+    );
     // 100 queries take 4 per lane where allowed (at 8 or 16 lanes), else 2.
     let (heads, n, d) = (3, 100, 16);
     let lanes = sg as u32;
     let cpu = wgpu::DeviceType::Cpu;
-    assert_eq!([4, 2].map(|m| attention::queries_per_lane(n, lanes, cpu, Some(m))), [4, 2]);
+    assert_eq!(
+        [4, 2].map(|m| attention::queries_per_lane(n, lanes, cpu, Some(m))),
+        [4, 2]
+    );
     let qkv = rand_vec(n * 3 * heads * d, 91);
     let run = |gpu: &std::sync::Arc<moto::Gpu>| {
         let t = gpu.upload_f32("qkv", &qkv, &[n, 3 * heads * d]).unwrap();
         let mut g = gpu.graph();
-        let o = attention::attention(&mut g, &Attention::fused_qkv(&t, 1, n, heads, d, 0.25)).unwrap();
+        let o =
+            attention::attention(&mut g, &Attention::fused_qkv(&t, 1, n, heads, d, 0.25)).unwrap();
         let h = g.read(&o);
         g.submit().unwrap().f32(h)
     };
     let (a, b) = (run(&four), run(&two));
     let w = heads * d;
-    let split = |o: usize| -> Vec<f32> { (0..n).flat_map(|i| qkv[i * 3 * w + o..][..w].to_vec()).collect() };
-    let mk = reference::AttnMasking { causal: None, additive: None, keep: None, key_keep: None, bias: None };
-    assert_close("attention at 4 queries per lane", &a, &reference::attention(&split(0), &split(w), &split(2 * w), n, n, heads, d, 0.25, &mk), 1e-5);
-    assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "4 and 2 queries per lane differ");
+    let split = |o: usize| -> Vec<f32> {
+        (0..n)
+            .flat_map(|i| qkv[i * 3 * w + o..][..w].to_vec())
+            .collect()
+    };
+    let mk = reference::AttnMasking {
+        causal: None,
+        additive: None,
+        keep: None,
+        key_keep: None,
+        bias: None,
+    };
+    assert_close(
+        "attention at 4 queries per lane",
+        &a,
+        &reference::attention(
+            &split(0),
+            &split(w),
+            &split(2 * w),
+            n,
+            n,
+            heads,
+            d,
+            0.25,
+            &mk,
+        ),
+        1e-5,
+    );
+    assert!(
+        a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+        "4 and 2 queries per lane differ"
+    );
     // The measurement itself: a ratio, not a ratio of nothing (the hosts seen read 0.8–1.3; the
     // tests beside it share the CPUs, and a run with the host loaded besides read outside 0.3–3).
     let measured = tune::measure_attn_qpl(&first).unwrap();
@@ -1116,31 +2024,128 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
     // devices run each matmul in one dispatch (MOTO_MM_NO_TAIL; the rows past the last whole
     // tile apart: matmul_tail_rows_run_apart_with_the_same_bits).
     let shared = gpu();
-    if shared.kernel_device() != wgpu::DeviceType::Cpu || !shared.caps.storage_texture || shared.caps.subgroup.is_none() || shared.overrides.mm_no_xtex || shared.overrides.mm_no_rtex {
-        eprintln!("skipped: {} does not run the texture-weight subgroup matmuls", shared.adapter_name());
+    if shared.kernel_device() != wgpu::DeviceType::Cpu
+        || !shared.caps.storage_texture
+        || shared.caps.subgroup.is_none()
+        || shared.overrides.mm_no_xtex
+        || shared.overrides.mm_no_rtex
+    {
+        eprintln!(
+            "skipped: {} does not run the texture-weight subgroup matmuls",
+            shared.adapter_name()
+        );
         return;
     }
-    let one_dispatch = moto::gpu::KernelOverrides { mm_no_tail: true, ..shared.overrides };
-    let gpu = moto::Gpu::new(&moto::GpuOptions { overrides: Some(one_dispatch), ..Default::default() }).unwrap();
-    let plain = moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides { mm_no_xtex: true, ..one_dispatch }), ..Default::default() }).unwrap();
+    let one_dispatch = moto::gpu::KernelOverrides {
+        mm_no_tail: true,
+        ..shared.overrides
+    };
+    let gpu = moto::Gpu::new(&moto::GpuOptions {
+        overrides: Some(one_dispatch),
+        ..Default::default()
+    })
+    .unwrap();
+    let plain = moto::Gpu::new(&moto::GpuOptions {
+        overrides: Some(moto::gpu::KernelOverrides {
+            mm_no_xtex: true,
+            ..one_dispatch
+        }),
+        ..Default::default()
+    })
+    .unwrap();
     gpu.set_poison(true);
     plain.set_poison(true);
     // (M, K, N, f16, row stride of X, first row, GELU, residual, variants).
-    type Case = (usize, usize, usize, bool, usize, usize, bool, bool, &'static [Variant]);
+    type Case = (
+        usize,
+        usize,
+        usize,
+        bool,
+        usize,
+        usize,
+        bool,
+        bool,
+        &'static [Variant],
+    );
     let cases: &[Case] = &[
-        (45, 37, 150, false, 37, 0, false, true, &[Variant::Auto, Variant::Subgroup, Variant::Subgroup4, Variant::Subgroup8]),
-        (20, 64, 150, false, 72, 3, true, true, &[Variant::Auto, Variant::Subgroup2]),
+        (
+            45,
+            37,
+            150,
+            false,
+            37,
+            0,
+            false,
+            true,
+            &[
+                Variant::Auto,
+                Variant::Subgroup,
+                Variant::Subgroup4,
+                Variant::Subgroup8,
+            ],
+        ),
+        (
+            20,
+            64,
+            150,
+            false,
+            72,
+            3,
+            true,
+            true,
+            &[Variant::Auto, Variant::Subgroup2],
+        ),
         (7, 40, 64, false, 40, 0, false, true, &[Variant::Subgroup8]),
-        (30, 52, 365, true, 60, 2, true, false, &[Variant::Auto, Variant::Subgroup2]),
+        (
+            30,
+            52,
+            365,
+            true,
+            60,
+            2,
+            true,
+            false,
+            &[Variant::Auto, Variant::Subgroup2],
+        ),
         // Queue copies: 64 floats are 256 bytes; rows 128 floats apart from row 3 on.
         (21, 64, 150, false, 64, 0, true, false, &[Variant::Auto]),
-        (33, 64, 365, true, 128, 3, false, true, &[Variant::Auto, Variant::Subgroup2]),
-        (17, 128, 192, false, 128, 0, true, true, &[Variant::Auto, Variant::Subgroup4]),
+        (
+            33,
+            64,
+            365,
+            true,
+            128,
+            3,
+            false,
+            true,
+            &[Variant::Auto, Variant::Subgroup2],
+        ),
+        (
+            17,
+            128,
+            192,
+            false,
+            128,
+            0,
+            true,
+            true,
+            &[Variant::Auto, Variant::Subgroup4],
+        ),
         // Rows of 1024 floats (4 KiB) go into textures a cache line wider (gpu/scratch.rs): X
         // and the residual queued, and X packed from rows 1030 floats apart.
         (9, 1024, 1024, false, 1024, 0, false, true, &[Variant::Auto]),
         // (Subgroup: on 16-lane subgroups Auto runs 5 rows in matmul_tex.)
-        (5, 1024, 80, true, 1030, 1, true, false, &[Variant::Subgroup]),
+        (
+            5,
+            1024,
+            80,
+            true,
+            1030,
+            1,
+            true,
+            false,
+            &[Variant::Subgroup],
+        ),
     ];
     for &(m, k, n, f16, ldx, first, gelu, with_res, variants) in cases {
         let x = rand_vec((first + m) * ldx, 81);
@@ -1149,22 +2154,62 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
         let r = rand_vec(m * n, 84);
         let act = if gelu { Act::Gelu } else { Act::None };
         let run = |dev: &std::sync::Arc<moto::Gpu>, v: Variant| {
-            let pw = PackedWeight::new_in(dev, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, true).unwrap();
+            let pw =
+                PackedWeight::new_in(dev, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, true)
+                    .unwrap();
             let xt = dev.upload_f32("x", &x, &[first + m, ldx]).unwrap();
             let rt = dev.upload_f32("r", &r, &[m, n]).unwrap();
             let y = dev.alloc(&[m, n], DType::F32).unwrap();
             let mut g = dev.graph();
-            let epi = Epilogue { act: gelu.then_some(Act::Gelu), residual: with_res.then_some(&rt) };
-            let args = MatmulArgs { x: &xt.offset_view(first * ldx, &[m, ldx]), w: &pw, y: &y, m, batch: 1, ldx, ldy: n, sx: 0, sb: 0, sy: 0, ldr: n, sr: 0, epi, variant: v };
+            let epi = Epilogue {
+                act: gelu.then_some(Act::Gelu),
+                residual: with_res.then_some(&rt),
+            };
+            let args = MatmulArgs {
+                x: &xt.offset_view(first * ldx, &[m, ldx]),
+                w: &pw,
+                y: &y,
+                m,
+                batch: 1,
+                ldx,
+                ldy: n,
+                sx: 0,
+                sb: 0,
+                sy: 0,
+                ldr: n,
+                sr: 0,
+                epi,
+                variant: v,
+            };
             matmul::record(&mut g, &args).unwrap();
             let copies = g.copy_count();
             let h = g.read(&y);
             let (out, times) = g.submit_profiled().unwrap();
-            (out.f32(h), times.iter().map(|t| t.label).collect::<Vec<_>>(), copies)
+            (
+                out.f32(h),
+                times.iter().map(|t| t.label).collect::<Vec<_>>(),
+                copies,
+            )
         };
-        let xr: Vec<f32> = (0..m).flat_map(|i| x[(first + i) * ldx..][..k].to_vec()).collect();
-        let wr: Vec<f32> = if f16 { w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() } else { w.clone() };
-        let want = reference::matmul(&xr, &wr, Some(&b), with_res.then_some(&r[..]), m, k, n, WeightLayout::OutIn, act);
+        let xr: Vec<f32> = (0..m)
+            .flat_map(|i| x[(first + i) * ldx..][..k].to_vec())
+            .collect();
+        let wr: Vec<f32> = if f16 {
+            w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect()
+        } else {
+            w.clone()
+        };
+        let want = reference::matmul(
+            &xr,
+            &wr,
+            Some(&b),
+            with_res.then_some(&r[..]),
+            m,
+            k,
+            n,
+            WeightLayout::OutIn,
+            act,
+        );
         // X, then the residual: queued where their rows are whole texels 256 bytes apart.
         let (x_queued, r_queued) = (k % 4 == 0 && ldx % 64 == 0, n % 64 == 0);
         let packs = !x_queued as usize + (with_res && !r_queued) as usize;
@@ -1173,16 +2218,37 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
             let (tex, kernels, copies) = run(&gpu, v);
             let (buf, kernels_buf, copies_buf) = run(&plain, v);
             let what = format!("{m}x{k}x{n} f16={f16} ldx {ldx} from row {first} GELU {gelu} residual {with_res} {v:?}");
-            assert!(kernels_buf.len() == 1 && kernels_buf[0].starts_with("matmul_sg") && copies_buf == 0, "{what}: {kernels_buf:?}");
+            assert!(
+                kernels_buf.len() == 1
+                    && kernels_buf[0].starts_with("matmul_sg")
+                    && copies_buf == 0,
+                "{what}: {kernels_buf:?}"
+            );
             // Auto and Subgroup pick their tile and column groups by where X comes from
             // (matmul::texture_rows_cap), so the two may run different kernels; a forced
             // column-group count runs the same.
-            assert_eq!((kernels.len(), copies), (packs + 1, queued), "{what}: {kernels:?}");
-            assert!(kernels[..packs].iter().all(|k| *k == "pack_x"), "{what}: {kernels:?}");
+            assert_eq!(
+                (kernels.len(), copies),
+                (packs + 1, queued),
+                "{what}: {kernels:?}"
+            );
+            assert!(
+                kernels[..packs].iter().all(|k| *k == "pack_x"),
+                "{what}: {kernels:?}"
+            );
             let mm = kernels[packs];
-            assert!(mm.starts_with("matmul_sg") && (matches!(v, Variant::Auto | Variant::Subgroup) || mm == kernels_buf[0]), "{what}: {kernels:?} against {kernels_buf:?}");
+            assert!(
+                mm.starts_with("matmul_sg")
+                    && (matches!(v, Variant::Auto | Variant::Subgroup) || mm == kernels_buf[0]),
+                "{what}: {kernels:?} against {kernels_buf:?}"
+            );
             assert_close(&what, &tex, &want, 1e-5);
-            assert!(tex.iter().zip(&buf).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: X and the residual from textures changed bits");
+            assert!(
+                tex.iter()
+                    .zip(&buf)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{what}: X and the residual from textures changed bits"
+            );
         }
     }
 }
@@ -1196,25 +2262,92 @@ fn matmul_tail_rows_run_apart_with_the_same_bits() {
     // output in the same order), with a bias, GELU and a residual, X a view from row 2 with a
     // row stride past K, f32 and f16 weights; and against the f64 reference.
     let shared = gpu();
-    if shared.kernel_device() != wgpu::DeviceType::Cpu || !shared.caps.storage_texture || shared.caps.subgroup != Some(8) || !default_choices(&shared) {
+    if shared.kernel_device() != wgpu::DeviceType::Cpu
+        || !shared.caps.storage_texture
+        || shared.caps.subgroup != Some(8)
+        || !default_choices(&shared)
+    {
         eprintln!("skipped: {} does not split matmul row tiles as listed (8-lane subgroups, texture weights, default kernel choices)", shared.adapter_name());
         return;
     }
-    let whole = moto::Gpu::new(&moto::GpuOptions { overrides: Some(moto::gpu::KernelOverrides { mm_no_tail: true, ..shared.overrides }), ..Default::default() }).unwrap();
+    let whole = moto::Gpu::new(&moto::GpuOptions {
+        overrides: Some(moto::gpu::KernelOverrides {
+            mm_no_tail: true,
+            ..shared.overrides
+        }),
+        ..Default::default()
+    })
+    .unwrap();
     whole.set_poison(true);
     // (M, K, N, f16, variant, kernels with the tail apart); two column groups take 16-row tiles
     // where X is a texture.
     type Case = (usize, usize, usize, bool, Variant, &'static [&'static str]);
     let cases: &[Case] = &[
-        (18, 64, 150, false, Variant::Subgroup2, &["matmul_sg2", "matmul_tex"]),
-        (20, 64, 150, false, Variant::Subgroup2, &["matmul_sg2", "matmul_sg2"]),
-        (24, 64, 150, false, Variant::Subgroup2, &["matmul_sg2", "matmul_sg2"]),
+        (
+            18,
+            64,
+            150,
+            false,
+            Variant::Subgroup2,
+            &["matmul_sg2", "matmul_tex"],
+        ),
+        (
+            20,
+            64,
+            150,
+            false,
+            Variant::Subgroup2,
+            &["matmul_sg2", "matmul_sg2"],
+        ),
+        (
+            24,
+            64,
+            150,
+            false,
+            Variant::Subgroup2,
+            &["matmul_sg2", "matmul_sg2"],
+        ),
         // Four column groups: 8-row tiles, 3 rows past 32 (the tail at two column groups).
-        (35, 44, 64, false, Variant::Subgroup4, &["matmul_sg4", "matmul_sg2"]),
-        (33, 44, 64, false, Variant::Subgroup4, &["matmul_sg4", "matmul_tex"]),
-        (21, 52, 365, true, Variant::Subgroup2, &["matmul_sg_h8", "matmul_sg_h8"]),
-        (19, 52, 365, true, Variant::Subgroup2, &["matmul_sg_h8", "matmul_sg_h8"]),
-        (17, 52, 365, true, Variant::Subgroup2, &["matmul_sg_h8", "matmul_tex"]),
+        (
+            35,
+            44,
+            64,
+            false,
+            Variant::Subgroup4,
+            &["matmul_sg4", "matmul_sg2"],
+        ),
+        (
+            33,
+            44,
+            64,
+            false,
+            Variant::Subgroup4,
+            &["matmul_sg4", "matmul_tex"],
+        ),
+        (
+            21,
+            52,
+            365,
+            true,
+            Variant::Subgroup2,
+            &["matmul_sg_h8", "matmul_sg_h8"],
+        ),
+        (
+            19,
+            52,
+            365,
+            true,
+            Variant::Subgroup2,
+            &["matmul_sg_h8", "matmul_sg_h8"],
+        ),
+        (
+            17,
+            52,
+            365,
+            true,
+            Variant::Subgroup2,
+            &["matmul_sg_h8", "matmul_tex"],
+        ),
         // 13 rows past 16, 5 past 8: padded, one dispatch.
         (29, 64, 150, false, Variant::Subgroup2, &["matmul_sg2"]),
         (37, 44, 64, false, Variant::Subgroup4, &["matmul_sg4"]),
@@ -1226,25 +2359,79 @@ fn matmul_tail_rows_run_apart_with_the_same_bits() {
         let b = rand_vec(n, 63);
         let r = rand_vec(m * n, 64);
         let run = |dev: &std::sync::Arc<moto::Gpu>| {
-            let pw = PackedWeight::new_in(dev, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, true).unwrap();
+            let pw =
+                PackedWeight::new_in(dev, "w", &w, k, n, WeightLayout::OutIn, Some(&b), f16, true)
+                    .unwrap();
             let xt = dev.upload_f32("x", &x, &[2 + m, ldx]).unwrap();
             let rt = dev.upload_f32("r", &r, &[m, n]).unwrap();
             let y = dev.alloc(&[m, n], DType::F32).unwrap();
             let mut g = dev.graph();
-            let epi = Epilogue { act: Some(Act::Gelu), residual: Some(&rt) };
-            let args = MatmulArgs { x: &xt.offset_view(2 * ldx, &[m, ldx]), w: &pw, y: &y, m, batch: 1, ldx, ldy: n, sx: 0, sb: 0, sy: 0, ldr: n, sr: 0, epi, variant: v };
+            let epi = Epilogue {
+                act: Some(Act::Gelu),
+                residual: Some(&rt),
+            };
+            let args = MatmulArgs {
+                x: &xt.offset_view(2 * ldx, &[m, ldx]),
+                w: &pw,
+                y: &y,
+                m,
+                batch: 1,
+                ldx,
+                ldy: n,
+                sx: 0,
+                sb: 0,
+                sy: 0,
+                ldr: n,
+                sr: 0,
+                epi,
+                variant: v,
+            };
             matmul::record(&mut g, &args).unwrap();
             let h = g.read(&y);
             let (out, times) = g.submit_profiled().unwrap();
-            (out.f32(h), times.iter().map(|t| t.label).filter(|&l| l != "pack_x").collect::<Vec<_>>())
+            (
+                out.f32(h),
+                times
+                    .iter()
+                    .map(|t| t.label)
+                    .filter(|&l| l != "pack_x")
+                    .collect::<Vec<_>>(),
+            )
         };
         let what = format!("{m}x{k}x{n} f16={f16} {v:?}");
         let ((split, labels), (one, one_labels)) = (run(&shared), run(&whole));
         assert_eq!(labels, kernels, "{what}");
         assert_eq!(one_labels, kernels[..1], "{what}: MOTO_MM_NO_TAIL");
-        let xr: Vec<f32> = (0..m).flat_map(|i| x[(2 + i) * ldx..][..k].to_vec()).collect();
-        let wr: Vec<f32> = if f16 { w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() } else { w.clone() };
-        assert_close(&what, &split, &reference::matmul(&xr, &wr, Some(&b), Some(&r), m, k, n, WeightLayout::OutIn, Act::Gelu), 1e-5);
-        assert!(split.iter().zip(&one).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: the tail apart changed bits");
+        let xr: Vec<f32> = (0..m)
+            .flat_map(|i| x[(2 + i) * ldx..][..k].to_vec())
+            .collect();
+        let wr: Vec<f32> = if f16 {
+            w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect()
+        } else {
+            w.clone()
+        };
+        assert_close(
+            &what,
+            &split,
+            &reference::matmul(
+                &xr,
+                &wr,
+                Some(&b),
+                Some(&r),
+                m,
+                k,
+                n,
+                WeightLayout::OutIn,
+                Act::Gelu,
+            ),
+            1e-5,
+        );
+        assert!(
+            split
+                .iter()
+                .zip(&one)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{what}: the tail apart changed bits"
+        );
     }
 }

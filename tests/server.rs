@@ -15,7 +15,13 @@ use tungstenite::Message;
 const INSTR: &str = "pick up the red block";
 
 fn opts() -> PolicyOptions {
-    PolicyOptions { chunk: Some(8), mlmp: 1, binary_gripper: true, temporal_ensemble: true, kv_cache: true }
+    PolicyOptions {
+        chunk: Some(8),
+        mlmp: 1,
+        binary_gripper: true,
+        temporal_ensemble: true,
+        kv_cache: true,
+    }
 }
 
 fn image(f: &str) -> RgbImage {
@@ -27,13 +33,23 @@ fn ndarray(data: Vec<u8>, dtype: &str, shape: &[u64]) -> Value {
         (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
         (Value::Binary(b"data".to_vec()), Value::Binary(data)),
         (Value::Binary(b"dtype".to_vec()), Value::from(dtype)),
-        (Value::Binary(b"shape".to_vec()), Value::Array(shape.iter().map(|&d| Value::from(d)).collect())),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(shape.iter().map(|&d| Value::from(d)).collect()),
+        ),
     ])
 }
 
 fn request(img: &RgbImage, prompt: &str) -> Vec<u8> {
     let v = Value::Map(vec![
-        (Value::from("observation/image"), ndarray(img.data.clone(), "|u1", &[img.height as u64, img.width as u64, 3])),
+        (
+            Value::from("observation/image"),
+            ndarray(
+                img.data.clone(),
+                "|u1",
+                &[img.height as u64, img.width as u64, 3],
+            ),
+        ),
         (Value::from("prompt"), Value::from(prompt)),
     ]);
     let mut out = Vec::new();
@@ -47,7 +63,8 @@ fn connect(addr: SocketAddr, key: Option<&str>) -> Result<(Ws, Value), tungsteni
     use tungstenite::client::IntoClientRequest;
     let mut req = format!("ws://{addr}").into_client_request().unwrap();
     if let Some(k) = key {
-        req.headers_mut().insert("authorization", format!("Api-Key {k}").parse().unwrap());
+        req.headers_mut()
+            .insert("authorization", format!("Api-Key {k}").parse().unwrap());
     }
     let (mut ws, _) = tungstenite::connect(req)?;
     let meta = match ws.read().unwrap() {
@@ -58,20 +75,29 @@ fn connect(addr: SocketAddr, key: Option<&str>) -> Result<(Ws, Value), tungsteni
 }
 
 fn key<'a>(m: &'a Value, k: &str) -> &'a Value {
-    m.as_map().unwrap().iter().find(|(a, _)| a.as_str() == Some(k) || matches!(a, Value::Binary(b) if b == k.as_bytes())).map(|(_, v)| v).unwrap_or_else(|| panic!("no key {k}"))
+    m.as_map()
+        .unwrap()
+        .iter()
+        .find(|(a, _)| a.as_str() == Some(k) || matches!(a, Value::Binary(b) if b == k.as_bytes()))
+        .map(|(_, v)| v)
+        .unwrap_or_else(|| panic!("no key {k}"))
 }
 
 fn actions(reply: &Value) -> Vec<f32> {
     let a = key(reply, "actions");
     assert_eq!(key(a, "dtype").as_str(), Some("<f4"));
     match key(a, "data") {
-        Value::Binary(b) => b.chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        Value::Binary(b) => b
+            .chunks(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
         _ => panic!("no data"),
     }
 }
 
 fn infer(ws: &mut Ws, img: &RgbImage, prompt: &str) -> Value {
-    ws.send(Message::Binary(request(img, prompt).into())).unwrap();
+    ws.send(Message::Binary(request(img, prompt).into()))
+        .unwrap();
     match ws.read().unwrap() {
         Message::Binary(b) => rmpv::decode::read_value(&mut &b[..]).unwrap(),
         m => panic!("reply was {m:?}"),
@@ -82,19 +108,35 @@ fn infer(ws: &mut Ws, img: &RgbImage, prompt: &str) -> Value {
 fn concurrent_clients_match_the_library_and_bad_requests_are_refused() {
     let dir = converted("moto_gpt_finetuned_calvin");
     let policy = Policy::new(MotoGpt::load(&gpu(), &dir).unwrap(), opts()).unwrap();
-    let server = start(policy, ServerOptions { port: 0, api_key: Some("sekrit".into()), max_message_bytes: 1 << 20, ..Default::default() }).unwrap();
+    let server = start(
+        policy,
+        ServerOptions {
+            port: 0,
+            api_key: Some("sekrit".into()),
+            max_message_bytes: 1 << 20,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let addr = server.addr;
 
     // Reference actions from the library: an episode over three frames.
     let mut lib = Policy::new(MotoGpt::load(&gpu(), &dir).unwrap(), opts()).unwrap();
     let m = &lib.gpt;
     let frames = ["f000", "f005", "f010"];
-    let pre: Vec<Vec<f32>> = frames.iter().map(|f| image(f).preprocess(&m.cfg.preprocess).unwrap()).collect();
-    let want: Vec<Vec<f32>> = pre.iter().map(|f| lib.step(f, INSTR).unwrap().actions.concat()).collect();
+    let pre: Vec<Vec<f32>> = frames
+        .iter()
+        .map(|f| image(f).preprocess(&m.cfg.preprocess).unwrap())
+        .collect();
+    let want: Vec<Vec<f32>> = pre
+        .iter()
+        .map(|f| lib.step(f, INSTR).unwrap().actions.concat())
+        .collect();
 
     // Health check.
     let mut s = TcpStream::connect(addr).unwrap();
-    s.write_all(b"GET /healthz HTTP/1.1\r\nhost: x\r\n\r\n").unwrap();
+    s.write_all(b"GET /healthz HTTP/1.1\r\nhost: x\r\n\r\n")
+        .unwrap();
     let mut resp = String::new();
     s.read_to_string(&mut resp).unwrap();
     assert!(resp.starts_with("HTTP/1.1 200"), "{resp}");
@@ -112,11 +154,19 @@ fn concurrent_clients_match_the_library_and_bad_requests_are_refused() {
                         let r = infer(&mut ws, &image(f), INSTR);
                         let got = actions(&r);
                         let err = max_rel_err(&got, &want[k]);
-                        assert!(err < 1e-5, "client {c} episode {episode} step {k}: {got:?} vs {:?}", want[k]);
+                        assert!(
+                            err < 1e-5,
+                            "client {c} episode {episode} step {k}: {got:?} vs {:?}",
+                            want[k]
+                        );
                         assert!(key(&r, "server_timing").as_map().is_some());
                     }
                     let mut out = Vec::new();
-                    rmpv::encode::write_value(&mut out, &Value::Map(vec![(Value::from("reset"), Value::Boolean(true))])).unwrap();
+                    rmpv::encode::write_value(
+                        &mut out,
+                        &Value::Map(vec![(Value::from("reset"), Value::Boolean(true))]),
+                    )
+                    .unwrap();
                     ws.send(Message::Binary(out.into())).unwrap();
                     let _ = ws.read().unwrap();
                 }
@@ -137,7 +187,9 @@ fn concurrent_clients_match_the_library_and_bad_requests_are_refused() {
         let (mut ws, _) = connect(addr, Some("sekrit")).unwrap();
         ws.send(Message::Binary(payload.into())).unwrap();
         match ws.read() {
-            Ok(Message::Text(t)) => assert!(t.contains(needle), "error `{t}` should mention `{needle}`"),
+            Ok(Message::Text(t)) => {
+                assert!(t.contains(needle), "error `{t}` should mention `{needle}`")
+            }
             other => panic!("expected an error frame mentioning {needle}, got {other:?}"),
         }
         loop {
@@ -154,14 +206,70 @@ fn concurrent_clients_match_the_library_and_bad_requests_are_refused() {
     };
     bad(b"\x85\xa3ab".to_vec(), "not msgpack");
     bad(pack(Value::from(3)), "not a msgpack map");
-    bad(pack(Value::Map(vec![(Value::from("prompt"), Value::from(INSTR))])), "observation/image");
-    bad(pack(Value::Map(vec![(Value::from("observation/image"), ndarray(img.data.clone(), "|u1", &[img.height as u64, img.width as u64, 3]))])), "prompt");
-    bad(pack(Value::Map(vec![(Value::from("observation/image"), ndarray(vec![0; 16], "<f4", &[2, 2, 1])), (Value::from("prompt"), Value::from(INSTR))])), "dtype <f4");
-    bad(pack(Value::Map(vec![(Value::from("observation/image"), ndarray(vec![0; 12], "|u1", &[2, 2])), (Value::from("prompt"), Value::from(INSTR))])), "shape");
-    bad(pack(Value::Map(vec![(Value::from("observation/image"), ndarray(vec![0; 5000 * 3], "|u1", &[5000, 1, 3])), (Value::from("prompt"), Value::from(INSTR))])), "outside");
-    bad(pack(Value::Map(vec![(Value::from("observation/image"), ndarray(vec![0; 10], "|u1", &[2, 2, 3])), (Value::from("prompt"), Value::from(INSTR))])), "bytes");
+    bad(
+        pack(Value::Map(vec![(
+            Value::from("prompt"),
+            Value::from(INSTR),
+        )])),
+        "observation/image",
+    );
+    bad(
+        pack(Value::Map(vec![(
+            Value::from("observation/image"),
+            ndarray(
+                img.data.clone(),
+                "|u1",
+                &[img.height as u64, img.width as u64, 3],
+            ),
+        )])),
+        "prompt",
+    );
+    bad(
+        pack(Value::Map(vec![
+            (
+                Value::from("observation/image"),
+                ndarray(vec![0; 16], "<f4", &[2, 2, 1]),
+            ),
+            (Value::from("prompt"), Value::from(INSTR)),
+        ])),
+        "dtype <f4",
+    );
+    bad(
+        pack(Value::Map(vec![
+            (
+                Value::from("observation/image"),
+                ndarray(vec![0; 12], "|u1", &[2, 2]),
+            ),
+            (Value::from("prompt"), Value::from(INSTR)),
+        ])),
+        "shape",
+    );
+    bad(
+        pack(Value::Map(vec![
+            (
+                Value::from("observation/image"),
+                ndarray(vec![0; 5000 * 3], "|u1", &[5000, 1, 3]),
+            ),
+            (Value::from("prompt"), Value::from(INSTR)),
+        ])),
+        "outside",
+    );
+    bad(
+        pack(Value::Map(vec![
+            (
+                Value::from("observation/image"),
+                ndarray(vec![0; 10], "|u1", &[2, 2, 3]),
+            ),
+            (Value::from("prompt"), Value::from(INSTR)),
+        ])),
+        "bytes",
+    );
     bad(request(&img, ""), "empty");
-    let big = RgbImage { width: 700, height: 700, data: vec![7; 700 * 700 * 3] };
+    let big = RgbImage {
+        width: 700,
+        height: 700,
+        data: vec![7; 700 * 700 * 3],
+    };
     bad(request(&big, INSTR), "too large");
 
     // Still serving.

@@ -28,23 +28,62 @@ fn forwards_are_single_submissions() {
     let s = tok.image_size();
     let frames: Vec<Vec<f32>> = (0..4).map(|i| rand_vec(3 * s * s, i)).collect();
     let ids = tok.tokenize(&frames).unwrap();
-    assert_eq!(count(|| drop(tok.tokenize(&frames).unwrap())), 1, "tokenize");
-    assert_eq!(count(|| drop(tok.decode(&frames[..3], &ids).unwrap())), 1, "decode");
+    assert_eq!(
+        count(|| drop(tok.tokenize(&frames).unwrap())),
+        1,
+        "tokenize"
+    );
+    assert_eq!(
+        count(|| drop(tok.decode(&frames[..3], &ids).unwrap())),
+        1,
+        "decode"
+    );
     for mlmp in [1u8, 0] {
-        let pol = Policy::new(MotoGpt::load(&gpu, &converted("moto_gpt_finetuned_rt1")).unwrap(), PolicyOptions { mlmp, ..Default::default() }).unwrap();
+        let pol = Policy::new(
+            MotoGpt::load(&gpu, &converted("moto_gpt_finetuned_rt1")).unwrap(),
+            PolicyOptions {
+                mlmp,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         pol.warm_up().unwrap();
         let mut ep = Default::default();
-        pol.step_in(&mut ep, &frames[0], "pick up the red block").unwrap(); // fills the T5 cache
-        assert_eq!(count(|| drop(pol.step_in(&mut ep, &frames[1], "pick up the red block").unwrap())), 1, "policy step MLMP {mlmp}");
+        pol.step_in(&mut ep, &frames[0], "pick up the red block")
+            .unwrap(); // fills the T5 cache
+        assert_eq!(
+            count(|| drop(
+                pol.step_in(&mut ep, &frames[1], "pick up the red block")
+                    .unwrap()
+            )),
+            1,
+            "policy step MLMP {mlmp}"
+        );
     }
     let gpt = MotoGpt::load(&gpu, &converted("moto_gpt_pretrained")).unwrap();
-    let p = gpt.prepare(&frames[0], "pick up the red block", false).unwrap();
+    let p = gpt
+        .prepare(&frames[0], "pick up the red block", false)
+        .unwrap();
     for kv in [true, false] {
-        assert_eq!(count(|| drop(generate::greedy_steps(&gpt, &p, &[0; 16], 0..2, kv).unwrap())), 1, "greedy decoding, kv {kv}");
+        assert_eq!(
+            count(|| drop(generate::greedy_steps(&gpt, &p, &[0; 16], 0..2, kv).unwrap())),
+            1,
+            "greedy decoding, kv {kv}"
+        );
         // Beam search and sampling pick candidates on the GPU: one submission per step too.
-        let sample = Decoding::Sample { beams: 2, temperature: 1.0, top_k: 5, top_p: 0.9, seed: 1 };
+        let sample = Decoding::Sample {
+            beams: 2,
+            temperature: 1.0,
+            top_k: 5,
+            top_p: 0.9,
+            seed: 1,
+        };
         for d in [Decoding::Beam(3), sample] {
-            assert_eq!(count(|| drop(generate::decode_step(&gpt, &p, &[0; 16], 0, &d, kv).unwrap())), 1, "{d:?}, kv {kv}");
+            assert_eq!(
+                count(|| drop(generate::decode_step(&gpt, &p, &[0; 16], 0, &d, kv).unwrap())),
+                1,
+                "{d:?}, kv {kv}"
+            );
         }
     }
 }
@@ -63,7 +102,20 @@ fn a_forward_run_again_reuses_its_bind_groups_and_matches_the_fixtures() {
     let ex = "expected/moto_gpt_finetuned_rt1.safetensors";
     let policies: Vec<(Policy, &str)> = [(1u8, "mlmp1"), (0, "mlmp0")]
         .into_iter()
-        .map(|(mlmp, key)| (Policy::new(MotoGpt::load(&gpu, &converted("moto_gpt_finetuned_rt1")).unwrap(), PolicyOptions { chunk: Some(5), mlmp, ..Default::default() }).unwrap(), key))
+        .map(|(mlmp, key)| {
+            (
+                Policy::new(
+                    MotoGpt::load(&gpu, &converted("moto_gpt_finetuned_rt1")).unwrap(),
+                    PolicyOptions {
+                        chunk: Some(5),
+                        mlmp,
+                        ..Default::default()
+                    },
+                )
+                .unwrap(),
+                key,
+            )
+        })
         .collect();
     let policy_frame = clip_frames(&policies[0].0.gpt.cfg.preprocess, &["f000"]).remove(0);
     for run in 0..3 {
@@ -73,18 +125,31 @@ fn a_forward_run_again_reuses_its_bind_groups_and_matches_the_fixtures() {
             check_greedy_fixture(&gpt, &p, kv, 1e-4, &format!("greedy, kv {kv}, run {run}"));
         }
         for (pol, key) in &policies {
-            let st = pol.step_in(&mut Default::default(), &policy_frame, INSTR).unwrap();
-            assert_close(&format!("policy {key} actions, run {run}"), &st.actions.concat(), &fixture_f32(ex, &format!("{key}.step_action")).0, 1e-4);
+            let st = pol
+                .step_in(&mut Default::default(), &policy_frame, INSTR)
+                .unwrap();
+            assert_close(
+                &format!("policy {key} actions, run {run}"),
+                &st.actions.concat(),
+                &fixture_f32(ex, &format!("{key}.step_action")).0,
+                1e-4,
+            );
         }
         let (b1, d1) = (gpu.bind_groups(), gpu.dispatched());
-        let (created, reused, dispatches) = (b1.created - b0.created, b1.reused - b0.reused, d1 - d0);
-        eprintln!("run {run}: {dispatches} dispatches, {created} bind groups created, {reused} reused");
+        let (created, reused, dispatches) =
+            (b1.created - b0.created, b1.reused - b0.reused, d1 - d0);
+        eprintln!(
+            "run {run}: {dispatches} dispatches, {created} bind groups created, {reused} reused"
+        );
         assert_eq!(created + reused, dispatches, "one bind group per dispatch");
         if run == 2 && b1.caching {
             // Once the pools hold every buffer the forwards need (the second run may still
             // create some, which shifts the lowest-first order), nothing misses: activations
             // and per-call inputs (frames, ids, masks) come back in the same buffers.
-            assert_eq!(created, 0, "run {run}: {created} of {dispatches} bind groups created again");
+            assert_eq!(
+                created, 0,
+                "run {run}: {created} of {dispatches} bind groups created again"
+            );
         }
     }
     // A dropped model's groups go with it (they would keep its weights alive); groups that
@@ -93,7 +158,10 @@ fn a_forward_run_again_reuses_its_bind_groups_and_matches_the_fixtures() {
     drop((tok, gpt, p, policies));
     let after = gpu.bind_groups().cached;
     eprintln!("cached bind groups: {before} with the models, {after} after dropping them");
-    assert!(after * 4 < before || !gpu.bind_groups().caching, "{after} of {before} cached bind groups outlived their models");
+    assert!(
+        after * 4 < before || !gpu.bind_groups().caching,
+        "{after} of {before} cached bind groups outlived their models"
+    );
 }
 
 #[test]
@@ -104,14 +172,26 @@ fn weights_submitted_in_small_flushes_while_loading_match_the_fixtures() {
     let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
     gpu.set_upload_flush(16 << 10);
     let tok = LatentMotionTokenizer::load(&gpu, &converted("latent_motion_tokenizer")).unwrap();
-    let pol = Policy::new(MotoGpt::load(&gpu, &converted("moto_gpt_finetuned_rt1")).unwrap(), PolicyOptions { chunk: Some(5), ..Default::default() }).unwrap();
+    let pol = Policy::new(
+        MotoGpt::load(&gpu, &converted("moto_gpt_finetuned_rt1")).unwrap(),
+        PolicyOptions {
+            chunk: Some(5),
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let flushes = gpu.upload_flushes();
     assert!(flushes >= 20, "{flushes} flushes");
     check_tokenizer_fixture(&tok, 1e-4, "tokenizer loaded in flushes");
     let frame = clip_frames(&pol.gpt.cfg.preprocess, &["f000"]).remove(0);
     let st = pol.step_in(&mut Default::default(), &frame, INSTR).unwrap();
     let ex = "expected/moto_gpt_finetuned_rt1.safetensors";
-    assert_close("policy loaded in flushes", &st.actions.concat(), &fixture_f32(ex, "mlmp1.step_action").0, 1e-4);
+    assert_close(
+        "policy loaded in flushes",
+        &st.actions.concat(),
+        &fixture_f32(ex, "mlmp1.step_action").0,
+        1e-4,
+    );
 }
 
 #[test]
@@ -133,8 +213,14 @@ fn an_input_freed_while_a_graph_is_recorded_keeps_its_data_until_that_graph_runs
     let y2 = moto::ops::elementwise::scale(&mut g2, &b, 3.0).unwrap();
     let h2 = g2.read(&y2);
     let all = |v: Vec<f32>, want: f32| v.len() == n && v.iter().all(|&x| x == want);
-    assert!(all(g.submit().unwrap().f32(h), 3.0), "the first graph read a later input");
-    assert!(all(g2.submit().unwrap().f32(h2), 6.0), "the second graph's input");
+    assert!(
+        all(g.submit().unwrap().f32(h), 3.0),
+        "the first graph read a later input"
+    );
+    assert!(
+        all(g2.submit().unwrap().f32(h2), 6.0),
+        "the second graph's input"
+    );
     // Once no graph that was open at the free is left, the buffer serves the next input, and a
     // call made again finds its bind group.
     drop((b, y2));
@@ -147,10 +233,17 @@ fn an_input_freed_while_a_graph_is_recorded_keeps_its_data_until_that_graph_runs
     };
     assert!(all(run(&ones), 3.0));
     let before = gpu.bind_groups();
-    assert!(all(run(&twos), 6.0), "a reused input buffer holds the new input");
+    assert!(
+        all(run(&twos), 6.0),
+        "a reused input buffer holds the new input"
+    );
     let after = gpu.bind_groups();
     let want = if before.caching { (0, 1) } else { (1, 0) }; // MOTO_NO_BIND_CACHE: made anew
-    assert_eq!((after.created - before.created, after.reused - before.reused), want, "the call made again binds the same buffers");
+    assert_eq!(
+        (after.created - before.created, after.reused - before.reused),
+        want,
+        "the call made again binds the same buffers"
+    );
 }
 
 #[test]
@@ -163,29 +256,58 @@ fn staged_inputs_of_every_size_land_in_order_and_reuse_their_staging_memory() {
     let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
     let sizes = [3usize, 1000, 200_000, 300_000, 150_000, 70_001]; // floats: 12 B to 1.2 MB
     let round = |seed: u64| {
-        let data: Vec<Vec<f32>> = sizes.iter().enumerate().map(|(i, &n)| rand_vec(n, seed * 10 + i as u64)).collect();
+        let data: Vec<Vec<f32>> = sizes
+            .iter()
+            .enumerate()
+            .map(|(i, &n)| rand_vec(n, seed * 10 + i as u64))
+            .collect();
         // Written, then freed with no graph open: the next input of its size class takes the
         // same buffer, and its copy must land after the first one.
-        drop(gpu.input_f32("overwritten", &vec![9.0f32; sizes[1]], &[sizes[1]]).unwrap());
+        drop(
+            gpu.input_f32("overwritten", &vec![9.0f32; sizes[1]], &[sizes[1]])
+                .unwrap(),
+        );
         let mut g = gpu.graph();
-        let inputs: Vec<_> = data.iter().map(|d| gpu.input_f32("x", d, &[d.len()]).unwrap()).collect();
-        let scaled: Vec<_> = inputs.iter().map(|x| moto::ops::elementwise::scale(&mut g, x, 2.0).unwrap()).collect();
+        let inputs: Vec<_> = data
+            .iter()
+            .map(|d| gpu.input_f32("x", d, &[d.len()]).unwrap())
+            .collect();
+        let scaled: Vec<_> = inputs
+            .iter()
+            .map(|x| moto::ops::elementwise::scale(&mut g, x, 2.0).unwrap())
+            .collect();
         let reads: Vec<_> = inputs.iter().chain(&scaled).map(|t| g.read(t)).collect();
         let out = g.submit().unwrap();
         for (i, d) in data.iter().enumerate() {
-            assert_eq!(&out.f32(reads[i]), d, "seed {seed}: input {i} ({} floats) read back", d.len());
+            assert_eq!(
+                &out.f32(reads[i]),
+                d,
+                "seed {seed}: input {i} ({} floats) read back",
+                d.len()
+            );
             let twice: Vec<f32> = d.iter().map(|v| v * 2.0).collect();
-            assert_eq!(out.f32(reads[sizes.len() + i]), twice, "seed {seed}: input {i} scaled");
+            assert_eq!(
+                out.f32(reads[sizes.len() + i]),
+                twice,
+                "seed {seed}: input {i} scaled"
+            );
         }
     };
     round(1);
     round(2);
     let made = gpu.staging_chunks();
-    assert!(made >= 2, "one submission staged {made} chunk(s) for more than 1 MiB of small inputs");
+    assert!(
+        made >= 2,
+        "one submission staged {made} chunk(s) for more than 1 MiB of small inputs"
+    );
     for seed in 3..6 {
         round(seed);
     }
-    assert_eq!(gpu.staging_chunks(), made, "steady rounds made staging chunks of their own");
+    assert_eq!(
+        gpu.staging_chunks(),
+        made,
+        "steady rounds made staging chunks of their own"
+    );
 }
 
 #[test]
@@ -199,14 +321,21 @@ fn a_destroyed_device_fails_every_later_call_as_lost() {
     let s = pol.gpt.image_size();
     let frame = rand_vec(3 * s * s, 7);
     let mut ep = Default::default();
-    pol.step_in(&mut ep, &frame, "pick up the red block").unwrap();
+    pol.step_in(&mut ep, &frame, "pick up the red block")
+        .unwrap();
     gpu.device.destroy();
     for call in 0..2 {
         let e = pol.step_in(&mut ep, &frame, "pick up the red block").err();
-        assert!(matches!(e, Some(moto::Error::DeviceLost(_))), "step {call} after the device was destroyed: {e:?}");
+        assert!(
+            matches!(e, Some(moto::Error::DeviceLost(_))),
+            "step {call} after the device was destroyed: {e:?}"
+        );
     }
     let e = MotoGpt::load(&gpu, &dir).err();
-    assert!(matches!(e, Some(moto::Error::DeviceLost(_))), "a load after the device was destroyed: {e:?}");
+    assert!(
+        matches!(e, Some(moto::Error::DeviceLost(_))),
+        "a load after the device was destroyed: {e:?}"
+    );
 }
 
 #[test]
@@ -225,8 +354,14 @@ fn census_counts_dispatches_and_profiles_submissions_made_inside_a_pipeline() {
     drop(g);
     let plain = generate::greedy_steps(&gpt, &p, &[0; 16], 0..2, true).unwrap();
     let before = gpu.dispatched();
-    let (profiled, times) = gpu.profiled(|| generate::greedy_steps(&gpt, &p, &[0; 16], 0..2, true)).unwrap();
-    assert_eq!(gpu.dispatched() - before, recorded, "dispatches of one greedy decode");
+    let (profiled, times) = gpu
+        .profiled(|| generate::greedy_steps(&gpt, &p, &[0; 16], 0..2, true))
+        .unwrap();
+    assert_eq!(
+        gpu.dispatched() - before,
+        recorded,
+        "dispatches of one greedy decode"
+    );
     assert_eq!(times.len() as u64, recorded, "one kernel time per dispatch");
     assert!(times.iter().all(|t| t.ms >= 0.0 && t.ms.is_finite()));
     assert!(times.iter().any(|t| t.label.starts_with("matmul")));
@@ -236,7 +371,9 @@ fn census_counts_dispatches_and_profiles_submissions_made_inside_a_pipeline() {
     }
     // Profiling is off again afterwards, also when the profiled call fails.
     assert!(!gpu.is_profiling());
-    assert!(gpu.profiled(|| generate::greedy_steps(&gpt, &p, &[9999; 16], 0..2, true)).is_err());
+    assert!(gpu
+        .profiled(|| generate::greedy_steps(&gpt, &p, &[9999; 16], 0..2, true))
+        .is_err());
     assert!(!gpu.is_profiling());
 }
 
@@ -250,9 +387,18 @@ fn held_memory_counts_a_models_weights_until_it_is_dropped() {
     let tok = LatentMotionTokenizer::load(&gpu, &dir).unwrap();
     let held = gpu.held_bytes() - before;
     // At least every weight byte of the file (packed as f32, padded, plus derived tables).
-    let file = std::fs::metadata(dir.join("model.safetensors")).unwrap().len();
-    assert!(held as f64 >= 0.9 * file as f64, "{held} bytes held for a {file}-byte model");
+    let file = std::fs::metadata(dir.join("model.safetensors"))
+        .unwrap()
+        .len();
+    assert!(
+        held as f64 >= 0.9 * file as f64,
+        "{held} bytes held for a {file}-byte model"
+    );
     check_tokenizer_fixture(&tok, 1e-4, "tokenizer whose memory is counted");
     drop(tok);
-    assert_eq!(gpu.held_bytes(), before, "the dropped tokenizer's weights are still counted");
+    assert_eq!(
+        gpu.held_bytes(),
+        before,
+        "the dropped tokenizer's weights are still counted"
+    );
 }

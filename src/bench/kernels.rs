@@ -12,8 +12,14 @@ pub fn peak_source(chains: usize, depth: usize) -> String {
             format!("a[{c}] = {chain};\n        ")
         })
         .collect();
-    let line = SRC.lines().find(|l| l.ends_with("//@BODY")).expect("peak.wgsl marks its body");
-    SRC.replace(line.trim_start(), body.trim_end()).replace("const CHAINS: u32 = 8u;", &format!("const CHAINS: u32 = {chains}u;"))
+    let line = SRC
+        .lines()
+        .find(|l| l.ends_with("//@BODY"))
+        .expect("peak.wgsl marks its body");
+    SRC.replace(line.trim_start(), body.trim_end()).replace(
+        "const CHAINS: u32 = 8u;",
+        &format!("const CHAINS: u32 = {chains}u;"),
+    )
 }
 
 /// Chains × depth of the probe shapes; [`peak_gflops`] reports the fastest. On llvmpipe (Zen 5
@@ -30,12 +36,21 @@ pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
     let p = crate::ops::params(&[iters]);
     let mut peak = 0f64;
     for (chains, depth) in PEAK_SHAPES {
-        let source = crate::ops::generated("peak", &[chains as u64, depth as u64], || peak_source(chains, depth));
-        let k = KernelDesc { name: "peak", source, entry: "main", bindings: &[BindKind::ReadWrite] };
+        let source = crate::ops::generated("peak", &[chains as u64, depth as u64], || {
+            peak_source(chains, depth)
+        });
+        let k = KernelDesc {
+            name: "peak",
+            source,
+            entry: "main",
+            bindings: &[BindKind::ReadWrite],
+        };
         // Best of several runs: the ceiling is what the adapter can do on a quiet moment.
         let mut best = f64::INFINITY;
         for _ in 0..5 {
-            best = best.min(time_graph(gpu, 1, 1, |g| g.dispatch(&k, &[], &[], &[Binding::T(&out)], &p, [256, 1, 1]))?);
+            best = best.min(time_graph(gpu, 1, 1, |g| {
+                g.dispatch(&k, &[], &[], &[Binding::T(&out)], &p, [256, 1, 1])
+            })?);
         }
         let flops = 2.0 * 4.0 * (chains * depth) as f64 * iters as f64 * threads as f64; // 2 FLOPs · vec4
         peak = peak.max(flops / (best * 1e6));
@@ -43,20 +58,67 @@ pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
     Ok(peak)
 }
 
-pub const MATMUL_SHAPES: &[(usize, usize, usize)] =
-    &[(197, 1024, 1024), (197, 1024, 4096), (197, 4096, 1024), (403, 768, 768), (233, 768, 3072), (1, 768, 768), (5, 768, 3072), (2048, 2048, 2048)];
+pub const MATMUL_SHAPES: &[(usize, usize, usize)] = &[
+    (197, 1024, 1024),
+    (197, 1024, 4096),
+    (197, 4096, 1024),
+    (403, 768, 768),
+    (233, 768, 3072),
+    (1, 768, 768),
+    (5, 768, 3072),
+    (2048, 2048, 2048),
+];
 
-fn matmul_row(gpu: &Arc<Gpu>, m: usize, k: usize, n: usize, peak: f64, runs: usize, f16: bool) -> Result<Row> {
-    matmul_row_as(gpu, (m, k, n), peak, runs, f16, Variant::Auto, if f16 { "matmul (f16 weights)" } else { "matmul" })
+fn matmul_row(
+    gpu: &Arc<Gpu>,
+    m: usize,
+    k: usize,
+    n: usize,
+    peak: f64,
+    runs: usize,
+    f16: bool,
+) -> Result<Row> {
+    matmul_row_as(
+        gpu,
+        (m, k, n),
+        peak,
+        runs,
+        f16,
+        Variant::Auto,
+        if f16 {
+            "matmul (f16 weights)"
+        } else {
+            "matmul"
+        },
+    )
 }
 
 /// [`matmul_row`] of kernel `variant`, named `label`.
-fn matmul_row_as(gpu: &Arc<Gpu>, (m, k, n): (usize, usize, usize), peak: f64, runs: usize, f16: bool, variant: Variant, label: &str) -> Result<Row> {
+fn matmul_row_as(
+    gpu: &Arc<Gpu>,
+    (m, k, n): (usize, usize, usize),
+    peak: f64,
+    runs: usize,
+    f16: bool,
+    variant: Variant,
+    label: &str,
+) -> Result<Row> {
     let x = gpu.upload_f32("x", &random_vec(m * k, 1), &[m, k])?;
-    let w = PackedWeight::new_as(gpu, "w", &random_vec(k * n, 2), k, n, WeightLayout::OutIn, Some(&random_vec(n, 3)), f16)?;
+    let w = PackedWeight::new_as(
+        gpu,
+        "w",
+        &random_vec(k * n, 2),
+        k,
+        n,
+        WeightLayout::OutIn,
+        Some(&random_vec(n, 3)),
+        f16,
+    )?;
     let flops = 2.0 * m as f64 * k as f64 * n as f64;
     let est = flops / 20e9 * 1e3;
-    let ms = time_graph(gpu, runs, reps_for(est, 300.0), |g| matmul::matmul_variant(g, &x, &w, Epilogue::default(), variant).map(drop))?;
+    let ms = time_graph(gpu, runs, reps_for(est, 300.0), |g| {
+        matmul::matmul_variant(g, &x, &w, Epilogue::default(), variant).map(drop)
+    })?;
     let gflops = flops / (ms * 1e6);
     Ok(Row {
         kernel: label.into(),
@@ -74,7 +136,9 @@ fn layernorm_row(gpu: &Arc<Gpu>, rows: usize, d: usize, runs: usize) -> Result<R
     let x = gpu.upload_f32("x", &random_vec(rows * d, 4), &[rows, d])?;
     let gamma = gpu.upload_f32("g", &random_vec(d, 5), &[d])?;
     let beta = gpu.upload_f32("b", &random_vec(d, 6), &[d])?;
-    let ms = time_graph(gpu, runs, 50, |g| norm::layer_norm(g, &x, &gamma, &beta, 1e-12).map(drop))?;
+    let ms = time_graph(gpu, runs, 50, |g| {
+        norm::layer_norm(g, &x, &gamma, &beta, 1e-12).map(drop)
+    })?;
     let bytes = (rows * d * 4 * 2) as f64;
     Ok(Row {
         kernel: "layernorm".into(),
@@ -85,7 +149,14 @@ fn layernorm_row(gpu: &Arc<Gpu>, rows: usize, d: usize, runs: usize) -> Result<R
     })
 }
 
-fn attention_row(gpu: &Arc<Gpu>, heads: usize, n: usize, d: usize, peak: f64, runs: usize) -> Result<Row> {
+fn attention_row(
+    gpu: &Arc<Gpu>,
+    heads: usize,
+    n: usize,
+    d: usize,
+    peak: f64,
+    runs: usize,
+) -> Result<Row> {
     // A fused QKV projection (N, 3·H·d), read in place as the models' attention reads it (on
     // CPU adapters K and V through a texture copy, which the time includes).
     let w = heads * d;
@@ -139,17 +210,24 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
     // are a choice (costs and padding pick between them per shape).
     if crate::ops::tune::sg8_applies(gpu) {
         for &(m, k, n) in &[(197, 1024, 1024), (233, 768, 3072)] {
-            for (v, label) in [(Variant::Subgroup2, "matmul (sg2)"), (Variant::Subgroup4, "matmul (sg4)"), (Variant::Subgroup8, "matmul (sg8)")] {
+            for (v, label) in [
+                (Variant::Subgroup2, "matmul (sg2)"),
+                (Variant::Subgroup4, "matmul (sg4)"),
+                (Variant::Subgroup8, "matmul (sg8)"),
+            ] {
                 let r = matmul_row_as(gpu, (m, k, n), peak, runs, false, v, label)?;
                 on_row(&r);
                 rows.push(r);
             }
         }
     }
-    for r in [layernorm_row(gpu, 197, 1024, runs)?, attention_row(gpu, 16, 197, 64, peak, runs)?, attention_row(gpu, 12, 403, 64, peak, runs)?] {
+    for r in [
+        layernorm_row(gpu, 197, 1024, runs)?,
+        attention_row(gpu, 16, 197, 64, peak, runs)?,
+        attention_row(gpu, 12, 403, 64, peak, runs)?,
+    ] {
         on_row(&r);
         rows.push(r);
     }
     Ok(rows)
 }
-

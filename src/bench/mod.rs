@@ -16,7 +16,6 @@ use crate::ops::norm;
 use std::sync::Arc;
 use std::time::Instant;
 
-
 /// One benchmark result row.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct Row {
@@ -84,12 +83,23 @@ pub struct Row {
 impl Row {
     /// A row for `kernel` on `gpu`'s adapter, every measurement empty.
     pub fn on(gpu: &Gpu, kernel: &str) -> Row {
-        Row { kernel: kernel.into(), adapter: gpu.adapter_name(), ..Default::default() }
+        Row {
+            kernel: kernel.into(),
+            adapter: gpu.adapter_name(),
+            ..Default::default()
+        }
     }
 
     /// Adds what a [`census`] of the stage found.
     fn with(self, c: Census) -> Row {
-        Row { dispatches: Some(c.dispatches), submissions: Some(c.submissions), host_ms: Some(c.host_ms), matmul_share: c.matmul_share, profile: c.profile, ..self }
+        Row {
+            dispatches: Some(c.dispatches),
+            submissions: Some(c.submissions),
+            host_ms: Some(c.host_ms),
+            matmul_share: c.matmul_share,
+            profile: c.profile,
+            ..self
+        }
     }
 }
 
@@ -122,9 +132,15 @@ pub fn profile_table(times: &[crate::gpu::KernelTime]) -> String {
     let total: f64 = times.iter().map(|t| t.ms).sum();
     let mut v: Vec<_> = by.into_iter().collect();
     v.sort_by(|a, b| b.1 .1.total_cmp(&a.1 .1));
-    let mut s = format!("  {:<16} {:>6} {:>10} {:>6}\n", "kernel", "calls", "ms", "share");
+    let mut s = format!(
+        "  {:<16} {:>6} {:>10} {:>6}\n",
+        "kernel", "calls", "ms", "share"
+    );
     for (k, (n, ms)) in v {
-        s.push_str(&format!("  {k:<16} {n:>6} {ms:>10.2} {:>5.1}%\n", 100.0 * ms / total.max(1e-12)));
+        s.push_str(&format!(
+            "  {k:<16} {n:>6} {ms:>10.2} {:>5.1}%\n",
+            100.0 * ms / total.max(1e-12)
+        ));
     }
     s
 }
@@ -132,14 +148,23 @@ pub fn profile_table(times: &[crate::gpu::KernelTime]) -> String {
 /// Share of GPU time in matmul kernels among profiled kernel `times`, and their per-kernel table
 /// when MOTO_PROFILE=1.
 fn share_of(times: &[crate::gpu::KernelTime]) -> (Option<f64>, Option<String>) {
-    let table = std::env::var("MOTO_PROFILE").is_ok_and(|v| v == "1").then(|| profile_table(times));
+    let table = std::env::var("MOTO_PROFILE")
+        .is_ok_and(|v| v == "1")
+        .then(|| profile_table(times));
     let total: f64 = times.iter().map(|t| t.ms).sum();
-    let mm: f64 = times.iter().filter(|t| t.label.starts_with("matmul")).map(|t| t.ms).sum();
+    let mm: f64 = times
+        .iter()
+        .filter(|t| t.label.starts_with("matmul"))
+        .map(|t| t.ms)
+        .sum();
     ((total > 0.0).then(|| mm / total), table)
 }
 
 /// [`share_of`] for one profiled run of `body`.
-fn matmul_share(gpu: &Arc<Gpu>, body: &mut impl FnMut(&mut Graph) -> Result<()>) -> Result<(Option<f64>, Option<String>)> {
+fn matmul_share(
+    gpu: &Arc<Gpu>,
+    body: &mut impl FnMut(&mut Graph) -> Result<()>,
+) -> Result<(Option<f64>, Option<String>)> {
     if !gpu.caps.timestamp {
         return Ok((None, None));
     }
@@ -164,9 +189,23 @@ pub struct Census {
 pub fn census(gpu: &Gpu, mut f: impl FnMut() -> Result<()>) -> Result<Census> {
     let (d0, s0, h0) = (gpu.dispatched(), gpu.submissions(), gpu.host_ms());
     f()?;
-    let (dispatches, submissions, host_ms) = ((gpu.dispatched() - d0) as usize, gpu.submissions() - s0, gpu.host_ms() - h0);
-    let (matmul_share, profile) = if gpu.caps.timestamp { share_of(&gpu.profiled(f)?.1) } else { (None, None) };
-    Ok(Census { dispatches, submissions, host_ms, matmul_share, profile })
+    let (dispatches, submissions, host_ms) = (
+        (gpu.dispatched() - d0) as usize,
+        gpu.submissions() - s0,
+        gpu.host_ms() - h0,
+    );
+    let (matmul_share, profile) = if gpu.caps.timestamp {
+        share_of(&gpu.profiled(f)?.1)
+    } else {
+        (None, None)
+    };
+    Ok(Census {
+        dispatches,
+        submissions,
+        host_ms,
+        matmul_share,
+        profile,
+    })
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -176,7 +215,10 @@ fn median(v: &mut [f64]) -> f64 {
 
 /// Smallest and largest of `v`.
 fn range(v: &[f64]) -> [f64; 2] {
-    v.iter().fold([f64::INFINITY, f64::NEG_INFINITY], |[lo, hi], &x| [lo.min(x), hi.max(x)])
+    v.iter()
+        .fold([f64::INFINITY, f64::NEG_INFINITY], |[lo, hi], &x| {
+            [lo.min(x), hi.max(x)]
+        })
 }
 
 /// Deterministic pseudo-random values in [-1, 1) (xorshift), so benchmarks need no RNG crate.
@@ -194,7 +236,12 @@ pub fn random_vec(n: usize, seed: u64) -> Vec<f32> {
 
 /// Median wall time (ms) of `runs` submissions of a graph that records `body` `reps` times,
 /// divided by `reps`; one warm-up run first (pipelines, JIT, pool).
-pub fn time_graph(gpu: &Arc<Gpu>, runs: usize, reps: usize, mut body: impl FnMut(&mut Graph) -> Result<()>) -> Result<f64> {
+pub fn time_graph(
+    gpu: &Arc<Gpu>,
+    runs: usize,
+    reps: usize,
+    mut body: impl FnMut(&mut Graph) -> Result<()>,
+) -> Result<f64> {
     let mut once = |reps: usize| -> Result<f64> {
         let mut g = gpu.graph();
         for _ in 0..reps {
@@ -205,7 +252,9 @@ pub fn time_graph(gpu: &Arc<Gpu>, runs: usize, reps: usize, mut body: impl FnMut
         Ok(t0.elapsed().as_secs_f64() * 1e3 / reps as f64)
     };
     once(1)?;
-    let mut v: Vec<f64> = (0..runs.max(1)).map(|_| once(reps)).collect::<Result<_>>()?;
+    let mut v: Vec<f64> = (0..runs.max(1))
+        .map(|_| once(reps))
+        .collect::<Result<_>>()?;
     Ok(median(&mut v))
 }
 
@@ -226,7 +275,9 @@ pub fn format_row(r: &Row) -> String {
         (_, Some(b)) => format!("{b:8.1} GB/s   "),
         _ => String::new(),
     };
-    let mut extra = r.peak_share.map_or(String::new(), |s| format!("{:5.1}% of FMA peak", s * 100.0));
+    let mut extra = r
+        .peak_share
+        .map_or(String::new(), |s| format!("{:5.1}% of FMA peak", s * 100.0));
     if let Some([lo, hi]) = r.ms_range {
         extra.push_str(&format!(" (runs {lo:.1}–{hi:.1} ms)"));
     }
@@ -251,7 +302,10 @@ pub fn format_row(r: &Row) -> String {
     if let (Some(g), Some(h)) = (r.gpu_mib, r.rss_mib) {
         extra.push_str(&format!(" gpu {g:.0} MiB, rss {h:.0} MiB"));
     }
-    let line = format!("{:<34} {:<20} {:>10.1} ms {rate} {extra}", r.kernel, what, r.ms);
+    let line = format!(
+        "{:<34} {:<20} {:>10.1} ms {rate} {extra}",
+        r.kernel, what, r.ms
+    );
     match &r.profile {
         Some(t) => format!("{line}\n{}", t.trim_end()),
         None => line,
@@ -271,8 +325,17 @@ pub fn time_fn(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, [
 }
 
 /// [`row`] for a stage timed by [`time_fn`]: its median and the range of its runs.
-fn timed_row(gpu: &Gpu, stage: &str, (ms, range): (f64, [f64; 2]), flops: Option<f64>, note: String) -> Row {
-    Row { ms_range: Some(range), ..row(gpu, stage, ms, flops, note) }
+fn timed_row(
+    gpu: &Gpu,
+    stage: &str,
+    (ms, range): (f64, [f64; 2]),
+    flops: Option<f64>,
+    note: String,
+) -> Row {
+    Row {
+        ms_range: Some(range),
+        ..row(gpu, stage, ms, flops, note)
+    }
 }
 
 fn row(gpu: &Gpu, stage: &str, ms: f64, flops: Option<f64>, note: String) -> Row {
@@ -298,36 +361,59 @@ mod tests {
         let v = presets::tokenizer().m_former.vit;
         let (h, f, l) = (v.hidden as f64, v.intermediate as f64, v.layers as f64);
         // Per layer: QKV over all n rows; attention output, FFN and QKᵀ/PV over the q rows.
-        let layer = |n: f64, q: f64| 2.0 * n * h * 3.0 * h + 2.0 * q * h * h + 2.0 * 2.0 * q * h * f + 2.0 * 2.0 * q * n * h;
-        close(super::vit_flops_keep(&v, 2, 403, 8), 2.0 * ((l - 1.0) * layer(403.0, 403.0) + layer(403.0, 8.0)));
+        let layer = |n: f64, q: f64| {
+            2.0 * n * h * 3.0 * h + 2.0 * q * h * h + 2.0 * 2.0 * q * h * f + 2.0 * 2.0 * q * n * h
+        };
+        close(
+            super::vit_flops_keep(&v, 2, 403, 8),
+            2.0 * ((l - 1.0) * layer(403.0, 403.0) + layer(403.0, 8.0)),
+        );
         close(super::vit_flops(&v, 1, 197), l * layer(197.0, 197.0));
         let c = presets::moto_gpt(true, 3);
         let g = &c.gpt;
         let (e, fi) = (g.n_embd as f64, g.n_inner as f64);
-        let gl = |n: f64, q: f64| 2.0 * n * e * 3.0 * e + 2.0 * q * e * e + 4.0 * q * e * fi + 4.0 * q * n * e;
+        let gl = |n: f64, q: f64| {
+            2.0 * n * e * 3.0 * e + 2.0 * q * e * e + 4.0 * q * e * fi + 4.0 * q * n * e
+        };
         let embeds = super::gpt_flops(&c, 237, 12) - g.n_layer as f64 * gl(237.0, 237.0);
-        close(super::gpt_flops_keep(&c, 237, 12, 24), (g.n_layer as f64 - 1.0) * gl(237.0, 237.0) + gl(237.0, 24.0) + embeds);
+        close(
+            super::gpt_flops_keep(&c, 237, 12, 24),
+            (g.n_layer as f64 - 1.0) * gl(237.0, 237.0) + gl(237.0, 24.0) + embeds,
+        );
         assert!(super::gpt_flops_keep(&c, 237, 12, 24) < super::gpt_flops(&c, 237, 12));
     }
 
     /// `--json` rows carry the keys a comparison script reads; absent values are left out.
     #[test]
     fn json_rows_name_stage_ms_gflops_dispatches_and_adapter() {
-        let r = Row { kernel: "mae (1 frame)".into(), ms: 2367.5, gflops: Some(52.0), dispatches: Some(172), adapter: "llvmpipe".into(), ..Row::default() };
-        let v: serde_json::Value = serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
+        let r = Row {
+            kernel: "mae (1 frame)".into(),
+            ms: 2367.5,
+            gflops: Some(52.0),
+            dispatches: Some(172),
+            adapter: "llvmpipe".into(),
+            ..Row::default()
+        };
+        let v: serde_json::Value =
+            serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
         assert_eq!(v["stage"], "mae (1 frame)");
         assert_eq!(v["ms"], 2367.5);
         assert_eq!(v["gflops"], 52.0);
         assert_eq!(v["dispatches"], 172);
         assert_eq!(v["adapter"], "llvmpipe");
-        assert!(v.get("kernel").is_none() && v.get("host_ms").is_none() && v.get("ms_range").is_none(), "{v}");
+        assert!(
+            v.get("kernel").is_none() && v.get("host_ms").is_none() && v.get("ms_range").is_none(),
+            "{v}"
+        );
     }
 
     /// Each table's peak RSS starts from the RSS at its start, not from the process's peak.
     #[test]
     fn the_peak_rss_starts_again_with_each_table() {
         super::reset_peak_rss();
-        let Some(start) = super::peak_rss_mib() else { return };
+        let Some(start) = super::peak_rss_mib() else {
+            return;
+        };
         {
             let big = vec![1u8; 256 << 20];
             std::hint::black_box(&big);
@@ -339,7 +425,10 @@ mod tests {
         }
         super::reset_peak_rss();
         let now = super::peak_rss_mib().unwrap();
-        assert!(now < after - 200.0, "peak {now} MiB after the reset, {after} before");
+        assert!(
+            now < after - 200.0,
+            "peak {now} MiB after the reset, {after} before"
+        );
     }
 
     /// A stage row gives the fastest and slowest of its runs beside their median.
@@ -347,11 +436,20 @@ mod tests {
     fn stage_rows_carry_the_range_of_their_runs() {
         let runs = [812.0, 746.5, 790.25, 903.0, 760.0];
         assert_eq!(super::range(&runs), [746.5, 903.0]);
-        let r = Row { kernel: "mae (1 frame)".into(), ms: super::median(&mut runs.clone()), ms_range: Some(super::range(&runs)), ..Row::default() };
+        let r = Row {
+            kernel: "mae (1 frame)".into(),
+            ms: super::median(&mut runs.clone()),
+            ms_range: Some(super::range(&runs)),
+            ..Row::default()
+        };
         assert_eq!(r.ms, 790.25);
-        let v: serde_json::Value = serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
         assert_eq!(v["ms_range"], serde_json::json!([746.5, 903.0]));
         let line = super::format_row(&r);
-        assert!(line.contains(" 790.2 ms ") && line.contains("(runs 746.5–903.0 ms)"), "{line}");
+        assert!(
+            line.contains(" 790.2 ms ") && line.contains("(runs 746.5–903.0 ms)"),
+            "{line}"
+        );
     }
 }

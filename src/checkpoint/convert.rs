@@ -54,10 +54,16 @@ fn vit_stack(d: &Doc, p: &[&str]) -> Result<VitStack> {
 
 fn check_heads(what: &str, v: &VitStack) -> Result<()> {
     if v.heads == 0 || !v.hidden.is_multiple_of(v.heads) {
-        return Err(Error::input(format!("{what}: hidden size {} is not divisible by {} heads", v.hidden, v.heads)));
+        return Err(Error::input(format!(
+            "{what}: hidden size {} is not divisible by {} heads",
+            v.hidden, v.heads
+        )));
     }
     if v.act != "gelu" && v.act != "gelu_new" && v.act != "relu" {
-        return Err(Error::input(format!("{what}: activation `{}` is not supported", v.act)));
+        return Err(Error::input(format!(
+            "{what}: activation `{}` is not supported",
+            v.act
+        )));
     }
     Ok(())
 }
@@ -74,15 +80,24 @@ pub fn mae_config(dir: &Path) -> Result<(MaeConfig, Preprocess)> {
         channels: cfg.usize_or(&["num_channels"], 3)?,
     };
     if mae.patch_size == 0 || !mae.image_size.is_multiple_of(mae.patch_size) || mae.channels != 3 {
-        return Err(Error::file(dir.join("config.json"), "image_size must be a multiple of patch_size, with 3 channels"));
+        return Err(Error::file(
+            dir.join("config.json"),
+            "image_size must be a multiple of patch_size, with 3 channels",
+        ));
     }
     let pp_path = dir.join("preprocessor_config.json");
     let pre = if pp_path.exists() {
         let pp = Doc::load(&pp_path)?;
         let size = if pp.has(&["size", "height"]) {
-            let (h, w) = (pp.usize(&["size", "height"])?, pp.usize(&["size", "width"])?);
+            let (h, w) = (
+                pp.usize(&["size", "height"])?,
+                pp.usize(&["size", "width"])?,
+            );
             if h != w {
-                return Err(Error::file(&pp_path, format!("non-square size {h}x{w} is not supported")));
+                return Err(Error::file(
+                    &pp_path,
+                    format!("non-square size {h}x{w} is not supported"),
+                ));
             }
             h
         } else if pp.has(&["size", "shortest_edge"]) {
@@ -90,13 +105,27 @@ pub fn mae_config(dir: &Path) -> Result<(MaeConfig, Preprocess)> {
         } else {
             pp.usize(&["size"])?
         };
-        Preprocess { size, mean: pp.f32x3(&["image_mean"])?, std: pp.f32x3(&["image_std"])? }
+        Preprocess {
+            size,
+            mean: pp.f32x3(&["image_mean"])?,
+            std: pp.f32x3(&["image_std"])?,
+        }
     } else {
         // ViTImageProcessor defaults for MAE checkpoints: ImageNet statistics.
-        Preprocess { size: mae.image_size, mean: [0.485, 0.456, 0.406], std: [0.229, 0.224, 0.225] }
+        Preprocess {
+            size: mae.image_size,
+            mean: [0.485, 0.456, 0.406],
+            std: [0.229, 0.224, 0.225],
+        }
     };
     if pre.size != mae.image_size {
-        return Err(Error::file(&pp_path, format!("preprocessor size {} differs from the encoder's image_size {}", pre.size, mae.image_size)));
+        return Err(Error::file(
+            &pp_path,
+            format!(
+                "preprocessor size {} differs from the encoder's image_size {}",
+                pre.size, mae.image_size
+            ),
+        ));
     }
     Ok((mae, pre))
 }
@@ -116,7 +145,13 @@ pub fn t5_config(dir: &Path) -> Result<T5Config> {
         feed_forward_proj: d.str_or(&["feed_forward_proj"], "relu")?,
     };
     if t.feed_forward_proj != "relu" {
-        return Err(Error::file(dir.join("config.json"), format!("feed_forward_proj `{}` is not supported (t5-base uses relu)", t.feed_forward_proj)));
+        return Err(Error::file(
+            dir.join("config.json"),
+            format!(
+                "feed_forward_proj `{}` is not supported (t5-base uses relu)",
+                t.feed_forward_proj
+            ),
+        ));
     }
     Ok(t)
 }
@@ -144,18 +179,33 @@ fn tokenizer_config(y: &Doc, mae: MaeConfig, pre: Preprocess) -> Result<Tokenize
     };
     let fusion = y.str_or(&dp("query_fusion_mode"), "add")?;
     if fusion != "add" {
-        return Err(Error::file(&y.path, format!("decoder.config.query_fusion_mode = `{fusion}` is not supported (only `add`)")));
+        return Err(Error::file(
+            &y.path,
+            format!("decoder.config.query_fusion_mode = `{fusion}` is not supported (only `add`)"),
+        ));
     }
-    if y.bool_or(&dp("use_mask_token"), false)? || y.bool_or(&dp("is_io_hidden_states"), false)? || y.has(&["hidden_state_decoder"]) {
-        return Err(Error::file(&y.path, "decoder variants with mask tokens / hidden-state decoders are not supported"));
+    if y.bool_or(&dp("use_mask_token"), false)?
+        || y.bool_or(&dp("is_io_hidden_states"), false)?
+        || y.has(&["hidden_state_decoder"])
+    {
+        return Err(Error::file(
+            &y.path,
+            "decoder variants with mask tokens / hidden-state decoders are not supported",
+        ));
     }
     let codebook_size = y.usize(&["vector_quantizer", "n_e"])?;
     let codebook_dim = y.usize(&["vector_quantizer", "e_dim"])?;
     if y.usize_or(&["codebook_dim"], codebook_dim)? != codebook_dim {
-        return Err(Error::file(&y.path, "codebook_dim differs from vector_quantizer.e_dim"));
+        return Err(Error::file(
+            &y.path,
+            "codebook_dim differs from vector_quantizer.e_dim",
+        ));
     }
     if codebook_size > 256 {
-        return Err(Error::file(&y.path, format!("codebook of {codebook_size} codes: ids must fit in u8")));
+        return Err(Error::file(
+            &y.path,
+            format!("codebook of {codebook_size} codes: ids must fit in u8"),
+        ));
     }
     if m_former.input_hidden != mae.vit.hidden || m_former.num_patches != mae.num_patches() + 1 {
         return Err(Error::input(format!(
@@ -167,10 +217,20 @@ fn tokenizer_config(y: &Doc, mae: MaeConfig, pre: Preprocess) -> Result<Tokenize
         )));
     }
     let g = decoder.image_size / decoder.patch_size.max(1);
-    if decoder.num_patches != g * g || decoder.encoder_stride != decoder.patch_size || decoder.image_size != mae.image_size {
+    if decoder.num_patches != g * g
+        || decoder.encoder_stride != decoder.patch_size
+        || decoder.image_size != mae.image_size
+    {
         return Err(Error::file(&y.path, "decoder image_size / patch_size / num_patches / encoder_stride are inconsistent with each other or with the MAE"));
     }
-    Ok(TokenizerConfig { mae, m_former, codebook_size, codebook_dim, decoder, preprocess: pre })
+    Ok(TokenizerConfig {
+        mae,
+        m_former,
+        codebook_size,
+        codebook_dim,
+        decoder,
+        preprocess: pre,
+    })
 }
 
 fn gpt_config(y: &Doc, mae: MaeConfig, pre: Preprocess, t5: T5Config) -> Result<MotoGptConfig> {
@@ -185,16 +245,31 @@ fn gpt_config(y: &Doc, mae: MaeConfig, pre: Preprocess, t5: T5Config) -> Result<
         act: y.str_or(&g("activation_function"), "gelu_new")?,
         n_positions: y.usize_or(&g("n_positions"), 1024)?,
     };
-    if gpt.n_head == 0 || n_embd % gpt.n_head != 0 || !["relu", "gelu", "gelu_new"].contains(&gpt.act.as_str()) {
-        return Err(Error::file(&y.path, format!("GPT: {n_embd} wide with {} heads and `{}` is not supported", gpt.n_head, gpt.act)));
+    if gpt.n_head == 0
+        || n_embd % gpt.n_head != 0
+        || !["relu", "gelu", "gelu_new"].contains(&gpt.act.as_str())
+    {
+        return Err(Error::file(
+            &y.path,
+            format!(
+                "GPT: {n_embd} wide with {} heads and `{}` is not supported",
+                gpt.n_head, gpt.act
+            ),
+        ));
     }
     for k in ["use_timestep_embedding", "use_latent_motion_pos_embedding"] {
         if y.bool_or(&[k], false)? {
-            return Err(Error::file(&y.path, format!("`{k}: true` is not supported (no released model uses it)")));
+            return Err(Error::file(
+                &y.path,
+                format!("`{k}: true` is not supported (no released model uses it)"),
+            ));
         }
     }
     if !y.bool_or(&["model_vision", "use_obs_feature"], true)? {
-        return Err(Error::file(&y.path, "model_vision.use_obs_feature: false is not supported"));
+        return Err(Error::file(
+            &y.path,
+            "model_vision.use_obs_feature: false is not supported",
+        ));
     }
     let c = MotoGptConfig {
         gpt,
@@ -215,14 +290,21 @@ fn gpt_config(y: &Doc, mae: MaeConfig, pre: Preprocess, t5: T5Config) -> Result<
         t5,
         preprocess: pre,
     };
-    if c.hidden_size != c.gpt.n_embd || c.img_feat_dim != c.mae.vit.hidden || c.patch_feat_dim != c.mae.vit.hidden || c.lang_feat_dim != c.t5.d_model {
+    if c.hidden_size != c.gpt.n_embd
+        || c.img_feat_dim != c.mae.vit.hidden
+        || c.patch_feat_dim != c.mae.vit.hidden
+        || c.lang_feat_dim != c.t5.d_model
+    {
         return Err(Error::input(format!(
             "the encoders do not fit this Moto-GPT: it expects image features of {} / {}, text features of {}, got MAE {} and T5 {}",
             c.img_feat_dim, c.patch_feat_dim, c.lang_feat_dim, c.mae.vit.hidden, c.t5.d_model
         )));
     }
     if c.act_dim < 2 || c.codebook_size > 256 {
-        return Err(Error::file(&y.path, "act_dim must be ≥ 2 and the codebook ≤ 256 codes"));
+        return Err(Error::file(
+            &y.path,
+            "act_dim must be ≥ 2 and the codebook ≤ 256 codes",
+        ));
     }
     Ok(c)
 }
@@ -252,7 +334,10 @@ fn find_weights(dir: &Path) -> Result<PathBuf> {
             return Ok(p);
         }
     }
-    Err(Error::file(dir, "no model.safetensors or pytorch_model.bin in this folder"))
+    Err(Error::file(
+        dir,
+        "no model.safetensors or pytorch_model.bin in this folder",
+    ))
 }
 
 /// The MAE encoder tensors (the `vit.` part of ViTMAEForPreTraining), under `prefix`.
@@ -275,7 +360,10 @@ fn mae_tensors(dir: &Path, cfg: &MaeConfig, prefix: &str, into: &mut TensorMap) 
     let pos = format!("{prefix}embeddings.position_embeddings");
     into.entry(pos).or_insert_with(|| {
         let g = cfg.image_size / cfg.patch_size;
-        HostTensor::from_f32(&[1, g * g + 1, cfg.vit.hidden], &mae_sincos(cfg.vit.hidden, g))
+        HostTensor::from_f32(
+            &[1, g * g + 1, cfg.vit.hidden],
+            &mae_sincos(cfg.vit.hidden, g),
+        )
     });
     Ok(())
 }
@@ -288,7 +376,12 @@ fn t5_tensors(dir: &Path, prefix: &str, into: &mut TensorMap) -> Result<()> {
         (Some(s), _) | (None, Some(s)) => {
             into.insert(format!("{prefix}shared.weight"), s);
         }
-        (None, None) => return Err(Error::file(dir, "T5 weights have neither shared.weight nor encoder.embed_tokens.weight")),
+        (None, None) => {
+            return Err(Error::file(
+                dir,
+                "T5 weights have neither shared.weight nor encoder.embed_tokens.weight",
+            ))
+        }
     }
     for (k, t) in all {
         if k.starts_with("encoder.") {
@@ -303,18 +396,31 @@ fn is_lower_triangular_ones(t: &HostTensor) -> bool {
         [1, 1, a, b] if a == b => *a,
         _ => return false,
     };
-    t.dtype == HostDType::U8 && t.data.iter().enumerate().all(|(i, &v)| v == ((i % n) <= (i / n)) as u8)
+    t.dtype == HostDType::U8
+        && t.data
+            .iter()
+            .enumerate()
+            .all(|(i, &v)| v == ((i % n) <= (i / n)) as u8)
 }
 
 /// Casts floating tensors to the stored dtype; anything else is a wrong-dtype error.
 fn cast(name: &str, t: HostTensor, dtype: StoreDType) -> Result<HostTensor> {
-    let v = t.to_f32().map_err(|_| Error::input(format!("`{name}` has dtype {:?}, expected floating point", t.dtype)))?;
+    let v = t.to_f32().map_err(|_| {
+        Error::input(format!(
+            "`{name}` has dtype {:?}, expected floating point",
+            t.dtype
+        ))
+    })?;
     Ok(match dtype {
         StoreDType::F32 if t.dtype == HostDType::F32 => t,
         StoreDType::F32 => HostTensor::from_f32(&t.shape, &v),
         StoreDType::F16 => {
             let h: Vec<half::f16> = v.iter().map(|&x| half::f16::from_f32(x)).collect();
-            HostTensor { dtype: HostDType::F16, shape: t.shape, data: bytemuck::cast_slice(&h).to_vec() }
+            HostTensor {
+                dtype: HostDType::F16,
+                shape: t.shape,
+                data: bytemuck::cast_slice(&h).to_vec(),
+            }
         }
     })
 }
@@ -347,28 +453,41 @@ pub fn build(opts: &ConvertOptions) -> Result<(Converted, TensorMap, Vec<String>
         mae_tensors(&opts.mae, &mae, MAE_PREFIX_TOKENIZER, &mut tensors)?;
         (Model::LatentMotionTokenizer(c), MAE_PREFIX_TOKENIZER, None)
     } else {
-        let t5_dir = opts.t5.as_ref().ok_or_else(|| Error::input("a Moto-GPT conversion needs --t5 (the HF `t5-base` folder)"))?;
+        let t5_dir = opts.t5.as_ref().ok_or_else(|| {
+            Error::input("a Moto-GPT conversion needs --t5 (the HF `t5-base` folder)")
+        })?;
         if !t5_dir.is_dir() {
             return Err(Error::file(t5_dir, "T5 folder not found (the HF `t5-base` folder: config.json, model.safetensors, tokenizer.json)"));
         }
         if !t5_dir.join("tokenizer.json").exists() {
-            return Err(Error::file(t5_dir, "tokenizer.json is missing from the T5 folder"));
+            return Err(Error::file(
+                t5_dir,
+                "tokenizer.json is missing from the T5 folder",
+            ));
         }
         let c = gpt_config(&y, mae.clone(), pre, t5_config(t5_dir)?)?;
         mae_tensors(&opts.mae, &mae, MAE_PREFIX_GPT, &mut tensors)?;
         t5_tensors(t5_dir, T5_PREFIX, &mut tensors)?;
-        (Model::MotoGpt(c), MAE_PREFIX_GPT, Some(T5_PREFIX.to_string()))
+        (
+            Model::MotoGpt(c),
+            MAE_PREFIX_GPT,
+            Some(T5_PREFIX.to_string()),
+        )
     };
     for (k, t) in official {
         if is_causal_buffer(&k) {
             if !is_lower_triangular_ones(&t) {
-                return Err(Error::input(format!("`{k}` is not the lower-triangular causal mask the GPT expects")));
+                return Err(Error::input(format!(
+                    "`{k}` is not the lower-triangular causal mask the GPT expects"
+                )));
             }
             dropped.push(k);
             continue;
         }
         if tensors.insert(k.clone(), t).is_some() {
-            return Err(Error::input(format!("`{k}` appears both in the checkpoint and an encoder folder")));
+            return Err(Error::input(format!(
+                "`{k}` appears both in the checkpoint and an encoder folder"
+            )));
         }
     }
     let conv = Converted {
@@ -386,40 +505,83 @@ pub fn build(opts: &ConvertOptions) -> Result<(Converted, TensorMap, Vec<String>
         mae_prefix: mae_prefix.to_string(),
         t5_prefix,
     };
-    keys::check(&format!("converting {}", opts.official.display()), &keys::expected(&conv), &tensors)?;
-    let tensors = tensors.into_iter().map(|(k, t)| cast(&k, t, opts.dtype).map(|t| (k, t))).collect::<Result<TensorMap>>()?;
+    keys::check(
+        &format!("converting {}", opts.official.display()),
+        &keys::expected(&conv),
+        &tensors,
+    )?;
+    let tensors = tensors
+        .into_iter()
+        .map(|(k, t)| cast(&k, t, opts.dtype).map(|t| (k, t)))
+        .collect::<Result<TensorMap>>()?;
     Ok((conv, tensors, dropped))
 }
 
 /// Converts and writes the output folder atomically.
 pub fn convert(opts: &ConvertOptions) -> Result<Report> {
     if opts.out.exists() && !opts.force {
-        return Err(Error::file(&opts.out, "output folder already exists (use --force to replace it)"));
+        return Err(Error::file(
+            &opts.out,
+            "output folder already exists (use --force to replace it)",
+        ));
     }
     let (conv, tensors, dropped) = build(opts)?;
-    let parent = opts.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(|e| Error::Io { path: parent.into(), source: e })?;
-    let name = opts.out.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "model".into());
+    let parent = opts
+        .out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(|e| Error::Io {
+        path: parent.into(),
+        source: e,
+    })?;
+    let name = opts
+        .out
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_else(|| "model".into());
     let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
     let result = (|| -> Result<()> {
         let _ = std::fs::remove_dir_all(&tmp);
-        std::fs::create_dir(&tmp).map_err(|e| Error::Io { path: tmp.clone(), source: e })?;
+        std::fs::create_dir(&tmp).map_err(|e| Error::Io {
+            path: tmp.clone(),
+            source: e,
+        })?;
         let json = serde_json::to_string_pretty(&conv).map_err(|e| Error::input(e.to_string()))?;
-        std::fs::write(tmp.join("config.json"), json).map_err(|e| Error::Io { path: tmp.join("config.json"), source: e })?;
-        let meta = [("format".to_string(), "moto".to_string())].into_iter().collect();
+        std::fs::write(tmp.join("config.json"), json).map_err(|e| Error::Io {
+            path: tmp.join("config.json"),
+            source: e,
+        })?;
+        let meta = [("format".to_string(), "moto".to_string())]
+            .into_iter()
+            .collect();
         write_safetensors(&tmp.join("model.safetensors"), &tensors, Some(meta))?;
         if let Some(t5) = &opts.t5 {
             if matches!(conv.model, Model::MotoGpt(_)) {
-                std::fs::copy(t5.join("tokenizer.json"), tmp.join("tokenizer.json")).map_err(|e| Error::Io { path: t5.join("tokenizer.json"), source: e })?;
+                std::fs::copy(t5.join("tokenizer.json"), tmp.join("tokenizer.json")).map_err(
+                    |e| Error::Io {
+                        path: t5.join("tokenizer.json"),
+                        source: e,
+                    },
+                )?;
             }
         }
         if opts.out.exists() {
             let old = parent.join(format!(".{name}.old-{}", std::process::id()));
-            std::fs::rename(&opts.out, &old).map_err(|e| Error::Io { path: opts.out.clone(), source: e })?;
-            std::fs::rename(&tmp, &opts.out).map_err(|e| Error::Io { path: opts.out.clone(), source: e })?;
+            std::fs::rename(&opts.out, &old).map_err(|e| Error::Io {
+                path: opts.out.clone(),
+                source: e,
+            })?;
+            std::fs::rename(&tmp, &opts.out).map_err(|e| Error::Io {
+                path: opts.out.clone(),
+                source: e,
+            })?;
             let _ = std::fs::remove_dir_all(&old);
         } else {
-            std::fs::rename(&tmp, &opts.out).map_err(|e| Error::Io { path: opts.out.clone(), source: e })?;
+            std::fs::rename(&tmp, &opts.out).map_err(|e| Error::Io {
+                path: opts.out.clone(),
+                source: e,
+            })?;
         }
         Ok(())
     })();
@@ -427,5 +589,10 @@ pub fn convert(opts: &ConvertOptions) -> Result<Report> {
         let _ = std::fs::remove_dir_all(&tmp);
     }
     result?;
-    Ok(Report { kind: conv.model.kind(), tensors: tensors.len(), params: tensors.values().map(|t| t.numel()).sum(), dropped })
+    Ok(Report {
+        kind: conv.model.kind(),
+        tensors: tensors.len(),
+        params: tensors.values().map(|t| t.numel()).sum(),
+        dropped,
+    })
 }

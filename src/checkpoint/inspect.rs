@@ -28,10 +28,17 @@ fn table(tensors: &TensorMap) -> String {
         e.2 += t.data.len();
         let d = format!("{:?}", t.dtype);
         if !e.3.split('+').any(|x| x == d) {
-            e.3 = if e.3.is_empty() { d } else { format!("{}+{d}", e.3) };
+            e.3 = if e.3.is_empty() {
+                d
+            } else {
+                format!("{}+{d}", e.3)
+            };
         }
     }
-    let mut s = format!("{:<28} {:>8} {:>14} {:>14}  dtype\n", "component", "tensors", "parameters", "bytes");
+    let mut s = format!(
+        "{:<28} {:>8} {:>14} {:>14}  dtype\n",
+        "component", "tensors", "parameters", "bytes"
+    );
     let (mut n, mut p, mut b) = (0, 0, 0);
     for (c, (tn, tp, tb, d)) in &by {
         let _ = writeln!(s, "{c:<28} {tn:>8} {tp:>14} {tb:>14}  {d}");
@@ -49,16 +56,37 @@ pub fn inspect(dir: &Path) -> Result<String> {
     let cfg_json = dir.join("config.json");
     if dir.join("model.safetensors").exists() && cfg_json.exists() && Converted::load(dir).is_ok() {
         let c = Converted::load(dir)?;
-        let _ = writeln!(s, "{}: converted moto model, kind {}, weights stored as {}", dir.display(), c.model.kind(), c.dtype);
-        let _ = writeln!(s, "sizes: {}", serde_json::to_string_pretty(&c.model).unwrap_or_default());
-        let _ = writeln!(s, "sources: {}", serde_json::to_string(&c.sources).unwrap_or_default());
-        s.push_str(&table(&super::read_safetensors(&dir.join("model.safetensors"))?));
+        let _ = writeln!(
+            s,
+            "{}: converted moto model, kind {}, weights stored as {}",
+            dir.display(),
+            c.model.kind(),
+            c.dtype
+        );
+        let _ = writeln!(
+            s,
+            "sizes: {}",
+            serde_json::to_string_pretty(&c.model).unwrap_or_default()
+        );
+        let _ = writeln!(
+            s,
+            "sources: {}",
+            serde_json::to_string(&c.sources).unwrap_or_default()
+        );
+        s.push_str(&table(&super::read_safetensors(
+            &dir.join("model.safetensors"),
+        )?));
         return Ok(s);
     }
     if dir.join("config.yaml").exists() {
         let y = Doc::load(&dir.join("config.yaml"))?;
         let kind = super::convert::official_kind(&y)?;
-        let _ = writeln!(s, "{}: official Moto checkpoint, kind {kind} ({})", dir.display(), y.str(&["_target_"])?);
+        let _ = writeln!(
+            s,
+            "{}: official Moto checkpoint, kind {kind} ({})",
+            dir.display(),
+            y.str(&["_target_"])?
+        );
         if kind == "moto_gpt" {
             let _ = writeln!(
                 s,
@@ -88,7 +116,12 @@ pub fn inspect(dir: &Path) -> Result<String> {
     }
     if cfg_json.exists() {
         let d = Doc::load(&cfg_json)?;
-        let _ = writeln!(s, "{}: Hugging Face folder, model_type {}", dir.display(), d.str_or(&["model_type"], "?")?);
+        let _ = writeln!(
+            s,
+            "{}: Hugging Face folder, model_type {}",
+            dir.display(),
+            d.str_or(&["model_type"], "?")?
+        );
         for name in ["model.safetensors", "pytorch_model.bin"] {
             let p = dir.join(name);
             if p.exists() {
@@ -99,5 +132,8 @@ pub fn inspect(dir: &Path) -> Result<String> {
         }
         return Ok(s);
     }
-    Err(Error::file(dir, "not a model folder (no config.json or config.yaml)"))
+    Err(Error::file(
+        dir,
+        "not a model folder (no config.json or config.yaml)",
+    ))
 }

@@ -2,7 +2,9 @@
 //! (moto-architecture.md §8), and the check that lists all mismatches in one error.
 
 use super::TensorMap;
-use crate::config::{Converted, Gpt2Config, MaeConfig, Model, MotoGptConfig, T5Config, TokenizerConfig, VitStack};
+use crate::config::{
+    Converted, Gpt2Config, MaeConfig, Model, MotoGptConfig, T5Config, TokenizerConfig, VitStack,
+};
 use crate::error::{Error, Result};
 use std::collections::BTreeMap;
 
@@ -39,9 +41,21 @@ fn vit_layers(spec: &mut KeySpec, prefix: &str, v: &VitStack) {
 pub fn mae_keys(spec: &mut KeySpec, prefix: &str, m: &MaeConfig) {
     let h = m.vit.hidden;
     put(spec, format!("{prefix}embeddings.cls_token"), &[1, 1, h]);
-    put(spec, format!("{prefix}embeddings.position_embeddings"), &[1, m.num_patches() + 1, h]);
-    put(spec, format!("{prefix}embeddings.patch_embeddings.projection.weight"), &[h, m.channels, m.patch_size, m.patch_size]);
-    put(spec, format!("{prefix}embeddings.patch_embeddings.projection.bias"), &[h]);
+    put(
+        spec,
+        format!("{prefix}embeddings.position_embeddings"),
+        &[1, m.num_patches() + 1, h],
+    );
+    put(
+        spec,
+        format!("{prefix}embeddings.patch_embeddings.projection.weight"),
+        &[h, m.channels, m.patch_size, m.patch_size],
+    );
+    put(
+        spec,
+        format!("{prefix}embeddings.patch_embeddings.projection.bias"),
+        &[h],
+    );
     vit_layers(spec, &format!("{prefix}encoder.layer"), &m.vit);
     put(spec, format!("{prefix}layernorm.weight"), &[h]);
     put(spec, format!("{prefix}layernorm.bias"), &[h]);
@@ -58,19 +72,43 @@ pub fn t5_keys(spec: &mut KeySpec, prefix: &str, t: &T5Config) {
         }
         put(spec, format!("{p}.0.SelfAttention.o.weight"), &[d, inner]);
         if i == 0 {
-            put(spec, format!("{p}.0.SelfAttention.relative_attention_bias.weight"), &[t.buckets, t.heads]);
+            put(
+                spec,
+                format!("{p}.0.SelfAttention.relative_attention_bias.weight"),
+                &[t.buckets, t.heads],
+            );
         }
         put(spec, format!("{p}.0.layer_norm.weight"), &[d]);
         if t.feed_forward_proj.starts_with("gated") {
-            put(spec, format!("{p}.1.DenseReluDense.wi_0.weight"), &[t.d_ff, d]);
-            put(spec, format!("{p}.1.DenseReluDense.wi_1.weight"), &[t.d_ff, d]);
+            put(
+                spec,
+                format!("{p}.1.DenseReluDense.wi_0.weight"),
+                &[t.d_ff, d],
+            );
+            put(
+                spec,
+                format!("{p}.1.DenseReluDense.wi_1.weight"),
+                &[t.d_ff, d],
+            );
         } else {
-            put(spec, format!("{p}.1.DenseReluDense.wi.weight"), &[t.d_ff, d]);
+            put(
+                spec,
+                format!("{p}.1.DenseReluDense.wi.weight"),
+                &[t.d_ff, d],
+            );
         }
-        put(spec, format!("{p}.1.DenseReluDense.wo.weight"), &[d, t.d_ff]);
+        put(
+            spec,
+            format!("{p}.1.DenseReluDense.wo.weight"),
+            &[d, t.d_ff],
+        );
         put(spec, format!("{p}.1.layer_norm.weight"), &[d]);
     }
-    put(spec, format!("{prefix}encoder.final_layer_norm.weight"), &[d]);
+    put(
+        spec,
+        format!("{prefix}encoder.final_layer_norm.weight"),
+        &[d],
+    );
 }
 
 /// Latent Motion Tokenizer keys (§8.2).
@@ -78,18 +116,38 @@ pub fn tokenizer_keys(spec: &mut KeySpec, c: &TokenizerConfig) {
     let mf = &c.m_former;
     let h = mf.vit.hidden;
     let seq = mf.query_num + 2 * mf.num_patches + 1;
-    put(spec, "m_former.embeddings.latent_motion_token".into(), &[1, mf.query_num, h]);
+    put(
+        spec,
+        "m_former.embeddings.latent_motion_token".into(),
+        &[1, mf.query_num, h],
+    );
     put(spec, "m_former.embeddings.sep_token".into(), &[1, 1, h]);
-    put(spec, "m_former.embeddings.position_embeddings".into(), &[1, seq, h]);
-    put(spec, "m_former.embeddings.token_type_embeddings".into(), &[2, h]);
-    put(spec, "m_former.embeddings.projection.weight".into(), &[h, mf.input_hidden]);
+    put(
+        spec,
+        "m_former.embeddings.position_embeddings".into(),
+        &[1, seq, h],
+    );
+    put(
+        spec,
+        "m_former.embeddings.token_type_embeddings".into(),
+        &[2, h],
+    );
+    put(
+        spec,
+        "m_former.embeddings.projection.weight".into(),
+        &[h, mf.input_hidden],
+    );
     put(spec, "m_former.embeddings.projection.bias".into(), &[h]);
     vit_layers(spec, "m_former.encoder.layer", &mf.vit);
     put(spec, "m_former.layernorm.weight".into(), &[h]);
     put(spec, "m_former.layernorm.bias".into(), &[h]);
     let dh = c.decoder.vit.hidden;
     let cd = c.codebook_dim;
-    put(spec, "vector_quantizer.embedding.weight".into(), &[c.codebook_size, cd]);
+    put(
+        spec,
+        "vector_quantizer.embedding.weight".into(),
+        &[c.codebook_size, cd],
+    );
     put(spec, "vq_down_resampler.0.weight".into(), &[dh, h]);
     put(spec, "vq_down_resampler.0.bias".into(), &[dh]);
     put(spec, "vq_down_resampler.2.weight".into(), &[cd, dh]);
@@ -100,10 +158,22 @@ pub fn tokenizer_keys(spec: &mut KeySpec, c: &TokenizerConfig) {
     put(spec, "vq_up_resampler.2.bias".into(), &[dh]);
     let d = &c.decoder;
     let p = "decoder.transformer.embeddings";
-    put(spec, format!("{p}.position_embeddings"), &[1, d.num_patches, dh]);
-    put(spec, format!("{p}.patch_embeddings.projection.weight"), &[dh, d.channels, d.patch_size, d.patch_size]);
+    put(
+        spec,
+        format!("{p}.position_embeddings"),
+        &[1, d.num_patches, dh],
+    );
+    put(
+        spec,
+        format!("{p}.patch_embeddings.projection.weight"),
+        &[dh, d.channels, d.patch_size, d.patch_size],
+    );
     put(spec, format!("{p}.patch_embeddings.projection.bias"), &[dh]);
-    put(spec, format!("{p}.query_pooling_layer.weight"), &[dh, d.query_num * dh]);
+    put(
+        spec,
+        format!("{p}.query_pooling_layer.weight"),
+        &[dh, d.query_num * dh],
+    );
     put(spec, format!("{p}.query_pooling_layer.bias"), &[dh]);
     vit_layers(spec, "decoder.transformer.encoder.layer", &d.vit);
     put(spec, "decoder.transformer.layernorm.weight".into(), &[dh]);
@@ -152,21 +222,37 @@ pub fn moto_gpt_keys(spec: &mut KeySpec, c: &MotoGptConfig) {
     put(spec, "embed_img.bias".into(), &[h]);
     put(spec, "embed_patch.weight".into(), &[h, c.patch_feat_dim]);
     put(spec, "embed_patch.bias".into(), &[h]);
-    put(spec, "embed_latent_motion.weight".into(), &[c.codebook_size, h]);
+    put(
+        spec,
+        "embed_latent_motion.weight".into(),
+        &[c.codebook_size, h],
+    );
     put(spec, "embed_ln.weight".into(), &[h]);
     put(spec, "embed_ln.bias".into(), &[h]);
     put(spec, "latent_motion_queries.weight".into(), &[1, h]);
-    put(spec, "pred_latent_motion_head.weight".into(), &[c.codebook_size, h]);
+    put(
+        spec,
+        "pred_latent_motion_head.weight".into(),
+        &[c.codebook_size, h],
+    );
     if c.act_pred {
         put(spec, "action_queries.weight".into(), &[1, h]);
-        put(spec, "action_chunk_queries.weight".into(), &[c.sequence_length * c.chunk_size, h]);
+        put(
+            spec,
+            "action_chunk_queries.weight".into(),
+            &[c.sequence_length * c.chunk_size, h],
+        );
     }
     let h2 = h / 2;
     put(spec, "pred_act_mlps.0.weight".into(), &[h2, h]);
     put(spec, "pred_act_mlps.0.bias".into(), &[h2]);
     put(spec, "pred_act_mlps.1.weight".into(), &[h2, h2]);
     put(spec, "pred_act_mlps.1.bias".into(), &[h2]);
-    let arm = if c.pred_discrete_arm_action { 3 * (c.act_dim - 1) } else { c.act_dim - 1 };
+    let arm = if c.pred_discrete_arm_action {
+        3 * (c.act_dim - 1)
+    } else {
+        c.act_dim - 1
+    };
     put(spec, "pred_arm_act.weight".into(), &[arm, h2]);
     put(spec, "pred_arm_act.bias".into(), &[arm]);
     put(spec, "pred_gripper_act.weight".into(), &[1, h2]);
@@ -184,7 +270,11 @@ pub fn expected(c: &Converted) -> KeySpec {
         Model::MotoGpt(g) => {
             moto_gpt_keys(&mut spec, g);
             mae_keys(&mut spec, &c.mae_prefix, &g.mae);
-            t5_keys(&mut spec, c.t5_prefix.as_deref().unwrap_or("model_lang."), &g.t5);
+            t5_keys(
+                &mut spec,
+                c.t5_prefix.as_deref().unwrap_or("model_lang."),
+                &g.t5,
+            );
         }
     }
     spec
@@ -196,7 +286,9 @@ pub fn check(what: &str, spec: &KeySpec, tensors: &TensorMap) -> Result<()> {
     for (k, shape) in spec {
         match tensors.get(k) {
             None => problems.push(format!("missing `{k}` {shape:?}")),
-            Some(t) if &t.shape != shape => problems.push(format!("`{k}` has shape {:?}, expected {shape:?}", t.shape)),
+            Some(t) if &t.shape != shape => {
+                problems.push(format!("`{k}` has shape {:?}, expected {shape:?}", t.shape))
+            }
             Some(_) => {}
         }
     }
@@ -213,5 +305,8 @@ pub fn check(what: &str, spec: &KeySpec, tensors: &TensorMap) -> Result<()> {
         problems.truncate(40);
         problems.push(format!("… and {} more", n - 40));
     }
-    Err(Error::Input(format!("{what}: {n} key problem(s):\n  {}", problems.join("\n  "))))
+    Err(Error::Input(format!(
+        "{what}: {n} key problem(s):\n  {}",
+        problems.join("\n  ")
+    )))
 }

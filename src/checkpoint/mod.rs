@@ -74,16 +74,36 @@ impl HostTensor {
         self.shape.iter().product()
     }
     pub fn from_f32(shape: &[usize], v: &[f32]) -> Self {
-        HostTensor { dtype: HostDType::F32, shape: shape.to_vec(), data: bytemuck::cast_slice(v).to_vec() }
+        HostTensor {
+            dtype: HostDType::F32,
+            shape: shape.to_vec(),
+            data: bytemuck::cast_slice(v).to_vec(),
+        }
     }
     /// Values as f32 (f16 / bf16 / f64 converted), an error for integer tensors.
     pub fn to_f32(&self) -> Result<Vec<f32>> {
         Ok(match self.dtype {
             HostDType::F32 => bytemuck::pod_collect_to_vec(&self.data),
-            HostDType::F16 => self.data.chunks_exact(2).map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
-            HostDType::BF16 => self.data.chunks_exact(2).map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
-            HostDType::F64 => self.data.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f32).collect(),
-            d => return Err(Error::shape(format!("tensor of {d:?} is not floating point"))),
+            HostDType::F16 => self
+                .data
+                .chunks_exact(2)
+                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+            HostDType::BF16 => self
+                .data
+                .chunks_exact(2)
+                .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+            HostDType::F64 => self
+                .data
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f32)
+                .collect(),
+            d => {
+                return Err(Error::shape(format!(
+                    "tensor of {d:?} is not floating point"
+                )))
+            }
         })
     }
 }
@@ -93,29 +113,52 @@ pub type TensorMap = BTreeMap<String, HostTensor>;
 
 /// Reads every tensor of a safetensors file.
 pub fn read_safetensors(path: &Path) -> Result<TensorMap> {
-    let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
+    let bytes = std::fs::read(path).map_err(|e| Error::Io {
+        path: path.into(),
+        source: e,
+    })?;
     parse_safetensors(&bytes).map_err(|msg| Error::file(path, msg))
 }
 
 pub fn parse_safetensors(bytes: &[u8]) -> std::result::Result<TensorMap, String> {
-    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| format!("not a valid safetensors file: {e}"))?;
+    let st = safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| format!("not a valid safetensors file: {e}"))?;
     let mut out = TensorMap::new();
     for (name, view) in st.tensors() {
-        let dtype = HostDType::from_st(view.dtype()).ok_or_else(|| format!("tensor `{name}` has unsupported dtype {:?}", view.dtype()))?;
-        out.insert(name, HostTensor { dtype, shape: view.shape().to_vec(), data: view.data().to_vec() });
+        let dtype = HostDType::from_st(view.dtype())
+            .ok_or_else(|| format!("tensor `{name}` has unsupported dtype {:?}", view.dtype()))?;
+        out.insert(
+            name,
+            HostTensor {
+                dtype,
+                shape: view.shape().to_vec(),
+                data: view.data().to_vec(),
+            },
+        );
     }
     Ok(out)
 }
 
 /// Writes tensors (and string metadata) as safetensors.
-pub fn write_safetensors(path: &Path, tensors: &TensorMap, metadata: Option<std::collections::HashMap<String, String>>) -> Result<()> {
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &TensorMap,
+    metadata: Option<std::collections::HashMap<String, String>>,
+) -> Result<()> {
     let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
         .iter()
-        .map(|(k, t)| safetensors::tensor::TensorView::new(t.dtype.to_st(), t.shape.clone(), &t.data).map(|v| (k.clone(), v)))
+        .map(|(k, t)| {
+            safetensors::tensor::TensorView::new(t.dtype.to_st(), t.shape.clone(), &t.data)
+                .map(|v| (k.clone(), v))
+        })
         .collect::<std::result::Result<_, _>>()
         .map_err(|e| Error::file(path, format!("cannot serialise: {e}")))?;
-    let bytes = safetensors::tensor::serialize(views, &metadata).map_err(|e| Error::file(path, format!("cannot serialise: {e}")))?;
-    std::fs::write(path, bytes).map_err(|e| Error::Io { path: path.into(), source: e })
+    let bytes = safetensors::tensor::serialize(views, &metadata)
+        .map_err(|e| Error::file(path, format!("cannot serialise: {e}")))?;
+    std::fs::write(path, bytes).map_err(|e| Error::Io {
+        path: path.into(),
+        source: e,
+    })
 }
 
 /// Reads a weights file by extension: `.safetensors`, or a torch zip checkpoint otherwise.
@@ -133,10 +176,19 @@ pub fn read_weights(path: &Path) -> Result<TensorMap> {
 pub fn load_converted(dir: &Path) -> Result<(crate::config::Converted, TensorMap)> {
     let conv = crate::config::Converted::load(dir)?;
     let tensors = read_safetensors(&dir.join("model.safetensors"))?;
-    keys::check(&format!("loading {}", dir.display()), &keys::expected(&conv), &tensors)?;
+    keys::check(
+        &format!("loading {}", dir.display()),
+        &keys::expected(&conv),
+        &tensors,
+    )?;
     let mut out = TensorMap::new();
     for (k, t) in tensors {
-        let v = t.to_f32().map_err(|_| Error::file(dir.join("model.safetensors"), format!("`{k}` has dtype {:?}, expected floating point", t.dtype)))?;
+        let v = t.to_f32().map_err(|_| {
+            Error::file(
+                dir.join("model.safetensors"),
+                format!("`{k}` has dtype {:?}, expected floating point", t.dtype),
+            )
+        })?;
         out.insert(k, HostTensor::from_f32(&t.shape, &v));
     }
     Ok((conv, out))
@@ -148,12 +200,20 @@ pub fn random_weights(conv: &crate::config::Converted, seed: u64) -> TensorMap {
     let mut out = TensorMap::new();
     for (i, (name, shape)) in keys::expected(conv).into_iter().enumerate() {
         let n: usize = shape.iter().product();
-        let fan_in = if shape.len() >= 2 { shape[1..].iter().product::<usize>() } else { 1 };
+        let fan_in = if shape.len() >= 2 {
+            shape[1..].iter().product::<usize>()
+        } else {
+            1
+        };
         let scale = (3.0 / fan_in.max(1) as f32).sqrt();
         let mut v = crate::bench::random_vec(n, seed.wrapping_add(i as u64));
         let norm_gain = (name.contains("norm") || name.contains("ln_")) && name.ends_with("weight");
         for x in &mut v {
-            *x = if norm_gain { 1.0 + 0.1 * *x } else { *x * scale };
+            *x = if norm_gain {
+                1.0 + 0.1 * *x
+            } else {
+                *x * scale
+            };
         }
         out.insert(name, HostTensor::from_f32(&shape, &v));
     }

@@ -20,7 +20,11 @@ pub enum Value {
     /// An allowed global, e.g. ("torch", "FloatStorage").
     Global(String, String),
     /// A persistent storage reference: ('storage', type, key, location, numel).
-    Storage { dtype: StorageType, key: String, numel: u64 },
+    Storage {
+        dtype: StorageType,
+        key: String,
+        numel: u64,
+    },
     Tensor(TensorRef),
 }
 
@@ -96,7 +100,8 @@ const ALLOWED_GLOBALS: &[(&str, &str)] = &[
 ];
 
 fn allowed(module: &str, name: &str) -> bool {
-    ALLOWED_GLOBALS.contains(&(module, name)) || (module == "torch" && StorageType::from_name(name).is_some())
+    ALLOWED_GLOBALS.contains(&(module, name))
+        || (module == "torch" && StorageType::from_name(name).is_some())
 }
 
 /// Guard against hostile inputs that would grow memory without bound.
@@ -110,7 +115,10 @@ struct Reader<'a> {
 impl<'a> Reader<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8], PickleError> {
         if self.data.len() - self.pos < n {
-            return err(format!("pickle truncated at byte {} (needs {n} more)", self.pos));
+            return err(format!(
+                "pickle truncated at byte {} (needs {n} more)",
+                self.pos
+            ));
         }
         let s = &self.data[self.pos..self.pos + n];
         self.pos += n;
@@ -120,19 +128,27 @@ impl<'a> Reader<'a> {
         Ok(self.take(1)?[0])
     }
     fn u16(&mut self) -> Result<u16, PickleError> {
-        Ok(u16::from_le_bytes(self.take(2)?.try_into().unwrap_or([0; 2])))
+        Ok(u16::from_le_bytes(
+            self.take(2)?.try_into().unwrap_or([0; 2]),
+        ))
     }
     fn u32(&mut self) -> Result<u32, PickleError> {
-        Ok(u32::from_le_bytes(self.take(4)?.try_into().unwrap_or([0; 4])))
+        Ok(u32::from_le_bytes(
+            self.take(4)?.try_into().unwrap_or([0; 4]),
+        ))
     }
     fn line(&mut self) -> Result<&'a str, PickleError> {
         let rest = &self.data[self.pos..];
-        let n = rest.iter().position(|&b| b == b'\n').ok_or_else(|| PickleError("pickle truncated inside a GLOBAL name".into()))?;
+        let n = rest
+            .iter()
+            .position(|&b| b == b'\n')
+            .ok_or_else(|| PickleError("pickle truncated inside a GLOBAL name".into()))?;
         self.pos += n + 1;
         std::str::from_utf8(&rest[..n]).map_err(|_| PickleError("GLOBAL name is not UTF-8".into()))
     }
     fn utf8(&mut self, n: usize) -> Result<String, PickleError> {
-        String::from_utf8(self.take(n)?.to_vec()).map_err(|_| PickleError("string is not UTF-8".into()))
+        String::from_utf8(self.take(n)?.to_vec())
+            .map_err(|_| PickleError("string is not UTF-8".into()))
     }
 }
 
@@ -153,7 +169,11 @@ fn as_dims(v: &Value, what: &str) -> Result<Vec<u64>, PickleError> {
     match v {
         Value::Tuple(items) | Value::List(items) => items
             .iter()
-            .map(|x| as_int(x, what).and_then(|i| u64::try_from(i).map_err(|_| PickleError(format!("{what}: negative value {i}")))))
+            .map(|x| {
+                as_int(x, what).and_then(|i| {
+                    u64::try_from(i).map_err(|_| PickleError(format!("{what}: negative value {i}")))
+                })
+            })
             .collect(),
         _ => err(format!("{what}: expected a tuple, got {v:?}")),
     }
@@ -165,15 +185,29 @@ fn rebuild_tensor(args: Vec<Value>) -> Result<Value, PickleError> {
     }
     let (dtype, key, numel) = match &args[0] {
         Value::Storage { dtype, key, numel } => (*dtype, key.clone(), *numel),
-        v => return err(format!("_rebuild_tensor_v2: first argument is not a storage: {v:?}")),
+        v => {
+            return err(format!(
+                "_rebuild_tensor_v2: first argument is not a storage: {v:?}"
+            ))
+        }
     };
-    let offset = u64::try_from(as_int(&args[1], "storage offset")?).map_err(|_| PickleError("negative storage offset".into()))?;
+    let offset = u64::try_from(as_int(&args[1], "storage offset")?)
+        .map_err(|_| PickleError("negative storage offset".into()))?;
     let shape = as_dims(&args[2], "tensor size")?;
     let stride = as_dims(&args[3], "tensor stride")?;
     if shape.len() != stride.len() {
-        return err(format!("tensor size {shape:?} and stride {stride:?} differ in rank"));
+        return err(format!(
+            "tensor size {shape:?} and stride {stride:?} differ in rank"
+        ));
     }
-    Ok(Value::Tensor(TensorRef { dtype, key, storage_numel: numel, offset, shape, stride }))
+    Ok(Value::Tensor(TensorRef {
+        dtype,
+        key,
+        storage_numel: numel,
+        offset,
+        shape,
+        stride,
+    }))
 }
 
 fn call(func: Value, args: Value) -> Result<Value, PickleError> {
@@ -189,11 +223,15 @@ fn call(func: Value, args: Value) -> Result<Value, PickleError> {
                 err("OrderedDict with arguments is not supported")
             }
         }
-        Value::Global(m, n) if m == "torch._utils" && n == "_rebuild_tensor_v2" => rebuild_tensor(args),
-        Value::Global(m, n) if m == "torch._utils" && n == "_rebuild_parameter" => match args.into_iter().next() {
-            Some(t @ Value::Tensor(_)) => Ok(t),
-            _ => err("_rebuild_parameter without a tensor"),
-        },
+        Value::Global(m, n) if m == "torch._utils" && n == "_rebuild_tensor_v2" => {
+            rebuild_tensor(args)
+        }
+        Value::Global(m, n) if m == "torch._utils" && n == "_rebuild_parameter" => {
+            match args.into_iter().next() {
+                Some(t @ Value::Tensor(_)) => Ok(t),
+                _ => err("_rebuild_parameter without a tensor"),
+            }
+        }
         f => err(format!("calling {f:?} is not allowed")),
     }
 }
@@ -204,10 +242,18 @@ fn persistent(pid: Value) -> Result<Value, PickleError> {
         v => return err(format!("persistent id is not a tuple: {v:?}")),
     };
     match items.as_slice() {
-        [Value::Str(tag), Value::Global(m, n), Value::Str(key), _location, numel] if tag == "storage" && m == "torch" => {
-            let dtype = StorageType::from_name(n).ok_or_else(|| PickleError(format!("unknown storage type torch.{n}")))?;
-            let numel = u64::try_from(as_int(numel, "storage size")?).map_err(|_| PickleError("negative storage size".into()))?;
-            Ok(Value::Storage { dtype, key: key.clone(), numel })
+        [Value::Str(tag), Value::Global(m, n), Value::Str(key), _location, numel]
+            if tag == "storage" && m == "torch" =>
+        {
+            let dtype = StorageType::from_name(n)
+                .ok_or_else(|| PickleError(format!("unknown storage type torch.{n}")))?;
+            let numel = u64::try_from(as_int(numel, "storage size")?)
+                .map_err(|_| PickleError("negative storage size".into()))?;
+            Ok(Value::Storage {
+                dtype,
+                key: key.clone(),
+                numel,
+            })
         }
         _ => err(format!("unsupported persistent id {items:?}")),
     }
@@ -313,7 +359,9 @@ pub fn parse(data: &[u8]) -> Result<Value, PickleError> {
                 let module = r.line()?.to_string();
                 let name = r.line()?.to_string();
                 if !allowed(&module, &name) {
-                    return err(format!("global {module}.{name} is not allowed in a checkpoint (byte {at})"));
+                    return err(format!(
+                        "global {module}.{name} is not allowed in a checkpoint (byte {at})"
+                    ));
                 }
                 stack.push(Slot::V(Value::Global(module, name)))
             }
@@ -322,8 +370,14 @@ pub fn parse(data: &[u8]) -> Result<Value, PickleError> {
                 let name = pop(&mut stack)?;
                 let module = pop(&mut stack)?;
                 match (module, name) {
-                    (Value::Str(m), Value::Str(n)) if allowed(&m, &n) => stack.push(Slot::V(Value::Global(m, n))),
-                    (m, n) => return err(format!("global {m:?}.{n:?} is not allowed in a checkpoint (byte {at})")),
+                    (Value::Str(m), Value::Str(n)) if allowed(&m, &n) => {
+                        stack.push(Slot::V(Value::Global(m, n)))
+                    }
+                    (m, n) => {
+                        return err(format!(
+                            "global {m:?}.{n:?} is not allowed in a checkpoint (byte {at})"
+                        ))
+                    }
                 }
             }
             b't' => {
@@ -365,7 +419,10 @@ pub fn parse(data: &[u8]) -> Result<Value, PickleError> {
             }
             b'h' | b'j' => {
                 let i = if op == b'h' { r.u8()? as u32 } else { r.u32()? };
-                let v = memo.get(&i).cloned().ok_or_else(|| PickleError(format!("memo entry {i} missing (byte {at})")))?;
+                let v = memo
+                    .get(&i)
+                    .cloned()
+                    .ok_or_else(|| PickleError(format!("memo entry {i} missing (byte {at})")))?;
                 stack.push(Slot::V(v))
             }
             b'Q' => {
@@ -383,7 +440,10 @@ pub fn parse(data: &[u8]) -> Result<Value, PickleError> {
                 match state {
                     Value::None => {}
                     Value::Dict(d) if d.is_empty() => {}
-                    Value::Tuple(t) if t.iter().all(|v| matches!(v, Value::None) || matches!(v, Value::Dict(d) if d.is_empty())) => {}
+                    Value::Tuple(t)
+                        if t.iter().all(|v| {
+                            matches!(v, Value::None) || matches!(v, Value::Dict(d) if d.is_empty())
+                        }) => {}
                     s => return err(format!("BUILD with state {s:?} is not supported")),
                 }
             }
@@ -409,13 +469,21 @@ pub fn parse(data: &[u8]) -> Result<Value, PickleError> {
                 }
             }
             b'a' | b'e' => {
-                let items = if op == b'a' { vec![pop(&mut stack)?] } else { pop_mark(&mut stack)? };
+                let items = if op == b'a' {
+                    vec![pop(&mut stack)?]
+                } else {
+                    pop_mark(&mut stack)?
+                };
                 match stack.last_mut() {
                     Some(Slot::V(Value::List(l))) => l.extend(items),
                     _ => return err("APPEND on something that is not a list"),
                 }
             }
-            _ => return err(format!("pickle opcode 0x{op:02x} at byte {at} is not supported in a checkpoint")),
+            _ => {
+                return err(format!(
+                    "pickle opcode 0x{op:02x} at byte {at} is not supported in a checkpoint"
+                ))
+            }
         }
     }
 }
@@ -434,12 +502,23 @@ mod tests {
         // INST (b'i') is outside the subset.
         let e = parse(b"\x80\x02icollections\nOrderedDict\n.").unwrap_err();
         assert!(e.0.contains("0x69"), "{e}");
-        assert!(parse(b"\x80\x02}q\x00(X\x01\x00\x00\x00aK\x01u").unwrap_err().0.contains("truncated"));
+        assert!(parse(b"\x80\x02}q\x00(X\x01\x00\x00\x00aK\x01u")
+            .unwrap_err()
+            .0
+            .contains("truncated"));
     }
 
     #[test]
     fn parses_dicts_ints_and_longs() {
-        let v = parse(b"\x80\x02}q\x00(X\x01\x00\x00\x00aK\x07X\x01\x00\x00\x00b\x8a\x02\x00\xffu.").unwrap();
-        assert_eq!(v, Value::Dict(vec![(Value::Str("a".into()), Value::Int(7)), (Value::Str("b".into()), Value::Int(-256))]));
+        let v =
+            parse(b"\x80\x02}q\x00(X\x01\x00\x00\x00aK\x07X\x01\x00\x00\x00b\x8a\x02\x00\xffu.")
+                .unwrap();
+        assert_eq!(
+            v,
+            Value::Dict(vec![
+                (Value::Str("a".into()), Value::Int(7)),
+                (Value::Str("b".into()), Value::Int(-256))
+            ])
+        );
     }
 }

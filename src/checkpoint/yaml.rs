@@ -13,12 +13,19 @@ pub struct Doc {
 
 impl Doc {
     pub fn load(path: &Path) -> Result<Doc> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
-        let mut docs = yaml_rust2::YamlLoader::load_from_str(&text).map_err(|e| Error::file(path, format!("not valid YAML/JSON: {e}")))?;
+        let text = std::fs::read_to_string(path).map_err(|e| Error::Io {
+            path: path.into(),
+            source: e,
+        })?;
+        let mut docs = yaml_rust2::YamlLoader::load_from_str(&text)
+            .map_err(|e| Error::file(path, format!("not valid YAML/JSON: {e}")))?;
         if docs.is_empty() {
             return Err(Error::file(path, "empty file"));
         }
-        Ok(Doc { path: path.into(), root: docs.swap_remove(0) })
+        Ok(Doc {
+            path: path.into(),
+            root: docs.swap_remove(0),
+        })
     }
 
     pub fn node(&self, keys: &[&str]) -> &Yaml {
@@ -30,7 +37,10 @@ impl Doc {
     }
 
     fn missing(&self, keys: &[&str], want: &str) -> Error {
-        Error::file(&self.path, format!("`{}` is missing or not {want}", keys.join(".")))
+        Error::file(
+            &self.path,
+            format!("`{}` is missing or not {want}", keys.join(".")),
+        )
     }
 
     pub fn has(&self, keys: &[&str]) -> bool {
@@ -56,7 +66,9 @@ impl Doc {
     pub fn f64(&self, keys: &[&str]) -> Result<f64> {
         match self.node(keys) {
             Yaml::Integer(i) => Ok(*i as f64),
-            Yaml::Real(s) | Yaml::String(s) => s.trim().parse().map_err(|_| self.missing(keys, "a number")),
+            Yaml::Real(s) | Yaml::String(s) => {
+                s.trim().parse().map_err(|_| self.missing(keys, "a number"))
+            }
             _ => Err(self.missing(keys, "a number")),
         }
     }
@@ -98,7 +110,10 @@ impl Doc {
                 let mut out = [0f32; 3];
                 for (o, v) in out.iter_mut().zip(a) {
                     *o = match v {
-                        Yaml::Real(s) => s.parse::<f64>().map_err(|_| self.missing(keys, "3 numbers"))? as f32,
+                        Yaml::Real(s) => s
+                            .parse::<f64>()
+                            .map_err(|_| self.missing(keys, "3 numbers"))?
+                            as f32,
                         Yaml::Integer(i) => *i as f32,
                         _ => return Err(self.missing(keys, "3 numbers")),
                     };

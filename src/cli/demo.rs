@@ -25,7 +25,11 @@ fn upscale(img: &RgbImage, f: usize) -> RgbImage {
             data[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&img.data[s..s + 3]);
         }
     }
-    RgbImage { width: w, height: h, data }
+    RgbImage {
+        width: w,
+        height: h,
+        data,
+    }
 }
 
 fn ms(t: Instant) -> f64 {
@@ -41,21 +45,50 @@ pub struct DemoArgs<'a> {
 
 pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
     let root = moto::shipped_weights_dir();
-    let models = a.model_dir.map(Path::to_path_buf).unwrap_or_else(|| root.join("demo"));
+    let models = a
+        .model_dir
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| root.join("demo"));
     let samples = root.join("samples");
     let instr_path = samples.join("instructions.json");
-    let text = std::fs::read_to_string(&instr_path).map_err(|e| Error::Io { path: instr_path.clone(), source: e })?;
-    let instructions: BTreeMap<String, String> = serde_json::from_str(&text).map_err(|e| Error::file(&instr_path, e.to_string()))?;
-    let clip = a.clip.map(str::to_string).or_else(|| instructions.keys().find(|k| k.contains("2786")).cloned()).or_else(|| instructions.keys().next().cloned()).ok_or_else(|| Error::file(&instr_path, "no clips"))?;
-    let instruction = instructions.get(&clip).ok_or_else(|| Error::input(format!("unknown clip `{clip}`; available: {}", instructions.keys().cloned().collect::<Vec<_>>().join(", "))))?;
-    let mut paths: Vec<PathBuf> = std::fs::read_dir(samples.join(&clip)).map_err(|e| Error::Io { path: samples.join(&clip), source: e })?.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    let text = std::fs::read_to_string(&instr_path).map_err(|e| Error::Io {
+        path: instr_path.clone(),
+        source: e,
+    })?;
+    let instructions: BTreeMap<String, String> =
+        serde_json::from_str(&text).map_err(|e| Error::file(&instr_path, e.to_string()))?;
+    let clip = a
+        .clip
+        .map(str::to_string)
+        .or_else(|| instructions.keys().find(|k| k.contains("2786")).cloned())
+        .or_else(|| instructions.keys().next().cloned())
+        .ok_or_else(|| Error::file(&instr_path, "no clips"))?;
+    let instruction = instructions.get(&clip).ok_or_else(|| {
+        Error::input(format!(
+            "unknown clip `{clip}`; available: {}",
+            instructions.keys().cloned().collect::<Vec<_>>().join(", ")
+        ))
+    })?;
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(samples.join(&clip))
+        .map_err(|e| Error::Io {
+            path: samples.join(&clip),
+            source: e,
+        })?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
     paths.sort();
     // Three frames at least: the shuffle below keeps the first and reverses the rest.
     paths.truncate(a.frames.max(3));
     if paths.len() < 3 {
-        return Err(Error::input(format!("clip `{clip}` has {} frames; the demo needs 3", paths.len())));
+        return Err(Error::input(format!(
+            "clip `{clip}` has {} frames; the demo needs 3",
+            paths.len()
+        )));
     }
-    std::fs::create_dir_all(a.out).map_err(|e| Error::Io { path: a.out.into(), source: e })?;
+    std::fs::create_dir_all(a.out).map_err(|e| Error::Io {
+        path: a.out.into(),
+        source: e,
+    })?;
     let mut timing = serde_json::Map::new();
 
     let t = Instant::now();
@@ -64,8 +97,14 @@ pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
     timing.insert("load".into(), ms(t).into());
     let pre = &tok.cfg.preprocess;
     let real: Vec<RgbImage> = moto::image::load_frames(&paths)?;
-    let frames: Vec<Vec<f32>> = real.iter().map(|f| f.preprocess(pre)).collect::<Result<_>>()?;
-    println!("clip {clip}: {} frames, instruction \"{instruction}\"", frames.len());
+    let frames: Vec<Vec<f32>> = real
+        .iter()
+        .map(|f| f.preprocess(pre))
+        .collect::<Result<_>>()?;
+    println!(
+        "clip {clip}: {} frames, instruction \"{instruction}\"",
+        frames.len()
+    );
 
     let t = Instant::now();
     let ids = tok.tokenize(&frames)?;
@@ -74,7 +113,16 @@ pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
     let recon = tok.decode(&frames[..frames.len() - 1], &ids)?;
     timing.insert("reconstruct".into(), ms(t).into());
     let t = Instant::now();
-    let gen = generate::generate(&gpt, &tok, &frames[0], instruction, frames.len() - 1, &Decoding::Greedy, true, |_| {})?;
+    let gen = generate::generate(
+        &gpt,
+        &tok,
+        &frames[0],
+        instruction,
+        frames.len() - 1,
+        &Decoding::Greedy,
+        true,
+        |_| {},
+    )?;
     timing.insert("generate".into(), ms(t).into());
 
     // Trajectory rationality: the real order against a shuffled one (a fixed permutation).
@@ -88,14 +136,24 @@ pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
 
     // A policy step (the shipped fine-tuned model has random weights: no trained action demo exists).
     let policy_dir = models.join("moto_gpt_finetuned");
-    let policy_dir = if policy_dir.exists() { policy_dir } else { root.join("demo/moto_gpt_finetuned_random") };
+    let policy_dir = if policy_dir.exists() {
+        policy_dir
+    } else {
+        root.join("demo/moto_gpt_finetuned_random")
+    };
     let mut pol = Policy::load(gpu, &policy_dir, PolicyOptions::default())?;
     let pframe = real[0].preprocess(&pol.gpt.cfg.preprocess)?;
     let t = Instant::now();
     let act = pol.step(&pframe, instruction)?;
     timing.insert("policy_step_first_call".into(), ms(t).into());
     let t = Instant::now();
-    let act = pol.step(&pframe, instruction).map(|s| if s.actions == act.actions { s } else { act.clone() })?;
+    let act = pol.step(&pframe, instruction).map(|s| {
+        if s.actions == act.actions {
+            s
+        } else {
+            act.clone()
+        }
+    })?;
     timing.insert("policy_step".into(), ms(t).into());
 
     // Strips: real / reconstructed / generated, frame 0 first in every row.
@@ -104,11 +162,23 @@ pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
     let mut row_recon = vec![row_real[0].clone()];
     row_recon.extend(recon.iter().map(|f| vis(f)).collect::<Result<Vec<_>>>()?);
     let mut row_gen = vec![row_real[0].clone()];
-    row_gen.extend(gen.iter().map(|g| vis(&g.frame)).collect::<Result<Vec<_>>>()?);
+    row_gen.extend(
+        gen.iter()
+            .map(|g| vis(&g.frame))
+            .collect::<Result<Vec<_>>>()?,
+    );
     let strip = vstack(&[hstack(&row_real)?, hstack(&row_recon)?, hstack(&row_gen)?])?;
     let strip_path = a.out.join(format!("{clip}_real_recon_gen.png"));
     strip.save_png(&strip_path)?;
-    let gif_frames: Vec<RgbImage> = (0..row_real.len()).map(|k| hstack(&[row_real[k].clone(), row_recon[k].clone(), row_gen[k].clone()])).collect::<Result<_>>()?;
+    let gif_frames: Vec<RgbImage> = (0..row_real.len())
+        .map(|k| {
+            hstack(&[
+                row_real[k].clone(),
+                row_recon[k].clone(),
+                row_gen[k].clone(),
+            ])
+        })
+        .collect::<Result<_>>()?;
     let gif_path = a.out.join(format!("{clip}_real_recon_gen.gif"));
     save_gif(&gif_path, &gif_frames, 300)?;
 
@@ -125,10 +195,33 @@ pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
         "outputs": {"strip": strip_path.display().to_string(), "gif": gif_path.display().to_string()},
     });
     let json_path = a.out.join("summary.json");
-    std::fs::write(&json_path, serde_json::to_string_pretty(&summary).unwrap_or_default()).map_err(|e| Error::Io { path: json_path.clone(), source: e })?;
-    println!("tokenized {} pairs, reconstructed them, generated {} frames", ids.len(), gen.len());
-    println!("log-likelihood of the real trajectory {:.2} vs shuffled {:.2} (higher = more plausible)", real_score.total, shuffled_score.total);
-    println!("policy step: {} actions of {} (random-weight action model, for plumbing only)", act.actions.len(), pol.gpt.cfg.act_dim);
-    println!("wrote {}\n      {}\n      {}", strip_path.display(), gif_path.display(), json_path.display());
+    std::fs::write(
+        &json_path,
+        serde_json::to_string_pretty(&summary).unwrap_or_default(),
+    )
+    .map_err(|e| Error::Io {
+        path: json_path.clone(),
+        source: e,
+    })?;
+    println!(
+        "tokenized {} pairs, reconstructed them, generated {} frames",
+        ids.len(),
+        gen.len()
+    );
+    println!(
+        "log-likelihood of the real trajectory {:.2} vs shuffled {:.2} (higher = more plausible)",
+        real_score.total, shuffled_score.total
+    );
+    println!(
+        "policy step: {} actions of {} (random-weight action model, for plumbing only)",
+        act.actions.len(),
+        pol.gpt.cfg.act_dim
+    );
+    println!(
+        "wrote {}\n      {}\n      {}",
+        strip_path.display(),
+        gif_path.display(),
+        json_path.display()
+    );
     Ok(())
 }

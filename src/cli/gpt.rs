@@ -18,22 +18,45 @@ fn ms(t: Instant) -> f64 {
 }
 
 /// Tensors of one teacher-forced pass, for `--dump`.
-fn dump_forward(m: &MotoGpt, frame: &[f32], instruction: &str, ids: &[u32], mlmp_keep: bool, path: &Path) -> Result<()> {
+fn dump_forward(
+    m: &MotoGpt,
+    frame: &[f32],
+    instruction: &str,
+    ids: &[u32],
+    mlmp_keep: bool,
+    path: &Path,
+) -> Result<()> {
     let p = m.prepare(frame, instruction, mlmp_keep)?;
     let out = generate::full_forward(m, &p, ids, true)?;
     let (n, h, c) = (p.layout.n, m.cfg.hidden_size, m.cfg.codebook_size);
     let (t, nl) = (m.cfg.sequence_length, m.cfg.per_latent_motion_len);
     let mut d = Dump::default();
     let t5 = m.t5_output(instruction)?;
-    d.f32("t5.last_hidden_state", &[1, p.lang_ids.len(), m.cfg.t5.d_model], &t5);
-    d.i64("language", &[1, p.lang_ids.len()], p.lang_ids.iter().map(|&v| v as i64));
+    d.f32(
+        "t5.last_hidden_state",
+        &[1, p.lang_ids.len(), m.cfg.t5.d_model],
+        &t5,
+    );
+    d.i64(
+        "language",
+        &[1, p.lang_ids.len()],
+        p.lang_ids.iter().map(|&v| v as i64),
+    );
     d.f32("stacked_inputs", &[1, n, h], &out.stacked);
-    d.i64("attention_mask", &[1, 1, n, n], out.mask.iter().map(|&v| v as i64));
+    d.i64(
+        "attention_mask",
+        &[1, 1, n, n],
+        out.mask.iter().map(|&v| v as i64),
+    );
     d.f32("gpt.last_hidden_state", &[1, n, h], &out.hidden);
     d.f32("latent_logits", &[1, t, nl, c], &out.latent_logits);
     if !out.arm.is_empty() {
         let chunk = m.cfg.chunk_size;
-        d.f32("arm_action_preds", &[1, t, chunk, m.cfg.act_dim - 1], &out.arm);
+        d.f32(
+            "arm_action_preds",
+            &[1, t, chunk, m.cfg.act_dim - 1],
+            &out.arm,
+        );
         d.f32("gripper_action_preds", &[1, t, chunk, 1], &out.gripper);
     }
     d.write(path)
@@ -65,11 +88,20 @@ pub fn generate(gpu: &Arc<Gpu>, a: &GenerateArgs) -> Result<()> {
     let first = RgbImage::load(a.frame)?.preprocess(&gpt.cfg.preprocess)?;
     let t1 = Instant::now();
     let pb = progress(a.frames, a.quiet, "generating");
-    let out = generate::generate(&gpt, &tok, &first, a.instruction, a.frames, &a.decoding, a.kv_cache, |k| {
-        if let Some(pb) = &pb {
-            pb.set_position(k as u64);
-        }
-    })?;
+    let out = generate::generate(
+        &gpt,
+        &tok,
+        &first,
+        a.instruction,
+        a.frames,
+        &a.decoding,
+        a.kv_cache,
+        |k| {
+            if let Some(pb) = &pb {
+                pb.set_position(k as u64);
+            }
+        },
+    )?;
     if let Some(pb) = pb {
         pb.finish_and_clear();
     }
@@ -79,32 +111,65 @@ pub fn generate(gpu: &Arc<Gpu>, a: &GenerateArgs) -> Result<()> {
         gif.push(to_rgb8(&g.frame, &gpt.cfg.preprocess)?);
     }
     if let Some(p) = a.dump {
-        dump_forward(&gpt, &first, a.instruction, &vec![0; gpt.cfg.sequence_length * gpt.cfg.per_latent_motion_len], false, p)?;
+        dump_forward(
+            &gpt,
+            &first,
+            a.instruction,
+            &vec![0; gpt.cfg.sequence_length * gpt.cfg.per_latent_motion_len],
+            false,
+            p,
+        )?;
     }
     write_atomic(a.out, |tmp| save_gif(tmp, &gif, 250))?;
     let ids: Vec<&Vec<u8>> = out.iter().map(|g| &g.ids).collect();
     if a.json {
-        println!("{}", serde_json::json!({"ids": ids, "timing_ms": {"load": load_ms, "generate": gen_ms, "per_frame": gen_ms / a.frames as f64}}));
+        println!(
+            "{}",
+            serde_json::json!({"ids": ids, "timing_ms": {"load": load_ms, "generate": gen_ms, "per_frame": gen_ms / a.frames as f64}})
+        );
     } else {
         for i in &ids {
-            println!("{}", i.iter().map(u8::to_string).collect::<Vec<_>>().join(" "));
+            println!(
+                "{}",
+                i.iter().map(u8::to_string).collect::<Vec<_>>().join(" ")
+            );
         }
-        eprintln!("wrote {} ({} frames, {gen_ms} ms)", a.out.display(), gif.len());
+        eprintln!(
+            "wrote {} ({} frames, {gen_ms} ms)",
+            a.out.display(),
+            gif.len()
+        );
     }
     Ok(())
 }
 
-pub fn score(gpu: &Arc<Gpu>, gpt: &Path, tokenizer: &Path, instruction: &str, inputs: &[PathBuf], json: bool) -> Result<()> {
+pub fn score(
+    gpu: &Arc<Gpu>,
+    gpt: &Path,
+    tokenizer: &Path,
+    instruction: &str,
+    inputs: &[PathBuf],
+    json: bool,
+) -> Result<()> {
     let paths = expand_inputs(inputs)?;
     if paths.len() < 2 {
-        return Err(Error::input(format!("scoring needs at least two frames, got {}", paths.len())));
+        return Err(Error::input(format!(
+            "scoring needs at least two frames, got {}",
+            paths.len()
+        )));
     }
     let gpt = MotoGpt::load(gpu, gpt)?;
     let tok = LatentMotionTokenizer::load(gpu, tokenizer)?;
-    let frames: Vec<Vec<f32>> = load_frames(&paths)?.iter().map(|f| f.preprocess(&gpt.cfg.preprocess)).collect::<Result<_>>()?;
+    let frames: Vec<Vec<f32>> = load_frames(&paths)?
+        .iter()
+        .map(|f| f.preprocess(&gpt.cfg.preprocess))
+        .collect::<Result<_>>()?;
     let s = score::score_frames(&gpt, &tok, &frames, instruction)?;
     if json {
-        println!("{}", serde_json::json!({"ids": s.ids, "per_token": s.per_token, "per_step": s.per_step, "total": s.total}));
+        println!(
+            "{}",
+            serde_json::json!({"ids": s.ids, "per_token": s.per_token, "per_step": s.per_step, "total": s.total})
+        );
     } else {
         for (k, (ids, ll)) in s.ids.iter().zip(&s.per_step).enumerate() {
             println!("pair {k}: ids {:?} log-likelihood {ll:.4}", ids);
@@ -132,7 +197,10 @@ pub struct ActArgs<'a> {
 }
 
 fn action_line(a: &[f32]) -> String {
-    a.iter().map(|v| format!("{v:+.5}")).collect::<Vec<_>>().join(" ")
+    a.iter()
+        .map(|v| format!("{v:+.5}"))
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 pub fn act(gpu: &Arc<Gpu>, a: &ActArgs) -> Result<()> {
@@ -154,7 +222,10 @@ pub fn act(gpu: &Arc<Gpu>, a: &ActArgs) -> Result<()> {
     let tw = Instant::now();
     pol.warm_up_for(&[a.instruction])?;
     let warm_ms = ms(tw);
-    let frames: Vec<Vec<f32>> = frames.iter().map(|f| f.preprocess(&pol.gpt.cfg.preprocess)).collect::<Result<_>>()?;
+    let frames: Vec<Vec<f32>> = frames
+        .iter()
+        .map(|f| f.preprocess(&pol.gpt.cfg.preprocess))
+        .collect::<Result<_>>()?;
     match a.obs {
         Observations::Frame(_) => step_once(&mut pol, &frames[0], a, load_ms, warm_ms),
         Observations::Episode(_) => run_episode(&mut pol, &paths, &frames, a, load_ms, warm_ms),
@@ -162,7 +233,13 @@ pub fn act(gpu: &Arc<Gpu>, a: &ActArgs) -> Result<()> {
 }
 
 /// One policy call, timed twice from a fresh episode each (the first call, then steady state).
-fn step_once(pol: &mut Policy, frame: &[f32], a: &ActArgs, load_ms: f64, warm_ms: f64) -> Result<()> {
+fn step_once(
+    pol: &mut Policy,
+    frame: &[f32],
+    a: &ActArgs,
+    load_ms: f64,
+    warm_ms: f64,
+) -> Result<()> {
     pol.reset();
     let t1 = Instant::now();
     let first = pol.step(frame, a.instruction)?;
@@ -173,7 +250,11 @@ fn step_once(pol: &mut Policy, frame: &[f32], a: &ActArgs, load_ms: f64, warm_ms
     let steady_ms = ms(t2);
     debug_assert_eq!(first.actions, st.actions);
     if let Some(p) = a.dump {
-        let ids: Vec<u32> = if st.latent_ids.is_empty() { vec![0; pol.gpt.cfg.sequence_length * pol.gpt.cfg.per_latent_motion_len] } else { st.latent_ids.concat() };
+        let ids: Vec<u32> = if st.latent_ids.is_empty() {
+            vec![0; pol.gpt.cfg.sequence_length * pol.gpt.cfg.per_latent_motion_len]
+        } else {
+            st.latent_ids.concat()
+        };
         dump_forward(&pol.gpt, frame, a.instruction, &ids, a.opts.mlmp == 0, p)?;
         let mut d = Dump::default();
         let k = st.actions.len();
@@ -181,10 +262,15 @@ fn step_once(pol: &mut Policy, frame: &[f32], a: &ActArgs, load_ms: f64, warm_ms
         // Append the actions to the dump written above.
         let mut all = moto::checkpoint::read_safetensors(p)?;
         all.extend(std::mem::take(&mut d).into_map());
-        write_atomic(p, |tmp| moto::checkpoint::write_safetensors(tmp, &all, None))?;
+        write_atomic(p, |tmp| {
+            moto::checkpoint::write_safetensors(tmp, &all, None)
+        })?;
     }
     if a.json {
-        println!("{}", serde_json::json!({"actions": st.actions, "timing_ms": {"load": load_ms, "warm_up": warm_ms, "first_step": first_ms, "step": steady_ms}}));
+        println!(
+            "{}",
+            serde_json::json!({"actions": st.actions, "timing_ms": {"load": load_ms, "warm_up": warm_ms, "first_step": first_ms, "step": steady_ms}})
+        );
     } else {
         for row in &st.actions {
             println!("{}", action_line(row));
@@ -198,7 +284,14 @@ fn step_once(pol: &mut Policy, frame: &[f32], a: &ActArgs, load_ms: f64, warm_ms
 /// one each, and the frame after the last of them calls again (the CALVIN and SIMPLER
 /// evaluations execute a whole chunk before the next call; with the temporal ensemble a call
 /// returns one action, so every frame calls).
-fn run_episode(pol: &mut Policy, paths: &[PathBuf], frames: &[Vec<f32>], a: &ActArgs, load_ms: f64, warm_ms: f64) -> Result<()> {
+fn run_episode(
+    pol: &mut Policy,
+    paths: &[PathBuf],
+    frames: &[Vec<f32>],
+    a: &ActArgs,
+    load_ms: f64,
+    warm_ms: f64,
+) -> Result<()> {
     pol.reset();
     let mut pending = std::collections::VecDeque::new();
     let mut steps = Vec::with_capacity(frames.len());
@@ -211,7 +304,9 @@ fn run_episode(pol: &mut Policy, paths: &[PathBuf], frames: &[Vec<f32>], a: &Act
             pending.extend(pol.step(frame, a.instruction)?.actions);
             call_ms.push(ms(t));
         }
-        let action = pending.pop_front().ok_or_else(|| Error::Gpu("a policy call returned no action".into()))?;
+        let action = pending
+            .pop_front()
+            .ok_or_else(|| Error::Gpu("a policy call returned no action".into()))?;
         steps.push((call, action));
         if let Some(pb) = &pb {
             pb.inc(1);
@@ -225,10 +320,18 @@ fn run_episode(pol: &mut Policy, paths: &[PathBuf], frames: &[Vec<f32>], a: &Act
     let median = sorted[sorted.len() / 2];
     if a.json {
         let rows: Vec<serde_json::Value> = paths.iter().zip(&steps).map(|(p, (call, act))| serde_json::json!({"frame": p.display().to_string(), "call": call, "action": act})).collect();
-        println!("{}", serde_json::json!({"steps": rows, "calls": call_ms.len(), "timing_ms": {"load": load_ms, "warm_up": warm_ms, "calls": call_ms, "median_call": median}}));
+        println!(
+            "{}",
+            serde_json::json!({"steps": rows, "calls": call_ms.len(), "timing_ms": {"load": load_ms, "warm_up": warm_ms, "calls": call_ms, "median_call": median}})
+        );
     } else {
         for (p, (call, act)) in paths.iter().zip(&steps) {
-            println!("{}{} {}", p.display(), if *call { " *" } else { "  " }, action_line(act));
+            println!(
+                "{}{} {}",
+                p.display(),
+                if *call { " *" } else { "  " },
+                action_line(act)
+            );
         }
         eprintln!("{} frames, {} policy calls (marked *), median call {median} ms (load {load_ms} ms + pipeline warm-up {warm_ms} ms)", steps.len(), call_ms.len());
     }

@@ -15,7 +15,10 @@ pub fn progress(total: usize, quiet: bool, what: &str) -> Option<indicatif::Prog
         return None;
     }
     let pb = indicatif::ProgressBar::new(total as u64);
-    pb.set_style(indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {elapsed}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {elapsed}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     pb.set_message(what.to_string());
     Some(pb)
 }
@@ -32,7 +35,14 @@ impl Dump {
     }
     pub fn i64(&mut self, name: &str, shape: &[usize], v: impl IntoIterator<Item = i64>) {
         let data: Vec<u8> = v.into_iter().flat_map(|x| x.to_le_bytes()).collect();
-        self.map.insert(name.into(), HostTensor { dtype: HostDType::I64, shape: shape.to_vec(), data });
+        self.map.insert(
+            name.into(),
+            HostTensor {
+                dtype: HostDType::I64,
+                shape: shape.to_vec(),
+                data,
+            },
+        );
     }
     pub fn into_map(self) -> TensorMap {
         self.map
@@ -45,14 +55,28 @@ impl Dump {
 /// Writes through a temporary file in the same folder and renames it over `path`, so an error
 /// never leaves a partial output behind.
 pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     if !dir.is_dir() {
         return Err(Error::file(dir, "output folder does not exist"));
     }
-    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-    let ext = path.extension().map(|e| e.to_string_lossy().to_string()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let ext = path
+        .extension()
+        .map(|e| e.to_string_lossy().to_string())
+        .unwrap_or_default();
     let tmp = dir.join(format!(".{name}.partial-{}.{ext}", std::process::id()));
-    let r = write(&tmp).and_then(|_| std::fs::rename(&tmp, path).map_err(|e| Error::Io { path: path.into(), source: e }));
+    let r = write(&tmp).and_then(|_| {
+        std::fs::rename(&tmp, path).map_err(|e| Error::Io {
+            path: path.into(),
+            source: e,
+        })
+    });
     if r.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }

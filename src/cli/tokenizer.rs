@@ -17,32 +17,66 @@ pub struct TokenizeArgs<'a> {
     pub quiet: bool,
 }
 
-fn dump_encoded(d: &mut Dump, m: &LatentMotionTokenizer, e: &moto::models::tokenizer::Encoded, frames: usize) {
+fn dump_encoded(
+    d: &mut Dump,
+    m: &LatentMotionTokenizer,
+    e: &moto::models::tokenizer::Encoded,
+    frames: usize,
+) {
     let (s, q) = (m.image_size(), m.cfg.m_former.query_num);
     let pairs = e.ids.len();
     if let Some(x) = &e.dump {
         let mae = &m.cfg.mae;
         d.f32("pixels", &[frames, 3, s, s], &x.pixels);
-        d.f32("mae.last_hidden_state", &[frames, mae.num_patches() + 1, mae.vit.hidden], &x.mae);
-        d.f32("m_former.last_hidden_state", &[pairs, m.m_former.seq_len(), m.cfg.m_former.vit.hidden], &x.m_former);
-        d.f32("m_former.queries", &[pairs, q, m.cfg.m_former.vit.hidden], &x.queries);
+        d.f32(
+            "mae.last_hidden_state",
+            &[frames, mae.num_patches() + 1, mae.vit.hidden],
+            &x.mae,
+        );
+        d.f32(
+            "m_former.last_hidden_state",
+            &[pairs, m.m_former.seq_len(), m.cfg.m_former.vit.hidden],
+            &x.m_former,
+        );
+        d.f32(
+            "m_former.queries",
+            &[pairs, q, m.cfg.m_former.vit.hidden],
+            &x.queries,
+        );
         d.f32("vq_down", &[pairs, q, m.cfg.codebook_dim], &x.vq_down);
-        d.f32("vq.distances", &[pairs, q, m.cfg.codebook_size], &x.distances);
+        d.f32(
+            "vq.distances",
+            &[pairs, q, m.cfg.codebook_size],
+            &x.distances,
+        );
     }
-    d.i64("ids", &[pairs, q], e.ids.iter().flatten().map(|&v| v as i64));
+    d.i64(
+        "ids",
+        &[pairs, q],
+        e.ids.iter().flatten().map(|&v| v as i64),
+    );
 }
 
 fn preprocess_all(m: &LatentMotionTokenizer, frames: &[RgbImage]) -> Result<Vec<Vec<f32>>> {
-    frames.iter().map(|f| f.preprocess(&m.cfg.preprocess)).collect()
+    frames
+        .iter()
+        .map(|f| f.preprocess(&m.cfg.preprocess))
+        .collect()
 }
 
 pub fn tokenize(gpu: &Arc<Gpu>, a: &TokenizeArgs) -> Result<()> {
     if a.stride == 0 {
         return Err(Error::input("--stride must be at least 1"));
     }
-    let paths: Vec<PathBuf> = expand_inputs(a.inputs)?.into_iter().step_by(a.stride).collect();
+    let paths: Vec<PathBuf> = expand_inputs(a.inputs)?
+        .into_iter()
+        .step_by(a.stride)
+        .collect();
     if paths.len() < 2 {
-        return Err(Error::input(format!("tokenizing needs at least two frames, got {}", paths.len())));
+        return Err(Error::input(format!(
+            "tokenizing needs at least two frames, got {}",
+            paths.len()
+        )));
     }
     let m = LatentMotionTokenizer::load(gpu, a.model)?;
     let frames = preprocess_all(&m, &load_frames(&paths)?)?;
@@ -70,7 +104,10 @@ pub fn tokenize(gpu: &Arc<Gpu>, a: &TokenizeArgs) -> Result<()> {
         println!("{}", serde_json::json!({ "pairs": pairs }));
     } else {
         for ids in &enc.ids {
-            println!("{}", ids.iter().map(u8::to_string).collect::<Vec<_>>().join(" "));
+            println!(
+                "{}",
+                ids.iter().map(u8::to_string).collect::<Vec<_>>().join(" ")
+            );
         }
     }
     Ok(())
@@ -81,21 +118,46 @@ pub fn parse_ids(text: &str, n: usize, codebook: usize) -> Result<Vec<u8>> {
     let ids: Vec<i64> = text
         .split([',', ' '])
         .filter(|s| !s.trim().is_empty())
-        .map(|s| s.trim().parse::<i64>().map_err(|_| Error::input(format!("`{s}` is not an id"))))
+        .map(|s| {
+            s.trim()
+                .parse::<i64>()
+                .map_err(|_| Error::input(format!("`{s}` is not an id")))
+        })
         .collect::<Result<_>>()?;
     if ids.len() != n {
-        return Err(Error::input(format!("--ids needs {n} ids, got {}", ids.len())));
+        return Err(Error::input(format!(
+            "--ids needs {n} ids, got {}",
+            ids.len()
+        )));
     }
     ids.iter()
-        .map(|&i| if i < 0 || i as usize >= codebook { Err(Error::input(format!("id {i} is out of the codebook range 0..{}", codebook - 1))) } else { Ok(i as u8) })
+        .map(|&i| {
+            if i < 0 || i as usize >= codebook {
+                Err(Error::input(format!(
+                    "id {i} is out of the codebook range 0..{}",
+                    codebook - 1
+                )))
+            } else {
+                Ok(i as u8)
+            }
+        })
         .collect()
 }
 
-pub fn decode(gpu: &Arc<Gpu>, model: &Path, frame: &Path, ids: &str, out: &Path, dump: Option<&Path>) -> Result<()> {
+pub fn decode(
+    gpu: &Arc<Gpu>,
+    model: &Path,
+    frame: &Path,
+    ids: &str,
+    out: &Path,
+    dump: Option<&Path>,
+) -> Result<()> {
     let m = LatentMotionTokenizer::load(gpu, model)?;
     let ids = parse_ids(ids, m.cfg.decoder.query_num, m.cfg.codebook_size)?;
     let cond = RgbImage::load(frame)?.preprocess(&m.cfg.preprocess)?;
-    let next = m.decode(std::slice::from_ref(&cond), std::slice::from_ref(&ids))?.remove(0);
+    let next = m
+        .decode(std::slice::from_ref(&cond), std::slice::from_ref(&ids))?
+        .remove(0);
     let img = to_rgb8(&next, &m.cfg.preprocess)?;
     if let Some(p) = dump {
         let s = m.image_size();
@@ -124,9 +186,15 @@ pub struct ImitateArgs<'a> {
 /// Video imitation: the demo's motion tokens applied step by step to a new first frame, each
 /// decoded frame fed back (normalized, unclamped) as the next condition frame.
 pub fn imitate(gpu: &Arc<Gpu>, a: &ImitateArgs) -> Result<()> {
-    let paths: Vec<PathBuf> = expand_inputs(a.demo)?.into_iter().step_by(a.stride.max(1)).collect();
+    let paths: Vec<PathBuf> = expand_inputs(a.demo)?
+        .into_iter()
+        .step_by(a.stride.max(1))
+        .collect();
     if paths.len() < 2 {
-        return Err(Error::input(format!("the demo needs at least two frames, got {}", paths.len())));
+        return Err(Error::input(format!(
+            "the demo needs at least two frames, got {}",
+            paths.len()
+        )));
     }
     let m = LatentMotionTokenizer::load(gpu, a.model)?;
     let demo = preprocess_all(&m, &load_frames(&paths)?)?;
@@ -155,7 +223,10 @@ pub fn imitate(gpu: &Arc<Gpu>, a: &ImitateArgs) -> Result<()> {
     }
     write_atomic(a.out, |tmp| save_gif(tmp, &out_frames, 250))?;
     if let Some(dir) = a.frames_dir {
-        std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.into(), source: e })?;
+        std::fs::create_dir_all(dir).map_err(|e| Error::Io {
+            path: dir.into(),
+            source: e,
+        })?;
         for (k, f) in out_frames.iter().enumerate() {
             f.save_png(&dir.join(format!("frame_{k:03}.png")))?;
         }

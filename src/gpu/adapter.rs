@@ -31,9 +31,16 @@ const DEVICE_TYPES: &[(&str, wgpu::DeviceType)] = &[
 impl AdapterSpec {
     pub fn parse(text: &str) -> Result<Self> {
         let mut spec = AdapterSpec::default();
-        for tok in text.split([':', ',']).map(str::trim).filter(|t| !t.is_empty()) {
+        for tok in text
+            .split([':', ','])
+            .map(str::trim)
+            .filter(|t| !t.is_empty())
+        {
             let low = tok.to_ascii_lowercase();
-            if let Some(&(_, b)) = BACKENDS.iter().find(|(names, _)| names.contains(&low.as_str())) {
+            if let Some(&(_, b)) = BACKENDS
+                .iter()
+                .find(|(names, _)| names.contains(&low.as_str()))
+            {
                 spec.backend = Some(b);
             } else if let Some(&(_, d)) = DEVICE_TYPES.iter().find(|(name, _)| *name == low) {
                 spec.device_type = Some(d);
@@ -49,7 +56,10 @@ impl AdapterSpec {
         let driver = info.driver.to_ascii_lowercase();
         self.backend.is_none_or(|b| b == info.backend)
             && self.device_type.is_none_or(|d| d == info.device_type)
-            && self.names.iter().all(|n| name.contains(n) || driver.contains(n))
+            && self
+                .names
+                .iter()
+                .all(|n| name.contains(n) || driver.contains(n))
     }
 }
 
@@ -57,9 +67,23 @@ impl AdapterSpec {
 impl std::fmt::Display for AdapterSpec {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         // Only the tables' values parse; a spec built by hand may hold another.
-        let backend = self.backend.map(|b| BACKENDS.iter().find(|e| e.1 == b).map_or("other backend", |e| e.0[0]));
-        let dtype = self.device_type.map(|d| DEVICE_TYPES.iter().find(|e| e.1 == d).map_or("other type", |e| e.0));
-        let parts: Vec<&str> = backend.into_iter().chain(dtype).chain(self.names.iter().map(String::as_str)).collect();
+        let backend = self.backend.map(|b| {
+            BACKENDS
+                .iter()
+                .find(|e| e.1 == b)
+                .map_or("other backend", |e| e.0[0])
+        });
+        let dtype = self.device_type.map(|d| {
+            DEVICE_TYPES
+                .iter()
+                .find(|e| e.1 == d)
+                .map_or("other type", |e| e.0)
+        });
+        let parts: Vec<&str> = backend
+            .into_iter()
+            .chain(dtype)
+            .chain(self.names.iter().map(String::as_str))
+            .collect();
         if parts.is_empty() {
             f.write_str("any")
         } else {
@@ -92,8 +116,14 @@ pub async fn list_adapters() -> Vec<wgpu::Adapter> {
 
 pub(crate) async fn pick(spec: &AdapterSpec) -> Result<wgpu::Adapter> {
     let all = list_adapters().await;
-    let seen: Vec<String> = all.iter().map(|a| describe_adapter(&a.get_info())).collect();
-    let mut matching: Vec<wgpu::Adapter> = all.into_iter().filter(|a| spec.matches(&a.get_info())).collect();
+    let seen: Vec<String> = all
+        .iter()
+        .map(|a| describe_adapter(&a.get_info()))
+        .collect();
+    let mut matching: Vec<wgpu::Adapter> = all
+        .into_iter()
+        .filter(|a| spec.matches(&a.get_info()))
+        .collect();
     matching.sort_by_key(|a| rank(a.get_info().device_type));
     matching.into_iter().next().ok_or_else(|| Error::NoAdapter {
         detail: if seen.is_empty() {
@@ -105,7 +135,10 @@ pub(crate) async fn pick(spec: &AdapterSpec) -> Result<wgpu::Adapter> {
 }
 
 pub fn describe_adapter(info: &wgpu::AdapterInfo) -> String {
-    format!("{} [{:?}, {:?}, driver {} {}]", info.name, info.backend, info.device_type, info.driver, info.driver_info)
+    format!(
+        "{} [{:?}, {:?}, driver {} {}]",
+        info.name, info.backend, info.device_type, info.driver, info.driver_info
+    )
 }
 
 #[cfg(test)]
@@ -131,6 +164,9 @@ mod tests {
             assert_eq!(AdapterSpec::parse(&spec.to_string()).unwrap(), spec);
         }
         assert_eq!(AdapterSpec::default().to_string(), "any");
-        assert_eq!(AdapterSpec::parse("Discrete, VK").unwrap().to_string(), "vulkan:discrete");
+        assert_eq!(
+            AdapterSpec::parse("Discrete, VK").unwrap().to_string(),
+            "vulkan:discrete"
+        );
     }
 }

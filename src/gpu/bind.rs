@@ -43,7 +43,9 @@ struct KeyRef<'a> {
 
 impl Equivalent<Key> for KeyRef<'_> {
     fn equivalent(&self, k: &Key) -> bool {
-        *self.layout == k.layout && self.resources == k.resources.as_slice() && self.params == k.params
+        *self.layout == k.layout
+            && self.resources == k.resources.as_slice()
+            && self.params == k.params
     }
 }
 
@@ -80,7 +82,13 @@ pub(crate) struct Inner {
 
 impl BindCache {
     pub(crate) fn new(off: bool) -> Self {
-        BindCache { inner: Mutex::new(Inner { off, ..Default::default() }), dropped: Default::default() }
+        BindCache {
+            inner: Mutex::new(Inner {
+                off,
+                ..Default::default()
+            }),
+            dropped: Default::default(),
+        }
     }
 
     /// Locks the cache and arena for one submission (held until after its queue submit).
@@ -98,7 +106,11 @@ impl BindCache {
             Ok(mut inner) => inner.forget(&[r]),
             Err(std::sync::TryLockError::Poisoned(p)) => p.into_inner().forget(&[r]),
             // Locked by a submission (perhaps this thread's): forgotten at the next lock.
-            Err(std::sync::TryLockError::WouldBlock) => self.dropped.lock().unwrap_or_else(|p| p.into_inner()).push(r),
+            Err(std::sync::TryLockError::WouldBlock) => self
+                .dropped
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .push(r),
         }
     }
 }
@@ -116,21 +128,31 @@ impl Inner {
     /// Drops the cached groups that bind any of `gone`.
     fn forget(&mut self, gone: &[Resource]) {
         if !gone.is_empty() {
-            self.groups.retain(|k, _| !k.resources.iter().any(|r| gone.contains(r)));
+            self.groups
+                .retain(|k, _| !k.resources.iter().any(|r| gone.contains(r)));
         }
     }
 
     /// Uploads every dispatch's parameters into the arena (grown where they do not fit, which
     /// drops the cached groups bound to the old one) and returns each one's dynamic offset.
-    pub(crate) fn write_params<'a>(&mut self, gpu: &super::Gpu, params: impl Iterator<Item = &'a [u8]>) -> Result<Vec<u32>> {
+    pub(crate) fn write_params<'a>(
+        &mut self,
+        gpu: &super::Gpu,
+        params: impl Iterator<Item = &'a [u8]>,
+    ) -> Result<Vec<u32>> {
         let align = gpu.limits.min_uniform_buffer_offset_alignment.max(16) as usize;
         let mut bytes = Vec::new();
         let mut offsets = Vec::new();
         for p in params {
             let off = bytes.len();
-            offsets.push(u32::try_from(off).map_err(|_| Error::Gpu("kernel parameters of one submission pass 4 GiB".into()))?);
+            offsets.push(u32::try_from(off).map_err(|_| {
+                Error::Gpu("kernel parameters of one submission pass 4 GiB".into())
+            })?);
             bytes.extend_from_slice(p);
-            bytes.resize((off + params_size(p.len()) as usize).next_multiple_of(align), 0);
+            bytes.resize(
+                (off + params_size(p.len()) as usize).next_multiple_of(align),
+                0,
+            );
         }
         let need = (bytes.len() as u64).max(16);
         if self.arena.as_ref().is_none_or(|a| a.size() < need) {
@@ -151,10 +173,22 @@ impl Inner {
     /// bytes, for `built`'s layout: the cached one, else a new one, kept where `keep` (not on
     /// a NaN-poisoned test device, where every activation is a fresh buffer that a cached
     /// group would keep alive).
-    pub(crate) fn group(&mut self, device: &wgpu::Device, built: &Built, resources: &[Resource], params_len: usize, label: &str, keep: bool) -> wgpu::BindGroup {
+    pub(crate) fn group(
+        &mut self,
+        device: &wgpu::Device,
+        built: &Built,
+        resources: &[Resource],
+        params_len: usize,
+        label: &str,
+        keep: bool,
+    ) -> wgpu::BindGroup {
         let params = params_size(params_len);
         let now = self.submissions;
-        if let Some(e) = self.groups.get_mut(&KeyRef { layout: &built.layout, resources, params }) {
+        if let Some(e) = self.groups.get_mut(&KeyRef {
+            layout: &built.layout,
+            resources,
+            params,
+        }) {
             e.last = now;
             self.reused += 1;
             return e.group.clone();
@@ -173,12 +207,30 @@ impl Inner {
             .collect();
         entries.push(wgpu::BindGroupEntry {
             binding: resources.len() as u32,
-            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: arena, offset: 0, size: wgpu::BufferSize::new(params) }),
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: arena,
+                offset: 0,
+                size: wgpu::BufferSize::new(params),
+            }),
         });
-        let group = device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(label), layout: &built.layout, entries: &entries });
+        let group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(label),
+            layout: &built.layout,
+            entries: &entries,
+        });
         self.created += 1;
         if keep && !self.off {
-            self.groups.insert(Key { layout: built.layout.clone(), resources: resources.to_vec(), params }, Entry { group: group.clone(), last: now });
+            self.groups.insert(
+                Key {
+                    layout: built.layout.clone(),
+                    resources: resources.to_vec(),
+                    params,
+                },
+                Entry {
+                    group: group.clone(),
+                    last: now,
+                },
+            );
         }
         group
     }

@@ -27,7 +27,10 @@ pub fn opening() -> std::sync::MutexGuard<'static, ()> {
 /// This process's thread ids (empty where /proc is not readable).
 fn threads() -> BTreeSet<u32> {
     std::fs::read_dir("/proc/self/task")
-        .map(|d| d.filter_map(|e| e.ok()?.file_name().to_str()?.parse().ok()).collect())
+        .map(|d| {
+            d.filter_map(|e| e.ok()?.file_name().to_str()?.parse().ok())
+                .collect()
+        })
         .unwrap_or_default()
 }
 
@@ -44,17 +47,27 @@ pub struct Snapshot {
 
 /// Takes a [`Snapshot`] on the thread that opens the device.
 pub fn snapshot() -> Snapshot {
-    let opener = std::fs::read_to_string("/proc/thread-self/comm").map(|s| s.trim().to_string()).unwrap_or_default();
-    Snapshot { mark: fresh_tid(), threads: threads(), opener }
+    let opener = std::fs::read_to_string("/proc/thread-self/comm")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default();
+    Snapshot {
+        mark: fresh_tid(),
+        threads: threads(),
+        opener,
+    }
 }
 
 /// The id of a thread started and ended now (0 where unknown).
 fn fresh_tid() -> u32 {
-    std::thread::spawn(|| std::fs::read_link("/proc/thread-self").ok().and_then(|p| p.file_name()?.to_str()?.parse().ok()))
-        .join()
-        .ok()
-        .flatten()
-        .unwrap_or(0)
+    std::thread::spawn(|| {
+        std::fs::read_link("/proc/thread-self")
+            .ok()
+            .and_then(|p| p.file_name()?.to_str()?.parse().ok())
+    })
+    .join()
+    .ok()
+    .flatten()
+    .unwrap_or(0)
 }
 
 /// `ids` in the order they were handed out after `mark`, ids wrapping at `pid_max`.
@@ -64,7 +77,10 @@ fn in_start_order(mut ids: Vec<(u32, String)>, mark: u32, pid_max: u32) -> Vec<(
 }
 
 fn pid_max() -> u32 {
-    std::fs::read_to_string("/proc/sys/kernel/pid_max").ok().and_then(|s| s.trim().parse().ok()).unwrap_or(u32::MAX)
+    std::fs::read_to_string("/proc/sys/kernel/pid_max")
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .unwrap_or(u32::MAX)
 }
 
 /// The threads started since `before`, once each has run (or after 500 ms): a rasterizer names
@@ -85,11 +101,15 @@ fn started_since(before: &Snapshot) -> Vec<u32> {
 /// Whether thread `tid` has been on a CPU (its schedstat: ns run, ns waited, time slices); one
 /// that has ended, or whose schedstat is not readable, counts as run.
 fn has_run(tid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/self/task/{tid}/schedstat")).map_or(true, |s| s.split_whitespace().nth(2).is_none_or(|n| n != "0"))
+    std::fs::read_to_string(format!("/proc/self/task/{tid}/schedstat")).map_or(true, |s| {
+        s.split_whitespace().nth(2).is_none_or(|n| n != "0")
+    })
 }
 
 fn name(tid: u32) -> String {
-    std::fs::read_to_string(format!("/proc/self/task/{tid}/comm")).map(|s| s.trim().to_string()).unwrap_or_default()
+    std::fs::read_to_string(format!("/proc/self/task/{tid}/comm"))
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default()
 }
 
 /// Of the threads started since the snapshot (ids and names, in the order they started),
@@ -102,9 +122,17 @@ fn name(tid: u32) -> String {
 fn compute_workers(new: &[(u32, String)], opener: &str) -> Vec<u32> {
     let rasterizer = |n: &String| n.starts_with("llvmpipe-");
     let rasterizers = new.iter().filter(|(_, n)| rasterizer(n)).count();
-    let Some(last) = new.iter().rposition(|(_, n)| rasterizer(n)) else { return Vec::new() };
-    let inherited = |n: &String| !rasterizer(n) && !n.contains(':') && (opener.is_empty() || n == opener);
-    new[last + 1..].iter().filter(|(_, n)| inherited(n)).map(|(t, _)| *t).take(rasterizers).collect()
+    let Some(last) = new.iter().rposition(|(_, n)| rasterizer(n)) else {
+        return Vec::new();
+    };
+    let inherited =
+        |n: &String| !rasterizer(n) && !n.contains(':') && (opener.is_empty() || n == opener);
+    new[last + 1..]
+        .iter()
+        .filter(|(_, n)| inherited(n))
+        .map(|(t, _)| *t)
+        .take(rasterizers)
+        .collect()
 }
 
 /// What [`pin_new_workers`] did.
@@ -130,12 +158,21 @@ impl std::fmt::Display for Pinned {
 /// `MOTO_NO_PIN` is set.
 pub fn pin_new_workers(before: &Snapshot) -> Pinned {
     if std::env::var(NO_PIN).is_ok_and(|v| v != "0" && !v.is_empty()) {
-        return Pinned { skipped: Some("MOTO_NO_PIN"), ..Pinned::default() };
+        return Pinned {
+            skipped: Some("MOTO_NO_PIN"),
+            ..Pinned::default()
+        };
     }
-    let new: Vec<(u32, String)> = started_since(before).into_iter().map(|t| (t, name(t))).collect();
+    let new: Vec<(u32, String)> = started_since(before)
+        .into_iter()
+        .map(|t| (t, name(t)))
+        .collect();
     let workers = compute_workers(&in_start_order(new, before.mark, pid_max()), &before.opener);
     if workers.is_empty() {
-        return Pinned { skipped: Some("no compute threads found"), ..Pinned::default() };
+        return Pinned {
+            skipped: Some("no compute threads found"),
+            ..Pinned::default()
+        };
     }
     pin(&workers)
 }
@@ -144,13 +181,23 @@ pub fn pin_new_workers(before: &Snapshot) -> Pinned {
 fn pin(workers: &[u32]) -> Pinned {
     // SAFETY: cpu_set_t is plain data; sched_getaffinity fills it for this process (pid 0).
     let mut allowed: libc::cpu_set_t = unsafe { std::mem::zeroed() };
-    if unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut allowed) } != 0 {
-        return Pinned { skipped: Some("the process's CPUs could not be read"), ..Pinned::default() };
+    if unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut allowed) }
+        != 0
+    {
+        return Pinned {
+            skipped: Some("the process's CPUs could not be read"),
+            ..Pinned::default()
+        };
     }
     // SAFETY: CPU_ISSET reads a bit of the set just filled, for indices within its size.
-    let cpus: Vec<usize> = (0..libc::CPU_SETSIZE as usize).filter(|&c| unsafe { libc::CPU_ISSET(c, &allowed) }).collect();
+    let cpus: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
+        .filter(|&c| unsafe { libc::CPU_ISSET(c, &allowed) })
+        .collect();
     if cpus.len() < 2 {
-        return Pinned { skipped: Some("one CPU"), ..Pinned::default() };
+        return Pinned {
+            skipped: Some("one CPU"),
+            ..Pinned::default()
+        };
     }
     let mut threads = Vec::new();
     for (i, &tid) in workers.iter().enumerate() {
@@ -158,17 +205,33 @@ fn pin(workers: &[u32]) -> Pinned {
         // process; a thread that has ended since is an error, not undefined behaviour.
         let mut one: libc::cpu_set_t = unsafe { std::mem::zeroed() };
         unsafe { libc::CPU_SET(cpus[i % cpus.len()], &mut one) };
-        if unsafe { libc::sched_setaffinity(tid as libc::pid_t, std::mem::size_of::<libc::cpu_set_t>(), &one) } == 0 {
+        if unsafe {
+            libc::sched_setaffinity(
+                tid as libc::pid_t,
+                std::mem::size_of::<libc::cpu_set_t>(),
+                &one,
+            )
+        } == 0
+        {
             threads.push(tid);
         }
     }
-    let skipped = threads.is_empty().then_some("the threads could not be pinned");
-    Pinned { threads, cpus: cpus.len().min(workers.len()), skipped }
+    let skipped = threads
+        .is_empty()
+        .then_some("the threads could not be pinned");
+    Pinned {
+        threads,
+        cpus: cpus.len().min(workers.len()),
+        skipped,
+    }
 }
 
 #[cfg(not(target_os = "linux"))]
 fn pin(_: &[u32]) -> Pinned {
-    Pinned { skipped: Some("not Linux"), ..Pinned::default() }
+    Pinned {
+        skipped: Some("not Linux"),
+        ..Pinned::default()
+    }
 }
 
 #[cfg(test)]
@@ -177,9 +240,20 @@ mod tests {
 
     #[test]
     fn the_workers_are_the_unnamed_threads_after_the_rasterizers() {
-        let t = |v: &[(u32, &str)]| v.iter().map(|&(t, n)| (t, n.to_string())).collect::<Vec<_>>();
+        let t = |v: &[(u32, &str)]| {
+            v.iter()
+                .map(|&(t, n)| (t, n.to_string()))
+                .collect::<Vec<_>>()
+        };
         // As one device opens: a queue thread, 2 rasterizers, 2 workers, the cache thread.
-        let one = t(&[(16, "moto"), (17, "llvmpipe-0"), (18, "llvmpipe-1"), (19, "moto"), (20, "moto"), (21, "moto:disk$0")]);
+        let one = t(&[
+            (16, "moto"),
+            (17, "llvmpipe-0"),
+            (18, "llvmpipe-1"),
+            (19, "moto"),
+            (20, "moto"),
+            (21, "moto:disk$0"),
+        ]);
         assert_eq!(compute_workers(&one, "moto"), [19, 20]);
         // No rasterizers (another driver): nothing.
         assert!(compute_workers(&t(&[(5, "moto"), (6, "moto")]), "moto").is_empty());
@@ -188,7 +262,13 @@ mod tests {
         assert_eq!(compute_workers(&more, "w"), [19]);
         // A thread of the application's own, started between the rasterizers and the workers
         // by another of its threads, is not taken for a worker.
-        let app = t(&[(17, "llvmpipe-0"), (18, "llvmpipe-1"), (19, "ros-spinner"), (20, "moto"), (21, "moto")]);
+        let app = t(&[
+            (17, "llvmpipe-0"),
+            (18, "llvmpipe-1"),
+            (19, "ros-spinner"),
+            (20, "moto"),
+            (21, "moto"),
+        ]);
         assert_eq!(compute_workers(&app, "moto"), [20, 21]);
         // Where the opener's name could not be read, any name but the rasterizers' and the
         // cache thread's.
@@ -197,14 +277,37 @@ mod tests {
 
     #[test]
     fn thread_ids_count_on_past_pid_max_from_the_bottom() {
-        let t = |v: &[(u32, &str)]| v.iter().map(|&(t, n)| (t, n.to_string())).collect::<Vec<_>>();
+        let t = |v: &[(u32, &str)]| {
+            v.iter()
+                .map(|&(t, n)| (t, n.to_string()))
+                .collect::<Vec<_>>()
+        };
         // Ids wrapped at 32768 between the rasterizers and the workers.
-        let new = t(&[(5, "moto"), (6, "moto"), (7, "moto:disk$0"), (32765, "moto"), (32766, "llvmpipe-0"), (32767, "llvmpipe-1")]);
+        let new = t(&[
+            (5, "moto"),
+            (6, "moto"),
+            (7, "moto:disk$0"),
+            (32765, "moto"),
+            (32766, "llvmpipe-0"),
+            (32767, "llvmpipe-1"),
+        ]);
         let ordered = in_start_order(new, 32764, 32768);
-        assert_eq!(ordered.iter().map(|(t, _)| *t).collect::<Vec<_>>(), [32765, 32766, 32767, 5, 6, 7]);
+        assert_eq!(
+            ordered.iter().map(|(t, _)| *t).collect::<Vec<_>>(),
+            [32765, 32766, 32767, 5, 6, 7]
+        );
         assert_eq!(compute_workers(&ordered, "moto"), [5, 6]);
         // Without a wrap the order is the ids'.
-        let plain = in_start_order(t(&[(20, "moto"), (18, "llvmpipe-1"), (17, "llvmpipe-0"), (19, "moto")]), 16, 32768);
+        let plain = in_start_order(
+            t(&[
+                (20, "moto"),
+                (18, "llvmpipe-1"),
+                (17, "llvmpipe-0"),
+                (19, "moto"),
+            ]),
+            16,
+            32768,
+        );
         assert_eq!(compute_workers(&plain, "moto"), [19, 20]);
     }
 }

@@ -42,7 +42,10 @@ impl std::fmt::Display for WidthChoice {
 /// thread exists (it changes the environment) and before any [`Gpu`](crate::Gpu) or
 /// adapter list; the `moto` binary and the benchmarks do. GPUs ignore the variable.
 pub fn prefer_native_width() -> WidthChoice {
-    let choice = decide(std::env::var_os(VAR).map(|v| v.to_string_lossy().into_owned()), wide_fma_ratio);
+    let choice = decide(
+        std::env::var_os(VAR).map(|v| v.to_string_lossy().into_owned()),
+        wide_fma_ratio,
+    );
     if matches!(choice, WidthChoice::Wide { .. }) {
         std::env::set_var(VAR, "512");
     }
@@ -70,7 +73,10 @@ pub fn wide_fma_ratio() -> Option<f64> {
 pub fn fma_gflops() -> Option<[f64; 2]> {
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        if is_x86_feature_detected!("avx512f")
+            && is_x86_feature_detected!("avx2")
+            && is_x86_feature_detected!("fma")
+        {
             const ITERS: usize = 100_000;
             let gflops = |lanes: usize, f: &dyn Fn() -> f32| {
                 let best = (0..5)
@@ -102,7 +108,10 @@ mod x86 {
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn fma256(iters: usize) -> f32 {
         // Values the compiler cannot see, so that it keeps every FMA.
-        let (m, a) = (_mm256_set1_ps(black_box(0.999_9)), _mm256_set1_ps(black_box(1e-4)));
+        let (m, a) = (
+            _mm256_set1_ps(black_box(0.999_9)),
+            _mm256_set1_ps(black_box(1e-4)),
+        );
         let mut acc = [_mm256_set1_ps(black_box(0.5)); CHAINS];
         for _ in 0..iters {
             for x in acc.iter_mut() {
@@ -110,20 +119,30 @@ mod x86 {
             }
         }
         let mut out = [0f32; 8];
-        _mm256_storeu_ps(out.as_mut_ptr(), acc.iter().fold(_mm256_setzero_ps(), |s, &x| _mm256_add_ps(s, x)));
+        _mm256_storeu_ps(
+            out.as_mut_ptr(),
+            acc.iter()
+                .fold(_mm256_setzero_ps(), |s, &x| _mm256_add_ps(s, x)),
+        );
         out.iter().sum()
     }
 
     #[target_feature(enable = "avx512f")]
     pub unsafe fn fma512(iters: usize) -> f32 {
-        let (m, a) = (_mm512_set1_ps(black_box(0.999_9)), _mm512_set1_ps(black_box(1e-4)));
+        let (m, a) = (
+            _mm512_set1_ps(black_box(0.999_9)),
+            _mm512_set1_ps(black_box(1e-4)),
+        );
         let mut acc = [_mm512_set1_ps(black_box(0.5)); CHAINS];
         for _ in 0..iters {
             for x in acc.iter_mut() {
                 *x = _mm512_fmadd_ps(*x, m, a);
             }
         }
-        _mm512_reduce_add_ps(acc.iter().fold(_mm512_setzero_ps(), |s, &x| _mm512_add_ps(s, x)))
+        _mm512_reduce_add_ps(
+            acc.iter()
+                .fold(_mm512_setzero_ps(), |s, &x| _mm512_add_ps(s, x)),
+        )
     }
 }
 
@@ -144,10 +163,21 @@ mod tests {
     #[test]
     fn a_set_width_wins_and_only_a_full_rate_core_goes_wide() {
         let never = || -> Option<f64> { panic!("no probe where the variable is set") };
-        assert_eq!(decide(Some("256".into()), never), WidthChoice::Set("256".into()));
-        assert_eq!(decide(None, || Some(1.97)), WidthChoice::Wide { ratio: 1.97 });
-        assert_eq!(decide(None, || Some(1.02)), WidthChoice::Default { ratio: Some(1.02) });
+        assert_eq!(
+            decide(Some("256".into()), never),
+            WidthChoice::Set("256".into())
+        );
+        assert_eq!(
+            decide(None, || Some(1.97)),
+            WidthChoice::Wide { ratio: 1.97 }
+        );
+        assert_eq!(
+            decide(None, || Some(1.02)),
+            WidthChoice::Default { ratio: Some(1.02) }
+        );
         assert_eq!(decide(None, || None), WidthChoice::Default { ratio: None });
-        assert!(WidthChoice::Wide { ratio: 1.97 }.to_string().contains("LP_NATIVE_VECTOR_WIDTH=256 keeps"));
+        assert!(WidthChoice::Wide { ratio: 1.97 }
+            .to_string()
+            .contains("LP_NATIVE_VECTOR_WIDTH=256 keeps"));
     }
 }

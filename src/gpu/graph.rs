@@ -46,20 +46,60 @@ struct QueuedCopy {
 
 enum CopyTarget {
     /// `rows` rows of `width` texels, `row_bytes` apart in the buffer, from texture row `dst_row` on.
-    Texture { texture: wgpu::Texture, row_bytes: u32, width: u32, rows: u32, dst_row: u32 },
+    Texture {
+        texture: wgpu::Texture,
+        row_bytes: u32,
+        width: u32,
+        rows: u32,
+        dst_row: u32,
+    },
     /// `size` bytes from byte `offset` of another buffer on.
-    Buffer { buffer: wgpu::Buffer, offset: u64, size: u64 },
+    Buffer {
+        buffer: wgpu::Buffer,
+        offset: u64,
+        size: u64,
+    },
 }
 
 impl QueuedCopy {
     fn encode(&self, encoder: &mut wgpu::CommandEncoder) {
         match &self.to {
-            CopyTarget::Texture { texture, row_bytes, width, rows, dst_row } => encoder.copy_buffer_to_texture(
-                wgpu::TexelCopyBufferInfo { buffer: &self.buffer, layout: wgpu::TexelCopyBufferLayout { offset: self.offset, bytes_per_row: Some(*row_bytes), rows_per_image: None } },
-                wgpu::TexelCopyTextureInfo { texture, mip_level: 0, origin: wgpu::Origin3d { x: 0, y: *dst_row, z: 0 }, aspect: wgpu::TextureAspect::All },
-                wgpu::Extent3d { width: *width, height: *rows, depth_or_array_layers: 1 },
+            CopyTarget::Texture {
+                texture,
+                row_bytes,
+                width,
+                rows,
+                dst_row,
+            } => encoder.copy_buffer_to_texture(
+                wgpu::TexelCopyBufferInfo {
+                    buffer: &self.buffer,
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset: self.offset,
+                        bytes_per_row: Some(*row_bytes),
+                        rows_per_image: None,
+                    },
+                },
+                wgpu::TexelCopyTextureInfo {
+                    texture,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d {
+                        x: 0,
+                        y: *dst_row,
+                        z: 0,
+                    },
+                    aspect: wgpu::TextureAspect::All,
+                },
+                wgpu::Extent3d {
+                    width: *width,
+                    height: *rows,
+                    depth_or_array_layers: 1,
+                },
             ),
-            CopyTarget::Buffer { buffer, offset, size } => encoder.copy_buffer_to_buffer(&self.buffer, self.offset, buffer, *offset, *size),
+            CopyTarget::Buffer {
+                buffer,
+                offset,
+                size,
+            } => encoder.copy_buffer_to_buffer(&self.buffer, self.offset, buffer, *offset, *size),
         }
     }
 }
@@ -142,7 +182,18 @@ impl Drop for Graph {
 impl Graph {
     pub(crate) fn new(gpu: Arc<Gpu>) -> Self {
         let id = gpu.inputs.open();
-        Graph { gpu, dispatches: Vec::new(), resources: Vec::new(), params: Vec::new(), pending: Vec::new(), copies: Vec::new(), reads: Vec::new(), error: None, created: Instant::now(), id }
+        Graph {
+            gpu,
+            dispatches: Vec::new(),
+            resources: Vec::new(),
+            params: Vec::new(),
+            pending: Vec::new(),
+            copies: Vec::new(),
+            reads: Vec::new(),
+            error: None,
+            created: Instant::now(),
+            id,
+        }
     }
 
     /// Number of dispatches recorded so far.
@@ -187,7 +238,12 @@ impl Graph {
         groups: [u32; 3],
     ) -> Result<()> {
         if bindings.len() != kernel.bindings.len() {
-            return Err(Error::Gpu(format!("kernel `{}` takes {} bindings, got {}", kernel.name, kernel.bindings.len(), bindings.len())));
+            return Err(Error::Gpu(format!(
+                "kernel `{}` takes {} bindings, got {}",
+                kernel.name,
+                kernel.bindings.len(),
+                bindings.len()
+            )));
         }
         let max = self.gpu.limits.max_compute_workgroups_per_dimension;
         if groups.iter().any(|&g| g > max) {
@@ -204,7 +260,12 @@ impl Graph {
                 Slot::Pending(match self.pending.iter().position(|p| p.key == key) {
                     Some(i) => i,
                     None => {
-                        self.pending.push(PendingKernel { key, kernel: *kernel, consts: consts.to_vec(), subst: subst.to_vec() });
+                        self.pending.push(PendingKernel {
+                            key,
+                            kernel: *kernel,
+                            consts: consts.to_vec(),
+                            subst: subst.to_vec(),
+                        });
                         self.pending.len() - 1
                     }
                 })
@@ -228,7 +289,13 @@ impl Graph {
         }
         let at = self.params.len();
         self.params.extend_from_slice(params);
-        self.dispatches.push(Dispatch { built, resources: start..self.resources.len(), params: at..self.params.len(), groups, label: kernel.name });
+        self.dispatches.push(Dispatch {
+            built,
+            resources: start..self.resources.len(),
+            params: at..self.params.len(),
+            groups,
+            label: kernel.name,
+        });
         Ok(())
     }
 
@@ -242,19 +309,41 @@ impl Graph {
     /// run after the dispatches recorded so far and before those recorded next (the compute
     /// pass is split there). `row_bytes` must be a multiple of 256 and the offset of 16 (wgpu's
     /// rules for buffer-to-texture copies). Errors are kept for `submit`, as with [`Graph::dispatch`].
-    pub fn copy_to_texture(&mut self, src: &Tensor, row_bytes: u32, tex: &super::TextureWeights, width: u32, rows: u32, dst_row: u32) -> Result<()> {
+    pub fn copy_to_texture(
+        &mut self,
+        src: &Tensor,
+        row_bytes: u32,
+        tex: &super::TextureWeights,
+        width: u32,
+        rows: u32,
+        dst_row: u32,
+    ) -> Result<()> {
         let offset = src.dtype.bytes(src.offset);
         let end = offset + row_bytes as u64 * rows.saturating_sub(1) as u64 + 16 * width as u64;
         let size = tex.texture.size();
-        let r = if !row_bytes.is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) || !offset.is_multiple_of(16) || (16 * width) > row_bytes {
+        let r = if !row_bytes.is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT)
+            || !offset.is_multiple_of(16)
+            || (16 * width) > row_bytes
+        {
             Err(Error::shape(format!("texture copy: rows of {row_bytes} bytes from byte {offset} (rows must be multiples of 256 bytes holding {width} texels, the start a multiple of 16)")))
         } else if end > src.buffer().size() {
             Err(Error::shape(format!("texture copy: {rows} rows of {row_bytes} bytes from byte {offset} pass the end of a {}-byte buffer", src.buffer().size())))
         } else if width > size.width || dst_row as u64 + rows as u64 > size.height as u64 {
             Err(Error::shape(format!("texture copy: {rows} rows of {width} texels from row {dst_row} pass a {}x{} texture", size.width, size.height)))
         } else {
-            let to = CopyTarget::Texture { texture: tex.texture.clone(), row_bytes, width, rows, dst_row };
-            self.copies.push(QueuedCopy { before: self.dispatches.len(), buffer: src.buffer().clone(), offset, to });
+            let to = CopyTarget::Texture {
+                texture: tex.texture.clone(),
+                row_bytes,
+                width,
+                rows,
+                dst_row,
+            };
+            self.copies.push(QueuedCopy {
+                before: self.dispatches.len(),
+                buffer: src.buffer().clone(),
+                offset,
+                to,
+            });
             Ok(())
         };
         self.keep_error(r)
@@ -266,18 +355,32 @@ impl Graph {
     /// where a kernel reads a buffer at about 1 GB/s. Errors are kept for `submit`.
     pub fn copy_buffer(&mut self, src: &Tensor, dst: &Tensor, n: usize) -> Result<()> {
         let r = if src.dtype != dst.dtype || n > src.numel() || n > dst.numel() {
-            Err(Error::shape(format!("buffer copy of {n} elements from {:?} {:?} into {:?} {:?}", src.dtype, src.shape, dst.dtype, dst.shape)))
+            Err(Error::shape(format!(
+                "buffer copy of {n} elements from {:?} {:?} into {:?} {:?}",
+                src.dtype, src.shape, dst.dtype, dst.shape
+            )))
         } else if src.buffer() == dst.buffer() {
             Err(Error::shape("buffer copy within one buffer"))
         } else {
             let (offset, size) = (src.dtype.bytes(src.offset), src.dtype.bytes(n));
             let aligned = |v: u64| v.is_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
-            if size > 0 && !(aligned(offset) && aligned(dst.dtype.bytes(dst.offset)) && aligned(size)) {
+            if size > 0
+                && !(aligned(offset) && aligned(dst.dtype.bytes(dst.offset)) && aligned(size))
+            {
                 Err(Error::shape(format!("buffer copy of {size} bytes from byte {offset}: offsets and size must be multiples of 4 bytes")))
             } else {
                 if size > 0 {
-                    let to = CopyTarget::Buffer { buffer: dst.buffer().clone(), offset: dst.dtype.bytes(dst.offset), size };
-                    self.copies.push(QueuedCopy { before: self.dispatches.len(), buffer: src.buffer().clone(), offset, to });
+                    let to = CopyTarget::Buffer {
+                        buffer: dst.buffer().clone(),
+                        offset: dst.dtype.bytes(dst.offset),
+                        size,
+                    };
+                    self.copies.push(QueuedCopy {
+                        before: self.dispatches.len(),
+                        buffer: src.buffer().clone(),
+                        offset,
+                        to,
+                    });
                 }
                 Ok(())
             }
@@ -286,7 +389,12 @@ impl Graph {
     }
 
     /// Encodes the copies from `next` on that run before dispatch `at`; returns the next one.
-    fn encode_copies(&self, encoder: &mut wgpu::CommandEncoder, at: usize, mut next: usize) -> usize {
+    fn encode_copies(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        at: usize,
+        mut next: usize,
+    ) -> usize {
         while let Some(c) = self.copies.get(next).filter(|c| c.before <= at) {
             c.encode(encoder);
             next += 1;
@@ -309,7 +417,10 @@ impl Graph {
     fn resolve(&mut self) -> Result<Vec<Arc<Built>>> {
         let pending = std::mem::take(&mut self.pending);
         let built: Vec<Result<Arc<Built>>> = if pending.len() <= 1 {
-            pending.iter().map(|p| self.gpu.pipeline(&p.kernel, &p.consts, &p.subst)).collect()
+            pending
+                .iter()
+                .map(|p| self.gpu.pipeline(&p.kernel, &p.consts, &p.subst))
+                .collect()
         } else {
             let threads = pipeline_threads().min(pending.len());
             let gpu = &self.gpu;
@@ -322,7 +433,9 @@ impl Graph {
                     .map(|_| {
                         sc.spawn(|| {
                             let mut mine = Vec::new();
-                            while let Some(&i) = order.get(next.fetch_add(1, std::sync::atomic::Ordering::Relaxed)) {
+                            while let Some(&i) =
+                                order.get(next.fetch_add(1, std::sync::atomic::Ordering::Relaxed))
+                            {
                                 let p = &pending[i];
                                 mine.push((i, gpu.pipeline(&p.kernel, &p.consts, &p.subst)));
                             }
@@ -330,16 +443,28 @@ impl Graph {
                         })
                     })
                     .collect();
-                workers.into_iter().map(|w| w.join().unwrap_or_default()).collect()
+                workers
+                    .into_iter()
+                    .map(|w| w.join().unwrap_or_default())
+                    .collect()
             });
             if std::env::var_os("MOTO_LOG_PIPELINES").is_some() {
-                eprintln!("[moto] built {} pipelines on {threads} threads in {:.0} ms", pending.len(), t0.elapsed().as_secs_f64() * 1e3);
+                eprintln!(
+                    "[moto] built {} pipelines on {threads} threads in {:.0} ms",
+                    pending.len(),
+                    t0.elapsed().as_secs_f64() * 1e3
+                );
             }
-            let mut out: Vec<Option<Result<Arc<Built>>>> = (0..pending.len()).map(|_| None).collect();
+            let mut out: Vec<Option<Result<Arc<Built>>>> =
+                (0..pending.len()).map(|_| None).collect();
             for (i, r) in done.into_iter().flatten() {
                 out[i] = Some(r);
             }
-            out.into_iter().map(|o| o.unwrap_or_else(|| Err(Error::Gpu("pipeline build thread panicked".into())))).collect()
+            out.into_iter()
+                .map(|o| {
+                    o.unwrap_or_else(|| Err(Error::Gpu("pipeline build thread panicked".into())))
+                })
+                .collect()
         };
         let built = built.into_iter().collect::<Result<Vec<_>>>()?;
         Ok(self
@@ -354,11 +479,38 @@ impl Graph {
 
     /// Uploads the parameters and finds or makes the bind group of every dispatch; returns
     /// them with their dynamic offsets into the arena. `binds` stays locked until the submit.
-    fn bind_groups(&self, binds: &mut super::bind::Inner, built: &[Arc<Built>]) -> Result<Vec<(wgpu::BindGroup, u32)>> {
+    fn bind_groups(
+        &self,
+        binds: &mut super::bind::Inner,
+        built: &[Arc<Built>],
+    ) -> Result<Vec<(wgpu::BindGroup, u32)>> {
         let gpu = &self.gpu;
-        let offsets = binds.write_params(gpu, self.dispatches.iter().map(|d| &self.params[d.params.clone()]))?;
+        let offsets = binds.write_params(
+            gpu,
+            self.dispatches
+                .iter()
+                .map(|d| &self.params[d.params.clone()]),
+        )?;
         let keep = !gpu.poison.load(std::sync::atomic::Ordering::Relaxed);
-        Ok(self.dispatches.iter().zip(built).zip(offsets).map(|((d, b), off)| (binds.group(&gpu.device, b, &self.resources[d.resources.clone()], d.params.len(), d.label, keep), off)).collect())
+        Ok(self
+            .dispatches
+            .iter()
+            .zip(built)
+            .zip(offsets)
+            .map(|((d, b), off)| {
+                (
+                    binds.group(
+                        &gpu.device,
+                        b,
+                        &self.resources[d.resources.clone()],
+                        d.params.len(),
+                        d.label,
+                        keep,
+                    ),
+                    off,
+                )
+            })
+            .collect())
     }
 
     /// Readback buffers for the requested tensors (kept across submissions, see inputs.rs),
@@ -370,7 +522,13 @@ impl Graph {
                 let bytes = t.dtype.bytes(t.numel()).div_ceil(4) * 4;
                 let buf = Self::readback_buffer(&self.gpu, bytes);
                 if bytes > 0 {
-                    encoder.copy_buffer_to_buffer(t.buffer(), t.dtype.bytes(t.offset), &buf, 0, bytes);
+                    encoder.copy_buffer_to_buffer(
+                        t.buffer(),
+                        t.dtype.bytes(t.offset),
+                        &buf,
+                        0,
+                        bytes,
+                    );
                 }
                 (buf, t.dtype.bytes(t.numel()))
             })
@@ -396,11 +554,16 @@ impl Graph {
         for (buf, _) in &staged {
             buf.slice(..).map_async(wgpu::MapMode::Read, |_| {});
         }
-        gpu.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::DeviceLost(e.to_string()))?;
+        gpu.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::DeviceLost(e.to_string()))?;
         gpu.check()?;
         for (buf, len) in staged {
             {
-                let view = buf.slice(..).get_mapped_range().map_err(|e| Error::Gpu(e.to_string()))?;
+                let view = buf
+                    .slice(..)
+                    .get_mapped_range()
+                    .map_err(|e| Error::Gpu(e.to_string()))?;
                 data.push(view[..len as usize].to_vec());
             }
             buf.unmap();
@@ -411,8 +574,13 @@ impl Graph {
 
     /// Adds this graph to the device's submission and dispatch counters (profiled or not).
     fn count(&self) {
-        self.gpu.submissions.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        self.gpu.dispatched.fetch_add(self.dispatches.len() as u64, std::sync::atomic::Ordering::Relaxed);
+        self.gpu
+            .submissions
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.gpu.dispatched.fetch_add(
+            self.dispatches.len() as u64,
+            std::sync::atomic::Ordering::Relaxed,
+        );
     }
 
     /// Encodes every recorded dispatch into one compute pass, submits once, waits, and returns
@@ -424,7 +592,12 @@ impl Graph {
         if self.gpu.is_profiling() {
             let gpu = self.gpu.clone();
             let (out, times) = self.submit_profiled()?;
-            if let Some(v) = gpu.profile.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
+            if let Some(v) = gpu
+                .profile
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .as_mut()
+            {
                 v.extend(times);
             }
             return Ok(out);
@@ -435,7 +608,12 @@ impl Graph {
         let gpu = self.gpu.clone();
         let mut binds = gpu.binds.lock();
         let groups = self.bind_groups(&mut binds, &built)?;
-        let mut encoder = self.gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("forward") });
+        let mut encoder = self
+            .gpu
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("forward"),
+            });
         // One compute pass, split where a texture copy sits between two dispatches.
         let n = self.dispatches.len();
         let (mut start, mut next) = (0, 0);
@@ -443,7 +621,10 @@ impl Graph {
             next = self.encode_copies(&mut encoder, start, next);
             let end = self.copies.get(next).map_or(n, |c| c.before);
             if end > start {
-                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("forward"), timestamp_writes: None });
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("forward"),
+                    timestamp_writes: None,
+                });
                 let mut last: Option<&Arc<Built>> = None;
                 for i in start..end {
                     let (d, b, (bg, off)) = (&self.dispatches[i], &built[i], &groups[i]);
@@ -466,7 +647,9 @@ impl Graph {
         binds.submitted();
         drop(binds);
         let host = self.created.elapsed().as_nanos() as u64;
-        self.gpu.host_ns.fetch_add(host, std::sync::atomic::Ordering::Relaxed);
+        self.gpu
+            .host_ns
+            .fetch_add(host, std::sync::atomic::Ordering::Relaxed);
         Self::finish_reads(&self.gpu, staged)
     }
 
@@ -491,14 +674,22 @@ impl Graph {
             let period = gpu.queue.get_timestamp_period() as f64;
             for (ci, chunk) in self.dispatches.chunks(CHUNK).enumerate() {
                 let n = chunk.len() as u32;
-                let qs = gpu.device.create_query_set(&wgpu::QuerySetDescriptor { label: Some("profile"), ty: wgpu::QueryType::Timestamp, count: 2 * n });
+                let qs = gpu.device.create_query_set(&wgpu::QuerySetDescriptor {
+                    label: Some("profile"),
+                    ty: wgpu::QueryType::Timestamp,
+                    count: 2 * n,
+                });
                 let resolve = gpu.device.create_buffer(&wgpu::BufferDescriptor {
                     label: Some("timestamps"),
                     size: 16 * n as u64,
                     usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
                     mapped_at_creation: false,
                 });
-                let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("profile") });
+                let mut encoder =
+                    gpu.device
+                        .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                            label: Some("profile"),
+                        });
                 for (i, d) in chunk.iter().enumerate() {
                     next = self.encode_copies(&mut encoder, ci * CHUNK + i, next);
                     let i = i as u32;
@@ -523,26 +714,47 @@ impl Graph {
                 let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(&out.data[0]);
                 for (i, d) in chunk.iter().enumerate() {
                     let dt = ticks[2 * i + 1].saturating_sub(ticks[2 * i]) as f64 * period / 1e6;
-                    times.push(KernelTime { label: d.label, ms: dt });
+                    times.push(KernelTime {
+                        label: d.label,
+                        ms: dt,
+                    });
                 }
             }
         } else {
-            for (i, ((d, b), (bg, off))) in self.dispatches.iter().zip(&built).zip(&groups).enumerate() {
+            for (i, ((d, b), (bg, off))) in
+                self.dispatches.iter().zip(&built).zip(&groups).enumerate()
+            {
                 let t0 = Instant::now();
-                let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("profile") });
+                let mut encoder =
+                    gpu.device
+                        .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                            label: Some("profile"),
+                        });
                 next = self.encode_copies(&mut encoder, i, next);
                 {
-                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(d.label), timestamp_writes: None });
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some(d.label),
+                        timestamp_writes: None,
+                    });
                     pass.set_pipeline(&b.pipeline);
                     pass.set_bind_group(0, bg, &[*off]);
                     pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
                 }
                 gpu.queue_submit(encoder.finish());
-                gpu.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::DeviceLost(e.to_string()))?;
-                times.push(KernelTime { label: d.label, ms: t0.elapsed().as_secs_f64() * 1e3 });
+                gpu.device
+                    .poll(wgpu::PollType::wait_indefinitely())
+                    .map_err(|e| Error::DeviceLost(e.to_string()))?;
+                times.push(KernelTime {
+                    label: d.label,
+                    ms: t0.elapsed().as_secs_f64() * 1e3,
+                });
             }
         }
-        let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
+        let mut encoder = gpu
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("readback"),
+            });
         self.encode_copies(&mut encoder, usize::MAX, next);
         let staged = self.staging(&mut encoder);
         gpu.queue_submit(encoder.finish());

@@ -38,7 +38,10 @@ impl Free {
     fn take(&mut self, size: u64, open: &BTreeSet<u64>) -> Option<wgpu::Buffer> {
         let oldest = open.first().copied().unwrap_or(u64::MAX);
         let free = self.by_size.get_mut(&size)?;
-        let buf = free.iter().find(|(_, &freed)| freed <= oldest).map(|(b, _)| b.clone())?;
+        let buf = free
+            .iter()
+            .find(|(_, &freed)| freed <= oldest)
+            .map(|(b, _)| b.clone())?;
         free.remove(&buf);
         self.bytes -= size;
         Some(buf)
@@ -49,7 +52,10 @@ impl Free {
             return Some(buf);
         }
         self.bytes += buf.size();
-        self.by_size.entry(buf.size()).or_default().insert(buf, freed);
+        self.by_size
+            .entry(buf.size())
+            .or_default()
+            .insert(buf, freed);
         None
     }
 }
@@ -75,32 +81,52 @@ impl InputPool {
 
     /// A graph was submitted or dropped.
     pub(crate) fn close(&self, id: u64) {
-        self.graphs.lock().unwrap_or_else(|p| p.into_inner()).open.remove(&id);
+        self.graphs
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .open
+            .remove(&id);
     }
 
     /// A free input buffer of `size` that no open graph binds, if one is kept.
     pub(crate) fn take_input(&self, size: u64) -> Option<wgpu::Buffer> {
         let graphs = self.graphs.lock().unwrap_or_else(|p| p.into_inner());
-        self.inputs.lock().unwrap_or_else(|p| p.into_inner()).take(size, &graphs.open)
+        self.inputs
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take(size, &graphs.open)
     }
 
     /// Keeps a freed input buffer for a later input; returns it where too much is kept already.
     pub(crate) fn give_input(&self, buf: wgpu::Buffer) -> Option<wgpu::Buffer> {
         let freed = self.graphs.lock().unwrap_or_else(|p| p.into_inner()).next;
-        let back = self.inputs.lock().unwrap_or_else(|p| p.into_inner()).give(buf, freed);
+        let back = self
+            .inputs
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .give(buf, freed);
         if let Some(b) = &back {
-            self.input_bytes.fetch_sub(b.size(), std::sync::atomic::Ordering::Relaxed);
+            self.input_bytes
+                .fetch_sub(b.size(), std::sync::atomic::Ordering::Relaxed);
         }
         back
     }
 
     /// A free readback buffer of `size`, if one is kept.
     pub(crate) fn take_readback(&self, size: u64) -> Option<wgpu::Buffer> {
-        self.readbacks.lock().unwrap_or_else(|p| p.into_inner()).take(size, &BTreeSet::new())
+        self.readbacks
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take(size, &BTreeSet::new())
     }
 
     /// Keeps an unmapped readback buffer (dropped where too much is kept already).
     pub(crate) fn give_readback(&self, buf: wgpu::Buffer) {
-        drop(self.readbacks.lock().unwrap_or_else(|p| p.into_inner()).give(buf, 0));
+        drop(
+            self.readbacks
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .give(buf, 0),
+        );
     }
 }

@@ -146,12 +146,24 @@ impl KernelOverrides {
             tune_off: std::env::var("MOTO_TUNE").is_ok_and(|v| v == "0"),
             mm_no_splitk: on("MOTO_MM_NO_SPLITK"),
             mm_coop: on("MOTO_MM_COOP"),
-            mm_tiled_rows: std::env::var("MOTO_MM_TILED_ROWS").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
-            attn_qpl: std::env::var("MOTO_ATTN_QPL").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4].contains(n)),
-            attn_kt: std::env::var("MOTO_ATTN_KT").ok().and_then(|v| v.parse().ok()).filter(|n| [1, 2, 4, 8].contains(n)),
+            mm_tiled_rows: std::env::var("MOTO_MM_TILED_ROWS")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .filter(|n| [1, 2, 4].contains(n)),
+            attn_qpl: std::env::var("MOTO_ATTN_QPL")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .filter(|n| [1, 2, 4].contains(n)),
+            attn_kt: std::env::var("MOTO_ATTN_KT")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .filter(|n| [1, 2, 4, 8].contains(n)),
             attn_no_tex: on("MOTO_ATTN_NO_TEX"),
             norm_no_tex: on("MOTO_NORM_NO_TEX"),
-            kernels_for: std::env::var("MOTO_KERNELS_FOR").ok().as_deref().and_then(parse_kernels_for),
+            kernels_for: std::env::var("MOTO_KERNELS_FOR")
+                .ok()
+                .as_deref()
+                .and_then(parse_kernels_for),
         }
     }
 }
@@ -229,7 +241,9 @@ pub fn coop_16_f16_f32(p: &wgpu::CooperativeMatrixProperties) -> bool {
 }
 
 fn env_off(name: &str) -> bool {
-    std::env::var(name).map(|v| v != "0" && !v.is_empty()).unwrap_or(false)
+    std::env::var(name)
+        .map(|v| v != "0" && !v.is_empty())
+        .unwrap_or(false)
 }
 
 impl Gpu {
@@ -244,26 +258,38 @@ impl Gpu {
     async fn new_async(opts: &GpuOptions) -> Result<Arc<Gpu>> {
         // Threads before the driver starts its own (see cpu_threads.rs).
         let threads_before = cpu_threads::snapshot();
-        let spec_text = opts.adapter.clone().or_else(|| std::env::var("MOTO_ADAPTER").ok());
+        let spec_text = opts
+            .adapter
+            .clone()
+            .or_else(|| std::env::var("MOTO_ADAPTER").ok());
         let spec = AdapterSpec::parse(spec_text.as_deref().unwrap_or(""))?;
         let adapter = adapter::pick(&spec).await?;
         let info = adapter.get_info();
         let offered = adapter.features();
         let mut features = wgpu::Features::empty();
-        let f16 = offered.contains(wgpu::Features::SHADER_F16) && !opts.no_f16 && !env_off("MOTO_NO_F16");
+        let f16 =
+            offered.contains(wgpu::Features::SHADER_F16) && !opts.no_f16 && !env_off("MOTO_NO_F16");
         if f16 {
             features |= wgpu::Features::SHADER_F16;
         }
-        let sg_on = offered.contains(wgpu::Features::SUBGROUP) && !opts.no_subgroup && !env_off("MOTO_NO_SUBGROUP");
+        let sg_on = offered.contains(wgpu::Features::SUBGROUP)
+            && !opts.no_subgroup
+            && !env_off("MOTO_NO_SUBGROUP");
         if sg_on {
             features |= wgpu::Features::SUBGROUP;
         }
-        let ts = offered.contains(wgpu::Features::TIMESTAMP_QUERY) && !opts.no_timestamp && !env_off("MOTO_NO_TIMESTAMP");
+        let ts = offered.contains(wgpu::Features::TIMESTAMP_QUERY)
+            && !opts.no_timestamp
+            && !env_off("MOTO_NO_TIMESTAMP");
         if ts {
             features |= wgpu::Features::TIMESTAMP_QUERY;
         }
-        let storage_texture = offered.contains(wgpu::Features::TEXTURE_ADAPTER_SPECIFIC_FORMAT_FEATURES)
-            && adapter.get_texture_format_features(wgpu::TextureFormat::Rgba32Uint).flags.contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY);
+        let storage_texture = offered
+            .contains(wgpu::Features::TEXTURE_ADAPTER_SPECIFIC_FORMAT_FEATURES)
+            && adapter
+                .get_texture_format_features(wgpu::TextureFormat::Rgba32Uint)
+                .flags
+                .contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY);
         if storage_texture {
             features |= wgpu::Features::TEXTURE_ADAPTER_SPECIFIC_FORMAT_FEATURES;
         }
@@ -271,14 +297,25 @@ impl Gpu {
         // Ask for everything the adapter offers: MAE-L and GPT tensors need more than the
         // WebGPU defaults (256 MiB buffers, 128 MiB bindings, 256 invocations).
         let limits = adapter.limits();
-        let fixed_sg = (info.subgroup_min_size == info.subgroup_max_size).then_some(info.subgroup_min_size);
-        let coop_offered = if offered.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX) { adapter.cooperative_matrix_properties() } else { Vec::new() };
+        let fixed_sg =
+            (info.subgroup_min_size == info.subgroup_max_size).then_some(info.subgroup_min_size);
+        let coop_offered = if offered.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX) {
+            adapter.cooperative_matrix_properties()
+        } else {
+            Vec::new()
+        };
         let coop = overrides.mm_coop
             && f16
             && sg_on
             && offered.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX)
             && coop_offered.iter().any(coop_16_f16_f32)
-            && fixed_sg.is_some_and(|sg| [16, 32, 64].contains(&sg) && 4 * sg <= limits.max_compute_invocations_per_workgroup.min(limits.max_compute_workgroup_size_x));
+            && fixed_sg.is_some_and(|sg| {
+                [16, 32, 64].contains(&sg)
+                    && 4 * sg
+                        <= limits
+                            .max_compute_invocations_per_workgroup
+                            .min(limits.max_compute_workgroup_size_x)
+            });
         let experimental = if coop {
             features |= wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
             // SAFETY: wgpu's token for experimental features; only asked for with MOTO_MM_COOP=1,
@@ -298,7 +335,10 @@ impl Gpu {
             })
             .await
             .map_err(|e| Error::Device(e.to_string()))?;
-        let mut subgroup = (sg_on && info.subgroup_min_size == info.subgroup_max_size && info.subgroup_min_size >= 4 && info.subgroup_min_size <= 64)
+        let mut subgroup = (sg_on
+            && info.subgroup_min_size == info.subgroup_max_size
+            && info.subgroup_min_size >= 4
+            && info.subgroup_min_size <= 64)
             .then_some(info.subgroup_min_size);
         let mut coop = coop;
         let mut subgroup_refused = None;
@@ -321,14 +361,21 @@ impl Gpu {
             // Destroyed too: a device destroyed under a loaded model must fail its next call
             // as lost (at the Gpu's own drop nothing reads this any more).
             device.set_device_lost_callback(move |reason, msg| {
-                let why = if msg.is_empty() { format!("{reason:?}") } else { format!("{reason:?}: {msg}") };
+                let why = if msg.is_empty() {
+                    format!("{reason:?}")
+                } else {
+                    format!("{reason:?}: {msg}")
+                };
                 *lost.lock().unwrap_or_else(|p| p.into_inner()) = Some(why);
             });
         }
         let pinned = if info.device_type == wgpu::DeviceType::Cpu {
             cpu_threads::pin_new_workers(&threads_before)
         } else {
-            cpu_threads::Pinned { skipped: Some("not a CPU adapter"), ..Default::default() }
+            cpu_threads::Pinned {
+                skipped: Some("not a CPU adapter"),
+                ..Default::default()
+            }
         };
         let dummy = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("dummy"),
@@ -341,7 +388,13 @@ impl Gpu {
             queue,
             info,
             limits,
-            caps: Caps { f16, subgroup, timestamp: ts, storage_texture, coop },
+            caps: Caps {
+                f16,
+                subgroup,
+                timestamp: ts,
+                storage_texture,
+                coop,
+            },
             coop_offered,
             subgroup_refused,
             overrides,
@@ -380,16 +433,25 @@ impl Gpu {
     pub fn adapter_name(&self) -> String {
         let i = &self.info;
         // Benchmark rows name what changes their numbers beyond the adapter itself.
-        let coop = if self.caps.coop { ", cooperative-matrix matmul" } else { "" };
+        let coop = if self.caps.coop {
+            ", cooperative-matrix matmul"
+        } else {
+            ""
+        };
         match self.kernel_device() {
-            d if d != i.device_type => format!("{} ({:?}, {:?}, kernels for {d:?}{coop})", i.name, i.backend, i.device_type),
+            d if d != i.device_type => format!(
+                "{} ({:?}, {:?}, kernels for {d:?}{coop})",
+                i.name, i.backend, i.device_type
+            ),
             _ => format!("{} ({:?}, {:?}{coop})", i.name, i.backend, i.device_type),
         }
     }
 
     /// Largest storage binding the device allows, in bytes.
     pub fn max_binding(&self) -> u64 {
-        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
+        self.limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size)
     }
 
     /// Returns the first error the device reported since the last check (validation, out of
@@ -414,12 +476,14 @@ impl Gpu {
     /// Weight bytes uploaded between two submissions at most (256 MiB by default; the queue
     /// copies them in while the rest loads). Tests set it small.
     pub fn set_upload_flush(&self, bytes: u64) {
-        self.upload_flush.store(bytes.max(1), std::sync::atomic::Ordering::Relaxed);
+        self.upload_flush
+            .store(bytes.max(1), std::sync::atomic::Ordering::Relaxed);
     }
 
     /// How often uploads were submitted while a model loaded (see [`Gpu::set_upload_flush`]).
     pub fn upload_flushes(&self) -> u64 {
-        self.upload_flushes.load(std::sync::atomic::Ordering::Relaxed)
+        self.upload_flushes
+            .load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Turns NaN-poisoned fresh activations on or off (for tests).
@@ -435,7 +499,12 @@ impl Gpu {
     /// Bytes currently held by the activation pool (free and in use; the pool only grows, so
     /// this is also its peak), by per-call input buffers and by scratch textures.
     pub fn pool_bytes(&self) -> u64 {
-        self.pool.total_bytes() + self.inputs.input_bytes.load(std::sync::atomic::Ordering::Relaxed) + self.scratch.bytes()
+        self.pool.total_bytes()
+            + self
+                .inputs
+                .input_bytes
+                .load(std::sync::atomic::Ordering::Relaxed)
+            + self.scratch.bytes()
     }
 
     /// Graph submissions so far.
@@ -452,7 +521,12 @@ impl Gpu {
     /// reuse nearly all of its own).
     pub fn bind_groups(&self) -> BindGroupStats {
         let b = self.binds.lock();
-        BindGroupStats { created: b.created, reused: b.reused, cached: b.cached(), caching: !b.off }
+        BindGroupStats {
+            created: b.created,
+            reused: b.reused,
+            cached: b.cached(),
+            caching: !b.off,
+        }
     }
 
     /// Chunks of staging memory made so far for inputs and kernel parameters (staging.rs);
@@ -468,7 +542,10 @@ impl Gpu {
 
     /// Whether [`Gpu::profiled`] is collecting kernel times right now.
     pub fn is_profiling(&self) -> bool {
-        self.profile.lock().unwrap_or_else(|p| p.into_inner()).is_some()
+        self.profile
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .is_some()
     }
 
     /// Runs `f` with every graph submission profiled (timestamp queries, one pass per dispatch)
@@ -477,7 +554,12 @@ impl Gpu {
     pub fn profiled<R>(&self, f: impl FnOnce() -> Result<R>) -> Result<(R, Vec<KernelTime>)> {
         *self.profile.lock().unwrap_or_else(|p| p.into_inner()) = Some(Vec::new());
         let r = f();
-        let times = self.profile.lock().unwrap_or_else(|p| p.into_inner()).take().unwrap_or_default();
+        let times = self
+            .profile
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take()
+            .unwrap_or_default();
         Ok((r?, times))
     }
 

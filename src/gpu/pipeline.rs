@@ -50,7 +50,11 @@ pub(crate) struct Key {
 }
 
 impl Key {
-    pub(crate) fn of(k: &KernelDesc, consts: &[(&'static str, f64)], subst: &[(String, String)]) -> Key {
+    pub(crate) fn of(
+        k: &KernelDesc,
+        consts: &[(&'static str, f64)],
+        subst: &[(String, String)],
+    ) -> Key {
         Key {
             name: k.name,
             src: k.source.as_ptr() as usize,
@@ -62,7 +66,14 @@ impl Key {
 }
 
 /// The parts of a [`Key`], hashed the same whether owned or borrowed.
-fn hash_key<H: Hasher>(h: &mut H, name: &str, src: usize, entry: &str, consts: impl ExactSizeIterator<Item = (&'static str, u64)>, subst: &[(String, String)]) {
+fn hash_key<H: Hasher>(
+    h: &mut H,
+    name: &str,
+    src: usize,
+    entry: &str,
+    consts: impl ExactSizeIterator<Item = (&'static str, u64)>,
+    subst: &[(String, String)],
+) {
     (name, src, entry, consts.len()).hash(h);
     consts.for_each(|c| c.hash(h));
     subst.hash(h);
@@ -70,7 +81,14 @@ fn hash_key<H: Hasher>(h: &mut H, name: &str, src: usize, entry: &str, consts: i
 
 impl Hash for Key {
     fn hash<H: Hasher>(&self, h: &mut H) {
-        hash_key(h, self.name, self.src, self.entry, self.consts.iter().copied(), &self.subst);
+        hash_key(
+            h,
+            self.name,
+            self.src,
+            self.entry,
+            self.consts.iter().copied(),
+            &self.subst,
+        );
     }
 }
 
@@ -84,7 +102,14 @@ struct KeyRef<'a> {
 
 impl Hash for KeyRef<'_> {
     fn hash<H: Hasher>(&self, h: &mut H) {
-        hash_key(h, self.k.name, self.k.source.as_ptr() as usize, self.k.entry, self.consts.iter().map(|(n, v)| (*n, v.to_bits())), self.subst);
+        hash_key(
+            h,
+            self.k.name,
+            self.k.source.as_ptr() as usize,
+            self.k.entry,
+            self.consts.iter().map(|(n, v)| (*n, v.to_bits())),
+            self.subst,
+        );
     }
 }
 
@@ -94,7 +119,11 @@ impl Equivalent<Key> for KeyRef<'_> {
             && key.src == self.k.source.as_ptr() as usize
             && key.entry == self.k.entry
             && key.consts.len() == self.consts.len()
-            && key.consts.iter().zip(self.consts).all(|(a, b)| a.0 == b.0 && a.1 == b.1.to_bits())
+            && key
+                .consts
+                .iter()
+                .zip(self.consts)
+                .all(|(a, b)| a.0 == b.0 && a.1 == b.1.to_bits())
             && key.subst == self.subst
     }
 }
@@ -120,23 +149,46 @@ pub fn specialize_source(source: &str, subst: &[(String, String)]) -> String {
 
 impl Gpu {
     /// The pipeline for `k` if it was built already.
-    pub(crate) fn cached_pipeline(&self, k: &KernelDesc, consts: &[(&'static str, f64)], subst: &[(String, String)]) -> Option<Arc<Built>> {
-        self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).get(&KeyRef { k, consts, subst }).cloned()
+    pub(crate) fn cached_pipeline(
+        &self,
+        k: &KernelDesc,
+        consts: &[(&'static str, f64)],
+        subst: &[(String, String)],
+    ) -> Option<Arc<Built>> {
+        self.pipelines
+            .map
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(&KeyRef { k, consts, subst })
+            .cloned()
     }
 
     /// The pipeline for `k` with override constants `consts` and source substitutions `subst`.
-    pub(crate) fn pipeline(&self, k: &KernelDesc, consts: &[(&'static str, f64)], subst: &[(String, String)]) -> Result<Arc<Built>> {
+    pub(crate) fn pipeline(
+        &self,
+        k: &KernelDesc,
+        consts: &[(&'static str, f64)],
+        subst: &[(String, String)],
+    ) -> Result<Arc<Built>> {
         let key = Key::of(k, consts, subst);
-        if let Some(b) = self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).get(&key) {
+        if let Some(b) = self
+            .pipelines
+            .map
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(&key)
+        {
             return Ok(b.clone());
         }
         let src = specialize_source(k.source, subst);
         let log = std::env::var_os("MOTO_LOG_PIPELINES").is_some();
         let (t0, bytes) = (std::time::Instant::now(), src.len());
-        let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some(k.name),
-            source: wgpu::ShaderSource::Wgsl(src.into()),
-        });
+        let module = self
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(k.name),
+                source: wgpu::ShaderSource::Wgsl(src.into()),
+            });
         let mut entries: Vec<wgpu::BindGroupLayoutEntry> = k
             .bindings
             .iter()
@@ -145,13 +197,21 @@ impl Gpu {
                 binding: i as u32,
                 visibility: wgpu::ShaderStages::COMPUTE,
                 ty: match kind {
-                    BindKind::TextureU32 | BindKind::TextureWriteU32 => wgpu::BindingType::StorageTexture {
-                        access: if *kind == BindKind::TextureU32 { wgpu::StorageTextureAccess::ReadOnly } else { wgpu::StorageTextureAccess::WriteOnly },
-                        format: wgpu::TextureFormat::Rgba32Uint,
-                        view_dimension: wgpu::TextureViewDimension::D2,
-                    },
+                    BindKind::TextureU32 | BindKind::TextureWriteU32 => {
+                        wgpu::BindingType::StorageTexture {
+                            access: if *kind == BindKind::TextureU32 {
+                                wgpu::StorageTextureAccess::ReadOnly
+                            } else {
+                                wgpu::StorageTextureAccess::WriteOnly
+                            },
+                            format: wgpu::TextureFormat::Rgba32Uint,
+                            view_dimension: wgpu::TextureViewDimension::D2,
+                        }
+                    }
                     _ => wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Storage { read_only: *kind == BindKind::Read },
+                        ty: wgpu::BufferBindingType::Storage {
+                            read_only: *kind == BindKind::Read,
+                        },
                         has_dynamic_offset: false,
                         min_binding_size: None,
                     },
@@ -163,35 +223,64 @@ impl Gpu {
             binding: k.bindings.len() as u32,
             visibility: wgpu::ShaderStages::COMPUTE,
             // A dynamic offset: the parameters of every dispatch share one arena (see bind.rs).
-            ty: wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Uniform, has_dynamic_offset: true, min_binding_size: None },
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: true,
+                min_binding_size: None,
+            },
             count: None,
         });
-        let layout = self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(k.name), entries: &entries });
-        let pl = self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some(k.name),
-            bind_group_layouts: &[Some(&layout)],
-            immediate_size: 0,
-        });
-        let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some(k.name),
-            layout: Some(&pl),
-            module: &module,
-            entry_point: Some(k.entry),
-            compilation_options: wgpu::PipelineCompilationOptions { constants: consts, zero_initialize_workgroup_memory: false },
-            cache: None,
-        });
-        self.check().map_err(|e| Error::Gpu(format!("building kernel `{}::{}`: {e}", k.name, k.entry)))?;
+        let layout = self
+            .device
+            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some(k.name),
+                entries: &entries,
+            });
+        let pl = self
+            .device
+            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some(k.name),
+                bind_group_layouts: &[Some(&layout)],
+                immediate_size: 0,
+            });
+        let pipeline = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(k.name),
+                layout: Some(&pl),
+                module: &module,
+                entry_point: Some(k.entry),
+                compilation_options: wgpu::PipelineCompilationOptions {
+                    constants: consts,
+                    zero_initialize_workgroup_memory: false,
+                },
+                cache: None,
+            });
+        self.check()
+            .map_err(|e| Error::Gpu(format!("building kernel `{}::{}`: {e}", k.name, k.entry)))?;
         if log {
-            eprintln!("[moto] built pipeline `{}` {consts:?} ({bytes} bytes of WGSL) in {:.0} ms", k.name, t0.elapsed().as_secs_f64() * 1e3);
+            eprintln!(
+                "[moto] built pipeline `{}` {consts:?} ({bytes} bytes of WGSL) in {:.0} ms",
+                k.name,
+                t0.elapsed().as_secs_f64() * 1e3
+            );
         }
         let built = Arc::new(Built { pipeline, layout });
-        self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).insert(key, built.clone());
+        self.pipelines
+            .map
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(key, built.clone());
         Ok(built)
     }
 
     /// Number of distinct pipelines built so far.
     pub fn pipeline_count(&self) -> usize {
-        self.pipelines.map.lock().unwrap_or_else(|p| p.into_inner()).len()
+        self.pipelines
+            .map
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .len()
     }
 }
 
@@ -204,17 +293,30 @@ mod tests {
     /// key, every lookup would miss and rebuild the pipeline's key at submit.
     #[test]
     fn a_borrowed_key_hashes_and_compares_as_its_owned_key() {
-        let k = KernelDesc { name: "k", source: "src", entry: "main", bindings: &[] };
+        let k = KernelDesc {
+            name: "k",
+            source: "src",
+            entry: "main",
+            bindings: &[],
+        };
         let subst = vec![("A".to_string(), "B".to_string())];
         let hasher = hashbrown::DefaultHashBuilder::default();
         for consts in [vec![], vec![("TM", 4.0), ("HAS_BIAS", 1.0)]] {
             let owned = Key::of(&k, &consts, &subst);
-            let borrowed = KeyRef { k: &k, consts: &consts, subst: &subst };
+            let borrowed = KeyRef {
+                k: &k,
+                consts: &consts,
+                subst: &subst,
+            };
             assert_eq!(hasher.hash_one(&owned), hasher.hash_one(&borrowed));
             assert!(borrowed.equivalent(&owned));
             let other = [("TM", 8.0), ("HAS_BIAS", 1.0)];
-            assert!(!KeyRef { k: &k, consts: &other, subst: &subst }.equivalent(&owned));
+            assert!(!KeyRef {
+                k: &k,
+                consts: &other,
+                subst: &subst
+            }
+            .equivalent(&owned));
         }
     }
 }
-

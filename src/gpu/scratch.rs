@@ -75,26 +75,60 @@ impl Gpu {
     }
 
     /// [`Gpu::scratch_texture`] for `use_`: textures of different uses are never the same one.
-    pub fn scratch_texture_for(&self, use_: Scratch, width: usize, rows: usize) -> Result<Arc<TextureWeights>> {
-        let width = padded_width(width).filter(|&w| self.texture_fits(w, 1)).unwrap_or(width);
+    pub fn scratch_texture_for(
+        &self,
+        use_: Scratch,
+        width: usize,
+        rows: usize,
+    ) -> Result<Arc<TextureWeights>> {
+        let width = padded_width(width)
+            .filter(|&w| self.texture_fits(w, 1))
+            .unwrap_or(width);
         let height = rows.div_ceil(ROWS) * ROWS;
-        let height = if self.texture_fits(width, height) { height } else { rows };
+        let height = if self.texture_fits(width, height) {
+            height
+        } else {
+            rows
+        };
         if !self.texture_fits(width, height) {
             let limit = self.limits.max_texture_dimension_2d as u64;
-            return Err(Error::TooLarge { name: format!("scratch texture ({width}x{rows} texels)"), bytes: width.max(rows) as u64, limit });
+            return Err(Error::TooLarge {
+                name: format!("scratch texture ({width}x{rows} texels)"),
+                bytes: width.max(rows) as u64,
+                limit,
+            });
         }
         if self.poison.load(std::sync::atomic::Ordering::Relaxed) {
             let nan = f32::NAN.to_bits().to_le_bytes();
-            let bytes: Vec<u8> = nan.iter().copied().cycle().take(width * height * 16).collect();
-            return Ok(Arc::new(self.upload_texture_u32x4("scratch (poisoned)", &bytes, width, height)?));
+            let bytes: Vec<u8> = nan
+                .iter()
+                .copied()
+                .cycle()
+                .take(width * height * 16)
+                .collect();
+            return Ok(Arc::new(self.upload_texture_u32x4(
+                "scratch (poisoned)",
+                &bytes,
+                width,
+                height,
+            )?));
         }
-        let mut map = self.scratch.by_width.lock().unwrap_or_else(|p| p.into_inner());
+        let mut map = self
+            .scratch
+            .by_width
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
         if let Some((h, t)) = map.get(&(use_, width)) {
             if *h >= height {
                 return Ok(t.clone());
             }
         }
-        let t = Arc::new(self.empty_texture_u32x4("scratch", width, height, wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST)?);
+        let t = Arc::new(self.empty_texture_u32x4(
+            "scratch",
+            width,
+            height,
+            wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
+        )?);
         map.insert((use_, width), (height, t.clone()));
         Ok(t)
     }

@@ -44,13 +44,22 @@ impl Staging {
 
     /// Records a copy of `bytes` (a multiple of 4, at most [`CHUNK`]) to the start of
     /// `target`, run before the next submission's commands.
-    pub(crate) fn write(&mut self, device: &wgpu::Device, target: &wgpu::Buffer, bytes: &[u8]) -> Result<()> {
+    pub(crate) fn write(
+        &mut self,
+        device: &wgpu::Device,
+        target: &wgpu::Buffer,
+        bytes: &[u8],
+    ) -> Result<()> {
         let len = bytes.len() as u64;
         if len == 0 {
             return Ok(());
         }
         debug_assert!(len.is_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT) && len <= CHUNK);
-        if self.active.as_ref().is_none_or(|(_, used)| used + len > CHUNK) {
+        if self
+            .active
+            .as_ref()
+            .is_none_or(|(_, used)| used + len > CHUNK)
+        {
             if let Some((full, _)) = self.active.take() {
                 full.unmap();
                 self.filled.push(full);
@@ -69,17 +78,28 @@ impl Staging {
         }
         let (chunk, used) = self.active.as_mut().expect("a chunk made active above");
         let at = *used;
-        chunk.get_mapped_range_mut(at..at + len).map_err(|e| Error::Gpu(format!("staging memory: {e}")))?.copy_from_slice(bytes);
+        chunk
+            .get_mapped_range_mut(at..at + len)
+            .map_err(|e| Error::Gpu(format!("staging memory: {e}")))?
+            .copy_from_slice(bytes);
         // Map alignment (8) for the next write's range.
         *used = (at + len).next_multiple_of(wgpu::MAP_ALIGNMENT);
-        let encoder = self.pending.get_or_insert_with(|| device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("staged writes") }));
+        let encoder = self.pending.get_or_insert_with(|| {
+            device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("staged writes"),
+            })
+        });
         encoder.copy_buffer_to_buffer(chunk, at, target, 0, len);
         Ok(())
     }
 
     /// Submits the pending copies, then `commands`, in one queue submit, and maps the chunks
     /// they read again for later writes (ready after the next device poll).
-    pub(crate) fn submit(&mut self, queue: &wgpu::Queue, commands: impl IntoIterator<Item = wgpu::CommandBuffer>) {
+    pub(crate) fn submit(
+        &mut self,
+        queue: &wgpu::Queue,
+        commands: impl IntoIterator<Item = wgpu::CommandBuffer>,
+    ) {
         if let Some((chunk, _)) = self.active.take() {
             chunk.unmap();
             self.filled.push(chunk);

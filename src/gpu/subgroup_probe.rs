@@ -32,7 +32,10 @@ pub async fn check(device: &wgpu::Device, queue: &wgpu::Queue, size: u32) -> Res
 
 async fn run(device: &wgpu::Device, queue: &wgpu::Queue, wg: u32) -> Result<Vec<u32>, String> {
     let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-    let module = device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some("subgroup_probe"), source: wgpu::ShaderSource::Wgsl(source(wg).into()) });
+    let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: Some("subgroup_probe"),
+        source: wgpu::ShaderSource::Wgsl(source(wg).into()),
+    });
     let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
         label: Some("subgroup_probe"),
         layout: None,
@@ -48,11 +51,19 @@ async fn run(device: &wgpu::Device, queue: &wgpu::Queue, wg: u32) -> Result<Vec<
         contents: &vec![0xff; bytes as usize],
         usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
     });
-    let back = device.create_buffer(&wgpu::BufferDescriptor { label: Some("subgroup_probe readback"), size: bytes, usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST, mapped_at_creation: false });
+    let back = device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("subgroup_probe readback"),
+        size: bytes,
+        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
     let bind = device.create_bind_group(&wgpu::BindGroupDescriptor {
         label: Some("subgroup_probe"),
         layout: &pipeline.get_bind_group_layout(0),
-        entries: &[wgpu::BindGroupEntry { binding: 0, resource: out.as_entire_binding() }],
+        entries: &[wgpu::BindGroupEntry {
+            binding: 0,
+            resource: out.as_entire_binding(),
+        }],
     });
     let mut enc = device.create_command_encoder(&Default::default());
     {
@@ -67,7 +78,12 @@ async fn run(device: &wgpu::Device, queue: &wgpu::Queue, wg: u32) -> Result<Vec<
         return Err(format!("the check did not build: {e}"));
     }
     back.slice(..).map_async(wgpu::MapMode::Read, |_| {});
-    device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| format!("the check did not finish: {e}"))?;
-    let view = back.slice(..).get_mapped_range().map_err(|e| format!("the check's readback: {e}"))?;
+    device
+        .poll(wgpu::PollType::wait_indefinitely())
+        .map_err(|e| format!("the check did not finish: {e}"))?;
+    let view = back
+        .slice(..)
+        .get_mapped_range()
+        .map_err(|e| format!("the check's readback: {e}"))?;
     Ok(bytemuck::cast_slice(&view).to_vec())
 }

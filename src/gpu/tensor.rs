@@ -59,14 +59,30 @@ pub(crate) struct BufferPool {
 impl BufferPool {
     fn take(&self, device: &wgpu::Device, bytes: u64) -> wgpu::Buffer {
         let size = bucket(bytes);
-        if let Some(b) = self.free.lock().unwrap_or_else(|p| p.into_inner()).get_mut(&size).and_then(|f| f.pop_first()) {
+        if let Some(b) = self
+            .free
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get_mut(&size)
+            .and_then(|f| f.pop_first())
+        {
             return b;
         }
         *self.total.lock().unwrap_or_else(|p| p.into_inner()) += size;
-        device.create_buffer(&wgpu::BufferDescriptor { label: Some("activation"), size, usage: USAGE, mapped_at_creation: false })
+        device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("activation"),
+            size,
+            usage: USAGE,
+            mapped_at_creation: false,
+        })
     }
     fn give(&self, buf: wgpu::Buffer) {
-        self.free.lock().unwrap_or_else(|p| p.into_inner()).entry(buf.size()).or_default().insert(buf);
+        self.free
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .entry(buf.size())
+            .or_default()
+            .insert(buf);
     }
     pub(crate) fn total_bytes(&self) -> u64 {
         *self.total.lock().unwrap_or_else(|p| p.into_inner())
@@ -91,7 +107,8 @@ pub(crate) struct Held {
 
 impl Drop for Held {
     fn drop(&mut self) {
-        self.counter.fetch_sub(self.bytes, std::sync::atomic::Ordering::Relaxed);
+        self.counter
+            .fetch_sub(self.bytes, std::sync::atomic::Ordering::Relaxed);
     }
 }
 
@@ -131,7 +148,9 @@ pub struct TextureWeights {
 
 impl std::fmt::Debug for TextureWeights {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("TextureWeights").field("view", &self.view).finish()
+        f.debug_struct("TextureWeights")
+            .field("view", &self.view)
+            .finish()
     }
 }
 
@@ -153,7 +172,11 @@ pub struct Tensor {
 
 impl std::fmt::Debug for Tensor {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Tensor({:?}, {:?}, +{})", self.shape, self.dtype, self.offset)
+        write!(
+            f,
+            "Tensor({:?}, {:?}, +{})",
+            self.shape, self.dtype, self.offset
+        )
     }
 }
 
@@ -175,16 +198,30 @@ impl Tensor {
     /// Same data, new shape (same element count).
     pub fn reshape(&self, shape: &[usize]) -> Result<Tensor> {
         if shape.iter().product::<usize>() != self.numel() {
-            return Err(Error::shape(format!("cannot reshape {:?} to {shape:?}", self.shape)));
+            return Err(Error::shape(format!(
+                "cannot reshape {:?} to {shape:?}",
+                self.shape
+            )));
         }
-        Ok(Tensor { shape: shape.to_vec(), ..self.clone() })
+        Ok(Tensor {
+            shape: shape.to_vec(),
+            ..self.clone()
+        })
     }
     /// Rows `start..start+len` of a tensor viewed as (rows, cols), without a copy.
     pub fn rows_view(&self, start: usize, len: usize) -> Result<Tensor> {
         if start + len > self.rows() {
-            return Err(Error::shape(format!("rows {start}..{} out of {:?}", start + len, self.shape)));
+            return Err(Error::shape(format!(
+                "rows {start}..{} out of {:?}",
+                start + len,
+                self.shape
+            )));
         }
-        Ok(Tensor { shape: vec![len, self.cols()], offset: self.offset + start * self.cols(), ..self.clone() })
+        Ok(Tensor {
+            shape: vec![len, self.cols()],
+            offset: self.offset + start * self.cols(),
+            ..self.clone()
+        })
     }
 }
 
@@ -197,17 +234,45 @@ impl Gpu {
         if self.poison.load(std::sync::atomic::Ordering::Relaxed) {
             let size = padded(bytes);
             let nan = vec![0x7fc0_0000u32; (size / 4) as usize];
-            let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some("poisoned"), contents: bytemuck::cast_slice(&nan), usage: USAGE });
-            return Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Own(self.binds.clone()), _held: None }), shape: shape.to_vec(), dtype, offset: 0 });
+            let buffer = self
+                .device
+                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: Some("poisoned"),
+                    contents: bytemuck::cast_slice(&nan),
+                    usage: USAGE,
+                });
+            return Ok(Tensor {
+                storage: Arc::new(Storage {
+                    buffer,
+                    home: Home::Own(self.binds.clone()),
+                    _held: None,
+                }),
+                shape: shape.to_vec(),
+                dtype,
+                offset: 0,
+            });
         }
         let buffer = self.pool.take(&self.device, bytes);
-        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Pool(self.pool.clone()), _held: None }), shape: shape.to_vec(), dtype, offset: 0 })
+        Ok(Tensor {
+            storage: Arc::new(Storage {
+                buffer,
+                home: Home::Pool(self.pool.clone()),
+                _held: None,
+            }),
+            shape: shape.to_vec(),
+            dtype,
+            offset: 0,
+        })
     }
 
     pub(crate) fn check_size(&self, name: &str, bytes: u64) -> Result<()> {
         let limit = self.max_binding();
         if bytes > limit {
-            return Err(Error::TooLarge { name: name.to_string(), bytes, limit });
+            return Err(Error::TooLarge {
+                name: name.to_string(),
+                bytes,
+                limit,
+            });
         }
         Ok(())
     }
@@ -216,13 +281,26 @@ impl Gpu {
     /// inputs of its size class: a call made again binds the same buffer (inputs.rs says when
     /// one may be written again). Weights go through [`Gpu::upload_bytes`], whose buffers are
     /// freed with their model.
-    pub fn input_bytes(&self, name: &str, bytes: &[u8], shape: &[usize], dtype: DType) -> Result<Tensor> {
+    pub fn input_bytes(
+        &self,
+        name: &str,
+        bytes: &[u8],
+        shape: &[usize],
+        dtype: DType,
+    ) -> Result<Tensor> {
         self.check_lost()?;
         let mut data = self.padded_upload(name, bytes, shape, dtype)?;
         let size = bucket(bytes.len() as u64);
         let buffer = self.inputs.take_input(size).unwrap_or_else(|| {
-            self.inputs.input_bytes.fetch_add(size, std::sync::atomic::Ordering::Relaxed);
-            self.device.create_buffer(&wgpu::BufferDescriptor { label: Some("input"), size, usage: USAGE, mapped_at_creation: false })
+            self.inputs
+                .input_bytes
+                .fetch_add(size, std::sync::atomic::Ordering::Relaxed);
+            self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("input"),
+                size,
+                usage: USAGE,
+                mapped_at_creation: false,
+            })
         });
         if self.poison.load(std::sync::atomic::Ordering::Relaxed) {
             // Past the tensor's own 16-byte padding: NaN, so a kernel reading there fails.
@@ -234,14 +312,26 @@ impl Gpu {
             }
         }
         self.write_staged(&buffer, &data)?;
-        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Input(self.inputs.clone(), self.binds.clone()), _held: None }), shape: shape.to_vec(), dtype, offset: 0 })
+        Ok(Tensor {
+            storage: Arc::new(Storage {
+                buffer,
+                home: Home::Input(self.inputs.clone(), self.binds.clone()),
+                _held: None,
+            }),
+            shape: shape.to_vec(),
+            dtype,
+            offset: 0,
+        })
     }
 
     /// Writes `data` to the start of `buffer` before the next submission: through the
     /// staging chunks where it fits one (staging.rs), else through `queue.write_buffer`.
     pub(crate) fn write_staged(&self, buffer: &wgpu::Buffer, data: &[u8]) -> Result<()> {
         if super::staging::Staging::stages(data.len() as u64) {
-            self.staging.lock().unwrap_or_else(|p| p.into_inner()).write(&self.device, buffer, data)
+            self.staging
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .write(&self.device, buffer, data)
         } else {
             self.queue.write_buffer(buffer, 0, data);
             Ok(())
@@ -250,12 +340,18 @@ impl Gpu {
 
     /// Submits the writes staged since the last submission (no commands of its own).
     fn queue_submit_empty(&self) {
-        self.staging.lock().unwrap_or_else(|p| p.into_inner()).submit(&self.queue, []);
+        self.staging
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .submit(&self.queue, []);
     }
 
     /// Submits `commands` after the writes staged since the last submission.
     pub(crate) fn queue_submit(&self, commands: wgpu::CommandBuffer) {
-        self.staging.lock().unwrap_or_else(|p| p.into_inner()).submit(&self.queue, [commands]);
+        self.staging
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .submit(&self.queue, [commands]);
     }
 
     pub fn input_f32(&self, name: &str, data: &[f32], shape: &[usize]) -> Result<Tensor> {
@@ -268,12 +364,33 @@ impl Gpu {
 
     /// Uploads raw bytes into a buffer of its own, freed when its last tensor drops (weights
     /// and tables made at load; per-call inputs go through [`Gpu::input_bytes`]).
-    pub fn upload_bytes(&self, name: &str, bytes: &[u8], shape: &[usize], dtype: DType) -> Result<Tensor> {
+    pub fn upload_bytes(
+        &self,
+        name: &str,
+        bytes: &[u8],
+        shape: &[usize],
+        dtype: DType,
+    ) -> Result<Tensor> {
         self.check_lost()?;
         let data = self.padded_upload(name, bytes, shape, dtype)?;
-        let buffer = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(name), contents: &data, usage: USAGE });
+        let buffer = self
+            .device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(name),
+                contents: &data,
+                usage: USAGE,
+            });
         let held = self.count_upload(data.len() as u64)?;
-        Ok(Tensor { storage: Arc::new(Storage { buffer, home: Home::Own(self.binds.clone()), _held: Some(held) }), shape: shape.to_vec(), dtype, offset: 0 })
+        Ok(Tensor {
+            storage: Arc::new(Storage {
+                buffer,
+                home: Home::Own(self.binds.clone()),
+                _held: Some(held),
+            }),
+            shape: shape.to_vec(),
+            dtype,
+            offset: 0,
+        })
     }
 
     /// Counts `bytes` of weights uploaded; once [`Gpu::set_upload_flush`]'s bytes (256 MiB by
@@ -285,22 +402,36 @@ impl Gpu {
     fn count_upload(&self, bytes: u64) -> Result<Held> {
         use std::sync::atomic::Ordering::Relaxed;
         self.held.fetch_add(bytes, Relaxed);
-        let held = Held { bytes, counter: self.held.clone() };
+        let held = Held {
+            bytes,
+            counter: self.held.clone(),
+        };
         if self.unflushed.fetch_add(bytes, Relaxed) + bytes >= self.upload_flush.load(Relaxed) {
             self.unflushed.store(0, Relaxed);
             self.upload_flushes.fetch_add(1, Relaxed);
             self.queue_submit_empty();
-            self.device.poll(wgpu::PollType::Poll).map_err(|e| Error::DeviceLost(e.to_string()))?;
+            self.device
+                .poll(wgpu::PollType::Poll)
+                .map_err(|e| Error::DeviceLost(e.to_string()))?;
         }
         Ok(held)
     }
 
     /// `bytes` checked against `shape` and the binding limit, zero-padded to 16-byte words.
     /// Borrowed where `bytes` is whole words already (a frame, most weights): no copy.
-    fn padded_upload<'a>(&self, name: &str, bytes: &'a [u8], shape: &[usize], dtype: DType) -> Result<std::borrow::Cow<'a, [u8]>> {
+    fn padded_upload<'a>(
+        &self,
+        name: &str,
+        bytes: &'a [u8],
+        shape: &[usize],
+        dtype: DType,
+    ) -> Result<std::borrow::Cow<'a, [u8]>> {
         let n: usize = shape.iter().product();
         if dtype.bytes(n) != bytes.len() as u64 {
-            return Err(Error::shape(format!("`{name}`: {} bytes for shape {shape:?} {dtype:?}", bytes.len())));
+            return Err(Error::shape(format!(
+                "`{name}`: {} bytes for shape {shape:?} {dtype:?}",
+                bytes.len()
+            )));
         }
         self.check_size(name, bytes.len() as u64)?;
         let len = padded(bytes.len() as u64) as usize;
@@ -321,36 +452,91 @@ impl Gpu {
     /// Uploads `bytes` (row-major, 16 bytes per texel) as a `width` x `height` Rgba32Uint
     /// texture, read in kernels as `texture_storage_2d<rgba32uint, read>`
     /// ([`super::BindKind::TextureU32`]; needs [`super::Caps::storage_texture`]).
-    pub fn upload_texture_u32x4(&self, name: &str, bytes: &[u8], width: usize, height: usize) -> Result<TextureWeights> {
+    pub fn upload_texture_u32x4(
+        &self,
+        name: &str,
+        bytes: &[u8],
+        width: usize,
+        height: usize,
+    ) -> Result<TextureWeights> {
         if bytes.len() != width * height * 16 {
-            return Err(Error::shape(format!("`{name}`: {} bytes for a {width}x{height} texture of 16-byte texels", bytes.len())));
+            return Err(Error::shape(format!(
+                "`{name}`: {} bytes for a {width}x{height} texture of 16-byte texels",
+                bytes.len()
+            )));
         }
-        let (texture, size) = self.create_texture_u32x4(name, width, height, wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST)?;
+        let (texture, size) = self.create_texture_u32x4(
+            name,
+            width,
+            height,
+            wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
+        )?;
         self.queue.write_texture(
-            wgpu::TexelCopyTextureInfo { texture: &texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+            wgpu::TexelCopyTextureInfo {
+                texture: &texture,
+                mip_level: 0,
+                origin: wgpu::Origin3d::ZERO,
+                aspect: wgpu::TextureAspect::All,
+            },
             bytes,
-            wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(width as u32 * 16), rows_per_image: Some(height as u32) },
+            wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(width as u32 * 16),
+                rows_per_image: Some(height as u32),
+            },
             size,
         );
         let held = self.count_upload(bytes.len() as u64)?;
-        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), texture, binds: self.binds.clone(), _held: Some(held) })
+        Ok(TextureWeights {
+            view: texture.create_view(&wgpu::TextureViewDescriptor::default()),
+            texture,
+            binds: self.binds.clone(),
+            _held: Some(held),
+        })
     }
 
     /// A `width` x `height` Rgba32Uint texture with `usage`, its contents undefined.
-    pub(crate) fn empty_texture_u32x4(&self, name: &str, width: usize, height: usize, usage: wgpu::TextureUsages) -> Result<TextureWeights> {
+    pub(crate) fn empty_texture_u32x4(
+        &self,
+        name: &str,
+        width: usize,
+        height: usize,
+        usage: wgpu::TextureUsages,
+    ) -> Result<TextureWeights> {
         let (texture, _) = self.create_texture_u32x4(name, width, height, usage)?;
-        Ok(TextureWeights { view: texture.create_view(&wgpu::TextureViewDescriptor::default()), texture, binds: self.binds.clone(), _held: None })
+        Ok(TextureWeights {
+            view: texture.create_view(&wgpu::TextureViewDescriptor::default()),
+            texture,
+            binds: self.binds.clone(),
+            _held: None,
+        })
     }
 
-    fn create_texture_u32x4(&self, name: &str, width: usize, height: usize, usage: wgpu::TextureUsages) -> Result<(wgpu::Texture, wgpu::Extent3d)> {
+    fn create_texture_u32x4(
+        &self,
+        name: &str,
+        width: usize,
+        height: usize,
+        usage: wgpu::TextureUsages,
+    ) -> Result<(wgpu::Texture, wgpu::Extent3d)> {
         if !self.caps.storage_texture {
-            return Err(Error::Gpu(format!("texture `{name}`: the adapter has no read-only Rgba32Uint storage textures")));
+            return Err(Error::Gpu(format!(
+                "texture `{name}`: the adapter has no read-only Rgba32Uint storage textures"
+            )));
         }
         if !self.texture_fits(width, height) {
             let limit = self.limits.max_texture_dimension_2d as u64;
-            return Err(Error::TooLarge { name: format!("texture `{name}` ({width}x{height} texels)"), bytes: width.max(height) as u64, limit });
+            return Err(Error::TooLarge {
+                name: format!("texture `{name}` ({width}x{height} texels)"),
+                bytes: width.max(height) as u64,
+                limit,
+            });
         }
-        let size = wgpu::Extent3d { width: width as u32, height: height as u32, depth_or_array_layers: 1 };
+        let size = wgpu::Extent3d {
+            width: width as u32,
+            height: height as u32,
+            depth_or_array_layers: 1,
+        };
         let texture = self.device.create_texture(&wgpu::TextureDescriptor {
             label: Some(name),
             size,
@@ -392,7 +578,11 @@ impl Tensor {
     /// The same buffer seen from `extra` elements further in, with a new shape (for writing
     /// into a region of a larger tensor, e.g. rows 1.. of every sequence).
     pub fn offset_view(&self, extra: usize, shape: &[usize]) -> Tensor {
-        Tensor { shape: shape.to_vec(), offset: self.offset + extra, ..self.clone() }
+        Tensor {
+            shape: shape.to_vec(),
+            offset: self.offset + extra,
+            ..self.clone()
+        }
     }
 }
 

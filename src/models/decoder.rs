@@ -30,9 +30,23 @@ impl Decoder {
         Ok(Decoder {
             vq_up_0: Linear::load(gpu, w, "vq_up_resampler.0", WeightLayout::OutIn)?,
             vq_up_2: Linear::load(gpu, w, "vq_up_resampler.2", WeightLayout::OutIn)?,
-            query_pooling_layer: Linear::load(gpu, w, &format!("{p}.embeddings.query_pooling_layer"), WeightLayout::OutIn)?,
-            patch_embeddings: Linear::load(gpu, w, &format!("{p}.embeddings.patch_embeddings.projection"), WeightLayout::OutIn)?,
-            position_embeddings: gpu.upload_f32("decoder.pos", &pos.to_f32()?, &[cfg.num_patches, cfg.vit.hidden])?,
+            query_pooling_layer: Linear::load(
+                gpu,
+                w,
+                &format!("{p}.embeddings.query_pooling_layer"),
+                WeightLayout::OutIn,
+            )?,
+            patch_embeddings: Linear::load(
+                gpu,
+                w,
+                &format!("{p}.embeddings.patch_embeddings.projection"),
+                WeightLayout::OutIn,
+            )?,
+            position_embeddings: gpu.upload_f32(
+                "decoder.pos",
+                &pos.to_f32()?,
+                &[cfg.num_patches, cfg.vit.hidden],
+            )?,
             encoder: VitEncoder::load(gpu, w, &format!("{p}.encoder.layer"), &cfg.vit)?,
             layernorm: Norm::layer_norm(gpu, w, &format!("{p}.layernorm"), cfg.vit.eps)?,
             conv: Linear::load(gpu, w, "decoder.decoder.0", WeightLayout::OutIn)?,
@@ -46,10 +60,16 @@ impl Decoder {
         let b = cond.shape[0];
         let (h, np, q) = (c.vit.hidden, c.num_patches, c.query_num);
         if codes.rows() != b * q {
-            return Err(Error::shape(format!("decoder: {} code rows for {b} frames of {q} tokens", codes.rows())));
+            return Err(Error::shape(format!(
+                "decoder: {} code rows for {b} frames of {q} tokens",
+                codes.rows()
+            )));
         }
         let u = self.vq_up_0.forward(g, codes, Some(Act::Tanh), None)?;
-        let u = self.vq_up_2.forward(g, &u, None, None)?.reshape(&[b, q * h])?;
+        let u = self
+            .vq_up_2
+            .forward(g, &u, None, None)?
+            .reshape(&[b, q * h])?;
         let pooled = self.query_pooling_layer.forward(g, &u, None, None)?;
         // Every patch of frame b gets pooled[b]: broadcast it over the patches as the residual.
         let fused = g.gpu.alloc(&[b * np, h], DType::F32)?;
@@ -57,10 +77,18 @@ impl Decoder {
             g,
             &pooled,
             &fused,
-            &elementwise::CopyBox { n: [1, b, np, h], src_strides: [0, h, 0, 1], src_off: 0, dst_strides: [0, np * h, h, 1], dst_off: 0 },
+            &elementwise::CopyBox {
+                n: [1, b, np, h],
+                src_strides: [0, h, 0, 1],
+                src_off: 0,
+                dst_strides: [0, np * h, h, 1],
+                dst_off: 0,
+            },
         )?;
         let cols = patch::im2col(g, cond, c.patch_size)?;
-        let x = self.patch_embeddings.forward(g, &cols, None, Some(&fused))?;
+        let x = self
+            .patch_embeddings
+            .forward(g, &cols, None, Some(&fused))?;
         let x = elementwise::add(g, &x, &self.position_embeddings)?;
         let enc = self.encoder.forward(g, &x, b, np)?;
         let enc = self.layernorm.forward(g, &enc)?;

@@ -46,7 +46,12 @@ impl MFormer {
             latent_motion_token: w.upload(gpu, "m_former.embeddings.latent_motion_token")?,
             sep_token: w.upload(gpu, "m_former.embeddings.sep_token")?,
             position_and_type: gpu.upload_f32("m_former.pos+type", &pt, &[seq, h])?,
-            projection: Linear::load(gpu, w, "m_former.embeddings.projection", WeightLayout::OutIn)?,
+            projection: Linear::load(
+                gpu,
+                w,
+                "m_former.embeddings.projection",
+                WeightLayout::OutIn,
+            )?,
             encoder: VitEncoder::load(gpu, w, "m_former.encoder.layer", &cfg.vit)?,
             layernorm: Norm::layer_norm(gpu, w, "m_former.layernorm", cfg.vit.eps)?,
             cfg: cfg.clone(),
@@ -56,10 +61,23 @@ impl MFormer {
     /// `frames`: MAE output (F·T, in) of F frames of T tokens; pairs are (frame k, frame k+1)
     /// for k in 0..F−1, so every frame is encoded and projected once. Without `full`, the last
     /// layer computes only the query slots (the motion features are all a tokenizer reads).
-    pub fn forward(&self, g: &mut Graph, frames: &Tensor, num_frames: usize, full: bool) -> Result<MFormerOut> {
-        let (q, t, h) = (self.cfg.query_num, self.cfg.num_patches, self.cfg.vit.hidden);
+    pub fn forward(
+        &self,
+        g: &mut Graph,
+        frames: &Tensor,
+        num_frames: usize,
+        full: bool,
+    ) -> Result<MFormerOut> {
+        let (q, t, h) = (
+            self.cfg.query_num,
+            self.cfg.num_patches,
+            self.cfg.vit.hidden,
+        );
         if num_frames < 2 || frames.rows() != num_frames * t {
-            return Err(Error::shape(format!("M-Former over {num_frames} frames of {t} tokens, input {:?}", frames.shape)));
+            return Err(Error::shape(format!(
+                "M-Former over {num_frames} frames of {t} tokens, input {:?}",
+                frames.shape
+            )));
         }
         let b = num_frames - 1;
         let seq = self.seq_len();
@@ -72,11 +90,17 @@ impl MFormer {
         let s = elementwise::add(g, &s, &self.position_and_type)?;
         if !full {
             let enc = self.encoder.forward_keep(g, &s, b, seq, q)?;
-            return Ok(MFormerOut { last_hidden_state: None, queries: self.layernorm.forward(g, &enc)? });
+            return Ok(MFormerOut {
+                last_hidden_state: None,
+                queries: self.layernorm.forward(g, &enc)?,
+            });
         }
         let enc = self.encoder.forward(g, &s, b, seq)?;
         let out = self.layernorm.forward(g, &enc)?;
         let queries = first_rows(g, &out, b, seq, q)?;
-        Ok(MFormerOut { last_hidden_state: Some(out), queries })
+        Ok(MFormerOut {
+            last_hidden_state: Some(out),
+            queries,
+        })
     }
 }

@@ -31,7 +31,12 @@ impl Mae {
         let cls_pos: Vec<f32> = cls.iter().zip(&pos[..h]).map(|(c, p)| c + p).collect();
         let p = cfg.num_patches();
         Ok(Mae {
-            patch_embeddings: Linear::load(gpu, w, &format!("{prefix}embeddings.patch_embeddings.projection"), WeightLayout::OutIn)?,
+            patch_embeddings: Linear::load(
+                gpu,
+                w,
+                &format!("{prefix}embeddings.patch_embeddings.projection"),
+                WeightLayout::OutIn,
+            )?,
             cls_pos: gpu.upload_f32("mae.cls_pos", &cls_pos, &[h])?,
             position_embeddings: gpu.upload_f32("mae.pos", &pos[h..], &[p, h])?,
             encoder: VitEncoder::load(gpu, w, &format!("{prefix}encoder.layer"), &cfg.vit)?,
@@ -44,7 +49,10 @@ impl Mae {
     pub fn forward(&self, g: &mut Graph, pixels: &Tensor) -> Result<Tensor> {
         let s = self.cfg.image_size;
         if pixels.shape.len() != 4 || pixels.shape[1..] != [self.cfg.channels, s, s] {
-            return Err(Error::shape(format!("MAE expects (B, {}, {s}, {s}) pixels, got {:?}", self.cfg.channels, pixels.shape)));
+            return Err(Error::shape(format!(
+                "MAE expects (B, {}, {s}, {s}) pixels, got {:?}",
+                self.cfg.channels, pixels.shape
+            )));
         }
         let b = pixels.shape[0];
         let (p, h) = (self.cfg.num_patches(), self.cfg.vit.hidden);
@@ -70,7 +78,10 @@ impl Mae {
                 sy: n * h,
                 ldr: h,
                 sr: 0,
-                epi: Epilogue { act: None, residual: Some(&self.position_embeddings) },
+                epi: Epilogue {
+                    act: None,
+                    residual: Some(&self.position_embeddings),
+                },
                 variant: Variant::Auto,
             },
         )?;

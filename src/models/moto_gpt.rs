@@ -76,8 +76,16 @@ pub struct KvState {
 impl KvState {
     /// Sequence 0 alone (batch 1), e.g. to compute the prefix the others will share.
     pub fn first_sequence(&self) -> KvState {
-        let qkv = self.qkv.iter().map(|t| t.offset_view(0, &[t.rows() / self.batch.max(1), t.cols()])).collect();
-        KvState { qkv, batch: 1, shared_prefix: 0 }
+        let qkv = self
+            .qkv
+            .iter()
+            .map(|t| t.offset_view(0, &[t.rows() / self.batch.max(1), t.cols()]))
+            .collect();
+        KvState {
+            qkv,
+            batch: 1,
+            shared_prefix: 0,
+        }
     }
 }
 
@@ -113,7 +121,10 @@ impl MotoGpt {
     pub fn load(gpu: &Arc<Gpu>, dir: &Path) -> Result<Self> {
         let (conv, tensors) = load_converted(dir)?;
         if !matches!(conv.model, Model::MotoGpt(_)) {
-            return Err(Error::file(dir, format!("this is a {} folder, not a Moto-GPT", conv.model.kind())));
+            return Err(Error::file(
+                dir,
+                format!("this is a {} folder, not a Moto-GPT", conv.model.kind()),
+            ));
         }
         let text = TextTokenizer::load(&dir.join("tokenizer.json"))?;
         Self::from_weights(gpu, &conv, tensors, text)
@@ -123,20 +134,41 @@ impl MotoGpt {
     pub fn load_with_tokenizer(gpu: &Arc<Gpu>, dir: &Path, tokenizer_dir: &Path) -> Result<Self> {
         let (conv, tensors) = load_converted(dir)?;
         if !matches!(conv.model, Model::MotoGpt(_)) {
-            return Err(Error::file(dir, format!("this is a {} folder, not a Moto-GPT", conv.model.kind())));
+            return Err(Error::file(
+                dir,
+                format!("this is a {} folder, not a Moto-GPT", conv.model.kind()),
+            ));
         }
         let text = TextTokenizer::load(&tokenizer_dir.join("tokenizer.json"))?;
         Self::from_weights(gpu, &conv, tensors, text)
     }
 
-    pub fn from_weights(gpu: &Arc<Gpu>, conv: &Converted, tensors: TensorMap, text: TextTokenizer) -> Result<Self> {
+    pub fn from_weights(
+        gpu: &Arc<Gpu>,
+        conv: &Converted,
+        tensors: TensorMap,
+        text: TextTokenizer,
+    ) -> Result<Self> {
         let cfg = match &conv.model {
             Model::MotoGpt(c) => c.clone(),
-            m => return Err(Error::input(format!("a {} config is not a Moto-GPT", m.kind()))),
+            m => {
+                return Err(Error::input(format!(
+                    "a {} config is not a Moto-GPT",
+                    m.kind()
+                )))
+            }
         };
         // Kernel choices measured on this adapter, once per host (ops/tune.rs): before the
         // first forward, which never stops to measure.
-        crate::ops::tune::prepare(gpu, cfg.gpt.n_inner.max(3 * cfg.gpt.n_embd).max(cfg.mae.vit.widest_matmul()).max(cfg.t5.d_ff), cfg.mae.num_patches() + 1);
+        crate::ops::tune::prepare(
+            gpu,
+            cfg.gpt
+                .n_inner
+                .max(3 * cfg.gpt.n_embd)
+                .max(cfg.mae.vit.widest_matmul())
+                .max(cfg.t5.d_ff),
+            cfg.mae.num_patches() + 1,
+        );
         let w = Weights::for_model(tensors, conv, gpu);
         let hsz = cfg.hidden_size;
         let eps = cfg.gpt.eps;
@@ -145,19 +177,38 @@ impl MotoGpt {
         let ln_rows = |name: &str, rows: &[f32], n: usize| -> Result<Tensor> {
             let t = gpu.upload_f32(name, rows, &[n, hsz])?;
             let mut g = gpu.graph();
-            let y = norm::layer_norm(&mut g, &t, &embed_ln.weight, embed_ln.bias.as_ref().unwrap_or(&embed_ln.weight), embed_ln.eps)?;
+            let y = norm::layer_norm(
+                &mut g,
+                &t,
+                &embed_ln.weight,
+                embed_ln.bias.as_ref().unwrap_or(&embed_ln.weight),
+                embed_ln.eps,
+            )?;
             let h = g.read(&y);
             let v = g.submit()?.f32(h);
             gpu.upload_f32(name, &v, &[n, hsz])
         };
         let table = w.f32("embed_latent_motion.weight")?;
         let ln_latent_table = ln_rows("ln_latent_table", &table, cfg.codebook_size)?;
-        let ln_latent_query = ln_rows("ln_latent_query", &w.f32("latent_motion_queries.weight")?, 1)?.reshape(&[hsz])?;
+        let ln_latent_query = ln_rows(
+            "ln_latent_query",
+            &w.f32("latent_motion_queries.weight")?,
+            1,
+        )?
+        .reshape(&[hsz])?;
         let ln_action_queries = if cfg.act_pred {
             let chunks = w.f32("action_chunk_queries.weight")?;
             let aq = w.f32("action_queries.weight")?;
-            let rows: Vec<f32> = chunks.iter().enumerate().map(|(i, v)| v + aq[i % hsz]).collect();
-            Some(ln_rows("ln_action_queries", &rows, cfg.sequence_length * cfg.chunk_size)?)
+            let rows: Vec<f32> = chunks
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v + aq[i % hsz])
+                .collect();
+            Some(ln_rows(
+                "ln_action_queries",
+                &rows,
+                cfg.sequence_length * cfg.chunk_size,
+            )?)
         } else {
             None
         };
@@ -174,7 +225,12 @@ impl MotoGpt {
             });
         }
         Ok(MotoGpt {
-            model_lang: T5Encoder::load(gpu, &w, conv.t5_prefix.as_deref().unwrap_or("model_lang."), &cfg.t5)?,
+            model_lang: T5Encoder::load(
+                gpu,
+                &w,
+                conv.t5_prefix.as_deref().unwrap_or("model_lang."),
+                &cfg.t5,
+            )?,
             model_vision: Mae::load(gpu, &w, &conv.mae_prefix, &cfg.mae)?,
             text,
             embed_condition: w.upload(gpu, "embed_condition.weight")?.reshape(&[hsz])?,
@@ -185,8 +241,16 @@ impl MotoGpt {
             ln_latent_table,
             ln_latent_query,
             ln_action_queries,
-            pred_latent_motion_head: Linear::load(gpu, &w, "pred_latent_motion_head", WeightLayout::OutIn)?,
-            pred_act_mlps: [Linear::load(gpu, &w, "pred_act_mlps.0", WeightLayout::OutIn)?, Linear::load(gpu, &w, "pred_act_mlps.1", WeightLayout::OutIn)?],
+            pred_latent_motion_head: Linear::load(
+                gpu,
+                &w,
+                "pred_latent_motion_head",
+                WeightLayout::OutIn,
+            )?,
+            pred_act_mlps: [
+                Linear::load(gpu, &w, "pred_act_mlps.0", WeightLayout::OutIn)?,
+                Linear::load(gpu, &w, "pred_act_mlps.1", WeightLayout::OutIn)?,
+            ],
             pred_arm_act: Linear::load(gpu, &w, "pred_arm_act", WeightLayout::OutIn)?,
             pred_gripper_act: Linear::load(gpu, &w, "pred_gripper_act", WeightLayout::OutIn)?,
             h,
@@ -205,14 +269,31 @@ impl MotoGpt {
     pub fn layout(&self, lang: usize) -> Layout {
         let n_cond = lang + self.cfg.mae.num_patches() + 1;
         let n_lat = 1 + self.cfg.per_latent_motion_len;
-        let chunk = if self.cfg.act_pred { self.cfg.chunk_size } else { 0 };
+        let chunk = if self.cfg.act_pred {
+            self.cfg.chunk_size
+        } else {
+            0
+        };
         let n_tok = n_lat + chunk;
-        Layout { lang, n_cond, n_tok, n_lat, steps: self.cfg.sequence_length, chunk, n: n_cond + self.cfg.sequence_length * n_tok }
+        Layout {
+            lang,
+            n_cond,
+            n_tok,
+            n_lat,
+            steps: self.cfg.sequence_length,
+            chunk,
+            n: n_cond + self.cfg.sequence_length * n_tok,
+        }
     }
 
     /// Token ids and embed_lang(T5) + condition for an instruction, cached per instruction.
     pub fn language(&self, instruction: &str) -> Result<(Vec<u32>, Tensor)> {
-        if let Some(v) = self.lang_cache.lock().unwrap_or_else(|p| p.into_inner()).get(instruction) {
+        if let Some(v) = self
+            .lang_cache
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(instruction)
+        {
             return Ok(v.clone());
         }
         let ids = self.text.encode(instruction)?;
@@ -230,7 +311,14 @@ impl MotoGpt {
         let t5 = self.model_lang.forward(&mut g, &ids, &mask, 1, ids.len())?;
         let rows = self.embed_lang.w.n;
         let lang = g.gpu.alloc(&[ids.len(), rows], DType::F32)?;
-        self.linear_rows(&mut g, &self.embed_lang, &t5, &lang, ids.len(), Some(&self.embed_condition))?;
+        self.linear_rows(
+            &mut g,
+            &self.embed_lang,
+            &t5,
+            &lang,
+            ids.len(),
+            Some(&self.embed_condition),
+        )?;
         g.submit()?;
         let mut cache = self.lang_cache.lock().unwrap_or_else(|p| p.into_inner());
         if cache.len() >= 64 {
@@ -244,13 +332,23 @@ impl MotoGpt {
     pub fn t5_output(&self, instruction: &str) -> Result<Vec<f32>> {
         let ids = self.text.encode(instruction)?;
         let mut g = self.gpu.graph();
-        let y = self.model_lang.forward(&mut g, &ids, &vec![1; ids.len()], 1, ids.len())?;
+        let y = self
+            .model_lang
+            .forward(&mut g, &ids, &vec![1; ids.len()], 1, ids.len())?;
         let h = g.read(&y);
         Ok(g.submit()?.f32(h))
     }
 
     /// y rows = x·W + b (+ the row `add` broadcast to every row).
-    fn linear_rows(&self, g: &mut Graph, l: &Linear, x: &Tensor, y: &Tensor, m: usize, add: Option<&Tensor>) -> Result<()> {
+    fn linear_rows(
+        &self,
+        g: &mut Graph,
+        l: &Linear,
+        x: &Tensor,
+        y: &Tensor,
+        m: usize,
+        add: Option<&Tensor>,
+    ) -> Result<()> {
         matmul::record(
             g,
             &MatmulArgs {
@@ -266,7 +364,10 @@ impl MotoGpt {
                 sy: 0,
                 ldr: 0,
                 sr: 0,
-                epi: Epilogue { act: None, residual: add },
+                epi: Epilogue {
+                    act: None,
+                    residual: add,
+                },
                 variant: Variant::Auto,
             },
         )
@@ -286,7 +387,9 @@ impl MotoGpt {
     /// action outputs are those of the full sequence (moto-architecture.md §5.5 iii).
     pub fn prepare_actions_only(&self, frame: &[f32], instruction: &str) -> Result<Prepared> {
         if !self.cfg.act_pred {
-            return Err(Error::input("an actions-only pass needs a fine-tuned model"));
+            return Err(Error::input(
+                "an actions-only pass needs a fine-tuned model",
+            ));
         }
         let mut g = self.gpu.graph();
         let p = self.prepare_in(&mut g, frame, instruction, false, true)?;
@@ -296,13 +399,25 @@ impl MotoGpt {
 
     /// Records the condition tokens and mask into `g` (the caller submits), so a whole policy
     /// step is one submission. `actions_only`: the latent-free MLMP 1 layout.
-    pub fn prepare_in(&self, g: &mut Graph, frame: &[f32], instruction: &str, mlmp_keep: bool, actions_only: bool) -> Result<Prepared> {
+    pub fn prepare_in(
+        &self,
+        g: &mut Graph,
+        frame: &[f32],
+        instruction: &str,
+        mlmp_keep: bool,
+        actions_only: bool,
+    ) -> Result<Prepared> {
         if actions_only && !self.cfg.act_pred {
-            return Err(Error::input("an actions-only pass needs a fine-tuned model"));
+            return Err(Error::input(
+                "an actions-only pass needs a fine-tuned model",
+            ));
         }
         let s = self.image_size();
         if frame.len() != 3 * s * s {
-            return Err(Error::input(format!("frame has {} values; the model takes 3x{s}x{s}", frame.len())));
+            return Err(Error::input(format!(
+                "frame has {} values; the model takes 3x{s}x{s}",
+                frame.len()
+            )));
         }
         let (ids, lang) = self.language(instruction)?;
         let mut lay = self.layout(ids.len());
@@ -314,54 +429,168 @@ impl MotoGpt {
         let hsz = self.cfg.hidden_size;
         let p = self.cfg.mae.num_patches();
         let pixels = self.gpu.input_f32("frame", frame, &[1, 3, s, s])?;
-        let keep = self.gpu.input_u32("lang_keep", &vec![1; ids.len()], &[ids.len()])?;
+        let keep = self
+            .gpu
+            .input_u32("lang_keep", &vec![1; ids.len()], &[ids.len()])?;
         let feats = self.model_vision.forward(g, &pixels)?; // (1+P, in): CLS, patches
         let raw = g.gpu.alloc(&[lay.n_cond, hsz], DType::F32)?;
-        copy_box(g, &lang, &raw, &CopyBox { n: [1, 1, ids.len(), hsz], src_strides: [0, 0, hsz, 1], src_off: 0, dst_strides: [0, 0, hsz, 1], dst_off: 0 })?;
+        copy_box(
+            g,
+            &lang,
+            &raw,
+            &CopyBox {
+                n: [1, 1, ids.len(), hsz],
+                src_strides: [0, 0, hsz, 1],
+                src_off: 0,
+                dst_strides: [0, 0, hsz, 1],
+                dst_off: 0,
+            },
+        )?;
         let patches = feats.rows_view(1, p)?;
-        self.linear_rows(g, &self.embed_patch, &patches, &raw.offset_view(ids.len() * hsz, &[p, hsz]), p, Some(&self.embed_condition))?;
+        self.linear_rows(
+            g,
+            &self.embed_patch,
+            &patches,
+            &raw.offset_view(ids.len() * hsz, &[p, hsz]),
+            p,
+            Some(&self.embed_condition),
+        )?;
         let cls = feats.rows_view(0, 1)?;
-        self.linear_rows(g, &self.embed_img, &cls, &raw.offset_view((ids.len() + p) * hsz, &[1, hsz]), 1, Some(&self.embed_condition))?;
+        self.linear_rows(
+            g,
+            &self.embed_img,
+            &cls,
+            &raw.offset_view((ids.len() + p) * hsz, &[1, hsz]),
+            1,
+            Some(&self.embed_condition),
+        )?;
         let cond = self.embed_ln.forward(g, &raw)?;
         let mask = moto_mask(
             g,
-            &MaskSpec { n: lay.n, lang: lay.lang, n_cond: lay.n_cond, n_tok: lay.n_tok, n_lat: lay.n_lat, finetuned: self.cfg.act_pred && self.cfg.latent_motion_pred, keep_latent: mlmp_keep },
+            &MaskSpec {
+                n: lay.n,
+                lang: lay.lang,
+                n_cond: lay.n_cond,
+                n_tok: lay.n_tok,
+                n_lat: lay.n_lat,
+                finetuned: self.cfg.act_pred && self.cfg.latent_motion_pred,
+                keep_latent: mlmp_keep,
+            },
             &keep,
         )?;
-        Ok(Prepared { layout: lay, cond, mask, lang_ids: ids, mlmp_keep })
+        Ok(Prepared {
+            layout: lay,
+            cond,
+            mask,
+            lang_ids: ids,
+            mlmp_keep,
+        })
     }
 
     /// Stacked inputs rows [0, rows) of B sequences: LN'd condition tokens, latent queries,
     /// LN'd latent-code rows of `ids` ((B, t, 8) u32 on the GPU) and action queries.
-    pub fn assemble(&self, g: &mut Graph, p: &Prepared, ids: &Tensor, batch: usize, rows: usize) -> Result<Tensor> {
+    pub fn assemble(
+        &self,
+        g: &mut Graph,
+        p: &Prepared,
+        ids: &Tensor,
+        batch: usize,
+        rows: usize,
+    ) -> Result<Tensor> {
         let lay = &p.layout;
         let hsz = self.cfg.hidden_size;
-        let nl = if lay.n_lat == 0 { 0 } else { self.cfg.per_latent_motion_len };
+        let nl = if lay.n_lat == 0 {
+            0
+        } else {
+            self.cfg.per_latent_motion_len
+        };
         if nl > 0 && ids.numel() != batch * lay.steps * nl {
-            return Err(Error::shape(format!("assemble: {} ids for {batch} x {} steps x {nl}", ids.numel(), lay.steps)));
+            return Err(Error::shape(format!(
+                "assemble: {} ids for {batch} x {} steps x {nl}",
+                ids.numel(),
+                lay.steps
+            )));
         }
         let x = g.gpu.alloc(&[batch * rows, hsz], DType::F32)?;
         let cond_rows = rows.min(lay.n_cond);
-        let bx = |n: [usize; 4], src_strides: [usize; 4], src_off: usize, dst_strides: [usize; 4], dst_off: usize| CopyBox { n, src_strides, src_off, dst_strides, dst_off };
-        copy_box(g, &p.cond, &x, &bx([1, batch, cond_rows, hsz], [0, 0, hsz, 1], 0, [0, rows * hsz, hsz, 1], 0))?;
-        let lat = if nl > 0 { Some(embed::gather(g, &self.ln_latent_table, ids)?) } else { None }; // (B·t·8, h)
+        let bx = |n: [usize; 4],
+                  src_strides: [usize; 4],
+                  src_off: usize,
+                  dst_strides: [usize; 4],
+                  dst_off: usize| CopyBox {
+            n,
+            src_strides,
+            src_off,
+            dst_strides,
+            dst_off,
+        };
+        copy_box(
+            g,
+            &p.cond,
+            &x,
+            &bx(
+                [1, batch, cond_rows, hsz],
+                [0, 0, hsz, 1],
+                0,
+                [0, rows * hsz, hsz, 1],
+                0,
+            ),
+        )?;
+        let lat = if nl > 0 {
+            Some(embed::gather(g, &self.ln_latent_table, ids)?)
+        } else {
+            None
+        }; // (B·t·8, h)
         for s in 0..lay.steps {
             let base = lay.pos(s, 0);
             if base >= rows {
                 break;
             }
             if let Some(lat) = &lat {
-                copy_box(g, &self.ln_latent_query, &x, &bx([1, batch, 1, hsz], [0, 0, 0, 1], 0, [0, rows * hsz, hsz, 1], base * hsz))?;
+                copy_box(
+                    g,
+                    &self.ln_latent_query,
+                    &x,
+                    &bx(
+                        [1, batch, 1, hsz],
+                        [0, 0, 0, 1],
+                        0,
+                        [0, rows * hsz, hsz, 1],
+                        base * hsz,
+                    ),
+                )?;
                 let n_ids = (rows - base - 1).min(nl);
                 if n_ids > 0 {
-                    copy_box(g, lat, &x, &bx([1, batch, n_ids, hsz], [0, lay.steps * nl * hsz, hsz, 1], s * nl * hsz, [0, rows * hsz, hsz, 1], (base + 1) * hsz))?;
+                    copy_box(
+                        g,
+                        lat,
+                        &x,
+                        &bx(
+                            [1, batch, n_ids, hsz],
+                            [0, lay.steps * nl * hsz, hsz, 1],
+                            s * nl * hsz,
+                            [0, rows * hsz, hsz, 1],
+                            (base + 1) * hsz,
+                        ),
+                    )?;
                 }
             }
             if let Some(aq) = &self.ln_action_queries {
                 let start = base + lay.n_lat;
                 if start < rows {
                     let n_aq = (rows - start).min(lay.chunk);
-                    copy_box(g, aq, &x, &bx([1, batch, n_aq, hsz], [0, 0, hsz, 1], s * lay.chunk * hsz, [0, rows * hsz, hsz, 1], start * hsz))?;
+                    copy_box(
+                        g,
+                        aq,
+                        &x,
+                        &bx(
+                            [1, batch, n_aq, hsz],
+                            [0, 0, hsz, 1],
+                            s * lay.chunk * hsz,
+                            [0, rows * hsz, hsz, 1],
+                            start * hsz,
+                        ),
+                    )?;
                 }
             }
         }
@@ -371,13 +600,27 @@ impl MotoGpt {
     /// Fresh QKV buffers for `batch` sequences of the layout.
     pub fn kv_state(&self, g: &Graph, p: &Prepared, batch: usize) -> Result<KvState> {
         let w = 3 * self.cfg.hidden_size;
-        let qkv = (0..self.cfg.gpt.n_layer).map(|_| g.gpu.alloc(&[batch * p.layout.n, w], DType::F32)).collect::<Result<_>>()?;
-        Ok(KvState { qkv, batch, shared_prefix: 0 })
+        let qkv = (0..self.cfg.gpt.n_layer)
+            .map(|_| g.gpu.alloc(&[batch * p.layout.n, w], DType::F32))
+            .collect::<Result<_>>()?;
+        Ok(KvState {
+            qkv,
+            batch,
+            shared_prefix: 0,
+        })
     }
 
     /// GPT over rows [start, start + r) of every sequence (x: (B·r, h)), reading keys and values
     /// of rows [0, start + r) from `kv`; returns ln_f(hidden) of the new rows (B·r, h).
-    pub fn forward_rows(&self, g: &mut Graph, p: &Prepared, kv: &KvState, x: &Tensor, start: usize, r: usize) -> Result<Tensor> {
+    pub fn forward_rows(
+        &self,
+        g: &mut Graph,
+        p: &Prepared,
+        kv: &KvState,
+        x: &Tensor,
+        start: usize,
+        r: usize,
+    ) -> Result<Tensor> {
         self.forward_rows_keep(g, p, kv, x, start, r, r)
     }
 
@@ -386,18 +629,36 @@ impl MotoGpt {
     /// pass's condition tokens) skip that layer's attention, projection, LayerNorm and MLP.
     /// Returns ln_f(hidden) of rows [start + r − keep, start + r), (keep, h).
     #[allow(clippy::too_many_arguments)]
-    pub fn forward_rows_keep(&self, g: &mut Graph, p: &Prepared, kv: &KvState, x: &Tensor, start: usize, r: usize, keep: usize) -> Result<Tensor> {
+    pub fn forward_rows_keep(
+        &self,
+        g: &mut Graph,
+        p: &Prepared,
+        kv: &KvState,
+        x: &Tensor,
+        start: usize,
+        r: usize,
+        keep: usize,
+    ) -> Result<Tensor> {
         let hsz = self.cfg.hidden_size;
         let heads = self.cfg.gpt.n_head;
         let (n, b) = (p.layout.n, kv.batch);
         if start + r > n || x.numel() != b * r * hsz {
-            return Err(Error::shape(format!("forward rows {start}..{} of {n} with input {:?}", start + r, x.shape)));
+            return Err(Error::shape(format!(
+                "forward rows {start}..{} of {n} with input {:?}",
+                start + r,
+                x.shape
+            )));
         }
         if b > 1 && start < kv.shared_prefix {
-            return Err(Error::shape(format!("forward rows from {start}: rows below {} are shared by the {b} sequences", kv.shared_prefix)));
+            return Err(Error::shape(format!(
+                "forward rows from {start}: rows below {} are shared by the {b} sequences",
+                kv.shared_prefix
+            )));
         }
         if keep == 0 || keep > r || (keep < r && b > 1) {
-            return Err(Error::shape(format!("forward rows keeping the last {keep} of {r} rows of {b} sequences")));
+            return Err(Error::shape(format!(
+                "forward rows keeping the last {keep} of {r} rows of {b} sequences"
+            )));
         }
         let d = hsz / heads;
         let mut x = x.clone();
@@ -408,15 +669,39 @@ impl MotoGpt {
             let rows = qkv.offset_view(start * 3 * hsz, &[r * b, 3 * hsz]);
             // One new row per sequence (decoding): the B rows are one matmul whose output rows
             // stride by a whole sequence, so the weight is read once rather than once per beam.
-            let (m, batch, ldy) = if r == 1 { (b, 1, n * 3 * hsz) } else { (r, b, 3 * hsz) };
+            let (m, batch, ldy) = if r == 1 {
+                (b, 1, n * 3 * hsz)
+            } else {
+                (r, b, 3 * hsz)
+            };
             matmul::record(
                 g,
-                &MatmulArgs { x: &a, w, y: &rows, m, batch, ldx: hsz, ldy, sx: r * hsz, sb: 0, sy: n * 3 * hsz, ldr: 0, sr: 0, epi: Epilogue::default(), variant: Variant::Auto },
+                &MatmulArgs {
+                    x: &a,
+                    w,
+                    y: &rows,
+                    m,
+                    batch,
+                    ldx: hsz,
+                    ldy,
+                    sx: r * hsz,
+                    sb: 0,
+                    sy: n * 3 * hsz,
+                    ldr: 0,
+                    sr: 0,
+                    epi: Epilogue::default(),
+                    variant: Variant::Auto,
+                },
             )?;
             // The rows this layer computes past its keys and values: [q0, start + r).
             let nq = if i + 1 == layers { keep } else { r };
             let q0 = start + r - nq;
-            let view = |off: usize| View { t: qkv, off, ld: 3 * hsz, bs: n * 3 * hsz };
+            let view = |off: usize| View {
+                t: qkv,
+                off,
+                ld: 3 * hsz,
+                bs: n * 3 * hsz,
+            };
             let mask = p.mask.offset_view(q0 * n, &[nq, n]);
             let mut att = Attention::new(qkv, qkv, qkv, b, heads, 1.0 / (d as f32).sqrt());
             att.q = view(q0 * 3 * hsz);
@@ -426,7 +711,11 @@ impl MotoGpt {
             att.nk = start + r;
             att.head_dim = d;
             att.causal = Some(q0 as i32);
-            att.mask = Some(Mask::Keep { t: &mask, ld: n, bs: 0 });
+            att.mask = Some(Mask::Keep {
+                t: &mask,
+                ld: n,
+                bs: 0,
+            });
             att.shared_keys = kv.shared_prefix;
             let ctx = attention::attention(g, &att)?.reshape(&[b * nq, hsz])?;
             let res = if nq == r { x } else { x.rows_view(r - nq, nq)? };
@@ -441,14 +730,30 @@ impl MotoGpt {
     /// Rows `slots` (positions within each sequence) of hidden (B·r rows, sequences of r rows),
     /// gathered into (B·len(slots), h).
     #[allow(clippy::too_many_arguments)]
-    pub fn pick_rows(&self, g: &mut Graph, hidden: &Tensor, batch: usize, r: usize, first: usize, count: usize, step_stride: usize, steps: usize) -> Result<Tensor> {
+    pub fn pick_rows(
+        &self,
+        g: &mut Graph,
+        hidden: &Tensor,
+        batch: usize,
+        r: usize,
+        first: usize,
+        count: usize,
+        step_stride: usize,
+        steps: usize,
+    ) -> Result<Tensor> {
         let hsz = self.cfg.hidden_size;
         let out = g.gpu.alloc(&[batch * steps * count, hsz], DType::F32)?;
         copy_box(
             g,
             hidden,
             &out,
-            &CopyBox { n: [batch, steps, count, hsz], src_strides: [r * hsz, step_stride * hsz, hsz, 1], src_off: first * hsz, dst_strides: [steps * count * hsz, count * hsz, hsz, 1], dst_off: 0 },
+            &CopyBox {
+                n: [batch, steps, count, hsz],
+                src_strides: [r * hsz, step_stride * hsz, hsz, 1],
+                src_off: first * hsz,
+                dst_strides: [steps * count * hsz, count * hsz, hsz, 1],
+                dst_off: 0,
+            },
         )?;
         Ok(out)
     }
@@ -462,7 +767,10 @@ impl MotoGpt {
     pub fn action_head(&self, g: &mut Graph, rows: &Tensor) -> Result<(Tensor, Tensor)> {
         let e = self.pred_act_mlps[0].forward(g, rows, None, None)?;
         let e = self.pred_act_mlps[1].forward(g, &e, None, None)?;
-        Ok((self.pred_arm_act.forward(g, &e, None, None)?, self.pred_gripper_act.forward(g, &e, None, None)?))
+        Ok((
+            self.pred_arm_act.forward(g, &e, None, None)?,
+            self.pred_gripper_act.forward(g, &e, None, None)?,
+        ))
     }
 
     /// Uploads (B, t, 8) ids, checking their range.

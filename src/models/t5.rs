@@ -35,21 +35,46 @@ impl T5Encoder {
         let mut blocks = Vec::with_capacity(cfg.layers);
         for i in 0..cfg.layers {
             let p = format!("{prefix}encoder.block.{i}.layer");
-            let qkv: Vec<String> = ["q", "k", "v"].iter().map(|n| format!("{p}.0.SelfAttention.{n}")).collect();
+            let qkv: Vec<String> = ["q", "k", "v"]
+                .iter()
+                .map(|n| format!("{p}.0.SelfAttention.{n}"))
+                .collect();
             blocks.push(T5Block {
                 layer_norm_0: Norm::rms_norm(gpu, w, &format!("{p}.0.layer_norm"), cfg.eps)?,
                 qkv: Linear::load_fused(gpu, w, &qkv)?,
-                o: Linear::load(gpu, w, &format!("{p}.0.SelfAttention.o"), WeightLayout::OutIn)?,
+                o: Linear::load(
+                    gpu,
+                    w,
+                    &format!("{p}.0.SelfAttention.o"),
+                    WeightLayout::OutIn,
+                )?,
                 layer_norm_1: Norm::rms_norm(gpu, w, &format!("{p}.1.layer_norm"), cfg.eps)?,
-                wi: Linear::load(gpu, w, &format!("{p}.1.DenseReluDense.wi"), WeightLayout::OutIn)?,
-                wo: Linear::load(gpu, w, &format!("{p}.1.DenseReluDense.wo"), WeightLayout::OutIn)?,
+                wi: Linear::load(
+                    gpu,
+                    w,
+                    &format!("{p}.1.DenseReluDense.wi"),
+                    WeightLayout::OutIn,
+                )?,
+                wo: Linear::load(
+                    gpu,
+                    w,
+                    &format!("{p}.1.DenseReluDense.wo"),
+                    WeightLayout::OutIn,
+                )?,
             });
         }
         Ok(T5Encoder {
             shared: w.upload(gpu, &format!("{prefix}shared.weight"))?,
-            relative_attention_bias: w.f32(&format!("{prefix}encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight"))?,
+            relative_attention_bias: w.f32(&format!(
+                "{prefix}encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight"
+            ))?,
             blocks,
-            final_layer_norm: Norm::rms_norm(gpu, w, &format!("{prefix}encoder.final_layer_norm"), cfg.eps)?,
+            final_layer_norm: Norm::rms_norm(
+                gpu,
+                w,
+                &format!("{prefix}encoder.final_layer_norm"),
+                cfg.eps,
+            )?,
             cfg: cfg.clone(),
             gpu: gpu.clone(),
         })
@@ -57,15 +82,35 @@ impl T5Encoder {
 
     /// ids and mask (batch, len), u32 → last_hidden_state (batch·len, d_model).
     /// Padding (mask 0) is masked as a key only, as in HF.
-    pub fn forward(&self, g: &mut Graph, ids: &[u32], mask: &[u32], batch: usize, len: usize) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        g: &mut Graph,
+        ids: &[u32],
+        mask: &[u32],
+        batch: usize,
+        len: usize,
+    ) -> Result<Tensor> {
         let c = &self.cfg;
         if ids.len() != batch * len || mask.len() != ids.len() || len == 0 {
-            return Err(Error::shape(format!("T5: {} ids / {} mask values for {batch}x{len}", ids.len(), mask.len())));
+            return Err(Error::shape(format!(
+                "T5: {} ids / {} mask values for {batch}x{len}",
+                ids.len(),
+                mask.len()
+            )));
         }
         embed::check_ids(ids, c.vocab, "T5 token ids")?;
         let idt = self.gpu.input_u32("t5.ids", ids, &[ids.len()])?;
         let keep = self.gpu.input_u32("t5.mask", mask, &[batch, len])?;
-        let rel = RelBias::t5(&self.gpu, &self.relative_attention_bias, c.buckets, c.heads, c.max_distance, len, len, true)?;
+        let rel = RelBias::t5(
+            &self.gpu,
+            &self.relative_attention_bias,
+            c.buckets,
+            c.heads,
+            c.max_distance,
+            len,
+            len,
+            true,
+        )?;
         let inner = c.heads * c.d_kv;
         let mut x = embed::gather(g, &self.shared, &idt)?;
         for b in &self.blocks {

@@ -22,7 +22,8 @@ impl TextTokenizer {
         if !path.exists() {
             return Err(Error::file(path, "tokenizer.json is missing (it comes from the HF `t5-base` folder; `moto convert` copies it)"));
         }
-        let tok = tokenizers::Tokenizer::from_file(path).map_err(|e| Error::file(path, format!("cannot read tokenizer: {e}")))?;
+        let tok = tokenizers::Tokenizer::from_file(path)
+            .map_err(|e| Error::file(path, format!("cannot read tokenizer: {e}")))?;
         Ok(TextTokenizer { tok })
     }
 
@@ -31,20 +32,33 @@ impl TextTokenizer {
         if text.trim().is_empty() {
             return Err(Error::input("the instruction is empty"));
         }
-        let enc = self.tok.encode(text, true).map_err(|e| Error::input(format!("cannot tokenize `{text}`: {e}")))?;
+        let enc = self
+            .tok
+            .encode(text, true)
+            .map_err(|e| Error::input(format!("cannot tokenize `{text}`: {e}")))?;
         Ok(enc.get_ids().to_vec())
     }
 
     /// Several instructions, right-padded with id 0 to the longest (mask 0 on padding).
     pub fn encode_batch(&self, texts: &[&str]) -> Result<TextBatch> {
-        let seqs: Vec<Vec<u32>> = texts.iter().map(|t| self.encode(t)).collect::<Result<_>>()?;
+        let seqs: Vec<Vec<u32>> = texts
+            .iter()
+            .map(|t| self.encode(t))
+            .collect::<Result<_>>()?;
         let len = seqs.iter().map(Vec::len).max().unwrap_or(0);
         let mut ids = vec![0u32; seqs.len() * len];
         let mut mask = vec![0u32; seqs.len() * len];
         for (b, s) in seqs.iter().enumerate() {
             ids[b * len..b * len + s.len()].copy_from_slice(s);
-            mask[b * len..b * len + s.len()].iter_mut().for_each(|m| *m = 1);
+            mask[b * len..b * len + s.len()]
+                .iter_mut()
+                .for_each(|m| *m = 1);
         }
-        Ok(TextBatch { ids, mask, batch: seqs.len(), len })
+        Ok(TextBatch {
+            ids,
+            mask,
+            batch: seqs.len(),
+            len,
+        })
     }
 }

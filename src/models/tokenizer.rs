@@ -65,21 +65,44 @@ impl LatentMotionTokenizer {
     pub fn load(gpu: &Arc<Gpu>, dir: &Path) -> Result<Self> {
         let (conv, tensors) = load_converted(dir)?;
         if !matches!(conv.model, Model::LatentMotionTokenizer(_)) {
-            return Err(Error::file(dir, format!("this is a {} folder, not a latent motion tokenizer", conv.model.kind())));
+            return Err(Error::file(
+                dir,
+                format!(
+                    "this is a {} folder, not a latent motion tokenizer",
+                    conv.model.kind()
+                ),
+            ));
         }
         Self::from_weights(gpu, &conv, tensors)
     }
 
     /// Builds the model from a config and checked host tensors (e.g. random weights).
-    pub fn from_weights(gpu: &Arc<Gpu>, conv: &Converted, tensors: crate::checkpoint::TensorMap) -> Result<Self> {
+    pub fn from_weights(
+        gpu: &Arc<Gpu>,
+        conv: &Converted,
+        tensors: crate::checkpoint::TensorMap,
+    ) -> Result<Self> {
         let cfg = match &conv.model {
             Model::LatentMotionTokenizer(c) => c.clone(),
-            m => return Err(Error::input(format!("a {} config is not a latent motion tokenizer", m.kind()))),
+            m => {
+                return Err(Error::input(format!(
+                    "a {} config is not a latent motion tokenizer",
+                    m.kind()
+                )))
+            }
         };
         // Kernel choices measured on this adapter, once per host (ops/tune.rs): before the
         // first forward, which never stops to measure.
         let queries = (cfg.mae.num_patches() + 1).max(cfg.m_former.seq_len());
-        crate::ops::tune::prepare(gpu, [&cfg.mae.vit, &cfg.m_former.vit, &cfg.decoder.vit].iter().map(|v| v.widest_matmul()).max().unwrap_or(0), queries);
+        crate::ops::tune::prepare(
+            gpu,
+            [&cfg.mae.vit, &cfg.m_former.vit, &cfg.decoder.vit]
+                .iter()
+                .map(|v| v.widest_matmul())
+                .max()
+                .unwrap_or(0),
+            queries,
+        );
         let w = Weights::for_model(tensors, conv, gpu);
         Ok(LatentMotionTokenizer {
             image_encoder: Mae::load(gpu, &w, &conv.mae_prefix, &cfg.mae)?,
@@ -111,18 +134,26 @@ impl LatentMotionTokenizer {
     fn upload_frames(&self, frames: &[&[f32]]) -> Result<Tensor> {
         let n = self.frame_len();
         if let Some((i, f)) = frames.iter().enumerate().find(|(_, f)| f.len() != n) {
-            return Err(Error::input(format!("frame {i} has {} values; the model takes 3x{s}x{s} = {n}", f.len(), s = self.image_size())));
+            return Err(Error::input(format!(
+                "frame {i} has {} values; the model takes 3x{s}x{s} = {n}",
+                f.len(),
+                s = self.image_size()
+            )));
         }
         let flat: Vec<f32> = frames.iter().flat_map(|f| f.iter().copied()).collect();
         let s = self.image_size();
-        self.gpu.input_f32("frames", &flat, &[frames.len(), 3, s, s])
+        self.gpu
+            .input_f32("frames", &flat, &[frames.len(), 3, s, s])
     }
 
     /// Frames per submission: bounded so every intermediate fits one storage binding.
     fn window(&self) -> usize {
         let m = &self.cfg.mae;
         let t = m.num_patches() + 1;
-        let widest = (3 * m.vit.hidden).max(m.vit.intermediate).max(3 * self.cfg.m_former.vit.hidden).max(self.cfg.m_former.vit.intermediate);
+        let widest = (3 * m.vit.hidden)
+            .max(m.vit.intermediate)
+            .max(3 * self.cfg.m_former.vit.hidden)
+            .max(self.cfg.m_former.vit.intermediate);
         let per_frame = (t * widest * 4) as u64 * 2;
         ((self.gpu.max_binding() / per_frame.max(1)) as usize).clamp(2, 16)
     }
@@ -134,14 +165,31 @@ impl LatentMotionTokenizer {
     }
 
     /// [`Self::encode`], calling `progress(pairs done, pairs total)` after every window.
-    pub fn encode_with_progress(&self, frames: &[Vec<f32>], dump: bool, progress: &mut dyn FnMut(usize, usize)) -> Result<Encoded> {
-        self.encode_reading(frames, if dump { Reads::Dump } else { Reads::Ids }, progress)
+    pub fn encode_with_progress(
+        &self,
+        frames: &[Vec<f32>],
+        dump: bool,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<Encoded> {
+        self.encode_reading(
+            frames,
+            if dump { Reads::Dump } else { Reads::Ids },
+            progress,
+        )
     }
 
-    fn encode_reading(&self, frames: &[Vec<f32>], reads: Reads, progress: &mut dyn FnMut(usize, usize)) -> Result<Encoded> {
+    fn encode_reading(
+        &self,
+        frames: &[Vec<f32>],
+        reads: Reads,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<Encoded> {
         let dump = reads != Reads::Ids;
         if frames.len() < 2 {
-            return Err(Error::input(format!("tokenizing needs at least two frames, got {}", frames.len())));
+            return Err(Error::input(format!(
+                "tokenizing needs at least two frames, got {}",
+                frames.len()
+            )));
         }
         let win = self.window();
         let mut ids = Vec::with_capacity(frames.len() - 1);
@@ -166,7 +214,12 @@ impl LatentMotionTokenizer {
         Ok(Encoded { ids, dump: d })
     }
 
-    fn encode_window(&self, frames: &[&[f32]], reads: Reads, skip_first: bool) -> Result<(Vec<Vec<u8>>, Option<EncodeDump>)> {
+    fn encode_window(
+        &self,
+        frames: &[&[f32]],
+        reads: Reads,
+        skip_first: bool,
+    ) -> Result<(Vec<Vec<u8>>, Option<EncodeDump>)> {
         let f = frames.len();
         let q = self.cfg.m_former.query_num;
         let dump = reads == Reads::Dump;
@@ -174,23 +227,44 @@ impl LatentMotionTokenizer {
         let mut g = self.gpu.graph();
         let mae = self.image_encoder.forward(&mut g, &pixels)?;
         let mf = self.m_former.forward(&mut g, &mae, f, dump)?;
-        let zd = self.vq_down_0.forward(&mut g, &mf.queries, Some(Act::Tanh), None)?;
+        let zd = self
+            .vq_down_0
+            .forward(&mut g, &mf.queries, Some(Act::Tanh), None)?;
         let zd = self.vq_down_2.forward(&mut g, &zd, None, None)?;
         let v = vq::nearest(&mut g, &zd, &self.codebook, dump)?;
         let h_ids = g.read(&v.ids);
         let h_queries = (reads == Reads::Features).then(|| g.read(&mf.queries));
         let handles = dump.then(|| {
-            [g.read(&pixels), g.read(&mae), g.read(mf.last_hidden_state.as_ref().unwrap_or(&mf.queries)), g.read(&mf.queries), g.read(&zd), g.read(v.dist.as_ref().unwrap_or(&v.ids))]
+            [
+                g.read(&pixels),
+                g.read(&mae),
+                g.read(mf.last_hidden_state.as_ref().unwrap_or(&mf.queries)),
+                g.read(&mf.queries),
+                g.read(&zd),
+                g.read(v.dist.as_ref().unwrap_or(&v.ids)),
+            ]
         });
         let out = g.submit()?;
         let raw = out.u32(h_ids);
-        let ids = raw.chunks(q).map(|c| c.iter().map(|&i| i as u8).collect()).collect();
+        let ids = raw
+            .chunks(q)
+            .map(|c| c.iter().map(|&i| i as u8).collect())
+            .collect();
         if let Some(h) = h_queries {
-            return Ok((ids, Some(EncodeDump { queries: out.f32(h), ..Default::default() })));
+            return Ok((
+                ids,
+                Some(EncodeDump {
+                    queries: out.f32(h),
+                    ..Default::default()
+                }),
+            ));
         }
         let dump = handles.map(|h| {
             // A window after the first repeats its first frame: keep each frame once.
-            let (px, mae_rows) = (self.frame_len(), (self.cfg.mae.num_patches() + 1) * self.cfg.mae.vit.hidden);
+            let (px, mae_rows) = (
+                self.frame_len(),
+                (self.cfg.mae.num_patches() + 1) * self.cfg.mae.vit.hidden,
+            );
             let skip = |v: Vec<f32>, n: usize| if skip_first { v[n..].to_vec() } else { v };
             EncodeDump {
                 pixels: skip(out.f32(h[0]), px),
@@ -212,25 +286,39 @@ impl LatentMotionTokenizer {
     /// Pre-VQ motion features (F − 1, query_num, hidden), for users who want embeddings (only
     /// these come back; the M-Former's last layer runs its query slots alone).
     pub fn motion_features(&self, frames: &[Vec<f32>]) -> Result<Vec<f32>> {
-        Ok(self.encode_reading(frames, Reads::Features, &mut |_, _| {})?.dump.map(|d| d.queries).unwrap_or_default())
+        Ok(self
+            .encode_reading(frames, Reads::Features, &mut |_, _| {})?
+            .dump
+            .map(|d| d.queries)
+            .unwrap_or_default())
     }
 
     /// Predicted next frames (normalized, unclamped) for each (condition frame, ids) pair.
     pub fn decode(&self, cond: &[Vec<f32>], ids: &[Vec<u8>]) -> Result<Vec<Vec<f32>>> {
         if cond.len() != ids.len() || cond.is_empty() {
-            return Err(Error::input(format!("decode needs one id row per frame, got {} frames and {} rows", cond.len(), ids.len())));
+            return Err(Error::input(format!(
+                "decode needs one id row per frame, got {} frames and {} rows",
+                cond.len(),
+                ids.len()
+            )));
         }
         let q = self.cfg.decoder.query_num;
         let mut flat = Vec::with_capacity(ids.len() * q);
         for (i, row) in ids.iter().enumerate() {
             if row.len() != q {
-                return Err(Error::input(format!("id row {i} has {} ids; the decoder takes {q}", row.len())));
+                return Err(Error::input(format!(
+                    "id row {i} has {} ids; the decoder takes {q}",
+                    row.len()
+                )));
             }
             flat.extend(row.iter().map(|&v| v as u32));
         }
         embed::check_ids(&flat, self.cfg.codebook_size, "motion token ids")?;
         let mut out = Vec::with_capacity(cond.len());
-        for (cc, ic) in cond.chunks(self.window()).zip(flat.chunks(self.window() * q)) {
+        for (cc, ic) in cond
+            .chunks(self.window())
+            .zip(flat.chunks(self.window() * q))
+        {
             let frames: Vec<&[f32]> = cc.iter().map(Vec::as_slice).collect();
             let pixels = self.upload_frames(&frames)?;
             let idt = self.gpu.input_u32("ids", ic, &[ic.len()])?;

@@ -25,10 +25,15 @@ impl Weights {
     /// has SHADER_F16 and `MOTO_FORCE_F32` is not set; f32 otherwise.
     pub fn for_model(map: TensorMap, conv: &crate::config::Converted, gpu: &Gpu) -> Self {
         let force_f32 = std::env::var("MOTO_FORCE_F32").is_ok_and(|v| v != "0" && !v.is_empty());
-        Weights { map, f16: conv.dtype == "f16" && gpu.caps.f16 && !force_f32 }
+        Weights {
+            map,
+            f16: conv.dtype == "f16" && gpu.caps.f16 && !force_f32,
+        }
     }
     pub fn get(&self, name: &str) -> Result<&HostTensor> {
-        self.map.get(name).ok_or_else(|| Error::input(format!("weight `{name}` is missing")))
+        self.map
+            .get(name)
+            .ok_or_else(|| Error::input(format!("weight `{name}` is missing")))
     }
     pub fn f32(&self, name: &str) -> Result<Vec<f32>> {
         self.get(name)?.to_f32()
@@ -55,8 +60,23 @@ impl Linear {
             WeightLayout::InOut => (wt.shape[0], flat),
         };
         let bias_name = format!("{prefix}.bias");
-        let bias = if w.map.contains_key(&bias_name) { Some(w.f32(&bias_name)?) } else { None };
-        Ok(Linear { w: PackedWeight::new_as(gpu, &format!("{prefix}.weight"), &wt.to_f32()?, k, n, layout, bias.as_deref(), w.f16)? })
+        let bias = if w.map.contains_key(&bias_name) {
+            Some(w.f32(&bias_name)?)
+        } else {
+            None
+        };
+        Ok(Linear {
+            w: PackedWeight::new_as(
+                gpu,
+                &format!("{prefix}.weight"),
+                &wt.to_f32()?,
+                k,
+                n,
+                layout,
+                bias.as_deref(),
+                w.f16,
+            )?,
+        })
     }
 
     /// Several PyTorch Linears with the same input, fused into one (outputs concatenated);
@@ -66,7 +86,9 @@ impl Linear {
         let mut bcat = Vec::new();
         let mut k = 0;
         let mut n = 0;
-        let with_bias = prefixes.iter().all(|p| w.map.contains_key(&format!("{p}.bias")));
+        let with_bias = prefixes
+            .iter()
+            .all(|p| w.map.contains_key(&format!("{p}.bias")));
         for p in prefixes {
             let wt = w.get(&format!("{p}.weight"))?;
             k = wt.shape[1];
@@ -77,10 +99,27 @@ impl Linear {
             }
         }
         let bias = with_bias.then_some(&bcat[..]);
-        Ok(Linear { w: PackedWeight::new_as(gpu, &prefixes.join("+"), &wcat, k, n, WeightLayout::OutIn, bias, w.f16)? })
+        Ok(Linear {
+            w: PackedWeight::new_as(
+                gpu,
+                &prefixes.join("+"),
+                &wcat,
+                k,
+                n,
+                WeightLayout::OutIn,
+                bias,
+                w.f16,
+            )?,
+        })
     }
 
-    pub fn forward(&self, g: &mut Graph, x: &Tensor, act: Option<Act>, residual: Option<&Tensor>) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        g: &mut Graph,
+        x: &Tensor,
+        act: Option<Act>,
+        residual: Option<&Tensor>,
+    ) -> Result<Tensor> {
         matmul::matmul(g, x, &self.w, Epilogue { act, residual })
     }
 }
@@ -94,10 +133,18 @@ pub struct Norm {
 
 impl Norm {
     pub fn layer_norm(gpu: &Gpu, w: &Weights, prefix: &str, eps: f64) -> Result<Self> {
-        Ok(Norm { weight: w.upload(gpu, &format!("{prefix}.weight"))?, bias: Some(w.upload(gpu, &format!("{prefix}.bias"))?), eps: eps as f32 })
+        Ok(Norm {
+            weight: w.upload(gpu, &format!("{prefix}.weight"))?,
+            bias: Some(w.upload(gpu, &format!("{prefix}.bias"))?),
+            eps: eps as f32,
+        })
     }
     pub fn rms_norm(gpu: &Gpu, w: &Weights, prefix: &str, eps: f64) -> Result<Self> {
-        Ok(Norm { weight: w.upload(gpu, &format!("{prefix}.weight"))?, bias: None, eps: eps as f32 })
+        Ok(Norm {
+            weight: w.upload(gpu, &format!("{prefix}.weight"))?,
+            bias: None,
+            eps: eps as f32,
+        })
     }
     pub fn forward(&self, g: &mut Graph, x: &Tensor) -> Result<Tensor> {
         match &self.bias {
@@ -114,6 +161,10 @@ pub fn act_of(name: &str) -> Result<Act> {
         "gelu_new" | "gelu_pytorch_tanh" => Act::GeluTanh,
         "relu" => Act::Relu,
         "tanh" => Act::Tanh,
-        other => return Err(Error::input(format!("activation `{other}` is not supported"))),
+        other => {
+            return Err(Error::input(format!(
+                "activation `{other}` is not supported"
+            )))
+        }
     })
 }

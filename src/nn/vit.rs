@@ -5,8 +5,8 @@ use super::{act_of, Linear, Norm, Weights};
 use crate::config::VitStack;
 use crate::error::{Error, Result};
 use crate::gpu::{DType, Gpu, Graph, Tensor};
-use crate::ops::elementwise::{copy_box, CopyBox};
 use crate::ops::attention::{self, Attention};
+use crate::ops::elementwise::{copy_box, CopyBox};
 use crate::ops::matmul::{Act, WeightLayout};
 
 pub struct VitLayer {
@@ -32,17 +32,45 @@ impl VitEncoder {
         let mut layers = Vec::with_capacity(cfg.layers);
         for i in 0..cfg.layers {
             let p = format!("{prefix}.{i}");
-            let qkv: Vec<String> = ["query", "key", "value"].iter().map(|n| format!("{p}.attention.attention.{n}")).collect();
+            let qkv: Vec<String> = ["query", "key", "value"]
+                .iter()
+                .map(|n| format!("{p}.attention.attention.{n}"))
+                .collect();
             layers.push(VitLayer {
-                layernorm_before: Norm::layer_norm(gpu, w, &format!("{p}.layernorm_before"), cfg.eps)?,
+                layernorm_before: Norm::layer_norm(
+                    gpu,
+                    w,
+                    &format!("{p}.layernorm_before"),
+                    cfg.eps,
+                )?,
                 qkv: Linear::load_fused(gpu, w, &qkv)?,
-                attention_output: Linear::load(gpu, w, &format!("{p}.attention.output.dense"), WeightLayout::OutIn)?,
-                layernorm_after: Norm::layer_norm(gpu, w, &format!("{p}.layernorm_after"), cfg.eps)?,
-                intermediate: Linear::load(gpu, w, &format!("{p}.intermediate.dense"), WeightLayout::OutIn)?,
+                attention_output: Linear::load(
+                    gpu,
+                    w,
+                    &format!("{p}.attention.output.dense"),
+                    WeightLayout::OutIn,
+                )?,
+                layernorm_after: Norm::layer_norm(
+                    gpu,
+                    w,
+                    &format!("{p}.layernorm_after"),
+                    cfg.eps,
+                )?,
+                intermediate: Linear::load(
+                    gpu,
+                    w,
+                    &format!("{p}.intermediate.dense"),
+                    WeightLayout::OutIn,
+                )?,
                 output: Linear::load(gpu, w, &format!("{p}.output.dense"), WeightLayout::OutIn)?,
             });
         }
-        Ok(VitEncoder { layers, heads: cfg.heads, hidden: cfg.hidden, act: act_of(&cfg.act)? })
+        Ok(VitEncoder {
+            layers,
+            heads: cfg.heads,
+            hidden: cfg.hidden,
+            act: act_of(&cfg.act)?,
+        })
     }
 
     /// x: (B·N, hidden) → (B·N, hidden), full bidirectional attention within each of B sequences.
@@ -53,9 +81,19 @@ impl VitEncoder {
     /// [`Self::forward`] whose last layer computes only the first `keep` rows of each sequence
     /// (their keys and values still span all n rows): (B·keep, hidden). A reader of a few rows
     /// (the M-Former's queries) skips the rest's attention output, LayerNorm and FFN there.
-    pub fn forward_keep(&self, g: &mut Graph, x: &Tensor, batch: usize, n: usize, keep: usize) -> Result<Tensor> {
+    pub fn forward_keep(
+        &self,
+        g: &mut Graph,
+        x: &Tensor,
+        batch: usize,
+        n: usize,
+        keep: usize,
+    ) -> Result<Tensor> {
         if keep == 0 || keep > n || x.rows() != batch * n {
-            return Err(Error::shape(format!("ViT over {batch} x {n} rows keeping {keep}, input {:?}", x.shape)));
+            return Err(Error::shape(format!(
+                "ViT over {batch} x {n} rows keeping {keep}, input {:?}",
+                x.shape
+            )));
         }
         let h = self.hidden;
         let d = h / self.heads;
@@ -68,7 +106,11 @@ impl VitEncoder {
             let mut att = Attention::fused_qkv(&qkv, batch, n, self.heads, d, scale);
             att.nq = rows;
             let ctx = attention::attention(g, &att)?.reshape(&[batch * rows, h])?;
-            let res = if rows == n { x } else { first_rows(g, &x, batch, n, rows)? };
+            let res = if rows == n {
+                x
+            } else {
+                first_rows(g, &x, batch, n, rows)?
+            };
             let hid = l.attention_output.forward(g, &ctx, None, Some(&res))?;
             let b = l.layernorm_after.forward(g, &hid)?;
             let f = l.intermediate.forward(g, &b, Some(self.act), None)?;
@@ -79,9 +121,26 @@ impl VitEncoder {
 }
 
 /// Rows [0, keep) of each of B sequences of n rows of x (B·n, h), gathered into (B·keep, h).
-pub fn first_rows(g: &mut Graph, x: &Tensor, batch: usize, n: usize, keep: usize) -> Result<Tensor> {
+pub fn first_rows(
+    g: &mut Graph,
+    x: &Tensor,
+    batch: usize,
+    n: usize,
+    keep: usize,
+) -> Result<Tensor> {
     let h = x.cols();
     let out = g.gpu.alloc(&[batch * keep, h], DType::F32)?;
-    copy_box(g, x, &out, &CopyBox { n: [1, batch, keep, h], src_strides: [0, n * h, h, 1], src_off: 0, dst_strides: [0, keep * h, h, 1], dst_off: 0 })?;
+    copy_box(
+        g,
+        x,
+        &out,
+        &CopyBox {
+            n: [1, batch, keep, h],
+            src_strides: [0, n * h, h, 1],
+            src_off: 0,
+            dst_strides: [0, keep * h, h, 1],
+            dst_off: 0,
+        },
+    )?;
     Ok(out)
 }

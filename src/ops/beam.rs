@@ -33,7 +33,13 @@ pub enum Pick {
     /// K draws without replacement ∝ exp(score) after temperature and the official top-k /
     /// top-p filter (top_k 0 and top_p 1 switch them off). `stream` separates the draws of
     /// different positions under one seed.
-    Sample { temperature: f32, top_k: usize, top_p: f32, seed: u64, stream: u32 },
+    Sample {
+        temperature: f32,
+        top_k: usize,
+        top_p: f32,
+        seed: u64,
+        stream: u32,
+    },
 }
 
 /// The K new beams, sorted by score (best first).
@@ -49,11 +55,23 @@ pub struct Beams {
 
 /// Picks `k` beams from `logits` (rows, C) extending beams with `scores` (rows) and id
 /// histories `hist` (rows, hist_len); the token goes to history slot `pos`.
-pub fn select(g: &mut Graph, logits: &Tensor, scores: &Tensor, hist: &Tensor, pos: usize, k: usize, pick: Pick) -> Result<Beams> {
+pub fn select(
+    g: &mut Graph,
+    logits: &Tensor,
+    scores: &Tensor,
+    hist: &Tensor,
+    pos: usize,
+    k: usize,
+    pick: Pick,
+) -> Result<Beams> {
     let (rows, c) = (logits.rows(), logits.cols());
     let hist_len = hist.cols();
-    if scores.numel() != rows || hist.rows() != rows || hist.dtype != DType::U32 || pos >= hist_len {
-        return Err(Error::shape(format!("beam select: logits {:?}, scores {:?}, hist {:?}, slot {pos}", logits.shape, scores.shape, hist.shape)));
+    if scores.numel() != rows || hist.rows() != rows || hist.dtype != DType::U32 || pos >= hist_len
+    {
+        return Err(Error::shape(format!(
+            "beam select: logits {:?}, scores {:?}, hist {:?}, slot {pos}",
+            logits.shape, scores.shape, hist.shape
+        )));
     }
     for t in [logits, scores, hist] {
         if t.offset != 0 {
@@ -61,13 +79,27 @@ pub fn select(g: &mut Graph, logits: &Tensor, scores: &Tensor, hist: &Tensor, po
         }
     }
     if k == 0 || k > MAX_BEAMS || k > rows * c {
-        return Err(Error::input(format!("beam size {k} must be in 1..={}", MAX_BEAMS.min(rows * c))));
+        return Err(Error::input(format!(
+            "beam size {k} must be in 1..={}",
+            MAX_BEAMS.min(rows * c)
+        )));
     }
     let (sample, inv_temp, top_k, top_p, seed, stream) = match pick {
         Pick::Best => (false, 1.0, 0, 1.0, 0, 0),
-        Pick::Sample { temperature, top_k, top_p, seed, stream } => {
+        Pick::Sample {
+            temperature,
+            top_k,
+            top_p,
+            seed,
+            stream,
+        } => {
             // Written to refuse NaN too.
-            if temperature.is_nan() || temperature <= 0.0 || top_p.is_nan() || top_p <= 0.0 || top_p > 1.0 {
+            if temperature.is_nan()
+                || temperature <= 0.0
+                || top_p.is_nan()
+                || top_p <= 0.0
+                || top_p > 1.0
+            {
                 return Err(Error::input("temperature must be > 0 and top-p in (0, 1]"));
             }
             (true, 1.0 / temperature, top_k.min(c), top_p, seed, stream)
@@ -103,6 +135,13 @@ pub fn select(g: &mut Graph, logits: &Tensor, scores: &Tensor, hist: &Tensor, po
         Binding::T(&out.tok),
         Binding::T(&out.parent),
     ];
-    g.dispatch(&KERNEL, &[("SAMPLE", sample as u32 as f64)], &[], &binds, &params(&words), [1, 1, 1])?;
+    g.dispatch(
+        &KERNEL,
+        &[("SAMPLE", sample as u32 as f64)],
+        &[],
+        &binds,
+        &params(&words),
+        [1, 1, 1],
+    )?;
     Ok(out)
 }

@@ -6,8 +6,18 @@ use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
 pub const SOURCE: &str = include_str!("../../shaders/elementwise.wgsl");
 pub const COPY_SOURCE: &str = include_str!("../../shaders/copy.wgsl");
-const AXPBY: KernelDesc = KernelDesc { name: "axpby", source: SOURCE, entry: "axpby", bindings: &[BindKind::Read, BindKind::Read, BindKind::ReadWrite] };
-const COPY: KernelDesc = KernelDesc { name: "copy4d", source: COPY_SOURCE, entry: "main", bindings: &[BindKind::Read, BindKind::ReadWrite] };
+const AXPBY: KernelDesc = KernelDesc {
+    name: "axpby",
+    source: SOURCE,
+    entry: "axpby",
+    bindings: &[BindKind::Read, BindKind::Read, BindKind::ReadWrite],
+};
+const COPY: KernelDesc = KernelDesc {
+    name: "copy4d",
+    source: COPY_SOURCE,
+    entry: "main",
+    bindings: &[BindKind::Read, BindKind::ReadWrite],
+};
 
 /// 1-D workgroups of 256 for n elements, spilling into y beyond the per-dimension limit.
 pub(crate) fn flat_groups(n: usize) -> [u32; 3] {
@@ -20,11 +30,29 @@ pub(crate) fn flat_groups(n: usize) -> [u32; 3] {
 pub fn axpby(g: &mut Graph, alpha: f32, a: &Tensor, beta: f32, b: &Tensor) -> Result<Tensor> {
     let (n, nb) = (a.numel(), b.numel());
     if nb == 0 || n % nb != 0 || a.dtype != DType::F32 || b.dtype != DType::F32 {
-        return Err(Error::shape(format!("axpby: {:?} and {:?} do not broadcast", a.shape, b.shape)));
+        return Err(Error::shape(format!(
+            "axpby: {:?} and {:?} do not broadcast",
+            a.shape, b.shape
+        )));
     }
     let y = g.gpu.alloc(&a.shape, DType::F32)?;
-    let words = [u32_of(n, "n")?, nb as u32, a.offset as u32, b.offset as u32, 0, alpha.to_bits(), beta.to_bits()];
-    g.dispatch(&AXPBY, &[], &[], &[Binding::T(a), Binding::T(b), Binding::T(&y)], &params(&words), flat_groups(n))?;
+    let words = [
+        u32_of(n, "n")?,
+        nb as u32,
+        a.offset as u32,
+        b.offset as u32,
+        0,
+        alpha.to_bits(),
+        beta.to_bits(),
+    ];
+    g.dispatch(
+        &AXPBY,
+        &[],
+        &[],
+        &[Binding::T(a), Binding::T(b), Binding::T(&y)],
+        &params(&words),
+        flat_groups(n),
+    )?;
     Ok(y)
 }
 
@@ -50,9 +78,22 @@ pub struct CopyBox {
 /// Copies a strided box of `src` into `dst` (32-bit elements).
 pub fn copy_box(g: &mut Graph, src: &Tensor, dst: &Tensor, b: &CopyBox) -> Result<()> {
     let total: usize = b.n.iter().product();
-    let last = |s: &[usize; 4], off: usize| off + b.n.iter().zip(s).map(|(n, s)| n.saturating_sub(1) * s).sum::<usize>();
-    if total > 0 && (last(&b.src_strides, b.src_off) >= src.numel() || last(&b.dst_strides, b.dst_off) >= dst.numel()) {
-        return Err(Error::shape(format!("copy: box {b:?} exceeds {:?} or {:?}", src.shape, dst.shape)));
+    let last = |s: &[usize; 4], off: usize| {
+        off + b
+            .n
+            .iter()
+            .zip(s)
+            .map(|(n, s)| n.saturating_sub(1) * s)
+            .sum::<usize>()
+    };
+    if total > 0
+        && (last(&b.src_strides, b.src_off) >= src.numel()
+            || last(&b.dst_strides, b.dst_off) >= dst.numel())
+    {
+        return Err(Error::shape(format!(
+            "copy: box {b:?} exceeds {:?} or {:?}",
+            src.shape, dst.shape
+        )));
     }
     let mut w = Vec::with_capacity(14);
     w.extend(b.n.iter().map(|&v| v as u32));
@@ -60,7 +101,14 @@ pub fn copy_box(g: &mut Graph, src: &Tensor, dst: &Tensor, b: &CopyBox) -> Resul
     w.extend(b.dst_strides.iter().map(|&v| v as u32));
     w.push(u32_of(src.offset + b.src_off, "offset")?);
     w.push(u32_of(dst.offset + b.dst_off, "offset")?);
-    g.dispatch(&COPY, &[], &[], &[Binding::T(src), Binding::T(dst)], &params(&w), flat_groups(total))
+    g.dispatch(
+        &COPY,
+        &[],
+        &[],
+        &[Binding::T(src), Binding::T(dst)],
+        &params(&w),
+        flat_groups(total),
+    )
 }
 
 /// Rows `start..start+len` of a (rows, cols) tensor, as a new contiguous tensor.
@@ -68,13 +116,27 @@ pub fn slice_rows(g: &mut Graph, x: &Tensor, start: usize, len: usize) -> Result
     let c = x.cols();
     let v = x.rows_view(start, len)?;
     let y = g.gpu.alloc(&[len, c], x.dtype)?;
-    copy_box(g, &v, &y, &CopyBox { n: [1, 1, len, c], src_strides: [0, 0, c, 1], src_off: 0, dst_strides: [0, 0, c, 1], dst_off: 0 })?;
+    copy_box(
+        g,
+        &v,
+        &y,
+        &CopyBox {
+            n: [1, 1, len, c],
+            src_strides: [0, 0, c, 1],
+            src_off: 0,
+            dst_strides: [0, 0, c, 1],
+            dst_off: 0,
+        },
+    )?;
     Ok(y)
 }
 
 /// Concatenates 2-D tensors with equal column counts along rows.
 pub fn concat_rows(g: &mut Graph, parts: &[&Tensor]) -> Result<Tensor> {
-    let c = parts.first().map(|t| t.cols()).ok_or_else(|| Error::shape("concat of nothing"))?;
+    let c = parts
+        .first()
+        .map(|t| t.cols())
+        .ok_or_else(|| Error::shape("concat of nothing"))?;
     if parts.iter().any(|t| t.cols() != c) {
         return Err(Error::shape("concat: column counts differ"));
     }
@@ -83,7 +145,18 @@ pub fn concat_rows(g: &mut Graph, parts: &[&Tensor]) -> Result<Tensor> {
     let mut at = 0;
     for t in parts {
         let r = t.rows();
-        copy_box(g, t, &y, &CopyBox { n: [1, 1, r, c], src_strides: [0, 0, c, 1], src_off: 0, dst_strides: [0, 0, c, 1], dst_off: at * c })?;
+        copy_box(
+            g,
+            t,
+            &y,
+            &CopyBox {
+                n: [1, 1, r, c],
+                src_strides: [0, 0, c, 1],
+                src_off: 0,
+                dst_strides: [0, 0, c, 1],
+                dst_off: at * c,
+            },
+        )?;
         at += r;
     }
     Ok(y)
@@ -92,18 +165,37 @@ pub fn concat_rows(g: &mut Graph, parts: &[&Tensor]) -> Result<Tensor> {
 /// Permutes a 4-D tensor: output dim i is input dim `perm[i]`.
 pub fn permute4(g: &mut Graph, x: &Tensor, perm: [usize; 4]) -> Result<Tensor> {
     if x.shape.len() != 4 {
-        return Err(Error::shape(format!("permute4 needs a 4-D tensor, got {:?}", x.shape)));
+        return Err(Error::shape(format!(
+            "permute4 needs a 4-D tensor, got {:?}",
+            x.shape
+        )));
     }
     let s = &x.shape;
     let in_strides = [s[1] * s[2] * s[3], s[2] * s[3], s[3], 1];
     let out_shape: Vec<usize> = perm.iter().map(|&p| s[p]).collect();
-    let out_strides = [out_shape[1] * out_shape[2] * out_shape[3], out_shape[2] * out_shape[3], out_shape[3], 1];
+    let out_strides = [
+        out_shape[1] * out_shape[2] * out_shape[3],
+        out_shape[2] * out_shape[3],
+        out_shape[3],
+        1,
+    ];
     let y = g.gpu.alloc(&out_shape, x.dtype)?;
     // Walk the input box; write each element to its permuted place.
     let mut dst = [0; 4];
     for (i, &p) in perm.iter().enumerate() {
         dst[p] = out_strides[i];
     }
-    copy_box(g, x, &y, &CopyBox { n: [s[0], s[1], s[2], s[3]], src_strides: in_strides, src_off: 0, dst_strides: dst, dst_off: 0 })?;
+    copy_box(
+        g,
+        x,
+        &y,
+        &CopyBox {
+            n: [s[0], s[1], s[2], s[3]],
+            src_strides: in_strides,
+            src_off: 0,
+            dst_strides: dst,
+            dst_off: 0,
+        },
+    )?;
     Ok(y)
 }

@@ -8,19 +8,33 @@ pub const SOURCE: &str = include_str!("../../shaders/embed.wgsl");
 /// Elements each invocation copies (PER in embed.wgsl).
 const PER: usize = 4;
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::ReadWrite];
-const KERNEL: KernelDesc = KernelDesc { name: "embed", source: SOURCE, entry: "main", bindings: BINDINGS };
+const KERNEL: KernelDesc = KernelDesc {
+    name: "embed",
+    source: SOURCE,
+    entry: "main",
+    bindings: BINDINGS,
+};
 
 /// embed.wgsl over vec4 elements (16-byte aligned windows).
 pub fn source4() -> String {
     SOURCE
-        .replace("var<storage, read> table: array<f32>;", "var<storage, read> table: array<vec4<f32>>;")
-        .replace("var<storage, read_write> out: array<f32>;", "var<storage, read_write> out: array<vec4<f32>>;")
+        .replace(
+            "var<storage, read> table: array<f32>;",
+            "var<storage, read> table: array<vec4<f32>>;",
+        )
+        .replace(
+            "var<storage, read_write> out: array<f32>;",
+            "var<storage, read_write> out: array<vec4<f32>>;",
+        )
 }
 
 /// Checks host ids against the table size before anything is dispatched.
 pub fn check_ids(ids: &[u32], vocab: usize, what: &str) -> Result<()> {
     if let Some((i, &bad)) = ids.iter().enumerate().find(|(_, &id)| id as usize >= vocab) {
-        return Err(Error::input(format!("{what}: id {bad} at position {i} is out of range (valid 0..{})", vocab.saturating_sub(1))));
+        return Err(Error::input(format!(
+            "{what}: id {bad} at position {i} is out of range (valid 0..{})",
+            vocab.saturating_sub(1)
+        )));
     }
     Ok(())
 }
@@ -28,7 +42,10 @@ pub fn check_ids(ids: &[u32], vocab: usize, what: &str) -> Result<()> {
 /// out (n, d) = `table[ids]`. `ids` is a u32 tensor on the GPU (host ids: check with [`check_ids`]).
 pub fn gather(g: &mut Graph, table: &Tensor, ids: &Tensor) -> Result<Tensor> {
     if table.shape.len() != 2 || ids.dtype != DType::U32 {
-        return Err(Error::shape(format!("gather: table {:?}, ids {:?}", table.shape, ids.shape)));
+        return Err(Error::shape(format!(
+            "gather: table {:?}, ids {:?}",
+            table.shape, ids.shape
+        )));
     }
     let out = g.gpu.alloc(&[ids.numel(), table.shape[1]], DType::F32)?;
     gather_into(g, table, ids, &out)?;
@@ -43,19 +60,70 @@ pub fn gather_into(g: &mut Graph, table: &Tensor, ids: &Tensor, out: &Tensor) ->
 
 /// `out[i, cols] = table[ids[i], cols]` for a (vocab, d) table and an (n, d) output; the other
 /// columns of `out` are left as they are (the beams' own KV rows after a prefix they share).
-pub fn gather_window_into(g: &mut Graph, table: &Tensor, ids: &Tensor, out: &Tensor, cols: std::ops::Range<usize>) -> Result<()> {
+pub fn gather_window_into(
+    g: &mut Graph,
+    table: &Tensor,
+    ids: &Tensor,
+    out: &Tensor,
+    cols: std::ops::Range<usize>,
+) -> Result<()> {
     let n = ids.numel();
-    if table.shape.len() != 2 || ids.dtype != DType::U32 || out.offset != 0 || out.numel() != n * table.shape[1] || cols.start > cols.end || cols.end > table.shape[1] {
-        return Err(Error::shape(format!("gather: table {:?}, ids {:?} into {:?}, columns {cols:?}", table.shape, ids.shape, out.shape)));
+    if table.shape.len() != 2
+        || ids.dtype != DType::U32
+        || out.offset != 0
+        || out.numel() != n * table.shape[1]
+        || cols.start > cols.end
+        || cols.end > table.shape[1]
+    {
+        return Err(Error::shape(format!(
+            "gather: table {:?}, ids {:?} into {:?}, columns {cols:?}",
+            table.shape, ids.shape, out.shape
+        )));
     }
     let (vocab, d) = (table.shape[0], table.shape[1]);
     if cols.is_empty() || n == 0 {
         return Ok(());
     }
     // Sizes and offsets count elements: f32, or vec4 when the window is 16-byte aligned.
-    let e = if [d, cols.start, cols.len(), table.offset].iter().all(|v| v % 4 == 0) { 4 } else { 1 };
-    let words = [u32_of(n, "ids")?, u32_of(cols.len() / e, "columns")?, vocab as u32, u32_of((table.offset + cols.start) / e, "offset")?, ids.offset as u32, (cols.start / e) as u32, (d / e) as u32, (d / e) as u32];
+    let e = if [d, cols.start, cols.len(), table.offset]
+        .iter()
+        .all(|v| v % 4 == 0)
+    {
+        4
+    } else {
+        1
+    };
+    let words = [
+        u32_of(n, "ids")?,
+        u32_of(cols.len() / e, "columns")?,
+        vocab as u32,
+        u32_of((table.offset + cols.start) / e, "offset")?,
+        ids.offset as u32,
+        (cols.start / e) as u32,
+        (d / e) as u32,
+        (d / e) as u32,
+    ];
     let binds = [Binding::T(table), Binding::T(ids), Binding::T(out)];
-    let kd = if e == 4 { KernelDesc { name: "embed", source: generated("embed4", &[], source4), entry: "main", bindings: BINDINGS } } else { KERNEL };
-    g.dispatch(&kd, &[], &[], &binds, &params(&words), [groups(cols.len() / e, 64 * PER), n.min(65535) as u32, n.div_ceil(65535) as u32])
+    let kd = if e == 4 {
+        KernelDesc {
+            name: "embed",
+            source: generated("embed4", &[], source4),
+            entry: "main",
+            bindings: BINDINGS,
+        }
+    } else {
+        KERNEL
+    };
+    g.dispatch(
+        &kd,
+        &[],
+        &[],
+        &binds,
+        &params(&words),
+        [
+            groups(cols.len() / e, 64 * PER),
+            n.min(65535) as u32,
+            n.div_ceil(65535) as u32,
+        ],
+    )
 }

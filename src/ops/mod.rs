@@ -23,17 +23,28 @@ pub(crate) const COMMON: &str = include_str!("../../shaders/common.wgsl");
 /// A generated kernel source (one per kernel variant, subgroup size, tile, ...), built once and
 /// kept for the whole program, so the pipeline cache can hold `&'static str` like every
 /// embedded kernel. `name` and `args` (its sizes and switches, at most 6) name the variant.
-pub(crate) fn generated(name: &'static str, args: &[u64], make: impl FnOnce() -> String) -> &'static str {
+pub(crate) fn generated(
+    name: &'static str,
+    args: &[u64],
+    make: impl FnOnce() -> String,
+) -> &'static str {
     use std::collections::HashMap;
     use std::sync::{Mutex, OnceLock};
     // A fixed-size key: looked up on every dispatch, so no formatting or allocation.
     type Sources = HashMap<(&'static str, [u64; 6]), &'static str>;
     static CACHE: OnceLock<Mutex<Sources>> = OnceLock::new();
     let mut key = [u64::MAX; 6];
-    assert!(args.len() <= key.len(), "a generated kernel takes at most 6 parameters");
+    assert!(
+        args.len() <= key.len(),
+        "a generated kernel takes at most 6 parameters"
+    );
     key[..args.len()].copy_from_slice(args);
-    let mut m = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    m.entry((name, key)).or_insert_with(|| Box::leak(make().into_boxed_str()))
+    let mut m = CACHE
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|p| p.into_inner());
+    m.entry((name, key))
+        .or_insert_with(|| Box::leak(make().into_boxed_str()))
 }
 
 /// Every shader source with the helpers it needs, for validation (tests/shaders.rs) and docs.

@@ -7,7 +7,12 @@ use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
 pub const SOURCE: &str = include_str!("../../shaders/moto_mask.wgsl");
-const KERNEL: KernelDesc = KernelDesc { name: "moto_mask", source: SOURCE, entry: "main", bindings: &[BindKind::Read, BindKind::ReadWrite] };
+const KERNEL: KernelDesc = KernelDesc {
+    name: "moto_mask",
+    source: SOURCE,
+    entry: "main",
+    bindings: &[BindKind::Read, BindKind::ReadWrite],
+};
 
 /// Sequence layout of one Moto-GPT input.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -29,7 +34,23 @@ pub fn moto_mask(g: &mut Graph, spec: &MaskSpec, lang_keep: &Tensor) -> Result<T
         return Err(Error::shape(format!("moto mask: bad layout {spec:?}")));
     }
     let out = g.gpu.alloc(&[spec.n, spec.n], DType::U32)?;
-    let words = [spec.n as u32, spec.lang as u32, spec.n_cond as u32, spec.n_tok as u32, spec.n_lat as u32, spec.finetuned as u32, spec.keep_latent as u32, lang_keep.offset as u32];
-    g.dispatch(&KERNEL, &[], &[], &[Binding::T(lang_keep), Binding::T(&out)], &params(&words), flat_groups(spec.n * spec.n))?;
+    let words = [
+        spec.n as u32,
+        spec.lang as u32,
+        spec.n_cond as u32,
+        spec.n_tok as u32,
+        spec.n_lat as u32,
+        spec.finetuned as u32,
+        spec.keep_latent as u32,
+        lang_keep.offset as u32,
+    ];
+    g.dispatch(
+        &KERNEL,
+        &[],
+        &[],
+        &[Binding::T(lang_keep), Binding::T(&out)],
+        &params(&words),
+        flat_groups(spec.n * spec.n),
+    )?;
     Ok(out)
 }

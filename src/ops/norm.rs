@@ -45,13 +45,18 @@ pub fn source_sg_rows(nr: u32, nsg: u32, sg: u32, tex: bool) -> String {
     }
     b += "for (var rr = 0u; rr < p.rps; rr++) {\n    let row = unit * p.rps + rr;\n    if (row >= p.rows) { return; } // uniform per subgroup\n    let xo = p.x_off + row * p.ldx;\n    let yo = p.y_off + row * p.ldy;\n    var s = E(0.0);\n    ";
     for r in 0..nr {
-        let load = if tex { format!("bitcast<vec4<f32>>(textureLoad(xt, vec2<u32>(i{r}, row)))") } else { format!("x[xo + i{r}]") };
+        let load = if tex {
+            format!("bitcast<vec4<f32>>(textureLoad(xt, vec2<u32>(i{r}, row)))")
+        } else {
+            format!("x[xo + i{r}]")
+        };
         b += &format!("var x{r} = E(0.0); if (i{r} < p.n) {{ x{r} = {load}; }} s += x{r};\n    ");
     }
     b += "var mean = 0.0;\n    if (!RMS) { mean = subgroupAdd(hsum(s)) / df; }\n    var q = E(0.0);\n    ";
     for r in 0..nr {
         // Chunks past the row add 0 (the same bits as skipping them).
-        b += &format!("let c{r} = select(E(0.0), x{r} - mean, i{r} < p.n); q += c{r} * c{r};\n    ");
+        b +=
+            &format!("let c{r} = select(E(0.0), x{r} - mean, i{r} < p.n); q += c{r} * c{r};\n    ");
     }
     b += "let inv = 1.0 / sqrt(subgroupAdd(hsum(q)) / df + p.eps);\n    ";
     for r in 0..nr {
@@ -59,25 +64,53 @@ pub fn source_sg_rows(nr: u32, nsg: u32, sg: u32, tex: bool) -> String {
     }
     b += "}";
     let src = SOURCE_SG_VEC4;
-    let start = src.find("    let row = (wg.x").expect("norm_sg.wgsl finds its row");
-    let end = src.find("write_row(xo, yo, mean, inv, lane, sg);").expect("norm_sg.wgsl writes the row") + "write_row(xo, yo, mean, inv, lane, sg);".len();
+    let start = src
+        .find("    let row = (wg.x")
+        .expect("norm_sg.wgsl finds its row");
+    let end = src
+        .find("write_row(xo, yo, mean, inv, lane, sg);")
+        .expect("norm_sg.wgsl writes the row")
+        + "write_row(xo, yo, mean, inv, lane, sg);".len();
     let mut head = src[..start].replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
     if tex {
         head = head.replace(PARAMS_BINDING, "@group(0) @binding(4) var xt: texture_storage_2d<rgba32uint, read>;\n@group(0) @binding(5) var<uniform> p: Params;");
     }
-    format!("{head}    let unit = (wg.x + wg.y * 65535u) * {nsg}u + sgid;\n    {}{}", b, &src[end..])
+    format!(
+        "{head}    let unit = (wg.x + wg.y * 65535u) * {nsg}u + sgid;\n    {}{}",
+        b,
+        &src[end..]
+    )
 }
 const PARAMS_BINDING: &str = "@group(0) @binding(4) var<uniform> p: Params;";
-const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
+const BINDINGS: &[BindKind] = &[
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::ReadWrite,
+];
 /// BINDINGS and the rows' scratch texture.
-const BINDINGS_TEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32];
+const BINDINGS_TEX: &[BindKind] = &[
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::ReadWrite,
+    BindKind::TextureU32,
+];
 const fn kernel(name: &'static str, source: &'static str) -> KernelDesc {
-    KernelDesc { name, source, entry: "main", bindings: BINDINGS }
+    KernelDesc {
+        name,
+        source,
+        entry: "main",
+        bindings: BINDINGS,
+    }
 }
 /// [workgroup, subgroup] kernels, by element type [f32, vec4].
 const KERNELS: [[KernelDesc; 2]; 2] = [
     [kernel("norm", SOURCE), kernel("norm_vec4", SOURCE_VEC4)],
-    [kernel("norm_sg", SOURCE_SG), kernel("norm_sg_vec4", SOURCE_SG_VEC4)],
+    [
+        kernel("norm_sg", SOURCE_SG),
+        kernel("norm_sg_vec4", SOURCE_SG_VEC4),
+    ],
 ];
 
 /// Which norm kernel to run.
@@ -134,15 +167,29 @@ pub fn row_tile(rows: usize, sg: u32, device: wgpu::DeviceType) -> (u32, u32) {
 const MAX_ROWS_PER_SUBGROUP: usize = 8;
 
 /// Records LayerNorm (RMSNorm with `rms`) of `x` with the chosen kernel.
-pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, eps: f32, rms: bool, kernel: NormKernel) -> Result<Tensor> {
+pub fn record(
+    g: &mut Graph,
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: Option<&Tensor>,
+    eps: f32,
+    rms: bool,
+    kernel: NormKernel,
+) -> Result<Tensor> {
     let d = x.cols();
     if gamma.numel() != d || beta.is_some_and(|b| b.numel() != d) || x.dtype != DType::F32 {
-        return Err(Error::shape(format!("norm: input {:?} vs weight {:?}", x.shape, gamma.shape)));
+        return Err(Error::shape(format!(
+            "norm: input {:?} vs weight {:?}",
+            x.shape, gamma.shape
+        )));
     }
     let y = g.gpu.alloc(&x.shape, DType::F32)?;
     let rows = x.rows();
     // vec4 elements where the row width and every offset allow (y starts at 0).
-    let vec4 = kernel != NormKernel::Scalar && [d, x.offset, gamma.offset, beta.map_or(0, |b| b.offset)].iter().all(|v| v % 4 == 0);
+    let vec4 = kernel != NormKernel::Scalar
+        && [d, x.offset, gamma.offset, beta.map_or(0, |b| b.offset)]
+            .iter()
+            .all(|v| v % 4 == 0);
     let e = if vec4 { 4 } else { 1 };
     let mut words = [
         u32_of(rows, "rows")?,
@@ -157,10 +204,17 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
         (d / e) as u32,
         1, // rows per subgroup: set for the register-row kernel
     ];
-    let binds = [Binding::T(x), Binding::T(gamma), beta.map_or(Binding::None, Binding::T), Binding::T(&y)];
+    let binds = [
+        Binding::T(x),
+        Binding::T(gamma),
+        beta.map_or(Binding::None, Binding::T),
+        Binding::T(&y),
+    ];
     let consts = [("RMS", rms as u32 as f64)];
     match (kernel, g.gpu.caps.subgroup) {
-        (NormKernel::Auto | NormKernel::SubgroupPasses | NormKernel::Scalar, Some(sg)) if sg <= 64 => {
+        (NormKernel::Auto | NormKernel::SubgroupPasses | NormKernel::Scalar, Some(sg))
+            if sg <= 64 =>
+        {
             let grid = row_groups(rows.div_ceil((64 / sg) as usize));
             let nr = (d / 4).div_ceil(sg as usize);
             if kernel == NormKernel::Auto && vec4 && nr <= MAX_CHUNKS_PER_LANE {
@@ -172,18 +226,41 @@ pub fn record(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: Option<&Tensor>, 
                 let nr = nr as u32;
                 let xt = rows_texture(g, x, rows, d)?;
                 let tex = xt.is_some();
-                let source = super::generated("norm_sg_rows", &[nr as u64, nsg as u64, sg as u64, tex as u64], || source_sg_rows(nr, nsg, sg, tex));
-                let kd = KernelDesc { name: "norm_sg_rows", source, entry: "main", bindings: if tex { BINDINGS_TEX } else { BINDINGS } };
+                let source = super::generated(
+                    "norm_sg_rows",
+                    &[nr as u64, nsg as u64, sg as u64, tex as u64],
+                    || source_sg_rows(nr, nsg, sg, tex),
+                );
+                let kd = KernelDesc {
+                    name: "norm_sg_rows",
+                    source,
+                    entry: "main",
+                    bindings: if tex { BINDINGS_TEX } else { BINDINGS },
+                };
                 let mut binds = binds.to_vec();
                 if let Some(t) = &xt {
                     binds.push(Binding::Tex(&t.view));
                 }
                 g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid)?
             } else {
-                g.dispatch(&KERNELS[1][vec4 as usize], &consts, &[], &binds, &params(&words), grid)?
+                g.dispatch(
+                    &KERNELS[1][vec4 as usize],
+                    &consts,
+                    &[],
+                    &binds,
+                    &params(&words),
+                    grid,
+                )?
             }
         }
-        _ => g.dispatch(&KERNELS[0][vec4 as usize], &consts, &[], &binds, &params(&words), row_groups(rows))?,
+        _ => g.dispatch(
+            &KERNELS[0][vec4 as usize],
+            &consts,
+            &[],
+            &binds,
+            &params(&words),
+            row_groups(rows),
+        )?,
     }
     Ok(y)
 }
@@ -202,9 +279,20 @@ const TEXTURE_MIN_ROWS: usize = 17;
 /// host), and that LayerNorm 1362 → 568 µs. Other widths read their buffer: pack_x.wgsl,
 /// which would fill the texture, reads the buffer the same way. So do fewer rows than
 /// [`TEXTURE_MIN_ROWS`], where the copy costs more than it saves.
-fn rows_texture(g: &mut Graph, x: &Tensor, rows: usize, d: usize) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
+fn rows_texture(
+    g: &mut Graph,
+    x: &Tensor,
+    rows: usize,
+    d: usize,
+) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
     let gpu = &g.gpu;
-    if rows < TEXTURE_MIN_ROWS || gpu.kernel_device() != wgpu::DeviceType::Cpu || !gpu.caps.storage_texture || gpu.overrides.norm_no_tex || !super::matmul::queue_copies(g, d, d) || !gpu.texture_fits(d / 4, rows) {
+    if rows < TEXTURE_MIN_ROWS
+        || gpu.kernel_device() != wgpu::DeviceType::Cpu
+        || !gpu.caps.storage_texture
+        || gpu.overrides.norm_no_tex
+        || !super::matmul::queue_copies(g, d, d)
+        || !gpu.texture_fits(d / 4, rows)
+    {
         return Ok(None);
     }
     let t = gpu.scratch_texture_for(crate::gpu::Scratch::Norm, d / 4, rows)?;
@@ -213,7 +301,13 @@ fn rows_texture(g: &mut Graph, x: &Tensor, rows: usize, d: usize) -> Result<Opti
 }
 
 /// y = (x − mean)/sqrt(var + eps)·γ + β per row.
-pub fn layer_norm(g: &mut Graph, x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f32) -> Result<Tensor> {
+pub fn layer_norm(
+    g: &mut Graph,
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    eps: f32,
+) -> Result<Tensor> {
     record(g, x, gamma, Some(beta), eps, false, NormKernel::Auto)
 }
 
@@ -230,7 +324,10 @@ mod tests {
     fn subgroups_take_several_rows_on_cpus_while_two_workgroups_remain() {
         let cpu = wgpu::DeviceType::Cpu;
         // Workgroups of 8 subgroups: 16 rows or fewer keep one row each, 197 rows take 8.
-        assert_eq!([1, 16, 31, 32, 64, 197, 4096].map(|r| rows_per_subgroup(r, 8, cpu)), [1, 1, 1, 2, 4, 8, 8]);
+        assert_eq!(
+            [1, 16, 31, 32, 64, 197, 4096].map(|r| rows_per_subgroup(r, 8, cpu)),
+            [1, 1, 1, 2, 4, 8, 8]
+        );
         assert_eq!(rows_per_subgroup(197, 8, wgpu::DeviceType::DiscreteGpu), 1);
     }
 
@@ -238,8 +335,14 @@ mod tests {
     fn cpus_take_one_subgroup_workgroups() {
         let (cpu, gpu) = (wgpu::DeviceType::Cpu, wgpu::DeviceType::DiscreteGpu);
         // One subgroup per workgroup on CPU adapters, half the rows each up to 8.
-        assert_eq!([1, 5, 7, 8, 16, 197].map(|r| row_tile(r, 8, cpu)), [(1, 1), (1, 2), (1, 3), (1, 4), (1, 8), (1, 8)]);
-        assert_eq!([1, 5, 197].map(|r| row_tile(r, 8, gpu)), [(8, 1), (8, 1), (8, 1)]);
+        assert_eq!(
+            [1, 5, 7, 8, 16, 197].map(|r| row_tile(r, 8, cpu)),
+            [(1, 1), (1, 2), (1, 3), (1, 4), (1, 8), (1, 8)]
+        );
+        assert_eq!(
+            [1, 5, 197].map(|r| row_tile(r, 8, gpu)),
+            [(8, 1), (8, 1), (8, 1)]
+        );
         assert_eq!(row_tile(1, 32, gpu), (2, 1));
     }
 }

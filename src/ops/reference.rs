@@ -13,7 +13,10 @@ pub fn activate(x: f64, act: Act) -> f64 {
         // 1 + erf(x/√2) as erfc(−x/√2): the same value, but without the cancellation that
         // leaves 1 + erf with no correct digit where erf is within 1e-16 of −1 (x < −8).
         Act::Gelu => 0.5 * x * libm::erfc(-x / std::f64::consts::SQRT_2),
-        Act::GeluTanh => 0.5 * x * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x)).tanh()),
+        Act::GeluTanh => {
+            0.5 * x
+                * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x)).tanh())
+        }
         Act::Relu => x.max(0.0),
         Act::Tanh => x.tanh(),
     }
@@ -21,7 +24,17 @@ pub fn activate(x: f64, act: Act) -> f64 {
 
 /// Y (M,N) = act(X (M,K)·W + b) + R with W in `layout`.
 #[allow(clippy::too_many_arguments)]
-pub fn matmul(x: &[f32], w: &[f32], bias: Option<&[f32]>, res: Option<&[f32]>, m: usize, k: usize, n: usize, layout: WeightLayout, act: Act) -> Vec<f32> {
+pub fn matmul(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    res: Option<&[f32]>,
+    m: usize,
+    k: usize,
+    n: usize,
+    layout: WeightLayout,
+    act: Act,
+) -> Vec<f32> {
     let mut y = vec![0f32; m * n];
     for i in 0..m {
         for j in 0..n {
@@ -50,7 +63,11 @@ pub fn matmul(x: &[f32], w: &[f32], bias: Option<&[f32]>, res: Option<&[f32]>, m
 pub fn norm(x: &[f32], gamma: &[f32], beta: Option<&[f32]>, d: usize, eps: f64) -> Vec<f32> {
     let mut y = vec![0f32; x.len()];
     for (row, out) in x.chunks(d).zip(y.chunks_mut(d)) {
-        let mean = if beta.is_some() { row.iter().map(|&v| v as f64).sum::<f64>() / d as f64 } else { 0.0 };
+        let mean = if beta.is_some() {
+            row.iter().map(|&v| v as f64).sum::<f64>() / d as f64
+        } else {
+            0.0
+        };
         let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / d as f64;
         let inv = 1.0 / (var + eps).sqrt();
         for i in 0..d {
@@ -71,7 +88,11 @@ pub fn softmax(x: &[f32], n: usize, log: bool) -> Vec<f32> {
         let m = row.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b as f64));
         let s: f64 = row.iter().map(|&v| (v as f64 - m).exp()).sum();
         for i in 0..n {
-            out[i] = if log { (row[i] as f64 - m - s.ln()) as f32 } else { ((row[i] as f64 - m).exp() / s) as f32 };
+            out[i] = if log {
+                (row[i] as f64 - m - s.ln()) as f32
+            } else {
+                ((row[i] as f64 - m).exp() / s) as f32
+            };
         }
     }
     y
@@ -107,7 +128,17 @@ pub struct AttnMasking<'a> {
 
 /// O (Nq, H·d) for one batch element; Q (Nq, H·d), K, V (Nk, H·d).
 #[allow(clippy::too_many_arguments)]
-pub fn attention(q: &[f32], k: &[f32], v: &[f32], nq: usize, nk: usize, heads: usize, d: usize, scale: f64, mk: &AttnMasking) -> Vec<f32> {
+pub fn attention(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    nq: usize,
+    nk: usize,
+    heads: usize,
+    d: usize,
+    scale: f64,
+    mk: &AttnMasking,
+) -> Vec<f32> {
     let w = heads * d;
     let mut o = vec![0f32; nq * w];
     for h in 0..heads {
@@ -117,7 +148,9 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], nq: usize, nk: usize, heads: u
                 if mk.causal.is_some_and(|off| j as i64 > i as i64 + off) {
                     continue;
                 }
-                if mk.keep.is_some_and(|m| m[i * nk + j] == 0) || mk.key_keep.is_some_and(|m| m[j] == 0) {
+                if mk.keep.is_some_and(|m| m[i * nk + j] == 0)
+                    || mk.key_keep.is_some_and(|m| m[j] == 0)
+                {
                     continue;
                 }
                 let mut s = 0f64;
@@ -135,7 +168,10 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], nq: usize, nk: usize, heads: u
                     *sc = Some(s);
                 }
             }
-            let m = scores.iter().flatten().fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+            let m = scores
+                .iter()
+                .flatten()
+                .fold(f64::NEG_INFINITY, |a, &b| a.max(b));
             let total: f64 = scores.iter().flatten().map(|s| (s - m).exp()).sum();
             for c in 0..d {
                 let mut acc = 0f64;
@@ -204,7 +240,8 @@ pub fn pixel_shuffle(y: &[f32], b: usize, c: usize, gh: usize, gw: usize, r: usi
                 for xx in 0..w {
                     let tok = (yy / r) * gw + xx / r;
                     let ch = ci * r * r + (yy % r) * r + xx % r;
-                    out[((bi * c + ci) * h + yy) * w + xx] = y[(bi * gh * gw + tok) * c * r * r + ch];
+                    out[((bi * c + ci) * h + yy) * w + xx] =
+                        y[(bi * gh * gw + tok) * c * r * r + ch];
                 }
             }
         }
@@ -227,7 +264,10 @@ pub fn top_k_top_p_filter(logits: &mut [f32], top_k: usize, top_p: f32) {
         let mut sorted = logits.to_vec();
         sorted.sort_by(|a, b| b.total_cmp(a));
         let kth = sorted[top_k - 1];
-        logits.iter_mut().filter(|v| **v < kth).for_each(|v| *v = f32::NEG_INFINITY);
+        logits
+            .iter_mut()
+            .filter(|v| **v < kth)
+            .for_each(|v| *v = f32::NEG_INFINITY);
     }
     if top_p < 1.0 {
         let mut order: Vec<usize> = (0..logits.len()).collect();
@@ -247,7 +287,11 @@ pub fn top_k_top_p_filter(logits: &mut [f32], top_k: usize, top_p: f32) {
 
 /// Flat beam candidates: row b of `logits` (rows, C) as log_softmax + `scores[b]`.
 pub fn beam_candidates(logits: &[f32], scores: &[f32], c: usize) -> Vec<f32> {
-    logits.chunks(c).zip(scores).flat_map(|(row, &sc)| log_softmax_f32(row).into_iter().map(move |v| v + sc)).collect()
+    logits
+        .chunks(c)
+        .zip(scores)
+        .flat_map(|(row, &sc)| log_softmax_f32(row).into_iter().map(move |v| v + sc))
+        .collect()
 }
 
 /// The `k` best flat candidates, best first, lowest index on ties (the official beam top-k).

@@ -24,13 +24,21 @@ fn keys(x: f32) -> f32 {
 /// Per output index: first input index and normalised weights.
 fn weights(n_in: usize, n_out: usize) -> Vec<(usize, Vec<f32>)> {
     let scale = n_in as f32 / n_out as f32;
-    let (support, invscale) = if scale >= 1.0 { (2.0 * scale, 1.0 / scale) } else { (2.0, 1.0) };
+    let (support, invscale) = if scale >= 1.0 {
+        (2.0 * scale, 1.0 / scale)
+    } else {
+        (2.0, 1.0)
+    };
     (0..n_out)
         .map(|i| {
             let center = scale * (i as f32 + 0.5);
             let xmin = ((center - support + 0.5).trunc() as i64).max(0) as usize;
-            let xmax = ((center + support + 0.5).trunc() as i64).min(n_in as i64).max(xmin as i64) as usize;
-            let mut w: Vec<f32> = (xmin..xmax).map(|j| keys((j as f32 - center + 0.5) * invscale)).collect();
+            let xmax = ((center + support + 0.5).trunc() as i64)
+                .min(n_in as i64)
+                .max(xmin as i64) as usize;
+            let mut w: Vec<f32> = (xmin..xmax)
+                .map(|j| keys((j as f32 - center + 0.5) * invscale))
+                .collect();
             let mut total = 0f32;
             for &v in &w {
                 total += v;
@@ -46,9 +54,19 @@ fn weights(n_in: usize, n_out: usize) -> Vec<(usize, Vec<f32>)> {
 }
 
 /// Resizes planar `src` (C, H, W) to (C, out_h, out_w).
-pub fn resize_bicubic_aa(src: &[f32], c: usize, h: usize, w: usize, out_h: usize, out_w: usize) -> Result<Vec<f32>> {
+pub fn resize_bicubic_aa(
+    src: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    out_h: usize,
+    out_w: usize,
+) -> Result<Vec<f32>> {
     if src.len() != c * h * w || h == 0 || w == 0 || out_h == 0 || out_w == 0 {
-        return Err(Error::shape(format!("resize: {} values for {c}x{h}x{w} -> {out_h}x{out_w}", src.len())));
+        return Err(Error::shape(format!(
+            "resize: {} values for {c}x{h}x{w} -> {out_h}x{out_w}",
+            src.len()
+        )));
     }
     let wx = weights(w, out_w);
     let wy = weights(h, out_h);
@@ -83,9 +101,19 @@ pub fn resize_bicubic_aa(src: &[f32], c: usize, h: usize, w: usize, out_h: usize
 
 /// Model input from an RGB8 image (H, W, 3): /255, antialiased bicubic resize to size×size,
 /// (x − mean)/std per channel; returns (3, size, size) planar f32 (policy path P1 of the spec).
-pub fn preprocess_rgb8(rgb: &[u8], w: usize, h: usize, size: usize, mean: [f32; 3], std: [f32; 3]) -> Result<Vec<f32>> {
+pub fn preprocess_rgb8(
+    rgb: &[u8],
+    w: usize,
+    h: usize,
+    size: usize,
+    mean: [f32; 3],
+    std: [f32; 3],
+) -> Result<Vec<f32>> {
     if rgb.len() != w * h * 3 {
-        return Err(Error::input(format!("image buffer has {} bytes, expected {w}x{h}x3", rgb.len())));
+        return Err(Error::input(format!(
+            "image buffer has {} bytes, expected {w}x{h}x3",
+            rgb.len()
+        )));
     }
     let mut planar = vec![0f32; 3 * h * w];
     for (i, px) in rgb.chunks_exact(3).enumerate() {

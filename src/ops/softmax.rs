@@ -5,18 +5,56 @@ use super::{params, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
-pub const SOURCE: &str = concat!(include_str!("../../shaders/workgroup_sum.wgsl"), include_str!("../../shaders/softmax.wgsl"));
-const KERNEL: KernelDesc = KernelDesc { name: "softmax", source: SOURCE, entry: "main", bindings: &[BindKind::Read, BindKind::ReadWrite, BindKind::ReadWrite] };
+pub const SOURCE: &str = concat!(
+    include_str!("../../shaders/workgroup_sum.wgsl"),
+    include_str!("../../shaders/softmax.wgsl")
+);
+const KERNEL: KernelDesc = KernelDesc {
+    name: "softmax",
+    source: SOURCE,
+    entry: "main",
+    bindings: &[BindKind::Read, BindKind::ReadWrite, BindKind::ReadWrite],
+};
 
 fn record(g: &mut Graph, x: &Tensor, mode: u32) -> Result<Tensor> {
     if x.dtype != DType::F32 || x.cols() == 0 {
         return Err(Error::shape(format!("softmax: bad input {:?}", x.shape)));
     }
     let (rows, n) = (x.rows(), x.cols());
-    let out = if mode == 2 { g.gpu.alloc(&x.shape[..x.shape.len() - 1].iter().copied().chain([1]).collect::<Vec<_>>(), DType::U32)? } else { g.gpu.alloc(&x.shape, DType::F32)? };
-    let words = [u32_of(rows, "rows")?, u32_of(n, "n")?, x.offset as u32, 0, n as u32, n as u32, 0];
-    let binds = if mode == 2 { [Binding::T(x), Binding::None, Binding::T(&out)] } else { [Binding::T(x), Binding::T(&out), Binding::None] };
-    g.dispatch(&KERNEL, &[("MODE", mode as f64)], &[], &binds, &params(&words), row_groups(rows))?;
+    let out = if mode == 2 {
+        g.gpu.alloc(
+            &x.shape[..x.shape.len() - 1]
+                .iter()
+                .copied()
+                .chain([1])
+                .collect::<Vec<_>>(),
+            DType::U32,
+        )?
+    } else {
+        g.gpu.alloc(&x.shape, DType::F32)?
+    };
+    let words = [
+        u32_of(rows, "rows")?,
+        u32_of(n, "n")?,
+        x.offset as u32,
+        0,
+        n as u32,
+        n as u32,
+        0,
+    ];
+    let binds = if mode == 2 {
+        [Binding::T(x), Binding::None, Binding::T(&out)]
+    } else {
+        [Binding::T(x), Binding::T(&out), Binding::None]
+    };
+    g.dispatch(
+        &KERNEL,
+        &[("MODE", mode as f64)],
+        &[],
+        &binds,
+        &params(&words),
+        row_groups(rows),
+    )?;
     Ok(out)
 }
 

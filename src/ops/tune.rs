@@ -38,7 +38,11 @@ pub fn sg8_what(gpu: &Gpu) -> &'static str {
 /// Whether the adapter runs the f32 texture-weight subgroup kernels, where eight groups are a
 /// choice: CPU adapters with a fixed subgroup size and read-only storage textures.
 pub fn sg8_applies(gpu: &Gpu) -> bool {
-    gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.subgroup.is_some() && matmul::weight_texture_wanted(gpu, 1024, 1024, false) && !gpu.overrides.mm_no_sg8 && !gpu.overrides.mm_no_sg4
+    gpu.kernel_device() == wgpu::DeviceType::Cpu
+        && gpu.caps.subgroup.is_some()
+        && matmul::weight_texture_wanted(gpu, 1024, 1024, false)
+        && !gpu.overrides.mm_no_sg8
+        && !gpu.overrides.mm_no_sg4
 }
 
 /// The measured cost per padded column of matmul_sg8 (in [`matmul::column_groups`]'s units) if
@@ -55,11 +59,21 @@ pub fn prepare(gpu: &Arc<Gpu>, widest: usize, queries: usize) -> Option<f64> {
     if gpu.overrides.tune_off {
         return None;
     }
-    prepare_in(gpu, crate::gpu::tuning::cache_file().as_deref(), widest, queries)
+    prepare_in(
+        gpu,
+        crate::gpu::tuning::cache_file().as_deref(),
+        widest,
+        queries,
+    )
 }
 
 /// [`prepare`] with the cache file `file` (tests), whether or not tuning is off.
-pub fn prepare_in(gpu: &Arc<Gpu>, file: Option<&std::path::Path>, widest: usize, queries: usize) -> Option<f64> {
+pub fn prepare_in(
+    gpu: &Arc<Gpu>,
+    file: Option<&std::path::Path>,
+    widest: usize,
+    queries: usize,
+) -> Option<f64> {
     if attn_qpl_applies(gpu) && attn_qpl_matters(gpu, queries) {
         gpu.tuned_in(file, ATTN_QPL, || measure_attn_qpl(gpu));
     }
@@ -70,19 +84,26 @@ pub fn prepare_in(gpu: &Arc<Gpu>, file: Option<&std::path::Path>, widest: usize,
 }
 
 /// What [`attn_texture_qpl`] measures (the first part of its cache key).
-pub const ATTN_QPL: &str = "attention_sg time at 2 queries per lane over 4, Q, K and V from a texture";
+pub const ATTN_QPL: &str =
+    "attention_sg time at 2 queries per lane over 4, Q, K and V from a texture";
 
 /// Whether the subgroup attention on this adapter reads K and V from a texture, where 2 or 4
 /// queries per lane are a choice: CPU adapters with a fixed subgroup size and read-only storage
 /// textures, queries per lane not fixed by `MOTO_ATTN_QPL`.
 pub fn attn_qpl_applies(gpu: &Gpu) -> bool {
-    gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.subgroup.is_some() && gpu.caps.storage_texture && !gpu.overrides.attn_no_tex && gpu.overrides.attn_qpl.is_none()
+    gpu.kernel_device() == wgpu::DeviceType::Cpu
+        && gpu.caps.subgroup.is_some()
+        && gpu.caps.storage_texture
+        && !gpu.overrides.attn_no_tex
+        && gpu.overrides.attn_qpl.is_none()
 }
 
 /// Whether an attention of `queries` queries would take 4 per lane if allowed (more than two
 /// subgroups' worth at 2: attention::queries_per_lane); models of fewer measure nothing.
 fn attn_qpl_matters(gpu: &Gpu, queries: usize) -> bool {
-    gpu.caps.subgroup.is_some_and(|sg| queries > 2 * sg as usize)
+    gpu.caps
+        .subgroup
+        .is_some_and(|sg| queries > 2 * sg as usize)
 }
 
 /// Most queries per lane of the subgroup attention where K and V come from a texture: 4 where
@@ -100,20 +121,28 @@ pub fn attn_texture_qpl(gpu: &Gpu) -> u32 {
 /// subgroups at both for subgroups of up to 32 lanes, one key per tile as from a texture);
 /// returns t2 / t4 (`time_ratio`).
 pub fn measure_attn_qpl(gpu: &Arc<Gpu>) -> Result<f64> {
-    use super::attention::{self, AttnKernel, Attention};
+    use super::attention::{self, Attention, AttnKernel};
     let (heads, n, d) = (12, 256, 64);
     let w = heads * d;
-    let qkv: Vec<f32> = (0..n * 3 * w).map(|i| ((i * 7919) % 997) as f32 / 997.0 - 0.5).collect();
+    let qkv: Vec<f32> = (0..n * 3 * w)
+        .map(|i| ((i * 7919) % 997) as f32 / 997.0 - 0.5)
+        .collect();
     let qkv = gpu.upload_f32("tune.qkv", &qkv, &[n, 3 * w])?;
     let run = |queries: u32| {
-        let a = Attention { kernel: AttnKernel::SubgroupTile { queries, keys: 1 }, ..Attention::fused_qkv(&qkv, 1, n, heads, d, 0.125) };
+        let a = Attention {
+            kernel: AttnKernel::SubgroupTile { queries, keys: 1 },
+            ..Attention::fused_qkv(&qkv, 1, n, heads, d, 0.125)
+        };
         time_submission(gpu, |g| attention::attention(g, &a))
     };
     time_ratio(|| run(2), || run(4))
 }
 
 /// Seconds of one submission of what `record` records, up to reading back one row of its output.
-fn time_submission(gpu: &Arc<Gpu>, record: impl FnOnce(&mut crate::gpu::Graph) -> Result<crate::gpu::Tensor>) -> Result<f64> {
+fn time_submission(
+    gpu: &Arc<Gpu>,
+    record: impl FnOnce(&mut crate::gpu::Graph) -> Result<crate::gpu::Tensor>,
+) -> Result<f64> {
     let mut g = gpu.graph();
     let out = record(&mut g)?;
     let h = g.read(&out.rows_view(0, 1)?);
@@ -129,10 +158,15 @@ fn time_submission(gpu: &Arc<Gpu>, record: impl FnOnce(&mut crate::gpu::Graph) -
 /// gpu/cpu_threads.rs), each ratio compares runs made at about the same speed: the fastest
 /// run of each, which one such outlier decides, measured 0.77–0.82 where the ratios of their
 /// pairs read 1.23–1.26.
-fn time_ratio(mut a: impl FnMut() -> Result<f64>, mut b: impl FnMut() -> Result<f64>) -> Result<f64> {
+fn time_ratio(
+    mut a: impl FnMut() -> Result<f64>,
+    mut b: impl FnMut() -> Result<f64>,
+) -> Result<f64> {
     a()?;
     b()?;
-    let mut ratios = (0..7).map(|_| Ok(a()? / b()?)).collect::<Result<Vec<f64>>>()?;
+    let mut ratios = (0..7)
+        .map(|_| Ok(a()? / b()?))
+        .collect::<Result<Vec<f64>>>()?;
     ratios.sort_by(f64::total_cmp);
     Ok(ratios[ratios.len() / 2])
 }
@@ -152,10 +186,26 @@ fn sg8_fits(gpu: &Gpu, n: usize) -> bool {
 pub fn measure_sg8_cost(gpu: &Arc<Gpu>) -> Result<f64> {
     eprintln!("moto: timing the f32 matmul at four and eight column groups per lane on this adapter, once (on lavapipe mostly their compilation: up to a minute)");
     let (m, k, n) = (240, 1024, 1024);
-    let w: Vec<f32> = (0..k * n).map(|i| ((i * 7919) % 997) as f32 / 997.0 - 0.5).collect();
-    let pw = PackedWeight::new_in(gpu, "tune.w", &w, k, n, WeightLayout::OutIn, None, false, true)?;
+    let w: Vec<f32> = (0..k * n)
+        .map(|i| ((i * 7919) % 997) as f32 / 997.0 - 0.5)
+        .collect();
+    let pw = PackedWeight::new_in(
+        gpu,
+        "tune.w",
+        &w,
+        k,
+        n,
+        WeightLayout::OutIn,
+        None,
+        false,
+        true,
+    )?;
     let x = gpu.upload_f32("tune.x", &vec![0.25; m * k], &[m, k])?;
-    let run = |v: Variant| time_submission(gpu, |g| matmul::matmul_variant(g, &x, &pw, Epilogue::default(), v));
+    let run = |v: Variant| {
+        time_submission(gpu, |g| {
+            matmul::matmul_variant(g, &x, &pw, Epilogue::default(), v)
+        })
+    };
     run(Variant::Subgroup4)?;
     run(Variant::Subgroup8)?;
     let (mut t4, mut t8) = (f64::INFINITY, f64::INFINITY);

@@ -9,7 +9,13 @@ const KERNEL: KernelDesc = KernelDesc {
     name: "vq",
     source: SOURCE,
     entry: "main",
-    bindings: &[BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::ReadWrite, BindKind::ReadWrite],
+    bindings: &[
+        BindKind::Read,
+        BindKind::Read,
+        BindKind::ReadWrite,
+        BindKind::ReadWrite,
+        BindKind::ReadWrite,
+    ],
 };
 
 pub struct VqOut {
@@ -24,14 +30,40 @@ pub struct VqOut {
 /// Nearest code of every row of `z` (M, D) in `codebook` (C, D).
 pub fn nearest(g: &mut Graph, z: &Tensor, codebook: &Tensor, with_dist: bool) -> Result<VqOut> {
     if codebook.shape.len() != 2 || z.cols() != codebook.shape[1] {
-        return Err(Error::shape(format!("vq: z {:?} vs codebook {:?}", z.shape, codebook.shape)));
+        return Err(Error::shape(format!(
+            "vq: z {:?} vs codebook {:?}",
+            z.shape, codebook.shape
+        )));
     }
     let (m, d, c) = (z.rows(), z.cols(), codebook.shape[0]);
     let ids = g.gpu.alloc(&[m], DType::U32)?;
     let codes = g.gpu.alloc(&[m, d], DType::F32)?;
-    let dist = if with_dist { Some(g.gpu.alloc(&[m, c], DType::F32)?) } else { None };
-    let words = [u32_of(m, "M")?, d as u32, c as u32, z.offset as u32, codebook.offset as u32];
-    let binds = [Binding::T(z), Binding::T(codebook), dist.as_ref().map_or(Binding::None, Binding::T), Binding::T(&ids), Binding::T(&codes)];
-    g.dispatch(&KERNEL, &[("HAS_DIST", with_dist as u32 as f64)], &[], &binds, &params(&words), [groups(m, 64), 1, 1])?;
+    let dist = if with_dist {
+        Some(g.gpu.alloc(&[m, c], DType::F32)?)
+    } else {
+        None
+    };
+    let words = [
+        u32_of(m, "M")?,
+        d as u32,
+        c as u32,
+        z.offset as u32,
+        codebook.offset as u32,
+    ];
+    let binds = [
+        Binding::T(z),
+        Binding::T(codebook),
+        dist.as_ref().map_or(Binding::None, Binding::T),
+        Binding::T(&ids),
+        Binding::T(&codes),
+    ];
+    g.dispatch(
+        &KERNEL,
+        &[("HAS_DIST", with_dist as u32 as f64)],
+        &[],
+        &binds,
+        &params(&words),
+        [groups(m, 64), 1, 1],
+    )?;
     Ok(VqOut { ids, dist, codes })
 }

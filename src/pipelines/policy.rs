@@ -24,7 +24,13 @@ pub struct PolicyOptions {
 
 impl Default for PolicyOptions {
     fn default() -> Self {
-        PolicyOptions { chunk: None, mlmp: 1, binary_gripper: false, temporal_ensemble: false, kv_cache: true }
+        PolicyOptions {
+            chunk: None,
+            mlmp: 1,
+            binary_gripper: false,
+            temporal_ensemble: false,
+            kv_cache: true,
+        }
     }
 }
 
@@ -54,7 +60,12 @@ struct Ensemble {
 
 impl Ensemble {
     fn new(k: usize, dim: usize) -> Self {
-        Ensemble { k, dim, a: vec![0.0; k * k * dim], m: vec![false; k * k] }
+        Ensemble {
+            k,
+            dim,
+            a: vec![0.0; k * k * dim],
+            m: vec![false; k * k],
+        }
     }
     /// The wrapper's update, literally: A[1:] = A[:-1]; A[:, :-1] = A[:, 1:] (same for M);
     /// M *= fliplr(triu(ones)) (row i keeps columns j ≤ K−1−i); A[0] = chunk, M[0] = true;
@@ -138,13 +149,21 @@ impl Policy {
         let max = gpt.cfg.sequence_length * gpt.cfg.chunk_size;
         let k = opts.chunk.unwrap_or(max);
         if k == 0 || k > max {
-            return Err(Error::input(format!("--chunk must be in 1..={max} (sequence_length x chunk_size of this model)")));
+            return Err(Error::input(format!(
+                "--chunk must be in 1..={max} (sequence_length x chunk_size of this model)"
+            )));
         }
-        Ok(Policy { gpt, opts, episode: Episode::default() })
+        Ok(Policy {
+            gpt,
+            opts,
+            episode: Episode::default(),
+        })
     }
 
     pub fn chunk(&self) -> usize {
-        self.opts.chunk.unwrap_or(self.gpt.cfg.sequence_length * self.gpt.cfg.chunk_size)
+        self.opts
+            .chunk
+            .unwrap_or(self.gpt.cfg.sequence_length * self.gpt.cfg.chunk_size)
     }
 
     /// Runs one throwaway step so every pipeline of the step is built and compiled (the driver
@@ -186,7 +205,10 @@ impl Policy {
     /// a new episode.
     pub fn step_in(&self, ep: &mut Episode, frame: &[f32], instruction: &str) -> Result<StepOut> {
         if ep.instruction.as_deref() != Some(instruction) {
-            *ep = Episode { ensemble: None, instruction: Some(instruction.to_string()) };
+            *ep = Episode {
+                ensemble: None,
+                instruction: Some(instruction.to_string()),
+            };
         }
         if self.opts.temporal_ensemble && ep.ensemble.is_none() {
             ep.ensemble = Some(Ensemble::new(self.chunk(), self.gpt.cfg.act_dim));
@@ -203,13 +225,31 @@ impl Policy {
         let mut out = StepOut::default();
         // With the KV cache, decoding computes every action query row on the way (see
         // greedy_decode_in): the action head reads those, no second pass over the sequence.
-        let decoded = if keep { Some(greedy_decode_in(g, &mut gr, &p, &zeros, 0..t, self.opts.kv_cache, self.opts.kv_cache)?) } else { None };
+        let decoded = if keep {
+            Some(greedy_decode_in(
+                g,
+                &mut gr,
+                &p,
+                &zeros,
+                0..t,
+                self.opts.kv_cache,
+                self.opts.kv_cache,
+            )?)
+        } else {
+            None
+        };
         let actions = match decoded.as_ref().and_then(|d| d.action_rows.as_ref()) {
             Some(rows) => {
                 let (arm, grip) = g.action_head(&mut gr, rows)?;
                 Actions::Rows(gr.read(&arm), gr.read(&grip))
             }
-            None => Actions::Full(full_forward_in(g, &mut gr, &p, decoded.as_ref().map_or(&zeros, |d| &d.ids), false)?),
+            None => Actions::Full(full_forward_in(
+                g,
+                &mut gr,
+                &p,
+                decoded.as_ref().map_or(&zeros, |d| &d.ids),
+                false,
+            )?),
         };
         let hid = decoded.as_ref().map(|d| gr.read(&d.ids));
         let res = gr.submit()?;
@@ -220,7 +260,11 @@ impl Policy {
             }
         }
         let f = match actions {
-            Actions::Rows(arm, grip) => FullOut { arm: res.f32(arm), gripper: res.f32(grip), ..Default::default() },
+            Actions::Rows(arm, grip) => FullOut {
+                arm: res.f32(arm),
+                gripper: res.f32(grip),
+                ..Default::default()
+            },
             Actions::Full(fh) => fh.collect(&res),
         };
         let arm_dim = g.cfg.act_dim - 1;

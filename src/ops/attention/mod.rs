@@ -11,9 +11,25 @@ use super::{generated, groups, params, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 
-const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
+const BINDINGS: &[BindKind] = &[
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::ReadWrite,
+];
 /// The subgroup kernel reading K and V from a texture (attention_tex_rows.wgsl).
-const BINDINGS_TEX: &[BindKind] = &[BindKind::Read, BindKind::TextureU32, BindKind::TextureU32, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite];
+const BINDINGS_TEX: &[BindKind] = &[
+    BindKind::Read,
+    BindKind::TextureU32,
+    BindKind::TextureU32,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::ReadWrite,
+];
 /// Rows of Q, K, V or O inside a tensor: element `off` (relative to the tensor's own offset),
 /// row stride `ld`, batch stride `bs`; head h reads channels h·d..h·d+d.
 #[derive(Clone, Copy, Debug)]
@@ -27,7 +43,12 @@ pub struct View<'a> {
 impl<'a> View<'a> {
     /// A contiguous (B, N, H·d) tensor.
     pub fn of(t: &'a Tensor, n: usize) -> Self {
-        View { t, off: 0, ld: t.cols(), bs: n * t.cols() }
+        View {
+            t,
+            off: 0,
+            ld: t.cols(),
+            bs: n * t.cols(),
+        }
     }
 }
 
@@ -67,7 +88,9 @@ pub fn t5_bucket(rel: i64, num_buckets: usize, max_distance: usize, bidirectiona
     if r < max_exact {
         return (bucket + r) as usize;
     }
-    let ratio = (r as f32 / max_exact as f32).ln() / ((max_distance as f64 / max_exact as f64).ln() as f32) * (nb - max_exact) as f32;
+    let ratio = (r as f32 / max_exact as f32).ln()
+        / ((max_distance as f64 / max_exact as f64).ln() as f32)
+        * (nb - max_exact) as f32;
     let large = (max_exact + ratio as i64).min(nb - 1);
     (bucket + large) as usize
 }
@@ -76,18 +99,37 @@ impl RelBias {
     /// Uploads `table` ((buckets, heads) row-major, i.e. `relative_attention_bias.weight`) with a
     /// bucket LUT covering queries 0..nq and keys 0..nk.
     #[allow(clippy::too_many_arguments)]
-    pub fn t5(gpu: &Gpu, table: &[f32], buckets: usize, heads: usize, max_distance: usize, nq: usize, nk: usize, bidirectional: bool) -> Result<Self> {
+    pub fn t5(
+        gpu: &Gpu,
+        table: &[f32],
+        buckets: usize,
+        heads: usize,
+        max_distance: usize,
+        nq: usize,
+        nk: usize,
+        bidirectional: bool,
+    ) -> Result<Self> {
         if table.len() != buckets * heads {
-            return Err(Error::shape(format!("relative bias table has {} values, expected {buckets}x{heads}", table.len())));
+            return Err(Error::shape(format!(
+                "relative bias table has {} values, expected {buckets}x{heads}",
+                table.len()
+            )));
         }
         let center = nq.saturating_sub(1);
         let mut data = table.to_vec();
         for idx in 0..(nq + nk).saturating_sub(1) {
             let rel = idx as i64 - center as i64;
-            data.push(f32::from_bits(t5_bucket(rel, buckets, max_distance, bidirectional) as u32));
+            data.push(f32::from_bits(
+                t5_bucket(rel, buckets, max_distance, bidirectional) as u32,
+            ));
         }
         let n = data.len();
-        Ok(RelBias { t: gpu.upload_f32("t5.relative_bias", &data, &[n])?, buckets, heads, center })
+        Ok(RelBias {
+            t: gpu.upload_f32("t5.relative_bias", &data, &[n])?,
+            buckets,
+            heads,
+            center,
+        })
     }
 }
 
@@ -104,12 +146,18 @@ pub enum AttnKernel {
     Subgroup,
     /// [`AttnKernel::Subgroup`] with `queries` per lane (1, 2 or 4) and `keys` per tile (1, 2, 4
     /// or 8).
-    SubgroupTile { queries: u32, keys: u32 },
+    SubgroupTile {
+        queries: u32,
+        keys: u32,
+    },
     /// One subgroup per query with the head dim split over its lanes (decoding steps), `keys`
     /// per tile (1, 2, 4 or 8); with `together`, one workgroup serves every sequence (up to
     /// [`DECODE_MAX_TOGETHER`]) and loads each key row of their shared prefix once. Needs what
     /// [`AttnKernel::Subgroup`] needs.
-    Decode { keys: u32, together: bool },
+    Decode {
+        keys: u32,
+        together: bool,
+    },
 }
 
 pub struct Attention<'a> {
@@ -136,7 +184,14 @@ pub struct Attention<'a> {
 
 impl<'a> Attention<'a> {
     /// Plain attention over contiguous Q, K, V of shape (B, N, H·d).
-    pub fn new(q: &'a Tensor, k: &'a Tensor, v: &'a Tensor, batch: usize, heads: usize, scale: f32) -> Self {
+    pub fn new(
+        q: &'a Tensor,
+        k: &'a Tensor,
+        v: &'a Tensor,
+        batch: usize,
+        heads: usize,
+        scale: f32,
+    ) -> Self {
         let nq = q.rows() / batch.max(1);
         let nk = k.rows() / batch.max(1);
         Attention {
@@ -162,10 +217,30 @@ impl<'a> Attention<'a> {
 impl<'a> Attention<'a> {
     /// Self-attention over a fused projection `qkv` (B·N, 3·H·d) whose rows are [q | k | v],
     /// read in place (as a fused QKV matmul or GPT-2's c_attn writes them).
-    pub fn fused_qkv(qkv: &'a Tensor, batch: usize, n: usize, heads: usize, head_dim: usize, scale: f32) -> Self {
+    pub fn fused_qkv(
+        qkv: &'a Tensor,
+        batch: usize,
+        n: usize,
+        heads: usize,
+        head_dim: usize,
+        scale: f32,
+    ) -> Self {
         let w = heads * head_dim;
-        let view = |off| View { t: qkv, off, ld: 3 * w, bs: n * 3 * w };
-        Attention { q: view(0), k: view(w), v: view(2 * w), nq: n, nk: n, head_dim, ..Attention::new(qkv, qkv, qkv, batch, heads, scale) }
+        let view = |off| View {
+            t: qkv,
+            off,
+            ld: 3 * w,
+            bs: n * 3 * w,
+        };
+        Attention {
+            q: view(0),
+            k: view(w),
+            v: view(2 * w),
+            nq: n,
+            nk: n,
+            head_dim,
+            ..Attention::new(qkv, qkv, qkv, batch, heads, scale)
+        }
     }
 }
 
@@ -175,8 +250,16 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     if d == 0 || a.heads == 0 || a.nk == 0 {
         return Err(Error::shape("attention: empty heads or keys"));
     }
-    let maxd = if d <= 64 { 64 } else if d <= 128 { 128 } else if d <= 256 { 256 } else {
-        return Err(Error::shape(format!("attention: head dim {d} > 256 is not supported")));
+    let maxd = if d <= 64 {
+        64
+    } else if d <= 128 {
+        128
+    } else if d <= 256 {
+        256
+    } else {
+        return Err(Error::shape(format!(
+            "attention: head dim {d} > 256 is not supported"
+        )));
     };
     let (mask_kind, mt, m_ld, m_bs) = match a.mask {
         None => (0u32, None, 0, 0),
@@ -208,7 +291,8 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         a.key_keep.map_or(0, |(t, _)| t.offset as u32),
         a.key_keep.map_or(0, |(_, bs)| bs as u32),
         a.rel.map_or(0, |r| r.buckets as u32),
-        a.rel.map_or(0, |r| (r.t.offset + r.buckets * r.heads) as u32),
+        a.rel
+            .map_or(0, |r| (r.t.offset + r.buckets * r.heads) as u32),
         a.rel.map_or(0, |r| r.center as u32),
         u32_of(a.shared_keys, "shared keys")?,
         0, // kt_col, kt_row, vt_col, vt_row, qt_col, qt_row: set where K, V (and Q) are read from a texture
@@ -222,8 +306,13 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         0,
     ];
     if let Some(r) = a.rel {
-        if r.heads != a.heads || a.nq > r.center + 1 || r.t.numel() < r.buckets * r.heads + r.center + a.nk {
-            return Err(Error::shape("attention: relative bias LUT does not cover these lengths"));
+        if r.heads != a.heads
+            || a.nq > r.center + 1
+            || r.t.numel() < r.buckets * r.heads + r.center + a.nk
+        {
+            return Err(Error::shape(
+                "attention: relative bias LUT does not cover these lengths",
+            ));
         }
     }
     let consts: [(&'static str, f64); 4] = [
@@ -242,19 +331,45 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         Binding::T(ov.t),
     ];
     // vec4 path when the head dim and every row start are 16-byte aligned.
-    let aligned = [words[4], words[5], words[6], words[7], words[8], words[9], words[10], words[11], words[12], words[13], words[14], words[15]]
-        .iter()
-        .all(|w| w % 4 == 0);
+    let aligned = [
+        words[4], words[5], words[6], words[7], words[8], words[9], words[10], words[11],
+        words[12], words[13], words[14], words[15],
+    ]
+    .iter()
+    .all(|w| w % 4 == 0);
     let vec_ok = d.is_multiple_of(4) && d <= 256 && aligned;
     // Queries per lane and keys per tile by shape and device, unless the environment fixes them.
     let (o, device) = (g.gpu.overrides, g.gpu.kernel_device());
     let kv_tex = kv_texture_shape(&g.gpu, a);
-    let keys = o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, kv_tex.is_some()));
-    let tile = AttnKernel::SubgroupTile { queries: o.attn_qpl.unwrap_or_else(|| queries_per_lane(a.nq, g.gpu.caps.subgroup.unwrap_or(1), device, kv_tex.is_some().then(|| super::tune::attn_texture_qpl(&g.gpu)))), keys };
+    let keys = o
+        .attn_kt
+        .unwrap_or_else(|| keys_per_tile(a.nk, device, kv_tex.is_some()));
+    let tile = AttnKernel::SubgroupTile {
+        queries: o.attn_qpl.unwrap_or_else(|| {
+            queries_per_lane(
+                a.nq,
+                g.gpu.caps.subgroup.unwrap_or(1),
+                device,
+                kv_tex
+                    .is_some()
+                    .then(|| super::tune::attn_texture_qpl(&g.gpu)),
+            )
+        }),
+        keys,
+    };
     let kernel = match (a.kernel, g.gpu.caps.subgroup) {
         (AttnKernel::Auto, Some(_)) if vec_ok && a.nq <= DECODE_MAX_QUERIES => {
             let together = decode_together(a.batch, a.shared_keys, device);
-            AttnKernel::Decode { keys: o.attn_kt.unwrap_or_else(|| keys_per_tile(a.nk, device, decode_texture(g, a, kv_tex, together).is_some())), together }
+            AttnKernel::Decode {
+                keys: o.attn_kt.unwrap_or_else(|| {
+                    keys_per_tile(
+                        a.nk,
+                        device,
+                        decode_texture(g, a, kv_tex, together).is_some(),
+                    )
+                }),
+                together,
+            }
         }
         (AttnKernel::Auto, Some(_)) if vec_ok => tile,
         (AttnKernel::Auto, _) if vec_ok => AttnKernel::Vec4,
@@ -263,52 +378,128 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         (k, _) => k,
     };
     let kd = match kernel {
-        AttnKernel::SubgroupTile { queries: qpl, keys: kt } => {
-            let sg = g.gpu.caps.subgroup.filter(|_| vec_ok).ok_or_else(|| Error::shape("subgroup attention needs a fixed subgroup size and aligned vec4 rows"))?;
+        AttnKernel::SubgroupTile {
+            queries: qpl,
+            keys: kt,
+        } => {
+            let sg = g.gpu.caps.subgroup.filter(|_| vec_ok).ok_or_else(|| {
+                Error::shape("subgroup attention needs a fixed subgroup size and aligned vec4 rows")
+            })?;
             if ![1, 2, 4].contains(&qpl) || ![1, 2, 4, 8].contains(&kt) {
                 return Err(Error::shape(format!("subgroup attention runs 1, 2 or 4 queries per lane and 1, 2, 4 or 8 keys per tile, got {qpl} and {kt}")));
             }
             // Every subgroup of a workgroup walks all its keys, so a few queries (T5's 16, say)
             // get as few subgroups as hold them (1, 2 or 4), not 64 lanes mostly walking for nothing.
             let wg = workgroup_size(a.nq, sg, qpl);
-            let grid = [groups(a.nq, (wg * qpl) as usize), a.heads as u32, a.batch as u32];
+            let grid = [
+                groups(a.nq, (wg * qpl) as usize),
+                a.heads as u32,
+                a.batch as u32,
+            ];
             let q_tex = kv_tex.is_some() && q_in_kv_rows(a);
-            let kv = kv_tex.map(|shape| kv_texture(g, a, shape, false, q_tex)).transpose()?;
+            let kv = kv_tex
+                .map(|shape| kv_texture(g, a, shape, false, q_tex))
+                .transpose()?;
             let rows = match (&kv, q_tex) {
                 (Some(_), true) => Rows::QKVTexture,
                 (Some(_), false) => Rows::KVTexture,
                 _ => Rows::Buffers,
             };
-            let key = [sg as u64, d as u64, qpl as u64, kt as u64, wg as u64, rows as u64];
-            let kd = KernelDesc { name: "attention_sg", source: generated("attention_sg", &key, || source_sg(sg, (d / 4) as u32, qpl, kt, wg, rows)), entry: "main", bindings: BINDINGS };
+            let key = [
+                sg as u64,
+                d as u64,
+                qpl as u64,
+                kt as u64,
+                wg as u64,
+                rows as u64,
+            ];
+            let kd = KernelDesc {
+                name: "attention_sg",
+                source: generated("attention_sg", &key, || {
+                    source_sg(sg, (d / 4) as u32, qpl, kt, wg, rows)
+                }),
+                entry: "main",
+                bindings: BINDINGS,
+            };
             return dispatch_kv(g, kd, kv.as_ref(), binds, words, &consts, grid);
         }
         AttnKernel::Decode { keys, together } => {
-            let sg = g.gpu.caps.subgroup.filter(|_| vec_ok).ok_or_else(|| Error::shape("decoding attention needs a fixed subgroup size and aligned vec4 rows"))?;
+            let sg = g.gpu.caps.subgroup.filter(|_| vec_ok).ok_or_else(|| {
+                Error::shape("decoding attention needs a fixed subgroup size and aligned vec4 rows")
+            })?;
             if ![1, 2, 4, 8].contains(&keys) {
-                return Err(Error::shape(format!("decoding attention runs 1, 2, 4 or 8 keys per tile, got {keys}")));
+                return Err(Error::shape(format!(
+                    "decoding attention runs 1, 2, 4 or 8 keys per tile, got {keys}"
+                )));
             }
             if together && !(1..=DECODE_MAX_TOGETHER).contains(&a.batch) {
                 return Err(Error::shape(format!("decoding attention serves 1 to {DECODE_MAX_TOGETHER} sequences together, got {}", a.batch)));
             }
             let nb = if together { a.batch as u32 } else { 1 };
-            let nq = u32::try_from(a.nq).ok().filter(|&n| n <= g.gpu.limits.max_compute_workgroups_per_dimension).ok_or_else(|| Error::shape(format!("decoding attention over {} queries", a.nq)))?;
+            let nq = u32::try_from(a.nq)
+                .ok()
+                .filter(|&n| n <= g.gpu.limits.max_compute_workgroups_per_dimension)
+                .ok_or_else(|| Error::shape(format!("decoding attention over {} queries", a.nq)))?;
             let grid = [nq, a.heads as u32, a.batch as u32 / nb];
-            let kv = decode_texture(g, a, kv_tex, together).map(|shape| kv_texture(g, a, shape, together, false)).transpose()?;
-            let key = [sg as u64, d as u64, keys as u64, nb as u64, kv.is_some() as u64];
-            let kd = KernelDesc { name: "attention_dec", source: generated("attention_dec", &key, || source_dec(sg, (d / 4) as u32, keys, nb, kv.is_some())), entry: "main", bindings: BINDINGS };
+            let kv = decode_texture(g, a, kv_tex, together)
+                .map(|shape| kv_texture(g, a, shape, together, false))
+                .transpose()?;
+            let key = [
+                sg as u64,
+                d as u64,
+                keys as u64,
+                nb as u64,
+                kv.is_some() as u64,
+            ];
+            let kd = KernelDesc {
+                name: "attention_dec",
+                source: generated("attention_dec", &key, || {
+                    source_dec(sg, (d / 4) as u32, keys, nb, kv.is_some())
+                }),
+                entry: "main",
+                bindings: BINDINGS,
+            };
             return dispatch_kv(g, kd, kv.as_ref(), binds, words, &consts, grid);
         }
-        AttnKernel::Vec4 if vec_ok => KernelDesc { name: "attention4", source: generated("attention4", &[d as u64], || source4((d / 4) as u32)), entry: "main", bindings: BINDINGS },
-        AttnKernel::Vec4 => return Err(Error::shape("vec4 attention needs a head dim that is a multiple of 4 and aligned rows")),
-        _ => KernelDesc { name: "attention", source: generated("attention", &[maxd as u64], || source(maxd)), entry: "main", bindings: BINDINGS },
+        AttnKernel::Vec4 if vec_ok => KernelDesc {
+            name: "attention4",
+            source: generated("attention4", &[d as u64], || source4((d / 4) as u32)),
+            entry: "main",
+            bindings: BINDINGS,
+        },
+        AttnKernel::Vec4 => {
+            return Err(Error::shape(
+                "vec4 attention needs a head dim that is a multiple of 4 and aligned rows",
+            ))
+        }
+        _ => KernelDesc {
+            name: "attention",
+            source: generated("attention", &[maxd as u64], || source(maxd)),
+            entry: "main",
+            bindings: BINDINGS,
+        },
     };
-    g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(a.nq, 64), a.heads as u32, a.batch as u32])
+    g.dispatch(
+        &kd,
+        &consts,
+        &[],
+        &binds,
+        &params(&words),
+        [groups(a.nq, 64), a.heads as u32, a.batch as u32],
+    )
 }
 
 /// Dispatches the subgroup or decoding kernel `kd` (its source made for `kv`): with `kv`, the
 /// texture copy of K and V (and maybe Q) and its placement, bound in place of K's and V's buffers.
-fn dispatch_kv<'a>(g: &mut Graph, mut kd: KernelDesc, kv: Option<&'a (std::sync::Arc<crate::gpu::TextureWeights>, [u32; 6])>, mut binds: [Binding<'a>; 7], mut words: Vec<u32>, consts: &[(&'static str, f64)], grid: [u32; 3]) -> Result<()> {
+fn dispatch_kv<'a>(
+    g: &mut Graph,
+    mut kd: KernelDesc,
+    kv: Option<&'a (std::sync::Arc<crate::gpu::TextureWeights>, [u32; 6])>,
+    mut binds: [Binding<'a>; 7],
+    mut words: Vec<u32>,
+    consts: &[(&'static str, f64)],
+    grid: [u32; 3],
+) -> Result<()> {
     if let Some((tex, cols_rows)) = kv {
         kd.bindings = BINDINGS_TEX;
         binds[1] = Binding::Tex(&tex.view);
@@ -326,9 +517,14 @@ fn dispatch_kv<'a>(g: &mut Graph, mut kd: KernelDesc, kv: Option<&'a (std::sync:
 fn kv_texture_shape(gpu: &Gpu, a: &Attention) -> Option<(usize, usize)> {
     let (k, v, ld) = (a.k, a.v, a.k.ld);
     let same = k.t.buffer() == v.t.buffer() && k.t.offset == v.t.offset && v.ld == ld;
-    let whole_rows = ld > 0 && ld.is_multiple_of(4) && k.t.numel().is_multiple_of(ld) && (a.batch <= 1 || (k.bs.is_multiple_of(ld) && v.bs.is_multiple_of(ld)));
+    let whole_rows = ld > 0
+        && ld.is_multiple_of(4)
+        && k.t.numel().is_multiple_of(ld)
+        && (a.batch <= 1 || (k.bs.is_multiple_of(ld) && v.bs.is_multiple_of(ld)));
     let (width, rows) = (ld / 4, k.t.numel() / ld.max(1));
-    let on = gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !gpu.overrides.attn_no_tex;
+    let on = gpu.kernel_device() == wgpu::DeviceType::Cpu
+        && gpu.caps.storage_texture
+        && !gpu.overrides.attn_no_tex;
     (on && same && whole_rows && gpu.texture_fits(width, rows)).then_some((width, rows))
 }
 
@@ -339,7 +535,10 @@ fn kv_texture_shape(gpu: &Gpu, a: &Attention) -> Option<(usize, usize)> {
 /// queries, 12 and 16 heads) and 1.22x (237, causal) faster (median of 8, alternating).
 fn q_in_kv_rows(a: &Attention) -> bool {
     let (q, k, ld) = (a.q, a.k, a.k.ld);
-    let same_rows = q.t.buffer() == k.t.buffer() && q.t.offset == k.t.offset && q.ld == ld && (a.batch <= 1 || q.bs.is_multiple_of(ld));
+    let same_rows = q.t.buffer() == k.t.buffer()
+        && q.t.offset == k.t.offset
+        && q.ld == ld
+        && (a.batch <= 1 || q.bs.is_multiple_of(ld));
     same_rows && q.off / ld + a.batch.saturating_sub(1) * (q.bs / ld) + a.nq <= k.t.numel() / ld
 }
 
@@ -350,7 +549,12 @@ fn q_in_kv_rows(a: &Attention) -> bool {
 /// From the texture, against buffers, on lavapipe, the released GPT, alternating in one
 /// process: greedy KV steps median 1.13–1.14x faster; a beam-5 step 1.25x (10 rounds, 1.02–1.68),
 /// its decoding attention 159 → 53–66 ms of GPU time.
-fn decode_texture(g: &Graph, a: &Attention, kv_tex: Option<(usize, usize)>, together: bool) -> Option<(usize, usize)> {
+fn decode_texture(
+    g: &Graph,
+    a: &Attention,
+    kv_tex: Option<(usize, usize)>,
+    together: bool,
+) -> Option<(usize, usize)> {
     kv_tex.filter(|_| !together || kv_rows_apart(g, a))
 }
 
@@ -358,7 +562,10 @@ fn decode_texture(g: &Graph, a: &Attention, kv_tex: Option<(usize, usize)>, toge
 /// of 256-byte multiples at 16-byte offsets, K and V in the same rows.
 fn kv_rows_apart(g: &Graph, a: &Attention) -> bool {
     let ld = a.k.ld;
-    super::matmul::queue_copies(g, ld, ld) && a.k.t.offset.is_multiple_of(4) && a.k.off / ld == a.v.off / ld && a.k.bs == a.v.bs
+    super::matmul::queue_copies(g, ld, ld)
+        && a.k.t.offset.is_multiple_of(4)
+        && a.k.off / ld == a.v.off / ld
+        && a.k.bs == a.v.bs
 }
 
 /// Copies the rows of the tensor holding K and V that the kernel reads into a scratch texture
@@ -367,9 +574,16 @@ fn kv_rows_apart(g: &Graph, a: &Attention) -> bool {
 /// `with_q` ([`q_in_kv_rows`]), Q in it (the first texel column and row of each). A KV-cache step reads its keys so far, not the
 /// cache's every row; sequences decoded `together` (beams, [`kv_rows_apart`]) sequence 0's and
 /// then each other sequence's rows past the shared prefix.
-fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize), together: bool, with_q: bool) -> Result<(std::sync::Arc<crate::gpu::TextureWeights>, [u32; 6])> {
+fn kv_texture(
+    g: &mut Graph,
+    a: &Attention,
+    (width, rows): (usize, usize),
+    together: bool,
+    with_q: bool,
+) -> Result<(std::sync::Arc<crate::gpu::TextureWeights>, [u32; 6])> {
     let (t, ld) = (a.k.t, a.k.ld);
-    let last = |view: View, n: usize| view.off / ld + a.batch.saturating_sub(1) * (view.bs / ld) + n;
+    let last =
+        |view: View, n: usize| view.off / ld + a.batch.saturating_sub(1) * (view.bs / ld) + n;
     let q_last = if with_q { last(a.q, a.nq) } else { 0 };
     let rows = rows.min(last(a.k, a.nk).max(last(a.v, a.nk)).max(q_last));
     let tex = g.gpu.scratch_texture(width, rows)?;
@@ -380,7 +594,14 @@ fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize), toget
             let n = first + b * per_seq + a.nk - from;
             if n > 0 {
                 let src = t.offset_view(from * ld, &[n, ld]);
-                g.copy_to_texture(&src, u32_of(4 * ld, "row stride")?, &tex, width as u32, u32_of(n, "rows")?, u32_of(from, "row")?)?;
+                g.copy_to_texture(
+                    &src,
+                    u32_of(4 * ld, "row stride")?,
+                    &tex,
+                    width as u32,
+                    u32_of(n, "rows")?,
+                    u32_of(from, "row")?,
+                )?;
             }
         }
     } else {
@@ -392,12 +613,20 @@ fn kv_texture(g: &mut Graph, a: &Attention, (width, rows): (usize, usize), toget
     Ok((tex, [kc, kr, vc, vr, qc, qr]))
 }
 
-
 /// O (B, Nq, H·d) as a new tensor.
 pub fn attention(g: &mut Graph, a: &Attention) -> Result<Tensor> {
     let width = a.heads * a.head_dim;
     let o = g.gpu.alloc(&[a.batch, a.nq, width], DType::F32)?;
-    attention_into(g, a, View { t: &o, off: 0, ld: width, bs: a.nq * width })?;
+    attention_into(
+        g,
+        a,
+        View {
+            t: &o,
+            off: 0,
+            ld: width,
+            bs: a.nq * width,
+        },
+    )?;
     Ok(o)
 }
 
@@ -408,16 +637,34 @@ mod tests {
     #[test]
     fn queries_per_lane_follow_the_cost_model() {
         let cpu = wgpu::DeviceType::Cpu;
-        assert_eq!([1, 8, 9, 16, 17, 50, 100, 197, 403].map(|n| queries_per_lane(n, 8, cpu, None)), [1, 1, 2, 2, 4, 4, 4, 4, 4]);
-        assert_eq!([1, 8, 9, 16, 17, 403].map(|n| queries_per_lane(n, 8, cpu, Some(2))), [1, 1, 2, 2, 2, 2]);
-        assert_eq!([1, 16, 17, 32, 33, 197, 403].map(|n| queries_per_lane(n, 16, cpu, Some(4))), [1, 1, 2, 2, 4, 4, 4]);
-        assert_eq!([16, 32, 33, 64].map(|n| queries_per_lane(n, 32, cpu, None)), [1, 1, 2, 2]);
-        assert_eq!(queries_per_lane(403, 32, wgpu::DeviceType::DiscreteGpu, None), 1);
+        assert_eq!(
+            [1, 8, 9, 16, 17, 50, 100, 197, 403].map(|n| queries_per_lane(n, 8, cpu, None)),
+            [1, 1, 2, 2, 4, 4, 4, 4, 4]
+        );
+        assert_eq!(
+            [1, 8, 9, 16, 17, 403].map(|n| queries_per_lane(n, 8, cpu, Some(2))),
+            [1, 1, 2, 2, 2, 2]
+        );
+        assert_eq!(
+            [1, 16, 17, 32, 33, 197, 403].map(|n| queries_per_lane(n, 16, cpu, Some(4))),
+            [1, 1, 2, 2, 4, 4, 4]
+        );
+        assert_eq!(
+            [16, 32, 33, 64].map(|n| queries_per_lane(n, 32, cpu, None)),
+            [1, 1, 2, 2]
+        );
+        assert_eq!(
+            queries_per_lane(403, 32, wgpu::DeviceType::DiscreteGpu, None),
+            1
+        );
     }
 
     #[test]
     fn workgroups_shrink_to_the_subgroups_a_few_queries_need() {
-        assert_eq!([1, 8, 9, 16, 17, 33, 64, 300].map(|n| workgroup_size(n, 8, 1)), [8, 8, 16, 16, 32, 64, 64, 64]);
+        assert_eq!(
+            [1, 8, 9, 16, 17, 33, 64, 300].map(|n| workgroup_size(n, 8, 1)),
+            [8, 8, 16, 16, 32, 64, 64, 64]
+        );
         assert_eq!([16, 64, 65].map(|n| workgroup_size(n, 8, 4)), [8, 16, 32]);
         assert_eq!([1, 32, 33].map(|n| workgroup_size(n, 32, 1)), [32, 32, 64]);
         assert_eq!(workgroup_size(1, 64, 1), 64);
@@ -426,27 +673,47 @@ mod tests {
     #[test]
     fn generated_sources_carry_their_constants() {
         let sg = super::source_sg(16, 5, 4, 2, 32, super::Rows::Buffers);
-        for c in ["const SG: u32 = 16u;", "const D4: u32 = 5u;", "const KR: u32 = 1u;", "const QPL: u32 = 4u;", "const WG: u32 = 32u;", "const KT: u32 = 2u;"] {
+        for c in [
+            "const SG: u32 = 16u;",
+            "const D4: u32 = 5u;",
+            "const KR: u32 = 1u;",
+            "const QPL: u32 = 4u;",
+            "const WG: u32 = 32u;",
+            "const KT: u32 = 2u;",
+        ] {
             assert!(sg.contains(c), "{c}");
         }
         let dec = super::source_dec(32, 16, 4, 5, false);
-        for c in ["const SG: u32 = 32u;", "const KT: u32 = 4u;", "const NB: u32 = 5u;"] {
+        for c in [
+            "const SG: u32 = 32u;",
+            "const KT: u32 = 4u;",
+            "const NB: u32 = 5u;",
+        ] {
             assert!(dec.contains(c), "{c}");
         }
-        assert!(!sg.contains("//@") && !dec.contains("//@"), "every marker is filled");
+        assert!(
+            !sg.contains("//@") && !dec.contains("//@"),
+            "every marker is filled"
+        );
     }
 
     #[test]
     fn decoding_serves_sequences_together_only_where_they_share_keys_on_a_cpu() {
         let cpu = wgpu::DeviceType::Cpu;
-        assert_eq!([(5, 233), (8, 1), (1, 233), (9, 233), (5, 0)].map(|(b, s)| decode_together(b, s, cpu)), [true, true, false, false, false]);
+        assert_eq!(
+            [(5, 233), (8, 1), (1, 233), (9, 233), (5, 0)].map(|(b, s)| decode_together(b, s, cpu)),
+            [true, true, false, false, false]
+        );
         assert!(!decode_together(5, 233, wgpu::DeviceType::DiscreteGpu));
     }
 
     #[test]
     fn key_tiles_stay_within_the_keys() {
         let cpu = wgpu::DeviceType::Cpu;
-        assert_eq!([1, 2, 3, 4, 5, 240].map(|n| keys_per_tile(n, cpu, false)), [1, 2, 2, 4, 4, 4]);
+        assert_eq!(
+            [1, 2, 3, 4, 5, 240].map(|n| keys_per_tile(n, cpu, false)),
+            [1, 2, 2, 4, 4, 4]
+        );
         assert_eq!(keys_per_tile(240, cpu, true), 1);
         assert_eq!(keys_per_tile(240, wgpu::DeviceType::DiscreteGpu, false), 1);
     }
@@ -455,9 +722,37 @@ mod tests {
     fn t5_buckets_match_torch_table() {
         // (relative position, bucket) from torch, moto-architecture.md §5.2.
         let table: &[(i64, usize)] = &[
-            (0, 0), (1, 17), (7, 23), (8, 24), (11, 24), (12, 25), (15, 25), (16, 26), (22, 26), (23, 27), (31, 27),
-            (32, 28), (45, 28), (46, 29), (63, 29), (64, 30), (-1, 1), (-7, 7), (-8, 8), (-11, 8), (-12, 9), (-15, 9),
-            (-16, 10), (-22, 10), (-23, 11), (-31, 11), (-32, 12), (-45, 12), (-46, 13), (-63, 13), (-64, 14),
+            (0, 0),
+            (1, 17),
+            (7, 23),
+            (8, 24),
+            (11, 24),
+            (12, 25),
+            (15, 25),
+            (16, 26),
+            (22, 26),
+            (23, 27),
+            (31, 27),
+            (32, 28),
+            (45, 28),
+            (46, 29),
+            (63, 29),
+            (64, 30),
+            (-1, 1),
+            (-7, 7),
+            (-8, 8),
+            (-11, 8),
+            (-12, 9),
+            (-15, 9),
+            (-16, 10),
+            (-22, 10),
+            (-23, 11),
+            (-31, 11),
+            (-32, 12),
+            (-45, 12),
+            (-46, 13),
+            (-63, 13),
+            (-64, 14),
         ];
         for &(r, b) in table {
             assert_eq!(t5_bucket(r, 32, 128, true), b, "relative position {r}");

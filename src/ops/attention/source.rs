@@ -14,7 +14,11 @@ const SOURCE_DEC: &str = include_str!("../../../shaders/attention_dec.wgsl");
 /// (`tex` false) the row is a vec4 index; from a texture, a texel row (`kbr` / `vbr`: the
 /// sequence's first, see attention_tex_rows.wgsl).
 fn load_row(which: char, u: u32, kr: u32, sg: u32, tex: bool) -> String {
-    let mut s = if which == 'k' { format!("let j{u} = j0 + {u}u; let jl{u} = min(j{u}, p.nk - 1u);\n        ") } else { String::new() };
+    let mut s = if which == 'k' {
+        format!("let j{u} = j0 + {u}u; let jl{u} = min(j{u}, p.nk - 1u);\n        ")
+    } else {
+        String::new()
+    };
     if tex {
         s += &format!("let {which}b{u} = p.{which}t_row + select({which}br, 0u, jl{u} < p.kv_shared) + jl{u};\n        ");
     } else {
@@ -22,7 +26,10 @@ fn load_row(which: char, u: u32, kr: u32, sg: u32, tex: bool) -> String {
     }
     let h = if tex { "h, " } else { "" };
     for r in 0..kr {
-        s += &format!("let {which}r{u}_{r} = chunk_{which}({which}b{u}, {h}lane + {}u);\n        ", r * sg);
+        s += &format!(
+            "let {which}r{u}_{r} = chunk_{which}({which}b{u}, {h}lane + {}u);\n        ",
+            r * sg
+        );
     }
     s
 }
@@ -37,7 +44,9 @@ fn specialize(mut src: String, consts: &[(&str, u32)], bodies: &[(&str, &str)]) 
             src.replace_range(start..end, &format!("{v}u"));
         }
     }
-    bodies.iter().fold(src, |s, (marker, body)| s.replace(marker, body))
+    bodies
+        .iter()
+        .fold(src, |s, (marker, body)| s.replace(marker, body))
 }
 
 /// Online softmax over a tile of `kt` scores `s{t}_{u}` (kept where `ok{t}_{u}`) of query slot
@@ -83,8 +92,16 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, rows: Rows) -> St
     let ts = 0..qpl;
     let tex = rows != Rows::Buffers;
     // The batch's first texel row of K, V and (from the texture too) Q.
-    let kv_rows = if tex { "let kbr = b * (p.k_bs / p.k_ld);\n    let vbr = b * (p.v_bs / p.v_ld);\n    " } else { "" };
-    let q_rows = if rows == Rows::QKVTexture { "let qbr = b * (p.q_bs / p.q_ld);\n    " } else { "" };
+    let kv_rows = if tex {
+        "let kbr = b * (p.k_bs / p.k_ld);\n    let vbr = b * (p.v_bs / p.v_ld);\n    "
+    } else {
+        ""
+    };
+    let q_rows = if rows == Rows::QKVTexture {
+        "let qbr = b * (p.q_bs / p.q_ld);\n    "
+    } else {
+        ""
+    };
     let batch_rows = format!("{kv_rows}{q_rows}");
     let init: String = std::iter::once(batch_rows).chain(ts
         .clone()
@@ -109,7 +126,11 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, rows: Rows) -> St
         (0..d4)
             .map(|c| {
                 let each: String = (0..qpl).map(|t| update(t, c)).collect();
-                format!("{{ let ch = subgroupBroadcast({regs}_{}, {}u); {each}}}\n        ", c / sg, c % sg)
+                format!(
+                    "{{ let ch = subgroupBroadcast({regs}_{}, {}u); {each}}}\n        ",
+                    c / sg,
+                    c % sg
+                )
             })
             .collect()
     };
@@ -119,7 +140,9 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, rows: Rows) -> St
         for t in ts.clone() {
             tile += &format!("var sv{t}_{u} = vec4<f32>(0.0);\n        ");
         }
-        tile += &per_chunk(&format!("kr{u}"), &|t, c| format!("sv{t}_{u} = fma(q{t}[{c}], ch, sv{t}_{u}); "));
+        tile += &per_chunk(&format!("kr{u}"), &|t, c| {
+            format!("sv{t}_{u} = fma(q{t}[{c}], ch, sv{t}_{u}); ")
+        });
         for t in ts.clone() {
             tile += &format!(
                 "let x{t}_{u} = key_term(c{t}, j{u}, h, b, live{t}); let s{t}_{u} = (sv{t}_{u}.x + sv{t}_{u}.y) + (sv{t}_{u}.z + sv{t}_{u}.w) + x{t}_{u}.y; \
@@ -133,7 +156,11 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, rows: Rows) -> St
     for u in 0..kt {
         tile += &load_row('v', u, kr, sg, tex);
         tile += &per_chunk(&format!("vr{u}"), &|t, c| {
-            let prev = if u == 0 { format!("acc{t}[{c}] * corr{t}") } else { format!("acc{t}[{c}]") };
+            let prev = if u == 0 {
+                format!("acc{t}[{c}] * corr{t}")
+            } else {
+                format!("acc{t}[{c}]")
+            };
             format!("acc{t}[{c}] = fma(vec4<f32>(e{t}_{u}), ch, {prev}); ")
         });
     }
@@ -145,10 +172,21 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, rows: Rows) -> St
             )
         })
         .collect();
-    let rows = if tex { SOURCE_TEX_ROWS } else { SOURCE_VEC4_ROWS };
+    let rows = if tex {
+        SOURCE_TEX_ROWS
+    } else {
+        SOURCE_VEC4_ROWS
+    };
     specialize(
         format!("{ATTN_COMMON}\n{rows}\n{SOURCE_SG}"),
-        &[("SG", sg), ("D4", d4), ("KR", kr), ("QPL", qpl), ("WG", wg), ("KT", kt)],
+        &[
+            ("SG", sg),
+            ("D4", d4),
+            ("KR", kr),
+            ("QPL", qpl),
+            ("WG", wg),
+            ("KT", kt),
+        ],
         &[("//@INIT", &init), ("//@TILE", &tile), ("//@STORE", &store)],
     )
 }
@@ -179,7 +217,10 @@ pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32, tex: bool) -> String {
         for u in 0..kt {
             s += &load_row('k', u, kr, sg, tex);
             for &t in seqs {
-                let dots: Vec<String> = rs.clone().map(|r| format!("dot(q{t}_{r}, kr{u}_{r})")).collect();
+                let dots: Vec<String> = rs
+                    .clone()
+                    .map(|r| format!("dot(q{t}_{r}, kr{u}_{r})"))
+                    .collect();
                 s += &format!(
                     "let x{t}_{u} = key_term(i, j{u}, h, b{t}, true); let s{t}_{u} = subgroupAdd({}) + x{t}_{u}.y; let ok{t}_{u} = x{t}_{u}.x > 0.5 && j{u} < {limit} && s{t}_{u} >= -3.0e38;\n        ",
                     dots.join(" + ")
@@ -193,8 +234,14 @@ pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32, tex: bool) -> String {
             s += &load_row('v', u, kr, sg, tex);
             for &t in seqs {
                 for r in rs.clone() {
-                    let prev = if u == 0 { format!("acc{t}_{r} * corr{t}") } else { format!("acc{t}_{r}") };
-                    s += &format!("acc{t}_{r} = fma(vec4<f32>(e{t}_{u}), vr{u}_{r}, {prev});\n        ");
+                    let prev = if u == 0 {
+                        format!("acc{t}_{r} * corr{t}")
+                    } else {
+                        format!("acc{t}_{r}")
+                    };
+                    s += &format!(
+                        "acc{t}_{r} = fma(vec4<f32>(e{t}_{u}), vr{u}_{r}, {prev});\n        "
+                    );
                 }
             }
         }
@@ -212,21 +259,38 @@ pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32, tex: bool) -> String {
             std::iter::once(oo).chain(rs.clone().map(move |r| format!("if (lane + {o}u < D4) {{ o[oo{t} + lane + {o}u] = acc{t}_{r} * inv{t}; }}\n    ", o = r * sg)))
         })
         .collect();
-    let rows = if tex { SOURCE_TEX_ROWS } else { SOURCE_VEC4_ROWS };
+    let rows = if tex {
+        SOURCE_TEX_ROWS
+    } else {
+        SOURCE_VEC4_ROWS
+    };
     specialize(
         format!("{ATTN_COMMON}\n{rows}\n{SOURCE_DEC}"),
         &[("SG", sg), ("D4", d4), ("KR", kr), ("KT", kt), ("NB", nb)],
-        &[("//@INIT", &init), ("//@SHARED", &shared), ("//@OWN", &own), ("//@STORE", &store)],
+        &[
+            ("//@INIT", &init),
+            ("//@SHARED", &shared),
+            ("//@OWN", &own),
+            ("//@STORE", &store),
+        ],
     )
 }
 
 /// Source with the private head-dim arrays sized `maxd`.
 pub fn source(maxd: u32) -> String {
-    format!("{ATTN_COMMON}\n{}", SOURCE.replace("const MAXD: u32 = 64u;", &format!("const MAXD: u32 = {maxd}u;")))
+    format!(
+        "{ATTN_COMMON}\n{}",
+        SOURCE.replace(
+            "const MAXD: u32 = 64u;",
+            &format!("const MAXD: u32 = {maxd}u;")
+        )
+    )
 }
 
 /// Source of the vec4 kernel for head dim 4·d4.
 pub fn source4(d4: u32) -> String {
-    format!("{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{}", SOURCE4.replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;")))
+    format!(
+        "{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{}",
+        SOURCE4.replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
+    )
 }
-

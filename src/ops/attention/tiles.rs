@@ -14,12 +14,20 @@
 /// 17.5 ms; on a Zen 5 one 4 ran 1.09–1.23x faster from 41 to 403). GPUs keep one query per
 /// lane: its 2·D4 vec4 registers are already many. `MOTO_ATTN_QPL=1|2|4` overrides the choice
 /// (for A/B runs; read at device open).
-pub fn queries_per_lane(nq: usize, sg: u32, device: wgpu::DeviceType, texture_max: Option<u32>) -> u32 {
+pub fn queries_per_lane(
+    nq: usize,
+    sg: u32,
+    device: wgpu::DeviceType,
+    texture_max: Option<u32>,
+) -> u32 {
     if device != wgpu::DeviceType::Cpu {
         return 1;
     }
     let cost = |q: u32| nq.div_ceil((sg * q).max(1) as usize) * (1 + q as usize);
-    let best = [1u32, 2, 4].into_iter().min_by_key(|&q| (cost(q), q)).unwrap_or(1);
+    let best = [1u32, 2, 4]
+        .into_iter()
+        .min_by_key(|&q| (cost(q), q))
+        .unwrap_or(1);
     texture_max.map_or(best, |m| best.min(m))
 }
 

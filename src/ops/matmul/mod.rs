@@ -7,9 +7,9 @@ mod source;
 mod tiles;
 mod weight;
 
-pub(crate) use scratch::{fill_scratch, queue_copies};
 pub use scratch::PACK_X;
 use scratch::{direct_epilogue_texture, pack_residual, pack_x, x_texture_fits};
+pub(crate) use scratch::{fill_scratch, queue_copies};
 pub use source::*;
 pub use tiles::*;
 pub use weight::*;
@@ -18,16 +18,58 @@ use super::{generated, groups, params, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
-const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite];
+const BINDINGS: &[BindKind] = &[
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::ReadWrite,
+    BindKind::Read,
+    BindKind::ReadWrite,
+];
 
 /// BINDINGS plus the weight's texture (binding 8; the params move to 9).
-const BINDINGS_TEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32];
+const BINDINGS_TEX: &[BindKind] = &[
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::ReadWrite,
+    BindKind::Read,
+    BindKind::ReadWrite,
+    BindKind::TextureU32,
+];
 
 /// BINDINGS_TEX plus X's scratch texture (binding 9; the params move to 10).
-const BINDINGS_XTEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32, BindKind::TextureU32];
+const BINDINGS_XTEX: &[BindKind] = &[
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::ReadWrite,
+    BindKind::Read,
+    BindKind::ReadWrite,
+    BindKind::TextureU32,
+    BindKind::TextureU32,
+];
 
 /// BINDINGS_XTEX and the residual's scratch texture (binding 10).
-const BINDINGS_XRTEX: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::Read, BindKind::ReadWrite, BindKind::Read, BindKind::ReadWrite, BindKind::TextureU32, BindKind::TextureU32, BindKind::TextureU32];
+const BINDINGS_XRTEX: &[BindKind] = &[
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::Read,
+    BindKind::ReadWrite,
+    BindKind::Read,
+    BindKind::ReadWrite,
+    BindKind::TextureU32,
+    BindKind::TextureU32,
+    BindKind::TextureU32,
+];
 
 /// Epilogue activation, applied after the bias and before the residual add.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -117,18 +159,30 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     let sg = g.gpu.caps.subgroup;
     let variant = match a.variant {
         // GPUs: many invocations per matmul (see matmul_tiled.wgsl); weights there are buffers.
-        Variant::Auto if g.gpu.kernel_device() != wgpu::DeviceType::Cpu && a.w.buffer().is_some() && tiled_fits(&g.gpu.limits) && !g.gpu.overrides.mm_no_tiled => {
+        Variant::Auto
+            if g.gpu.kernel_device() != wgpu::DeviceType::Cpu
+                && a.w.buffer().is_some()
+                && tiled_fits(&g.gpu.limits)
+                && !g.gpu.overrides.mm_no_tiled =>
+        {
             match a.m {
                 1..=16 if !g.gpu.overrides.mm_no_splitk => Variant::SplitK(a.m as u32),
                 // Tensor cores where asked for (an X row tile below 17 rows would be mostly padding).
                 17.. if g.gpu.caps.coop => Variant::Coop,
-                _ => Variant::Tiled(g.gpu.overrides.mm_tiled_rows.unwrap_or_else(|| tiled_rows(a.m))),
+                _ => Variant::Tiled(
+                    g.gpu
+                        .overrides
+                        .mm_tiled_rows
+                        .unwrap_or_else(|| tiled_rows(a.m)),
+                ),
             }
         }
         Variant::Auto => match sg {
             Some(_) if a.m > 8 => Variant::Subgroup,
             // Texture weights (CPU adapters): one row tile of the subgroup kernel (SUBGROUP_MIN_ROWS).
-            Some(s) if a.m >= SUBGROUP_MIN_ROWS && s <= 8 && a.w.buffer().is_none() => Variant::Subgroup,
+            Some(s) if a.m >= SUBGROUP_MIN_ROWS && s <= 8 && a.w.buffer().is_none() => {
+                Variant::Subgroup
+            }
             // One row tile of exactly M rows: every padded row costs its X loads and FMAs
             // (M = 5 beams, buffer weights: TM 5 ran 1.25–1.4x faster than TM 8 on lavapipe).
             _ => Variant::Portable(a.m.clamp(1, 8) as u32),
@@ -178,26 +232,48 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             WeightStore::Buffer(_) => 0,
         },
     ];
-    let xvec = k % 4 == 0 && a.ldx.is_multiple_of(4) && a.x.offset.is_multiple_of(4) && (a.batch <= 1 || a.sx.is_multiple_of(4));
+    let xvec = k % 4 == 0
+        && a.ldx.is_multiple_of(4)
+        && a.x.offset.is_multiple_of(4)
+        && (a.batch <= 1 || a.sx.is_multiple_of(4));
     // X loads sit in the inner loop and the activation would run masked for every output
     // whichever is chosen: both are specializations (ReLU, cheap, is not).
     let act = match a.epi.act {
         None | Some(Act::Relu) => 0, // ReLU is the run-time flag above
         Some(act) => act as u32,
     };
-    let aligned = |off: usize, ld: usize, stride: usize| off.is_multiple_of(4) && ld.is_multiple_of(4) && (a.batch <= 1 || stride.is_multiple_of(4));
-    let yvec = n % 4 == 0 && aligned(a.y.offset, a.ldy, a.sy) && (a.epi.residual.is_none() || aligned(r_off, ldr, sr));
-    let consts: [(&'static str, f64); 3] = [("XVEC", xvec as u32 as f64), ("ACT", act as f64), ("YVEC", yvec as u32 as f64)];
+    let aligned = |off: usize, ld: usize, stride: usize| {
+        off.is_multiple_of(4) && ld.is_multiple_of(4) && (a.batch <= 1 || stride.is_multiple_of(4))
+    };
+    let yvec = n % 4 == 0
+        && aligned(a.y.offset, a.ldy, a.sy)
+        && (a.epi.residual.is_none() || aligned(r_off, ldr, sr));
+    let consts: [(&'static str, f64); 3] = [
+        ("XVEC", xvec as u32 as f64),
+        ("ACT", act as f64),
+        ("YVEC", yvec as u32 as f64),
+    ];
     let bias = a.w.bias.as_ref().map_or(Binding::None, Binding::T);
     let res = a.epi.residual.map_or(Binding::None, Binding::T);
     let b = a.w.buffer().map_or(Binding::None, Binding::T);
-    let binds = [Binding::T(a.x), Binding::T(a.x), b, bias, res, Binding::T(a.y), res, Binding::T(a.y)];
+    let binds = [
+        Binding::T(a.x),
+        Binding::T(a.x),
+        b,
+        bias,
+        res,
+        Binding::T(a.y),
+        res,
+        Binding::T(a.y),
+    ];
     if let WeightStore::Texture(tex, _) = &a.w.store {
         return record_texture(g, a, variant, &tex.view, &binds, &consts, &words);
     }
     match variant {
         Variant::Subgroup | Variant::Subgroup2 => {
-            let Some(sg) = sg else { unreachable!("checked above") };
+            let Some(sg) = sg else {
+                unreachable!("checked above")
+            };
             let rpl = rows_per_lane(a.m, sg, max_tile_rows(g.gpu.kernel_device()));
             let tm = (sg * rpl) as usize;
             // Two column groups double the accumulators per lane: lavapipe keeps them in cached
@@ -205,53 +281,197 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             let wide_ok = g.gpu.kernel_device() == wgpu::DeviceType::Cpu;
             let ov = g.gpu.overrides;
             let wg = subgroup_workgroup(&g.gpu, sg);
-            let two = variant == Variant::Subgroup2 || (wide_ok && !ov.mm_no_sg2 && column_groups(np4, wg as usize, 2, None) == 2);
+            let two = variant == Variant::Subgroup2
+                || (wide_ok && !ov.mm_no_sg2 && column_groups(np4, wg as usize, 2, None) == 2);
             if wide_ok && h8_fits(a.w, np4, a.sb / 4) && !ov.mm_no_h8 {
                 if np4.is_multiple_of(4) && !ov.mm_no_h16 {
                     // 16 columns per lane: a workgroup of one subgroup covers 4·sg vec4 columns;
                     // the row tile is capped for the accumulators (H16_MAX_ROWS).
-                    let rpl = rows_per_lane(a.m, sg, H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())));
-                    let grid = [groups(np4, 4 * sg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
-                    let kd = KernelDesc { name: "matmul_sg_h16", source: generated("h16", &[sg as u64, rpl as u64], || subgroup_h16_source(sg, rpl, sg, false)), entry: "main", bindings: BINDINGS };
+                    let rpl = rows_per_lane(
+                        a.m,
+                        sg,
+                        H16_MAX_ROWS.min(max_tile_rows(g.gpu.kernel_device())),
+                    );
+                    let grid = [
+                        groups(np4, 4 * sg as usize),
+                        groups(a.m, (sg * rpl) as usize),
+                        a.batch as u32,
+                    ];
+                    let kd = KernelDesc {
+                        name: "matmul_sg_h16",
+                        source: generated("h16", &[sg as u64, rpl as u64], || {
+                            subgroup_h16_source(sg, rpl, sg, false)
+                        }),
+                        entry: "main",
+                        bindings: BINDINGS,
+                    };
                     return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
                 }
                 // One workgroup covers 2·wg vec4 columns; at 64 invocations 128 where two groups
                 // pay off, else 64 (N = 768 would pad by a third).
-                let wg = if wg == sg { sg } else { (if two { 64 } else { 32 }).max(sg) };
-                let kd = KernelDesc { name: "matmul_sg_h8", source: generated("h8", &[sg as u64, rpl as u64, wg as u64], || subgroup_h8_source(sg, rpl, wg)), entry: "main", bindings: BINDINGS };
-                return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
+                let wg = if wg == sg {
+                    sg
+                } else {
+                    (if two { 64 } else { 32 }).max(sg)
+                };
+                let kd = KernelDesc {
+                    name: "matmul_sg_h8",
+                    source: generated("h8", &[sg as u64, rpl as u64, wg as u64], || {
+                        subgroup_h8_source(sg, rpl, wg)
+                    }),
+                    entry: "main",
+                    bindings: BINDINGS,
+                };
+                return g.dispatch(
+                    &kd,
+                    &consts,
+                    &[],
+                    &binds,
+                    &params(&words),
+                    [
+                        groups(np4, 2 * wg as usize),
+                        groups(a.m, tm),
+                        a.batch as u32,
+                    ],
+                );
             }
             if two {
-                let kd = KernelDesc { name: "matmul_sg2", source: generated("sg2", &[sg as u64, rpl as u64, wg as u64, a.w.f16 as u64], || subgroup2_source(sg, rpl, wg, a.w.f16)), entry: "main", bindings: BINDINGS };
-                return g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 2 * wg as usize), groups(a.m, tm), a.batch as u32]);
+                let kd = KernelDesc {
+                    name: "matmul_sg2",
+                    source: generated(
+                        "sg2",
+                        &[sg as u64, rpl as u64, wg as u64, a.w.f16 as u64],
+                        || subgroup2_source(sg, rpl, wg, a.w.f16),
+                    ),
+                    entry: "main",
+                    bindings: BINDINGS,
+                };
+                return g.dispatch(
+                    &kd,
+                    &consts,
+                    &[],
+                    &binds,
+                    &params(&words),
+                    [
+                        groups(np4, 2 * wg as usize),
+                        groups(a.m, tm),
+                        a.batch as u32,
+                    ],
+                );
             }
-            let kd = KernelDesc { name: "matmul_sg", source: generated("sg", &[sg as u64, rpl as u64, wg as u64, a.w.f16 as u64], || subgroup_source(sg, rpl, wg, a.w.f16)), entry: "main", bindings: BINDINGS };
-            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32])
+            let kd = KernelDesc {
+                name: "matmul_sg",
+                source: generated(
+                    "sg",
+                    &[sg as u64, rpl as u64, wg as u64, a.w.f16 as u64],
+                    || subgroup_source(sg, rpl, wg, a.w.f16),
+                ),
+                entry: "main",
+                bindings: BINDINGS,
+            };
+            g.dispatch(
+                &kd,
+                &consts,
+                &[],
+                &binds,
+                &params(&words),
+                [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32],
+            )
         }
         Variant::Tiled(tr) => {
-            let kd = KernelDesc { name: "matmul_tiled", source: generated("tiled", &[tr as u64, a.w.f16 as u64], || tiled_source(tr, a.w.f16)), entry: "main", bindings: BINDINGS };
-            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 16), groups(a.m, 16 * tr as usize), a.batch as u32])
+            let kd = KernelDesc {
+                name: "matmul_tiled",
+                source: generated("tiled", &[tr as u64, a.w.f16 as u64], || {
+                    tiled_source(tr, a.w.f16)
+                }),
+                entry: "main",
+                bindings: BINDINGS,
+            };
+            g.dispatch(
+                &kd,
+                &consts,
+                &[],
+                &binds,
+                &params(&words),
+                [
+                    groups(np4, 16),
+                    groups(a.m, 16 * tr as usize),
+                    a.batch as u32,
+                ],
+            )
         }
         Variant::SplitK(tm) => {
-            let kd = KernelDesc { name: "matmul_splitk", source: generated("splitk", &[tm as u64, a.w.f16 as u64], || splitk_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
-            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 8), groups(a.m, tm as usize), a.batch as u32])
+            let kd = KernelDesc {
+                name: "matmul_splitk",
+                source: generated("splitk", &[tm as u64, a.w.f16 as u64], || {
+                    splitk_source(tm, a.w.f16)
+                }),
+                entry: "main",
+                bindings: BINDINGS,
+            };
+            g.dispatch(
+                &kd,
+                &consts,
+                &[],
+                &binds,
+                &params(&words),
+                [groups(np4, 8), groups(a.m, tm as usize), a.batch as u32],
+            )
         }
         Variant::Coop | Variant::CoopEmulated => {
-            let Some(sg) = sg else { unreachable!("checked above: both need a fixed subgroup size") };
+            let Some(sg) = sg else {
+                unreachable!("checked above: both need a fixed subgroup size")
+            };
             let f16 = a.w.f16;
             let (name, source) = if variant == Variant::Coop {
-                ("matmul_coop", generated("coop", &[sg as u64, f16 as u64], || coop_source(sg, f16)))
+                (
+                    "matmul_coop",
+                    generated("coop", &[sg as u64, f16 as u64], || coop_source(sg, f16)),
+                )
             } else {
-                ("matmul_coop_emulated", generated("coop-emu", &[sg as u64, f16 as u64], || coop_emulated_source(sg, f16)))
+                (
+                    "matmul_coop_emulated",
+                    generated("coop-emu", &[sg as u64, f16 as u64], || {
+                        coop_emulated_source(sg, f16)
+                    }),
+                )
             };
-            let kd = KernelDesc { name, source, entry: "main", bindings: BINDINGS };
-            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 16), groups(a.m, 64), a.batch as u32])
+            let kd = KernelDesc {
+                name,
+                source,
+                entry: "main",
+                bindings: BINDINGS,
+            };
+            g.dispatch(
+                &kd,
+                &consts,
+                &[],
+                &binds,
+                &params(&words),
+                [groups(np4, 16), groups(a.m, 64), a.batch as u32],
+            )
         }
         Variant::Portable(tm) => {
-            let kd = KernelDesc { name: "matmul", source: generated("portable", &[tm as u64, a.w.f16 as u64], || portable_source(tm, a.w.f16)), entry: "main", bindings: BINDINGS };
-            g.dispatch(&kd, &consts, &[], &binds, &params(&words), [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32])
+            let kd = KernelDesc {
+                name: "matmul",
+                source: generated("portable", &[tm as u64, a.w.f16 as u64], || {
+                    portable_source(tm, a.w.f16)
+                }),
+                entry: "main",
+                bindings: BINDINGS,
+            };
+            g.dispatch(
+                &kd,
+                &consts,
+                &[],
+                &binds,
+                &params(&words),
+                [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32],
+            )
         }
-        Variant::Auto | Variant::Subgroup4 | Variant::Subgroup8 => unreachable!("resolved and checked above"),
+        Variant::Auto | Variant::Subgroup4 | Variant::Subgroup8 => {
+            unreachable!("resolved and checked above")
+        }
     }
 }
 
@@ -259,9 +479,19 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
 /// 16-column subgroup kernel ([`f16_texture_column_groups`]), f32 weights the f32 subgroup
 /// kernels with texture loads, and both run matmul_tex.wgsl for the portable variant (1–8 row
 /// tiles).
-fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::TextureView, binds: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
+fn record_texture(
+    g: &mut Graph,
+    a: &MatmulArgs,
+    variant: Variant,
+    tex: &wgpu::TextureView,
+    binds: &[Binding],
+    consts: &[(&'static str, f64)],
+    words: &[u32],
+) -> Result<()> {
     if a.sb != 0 {
-        return Err(Error::shape("a texture weight holds one matrix: its batch stride must be 0"));
+        return Err(Error::shape(
+            "a texture weight holds one matrix: its batch stride must be 0",
+        ));
     }
     let np4 = pad4(a.w.n) / 4;
     let mut tb = binds.to_vec();
@@ -283,11 +513,34 @@ fn record_texture(g: &mut Graph, a: &MatmulArgs, variant: Variant, tex: &wgpu::T
                 _ => f16_texture_column_groups(a.m, np4, sg, xtex, cap),
             };
             let rpl = rows_per_lane(a.m, sg, texture_rows_cap(column_groups, sg, xtex, cap));
-            let tile = TextureTile { sg, rpl, wg: sg, groups: column_groups };
+            let tile = TextureTile {
+                sg,
+                rpl,
+                wg: sg,
+                groups: column_groups,
+            };
             if column_groups == 2 {
-                record_texture_tile(g, a, tile, tb, consts, words, ("matmul_sg_h8", "h8t"), || subgroup_h8_texture_source(sg, rpl, sg))
+                record_texture_tile(
+                    g,
+                    a,
+                    tile,
+                    tb,
+                    consts,
+                    words,
+                    ("matmul_sg_h8", "h8t"),
+                    || subgroup_h8_texture_source(sg, rpl, sg),
+                )
             } else {
-                record_texture_tile(g, a, tile, tb, consts, words, ("matmul_sg_h16", "h16t"), || subgroup_h16_source(sg, rpl, sg, true))
+                record_texture_tile(
+                    g,
+                    a,
+                    tile,
+                    tb,
+                    consts,
+                    words,
+                    ("matmul_sg_h16", "h16t"),
+                    || subgroup_h16_source(sg, rpl, sg, true),
+                )
             }
         }
         _ => unreachable!("variant resolved and checked by record"),
@@ -333,21 +586,58 @@ fn with_x_texture<'a>(
 /// lavapipe runs a workgroup on one thread, and N = 768 then splits into 12 of them (6 at
 /// 16-lane subgroups, where a workgroup of 8 would leave half of each vector idle and X
 /// unshared).
-fn record_tex_small(g: &mut Graph, a: &MatmulArgs, tm: u32, tb: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
+fn record_tex_small(
+    g: &mut Graph,
+    a: &MatmulArgs,
+    tm: u32,
+    tb: &[Binding],
+    consts: &[(&'static str, f64)],
+    words: &[u32],
+) -> Result<()> {
     // X is shared within a subgroup, so a workgroup is whole subgroups (sizes are powers of 2).
     let sg = g.gpu.caps.subgroup.unwrap_or(0);
     let wg = sg.max(8);
     let f16 = a.w.f16;
-    let kd = KernelDesc { name: "matmul_tex", source: generated("tex", &[tm as u64, wg as u64, sg as u64, f16 as u64], || portable_tex_source(tm, wg, sg, f16)), entry: "main", bindings: BINDINGS_TEX };
-    g.dispatch(&kd, consts, &[], tb, &params(words), [groups(pad4(a.w.n) / 4, 2 * wg as usize), groups(a.m, tm as usize), a.batch as u32])
+    let kd = KernelDesc {
+        name: "matmul_tex",
+        source: generated(
+            "tex",
+            &[tm as u64, wg as u64, sg as u64, f16 as u64],
+            || portable_tex_source(tm, wg, sg, f16),
+        ),
+        entry: "main",
+        bindings: BINDINGS_TEX,
+    };
+    g.dispatch(
+        &kd,
+        consts,
+        &[],
+        tb,
+        &params(words),
+        [
+            groups(pad4(a.w.n) / 4, 2 * wg as usize),
+            groups(a.m, tm as usize),
+            a.batch as u32,
+        ],
+    )
 }
 
 /// [`record_texture`] for f32 weights at subgroup row tiles: the subgroup kernels (two column
 /// groups where they pay off), loading B with texel fetches.
-fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Binding], consts: &[(&'static str, f64)], words: &[u32]) -> Result<()> {
+fn record_texture_f32(
+    g: &mut Graph,
+    a: &MatmulArgs,
+    variant: Variant,
+    tb: &[Binding],
+    consts: &[(&'static str, f64)],
+    words: &[u32],
+) -> Result<()> {
     let np4 = pad4(a.w.n) / 4;
     match (variant, g.gpu.caps.subgroup) {
-        (Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 | Variant::Subgroup8, Some(sg)) => {
+        (
+            Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 | Variant::Subgroup8,
+            Some(sg),
+        ) => {
             let wg = subgroup_workgroup(&g.gpu, sg);
             let ov = g.gpu.overrides;
             let xtex = x_texture_fits(g, a);
@@ -360,8 +650,19 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
                 _ => {
                     // Eight groups where the one-time measurement on this adapter found them
                     // cheaper, measured with X loaded as here.
-                    let cost8 = (!ov.mm_no_sg8 && xtex != ov.mm_no_xtex).then(|| super::tune::sg8_cost(&g.gpu)).flatten();
-                    texture_column_groups(a.m, np4, sg, wg, if ov.mm_no_sg4 { 2 } else { 8 }, cost8, xtex, cap)
+                    let cost8 = (!ov.mm_no_sg8 && xtex != ov.mm_no_xtex)
+                        .then(|| super::tune::sg8_cost(&g.gpu))
+                        .flatten();
+                    texture_column_groups(
+                        a.m,
+                        np4,
+                        sg,
+                        wg,
+                        if ov.mm_no_sg4 { 2 } else { 8 },
+                        cost8,
+                        xtex,
+                        cap,
+                    )
                 }
             };
             // By column groups: kernel, source key and source; the row tile by where X comes
@@ -370,12 +671,23 @@ fn record_texture_f32(g: &mut Graph, a: &MatmulArgs, variant: Variant, tb: &[Bin
             let (name, key, make): (&'static str, &'static str, Make) = match column_groups {
                 8 => ("matmul_sg8", "sg8t", subgroup8_texture_source),
                 4 => ("matmul_sg4", "sg4t", subgroup4_texture_source),
-                2 => ("matmul_sg2", "sg2t", |sg, rpl, wg| f32_texture_variant(&subgroup2_source(sg, rpl, wg, false))),
-                _ => ("matmul_sg", "sgt", |sg, rpl, wg| f32_texture_variant(&subgroup_source(sg, rpl, wg, false))),
+                2 => ("matmul_sg2", "sg2t", |sg, rpl, wg| {
+                    f32_texture_variant(&subgroup2_source(sg, rpl, wg, false))
+                }),
+                _ => ("matmul_sg", "sgt", |sg, rpl, wg| {
+                    f32_texture_variant(&subgroup_source(sg, rpl, wg, false))
+                }),
             };
             let rpl = rows_per_lane(a.m, sg, texture_rows_cap(column_groups, sg, xtex, cap));
-            let tile = TextureTile { sg, rpl, wg, groups: column_groups };
-            record_texture_tile(g, a, tile, tb.to_vec(), consts, words, (name, key), || make(sg, rpl, wg))
+            let tile = TextureTile {
+                sg,
+                rpl,
+                wg,
+                groups: column_groups,
+            };
+            record_texture_tile(g, a, tile, tb.to_vec(), consts, words, (name, key), || {
+                make(sg, rpl, wg)
+            })
         }
         _ => unreachable!("variant resolved and checked by record"),
     }
@@ -395,17 +707,47 @@ struct TextureTile {
 /// `key` and the tile) for `a` at `tile`, bound to `tb`: its tail rows apart where
 /// [`tail_rows`] says so, X and the residual copied into scratch textures where they fit.
 #[allow(clippy::too_many_arguments)]
-fn record_texture_tile(g: &mut Graph, a: &MatmulArgs, tile: TextureTile, tb: Vec<Binding>, consts: &[(&'static str, f64)], words: &[u32], (name, key): (&'static str, &'static str), make: impl FnOnce() -> String) -> Result<()> {
-    let TextureTile { sg, rpl, wg, groups: column_groups } = tile;
+fn record_texture_tile(
+    g: &mut Graph,
+    a: &MatmulArgs,
+    tile: TextureTile,
+    tb: Vec<Binding>,
+    consts: &[(&'static str, f64)],
+    words: &[u32],
+    (name, key): (&'static str, &'static str),
+    make: impl FnOnce() -> String,
+) -> Result<()> {
+    let TextureTile {
+        sg,
+        rpl,
+        wg,
+        groups: column_groups,
+    } = tile;
     if let Some(tail) = tail_rows(g, a, (sg * rpl) as usize) {
         return record_tail_apart(g, a, tail);
     }
     let xt = pack_x(g, a)?;
     let rt = pack_residual(g, a, xt.is_some())?;
     let rt = direct_epilogue_texture(g, a, xt.as_deref(), rt.as_deref());
-    let kd = KernelDesc { name, source: "", entry: "main", bindings: BINDINGS_TEX };
-    let (kd, tb) = with_x_texture(kd, tb, xt.as_deref(), rt, (key, &[sg as u64, rpl as u64, wg as u64]), make);
-    let grid = [groups(pad4(a.w.n) / 4, column_groups as usize * wg as usize), groups(a.m, (sg * rpl) as usize), a.batch as u32];
+    let kd = KernelDesc {
+        name,
+        source: "",
+        entry: "main",
+        bindings: BINDINGS_TEX,
+    };
+    let (kd, tb) = with_x_texture(
+        kd,
+        tb,
+        xt.as_deref(),
+        rt,
+        (key, &[sg as u64, rpl as u64, wg as u64]),
+        make,
+    );
+    let grid = [
+        groups(pad4(a.w.n) / 4, column_groups as usize * wg as usize),
+        groups(a.m, (sg * rpl) as usize),
+        a.batch as u32,
+    ];
     g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
 }
 
@@ -418,7 +760,11 @@ fn record_texture_tile(g: &mut Graph, a: &MatmulArgs, tile: TextureTile, tb: Vec
 /// (plus 3). One problem only; `MOTO_MM_NO_TAIL=1` turns it off.
 fn tail_rows(g: &Graph, a: &MatmulArgs, tm: usize) -> Option<usize> {
     let tail = a.m % tm;
-    (a.batch <= 1 && a.m > tm && (1..=(tm / 2).min(8)).contains(&tail) && !g.gpu.overrides.mm_no_tail).then_some(tail)
+    (a.batch <= 1
+        && a.m > tm
+        && (1..=(tm / 2).min(8)).contains(&tail)
+        && !g.gpu.overrides.mm_no_tail)
+        .then_some(tail)
 }
 
 /// Records `a` as two matmuls: its first M − `tail` rows, then its last `tail` rows (X, Y and
@@ -428,9 +774,25 @@ fn record_tail_apart(g: &mut Graph, a: &MatmulArgs, tail: usize) -> Result<()> {
     record(g, &MatmulArgs { m: head, ..*a })?;
     let x = a.x.offset_view(head * a.ldx, &[tail, a.ldx]);
     let y = a.y.offset_view(head * a.ldy, &[tail, a.ldy]);
-    let r = a.epi.residual.map(|r| r.offset_view(head * a.ldr, &[tail, a.ldr]));
-    let epi = Epilogue { residual: r.as_ref(), ..a.epi };
-    record(g, &MatmulArgs { x: &x, y: &y, m: tail, epi, variant: Variant::Auto, ..*a })
+    let r = a
+        .epi
+        .residual
+        .map(|r| r.offset_view(head * a.ldr, &[tail, a.ldr]));
+    let epi = Epilogue {
+        residual: r.as_ref(),
+        ..a.epi
+    };
+    record(
+        g,
+        &MatmulArgs {
+            x: &x,
+            y: &y,
+            m: tail,
+            epi,
+            variant: Variant::Auto,
+            ..*a
+        },
+    )
 }
 
 /// Y (.., N) = act(X (.., K)·W + b) + R, X contiguous; returns a new pooled tensor.
@@ -438,9 +800,18 @@ pub fn matmul(g: &mut Graph, x: &Tensor, w: &PackedWeight, epi: Epilogue) -> Res
     matmul_variant(g, x, w, epi, Variant::Auto)
 }
 
-pub fn matmul_variant(g: &mut Graph, x: &Tensor, w: &PackedWeight, epi: Epilogue, variant: Variant) -> Result<Tensor> {
+pub fn matmul_variant(
+    g: &mut Graph,
+    x: &Tensor,
+    w: &PackedWeight,
+    epi: Epilogue,
+    variant: Variant,
+) -> Result<Tensor> {
     if x.dtype != DType::F32 || x.cols() != w.k {
-        return Err(Error::shape(format!("matmul: X {:?} does not match weight K = {}", x.shape, w.k)));
+        return Err(Error::shape(format!(
+            "matmul: X {:?} does not match weight K = {}",
+            x.shape, w.k
+        )));
     }
     let m = x.rows();
     let mut shape = x.shape.clone();
@@ -450,10 +821,31 @@ pub fn matmul_variant(g: &mut Graph, x: &Tensor, w: &PackedWeight, epi: Epilogue
     }
     if let Some(r) = epi.residual {
         if r.shape != shape {
-            return Err(Error::shape(format!("matmul: residual {:?} does not match output {shape:?}", r.shape)));
+            return Err(Error::shape(format!(
+                "matmul: residual {:?} does not match output {shape:?}",
+                r.shape
+            )));
         }
     }
     let y = g.gpu.alloc(&shape, DType::F32)?;
-    record(g, &MatmulArgs { x, w, y: &y, m, batch: 1, ldx: w.k, ldy: w.n, sx: 0, sb: 0, sy: 0, ldr: w.n, sr: 0, epi, variant })?;
+    record(
+        g,
+        &MatmulArgs {
+            x,
+            w,
+            y: &y,
+            m,
+            batch: 1,
+            ldx: w.k,
+            ldy: w.n,
+            sx: 0,
+            sb: 0,
+            sy: 0,
+            ldr: w.n,
+            sr: 0,
+            epi,
+            variant,
+        },
+    )?;
     Ok(y)
 }

@@ -1,25 +1,38 @@
 //! Scratch textures of a matmul: X and the residual copied into textures, where lavapipe
 //! fetches a texel as one 16-byte load per lane (see gpu/scratch.rs).
 
-use crate::ops::{groups, params, u32_of};
 use super::{pad4, MatmulArgs};
 use crate::error::Result;
 use crate::gpu::{BindKind, Binding, Graph, KernelDesc, Tensor};
+use crate::ops::{groups, params, u32_of};
 
-pub const PACK_X: KernelDesc = KernelDesc { name: "pack_x", source: include_str!("../../../shaders/pack_x.wgsl"), entry: "main", bindings: &[BindKind::Read, BindKind::Read, BindKind::TextureWriteU32] };
+pub const PACK_X: KernelDesc = KernelDesc {
+    name: "pack_x",
+    source: include_str!("../../../shaders/pack_x.wgsl"),
+    entry: "main",
+    bindings: &[BindKind::Read, BindKind::Read, BindKind::TextureWriteU32],
+};
 
 /// Copies a matmul's residual (M rows of N values) into a scratch texture of its own, texel
 /// (c, row) = R[row, 4c .. 4c + 3], zero past N, for a kernel that reads X from a texture (`xt`
 /// there) and applies its epilogue directly ([`direct_epilogue_variant`]). A queue copy where
 /// the rows are whole texels 256 bytes apart, else pack_x.wgsl. None without a residual, for
 /// batched problems, past the texture limits or with `MOTO_MM_NO_RTEX`.
-pub(super) fn pack_residual(g: &mut Graph, a: &MatmulArgs, xt: bool) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
-    let Some(r) = a.epi.residual else { return Ok(None) };
+pub(super) fn pack_residual(
+    g: &mut Graph,
+    a: &MatmulArgs,
+    xt: bool,
+) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
+    let Some(r) = a.epi.residual else {
+        return Ok(None);
+    };
     let np4 = pad4(a.w.n) / 4;
     if !xt || g.gpu.overrides.mm_no_rtex || a.batch > 1 || !g.gpu.texture_fits(np4, a.m) {
         return Ok(None);
     }
-    let t = g.gpu.scratch_texture_for(crate::gpu::Scratch::Residual, np4, a.m)?;
+    let t = g
+        .gpu
+        .scratch_texture_for(crate::gpu::Scratch::Residual, np4, a.m)?;
     fill_scratch(g, r, a.m, a.w.n, a.ldr, &t)?;
     Ok(Some(t))
 }
@@ -27,30 +40,66 @@ pub(super) fn pack_residual(g: &mut Graph, a: &MatmulArgs, xt: bool) -> Result<O
 /// Whether rows of `cols` f32 `ld` apart go into a texture by queue copies (whole texels,
 /// rows of 256-byte multiples; not with `MOTO_MM_PACK_X`), the row offsets then multiples of 4.
 pub(crate) fn queue_copies(g: &Graph, cols: usize, ld: usize) -> bool {
-    cols.is_multiple_of(4) && ld >= cols && (4 * ld).is_multiple_of(256) && !g.gpu.overrides.mm_pack_x
+    cols.is_multiple_of(4)
+        && ld >= cols
+        && (4 * ld).is_multiple_of(256)
+        && !g.gpu.overrides.mm_pack_x
 }
 
 /// Copies `rows` rows of `cols` values of `src` (row stride `ld`, from the tensor's offset) into
 /// the scratch texture `t`, texel (c, row) = values 4c .. 4c + 3, zero past `cols`: by the queue
 /// where the rows are whole texels 256 bytes apart (a memcpy on lavapipe; the compute pass is
 /// split there), else by pack_x.wgsl (`MOTO_MM_PACK_X=1`: always).
-pub(crate) fn fill_scratch(g: &mut Graph, src: &Tensor, rows: usize, cols: usize, ld: usize, t: &crate::gpu::TextureWeights) -> Result<()> {
+pub(crate) fn fill_scratch(
+    g: &mut Graph,
+    src: &Tensor,
+    rows: usize,
+    cols: usize,
+    ld: usize,
+    t: &crate::gpu::TextureWeights,
+) -> Result<()> {
     let width = pad4(cols) / 4;
     let row_bytes = 4 * ld;
     // A row stride below the row (0: one row for every row) is pack_x.wgsl's too.
     if queue_copies(g, cols, ld) && src.offset.is_multiple_of(4) {
-        return g.copy_to_texture(src, u32_of(row_bytes, "row stride")?, t, width as u32, u32_of(rows, "rows")?, 0);
+        return g.copy_to_texture(
+            src,
+            u32_of(row_bytes, "row stride")?,
+            t,
+            width as u32,
+            u32_of(rows, "rows")?,
+            0,
+        );
     }
-    let words = [u32_of(rows, "rows")?, u32_of(cols, "columns")?, width as u32, u32_of(ld, "row stride")?, u32_of(src.offset, "offset")?];
-    let xvec = (cols.is_multiple_of(4) && ld.is_multiple_of(4) && src.offset.is_multiple_of(4)) as u32 as f64;
-    g.dispatch(&PACK_X, &[("XVEC", xvec)], &[], &[Binding::T(src), Binding::T(src), Binding::Tex(&t.view)], &params(&words), [groups(width, 64), rows as u32, 1])
+    let words = [
+        u32_of(rows, "rows")?,
+        u32_of(cols, "columns")?,
+        width as u32,
+        u32_of(ld, "row stride")?,
+        u32_of(src.offset, "offset")?,
+    ];
+    let xvec = (cols.is_multiple_of(4) && ld.is_multiple_of(4) && src.offset.is_multiple_of(4))
+        as u32 as f64;
+    g.dispatch(
+        &PACK_X,
+        &[("XVEC", xvec)],
+        &[],
+        &[Binding::T(src), Binding::T(src), Binding::Tex(&t.view)],
+        &params(&words),
+        [groups(width, 64), rows as u32, 1],
+    )
 }
 
 /// The texture bound as `rt` where the epilogue is applied directly
 /// ([`direct_epilogue_variant`]): X from the texture `xt` and the residual, if any, from `rt`
 /// (else `xt`, which the kernel then does not read). None (the epilogue loop) with a residual
 /// that is not in a texture, or with `MOTO_MM_NO_RTEX`.
-pub(super) fn direct_epilogue_texture<'a>(g: &Graph, a: &MatmulArgs, xt: Option<&'a crate::gpu::TextureWeights>, rt: Option<&'a crate::gpu::TextureWeights>) -> Option<&'a crate::gpu::TextureWeights> {
+pub(super) fn direct_epilogue_texture<'a>(
+    g: &Graph,
+    a: &MatmulArgs,
+    xt: Option<&'a crate::gpu::TextureWeights>,
+    rt: Option<&'a crate::gpu::TextureWeights>,
+) -> Option<&'a crate::gpu::TextureWeights> {
     let xt = xt.filter(|_| !g.gpu.overrides.mm_no_rtex)?;
     match (a.epi.residual, rt) {
         (None, _) => Some(xt),
@@ -72,7 +121,10 @@ pub(super) fn x_texture_fits(g: &Graph, a: &MatmulArgs) -> bool {
 /// 197×4096×1024 and f16 197×1024×1024 (AMD EPYC host). In the released policy step the two
 /// were a wash on the GPU side (best 3505 against 3523 ms) and the copies, which split the
 /// compute pass, cost about 0.7 ms of host time (BENCHMARKS.md, eighteenth set).
-pub(super) fn pack_x(g: &mut Graph, a: &MatmulArgs) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
+pub(super) fn pack_x(
+    g: &mut Graph,
+    a: &MatmulArgs,
+) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
     if !x_texture_fits(g, a) {
         return Ok(None);
     }

@@ -16,7 +16,9 @@ pub fn tiled_rows(m: usize) -> u32 {
 /// Whether the adapter runs the tiled kernel: 256 invocations and 16 KiB of workgroup memory
 /// per workgroup (WebGPU's defaults; some downlevel adapters offer a little less).
 pub fn tiled_fits(l: &wgpu::Limits) -> bool {
-    l.max_compute_invocations_per_workgroup >= 256 && l.max_compute_workgroup_size_x >= 256 && l.max_compute_workgroup_storage_size >= 16 * 1024
+    l.max_compute_invocations_per_workgroup >= 256
+        && l.max_compute_workgroup_size_x >= 256
+        && l.max_compute_workgroup_storage_size >= 16 * 1024
 }
 
 /// Largest row tile by device type: CPU adapters (lavapipe) keep accumulators in cached stack
@@ -58,7 +60,9 @@ pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
 /// Eight groups (f32 texture weights, matmul_sg8) are a candidate at `cost8`, their cost per
 /// padded column as measured on the adapter in use (tune.rs).
 pub fn column_groups(np4: usize, unit: usize, max: u32, cost8: Option<f64>) -> u32 {
-    cheapest_groups(SG4_COST, cost8, max, |g| (np4.div_ceil(g as usize * unit) * g as usize * unit) as f64)
+    cheapest_groups(SG4_COST, cost8, max, |g| {
+        (np4.div_ceil(g as usize * unit) * g as usize * unit) as f64
+    })
 }
 
 /// The column groups per lane (1, 2, 4, or 8 where `cost8` is given; at most `max`) of least
@@ -129,7 +133,15 @@ pub fn texture_rows_cap(groups: u32, sg: u32, x_texture: bool, cap: u32) -> u32 
 /// Padded rows × padded vec4 columns of a texture-weight subgroup matmul of `m` rows and
 /// `np4` vec4 columns at `groups` column groups per lane, workgroups of `wg` invocations, its
 /// row tile by [`texture_rows_cap`].
-fn padded_cells(m: usize, np4: usize, sg: u32, wg: u32, groups: u32, x_texture: bool, cap: u32) -> f64 {
+fn padded_cells(
+    m: usize,
+    np4: usize,
+    sg: u32,
+    wg: u32,
+    groups: u32,
+    x_texture: bool,
+    cap: u32,
+) -> f64 {
     let tm = (sg * rows_per_lane(m, sg, texture_rows_cap(groups, sg, x_texture, cap))) as usize;
     let cols = groups as usize * wg as usize;
     (m.div_ceil(tm) * tm) as f64 * (np4.div_ceil(cols) * cols) as f64
@@ -141,8 +153,19 @@ fn padded_cells(m: usize, np4: usize, sg: u32, wg: u32, groups: u32, x_texture: 
 /// row·column × padded rows × padded columns, each at its row tile ([`texture_rows_cap`]);
 /// ties keep fewer groups.
 #[allow(clippy::too_many_arguments)]
-pub fn texture_column_groups(m: usize, np4: usize, sg: u32, wg: u32, max_groups: u32, cost8: Option<f64>, x_texture: bool, cap: u32) -> u32 {
-    cheapest_groups(sg4_cost(x_texture), cost8, max_groups, |g| padded_cells(m, np4, sg, wg, g, x_texture, cap))
+pub fn texture_column_groups(
+    m: usize,
+    np4: usize,
+    sg: u32,
+    wg: u32,
+    max_groups: u32,
+    cost8: Option<f64>,
+    x_texture: bool,
+    cap: u32,
+) -> u32 {
+    cheapest_groups(sg4_cost(x_texture), cost8, max_groups, |g| {
+        padded_cells(m, np4, sg, wg, g, x_texture, cap)
+    })
 }
 
 /// Cost per padded row and column of matmul_sg_h8 (8 f16 columns per lane, 16-row tiles)
@@ -168,7 +191,9 @@ pub fn f16_texture_column_groups(m: usize, np4: usize, sg: u32, x_texture: bool,
         return 4;
     }
     // One-subgroup workgroups (CPU adapters).
-    if padded_cells(m, np4, sg, sg, 2, true, cap) * H8_COST_X_TEXTURE < padded_cells(m, np4, sg, sg, 4, true, cap) {
+    if padded_cells(m, np4, sg, sg, 2, true, cap) * H8_COST_X_TEXTURE
+        < padded_cells(m, np4, sg, sg, 4, true, cap)
+    {
         2
     } else {
         4
@@ -227,7 +252,10 @@ mod tests {
         assert_eq!(rows_per_lane(56, 8, cpu), 7);
         assert_eq!(rows_per_lane(16, 8, cpu), 2);
         assert_eq!(rows_per_lane(9, 8, cpu), 2);
-        assert_eq!(rows_per_lane(197, 32, max_tile_rows(wgpu::DeviceType::DiscreteGpu)), 1);
+        assert_eq!(
+            rows_per_lane(197, 32, max_tile_rows(wgpu::DeviceType::DiscreteGpu)),
+            1
+        );
         assert_eq!(rows_per_lane(197, 64, cpu), 1);
     }
 
@@ -272,7 +300,10 @@ mod tests {
     fn texture_tiles_follow_where_x_is_loaded_from() {
         let tiles = |m, np4, x_texture, cost8| {
             let g = texture_column_groups(m, np4, 8, 8, 8, cost8, x_texture, 64);
-            (g, rows_per_lane(m, 8, texture_rows_cap(g, 8, x_texture, 64)))
+            (
+                g,
+                rows_per_lane(m, 8, texture_rows_cap(g, 8, x_texture, 64)),
+            )
         };
         // X from the scratch texture: two groups at 2 rows per lane (16-row tiles) at the
         // models' shapes (MAE 197×·×1024, T5 16×·×768, the GPT 237×·×3072).
@@ -293,7 +324,13 @@ mod tests {
         // ones to 200 (0.70 · 216 > 0.74 · 200); at 240 neither pads.
         assert_eq!(tiles(197, 256, false, Some(0.70)).0, 4);
         assert_eq!(tiles(240, 256, false, Some(0.70)).0, 8);
-        assert_eq!([1, 2, 4, 8].map(|g| texture_rows_cap(g, 8, true, 64)), [32, 16, 8, 8]);
-        assert_eq!([1, 2, 4, 8].map(|g| texture_rows_cap(g, 8, false, 64)), [64, 64, 40, 24]);
+        assert_eq!(
+            [1, 2, 4, 8].map(|g| texture_rows_cap(g, 8, true, 64)),
+            [32, 16, 8, 8]
+        );
+        assert_eq!(
+            [1, 2, 4, 8].map(|g| texture_rows_cap(g, 8, false, 64)),
+            [64, 64, 40, 24]
+        );
     }
 }

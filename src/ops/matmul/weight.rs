@@ -79,13 +79,21 @@ impl TexLayout {
     /// The layout of a K x N weight, if the adapter's texture limit allows one.
     pub fn new(gpu: &Gpu, k: usize, n: usize, f16: bool) -> Option<Self> {
         let blocks = texels_per_row(n, f16).div_ceil(tex_block(f16));
-        (0..=blocks.next_power_of_two().trailing_zeros()).map(|shift| Self::with_shift(k, n, f16, shift)).find(|l| gpu.texture_fits(l.width, l.height))
+        (0..=blocks.next_power_of_two().trailing_zeros())
+            .map(|shift| Self::with_shift(k, n, f16, shift))
+            .find(|l| gpu.texture_fits(l.width, l.height))
     }
 
     fn with_shift(k: usize, n: usize, f16: bool, shift: u32) -> Self {
         let blocks = texels_per_row(n, f16).div_ceil(tex_block(f16));
         let block_rows = pad4(k) / 4 + TEX_BLOCK_PAD_ROWS;
-        TexLayout { block: tex_block(f16), shift, block_rows, width: (4 * tex_block(f16)) << shift, height: blocks.div_ceil(1 << shift) * block_rows }
+        TexLayout {
+            block: tex_block(f16),
+            shift,
+            block_rows,
+            width: (4 * tex_block(f16)) << shift,
+            height: blocks.div_ceil(1 << shift) * block_rows,
+        }
     }
 
     /// `texels` (row-major (Kp, texels_per_row), 4 words each) in this layout, zero padded.
@@ -119,8 +127,16 @@ impl TexLayout {
 /// f16 ones).
 pub fn weight_texture_wanted(gpu: &Gpu, k: usize, n: usize, f16: bool) -> bool {
     let ov = gpu.overrides;
-    let shape_ok = if f16 { pad4(n).is_multiple_of(16) && !(ov.mm_no_h8 || ov.mm_no_h16) } else { true };
-    gpu.kernel_device() == wgpu::DeviceType::Cpu && gpu.caps.storage_texture && !ov.mm_no_tex && shape_ok && TexLayout::new(gpu, k, n, f16).is_some()
+    let shape_ok = if f16 {
+        pad4(n).is_multiple_of(16) && !(ov.mm_no_h8 || ov.mm_no_h16)
+    } else {
+        true
+    };
+    gpu.kernel_device() == wgpu::DeviceType::Cpu
+        && gpu.caps.storage_texture
+        && !ov.mm_no_tex
+        && shape_ok
+        && TexLayout::new(gpu, k, n, f16).is_some()
 }
 
 impl PackedWeight {
@@ -145,7 +161,10 @@ pub(super) fn pad4(n: usize) -> usize {
 /// Packs `w` (shape given by `layout`, K inputs, N outputs) into (Kp, Np) on the host.
 pub fn pack_host(w: &[f32], k: usize, n: usize, layout: WeightLayout) -> Result<Vec<f32>> {
     if w.len() != k * n {
-        return Err(Error::shape(format!("weight has {} values, expected {k}x{n}", w.len())));
+        return Err(Error::shape(format!(
+            "weight has {} values, expected {k}x{n}",
+            w.len()
+        )));
     }
     let (kp, np) = (pad4(k), pad4(n));
     let mut out = vec![0f32; kp * np];
@@ -162,14 +181,31 @@ pub fn pack_host(w: &[f32], k: usize, n: usize, layout: WeightLayout) -> Result<
 
 impl PackedWeight {
     /// Uploads a weight (K inputs, N outputs, in `layout`) and an optional bias (N).
-    pub fn new(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>) -> Result<Self> {
+    pub fn new(
+        gpu: &Gpu,
+        name: &str,
+        w: &[f32],
+        k: usize,
+        n: usize,
+        layout: WeightLayout,
+        bias: Option<&[f32]>,
+    ) -> Result<Self> {
         Self::new_as(gpu, name, w, k, n, layout, bias, false)
     }
 
     /// [`Self::new`], storing the weight as f16 when `f16` (as a texture where
     /// [`weight_texture_wanted`]).
     #[allow(clippy::too_many_arguments)]
-    pub fn new_as(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool) -> Result<Self> {
+    pub fn new_as(
+        gpu: &Gpu,
+        name: &str,
+        w: &[f32],
+        k: usize,
+        n: usize,
+        layout: WeightLayout,
+        bias: Option<&[f32]>,
+        f16: bool,
+    ) -> Result<Self> {
         let texture = weight_texture_wanted(gpu, k, n, f16);
         Self::new_in(gpu, name, w, k, n, layout, bias, f16, texture)
     }
@@ -177,9 +213,25 @@ impl PackedWeight {
     /// [`Self::new_as`] with the choice of texture (for f16, Np % 16 == 0) or buffer made by
     /// the caller (tests run both).
     #[allow(clippy::too_many_arguments)]
-    pub fn new_in(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool, texture: bool) -> Result<Self> {
+    pub fn new_in(
+        gpu: &Gpu,
+        name: &str,
+        w: &[f32],
+        k: usize,
+        n: usize,
+        layout: WeightLayout,
+        bias: Option<&[f32]>,
+        f16: bool,
+        texture: bool,
+    ) -> Result<Self> {
         let tex = match texture {
-            true => Some(TexLayout::new(gpu, k, n, f16).ok_or_else(|| Error::TooLarge { name: format!("texture weight `{name}` ({k}x{n})"), bytes: (k * n) as u64, limit: gpu.limits.max_texture_dimension_2d as u64 })?),
+            true => Some(
+                TexLayout::new(gpu, k, n, f16).ok_or_else(|| Error::TooLarge {
+                    name: format!("texture weight `{name}` ({k}x{n})"),
+                    bytes: (k * n) as u64,
+                    limit: gpu.limits.max_texture_dimension_2d as u64,
+                })?,
+            ),
             false => None,
         };
         Self::build(gpu, name, w, k, n, layout, bias, f16, tex)
@@ -188,31 +240,80 @@ impl PackedWeight {
     /// A texture weight with 2^`shift` blocks per texture row, where [`TexLayout::new`] would
     /// choose fewer (tests of the wide layouts that only very large weights need).
     #[allow(clippy::too_many_arguments)]
-    pub fn new_texture_shifted(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool, shift: u32) -> Result<Self> {
+    pub fn new_texture_shifted(
+        gpu: &Gpu,
+        name: &str,
+        w: &[f32],
+        k: usize,
+        n: usize,
+        layout: WeightLayout,
+        bias: Option<&[f32]>,
+        f16: bool,
+        shift: u32,
+    ) -> Result<Self> {
         // upload_texture_u32x4 refuses a layout past the adapter's texture limit.
-        Self::build(gpu, name, w, k, n, layout, bias, f16, Some(TexLayout::with_shift(k, n, f16, shift)))
+        Self::build(
+            gpu,
+            name,
+            w,
+            k,
+            n,
+            layout,
+            bias,
+            f16,
+            Some(TexLayout::with_shift(k, n, f16, shift)),
+        )
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn build(gpu: &Gpu, name: &str, w: &[f32], k: usize, n: usize, layout: WeightLayout, bias: Option<&[f32]>, f16: bool, tex: Option<TexLayout>) -> Result<Self> {
+    fn build(
+        gpu: &Gpu,
+        name: &str,
+        w: &[f32],
+        k: usize,
+        n: usize,
+        layout: WeightLayout,
+        bias: Option<&[f32]>,
+        f16: bool,
+        tex: Option<TexLayout>,
+    ) -> Result<Self> {
         if tex.is_some() && f16 && !pad4(n).is_multiple_of(16) {
             return Err(Error::shape(format!("`{name}`: an f16 texture weight needs N rounded up to 4 to be a multiple of 16 (N = {n})")));
         }
         let packed = pack_host(w, k, n, layout)?;
-        let h: Vec<half::f16> = if f16 { packed.iter().map(|&v| half::f16::from_f32(v)).collect() } else { Vec::new() };
+        let h: Vec<half::f16> = if f16 {
+            packed.iter().map(|&v| half::f16::from_f32(v)).collect()
+        } else {
+            Vec::new()
+        };
         let store = if let Some(l) = tex {
-            let texels: &[[u32; 4]] = if f16 { bytemuck::cast_slice(&h) } else { bytemuck::cast_slice(&packed) };
+            let texels: &[[u32; 4]] = if f16 {
+                bytemuck::cast_slice(&h)
+            } else {
+                bytemuck::cast_slice(&packed)
+            };
             let arranged = l.arrange(texels, texels_per_row(n, f16));
-            WeightStore::Texture(gpu.upload_texture_u32x4(name, bytemuck::cast_slice(&arranged), l.width, l.height)?, l)
+            WeightStore::Texture(
+                gpu.upload_texture_u32x4(name, bytemuck::cast_slice(&arranged), l.width, l.height)?,
+                l,
+            )
         } else if f16 {
-            WeightStore::Buffer(gpu.upload_bytes(name, bytemuck::cast_slice(&h), &[pad4(k), pad4(n)], DType::F16)?)
+            WeightStore::Buffer(gpu.upload_bytes(
+                name,
+                bytemuck::cast_slice(&h),
+                &[pad4(k), pad4(n)],
+                DType::F16,
+            )?)
         } else {
             WeightStore::Buffer(gpu.upload_f32(name, &packed, &[pad4(k), pad4(n)])?)
         };
         let bias = match bias {
             Some(bv) => {
                 if bv.len() != n {
-                    return Err(Error::shape(format!("bias of `{name}` has {} values, expected {n}", bv.len())));
+                    return Err(Error::shape(format!(
+                        "bias of `{name}` has {} values, expected {n}",
+                        bv.len()
+                    )));
                 }
                 let mut p = bv.to_vec();
                 p.resize(pad4(n), 0.0);
@@ -220,6 +321,12 @@ impl PackedWeight {
             }
             None => None,
         };
-        Ok(PackedWeight { store, bias, k, n, f16 })
+        Ok(PackedWeight {
+            store,
+            bias,
+            k,
+            n,
+            f16,
+        })
     }
 }
