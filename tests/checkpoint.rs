@@ -2,7 +2,7 @@
 //! clear error, no panic and no partial output.
 
 mod common;
-use common::fixtures;
+use common::{fixtures, gpu};
 use moto::checkpoint::convert::{convert, mae_sincos, ConvertOptions, StoreDType};
 use moto::checkpoint::{
     self, keys, parse_safetensors, pickle, torch, HostDType, HostTensor, TensorMap,
@@ -360,11 +360,15 @@ fn missing_extra_misshapen_and_mistyped_keys_are_all_listed() {
     let mut t = st(&good.join("model.safetensors"));
     t.remove("vq_up_resampler.0.bias");
     checkpoint::write_safetensors(&good.join("model.safetensors"), &t, None).unwrap();
+    // (The edited file no longer matches its checksum; record the new one, as a folder made by
+    // hand would, to reach the key check.)
+    rehash(&good);
     let e = checkpoint::load_converted(&good).unwrap_err().to_string();
     expect(&e, "missing `vq_up_resampler.0.bias`");
     // Truncated safetensors.
     let bytes = std::fs::read(good.join("model.safetensors")).unwrap();
     std::fs::write(good.join("model.safetensors"), &bytes[..bytes.len() - 100]).unwrap();
+    rehash(&good);
     expect(
         &checkpoint::load_converted(&good).unwrap_err().to_string(),
         "not a valid safetensors file",
@@ -431,18 +435,303 @@ fn config_and_folder_errors() {
         }),
         "do not fit",
     );
-    // An existing output folder is refused unless --force, and --force replaces it whole.
+    // An existing output folder is refused unless --force, and --force replaces only a
+    // converted model folder, whole.
     std::fs::create_dir_all(&out).unwrap();
     std::fs::write(out.join("keep.txt"), "old").unwrap();
     let e = convert(&opts(model, &out)).unwrap_err().to_string();
     expect(&e, "already exists");
-    assert!(out.join("keep.txt").exists());
+    expect(
+        &convert(&ConvertOptions {
+            force: true,
+            ..opts(model, &out)
+        })
+        .unwrap_err()
+        .to_string(),
+        "not a converted moto model folder",
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("keep.txt")).unwrap(),
+        "old"
+    );
+    let conv = tmp.path().join("converted");
+    convert(&opts(model, &conv)).unwrap();
+    std::fs::write(conv.join("stray.txt"), "old").unwrap();
     convert(&ConvertOptions {
         force: true,
-        ..opts(model, &out)
+        ..opts(model, &conv)
     })
     .unwrap();
-    assert!(!out.join("keep.txt").exists() && out.join("model.safetensors").exists());
+    assert!(!conv.join("stray.txt").exists() && conv.join("model.safetensors").exists());
+}
+
+/// Records the current checksums of a converted folder's files in its config.json.
+fn rehash(dir: &Path) {
+    let p = dir.join("config.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    for (name, sum) in v["checksums"].as_object_mut().unwrap() {
+        *sum = checkpoint::checksum(&std::fs::read(dir.join(name)).unwrap()).into();
+    }
+    std::fs::write(&p, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+}
+
+/// Every file of the folders under `root`, with its bytes.
+fn snapshot(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((p.clone(), std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, to.join(p.file_name().unwrap())).unwrap();
+    }
+}
+
+#[test]
+fn an_output_that_is_contains_or_lies_inside_an_input_is_refused_and_inputs_stay() {
+    let tmp = tempfile::tempdir().unwrap();
+    let inputs = tmp.path().join("in");
+    let (ck, mae, t5) = (inputs.join("ck"), inputs.join("vit-mae"), inputs.join("t5"));
+    copy_dir(&official("moto_gpt_pretrained"), &ck);
+    copy_dir(&official("vit-mae"), &mae);
+    copy_dir(&official("t5"), &t5);
+    std::os::unix::fs::symlink(&ck, tmp.path().join("link-to-ck")).unwrap();
+    let before = snapshot(&inputs);
+    let o = |out: PathBuf| ConvertOptions {
+        official: ck.clone(),
+        mae: mae.clone(),
+        t5: Some(t5.clone()),
+        out,
+        dtype: StoreDType::F32,
+        force: true,
+    };
+    for out in [
+        ck.clone(),
+        mae.clone(),
+        t5.clone(),
+        inputs.clone(),
+        ck.join("sub"),
+        tmp.path().join("link-to-ck"),
+        tmp.path().join("link-to-ck/sub"),
+        ck.join("../vit-mae/./x"),
+        tmp.path().to_path_buf(),
+    ] {
+        let e = convert(&o(out.clone())).unwrap_err().to_string();
+        assert!(e.contains("overlaps the --"), "{}: {e}", out.display());
+    }
+    // A relative output into an input is refused the same way.
+    let cwd = std::env::current_dir().unwrap();
+    let rel = PathBuf::from(format!(
+        "../{}/x",
+        cwd.file_name().unwrap().to_string_lossy()
+    ));
+    let e = convert(&ConvertOptions {
+        official: cwd.clone(),
+        ..o(rel)
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("overlaps the --official"), "{e}");
+    assert!(snapshot(&inputs) == before, "an input changed");
+    // Beside the inputs is fine.
+    convert(&o(tmp.path().join("out"))).unwrap();
+    assert!(snapshot(&inputs) == before);
+}
+
+#[test]
+fn a_flipped_byte_anywhere_in_a_converted_file_is_caught_at_load() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("m");
+    convert(&opts("moto_gpt_finetuned_calvin", &dir)).unwrap();
+    let ok = checkpoint::load_converted(&dir).unwrap();
+    assert_eq!(ok.0.format_version, moto::config::FORMAT_VERSION);
+    assert_eq!(
+        moto::checkpoint::inspect::verify(&dir)
+            .unwrap()
+            .matches(": ok")
+            .count(),
+        2
+    );
+    let gpu = gpu();
+    for name in ["model.safetensors", "tokenizer.json"] {
+        let path = dir.join(name);
+        let good = std::fs::read(&path).unwrap();
+        let mut rng = 0x2545F4914F6CDD1Du64;
+        let mut at = vec![0, 9, good.len() / 2, good.len() - 1];
+        if name == "model.safetensors" {
+            // Inside the JSON header and the first byte of tensor data.
+            let header = u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
+            at.extend([8 + header / 2, 8 + header]);
+        }
+        for _ in 0..4 {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            at.push((rng % good.len() as u64) as usize);
+        }
+        for i in at {
+            let mut bad = good.clone();
+            bad[i] ^= 0x10;
+            std::fs::write(&path, &bad).unwrap();
+            let e = moto::models::moto_gpt::MotoGpt::load(&gpu, &dir)
+                .err()
+                .unwrap_or_else(|| panic!("{name} byte {i} flipped: loaded"))
+                .to_string();
+            assert!(
+                e.contains(name) && e.contains("checksum"),
+                "{name} byte {i}: {e}"
+            );
+            let v = moto::checkpoint::inspect::verify(&dir)
+                .unwrap_err()
+                .to_string();
+            assert!(v.contains(name), "{v}");
+        }
+        std::fs::write(&path, &good).unwrap();
+    }
+    moto::models::moto_gpt::MotoGpt::load(&gpu, &dir).unwrap();
+}
+
+#[test]
+fn a_folder_without_checksums_loads_unverified_and_a_missing_entry_is_an_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("m");
+    convert(&opts("latent_motion_tokenizer", &dir)).unwrap();
+    let p = dir.join("config.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let sums = v.as_object_mut().unwrap().remove("checksums").unwrap();
+    std::fs::write(&p, v.to_string()).unwrap();
+    expect(
+        &checkpoint::load_converted(&dir).unwrap_err().to_string(),
+        "records no checksum for model.safetensors",
+    );
+    v["format_version"] = 1.into();
+    std::fs::write(&p, v.to_string()).unwrap();
+    checkpoint::load_converted(&dir).unwrap();
+    expect(
+        &moto::checkpoint::inspect::verify(&dir).unwrap(),
+        "unverified",
+    );
+    v["format_version"] = 3.into();
+    v["checksums"] = sums;
+    std::fs::write(&p, v.to_string()).unwrap();
+    expect(
+        &checkpoint::load_converted(&dir).unwrap_err().to_string(),
+        "format version 3 is not supported",
+    );
+}
+
+/// Paths to every number in a JSON tree.
+fn numbers(v: &serde_json::Value, at: &mut Vec<String>, out: &mut Vec<(Vec<String>, bool)>) {
+    match v {
+        serde_json::Value::Number(n) => out.push((at.clone(), n.is_u64())),
+        serde_json::Value::Object(m) => {
+            for (k, x) in m {
+                at.push(k.clone());
+                numbers(x, at, out);
+                at.pop();
+            }
+        }
+        serde_json::Value::Array(a) => {
+            for (i, x) in a.iter().enumerate() {
+                at.push(i.to_string());
+                numbers(x, at, out);
+                at.pop();
+            }
+        }
+        _ => {}
+    }
+}
+
+fn at_mut<'a>(v: &'a mut serde_json::Value, path: &[String]) -> &'a mut serde_json::Value {
+    path.iter().fold(v, |v, k| {
+        if v.is_array() {
+            &mut v[k.parse::<usize>().unwrap()]
+        } else {
+            &mut v[k.as_str()]
+        }
+    })
+}
+
+#[test]
+fn every_number_of_config_json_zero_huge_or_mistyped_is_a_clean_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let gpu = gpu();
+    for model in ["latent_motion_tokenizer", "moto_gpt_finetuned_rt1"] {
+        let dir = tmp.path().join(model);
+        convert(&opts(model, &dir)).unwrap();
+        let p = dir.join("config.json");
+        let good: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        let mut paths = Vec::new();
+        numbers(&good, &mut Vec::new(), &mut paths);
+        assert!(paths.len() > 30, "{model}: {} numbers", paths.len());
+        for (path, integer) in &paths {
+            let name = path.join(".");
+            // Floats that may be 0 or any finite value (a mean, a probability at 0) must load or fail
+            // cleanly; every size and every epsilon must be refused.
+            let free = !integer && !name.ends_with("eps");
+            let values: [(serde_json::Value, bool); 4] = [
+                (
+                    0.into(),
+                    !free
+                        || name.ends_with("std.0")
+                        || name.ends_with("std.1")
+                        || name.ends_with("std.2"),
+                ),
+                (
+                    if *integer {
+                        serde_json::Value::from(1u64 << 40)
+                    } else {
+                        1e300.into()
+                    },
+                    !free || name.contains("probability"),
+                ),
+                (
+                    if *integer {
+                        serde_json::Value::from(u64::MAX)
+                    } else {
+                        (-1e300).into()
+                    },
+                    !free || name.contains("probability"),
+                ),
+                ("12".into(), true),
+            ];
+            for (value, must_fail) in values {
+                let mut v = good.clone();
+                *at_mut(&mut v, path) = value.clone();
+                std::fs::write(&p, v.to_string()).unwrap();
+                let r = if model.starts_with("latent") {
+                    moto::models::tokenizer::LatentMotionTokenizer::load(&gpu, &dir).map(|_| ())
+                } else {
+                    moto::models::moto_gpt::MotoGpt::load(&gpu, &dir).map(|_| ())
+                };
+                match r {
+                    Err(e) => assert!(
+                        e.to_string().contains("config.json"),
+                        "{model} {name} = {value}: {e}"
+                    ),
+                    Ok(()) => assert!(!must_fail, "{model}: {name} = {value} loaded"),
+                }
+            }
+        }
+        std::fs::write(&p, good.to_string()).unwrap();
+    }
 }
 
 #[test]

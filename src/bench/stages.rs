@@ -240,6 +240,7 @@ pub fn tokenizer(
         sources: Sources::default(),
         mae_prefix: "image_encoder.".into(),
         t5_prefix: None,
+        checksums: Default::default(),
     };
     let m = LatentMotionTokenizer::from_weights(
         gpu,
@@ -372,6 +373,7 @@ pub fn gpt(
             sources: Sources::default(),
             mae_prefix: "model_vision.".into(),
             t5_prefix: Some("model_lang.".into()),
+            checksums: Default::default(),
         };
         MotoGpt::from_weights(
             gpu,

@@ -6,7 +6,7 @@
 
 use super::keys::{self, is_causal_buffer};
 use super::yaml::Doc;
-use super::{read_weights, write_safetensors, HostDType, HostTensor, TensorMap};
+use super::{read_weights, HostDType, HostTensor, TensorMap};
 use crate::config::*;
 use crate::error::{Error, Result};
 use std::path::{Path, PathBuf};
@@ -52,39 +52,16 @@ fn vit_stack(d: &Doc, p: &[&str]) -> Result<VitStack> {
     })
 }
 
-fn check_heads(what: &str, v: &VitStack) -> Result<()> {
-    if v.heads == 0 || !v.hidden.is_multiple_of(v.heads) {
-        return Err(Error::input(format!(
-            "{what}: hidden size {} is not divisible by {} heads",
-            v.hidden, v.heads
-        )));
-    }
-    if v.act != "gelu" && v.act != "gelu_new" && v.act != "relu" {
-        return Err(Error::input(format!(
-            "{what}: activation `{}` is not supported",
-            v.act
-        )));
-    }
-    Ok(())
-}
-
 /// The MAE encoder config from an HF `facebook/vit-mae-large`-style folder.
 pub fn mae_config(dir: &Path) -> Result<(MaeConfig, Preprocess)> {
     let cfg = Doc::load(&dir.join("config.json"))?;
     let vit = vit_stack(&cfg, &[])?;
-    check_heads("MAE", &vit)?;
     let mae = MaeConfig {
         vit,
         image_size: cfg.usize(&["image_size"])?,
         patch_size: cfg.usize(&["patch_size"])?,
         channels: cfg.usize_or(&["num_channels"], 3)?,
     };
-    if mae.patch_size == 0 || !mae.image_size.is_multiple_of(mae.patch_size) || mae.channels != 3 {
-        return Err(Error::file(
-            dir.join("config.json"),
-            "image_size must be a multiple of patch_size, with 3 channels",
-        ));
-    }
     let pp_path = dir.join("preprocessor_config.json");
     let pre = if pp_path.exists() {
         let pp = Doc::load(&pp_path)?;
@@ -118,15 +95,6 @@ pub fn mae_config(dir: &Path) -> Result<(MaeConfig, Preprocess)> {
             std: [0.229, 0.224, 0.225],
         }
     };
-    if pre.size != mae.image_size {
-        return Err(Error::file(
-            &pp_path,
-            format!(
-                "preprocessor size {} differs from the encoder's image_size {}",
-                pre.size, mae.image_size
-            ),
-        ));
-    }
     Ok((mae, pre))
 }
 
@@ -158,7 +126,6 @@ pub fn t5_config(dir: &Path) -> Result<T5Config> {
 
 fn tokenizer_config(y: &Doc, mae: MaeConfig, pre: Preprocess) -> Result<TokenizerConfig> {
     let mfv = vit_stack(y, &["m_former", "config"])?;
-    check_heads("M-Former", &mfv)?;
     let m_former = MFormerConfig {
         vit: mfv,
         query_num: y.usize(&["m_former", "config", "query_num"])?,
@@ -166,7 +133,6 @@ fn tokenizer_config(y: &Doc, mae: MaeConfig, pre: Preprocess) -> Result<Tokenize
         num_patches: y.usize(&["m_former", "config", "num_patches"])?,
     };
     let dv = vit_stack(y, &["decoder", "config"])?;
-    check_heads("decoder", &dv)?;
     let dp = |k: &'static str| -> Vec<&str> { vec!["decoder", "config", k] };
     let decoder = DecoderConfig {
         vit: dv,
@@ -201,28 +167,6 @@ fn tokenizer_config(y: &Doc, mae: MaeConfig, pre: Preprocess) -> Result<Tokenize
             "codebook_dim differs from vector_quantizer.e_dim",
         ));
     }
-    if codebook_size > 256 {
-        return Err(Error::file(
-            &y.path,
-            format!("codebook of {codebook_size} codes: ids must fit in u8"),
-        ));
-    }
-    if m_former.input_hidden != mae.vit.hidden || m_former.num_patches != mae.num_patches() + 1 {
-        return Err(Error::input(format!(
-            "the MAE folder does not fit this tokenizer: M-Former expects {} tokens of width {}, the MAE gives {} of width {}",
-            m_former.num_patches,
-            m_former.input_hidden,
-            mae.num_patches() + 1,
-            mae.vit.hidden
-        )));
-    }
-    let g = decoder.image_size / decoder.patch_size.max(1);
-    if decoder.num_patches != g * g
-        || decoder.encoder_stride != decoder.patch_size
-        || decoder.image_size != mae.image_size
-    {
-        return Err(Error::file(&y.path, "decoder image_size / patch_size / num_patches / encoder_stride are inconsistent with each other or with the MAE"));
-    }
     Ok(TokenizerConfig {
         mae,
         m_former,
@@ -245,18 +189,6 @@ fn gpt_config(y: &Doc, mae: MaeConfig, pre: Preprocess, t5: T5Config) -> Result<
         act: y.str_or(&g("activation_function"), "gelu_new")?,
         n_positions: y.usize_or(&g("n_positions"), 1024)?,
     };
-    if gpt.n_head == 0
-        || n_embd % gpt.n_head != 0
-        || !["relu", "gelu", "gelu_new"].contains(&gpt.act.as_str())
-    {
-        return Err(Error::file(
-            &y.path,
-            format!(
-                "GPT: {n_embd} wide with {} heads and `{}` is not supported",
-                gpt.n_head, gpt.act
-            ),
-        ));
-    }
     for k in ["use_timestep_embedding", "use_latent_motion_pos_embedding"] {
         if y.bool_or(&[k], false)? {
             return Err(Error::file(
@@ -290,22 +222,6 @@ fn gpt_config(y: &Doc, mae: MaeConfig, pre: Preprocess, t5: T5Config) -> Result<
         t5,
         preprocess: pre,
     };
-    if c.hidden_size != c.gpt.n_embd
-        || c.img_feat_dim != c.mae.vit.hidden
-        || c.patch_feat_dim != c.mae.vit.hidden
-        || c.lang_feat_dim != c.t5.d_model
-    {
-        return Err(Error::input(format!(
-            "the encoders do not fit this Moto-GPT: it expects image features of {} / {}, text features of {}, got MAE {} and T5 {}",
-            c.img_feat_dim, c.patch_feat_dim, c.lang_feat_dim, c.mae.vit.hidden, c.t5.d_model
-        )));
-    }
-    if c.act_dim < 2 || c.codebook_size > 256 {
-        return Err(Error::file(
-            &y.path,
-            "act_dim must be ≥ 2 and the codebook ≤ 256 codes",
-        ));
-    }
     Ok(c)
 }
 
@@ -437,7 +353,8 @@ pub fn official_kind(y: &Doc) -> Result<&'static str> {
     }
 }
 
-/// Builds the config and tensors of a conversion without writing anything.
+/// Builds the config and tensors of a conversion without writing anything. The config is
+/// validated before any tensor is read or built from it.
 pub fn build(opts: &ConvertOptions) -> Result<(Converted, TensorMap, Vec<String>)> {
     let y = Doc::load(&opts.official.join("config.yaml"))?;
     let kind = official_kind(&y)?;
@@ -445,13 +362,12 @@ pub fn build(opts: &ConvertOptions) -> Result<(Converted, TensorMap, Vec<String>
         return Err(Error::file(&opts.mae, "MAE folder not found (the HF `facebook/vit-mae-large` folder: config.json, preprocessor_config.json, pytorch_model.bin)"));
     }
     let (mae, pre) = mae_config(&opts.mae)?;
-    let official = read_weights(&opts.official.join("pytorch_model.bin"))?;
-    let mut tensors = TensorMap::new();
-    let mut dropped = Vec::new();
-    let (model, mae_prefix, t5_prefix) = if kind == "latent_motion_tokenizer" {
-        let c = tokenizer_config(&y, mae.clone(), pre)?;
-        mae_tensors(&opts.mae, &mae, MAE_PREFIX_TOKENIZER, &mut tensors)?;
-        (Model::LatentMotionTokenizer(c), MAE_PREFIX_TOKENIZER, None)
+    let (model, mae_prefix, t5_dir) = if kind == "latent_motion_tokenizer" {
+        (
+            Model::LatentMotionTokenizer(tokenizer_config(&y, mae.clone(), pre)?),
+            MAE_PREFIX_TOKENIZER,
+            None,
+        )
     } else {
         let t5_dir = opts.t5.as_ref().ok_or_else(|| {
             Error::input("a Moto-GPT conversion needs --t5 (the HF `t5-base` folder)")
@@ -465,16 +381,36 @@ pub fn build(opts: &ConvertOptions) -> Result<(Converted, TensorMap, Vec<String>
                 "tokenizer.json is missing from the T5 folder",
             ));
         }
-        let c = gpt_config(&y, mae.clone(), pre, t5_config(t5_dir)?)?;
-        mae_tensors(&opts.mae, &mae, MAE_PREFIX_GPT, &mut tensors)?;
-        t5_tensors(t5_dir, T5_PREFIX, &mut tensors)?;
         (
-            Model::MotoGpt(c),
+            Model::MotoGpt(gpt_config(&y, mae.clone(), pre, t5_config(t5_dir)?)?),
             MAE_PREFIX_GPT,
-            Some(T5_PREFIX.to_string()),
+            Some(t5_dir),
         )
     };
-    for (k, t) in official {
+    let conv = Converted {
+        format_version: FORMAT_VERSION,
+        dtype: match opts.dtype {
+            StoreDType::F32 => "f32".into(),
+            StoreDType::F16 => "f16".into(),
+        },
+        model,
+        sources: Sources {
+            official: opts.official.display().to_string(),
+            mae: opts.mae.display().to_string(),
+            t5: opts.t5.as_ref().map(|p| p.display().to_string()),
+        },
+        mae_prefix: mae_prefix.to_string(),
+        t5_prefix: t5_dir.map(|_| T5_PREFIX.to_string()),
+        checksums: Default::default(),
+    };
+    conv.validate(&opts.official.join("config.yaml"))?;
+    let mut tensors = TensorMap::new();
+    mae_tensors(&opts.mae, &mae, mae_prefix, &mut tensors)?;
+    if let Some(t5_dir) = t5_dir {
+        t5_tensors(t5_dir, T5_PREFIX, &mut tensors)?;
+    }
+    let mut dropped = Vec::new();
+    for (k, t) in read_weights(&opts.official.join("pytorch_model.bin"))? {
         if is_causal_buffer(&k) {
             if !is_lower_triangular_ones(&t) {
                 return Err(Error::input(format!(
@@ -490,21 +426,6 @@ pub fn build(opts: &ConvertOptions) -> Result<(Converted, TensorMap, Vec<String>
             )));
         }
     }
-    let conv = Converted {
-        format_version: FORMAT_VERSION,
-        dtype: match opts.dtype {
-            StoreDType::F32 => "f32".into(),
-            StoreDType::F16 => "f16".into(),
-        },
-        model,
-        sources: Sources {
-            official: opts.official.display().to_string(),
-            mae: opts.mae.display().to_string(),
-            t5: opts.t5.as_ref().map(|p| p.display().to_string()),
-        },
-        mae_prefix: mae_prefix.to_string(),
-        t5_prefix,
-    };
     keys::check(
         &format!("converting {}", opts.official.display()),
         &keys::expected(&conv),
@@ -517,15 +438,83 @@ pub fn build(opts: &ConvertOptions) -> Result<(Converted, TensorMap, Vec<String>
     Ok((conv, tensors, dropped))
 }
 
-/// Converts and writes the output folder atomically.
-pub fn convert(opts: &ConvertOptions) -> Result<Report> {
-    if opts.out.exists() && !opts.force {
-        return Err(Error::file(
-            &opts.out,
-            "output folder already exists (use --force to replace it)",
-        ));
+/// A path with symbolic links and `..` resolved, also where its last parts do not exist yet
+/// (those are taken as written: they cannot be links).
+fn resolved(p: &Path) -> Result<PathBuf> {
+    use std::path::Component;
+    let abs = if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        std::env::current_dir()
+            .map_err(|e| Error::Io {
+                path: p.into(),
+                source: e,
+            })?
+            .join(p)
+    };
+    let parts: Vec<Component> = abs.components().collect();
+    for i in (1..=parts.len()).rev() {
+        if let Ok(mut c) = parts[..i].iter().collect::<PathBuf>().canonicalize() {
+            for part in &parts[i..] {
+                match part {
+                    Component::ParentDir => {
+                        c.pop();
+                    }
+                    Component::CurDir => {}
+                    other => c.push(other),
+                }
+            }
+            return Ok(c);
+        }
     }
-    let (conv, tensors, dropped) = build(opts)?;
+    Ok(abs)
+}
+
+/// Refuses an output folder that is, contains or lies inside an input: replacing it would
+/// delete the inputs.
+fn check_output_apart(opts: &ConvertOptions) -> Result<()> {
+    let out = resolved(&opts.out)?;
+    let inputs = [
+        Some(("--official", &opts.official)),
+        Some(("--mae", &opts.mae)),
+        opts.t5.as_ref().map(|t| ("--t5", t)),
+    ];
+    for (flag, input) in inputs.into_iter().flatten() {
+        let inp = resolved(input)?;
+        if out.starts_with(&inp) || inp.starts_with(&out) {
+            return Err(Error::file(&opts.out, format!("the output folder overlaps the {flag} input {}: choose an output outside every input", input.display())));
+        }
+    }
+    Ok(())
+}
+
+/// Whether `dir` holds a converted model (its config.json says so), the only kind of folder
+/// `--force` replaces.
+pub fn is_converted_folder(dir: &Path) -> bool {
+    let Ok(text) = std::fs::read_to_string(dir.join("config.json")) else {
+        return false;
+    };
+    serde_json::from_str::<serde_json::Value>(&text).is_ok_and(|v| {
+        v.get("format_version").is_some() && v.get("model").and_then(|m| m.get("kind")).is_some()
+    })
+}
+
+/// Converts and writes the output folder atomically: written under a temporary name beside
+/// it, checksums recorded in its config.json, then renamed into place.
+pub fn convert(opts: &ConvertOptions) -> Result<Report> {
+    check_output_apart(opts)?;
+    if opts.out.exists() || opts.out.is_symlink() {
+        if !opts.force {
+            return Err(Error::file(
+                &opts.out,
+                "output folder already exists (use --force to replace it)",
+            ));
+        }
+        if opts.out.is_symlink() || !opts.out.is_dir() || !is_converted_folder(&opts.out) {
+            return Err(Error::file(&opts.out, "exists and is not a converted moto model folder: --force replaces only those; choose another output"));
+        }
+    }
+    let (mut conv, tensors, dropped) = build(opts)?;
     let parent = opts
         .out
         .parent()
@@ -547,35 +536,45 @@ pub fn convert(opts: &ConvertOptions) -> Result<Report> {
             path: tmp.clone(),
             source: e,
         })?;
-        let json = serde_json::to_string_pretty(&conv).map_err(|e| Error::input(e.to_string()))?;
-        std::fs::write(tmp.join("config.json"), json).map_err(|e| Error::Io {
-            path: tmp.join("config.json"),
-            source: e,
-        })?;
+        let write = |file: &str, bytes: &[u8]| {
+            std::fs::write(tmp.join(file), bytes).map_err(|e| Error::Io {
+                path: opts.out.join(file),
+                source: e,
+            })
+        };
         let meta = [("format".to_string(), "moto".to_string())]
             .into_iter()
             .collect();
-        write_safetensors(&tmp.join("model.safetensors"), &tensors, Some(meta))?;
-        if let Some(t5) = &opts.t5 {
-            if matches!(conv.model, Model::MotoGpt(_)) {
-                std::fs::copy(t5.join("tokenizer.json"), tmp.join("tokenizer.json")).map_err(
-                    |e| Error::Io {
-                        path: t5.join("tokenizer.json"),
-                        source: e,
-                    },
-                )?;
-            }
+        let weights = super::serialize_safetensors(&tensors, Some(meta))
+            .map_err(|e| Error::file(opts.out.join("model.safetensors"), e))?;
+        conv.checksums
+            .insert("model.safetensors".into(), super::checksum(&weights));
+        write("model.safetensors", &weights)?;
+        drop(weights);
+        if let (Some(t5), Model::MotoGpt(_)) = (&opts.t5, &conv.model) {
+            let text = std::fs::read(t5.join("tokenizer.json")).map_err(|e| Error::Io {
+                path: t5.join("tokenizer.json"),
+                source: e,
+            })?;
+            conv.checksums
+                .insert("tokenizer.json".into(), super::checksum(&text));
+            write("tokenizer.json", &text)?;
         }
+        let json = serde_json::to_string_pretty(&conv).map_err(|e| Error::input(e.to_string()))?;
+        write("config.json", json.as_bytes())?;
         if opts.out.exists() {
             let old = parent.join(format!(".{name}.old-{}", std::process::id()));
             std::fs::rename(&opts.out, &old).map_err(|e| Error::Io {
                 path: opts.out.clone(),
                 source: e,
             })?;
-            std::fs::rename(&tmp, &opts.out).map_err(|e| Error::Io {
-                path: opts.out.clone(),
-                source: e,
-            })?;
+            if let Err(e) = std::fs::rename(&tmp, &opts.out) {
+                let _ = std::fs::rename(&old, &opts.out);
+                return Err(Error::Io {
+                    path: opts.out.clone(),
+                    source: e,
+                });
+            }
             let _ = std::fs::remove_dir_all(&old);
         } else {
             std::fs::rename(&tmp, &opts.out).map_err(|e| Error::Io {

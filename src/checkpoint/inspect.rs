@@ -54,7 +54,7 @@ fn table(tensors: &TensorMap) -> String {
 pub fn inspect(dir: &Path) -> Result<String> {
     let mut s = String::new();
     let cfg_json = dir.join("config.json");
-    if dir.join("model.safetensors").exists() && cfg_json.exists() && Converted::load(dir).is_ok() {
+    if super::convert::is_converted_folder(dir) {
         let c = Converted::load(dir)?;
         let _ = writeln!(
             s,
@@ -136,4 +136,34 @@ pub fn inspect(dir: &Path) -> Result<String> {
         dir,
         "not a model folder (no config.json or config.yaml)",
     ))
+}
+
+/// Each checksummed file of a converted folder against what its config.json records: a line
+/// per file, and an error naming every file that does not match.
+pub fn verify(dir: &Path) -> Result<String> {
+    let conv = Converted::load(dir)?;
+    let mut s = String::new();
+    let mut bad = Vec::new();
+    for name in conv.checksummed_files() {
+        let path = dir.join(name);
+        let bytes = std::fs::read(&path).map_err(|e| Error::Io {
+            path: path.clone(),
+            source: e,
+        })?;
+        let status = match super::verify(&conv, name, &bytes) {
+            Some(true) => "ok",
+            Some(false) => {
+                bad.push(name.to_string());
+                "DOES NOT MATCH its recorded checksum"
+            }
+            None => "unverified (no checksum recorded: converted before format 2)",
+        };
+        let _ = writeln!(s, "verify {name}: {status}");
+    }
+    if bad.is_empty() {
+        Ok(s)
+    } else {
+        print!("{s}");
+        Err(Error::file(dir, format!("not as converted: {} differ(s) from the checksums in config.json (corrupt, or changed after conversion); convert again", bad.join(", "))))
+    }
 }

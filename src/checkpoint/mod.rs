@@ -139,12 +139,11 @@ pub fn parse_safetensors(bytes: &[u8]) -> std::result::Result<TensorMap, String>
     Ok(out)
 }
 
-/// Writes tensors (and string metadata) as safetensors.
-pub fn write_safetensors(
-    path: &Path,
+/// Tensors (and string metadata) as the bytes of a safetensors file.
+pub fn serialize_safetensors(
     tensors: &TensorMap,
     metadata: Option<std::collections::HashMap<String, String>>,
-) -> Result<()> {
+) -> std::result::Result<Vec<u8>, String> {
     let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
         .iter()
         .map(|(k, t)| {
@@ -152,9 +151,17 @@ pub fn write_safetensors(
                 .map(|v| (k.clone(), v))
         })
         .collect::<std::result::Result<_, _>>()
-        .map_err(|e| Error::file(path, format!("cannot serialise: {e}")))?;
-    let bytes = safetensors::tensor::serialize(views, &metadata)
-        .map_err(|e| Error::file(path, format!("cannot serialise: {e}")))?;
+        .map_err(|e| format!("cannot serialise: {e}"))?;
+    safetensors::tensor::serialize(views, &metadata).map_err(|e| format!("cannot serialise: {e}"))
+}
+
+/// Writes tensors (and string metadata) as safetensors.
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &TensorMap,
+    metadata: Option<std::collections::HashMap<String, String>>,
+) -> Result<()> {
+    let bytes = serialize_safetensors(tensors, metadata).map_err(|e| Error::file(path, e))?;
     std::fs::write(path, bytes).map_err(|e| Error::Io {
         path: path.into(),
         source: e,
@@ -170,12 +177,50 @@ pub fn read_weights(path: &Path) -> Result<TensorMap> {
     }
 }
 
-/// Loads a converted folder: reads `config.json`, checks every key and shape of
-/// `model.safetensors` against it (all problems in one error) before anything reaches the GPU,
-/// and returns float tensors as f32 (an f16 folder is widened on load).
+/// The checksum `config.json` records for a file: xxh3-128 of its bytes, as hex. Fast enough
+/// to verify at every load (a small fraction of parsing the file).
+pub fn checksum(bytes: &[u8]) -> String {
+    format!("{:032x}", xxhash_rust::xxh3::xxh3_128(bytes))
+}
+
+/// Whether a file's bytes match what `config.json` recorded for it; `None` where it records
+/// nothing (a format 1 folder).
+pub fn verify(conv: &crate::config::Converted, name: &str, bytes: &[u8]) -> Option<bool> {
+    conv.checksums
+        .get(name)
+        .map(|want| *want == checksum(bytes))
+}
+
+/// Reads a file of a converted folder and verifies it against its recorded checksum.
+pub fn read_verified(dir: &Path, conv: &crate::config::Converted, name: &str) -> Result<Vec<u8>> {
+    let path = dir.join(name);
+    if !path.exists() {
+        return Err(Error::file(
+            &path,
+            format!("{name} is missing from this converted folder; convert the model again"),
+        ));
+    }
+    let bytes = std::fs::read(&path).map_err(|e| Error::Io {
+        path: path.clone(),
+        source: e,
+    })?;
+    match verify(conv, name, &bytes) {
+        Some(true) => Ok(bytes),
+        Some(false) => Err(Error::file(&path, "content does not match the checksum recorded in config.json: the file is corrupt or was changed after conversion; convert the model again")),
+        None if conv.format_version >= 2 => Err(Error::file(dir.join("config.json"), format!("records no checksum for {name}; convert the model again"))),
+        None => Ok(bytes),
+    }
+}
+
+/// Loads a converted folder: reads and validates `config.json`, verifies `model.safetensors`
+/// against its checksum, checks every key and shape against the config (all problems in one
+/// error) before anything reaches the GPU, and returns float tensors as f32 (an f16 folder is
+/// widened on load).
 pub fn load_converted(dir: &Path) -> Result<(crate::config::Converted, TensorMap)> {
     let conv = crate::config::Converted::load(dir)?;
-    let tensors = read_safetensors(&dir.join("model.safetensors"))?;
+    let path = dir.join("model.safetensors");
+    let tensors = parse_safetensors(&read_verified(dir, &conv, "model.safetensors")?)
+        .map_err(|msg| Error::file(&path, msg))?;
     keys::check(
         &format!("loading {}", dir.display()),
         &keys::expected(&conv),

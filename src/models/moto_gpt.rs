@@ -126,7 +126,10 @@ impl MotoGpt {
                 format!("this is a {} folder, not a Moto-GPT", conv.model.kind()),
             ));
         }
-        let text = TextTokenizer::load(&dir.join("tokenizer.json"))?;
+        let text = TextTokenizer::from_bytes(
+            &dir.join("tokenizer.json"),
+            &crate::checkpoint::read_verified(dir, &conv, "tokenizer.json")?,
+        )?;
         Self::from_weights(gpu, &conv, tensors, text)
     }
 

@@ -22,7 +22,16 @@ impl TextTokenizer {
         if !path.exists() {
             return Err(Error::file(path, "tokenizer.json is missing (it comes from the HF `t5-base` folder; `moto convert` copies it)"));
         }
-        let tok = tokenizers::Tokenizer::from_file(path)
+        let bytes = std::fs::read(path).map_err(|e| Error::Io {
+            path: path.into(),
+            source: e,
+        })?;
+        Self::from_bytes(path, &bytes)
+    }
+
+    /// From the bytes of a `tokenizer.json` (`path` names it in errors).
+    pub fn from_bytes(path: &Path, bytes: &[u8]) -> Result<Self> {
+        let tok = tokenizers::Tokenizer::from_bytes(bytes)
             .map_err(|e| Error::file(path, format!("cannot read tokenizer: {e}")))?;
         Ok(TextTokenizer { tok })
     }

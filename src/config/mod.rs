@@ -4,7 +4,10 @@
 
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::path::Path;
+
+mod validate;
 
 /// A ViT-style encoder stack (HF `ViTLayer`: pre-norm, fused GELU MLP).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -171,9 +174,14 @@ pub struct Converted {
     pub mae_prefix: String,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub t5_prefix: Option<String>,
+    /// xxh3-128 (hex) of each other file of the folder, written by `moto convert` (format 2 on)
+    /// and verified when the file is read.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub checksums: BTreeMap<String, String>,
 }
 
-pub const FORMAT_VERSION: u32 = 1;
+/// Format 2 added `checksums`; format 1 folders still load, unverified, with a warning.
+pub const FORMAT_VERSION: u32 = 2;
 
 impl Converted {
     pub fn load(dir: &Path) -> Result<Converted> {
@@ -187,7 +195,7 @@ impl Converted {
         })?;
         let c: Converted = serde_json::from_str(&text)
             .map_err(|e| Error::file(&path, format!("not a moto config: {e}")))?;
-        if c.format_version != FORMAT_VERSION {
+        if !(1..=FORMAT_VERSION).contains(&c.format_version) {
             return Err(Error::file(
                 &path,
                 format!(
@@ -196,7 +204,19 @@ impl Converted {
                 ),
             ));
         }
+        c.validate(&path)?;
+        if c.format_version < 2 {
+            eprintln!("warning: {}: converted before checksums were recorded (format {}): its files are not verified; convert again to add them", dir.display(), c.format_version);
+        }
         Ok(c)
+    }
+
+    /// The files whose checksums a converted folder of this model records.
+    pub fn checksummed_files(&self) -> &'static [&'static str] {
+        match self.model {
+            Model::LatentMotionTokenizer(_) => &["model.safetensors"],
+            Model::MotoGpt(_) => &["model.safetensors", "tokenizer.json"],
+        }
     }
 }
 
