@@ -13,10 +13,41 @@ pub struct RgbImage {
     pub data: Vec<u8>,
 }
 
+/// The largest image side read from a file, in pixels: the size is read from the header and
+/// refused before any pixel is decoded (a 420 KB PNG can claim 12000x12000 pixels).
+pub const MAX_IMAGE_SIDE: u32 = 8192;
+/// The most memory one decode may allocate.
+const MAX_DECODE_BYTES: u64 = 512 << 20;
+
 impl RgbImage {
     pub fn load(path: &Path) -> Result<RgbImage> {
-        let img =
-            image::open(path).map_err(|e| Error::file(path, format!("cannot read image: {e}")))?;
+        let cannot = |e: image::ImageError| Error::file(path, format!("cannot read image: {e}"));
+        let reader = || -> Result<_> {
+            image::ImageReader::open(path)
+                .map_err(|e| Error::Io {
+                    path: path.into(),
+                    source: e,
+                })?
+                .with_guessed_format()
+                .map_err(|e| Error::Io {
+                    path: path.into(),
+                    source: e,
+                })
+        };
+        let (w, h) = reader()?.into_dimensions().map_err(cannot)?;
+        if w > MAX_IMAGE_SIDE || h > MAX_IMAGE_SIDE {
+            return Err(Error::file(
+                path,
+                format!("image is {w}x{h} pixels, over the limit of {MAX_IMAGE_SIDE} per side"),
+            ));
+        }
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(MAX_IMAGE_SIDE);
+        limits.max_image_height = Some(MAX_IMAGE_SIDE);
+        limits.max_alloc = Some(MAX_DECODE_BYTES);
+        let mut r = reader()?;
+        r.limits(limits);
+        let img = r.decode().map_err(cannot)?;
         let rgb = img.to_rgb8();
         Ok(RgbImage {
             width: rgb.width() as usize,

@@ -65,7 +65,13 @@ enum Cmd {
         force: bool,
     },
     /// Kind, sizes, parameters per component, dtype and bytes of a converted or official folder.
-    Inspect { dir: PathBuf },
+    Inspect {
+        dir: PathBuf,
+        /// Also verify each file of a converted folder against the checksum its config.json
+        /// records (exit 1 on a mismatch).
+        #[arg(long)]
+        verify: bool,
+    },
     /// Motion token ids of consecutive frame pairs (images, a folder of frames, or a video).
     Tokenize {
         #[arg(long)]
@@ -209,8 +215,21 @@ enum Cmd {
         /// Require `Authorization: Api-Key KEY` from clients.
         #[arg(long, env = "MOTO_API_KEY")]
         api_key: Option<String>,
+        /// Largest request message, in bytes.
         #[arg(long, default_value_t = 32 << 20)]
         max_message_bytes: usize,
+        /// Largest image side a request may send, in pixels.
+        #[arg(long, default_value_t = 4096)]
+        max_image_side: usize,
+        /// Seconds from a connection's start to the end of its websocket handshake.
+        #[arg(long, default_value_t = 10.0)]
+        handshake_timeout: f64,
+        /// Seconds from a message's first byte to its last (waiting for the GPU does not count).
+        #[arg(long, default_value_t = 30.0)]
+        message_timeout: f64,
+        /// Clients served at once; one more is answered 503.
+        #[arg(long, default_value_t = 64)]
+        max_connections: usize,
         #[command(flatten)]
         policy: PolicyArgs,
         /// An instruction the clients will send (repeatable): the warm-up before serving
@@ -236,7 +255,10 @@ enum Cmd {
 /// The policy options `act` and `serve` share.
 #[derive(clap::Args)]
 struct PolicyArgs {
-    /// Actions per call (test_chunk_size: 5 for RT-1 / SIMPLER, 8 for CALVIN); default all.
+    /// Actions a call predicts and keeps (test_chunk_size: 5 for RT-1 / SIMPLER, 8 for CALVIN);
+    /// default sequence_length x chunk_size of the model (10 for the shipped action model). A
+    /// reply holds this many rows, or one with --temporal-ensemble; the server's metadata
+    /// `chunk_size` is that number of rows (openpi's ActionChunkBroker action_horizon).
     #[arg(long)]
     chunk: Option<usize>,
     /// Mask-latent-motion probability: 1 = one pass (official), 0 = decode latents first.
@@ -658,9 +680,34 @@ fn run(cli: &Cli) -> moto::Result<()> {
             port,
             api_key,
             max_message_bytes,
+            max_image_side,
+            handshake_timeout,
+            message_timeout,
+            max_connections,
             policy,
             warm_up,
         } => {
+            let seconds = |s: f64, flag: &str| {
+                if s.is_finite() && s > 0.0 && s <= 86400.0 {
+                    Ok(std::time::Duration::from_secs_f64(s))
+                } else {
+                    Err(moto::Error::input(format!(
+                        "{flag} must be more than 0 and at most 86400 seconds, got {s}"
+                    )))
+                }
+            };
+            let sopts = moto::server::ServerOptions {
+                host: host.clone(),
+                port: *port,
+                api_key: api_key.clone(),
+                max_message_bytes: *max_message_bytes,
+                max_image_side: *max_image_side,
+                handshake_timeout: seconds(*handshake_timeout, "--handshake-timeout")?,
+                message_timeout: seconds(*message_timeout, "--message-timeout")?,
+                max_connections: *max_connections,
+            };
+            // Every option is checked and the port bound before the model loads.
+            let listener = moto::server::bind(&sopts)?;
             let gpu = open(cli)?;
             let gpt = match text_tokenizer {
                 Some(t) => moto::models::moto_gpt::MotoGpt::load_with_tokenizer(&gpu, model, t)?,
@@ -677,14 +724,7 @@ fn run(cli: &Cli) -> moto::Result<()> {
                 "pipelines ready in {:.0} ms",
                 t.elapsed().as_secs_f64() * 1e3
             );
-            let sopts = moto::server::ServerOptions {
-                host: host.clone(),
-                port: *port,
-                api_key: api_key.clone(),
-                max_message_bytes: *max_message_bytes,
-                ..Default::default()
-            };
-            let running = moto::server::start(policy, sopts)?;
+            let running = moto::server::start_on(listener, policy, sopts)?;
             println!(
                 "serving {} on ws://{} (GET /healthz for health)",
                 model.display(),
@@ -693,8 +733,11 @@ fn run(cli: &Cli) -> moto::Result<()> {
             let _ = running.thread.join();
             Ok(())
         }
-        Cmd::Inspect { dir } => {
+        Cmd::Inspect { dir, verify } => {
             print!("{}", moto::checkpoint::inspect::inspect(dir)?);
+            if *verify {
+                print!("{}", moto::checkpoint::inspect::verify(dir)?);
+            }
             Ok(())
         }
         Cmd::Bench {

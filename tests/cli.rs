@@ -706,3 +706,163 @@ fn a_driver_that_misreports_its_subgroup_size_still_gives_the_fixture_ids() {
     );
     assert_eq!(got, want, "{line}");
 }
+
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut c = !0u32;
+    for &b in bytes {
+        c ^= b as u32;
+        for _ in 0..8 {
+            c = if c & 1 != 0 {
+                0xEDB8_8320 ^ (c >> 1)
+            } else {
+                c >> 1
+            };
+        }
+    }
+    !c
+}
+
+/// A PNG file of a few bytes whose header claims `w` x `h` pixels.
+fn png_claiming(path: &Path, w: u32, h: u32) {
+    let chunk = |t: &[u8], d: &[u8]| {
+        [
+            &(d.len() as u32).to_be_bytes()[..],
+            t,
+            d,
+            &crc32(&[t, d].concat()).to_be_bytes(),
+        ]
+        .concat()
+    };
+    let ihdr = [&w.to_be_bytes()[..], &h.to_be_bytes(), &[8, 2, 0, 0, 0]].concat();
+    let png = [
+        &b"\x89PNG\r\n\x1a\n"[..],
+        &chunk(b"IHDR", &ihdr),
+        &chunk(b"IDAT", &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01]),
+        &chunk(b"IEND", &[]),
+    ]
+    .concat();
+    std::fs::write(path, png).unwrap();
+}
+
+fn exit_code(args: &[&str]) -> (Option<i32>, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_moto"))
+        .args(args)
+        .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+        .env("MOTO_TUNE", "0")
+        .output()
+        .unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+/// Careless or hostile inputs: each a clear error and exit 1 (no panic's 101, no abort's 134),
+/// before anything large is allocated.
+#[test]
+fn oversized_and_edited_inputs_are_refused_with_exit_1() {
+    let model = converted("latent_motion_tokenizer").display().to_string();
+    let gpt = converted("moto_gpt_pretrained").display().to_string();
+    let tmp = tempfile::tempdir().unwrap();
+    let f0 = input("f000");
+    let big = tmp.path().join("big.png");
+    png_claiming(&big, 12000, 12000);
+    let t = std::time::Instant::now();
+    let (code, err) = exit_code(&["tokenize", "--model", &model, big.to_str().unwrap(), &f0]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains("12000x12000") && err.contains(&moto::image::MAX_IMAGE_SIDE.to_string()),
+        "{err}"
+    );
+    assert!(t.elapsed().as_secs() < 60);
+    let out = tmp.path().join("gen.gif");
+    let (code, err) = exit_code(&[
+        "generate",
+        "--gpt",
+        &gpt,
+        "--tokenizer",
+        &model,
+        "--frame",
+        &f0,
+        "--instruction",
+        INSTR,
+        "--frames",
+        "100000",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains(&format!("1..={}", moto::pipelines::generate::MAX_FRAMES)),
+        "{err}"
+    );
+    // An output the writer cannot make is reported by the user's name for it.
+    let txt = tmp.path().join("next.txt");
+    let (code, err) = exit_code(&[
+        "decode",
+        "--model",
+        &model,
+        "--frame",
+        &f0,
+        "--ids",
+        "1,2,3,4,5,6,7,8",
+        "--out",
+        txt.to_str().unwrap(),
+    ]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains(&txt.display().to_string()) && !err.contains(".partial-"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read_dir(tmp.path()).unwrap().count(),
+        1,
+        "something was left behind"
+    );
+    // An edited config.json: a division by zero and a 120 GB allocation before; errors now.
+    let edited = tmp.path().join("edited");
+    std::fs::create_dir(&edited).unwrap();
+    for f in ["config.json", "model.safetensors"] {
+        std::fs::copy(Path::new(&model).join(f), edited.join(f)).unwrap();
+    }
+    let good: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(edited.join("config.json")).unwrap())
+            .unwrap();
+    for (path, value) in [
+        (&["model", "mae", "vit", "heads"][..], 0),
+        (&["model", "mae", "patch_size"][..], 0),
+        (&["model", "preprocess", "size"][..], 100000),
+    ] {
+        let mut v = good.clone();
+        *path.iter().fold(&mut v, |v, k| &mut v[*k]) = value.into();
+        std::fs::write(edited.join("config.json"), v.to_string()).unwrap();
+        let (code, err) = exit_code(&["tokenize", "--model", edited.to_str().unwrap(), &f0, &f0]);
+        assert_eq!(code, Some(1), "{path:?} = {value}: {err}");
+        assert!(
+            err.contains("config.json") && err.contains(path.last().unwrap()),
+            "{path:?}: {err}"
+        );
+    }
+}
+
+/// The server's options are checked before the model loads: a folder that does not exist is
+/// not even looked at.
+#[test]
+fn serve_checks_its_options_before_loading_the_model() {
+    let nowhere = "/nonexistent/model";
+    for (args, needle) in [
+        (&["--max-message-bytes", "0"][..], "--max-message-bytes"),
+        (&["--host", "no such host.invalid"][..], "--host"),
+        (&["--max-connections", "0"][..], "--max-connections"),
+        (&["--handshake-timeout", "0"][..], "--handshake-timeout"),
+        (&["--message-timeout", "1e9"][..], "--message-timeout"),
+    ] {
+        let (code, err) =
+            exit_code(&[&["serve", "--model", nowhere, "--port", "0"][..], args].concat());
+        assert_eq!(code, Some(1), "{args:?}: {err}");
+        assert!(
+            err.contains(needle) && !err.contains(nowhere),
+            "{args:?}: {err}"
+        );
+    }
+}

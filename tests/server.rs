@@ -148,7 +148,9 @@ fn concurrent_clients_match_the_library_and_bad_requests_are_refused() {
             std::thread::spawn(move || {
                 let (mut ws, meta) = connect(addr, Some("sekrit")).unwrap();
                 assert_eq!(key(&meta, "action_dim").as_u64(), Some(7));
-                assert_eq!(key(&meta, "chunk_size").as_u64(), Some(8));
+                // With the temporal ensemble a reply holds one action: the rows a client's
+                // action horizon must be.
+                assert_eq!(key(&meta, "chunk_size").as_u64(), Some(1));
                 for episode in 0..2 {
                     for (k, f) in frames.iter().enumerate() {
                         let r = infer(&mut ws, &image(f), INSTR);

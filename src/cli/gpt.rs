@@ -77,8 +77,12 @@ pub struct GenerateArgs<'a> {
 }
 
 pub fn generate(gpu: &Arc<Gpu>, a: &GenerateArgs) -> Result<()> {
-    if a.frames == 0 {
-        return Err(Error::input("--frames must be at least 1"));
+    if !(1..=moto::pipelines::generate::MAX_FRAMES).contains(&a.frames) {
+        return Err(Error::input(format!(
+            "--frames must be in 1..={}, got {}",
+            moto::pipelines::generate::MAX_FRAMES,
+            a.frames
+        )));
     }
     let t0 = Instant::now();
     let gpt = MotoGpt::load(gpu, a.gpt)?;

@@ -71,12 +71,25 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Res
         .map(|e| e.to_string_lossy().to_string())
         .unwrap_or_default();
     let tmp = dir.join(format!(".{name}.partial-{}.{ext}", std::process::id()));
-    let r = write(&tmp).and_then(|_| {
-        std::fs::rename(&tmp, path).map_err(|e| Error::Io {
-            path: path.into(),
-            source: e,
+    // Errors name the user's path, not the temporary one.
+    let r = write(&tmp)
+        .map_err(|e| match e {
+            Error::File { path: p, msg } if p == tmp => Error::File {
+                path: path.into(),
+                msg,
+            },
+            Error::Io { path: p, source } if p == tmp => Error::Io {
+                path: path.into(),
+                source,
+            },
+            e => e,
         })
-    });
+        .and_then(|_| {
+            std::fs::rename(&tmp, path).map_err(|e| Error::Io {
+                path: path.into(),
+                source: e,
+            })
+        });
     if r.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }

@@ -583,6 +583,10 @@ pub struct Generated {
     pub frame: Vec<f32>,
 }
 
+/// The most frames one generation makes: every frame is held until the end (for the GIF and
+/// the output), and the model was trained to predict two steps ahead, not hundreds.
+pub const MAX_FRAMES: usize = 256;
+
 /// The official generation loop (latent_motion_generation.py): from `frame`, Moto-GPT decodes
 /// `sequence_length` steps per context, each decoded into the next frame by the tokenizer's
 /// decoder; the last predicted frame becomes the next context. Returns `n_frames` frames.
@@ -597,6 +601,11 @@ pub fn generate(
     kv_cache: bool,
     mut on_frame: impl FnMut(usize),
 ) -> Result<Vec<Generated>> {
+    if !(1..=MAX_FRAMES).contains(&n_frames) {
+        return Err(Error::input(format!(
+            "frames to generate must be in 1..={MAX_FRAMES}, got {n_frames}"
+        )));
+    }
     if tok.image_size() != gpt.image_size()
         || tok.cfg.codebook_size != gpt.cfg.codebook_size
         || tok.cfg.decoder.query_num != gpt.cfg.per_latent_motion_len

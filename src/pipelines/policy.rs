@@ -160,10 +160,22 @@ impl Policy {
         })
     }
 
+    /// Actions a model call predicts and keeps: `--chunk`, or sequence_length x chunk_size.
     pub fn chunk(&self) -> usize {
         self.opts
             .chunk
             .unwrap_or(self.gpt.cfg.sequence_length * self.gpt.cfg.chunk_size)
+    }
+
+    /// Rows of actions one call returns: the chunk, or 1 with the temporal ensemble (which
+    /// averages the chunks into the current step's action). A client's action horizon (openpi's
+    /// `ActionChunkBroker`) is this number.
+    pub fn actions_per_call(&self) -> usize {
+        if self.opts.temporal_ensemble {
+            1
+        } else {
+            self.chunk()
+        }
     }
 
     /// Runs one throwaway step so every pipeline of the step is built and compiled (the driver
