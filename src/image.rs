@@ -181,44 +181,182 @@ fn has_ext(p: &Path, exts: &[&str]) -> bool {
         .is_some_and(|e| exts.contains(&e.to_ascii_lowercase().as_str()))
 }
 
-/// Decodes every frame of a video to PNGs in a fresh temporary folder with `ffmpeg`.
-fn video_frames(path: &Path) -> Result<Vec<PathBuf>> {
-    let dir = std::env::temp_dir().join(format!(
-        "moto-frames-{}-{}",
-        std::process::id(),
-        path.file_stem()
-            .map(|s| s.to_string_lossy().to_string())
-            .unwrap_or_default()
-    ));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).map_err(|e| Error::Io {
-        path: dir.clone(),
-        source: e,
-    })?;
-    let status = std::process::Command::new("ffmpeg")
-        .args(["-loglevel", "error", "-nostdin", "-i"])
-        .arg(path)
-        .arg(dir.join("%06d.png"))
-        .status()
-        .map_err(|_| Error::file(path, "reading video needs an `ffmpeg` executable on PATH (or extract the frames to PNG files and pass those)"))?;
-    if !status.success() {
-        return Err(Error::file(path, "ffmpeg could not decode this video"));
-    }
-    let mut frames: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .map_err(|e| Error::Io {
-            path: dir.clone(),
-            source: e,
-        })?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .collect();
-    frames.sort();
-    Ok(frames)
+/// A frame read from the inputs, with the name outputs give it: the image file's path, or
+/// `VIDEO#N` for frame N (from 0) of a video.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Named {
+    pub name: String,
+    pub image: RgbImage,
 }
 
-/// Expands CLI inputs into frame files in order: image files as given, directories as their
-/// images sorted by name, videos as their decoded frames.
-pub fn expand_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
-    let mut out = Vec::new();
+/// Size and declared frame count (when the container has one) of a video's first stream.
+fn probe(path: &Path) -> Result<(usize, usize, Option<usize>)> {
+    let out = std::process::Command::new("ffprobe")
+        .args(["-v", "error", "-select_streams", "v:0", "-show_entries", "stream=width,height,nb_frames", "-of", "csv=p=0"])
+        .arg(path)
+        .output()
+        .map_err(|_| Error::file(path, "reading video needs `ffmpeg` and `ffprobe` on PATH (or extract the frames to PNG files and pass those)"))?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let fields: Vec<&str> = text
+        .lines()
+        .next()
+        .unwrap_or("")
+        .split(',')
+        .map(str::trim)
+        .collect();
+    match (out.status.success(), fields.as_slice()) {
+        (true, [w, h, n, ..]) => match (w.parse::<usize>(), h.parse::<usize>()) {
+            (Ok(w), Ok(h)) if w > 0 && h > 0 => Ok((w, h, n.parse().ok())),
+            _ => Err(Error::file(
+                path,
+                "ffprobe found no video stream of a known size",
+            )),
+        },
+        _ => Err(Error::file(
+            path,
+            format!(
+                "ffprobe cannot read this video: {}",
+                String::from_utf8_lossy(&out.stderr)
+                    .lines()
+                    .next()
+                    .unwrap_or("no video stream")
+            ),
+        )),
+    }
+}
+
+/// Decodes a video's frames in order through an `ffmpeg` pipe (raw RGB, no temporary files),
+/// handing each to `each`. A video ffmpeg decodes only in part (it reports errors, or gives
+/// fewer frames than the container declares, even when it exits 0) is an error.
+pub fn read_video(
+    path: &Path,
+    mut each: impl FnMut(usize, RgbImage) -> Result<()>,
+) -> Result<usize> {
+    use std::io::Read;
+    let (w, h, declared) = probe(path)?;
+    if w > MAX_IMAGE_SIDE as usize || h > MAX_IMAGE_SIDE as usize {
+        return Err(Error::file(
+            path,
+            format!("video frames are {w}x{h} pixels, over the limit of {MAX_IMAGE_SIDE} per side"),
+        ));
+    }
+    let mut child = std::process::Command::new("ffmpeg")
+        .args(["-v", "error", "-nostdin", "-i"])
+        .arg(path)
+        .args(["-map", "0:v:0", "-fps_mode", "passthrough", "-f", "rawvideo", "-pix_fmt", "rgb24", "-"])
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .map_err(|_| Error::file(path, "reading video needs an `ffmpeg` executable on PATH (or extract the frames to PNG files and pass those)"))?;
+    // Read stderr beside stdout, so that a chatty decoder cannot fill its pipe and stall.
+    let mut stderr = child.stderr.take().expect("piped stderr");
+    let errors = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = stderr.read_to_string(&mut s);
+        s
+    });
+    let mut stdout = child.stdout.take().expect("piped stdout");
+    let mut n = 0;
+    let result = (|| -> Result<()> {
+        loop {
+            let mut data = vec![0u8; w * h * 3];
+            let mut got = 0;
+            while got < data.len() {
+                match stdout.read(&mut data[got..]) {
+                    Ok(0) => break,
+                    Ok(k) => got += k,
+                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                    Err(e) => {
+                        return Err(Error::Io {
+                            path: path.into(),
+                            source: e,
+                        })
+                    }
+                }
+            }
+            match got {
+                0 => return Ok(()),
+                g if g < data.len() => {
+                    return Err(Error::file(path, "ffmpeg stopped in the middle of a frame"))
+                }
+                _ => {}
+            }
+            each(
+                n,
+                RgbImage {
+                    width: w,
+                    height: h,
+                    data,
+                },
+            )?;
+            n += 1;
+        }
+    })();
+    drop(stdout);
+    let status = child.wait().map_err(|e| Error::Io {
+        path: path.into(),
+        source: e,
+    })?;
+    let errors = errors.join().unwrap_or_default();
+    result?;
+    if !status.success() || !errors.trim().is_empty() {
+        let first = errors
+            .lines()
+            .find(|l| !l.trim().is_empty())
+            .unwrap_or("no message");
+        return Err(Error::file(
+            path,
+            format!("ffmpeg could not decode this video whole (after {n} frames): {first}"),
+        ));
+    }
+    if let Some(d) = declared.filter(|&d| n < d) {
+        return Err(Error::file(
+            path,
+            format!("decoded {n} of the {d} frames the video declares: it is truncated or corrupt"),
+        ));
+    }
+    if n == 0 {
+        return Err(Error::file(path, "the video has no frames"));
+    }
+    Ok(n)
+}
+
+/// Reads CLI inputs as frames in order: image files as given, folders as their images sorted
+/// by name, videos as their frames; of that whole sequence every `stride`-th frame is kept
+/// (only kept image files are read). All kept frames must share one size.
+pub fn read_inputs(inputs: &[PathBuf], stride: usize) -> Result<Vec<Named>> {
+    if stride == 0 {
+        return Err(Error::input("the stride must be at least 1"));
+    }
+    let mut out: Vec<Named> = Vec::new();
+    let mut index = 0usize;
+    let mut keep = |out: &mut Vec<Named>,
+                    name: &dyn Fn() -> String,
+                    image: &mut dyn FnMut() -> Result<RgbImage>|
+     -> Result<()> {
+        if index.is_multiple_of(stride) {
+            let image = image()?;
+            if let Some(first) = out.first() {
+                if (image.width, image.height) != (first.image.width, first.image.height) {
+                    return Err(Error::input(format!(
+                        "{}: frame is {}x{} but the first frame is {}x{}; all frames of one call must share a size",
+                        name(),
+                        image.width,
+                        image.height,
+                        first.image.width,
+                        first.image.height
+                    )));
+                }
+            }
+            out.push(Named {
+                name: name(),
+                image,
+            });
+        }
+        index += 1;
+        Ok(())
+    };
     for p in inputs {
         if p.is_dir() {
             let mut v: Vec<PathBuf> = std::fs::read_dir(p)
@@ -233,29 +371,25 @@ pub fn expand_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
             if v.is_empty() {
                 return Err(Error::file(p, "no image files in this folder"));
             }
-            out.extend(v);
+            for f in v {
+                keep(&mut out, &|| f.display().to_string(), &mut || {
+                    RgbImage::load(&f)
+                })?;
+            }
         } else if !p.exists() {
             return Err(Error::file(p, "no such file"));
         } else if has_ext(p, VIDEO_EXT) {
-            out.extend(video_frames(p)?);
+            read_video(p, |k, img| {
+                let mut img = Some(img);
+                keep(&mut out, &|| format!("{}#{k}", p.display()), &mut || {
+                    Ok(img.take().expect("one frame"))
+                })
+            })?;
         } else {
-            out.push(p.clone());
+            keep(&mut out, &|| p.display().to_string(), &mut || {
+                RgbImage::load(p)
+            })?;
         }
     }
     Ok(out)
-}
-
-/// Loads frames that must all share one size.
-pub fn load_frames(paths: &[PathBuf]) -> Result<Vec<RgbImage>> {
-    let mut frames: Vec<RgbImage> = Vec::with_capacity(paths.len());
-    for p in paths {
-        let f = RgbImage::load(p)?;
-        if let Some(first) = frames.first() {
-            if (f.width, f.height) != (first.width, first.height) {
-                return Err(Error::file(p, format!("frame is {}x{} but the first frame is {}x{}; all frames of one call must share a size", f.width, f.height, first.width, first.height)));
-            }
-        }
-        frames.push(f);
-    }
-    Ok(frames)
 }

@@ -599,6 +599,12 @@ fn demo_runs_every_stage_on_the_shipped_models() {
         summary["score"]["real_total"].as_f64().unwrap()
             > summary["score"]["shuffled_total"].as_f64().unwrap()
     );
+    // The shipped tokenizer is trained: its reconstructions beat copying the previous frame.
+    let mse = &summary["reconstruction_mse"];
+    assert!(
+        mse["decoded"].as_f64().unwrap() < 0.8 * mse["copy_previous_frame"].as_f64().unwrap(),
+        "{mse}"
+    );
     for k in ["strip", "gif"] {
         assert!(std::path::Path::new(summary["outputs"][k].as_str().unwrap()).exists());
     }
@@ -609,16 +615,127 @@ fn demo_runs_every_stage_on_the_shipped_models() {
     assert_eq!((strip.width, strip.height), (5 * 192, 3 * 192));
 }
 
+fn videos() -> Vec<std::path::PathBuf> {
+    let mut v: Vec<_> = std::fs::read_dir(fixtures().join("videos"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "mp4"))
+        .collect();
+    v.sort();
+    assert_eq!(v.len(), 2);
+    v
+}
+
+fn ffmpeg(args: &[&str]) {
+    let out = Command::new("ffmpeg")
+        .args(["-v", "error", "-nostdin", "-y"])
+        .args(args)
+        .output()
+        .expect("the video tests need ffmpeg (.ci/run installs it)");
+    assert!(
+        out.status.success(),
+        "ffmpeg {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn tokenize_json(model: &str, input: &Path, stride: &str) -> serde_json::Value {
+    let (ok, out, err) = moto(&[
+        "tokenize",
+        "--model",
+        model,
+        "--json",
+        "--quiet",
+        "--stride",
+        stride,
+        input.to_str().unwrap(),
+    ]);
+    assert!(ok, "{}: {err}", input.display());
+    serde_json::from_str(&out).unwrap()
+}
+
+/// A video tokenizes exactly as its frames decoded to PNG by the same ffmpeg, the pairs named by
+/// frame index; a truncated, damaged or unreadable one is an error, never a shorter result.
 #[test]
-fn video_inputs_need_ffmpeg_or_fail_clearly() {
+fn videos_tokenize_as_their_frames_and_damaged_videos_fail() {
     let model = converted("latent_motion_tokenizer").display().to_string();
     let tmp = tempfile::tempdir().unwrap();
-    let video = tmp.path().join("clip.mp4");
-    std::fs::write(&video, b"not really a video").unwrap();
-    let (ok, _, err) = moto(&["tokenize", "--model", &model, video.to_str().unwrap()]);
-    assert!(!ok);
-    // Without ffmpeg on PATH the error says so; with it, ffmpeg rejects the file.
-    assert!(err.contains("ffmpeg"), "{err}");
+    for video in videos() {
+        let frames = tmp.path().join(video.file_stem().unwrap());
+        std::fs::create_dir(&frames).unwrap();
+        ffmpeg(&[
+            "-i",
+            video.to_str().unwrap(),
+            frames.join("%06d.png").to_str().unwrap(),
+        ]);
+        let n = std::fs::read_dir(&frames).unwrap().count();
+        let (from_video, from_png) = (
+            tokenize_json(&model, &video, "5"),
+            tokenize_json(&model, &frames, "5"),
+        );
+        let ids = |v: &serde_json::Value| {
+            v["pairs"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|p| p["ids"].clone())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(ids(&from_video), ids(&from_png), "{}", video.display());
+        assert_eq!(ids(&from_video).len(), n.div_ceil(5) - 1);
+        let pair = &from_video["pairs"][1];
+        assert_eq!(
+            pair["from"].as_str().unwrap(),
+            format!("{}#5", video.display())
+        );
+        assert_eq!(
+            pair["to"].as_str().unwrap(),
+            format!("{}#10", video.display())
+        );
+    }
+    let video = &videos()[0];
+    let bytes = std::fs::read(video).unwrap();
+    // The sample as it is, and with its index moved to the front (so that a cut file still
+    // starts to decode, and ffmpeg may exit 0 on what it could read).
+    let faststart = tmp.path().join("faststart.mp4");
+    ffmpeg(&[
+        "-i",
+        video.to_str().unwrap(),
+        "-c",
+        "copy",
+        "-movflags",
+        "+faststart",
+        faststart.to_str().unwrap(),
+    ]);
+    let cases = [
+        ("cut.mp4", bytes[..bytes.len() / 2].to_vec()),
+        ("cut-faststart.mp4", {
+            let b = std::fs::read(&faststart).unwrap();
+            b[..b.len() * 2 / 3].to_vec()
+        }),
+        ("garbage.mp4", b"not really a video".to_vec()),
+    ];
+    for (name, data) in cases {
+        let p = tmp.path().join(name);
+        std::fs::write(&p, data).unwrap();
+        let (code, err) = exit_code(&["tokenize", "--model", &model, p.to_str().unwrap()]);
+        assert_eq!(code, Some(1), "{name}: {err}");
+        assert!(
+            err.contains(name)
+                && (err.contains("truncated or corrupt")
+                    || err.contains("could not decode")
+                    || err.contains("cannot read this video")),
+            "{name}: {err}"
+        );
+    }
+    // Without ffmpeg on PATH the error says what is missing.
+    let out = Command::new(env!("CARGO_BIN_EXE_moto"))
+        .args(["tokenize", "--model", &model, video.to_str().unwrap()])
+        .env("PATH", "")
+        .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+        .output()
+        .unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("ffmpeg"));
 }
 
 /// Output piped into a reader that closes early (`moto info | head -1`) ends the process

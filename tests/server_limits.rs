@@ -15,7 +15,9 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 use tungstenite::Message;
 
-const TIMEOUT: Duration = Duration::from_millis(800);
+/// The test server's deadlines: short, yet far above what a loaded 2-core machine takes to
+/// answer a request head written in two parts.
+const TIMEOUT: Duration = Duration::from_secs(2);
 const MAX_CONNECTIONS: usize = 4;
 
 /// One server for the whole binary, with short deadlines and a small connection limit.

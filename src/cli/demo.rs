@@ -96,7 +96,10 @@ pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
     let gpt = MotoGpt::load(gpu, &models.join("moto_gpt_pretrained"))?;
     timing.insert("load".into(), ms(t).into());
     let pre = &tok.cfg.preprocess;
-    let real: Vec<RgbImage> = moto::image::load_frames(&paths)?;
+    let real: Vec<RgbImage> = moto::image::read_inputs(&paths, 1)?
+        .into_iter()
+        .map(|f| f.image)
+        .collect();
     let frames: Vec<Vec<f32>> = real
         .iter()
         .map(|f| f.preprocess(pre))
@@ -112,6 +115,21 @@ pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
     let t = Instant::now();
     let recon = tok.decode(&frames[..frames.len() - 1], &ids)?;
     timing.insert("reconstruct".into(), ms(t).into());
+    // Mean squared error per value in normalised pixel space, as the demo models' README
+    // reports it: the reconstructions against the next real frame, and the previous frame
+    // against it (what a decoder ignoring the motion tokens could at best approach).
+    let mse = |a: &[Vec<f32>], b: &[Vec<f32>]| {
+        let (sum, n) = a
+            .iter()
+            .zip(b)
+            .flat_map(|(x, y)| x.iter().zip(y))
+            .fold((0f64, 0usize), |(s, n), (x, y)| {
+                (s + ((x - y) as f64).powi(2), n + 1)
+            });
+        sum / n.max(1) as f64
+    };
+    let recon_mse = mse(&recon, &frames[1..]);
+    let copy_mse = mse(&frames[..frames.len() - 1], &frames[1..]);
     let t = Instant::now();
     let gen = generate::generate(
         &gpt,
@@ -188,6 +206,7 @@ pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
         "adapter": gpu.adapter_name(),
         "frames": paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
         "tokenizer_ids": ids,
+        "reconstruction_mse": {"decoded": recon_mse, "copy_previous_frame": copy_mse},
         "generated_ids": gen.iter().map(|g| g.ids.clone()).collect::<Vec<_>>(),
         "score": {"real_total": real_score.total, "shuffled_total": shuffled_score.total, "real_per_step": real_score.per_step, "shuffled_per_step": shuffled_score.per_step},
         "policy": {"model": policy_dir.display().to_string(), "note": "actions from a fine-tuned model with random weights (no trained action model is shipped)", "actions": act.actions},
@@ -204,7 +223,7 @@ pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
         source: e,
     })?;
     println!(
-        "tokenized {} pairs, reconstructed them, generated {} frames",
+        "tokenized {} pairs, reconstructed them (MSE {recon_mse:.4}; copying the previous frame {copy_mse:.4}), generated {} frames",
         ids.len(),
         gen.len()
     );

@@ -2,7 +2,7 @@
 
 use super::{progress, write_atomic, Dump};
 use moto::error::{Error, Result};
-use moto::image::{expand_inputs, load_frames, save_gif, to_rgb8, RgbImage};
+use moto::image::{read_inputs, save_gif, to_rgb8, RgbImage};
 use moto::models::moto_gpt::MotoGpt;
 use moto::models::tokenizer::LatentMotionTokenizer;
 use moto::pipelines::generate::{self, Decoding};
@@ -155,18 +155,18 @@ pub fn score(
     inputs: &[PathBuf],
     json: bool,
 ) -> Result<()> {
-    let paths = expand_inputs(inputs)?;
-    if paths.len() < 2 {
+    let read = read_inputs(inputs, 1)?;
+    if read.len() < 2 {
         return Err(Error::input(format!(
             "scoring needs at least two frames, got {}",
-            paths.len()
+            read.len()
         )));
     }
     let gpt = MotoGpt::load(gpu, gpt)?;
     let tok = LatentMotionTokenizer::load(gpu, tokenizer)?;
-    let frames: Vec<Vec<f32>> = load_frames(&paths)?
+    let frames: Vec<Vec<f32>> = read
         .iter()
-        .map(|f| f.preprocess(&gpt.cfg.preprocess))
+        .map(|f| f.image.preprocess(&gpt.cfg.preprocess))
         .collect::<Result<_>>()?;
     let s = score::score_frames(&gpt, &tok, &frames, instruction)?;
     if json {
@@ -209,15 +209,14 @@ fn action_line(a: &[f32]) -> String {
 
 pub fn act(gpu: &Arc<Gpu>, a: &ActArgs) -> Result<()> {
     // Frames are read and checked before the model loads: a bad one fails at once.
-    let (paths, frames) = match a.obs {
-        Observations::Frame(f) => (vec![f.to_path_buf()], vec![RgbImage::load(f)?]),
+    let (names, frames): (Vec<String>, Vec<RgbImage>) = match a.obs {
+        Observations::Frame(f) => (vec![f.display().to_string()], vec![RgbImage::load(f)?]),
         Observations::Episode(inputs) => {
-            let paths = expand_inputs(inputs)?;
-            if paths.is_empty() {
+            let read = read_inputs(inputs, 1)?;
+            if read.is_empty() {
                 return Err(Error::input("the episode has no frames"));
             }
-            let frames = load_frames(&paths)?;
-            (paths, frames)
+            read.into_iter().map(|f| (f.name, f.image)).unzip()
         }
     };
     let t0 = Instant::now();
@@ -232,7 +231,7 @@ pub fn act(gpu: &Arc<Gpu>, a: &ActArgs) -> Result<()> {
         .collect::<Result<_>>()?;
     match a.obs {
         Observations::Frame(_) => step_once(&mut pol, &frames[0], a, load_ms, warm_ms),
-        Observations::Episode(_) => run_episode(&mut pol, &paths, &frames, a, load_ms, warm_ms),
+        Observations::Episode(_) => run_episode(&mut pol, &names, &frames, a, load_ms, warm_ms),
     }
 }
 
@@ -290,28 +289,23 @@ fn step_once(
 /// returns one action, so every frame calls).
 fn run_episode(
     pol: &mut Policy,
-    paths: &[PathBuf],
+    names: &[String],
     frames: &[Vec<f32>],
     a: &ActArgs,
     load_ms: f64,
     warm_ms: f64,
 ) -> Result<()> {
     pol.reset();
-    let mut pending = std::collections::VecDeque::new();
     let mut steps = Vec::with_capacity(frames.len());
     let mut call_ms = Vec::new();
     let pb = progress(frames.len(), false, "episode");
     for frame in frames {
-        let call = pending.is_empty();
-        if call {
-            let t = Instant::now();
-            pending.extend(pol.step(frame, a.instruction)?.actions);
+        let t = Instant::now();
+        let s = pol.select_action(frame, a.instruction)?;
+        if s.called {
             call_ms.push(ms(t));
         }
-        let action = pending
-            .pop_front()
-            .ok_or_else(|| Error::Gpu("a policy call returned no action".into()))?;
-        steps.push((call, action));
+        steps.push((s.called, s.action));
         if let Some(pb) = &pb {
             pb.inc(1);
         }
@@ -323,16 +317,20 @@ fn run_episode(
     sorted.sort_by(f64::total_cmp);
     let median = sorted[sorted.len() / 2];
     if a.json {
-        let rows: Vec<serde_json::Value> = paths.iter().zip(&steps).map(|(p, (call, act))| serde_json::json!({"frame": p.display().to_string(), "call": call, "action": act})).collect();
+        let rows: Vec<serde_json::Value> = names
+            .iter()
+            .zip(&steps)
+            .map(|(p, (call, act))| serde_json::json!({"frame": p, "call": call, "action": act}))
+            .collect();
         println!(
             "{}",
             serde_json::json!({"steps": rows, "calls": call_ms.len(), "timing_ms": {"load": load_ms, "warm_up": warm_ms, "calls": call_ms, "median_call": median}})
         );
     } else {
-        for (p, (call, act)) in paths.iter().zip(&steps) {
+        for (p, (call, act)) in names.iter().zip(&steps) {
             println!(
                 "{}{} {}",
-                p.display(),
+                p,
                 if *call { " *" } else { "  " },
                 action_line(act)
             );

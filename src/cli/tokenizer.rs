@@ -2,7 +2,7 @@
 
 use super::{progress, write_atomic, Dump};
 use moto::error::{Error, Result};
-use moto::image::{expand_inputs, load_frames, save_gif, to_rgb8, RgbImage};
+use moto::image::{read_inputs, save_gif, to_rgb8, RgbImage};
 use moto::models::tokenizer::LatentMotionTokenizer;
 use moto::Gpu;
 use std::path::{Path, PathBuf};
@@ -68,18 +68,18 @@ pub fn tokenize(gpu: &Arc<Gpu>, a: &TokenizeArgs) -> Result<()> {
     if a.stride == 0 {
         return Err(Error::input("--stride must be at least 1"));
     }
-    let paths: Vec<PathBuf> = expand_inputs(a.inputs)?
-        .into_iter()
-        .step_by(a.stride)
-        .collect();
-    if paths.len() < 2 {
+    // Frames are read and checked before the model loads: a bad one fails at once.
+    let kept = read_inputs(a.inputs, a.stride)?;
+    if kept.len() < 2 {
         return Err(Error::input(format!(
             "tokenizing needs at least two frames, got {}",
-            paths.len()
+            kept.len()
         )));
     }
     let m = LatentMotionTokenizer::load(gpu, a.model)?;
-    let frames = preprocess_all(&m, &load_frames(&paths)?)?;
+    let images: Vec<RgbImage> = kept.iter().map(|f| f.image.clone()).collect();
+    let frames = preprocess_all(&m, &images)?;
+    drop(images);
     let pb = progress(frames.len() - 1, a.quiet, "tokenizing");
     let enc = m.encode_with_progress(&frames, a.dump.is_some(), &mut |done, _| {
         if let Some(pb) = &pb {
@@ -99,7 +99,7 @@ pub fn tokenize(gpu: &Arc<Gpu>, a: &TokenizeArgs) -> Result<()> {
             .ids
             .iter()
             .enumerate()
-            .map(|(k, ids)| serde_json::json!({"from": paths[k].display().to_string(), "to": paths[k + 1].display().to_string(), "ids": ids}))
+            .map(|(k, ids)| serde_json::json!({"from": kept[k].name, "to": kept[k + 1].name, "ids": ids}))
             .collect();
         println!("{}", serde_json::json!({ "pairs": pairs }));
     } else {
@@ -186,34 +186,31 @@ pub struct ImitateArgs<'a> {
 /// Video imitation: the demo's motion tokens applied step by step to a new first frame, each
 /// decoded frame fed back (normalized, unclamped) as the next condition frame.
 pub fn imitate(gpu: &Arc<Gpu>, a: &ImitateArgs) -> Result<()> {
-    let paths: Vec<PathBuf> = expand_inputs(a.demo)?
-        .into_iter()
-        .step_by(a.stride.max(1))
-        .collect();
-    if paths.len() < 2 {
+    let demo = read_inputs(a.demo, a.stride.max(1))?;
+    if demo.len() < 2 {
         return Err(Error::input(format!(
             "the demo needs at least two frames, got {}",
-            paths.len()
+            demo.len()
         )));
     }
     let m = LatentMotionTokenizer::load(gpu, a.model)?;
-    let demo = preprocess_all(&m, &load_frames(&paths)?)?;
-    let enc = m.encode(&demo, a.dump.is_some())?;
-    let mut cur = RgbImage::load(a.frame)?.preprocess(&m.cfg.preprocess)?;
-    let mut out_frames = vec![to_rgb8(&cur, &m.cfg.preprocess)?];
-    let mut generated = Vec::new();
-    let pb = progress(enc.ids.len(), a.quiet, "imitating");
-    for ids in &enc.ids {
-        cur = m.decode(&[cur], std::slice::from_ref(ids))?.remove(0);
-        out_frames.push(to_rgb8(&cur, &m.cfg.preprocess)?);
-        generated.extend_from_slice(&cur);
-        if let Some(pb) = &pb {
-            pb.inc(1);
-        }
-    }
+    let demo = preprocess_all(&m, &demo.into_iter().map(|f| f.image).collect::<Vec<_>>())?;
+    let first = RgbImage::load(a.frame)?.preprocess(&m.cfg.preprocess)?;
+    let pb = progress(demo.len() - 1, a.quiet, "imitating");
+    let (enc, decoded) =
+        moto::pipelines::imitate::imitate(&m, &demo, &first, a.dump.is_some(), |done| {
+            if let Some(pb) = &pb {
+                pb.set_position(done as u64)
+            }
+        })?;
     if let Some(pb) = pb {
         pb.finish_and_clear();
     }
+    let out_frames = std::iter::once(&first)
+        .chain(&decoded)
+        .map(|f| to_rgb8(f, &m.cfg.preprocess))
+        .collect::<Result<Vec<_>>>()?;
+    let generated = decoded.concat();
     if let Some(p) = a.dump {
         let mut d = Dump::default();
         dump_encoded(&mut d, &m, &enc, demo.len());

@@ -121,11 +121,22 @@ enum Actions {
     Full(FullHandles),
 }
 
-/// Per-episode state: the temporal-ensemble buffers and the episode's instruction.
+/// Per-episode state: the temporal-ensemble buffers, the episode's instruction and the actions
+/// of the last call not yet taken.
 #[derive(Default)]
 pub struct Episode {
     ensemble: Option<Ensemble>,
     instruction: Option<String>,
+    /// Actions of the last call not yet taken ([`Policy::select_action`]).
+    pending: std::collections::VecDeque<Vec<f32>>,
+}
+
+/// One action of the evaluation loop.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Selected {
+    pub action: Vec<f32>,
+    /// Whether this frame called the model (the chunk before it was used up).
+    pub called: bool,
 }
 
 pub struct Policy {
@@ -205,6 +216,27 @@ impl Policy {
         self.episode = Episode::default();
     }
 
+    /// One action per observation, as the official evaluation loops run a policy (and LeRobot's
+    /// `select_action`): a call's chunk of actions serves this frame and the frames after it,
+    /// one each, and the frame after the last of them calls again. With the temporal ensemble a
+    /// call returns one action, so every frame calls.
+    pub fn select_action(&mut self, frame: &[f32], instruction: &str) -> Result<Selected> {
+        if self.episode.instruction.as_deref() != Some(instruction) {
+            self.reset();
+        }
+        let called = self.episode.pending.is_empty();
+        if called {
+            let actions = self.step(frame, instruction)?.actions;
+            self.episode.pending.extend(actions);
+        }
+        let action = self
+            .episode
+            .pending
+            .pop_front()
+            .ok_or_else(|| Error::Gpu("a policy call returned no action".into()))?;
+        Ok(Selected { action, called })
+    }
+
     /// One policy call on a normalized (3, S, S) frame, in the policy's own episode.
     pub fn step(&mut self, frame: &[f32], instruction: &str) -> Result<StepOut> {
         let mut ep = std::mem::take(&mut self.episode);
@@ -218,8 +250,8 @@ impl Policy {
     pub fn step_in(&self, ep: &mut Episode, frame: &[f32], instruction: &str) -> Result<StepOut> {
         if ep.instruction.as_deref() != Some(instruction) {
             *ep = Episode {
-                ensemble: None,
                 instruction: Some(instruction.to_string()),
+                ..Default::default()
             };
         }
         if self.opts.temporal_ensemble && ep.ensemble.is_none() {
