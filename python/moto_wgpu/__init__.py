@@ -9,6 +9,6 @@ folders made by ``convert`` (or ``moto convert``). Results equal the ``moto`` co
     ids = tok.tokenize(frames)            # uint8 (T, H, W, 3) -> int64 (T - 1, 8)
 """
 
-from ._moto import Device, MotoGPT, Policy, Tokenizer, adapters, convert, inspect
+from ._moto import Device, MotoGPT, Policy, Tokenizer, adapters, convert, inspect, read_frames
 
-__all__ = ["Device", "MotoGPT", "Policy", "Tokenizer", "adapters", "convert", "inspect"]
+__all__ = ["Device", "MotoGPT", "Policy", "Tokenizer", "adapters", "convert", "inspect", "read_frames"]

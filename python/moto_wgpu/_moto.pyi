@@ -121,3 +121,7 @@ def inspect(path: PathLike, verify: bool = False) -> str:
 
 def adapters() -> List[str]:
     """Every GPU adapter present, as ``moto info`` lists them."""
+
+def read_frames(inputs: Union[PathLike, Sequence[PathLike]], stride: int = 1) -> npt.NDArray[np.uint8]:
+    """Every ``stride``-th frame of the inputs (image files, folders of frames, videos) as uint8
+    (T, H, W, 3), read as the CLI reads them; a video decoded only in part raises ValueError."""

@@ -691,6 +691,34 @@ fn inspect(py: Python<'_>, path: PathBuf, verify: bool) -> PyResult<String> {
     .map_err(py_err)
 }
 
+/// Every `stride`-th frame of the inputs as uint8 (T, H, W, 3), read as the CLI reads them:
+/// image files, folders of frames, videos (a video decoded only in part raises ValueError).
+#[pyfunction]
+#[pyo3(signature = (inputs, stride=1))]
+fn read_frames<'py>(
+    py: Python<'py>,
+    inputs: &Bound<'py, PyAny>,
+    stride: usize,
+) -> PyResult<Bound<'py, PyArray4<u8>>> {
+    let paths: Vec<PathBuf> = match inputs.extract::<PathBuf>() {
+        Ok(p) => vec![p],
+        Err(_) => inputs
+            .extract()
+            .map_err(|_| value_err("inputs must be a path or a sequence of paths"))?,
+    };
+    let frames = py.detach(|| read_inputs(&paths, stride).map_err(py_err))?;
+    let (h, w) = frames
+        .first()
+        .map_or((0, 0), |f| (f.image.height, f.image.width));
+    let data: Vec<u8> = frames
+        .iter()
+        .flat_map(|f| f.image.data.iter().copied())
+        .collect();
+    Ok(Array4::from_shape_vec((frames.len(), h, w, 3), data)
+        .map_err(|e| PyRuntimeError::new_err(e.to_string()))?
+        .into_pyarray(py))
+}
+
 /// Every adapter present, described as `moto info` lists them.
 #[pyfunction]
 fn adapters(py: Python<'_>) -> Vec<String> {
@@ -717,5 +745,6 @@ fn _moto(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(convert, m)?)?;
     m.add_function(wrap_pyfunction!(inspect, m)?)?;
     m.add_function(wrap_pyfunction!(adapters, m)?)?;
+    m.add_function(wrap_pyfunction!(read_frames, m)?)?;
     Ok(())
 }

@@ -4,12 +4,15 @@ use crate::error::{Error, Result};
 
 /// Which adapter to use: any mix of a backend (`vulkan`, `metal`, `dx12`, `gl`), a device type
 /// (`discrete`, `integrated`, `virtual`, `cpu`) and name substrings, separated by `:` or `,`,
-/// all of which must match. Empty = any. Example: `vulkan:llvmpipe`, `discrete`, `nvidia`.
+/// all of which must match, and `#N` for the N-th (from 0) of the matching adapters in the
+/// order the drivers list them (one process per GPU: `discrete:#1`). Empty = any. Example:
+/// `vulkan:llvmpipe`, `discrete`, `nvidia`.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct AdapterSpec {
     pub backend: Option<wgpu::Backend>,
     pub device_type: Option<wgpu::DeviceType>,
     pub names: Vec<String>,
+    pub index: Option<usize>,
 }
 
 /// The backends by the names `--adapter` takes, the first of each the one it prints.
@@ -37,7 +40,11 @@ impl AdapterSpec {
             .filter(|t| !t.is_empty())
         {
             let low = tok.to_ascii_lowercase();
-            if let Some(&(_, b)) = BACKENDS
+            if let Some(n) = low.strip_prefix('#') {
+                spec.index = Some(n.parse().map_err(|_| {
+                    Error::input(format!("adapter index `{tok}` is not `#` and a number"))
+                })?);
+            } else if let Some(&(_, b)) = BACKENDS
                 .iter()
                 .find(|(names, _)| names.contains(&low.as_str()))
             {
@@ -79,10 +86,12 @@ impl std::fmt::Display for AdapterSpec {
                 .find(|e| e.1 == d)
                 .map_or("other type", |e| e.0)
         });
+        let index = self.index.map(|i| format!("#{i}"));
         let parts: Vec<&str> = backend
             .into_iter()
             .chain(dtype)
             .chain(self.names.iter().map(String::as_str))
+            .chain(index.as_deref())
             .collect();
         if parts.is_empty() {
             f.write_str("any")
@@ -124,14 +133,26 @@ pub(crate) async fn pick(spec: &AdapterSpec) -> Result<wgpu::Adapter> {
         .into_iter()
         .filter(|a| spec.matches(&a.get_info()))
         .collect();
-    matching.sort_by_key(|a| rank(a.get_info().device_type));
-    matching.into_iter().next().ok_or_else(|| Error::NoAdapter {
-        detail: if seen.is_empty() {
-            String::new()
-        } else {
-            format!(" matching `{spec}` (present: {})", seen.join("; "))
-        },
-    })
+    // By index: the drivers' own order, so that `#N` names the same GPU in every process.
+    if spec.index.is_none() {
+        matching.sort_by_key(|a| rank(a.get_info().device_type));
+    }
+    let count = matching.len();
+    matching
+        .into_iter()
+        .nth(spec.index.unwrap_or(0))
+        .ok_or_else(|| Error::NoAdapter {
+            detail: if seen.is_empty() {
+                String::new()
+            } else if count > 0 {
+                format!(
+                    " matching `{spec}`: {count} adapter(s) match (present: {})",
+                    seen.join("; ")
+                )
+            } else {
+                format!(" matching `{spec}` (present: {})", seen.join("; "))
+            },
+        })
 }
 
 pub fn describe_adapter(info: &wgpu::AdapterInfo) -> String {
@@ -154,11 +175,13 @@ mod tests {
         assert_eq!(s.device_type, Some(wgpu::DeviceType::Cpu));
         assert_eq!(s.names, vec!["foo".to_string()]);
         assert_eq!(AdapterSpec::parse("").unwrap(), AdapterSpec::default());
+        assert_eq!(AdapterSpec::parse("discrete:#2").unwrap().index, Some(2));
+        assert!(AdapterSpec::parse("#x").is_err());
     }
 
     #[test]
     fn spec_prints_as_it_is_given() {
-        for text in ["vulkan:discrete:rtx", "cpu:foo", "metal"] {
+        for text in ["vulkan:discrete:rtx", "cpu:foo", "metal", "discrete:#1"] {
             let spec = AdapterSpec::parse(text).unwrap();
             assert_eq!(spec.to_string(), text);
             assert_eq!(AdapterSpec::parse(&spec.to_string()).unwrap(), spec);
