@@ -6,13 +6,18 @@ use common::*;
 use std::path::Path;
 use std::process::Command;
 
-fn moto(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_moto"))
+/// The `moto` binary with no kernel timing and a runtime folder for Mesa.
+fn run(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_moto"))
         .args(args)
         .env("XDG_RUNTIME_DIR", std::env::temp_dir())
         .env("MOTO_TUNE", "0")
         .output()
-        .unwrap();
+        .unwrap()
+}
+
+fn moto(args: &[&str]) -> (bool, String, String) {
+    let out = run(args);
     (
         out.status.success(),
         String::from_utf8_lossy(&out.stdout).into(),
@@ -862,12 +867,7 @@ fn png_claiming(path: &Path, w: u32, h: u32) {
 }
 
 fn exit_code(args: &[&str]) -> (Option<i32>, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_moto"))
-        .args(args)
-        .env("XDG_RUNTIME_DIR", std::env::temp_dir())
-        .env("MOTO_TUNE", "0")
-        .output()
-        .unwrap();
+    let out = run(args);
     (
         out.status.code(),
         String::from_utf8_lossy(&out.stderr).into(),

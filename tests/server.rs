@@ -2,6 +2,7 @@
 //! actions as the library, bad requests get an error and a clean close, others keep working.
 
 mod common;
+use common::openpi::{connect, key, ndarray, request, Ws};
 use common::*;
 use moto::image::RgbImage;
 use moto::models::moto_gpt::MotoGpt;
@@ -9,7 +10,7 @@ use moto::pipelines::policy::{Policy, PolicyOptions};
 use moto::server::{start, ServerOptions};
 use rmpv::Value;
 use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::net::TcpStream;
 use tungstenite::Message;
 
 const INSTR: &str = "pick up the red block";
@@ -28,71 +29,8 @@ fn image(f: &str) -> RgbImage {
     RgbImage::load(&fixtures().join(format!("inputs/calvin_2786_2850_{f}.png"))).unwrap()
 }
 
-fn ndarray(data: Vec<u8>, dtype: &str, shape: &[u64]) -> Value {
-    Value::Map(vec![
-        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-        (Value::Binary(b"data".to_vec()), Value::Binary(data)),
-        (Value::Binary(b"dtype".to_vec()), Value::from(dtype)),
-        (
-            Value::Binary(b"shape".to_vec()),
-            Value::Array(shape.iter().map(|&d| Value::from(d)).collect()),
-        ),
-    ])
-}
-
-fn request(img: &RgbImage, prompt: &str) -> Vec<u8> {
-    let v = Value::Map(vec![
-        (
-            Value::from("observation/image"),
-            ndarray(
-                img.data.clone(),
-                "|u1",
-                &[img.height as u64, img.width as u64, 3],
-            ),
-        ),
-        (Value::from("prompt"), Value::from(prompt)),
-    ]);
-    let mut out = Vec::new();
-    rmpv::encode::write_value(&mut out, &v).unwrap();
-    out
-}
-
-type Ws = tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>;
-
-fn connect(addr: SocketAddr, key: Option<&str>) -> Result<(Ws, Value), tungstenite::Error> {
-    use tungstenite::client::IntoClientRequest;
-    let mut req = format!("ws://{addr}").into_client_request().unwrap();
-    if let Some(k) = key {
-        req.headers_mut()
-            .insert("authorization", format!("Api-Key {k}").parse().unwrap());
-    }
-    let (mut ws, _) = tungstenite::connect(req)?;
-    let meta = match ws.read().unwrap() {
-        Message::Binary(b) => rmpv::decode::read_value(&mut &b[..]).unwrap(),
-        m => panic!("metadata frame was {m:?}"),
-    };
-    Ok((ws, meta))
-}
-
-fn key<'a>(m: &'a Value, k: &str) -> &'a Value {
-    m.as_map()
-        .unwrap()
-        .iter()
-        .find(|(a, _)| a.as_str() == Some(k) || matches!(a, Value::Binary(b) if b == k.as_bytes()))
-        .map(|(_, v)| v)
-        .unwrap_or_else(|| panic!("no key {k}"))
-}
-
 fn actions(reply: &Value) -> Vec<f32> {
-    let a = key(reply, "actions");
-    assert_eq!(key(a, "dtype").as_str(), Some("<f4"));
-    match key(a, "data") {
-        Value::Binary(b) => b
-            .chunks(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect(),
-        _ => panic!("no data"),
-    }
+    openpi::actions(reply).0
 }
 
 fn infer(ws: &mut Ws, img: &RgbImage, prompt: &str) -> Value {

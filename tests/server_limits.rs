@@ -3,12 +3,12 @@
 //! in time here (short deadlines) and the server keeps serving.
 
 mod common;
+use common::openpi::{self, Ws};
 use common::*;
 use moto::image::RgbImage;
 use moto::models::moto_gpt::MotoGpt;
 use moto::pipelines::policy::{Policy, PolicyOptions};
 use moto::server::{start, ServerOptions};
-use rmpv::Value;
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::sync::OnceLock;
@@ -61,9 +61,16 @@ fn status_after(parts: &[&str], pause: Duration) -> String {
         }
         s.write_all(p.as_bytes()).unwrap();
     }
+    // Up to the end of the status line, however the answer is split into segments.
+    let mut got = Vec::new();
     let mut buf = [0u8; 512];
-    let n = s.read(&mut buf).unwrap_or(0);
-    String::from_utf8_lossy(&buf[..n])
+    while !got.windows(2).any(|w| w == b"\r\n") {
+        match s.read(&mut buf) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => got.extend_from_slice(&buf[..n]),
+        }
+    }
+    String::from_utf8_lossy(&got)
         .lines()
         .next()
         .unwrap_or("")
@@ -165,61 +172,15 @@ fn stalled_handshakes_and_messages_are_closed_at_their_deadline() {
 }
 
 fn request(img: &RgbImage) -> Vec<u8> {
-    let v = Value::Map(vec![
-        (
-            Value::from("observation/image"),
-            Value::Map(vec![
-                (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-                (
-                    Value::Binary(b"data".to_vec()),
-                    Value::Binary(img.data.clone()),
-                ),
-                (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
-                (
-                    Value::Binary(b"shape".to_vec()),
-                    Value::Array(vec![
-                        Value::from(img.height as u64),
-                        Value::from(img.width as u64),
-                        Value::from(3u64),
-                    ]),
-                ),
-            ]),
-        ),
-        (Value::from("prompt"), Value::from(INSTR)),
-    ]);
-    let mut out = Vec::new();
-    rmpv::encode::write_value(&mut out, &v).unwrap();
-    out
+    openpi::request(img, INSTR)
 }
 
 fn frame() -> RgbImage {
     RgbImage::load(&fixtures().join(format!("inputs/{CLIP}_f000.png"))).unwrap()
 }
 
-type Ws = tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>;
-
 fn reply_rows(ws: &mut Ws) -> u64 {
-    match ws.read().unwrap() {
-        Message::Binary(b) => {
-            let v = rmpv::decode::read_value(&mut &b[..]).unwrap();
-            let a = &v
-                .as_map()
-                .unwrap()
-                .iter()
-                .find(|(k, _)| k.as_str() == Some("actions"))
-                .unwrap()
-                .1;
-            let shape = &a
-                .as_map()
-                .unwrap()
-                .iter()
-                .find(|(k, _)| matches!(k, Value::Binary(b) if b == b"shape"))
-                .unwrap()
-                .1;
-            shape.as_array().unwrap()[0].as_u64().unwrap()
-        }
-        m => panic!("reply was {m:?}"),
-    }
+    openpi::actions(&openpi::read_value(ws)).1
 }
 
 #[test]

@@ -3,6 +3,7 @@
 //! equal to the library's), and the accept loop with its descriptors exhausted.
 
 mod common;
+use common::openpi::{self, pack, Ws};
 use common::*;
 use moto::image::RgbImage;
 use moto::models::moto_gpt::MotoGpt;
@@ -86,32 +87,12 @@ fn cpu_seconds(pid: u32) -> f64 {
     (fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap()) / ticks
 }
 
-fn pack(v: &Value) -> Vec<u8> {
-    let mut out = Vec::new();
-    rmpv::encode::write_value(&mut out, v).unwrap();
-    out
+fn request(img: &RgbImage) -> Vec<u8> {
+    openpi::request(img, INSTR)
 }
 
 fn ndarray(data: Vec<u8>, shape: &[u64]) -> Value {
-    Value::Map(vec![
-        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-        (Value::Binary(b"data".to_vec()), Value::Binary(data)),
-        (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
-        (
-            Value::Binary(b"shape".to_vec()),
-            Value::Array(shape.iter().map(|&d| Value::from(d)).collect()),
-        ),
-    ])
-}
-
-fn request(img: &RgbImage) -> Vec<u8> {
-    pack(&Value::Map(vec![
-        (
-            Value::from("observation/image"),
-            ndarray(img.data.clone(), &[img.height as u64, img.width as u64, 3]),
-        ),
-        (Value::from("prompt"), Value::from(INSTR)),
-    ]))
+    openpi::ndarray(data, "|u1", shape)
 }
 
 /// Bad requests of every kind the soak mixes in; each closes its connection with an error.
@@ -134,43 +115,12 @@ fn bad_requests(img: &RgbImage) -> Vec<Vec<u8>> {
     ]
 }
 
-type Ws = tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>;
-
 fn connect(addr: SocketAddr) -> Ws {
-    let (mut ws, _) = tungstenite::connect(format!("ws://{addr}")).unwrap();
-    assert!(
-        matches!(ws.read().unwrap(), Message::Binary(_)),
-        "no metadata"
-    );
-    ws
+    openpi::connect(addr, None).unwrap().0
 }
 
 fn actions(ws: &mut Ws) -> Vec<f32> {
-    let v = match ws.read().unwrap() {
-        Message::Binary(b) => rmpv::decode::read_value(&mut &b[..]).unwrap(),
-        m => panic!("reply was {m:?}"),
-    };
-    let a = &v
-        .as_map()
-        .unwrap()
-        .iter()
-        .find(|(k, _)| k.as_str() == Some("actions"))
-        .unwrap()
-        .1;
-    match &a
-        .as_map()
-        .unwrap()
-        .iter()
-        .find(|(k, _)| matches!(k, Value::Binary(b) if b == b"data"))
-        .unwrap()
-        .1
-    {
-        Value::Binary(b) => b
-            .chunks(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect(),
-        _ => panic!("no data"),
-    }
+    openpi::actions(&openpi::read_value(ws)).0
 }
 
 const CLIENTS: usize = 8;

@@ -134,10 +134,11 @@ impl Conn {
         }
     }
 
-    /// Answers a plain HTTP request and closes.
+    /// Answers a plain HTTP request (in one write, so that the status line arrives whole).
     pub fn respond(&mut self, status: &str, body: &str) -> io::Result<()> {
         self.tcp.set_write_timeout(Some(Duration::from_secs(5)))?;
-        write!(self.tcp, "HTTP/1.1 {status}\r\ncontent-type: text/plain\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}", body.len())?;
+        let response = format!("HTTP/1.1 {status}\r\ncontent-type: text/plain\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}", body.len());
+        self.tcp.write_all(response.as_bytes())?;
         self.tcp.flush()
     }
 

@@ -2,6 +2,8 @@
 //! error metrics, fixture paths.
 #![allow(dead_code)]
 
+pub mod openpi;
+
 use moto::{Gpu, GpuOptions};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
