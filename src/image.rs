@@ -14,7 +14,7 @@ pub struct RgbImage {
 }
 
 /// The largest image side read from a file, in pixels: the size is read from the header and
-/// refused before any pixel is decoded (a 420 KB PNG can claim 12000x12000 pixels).
+/// refused before any pixel is decoded (a small compressed file can claim a huge size).
 pub const MAX_IMAGE_SIDE: u32 = 8192;
 /// The most memory one decode may allocate.
 const MAX_DECODE_BYTES: u64 = 512 << 20;

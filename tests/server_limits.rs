@@ -258,24 +258,12 @@ fn connections_over_the_limit_get_503_and_a_freed_slot_serves_again() {
 fn decoding_bombs_are_refused_with_an_error() {
     let _g = serial();
     let n: u32 = 30 << 20;
-    let nils = [&[0xdd][..], &n.to_be_bytes(), &vec![0xc0; n as usize]].concat();
-    let nested = [
-        &[0x81, 0xa6][..],
-        b"prompt",
-        &[0xdd],
-        &n.to_be_bytes(),
-        &vec![0xc0; n as usize],
-    ]
-    .concat();
+    let (nils, nested) = (
+        openpi::bombs::nils(n),
+        openpi::bombs::nils_under("prompt", n),
+    );
     // Three million unknown keys, skipped without allocating; then nothing to run.
-    let keys: u32 = 3 << 20;
-    let mut many = vec![0xdf];
-    many.extend_from_slice(&keys.to_be_bytes());
-    for i in 0..keys {
-        many.push(0xa8);
-        many.extend_from_slice(format!("k{i:07}").as_bytes());
-        many.push(0xc0);
-    }
+    let many = openpi::bombs::many_keys(3 << 20);
     for (bomb, needle) in [
         (nils, "not a msgpack map"),
         (nested, "`prompt` is not a string"),

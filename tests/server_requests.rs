@@ -3,6 +3,7 @@
 //! a seeded mutation loop (the fuzz target's work, in `cargo test`).
 
 mod common;
+use common::openpi::bombs;
 use moto::server::request::decode;
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
@@ -136,41 +137,20 @@ fn a_request_allocates_its_image_and_little_else() {
 #[test]
 fn decoding_bombs_allocate_nothing() {
     let n: u32 = 30 << 20;
-    let nils = [&[0xdd][..], &n.to_be_bytes(), &vec![0xc0; n as usize]].concat();
-    assert!(check(&nils, "30M nils")
+    assert!(check(&bombs::nils(n), "30M nils")
         .unwrap_err()
         .contains("not a msgpack map"));
-    let nested = [
-        &[0x81, 0xa6][..],
-        b"prompt",
-        &[0xdd],
-        &n.to_be_bytes(),
-        &vec![0xc0; n as usize],
-    ]
-    .concat();
-    assert!(check(&nested, "prompt of 30M nils").is_err());
-    let skipped = [
-        &[0x81, 0xa5][..],
-        b"state",
-        &[0xdd],
-        &n.to_be_bytes(),
-        &vec![0xc0; n as usize],
-    ]
-    .concat();
-    assert!(check(&skipped, "30M nils under an unknown key")
-        .unwrap()
-        .image
-        .is_none());
+    assert!(check(&bombs::nils_under("prompt", n), "prompt of 30M nils").is_err());
+    assert!(check(
+        &bombs::nils_under("state", n),
+        "30M nils under an unknown key"
+    )
+    .unwrap()
+    .image
+    .is_none());
     let deep = [&[0x81, 0xa5][..], b"state", &vec![0x91; 1 << 20], &[0xc0]].concat();
     assert!(check(&deep, "a million nested arrays").is_ok());
-    let keys: u32 = 1 << 20;
-    let mut many = [&[0xdf][..], &keys.to_be_bytes()].concat();
-    for i in 0..keys {
-        many.push(0xa8);
-        many.extend_from_slice(format!("k{i:07}").as_bytes());
-        many.push(0xc0);
-    }
-    assert!(check(&many, "a million keys").is_ok());
+    assert!(check(&bombs::many_keys(1 << 20), "a million keys").is_ok());
     // A shape of 4096 x 4096 over 12 bytes: refused before 48 MiB are allocated.
     assert!(
         check(&request(&[0; 12], 4096, 4096, &[0xc0]), "lying shape")

@@ -97,10 +97,9 @@ fn ndarray(data: Vec<u8>, shape: &[u64]) -> Value {
 
 /// Bad requests of every kind the soak mixes in; each closes its connection with an error.
 fn bad_requests(img: &RgbImage) -> Vec<Vec<u8>> {
-    let n: u32 = 1 << 20;
     vec![
         b"\x85\xa3ab".to_vec(),
-        [&[0xdd][..], &n.to_be_bytes(), &vec![0xc0; n as usize]].concat(),
+        openpi::bombs::nils(1 << 20),
         pack(&Value::Map(vec![
             (
                 Value::from("observation/image"),

@@ -251,9 +251,10 @@ class TokenizeVideos:
         return {k: np.array([r[k] for r in rows]) for k in ("key", "status", "pairs", "error")}
 
 
-def _write_json(path: pathlib.Path, value: Any) -> None:
+def _write_text(path: pathlib.Path, text: str) -> None:
+    """Writes under a temporary name and renames, so that no reader sees half a file."""
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    tmp.write_text(json.dumps(value, indent=1) + "\n")
+    tmp.write_text(text)
     os.replace(tmp, path)
 
 
@@ -282,7 +283,7 @@ def tokenize(
     videos = find_videos(inputs, camera)
     out.mkdir(parents=True, exist_ok=True)
     model_sum = model_checksum(model)
-    _write_json(out / "manifest.json", {"format": FORMAT, "model": model, "model_checksum": model_sum, "stride": stride, "config": config["model"], "videos": len(videos)})
+    _write_text(out / "manifest.json", json.dumps({"format": FORMAT, "model": model, "model_checksum": model_sum, "stride": stride, "config": config["model"], "videos": len(videos)}, indent=1) + "\n")
     started = False
     if not ray.is_initialized():
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -314,9 +315,7 @@ def tokenize(
     errors = [r for r in results if r["status"] == "error"]
     by_key = {v.key: v for v in videos}
     lines = [json.dumps({"key": r["key"], "video": by_key[r["key"]].path, "episode": by_key[r["key"]].episode, "error": r["error"]}) for r in errors]
-    tmp = out / f".errors.jsonl.partial-{os.getpid()}"
-    tmp.write_text("".join(line + "\n" for line in lines))
-    os.replace(tmp, out / "errors.jsonl")
+    _write_text(out / "errors.jsonl", "".join(line + "\n" for line in lines))
     return {
         "done": sum(r["status"] == "done" for r in results),
         "skipped": sum(r["status"] == "skipped" for r in results),

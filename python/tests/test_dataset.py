@@ -13,10 +13,9 @@ import sys
 import tempfile
 import time
 
-import numpy as np
 import pytest
 
-from conftest import FIXTURES, VIDEOS, cli_json
+from conftest import VIDEOS, cli_json
 
 ray = pytest.importorskip("ray", reason="the dataset tests need ray[data] (.ci/run installs it)")
 pq = pytest.importorskip("pyarrow.parquet")

@@ -1,7 +1,7 @@
 //! One request of the openpi protocol, decoded with bounded cost before anything is known about
 //! it: the message is read in place (no value tree), so a request costs its wire bytes plus the
 //! one copy of its image, whatever it claims. A generic msgpack decoder builds a value per
-//! element first, so an array of 30M nils made the server allocate over a gigabyte.
+//! element first, so a message of millions of nils cost tens of bytes per byte received.
 //!
 //! The top level must be a map. Its known keys are decoded (`observation/image` or `image`,
 //! `prompt`, `reset`); any other key is skipped without allocating, since openpi clients send

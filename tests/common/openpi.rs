@@ -87,3 +87,33 @@ pub fn actions(reply: &Value) -> (Vec<f32>, u64) {
         _ => panic!("no data"),
     }
 }
+
+/// Decoding bombs: msgpack that claims or holds far more values than any request needs.
+pub mod bombs {
+    /// An array of `n` nils (msgpack `array32`).
+    pub fn nils(n: u32) -> Vec<u8> {
+        [&[0xdd][..], &n.to_be_bytes(), &vec![0xc0; n as usize]].concat()
+    }
+
+    /// `{key: [nil x n]}`.
+    pub fn nils_under(key: &str, n: u32) -> Vec<u8> {
+        assert!(key.len() < 32, "a fixstr key");
+        [
+            &[0x81, 0xa0 | key.len() as u8][..],
+            key.as_bytes(),
+            &nils(n),
+        ]
+        .concat()
+    }
+
+    /// A map of `n` unknown keys (`k0000000`, ...), each to nil.
+    pub fn many_keys(n: u32) -> Vec<u8> {
+        let mut out = [&[0xdf][..], &n.to_be_bytes()].concat();
+        for i in 0..n {
+            out.push(0xa8);
+            out.extend_from_slice(format!("k{i:07}").as_bytes());
+            out.push(0xc0);
+        }
+        out
+    }
+}
