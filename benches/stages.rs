@@ -9,7 +9,7 @@ fn main() {
     let f16 = std::env::var("MOTO_BENCH_F16").is_ok_and(|v| v == "1");
     let print = |r: &moto::bench::Row| println!("{}", moto::bench::format_row(r));
     if let Err(e) = moto::bench::tokenizer(&gpu, 5, f16, print)
-        .and_then(|_| moto::bench::gpt(&gpu, 5, f16, print))
+        .and_then(|_| moto::bench::gpt(&gpu, 5, f16, moto::SOURCE_WEIGHTS_DIR.as_ref(), print))
     {
         common::fail(e);
     }

@@ -19,10 +19,6 @@ pub mod server;
 pub use error::{Error, Result};
 pub use gpu::{Gpu, GpuOptions, Graph, Tensor};
 
-/// The shipped demo weights and sample frames: `MOTO_WEIGHTS`, else `weights/` of the source
-/// tree this binary was built from (a binary run on another machine sets `MOTO_WEIGHTS`).
-pub fn shipped_weights_dir() -> std::path::PathBuf {
-    std::env::var_os("MOTO_WEIGHTS")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights"))
-}
+/// The shipped demo weights and sample frames in the source tree this crate was built from
+/// (the CLI lets `MOTO_WEIGHTS` point elsewhere, for a binary run on another machine).
+pub const SOURCE_WEIGHTS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/weights");

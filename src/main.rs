@@ -18,6 +18,25 @@ struct Cli {
     /// name substring, joined by ':' (e.g. `vulkan:llvmpipe`). Default: the best one present.
     #[arg(long, global = true, env = "MOTO_ADAPTER")]
     adapter: Option<String>,
+    /// Leave SHADER_F16 off: f32 weights and kernels only.
+    #[arg(long, global = true, env = "MOTO_NO_F16")]
+    no_f16: bool,
+    /// Leave SUBGROUP off: the portable kernels only.
+    #[arg(long, global = true, env = "MOTO_NO_SUBGROUP")]
+    no_subgroup: bool,
+    /// Keep matmul weights in f32 even where a model folder stores f16.
+    #[arg(long, global = true)]
+    f32_weights: bool,
+    /// Choose kernels as for that kind of adapter, whatever the adapter is: `gpu` runs a
+    /// GPU's kernel choices on lavapipe (for tests), `cpu` a CPU adapter's.
+    #[arg(long, global = true, env = "MOTO_KERNELS_FOR", value_parser = ["cpu", "gpu"])]
+    kernels_for: Option<String>,
+    /// CPU adapters: leave lavapipe's compute threads to the scheduler instead of pinning them.
+    #[arg(long, global = true)]
+    no_pin: bool,
+    /// Print how long building the kernels' pipelines took.
+    #[arg(long, global = true)]
+    log_pipelines: bool,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -249,6 +268,15 @@ enum Cmd {
         /// weights' memory where the adapter has SHADER_F16.
         #[arg(long, value_enum, default_value = "f32", global = true)]
         dtype: DTypeArg,
+        /// Force a kernel choice for an A/B run (repeatable): mm-no-tiled, mm-no-splitk,
+        /// mm-tiled-rows=1|2|4, mm-coop, no-bind-cache, ... (`moto bench --force help` lists
+        /// them all).
+        #[arg(long, global = true, value_name = "CHOICE")]
+        force: Vec<String>,
+        /// Print each stage's per-kernel GPU-time table under its row (adapters with
+        /// timestamp queries).
+        #[arg(long, global = true)]
+        profile: bool,
     },
 }
 
@@ -323,11 +351,32 @@ enum BenchWhat {
     },
 }
 
-fn open(cli: &Cli) -> moto::Result<std::sync::Arc<Gpu>> {
-    let gpu = Gpu::new(&GpuOptions {
+/// The device options of `cli`'s global flags (and, for `moto bench`, its `--force`d kernel
+/// choices).
+fn gpu_options(cli: &Cli) -> moto::Result<GpuOptions> {
+    let mut kernels = moto::gpu::KernelOverrides::default();
+    if let Some(k) = &cli.kernels_for {
+        kernels.set(&format!("kernels-for={k}"))?;
+    }
+    if let Cmd::Bench { force, .. } = &cli.cmd {
+        for f in force {
+            kernels.set(f)?;
+        }
+    }
+    Ok(GpuOptions {
         adapter: cli.adapter.clone(),
+        no_f16: cli.no_f16,
+        no_subgroup: cli.no_subgroup,
+        f32_weights: cli.f32_weights,
+        kernels,
+        no_pin: cli.no_pin,
+        log_pipelines: cli.log_pipelines,
         ..Default::default()
-    })?;
+    })
+}
+
+fn open(cli: &Cli) -> moto::Result<std::sync::Arc<Gpu>> {
+    let gpu = Gpu::new(&gpu_options(cli)?)?;
     eprintln!("adapter: {}", describe_adapter(&gpu.info));
     Ok(gpu)
 }
@@ -344,10 +393,7 @@ fn info(cli: &Cli) -> moto::Result<()> {
     println!("  backend      {:?}", i.backend);
     println!("  device type  {:?}", i.device_type);
     if gpu.kernel_device() != i.device_type {
-        println!(
-            "  kernels for  {:?} (MOTO_KERNELS_FOR)",
-            gpu.kernel_device()
-        );
+        println!("  kernels for  {:?} (--kernels-for)", gpu.kernel_device());
     }
     println!("  driver       {} {}", i.driver, i.driver_info);
     println!(
@@ -388,7 +434,7 @@ fn info(cli: &Cli) -> moto::Result<()> {
         l.max_compute_workgroups_per_dimension
     );
     let c = &gpu.caps;
-    println!("optional features in use (MOTO_NO_F16 / MOTO_NO_SUBGROUP / MOTO_NO_TIMESTAMP switch them off):");
+    println!("optional features in use (--no-f16 / --no-subgroup switch them off):");
     println!("  SHADER_F16       {}", if c.f16 { "yes" } else { "no" });
     println!(
         "  SUBGROUP         {}",
@@ -411,7 +457,7 @@ fn info(cli: &Cli) -> moto::Result<()> {
             (true, _, _) => "yes (16x16x16 f16 -> f32: matmul_coop, X rounded to f16)",
             (false, true, _) => "no (the adapter offers no cooperative matrices)",
             (false, false, false) => "no (none of 16x16x16 f16 -> f32)",
-            (false, false, true) => "offered, off (MOTO_MM_COOP=1 turns it on; needs SHADER_F16 and a fixed subgroup size of 16, 32 or 64)",
+            (false, false, true) => "offered, off (`moto bench --force mm-coop` runs it; needs SHADER_F16 and a fixed subgroup size of 16, 32 or 64)",
         }
     );
     for p in &gpu.coop_offered {
@@ -429,47 +475,6 @@ fn info(cli: &Cli) -> moto::Result<()> {
                 ""
             }
         );
-    }
-    let (sg8, qpl) = (
-        moto::ops::tune::sg8_applies(&gpu),
-        moto::ops::tune::attn_qpl_applies(&gpu),
-    );
-    if sg8 || qpl {
-        let file = moto::gpu::tuning::cache_file();
-        let where_ = file
-            .as_ref()
-            .map_or("no cache folder".to_string(), |f| f.display().to_string());
-        println!("kernel choices measured on this adapter (at the first model load; {where_}; MOTO_TUNE=0 keeps the defaults):");
-        // Read from the cache only: `info` measures nothing.
-        let stored = |what: &str| {
-            (!gpu.overrides.tune_off)
-                .then(|| gpu.tuned_stored(file.as_deref(), what))
-                .flatten()
-        };
-        if qpl {
-            println!(
-                "  attention_sg     {}",
-                match stored(moto::ops::tune::ATTN_QPL) {
-                    Some(r) => format!("2 queries per lane took {r:.2}x the time of 4: up to {} per lane, K and V from a texture", if r > 1.0 { 4 } else { 2 }),
-                    None => "not measured yet (up to 2 queries per lane, K and V from a texture)".into(),
-                }
-            );
-        }
-        if sg8 {
-            println!(
-                "  matmul_sg8       {}",
-                match stored(moto::ops::tune::sg8_what(&gpu)) {
-                    Some(c) => {
-                        let (four, two) = (
-                            moto::ops::matmul::sg4_cost(!gpu.overrides.mm_no_xtex),
-                            moto::ops::matmul::SG2_COST,
-                        );
-                        format!("cost per padded row and column {c:.3} against {four:.2} for matmul_sg4 and {two:.2} for matmul_sg2: {}", if c < four.min(two) { "eight column groups where they pad alike" } else { "fewer column groups" })
-                    }
-                    None => "not measured yet (fewer column groups)".into(),
-                }
-            );
-        }
     }
     Ok(())
 }
@@ -741,83 +746,75 @@ fn run(cli: &Cli) -> moto::Result<()> {
             Ok(())
         }
         Cmd::Bench {
-            what: None,
+            what,
             json,
             dtype,
+            force,
+            profile,
         } => {
-            moto::bench::tokenizer_path()?;
+            if force.iter().any(|f| f == "help") {
+                for (name, what) in moto::gpu::KernelOverrides::NAMES {
+                    println!("  {name:<22} {what}");
+                }
+                return Ok(());
+            }
+            let json = match what {
+                None => *json,
+                Some(
+                    BenchWhat::Tokenizer { json }
+                    | BenchWhat::Gpt { json }
+                    | BenchWhat::Policy { json }
+                    | BenchWhat::Kernels { json, .. },
+                ) => *json,
+            };
+            let weights = cli::options::weights_dir();
+            let stages = matches!(
+                what,
+                None | Some(BenchWhat::Gpt { .. } | BenchWhat::Policy { .. })
+            );
+            if stages {
+                moto::bench::tokenizer_path(&weights)?;
+            }
             let gpu = open(cli)?;
             if !json {
                 println!("moto bench on {}", gpu.adapter_name());
             }
             let f16 = matches!(dtype, DTypeArg::F16);
-            moto::bench::kernels(&gpu, false, |r| print_row(r, *json))?;
-            moto::bench::tokenizer(&gpu, 5, f16, |r| print_row(r, *json))?;
-            moto::bench::gpt(&gpu, 5, f16, |r| print_row(r, *json))?;
-            Ok(())
-        }
-        Cmd::Bench {
-            what: Some(BenchWhat::Tokenizer { json }),
-            dtype,
-            ..
-        } => {
-            let gpu = open(cli)?;
-            moto::bench::tokenizer(&gpu, 5, matches!(dtype, DTypeArg::F16), |r| {
-                print_row(r, *json)
-            })?;
-            Ok(())
-        }
-        Cmd::Bench {
-            what: Some(BenchWhat::Gpt { json } | BenchWhat::Policy { json }),
-            dtype,
-            ..
-        } => {
-            let gpu = open(cli)?;
-            moto::bench::gpt(&gpu, 5, matches!(dtype, DTypeArg::F16), |r| {
-                print_row(r, *json)
-            })?;
-            Ok(())
-        }
-        Cmd::Bench {
-            what: Some(BenchWhat::Kernels { json, quick }),
-            ..
-        } => {
-            let gpu = open(cli)?;
-            if !json {
-                println!("kernel benchmarks on {}", gpu.adapter_name());
+            let print = |r: &moto::bench::Row| print_row(r, json, *profile);
+            if let None | Some(BenchWhat::Kernels { .. }) = what {
+                let quick = matches!(what, Some(BenchWhat::Kernels { quick: true, .. }));
+                moto::bench::kernels(&gpu, quick, print)?;
             }
-            moto::bench::kernels(&gpu, *quick, |r| {
-                if *json {
-                    println!("{}", serde_json::to_string(r).unwrap_or_default());
-                } else {
-                    println!("{}", moto::bench::format_row(r));
-                }
-            })?;
+            if let None | Some(BenchWhat::Tokenizer { .. }) = what {
+                moto::bench::tokenizer(&gpu, 5, f16, print)?;
+            }
+            if stages {
+                moto::bench::gpt(&gpu, 5, f16, &weights, print)?;
+            }
             Ok(())
         }
     }
 }
 
-fn print_row(r: &moto::bench::Row, json: bool) {
+fn print_row(r: &moto::bench::Row, json: bool, profile: bool) {
     if json {
         println!("{}", serde_json::to_string(r).unwrap_or_default());
     } else {
         println!("{}", moto::bench::format_row(r));
     }
+    if let (true, Some(t)) = (profile, &r.profile) {
+        println!("{}", t.trim_end());
+    }
 }
 
-/// What `main` chose for llvmpipe's vector width (see moto::gpu::cpu_vectors), for `moto info`.
-static VECTOR_WIDTH: std::sync::OnceLock<moto::gpu::cpu_vectors::WidthChoice> =
+/// What `main` chose for llvmpipe's vector width (see moto::gpu::lavapipe::vectors), for `moto info`.
+static VECTOR_WIDTH: std::sync::OnceLock<moto::gpu::lavapipe::vectors::WidthChoice> =
     std::sync::OnceLock::new();
 
 fn main() -> ExitCode {
-    // Mesa's window-system probing complains on headless machines without it; set before any
-    // thread exists.
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
-    }
-    // Before lavapipe loads: 512-bit vectors where this CPU runs them at full rate.
-    let width = moto::gpu::cpu_vectors::prefer_native_width();
+    // Both change the environment: before any thread exists, and before lavapipe loads.
+    cli::options::headless_runtime_dir();
+    let width = cli::options::choose_vector_width();
     let _ = VECTOR_WIDTH.set(width);
     let cli = Cli::parse();
     // Output piped into a reader that stops early (`moto info | head`) ends the process as it

@@ -6,12 +6,11 @@ use common::*;
 use std::path::Path;
 use std::process::Command;
 
-/// The `moto` binary with no kernel timing and a runtime folder for Mesa.
+/// The `moto` binary with a runtime folder for Mesa.
 fn run(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_moto"))
         .args(args)
         .env("XDG_RUNTIME_DIR", std::env::temp_dir())
-        .env("MOTO_TUNE", "0")
         .output()
         .unwrap()
 }
@@ -33,7 +32,6 @@ fn bench_without_the_shipped_weights_fails_first() {
         let out = Command::new(env!("CARGO_BIN_EXE_moto"))
             .args(args)
             .env("XDG_RUNTIME_DIR", std::env::temp_dir())
-            .env("MOTO_TUNE", "0")
             .env("MOTO_WEIGHTS", tmp.path())
             .output()
             .unwrap();
@@ -783,7 +781,6 @@ fn a_driver_that_misreports_its_subgroup_size_still_gives_the_fixture_ids() {
         let out = Command::new(env!("CARGO_BIN_EXE_moto"))
             .args(args)
             .env("XDG_RUNTIME_DIR", std::env::temp_dir())
-            .env("MOTO_TUNE", "0")
             .env("LP_NATIVE_VECTOR_WIDTH", "1024")
             .output()
             .unwrap();

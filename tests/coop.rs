@@ -1,5 +1,5 @@
 //! The cooperative-matrix (tensor-core) matmul, matmul_coop.wgsl, on a device opened as
-//! `MOTO_MM_COOP=1` opens one. It needs 16×16×16 f16 → f32 cooperative matrices, which
+//! `moto bench --force mm-coop` opens one (`KernelOverrides::mm_coop`). It needs 16×16×16 f16 → f32 cooperative matrices, which
 //! lavapipe does not have: there the same kernel runs with those operations emulated
 //! (`Variant::CoopEmulated`: tile loads, f16 staging, fragment offsets and the epilogue as
 //! written), tests/shaders.rs checks its SPIR-V, and `scripts/gpu-check` runs the rest on a GPU.
@@ -21,7 +21,7 @@ fn coop_gpu() -> Option<Arc<Gpu>> {
     static G: OnceLock<Option<Arc<Gpu>>> = OnceLock::new();
     G.get_or_init(|| {
         let ov = KernelOverrides { mm_coop: true, kernels_for: Some(wgpu::DeviceType::DiscreteGpu), ..Default::default() };
-        let g = Gpu::new(&GpuOptions { overrides: Some(ov), ..Default::default() }).expect("tests need a GPU adapter");
+        let g = Gpu::new(&GpuOptions { kernels: ov, ..Default::default() }).expect("tests need a GPU adapter");
         if !g.caps.coop {
             eprintln!("{}: no 16x16x16 f16 cooperative matrices, the cooperative-matrix matmul is not run", g.adapter_name());
             return None;
@@ -40,7 +40,7 @@ fn round_f16(v: &[f32]) -> Vec<f32> {
 fn coop_matmul_is_refused_without_cooperative_matrices() {
     let g = gpu();
     if g.caps.coop {
-        return; // opened with MOTO_MM_COOP on an adapter that has them
+        return; // opened with mm_coop on an adapter that has them
     }
     let xt = g.upload_f32("x", &rand_vec(20 * 8, 1), &[20, 8]).unwrap();
     let pw = PackedWeight::new_in(
@@ -58,7 +58,7 @@ fn coop_matmul_is_refused_without_cooperative_matrices() {
     let err = matmul::matmul_variant(&mut g.graph(), &xt, &pw, Epilogue::default(), Variant::Coop)
         .unwrap_err();
     assert!(
-        matches!(err, Error::Gpu(_)) && err.to_string().contains("MOTO_MM_COOP"),
+        matches!(err, Error::Gpu(_)) && err.to_string().contains("mm-coop"),
         "{err}"
     );
 }

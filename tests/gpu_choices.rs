@@ -20,7 +20,7 @@ use moto::{Gpu, GpuOptions};
 /// of its own (profiling collects every submission of its device).
 fn matmul_kernels(ov: KernelOverrides) -> Vec<&'static str> {
     let g = Gpu::new(&GpuOptions {
-        overrides: Some(ov),
+        kernels: ov,
         ..Default::default()
     })
     .unwrap();
@@ -73,7 +73,7 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
     assert_eq!(
         matmul_kernels(tiled_only),
         ["matmul_tiled"; 6],
-        "MOTO_MM_NO_SPLITK"
+        "--force mm-no-splitk"
     );
     let pw = PackedWeight::new(
         &g,
@@ -137,7 +137,7 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
                 "CPU choices: {got:?}"
             ),
         }
-        // MOTO_MM_NO_TILED: the kernels GPUs ran before the tiled one (one column group per
+        // --force mm-no-tiled: the kernels GPUs ran before the tiled one (one column group per
         // lane, f16 weights 4 per load, 1 row in the portable kernel).
         let old = KernelOverrides {
             mm_no_tiled: true,
@@ -160,16 +160,16 @@ fn gpu_choices_run_other_kernels_than_cpu_choices() {
 
 #[test]
 fn the_tiled_row_tile_override_holds_at_every_row_count() {
-    // 20 rows take 32-row tiles and 197 rows 64-row ones; MOTO_MM_TILED_ROWS=1 gives both one
+    // 20 rows take 32-row tiles and 197 rows 64-row ones; --force mm-tiled-rows=1 gives both one
     // pipeline of 16-row tiles, with outputs that match the reference.
     let (k, n) = (64, 136);
     let w = rand_vec(k * n, 5);
     let pipelines = |tr: Option<u32>| {
         let g = Gpu::new(&GpuOptions {
-            overrides: Some(KernelOverrides {
+            kernels: KernelOverrides {
                 mm_tiled_rows: tr,
                 ..for_kind(wgpu::DeviceType::DiscreteGpu)
-            }),
+            },
             ..Default::default()
         })
         .unwrap();

@@ -27,9 +27,8 @@ fn variants() -> Vec<Variant> {
     if gpu().caps.subgroup.is_some() {
         v.push(Variant::Subgroup);
         v.push(Variant::Subgroup2);
-        // Four and eight column groups: f32 texture weights only (refusals tested).
+        // Four column groups: f32 texture weights only (refusals tested).
         v.push(Variant::Subgroup4);
-        v.push(Variant::Subgroup8);
     }
     v
 }
@@ -94,7 +93,7 @@ fn matmul_matches_reference_for_awkward_sizes_layouts_and_epilogues() {
                     // cover all five; the subgroup kernels, larger to compile, cover none, ReLU
                     // (a run-time flag of ACT 0) and GELU (with a residual), the two-, four- and
                     // eight-column-group ones in one layout (four and eight on textures only).
-                    let wide = matches!(v, Variant::Subgroup4 | Variant::Subgroup8);
+                    let wide = matches!(v, Variant::Subgroup4);
                     let other_act = matches!(act, Act::GeluTanh | Act::Tanh);
                     if (v == Variant::Subgroup2 && (other_act || layout == WeightLayout::InOut))
                         || (v == Variant::Subgroup && other_act)
@@ -158,7 +157,7 @@ fn matmul_batched_with_strides() {
     let ws: Vec<Vec<f32>> = (0..batch).map(|i| rand_vec(k * n, 70 + i as u64)).collect();
     for v in variants()
         .into_iter()
-        .filter(|&v| !matches!(v, Variant::Subgroup4 | Variant::Subgroup8))
+        .filter(|&v| !matches!(v, Variant::Subgroup4))
     {
         let (got, want) = batched_matmul(&gpu, v, &x, &ws, m, k, n);
         assert_close(&format!("batched matmul {v:?}"), &got, &want, 1e-5);
@@ -1120,10 +1119,9 @@ fn texture_weights_in_every_block_arrangement_match_the_reference() {
             Act::None,
         );
         let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
-        // f32 weights also at four and eight column groups per lane (Auto takes two at 150
-        // columns); those two sum every output in the same order: the same bits.
+        // f32 weights also at four column groups per lane (Auto takes two at 150 columns).
         let forced = match (f16, gpu.caps.subgroup.is_some()) {
-            (false, true) => vec![Variant::Auto, Variant::Subgroup4, Variant::Subgroup8],
+            (false, true) => vec![Variant::Auto, Variant::Subgroup4],
             // f16: 8 columns per lane (matmul_sg_h8) and whichever Auto takes.
             (true, true) => vec![Variant::Auto, Variant::Subgroup2],
             _ => vec![Variant::Auto],
@@ -1141,7 +1139,6 @@ fn texture_weights_in_every_block_arrangement_match_the_reference() {
                 shift,
             )
             .unwrap();
-            let mut four = None;
             for &v in &forced {
                 let mut g = gpu.graph();
                 let y = matmul::matmul_variant(&mut g, &xt, &pw, Epilogue::default(), v).unwrap();
@@ -1153,17 +1150,6 @@ fn texture_weights_in_every_block_arrangement_match_the_reference() {
                     &want,
                     1e-5,
                 );
-                match v {
-                    Variant::Subgroup4 => four = Some(got),
-                    Variant::Subgroup8 => assert!(
-                        four.as_ref().is_some_and(|f| f
-                            .iter()
-                            .zip(&got)
-                            .all(|(a, b)| a.to_bits() == b.to_bits())),
-                        "{m}x{k}x{n}: eight column groups differ from four"
-                    ),
-                    _ => {}
-                }
             }
         }
     }
@@ -1257,7 +1243,7 @@ fn f16_weight_matmul_widens_exactly_and_stays_near_f32() {
                 if matches!(v, Variant::Tiled(_) | Variant::SplitK(_)) && pw.buffer().is_none() {
                     continue;
                 }
-                if matches!(v, Variant::Subgroup4 | Variant::Subgroup8) {
+                if matches!(v, Variant::Subgroup4) {
                     let err =
                         matmul::matmul_variant(&mut gpu.graph(), &xt, pw, Epilogue::default(), v)
                             .unwrap_err();
@@ -1679,96 +1665,16 @@ fn beam_select_rejects_bad_sizes() {
     ));
 }
 
-#[test]
-fn eight_column_groups_follow_the_measured_cost_which_is_kept_on_disk() {
-    use moto::ops::tune;
-    let first = own_default_gpu();
-    if !tune::sg8_applies(&first) {
-        eprintln!(
-            "skipped: {} does not run the f32 texture matmuls",
-            first.adapter_name()
-        );
-        return;
-    }
-    let dir = tempfile::tempdir().unwrap();
-    let file = dir.path().join("cache/tuning.json");
-    // Too narrow a model (under 32 subgroups' worth of columns) measures nothing; a wide one
-    // measures once and keeps it.
-    let narrow = 32 * first.caps.subgroup.unwrap_or(8) as usize - 8;
-    assert_eq!(tune::prepare_in(&first, Some(&file), narrow, 0), None);
-    assert!(!file.exists());
-    let cost = tune::prepare_in(&first, Some(&file), 3072, 0).expect("measured");
-    assert!(cost > 0.0 && cost.is_finite(), "{cost}");
-    let kept: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
-    let key = first.tuning_key(tune::sg8_what(&first));
-    assert!(key.contains(&first.info.name), "{key}");
-    assert_eq!(kept[&key].as_f64(), Some(cost));
-    // A later device reads the file instead of measuring (this value was never measured).
-    std::fs::write(&file, serde_json::json!({ &key: 0.5 }).to_string()).unwrap();
-    let second = own_default_gpu();
-    assert_eq!(tune::prepare_in(&second, Some(&file), 3072, 0), Some(0.5));
-    assert_eq!(tune::sg8_cost(&second), Some(0.5));
-    // The cost decides the kernel of an automatic f32 texture matmul (N = 1024: no column group
-    // count pads); both give the same bits.
-    let third = own_default_gpu();
-    assert_eq!(
-        third.tuned_in(None, tune::sg8_what(&third), || Ok(0.9)),
-        Some(0.9)
-    );
-    let (m, k, n) = (37, 40, 1024);
-    let x = rand_vec(m * k, 5);
-    let w = rand_vec(k * n, 6);
-    let run = |gpu: &std::sync::Arc<moto::Gpu>| {
-        let pw = PackedWeight::new(gpu, "w", &w, k, n, WeightLayout::OutIn, None).unwrap();
-        let xt = gpu.upload_f32("x", &x, &[m, k]).unwrap();
-        let mut g = gpu.graph();
-        let y = matmul::matmul(&mut g, &xt, &pw, Epilogue::default()).unwrap();
-        let h = g.read(&y);
-        let (out, times) = g.submit_profiled().unwrap();
-        (
-            out.f32(h),
-            times.iter().map(|t| t.label).collect::<Vec<_>>(),
-        )
-    };
-    let (eight, kernels8) = run(&second);
-    let (four, kernels4) = run(&third);
-    // (On 16-lane subgroups the 37 rows are a 32-row tile and a tail of 5 in matmul_tex, and
-    // the higher cost there picks two groups, whose tile pads fewer rows; other lane counts
-    // are not listed and may pick either.)
-    let fewer_groups: &[&str] = match second.caps.subgroup {
-        Some(8) => &["matmul_sg4"],
-        Some(16) => &["matmul_sg2"],
-        _ => &["matmul_sg2", "matmul_sg4"],
-    };
-    let main_kernels = |k: &[&'static str]| {
-        assert!(
-            k[2..].iter().all(|t| *t == "matmul_tex"),
-            "{k:?}: only the tail rows apart"
-        );
-        k[..2].to_vec()
-    };
-    assert_eq!(main_kernels(&kernels8), ["pack_x", "matmul_sg8"]);
-    let k4 = main_kernels(&kernels4);
-    assert!(k4[0] == "pack_x" && fewer_groups.contains(&k4[1]), "{k4:?}");
-    assert!(eight
-        .iter()
-        .zip(&four)
-        .all(|(a, b)| a.to_bits() == b.to_bits()));
-    assert_close(
-        "matmul at the tuned kernel",
-        &eight,
-        &reference::matmul(&x, &w, None, None, m, k, n, WeightLayout::OutIn, Act::None),
-        1e-5,
-    );
-}
-
 /// Whether `gpu` should have pinned its driver's threads (a CPU adapter on Linux with two CPUs
 /// or more, pinning not turned off); where not, says why the pinning test skips. Anything else
 /// that left the threads unpinned ("no compute threads found") fails the tests.
 fn pinning_expected(gpu: &moto::Gpu) -> bool {
     let expected = gpu.info.device_type == wgpu::DeviceType::Cpu
         && cfg!(target_os = "linux")
-        && !matches!(gpu.pinned.skipped, Some("one CPU") | Some("MOTO_NO_PIN"));
+        && !matches!(
+            gpu.pinned.skipped,
+            Some("one CPU") | Some("asked for with no_pin")
+        );
     if !expected {
         eprintln!("skipped: {} ({})", gpu.adapter_name(), gpu.pinned);
     }
@@ -1778,7 +1684,7 @@ fn pinning_expected(gpu: &moto::Gpu) -> bool {
 #[test]
 fn a_cpu_adapters_compute_threads_are_pinned_one_per_cpu() {
     // lavapipe's compute threads, left to the scheduler, ran on one CPU for most dispatches of
-    // a 2-vCPU VM (gpu/cpu_threads.rs): a device on a CPU adapter pins them round-robin.
+    // a 2-vCPU VM (gpu/lavapipe/threads.rs): a device on a CPU adapter pins them round-robin.
     // A device of its own, alive while its threads are read (tests open devices side by side:
     // a thread of another device opened in the same moment may be among them, and end early).
     let gpu = moto::Gpu::new(&moto::GpuOptions::default()).unwrap();
@@ -1908,120 +1814,17 @@ fn a_device_opening_while_the_application_starts_threads_pins_only_its_drivers()
 }
 
 #[test]
-fn attention_queries_per_lane_follow_the_measured_time_which_is_kept_on_disk() {
-    use moto::ops::tune;
-    let first = own_default_gpu();
-    if !tune::attn_qpl_applies(&first) {
-        eprintln!(
-            "skipped: {} does not read attention K and V from a texture",
-            first.adapter_name()
-        );
-        return;
-    }
-    let sg = first.caps.subgroup.unwrap() as usize;
-    let dir = tempfile::tempdir().unwrap();
-    let file = dir.path().join("tuning.json");
-    // Attentions of at most two subgroups' worth of queries never take 4 per lane: nothing is
-    // measured for such a model. A longer one measures once and keeps t2 / t4.
-    tune::prepare_in(&first, Some(&file), 0, 2 * sg);
-    assert!(!file.exists());
-    assert_eq!(
-        tune::attn_texture_qpl(&first),
-        2,
-        "the default before any measurement"
-    );
-    tune::prepare_in(&first, Some(&file), 0, 2 * sg + 1);
-    let kept: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
-    let key = first.tuning_key(tune::ATTN_QPL);
-    let ratio = kept[&key].as_f64().expect("kept");
-    assert!(ratio > 0.1 && ratio < 10.0, "{ratio}");
-    assert_eq!(
-        tune::attn_texture_qpl(&first),
-        if ratio > 1.0 { 4 } else { 2 }
-    );
-    // Later devices read the file; the value decides, and both choices give the same bits
-    // (each query sums over the keys in the same order), on poisoned outputs.
-    let with = |r: f64| {
-        std::fs::write(&file, serde_json::json!({ &key: r }).to_string()).unwrap();
-        let gpu = own_default_gpu();
-        tune::prepare_in(&gpu, Some(&file), 0, 300);
-        gpu.set_poison(true);
-        gpu
-    };
-    let (four, two) = (with(1.25), with(0.8));
-    assert_eq!(
-        (tune::attn_texture_qpl(&four), tune::attn_texture_qpl(&two)),
-        (4, 2)
-    );
-    // 100 queries take 4 per lane where allowed (at 8 or 16 lanes), else 2.
-    let (heads, n, d) = (3, 100, 16);
-    let lanes = sg as u32;
-    let cpu = wgpu::DeviceType::Cpu;
-    assert_eq!(
-        [4, 2].map(|m| attention::queries_per_lane(n, lanes, cpu, Some(m))),
-        [4, 2]
-    );
-    let qkv = rand_vec(n * 3 * heads * d, 91);
-    let run = |gpu: &std::sync::Arc<moto::Gpu>| {
-        let t = gpu.upload_f32("qkv", &qkv, &[n, 3 * heads * d]).unwrap();
-        let mut g = gpu.graph();
-        let o =
-            attention::attention(&mut g, &Attention::fused_qkv(&t, 1, n, heads, d, 0.25)).unwrap();
-        let h = g.read(&o);
-        g.submit().unwrap().f32(h)
-    };
-    let (a, b) = (run(&four), run(&two));
-    let w = heads * d;
-    let split = |o: usize| -> Vec<f32> {
-        (0..n)
-            .flat_map(|i| qkv[i * 3 * w + o..][..w].to_vec())
-            .collect()
-    };
-    let mk = reference::AttnMasking {
-        causal: None,
-        additive: None,
-        keep: None,
-        key_keep: None,
-        bias: None,
-    };
-    assert_close(
-        "attention at 4 queries per lane",
-        &a,
-        &reference::attention(
-            &split(0),
-            &split(w),
-            &split(2 * w),
-            n,
-            n,
-            heads,
-            d,
-            0.25,
-            &mk,
-        ),
-        1e-5,
-    );
-    assert!(
-        a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
-        "4 and 2 queries per lane differ"
-    );
-    // The measurement itself: a ratio, not a ratio of nothing (the hosts seen read 0.8–1.3; the
-    // tests beside it share the CPUs, and a run with the host loaded besides read outside 0.3–3).
-    let measured = tune::measure_attn_qpl(&first).unwrap();
-    assert!(measured > 0.1 && measured < 10.0, "{measured}");
-}
-
-#[test]
 fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
     // On CPU adapters the subgroup matmuls with texture weights copy X into a scratch texture
     // first (gpu/scratch.rs), and the residual into one of its own, then apply the epilogue to
     // the accumulators (matmul::direct_epilogue_variant): a queue copy where rows are whole
     // texels 256 bytes apart, else pack_x.wgsl. Against the same matmuls loading X from its
-    // buffer (MOTO_MM_NO_XTEX; their epilogue stores Y, then reads it back with the residual), on
+    // buffer (mm_no_xtex; their epilogue stores Y, then reads it back with the residual), on
     // a second poisoned device: every bit equal (both sum each output in the same order,
     // whichever tile each picks), with X unaligned (K = 37), a view into a larger tensor (row
     // offset, row stride past K), a bias and a residual, GELU with and without one; f32 weights
     // at one, two, four and eight column groups, f16 weights at 8 and 16 columns per lane. Both
-    // devices run each matmul in one dispatch (MOTO_MM_NO_TAIL; the rows past the last whole
+    // devices run each matmul in one dispatch (mm_no_tail; the rows past the last whole
     // tile apart: matmul_tail_rows_run_apart_with_the_same_bits).
     let shared = gpu();
     if shared.kernel_device() != wgpu::DeviceType::Cpu
@@ -2041,15 +1844,15 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
         ..shared.overrides
     };
     let gpu = moto::Gpu::new(&moto::GpuOptions {
-        overrides: Some(one_dispatch),
+        kernels: one_dispatch,
         ..Default::default()
     })
     .unwrap();
     let plain = moto::Gpu::new(&moto::GpuOptions {
-        overrides: Some(moto::gpu::KernelOverrides {
+        kernels: moto::gpu::KernelOverrides {
             mm_no_xtex: true,
             ..one_dispatch
-        }),
+        },
         ..Default::default()
     })
     .unwrap();
@@ -2077,12 +1880,7 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
             0,
             false,
             true,
-            &[
-                Variant::Auto,
-                Variant::Subgroup,
-                Variant::Subgroup4,
-                Variant::Subgroup8,
-            ],
+            &[Variant::Auto, Variant::Subgroup, Variant::Subgroup4],
         ),
         (
             20,
@@ -2095,7 +1893,7 @@ fn subgroup_matmuls_load_x_from_a_scratch_texture_with_the_same_bits() {
             true,
             &[Variant::Auto, Variant::Subgroup2],
         ),
-        (7, 40, 64, false, 40, 0, false, true, &[Variant::Subgroup8]),
+        (7, 40, 64, false, 40, 0, false, true, &[Variant::Subgroup4]),
         (
             30,
             52,
@@ -2258,7 +2056,7 @@ fn matmul_tail_rows_run_apart_with_the_same_bits() {
     // On CPU adapters a texture-weight matmul whose last row tile would be at most half full
     // runs those rows apart (matmul::tail_rows): 1–2 rows in matmul_tex, 3–8 in one 8-row
     // tile of the subgroup kernel (matmul::SUBGROUP_MIN_ROWS). Against one dispatch
-    // (MOTO_MM_NO_TAIL) on a second poisoned device: every bit equal (both kernels sum each
+    // (mm_no_tail) on a second poisoned device: every bit equal (both kernels sum each
     // output in the same order), with a bias, GELU and a residual, X a view from row 2 with a
     // row stride past K, f32 and f16 weights; and against the f64 reference.
     let shared = gpu();
@@ -2271,10 +2069,10 @@ fn matmul_tail_rows_run_apart_with_the_same_bits() {
         return;
     }
     let whole = moto::Gpu::new(&moto::GpuOptions {
-        overrides: Some(moto::gpu::KernelOverrides {
+        kernels: moto::gpu::KernelOverrides {
             mm_no_tail: true,
             ..shared.overrides
-        }),
+        },
         ..Default::default()
     })
     .unwrap();
@@ -2401,7 +2199,7 @@ fn matmul_tail_rows_run_apart_with_the_same_bits() {
         let what = format!("{m}x{k}x{n} f16={f16} {v:?}");
         let ((split, labels), (one, one_labels)) = (run(&shared), run(&whole));
         assert_eq!(labels, kernels, "{what}");
-        assert_eq!(one_labels, kernels[..1], "{what}: MOTO_MM_NO_TAIL");
+        assert_eq!(one_labels, kernels[..1], "{what}: mm_no_tail");
         let xr: Vec<f32> = (0..m)
             .flat_map(|i| x[(2 + i) * ldx..][..k].to_vec())
             .collect();

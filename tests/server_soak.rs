@@ -34,7 +34,6 @@ fn serve(model: &Path, args: &[&str], max_files: Option<u64>) -> Server {
     cmd.args(["serve", "--model", model.to_str().unwrap(), "--port", "0"])
         .args(args);
     cmd.env("XDG_RUNTIME_DIR", std::env::temp_dir())
-        .env("MOTO_TUNE", "0")
         .stdout(Stdio::piped())
         .stderr(Stdio::null());
     if let Some(n) = max_files {

@@ -13,7 +13,6 @@ import tempfile
 import time
 
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-os.environ.setdefault("MOTO_TUNE", "0")
 
 import ray  # noqa: E402
 

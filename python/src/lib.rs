@@ -734,7 +734,11 @@ fn adapters(py: Python<'_>) -> Vec<String> {
 fn _moto(m: &Bound<'_, PyModule>) -> PyResult<()> {
     // As `moto` does first thing: llvmpipe's vector width before lavapipe loads, so that the
     // kernels (and results) are the CLI's. GPUs ignore it.
-    let _ = moto::gpu::cpu_vectors::prefer_native_width();
+    use moto::gpu::lavapipe::vectors;
+    let current = std::env::var_os(vectors::VAR).map(|v| v.to_string_lossy().into_owned());
+    if let Some(v) = vectors::choose_width(current).value_to_set() {
+        std::env::set_var(vectors::VAR, v);
+    }
     if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
         std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
     }

@@ -11,9 +11,8 @@ import subprocess
 import numpy as np
 import pytest
 
-# Before the native module opens a device: no kernel timing (tests would time each other), and
+# Before the native module opens a device:
 # a runtime folder for Mesa on a headless machine.
-os.environ.setdefault("MOTO_TUNE", "0")
 os.environ.setdefault("XDG_RUNTIME_DIR", "/tmp")
 
 import moto_wgpu  # noqa: E402

@@ -188,8 +188,6 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
         ..Row::on(gpu, "")
     }];
     on_row(&rows[0]);
-    // Kernel choices measured on this adapter (ops/tune.rs), as a model load makes them.
-    crate::ops::tune::prepare(gpu, 4096, 403);
     for &(m, k, n) in MATMUL_SHAPES {
         if quick && m == 2048 {
             continue;
@@ -206,14 +204,13 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
         on_row(&r);
         rows.push(r);
     }
-    // The f32 texture kernels of two, four and eight column groups side by side, where eight
-    // are a choice (costs and padding pick between them per shape).
-    if crate::ops::tune::sg8_applies(gpu) {
+    // The f32 texture kernels of two and four column groups side by side, where they are a
+    // choice (their padding model picks between them per shape).
+    if crate::ops::matmul::column_groups_apply(gpu) {
         for &(m, k, n) in &[(197, 1024, 1024), (233, 768, 3072)] {
             for (v, label) in [
                 (Variant::Subgroup2, "matmul (sg2)"),
                 (Variant::Subgroup4, "matmul (sg4)"),
-                (Variant::Subgroup8, "matmul (sg8)"),
             ] {
                 let r = matmul_row_as(gpu, (m, k, n), peak, runs, false, v, label)?;
                 on_row(&r);

@@ -75,7 +75,7 @@ pub struct Row {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub weights: Option<String>,
     pub adapter: String,
-    /// Per-kernel GPU-time table of the profiled run (with MOTO_PROFILE=1), printed under the row.
+    /// Per-kernel GPU-time table of the profiled run (`moto bench --profile` prints it under the row).
     #[serde(skip)]
     pub profile: Option<String>,
 }
@@ -121,7 +121,7 @@ fn gpu_mib(gpu: &Gpu) -> f64 {
     (gpu.held_bytes() + gpu.pool_bytes()) as f64 / (1 << 20) as f64
 }
 
-/// Per-kernel totals of a profiled submission, largest first (printed with MOTO_PROFILE=1).
+/// Per-kernel totals of a profiled submission, largest first.
 pub fn profile_table(times: &[crate::gpu::KernelTime]) -> String {
     let mut by: std::collections::BTreeMap<&str, (usize, f64)> = Default::default();
     for t in times {
@@ -145,12 +145,9 @@ pub fn profile_table(times: &[crate::gpu::KernelTime]) -> String {
     s
 }
 
-/// Share of GPU time in matmul kernels among profiled kernel `times`, and their per-kernel table
-/// when MOTO_PROFILE=1.
+/// Share of GPU time in matmul kernels among profiled kernel `times`, and their per-kernel table.
 fn share_of(times: &[crate::gpu::KernelTime]) -> (Option<f64>, Option<String>) {
-    let table = std::env::var("MOTO_PROFILE")
-        .is_ok_and(|v| v == "1")
-        .then(|| profile_table(times));
+    let table = (!times.is_empty()).then(|| profile_table(times));
     let total: f64 = times.iter().map(|t| t.ms).sum();
     let mm: f64 = times
         .iter()
@@ -302,14 +299,10 @@ pub fn format_row(r: &Row) -> String {
     if let (Some(g), Some(h)) = (r.gpu_mib, r.rss_mib) {
         extra.push_str(&format!(" gpu {g:.0} MiB, rss {h:.0} MiB"));
     }
-    let line = format!(
+    format!(
         "{:<34} {:<20} {:>10.1} ms {rate} {extra}",
         r.kernel, what, r.ms
-    );
-    match &r.profile {
-        Some(t) => format!("{line}\n{}", t.trim_end()),
-        None => line,
-    }
+    )
 }
 
 /// Median wall-clock ms of `runs` calls after one warm-up call, and the fastest and slowest.

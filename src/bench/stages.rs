@@ -208,11 +208,10 @@ pub fn stage_row(
     Ok(r)
 }
 
-/// Weight storage of the model stages: f16 where asked for and the adapter has SHADER_F16 (and
-/// `MOTO_FORCE_F32` is not set), as `Weights` decides when a model loads.
+/// Weight storage of the model stages: f16 where asked for, the adapter has SHADER_F16 and the
+/// device was not opened with `f32_weights`, as `Weights` decides when a model loads.
 fn stage_dtype(gpu: &Gpu, f16: bool) -> &'static str {
-    let force_f32 = std::env::var("MOTO_FORCE_F32").is_ok_and(|v| v != "0" && !v.is_empty());
-    if f16 && gpu.caps.f16 && !force_f32 {
+    if f16 && gpu.caps.f16 && !gpu.f32_weights {
         "f16"
     } else {
         "f32"
@@ -338,10 +337,11 @@ pub fn gpt_flops_keep(c: &crate::config::MotoGptConfig, n: usize, lang: usize, k
     trunk + embeds
 }
 
-/// The T5 tokenizer [`gpt`] reads: the one shipped with the demo models (the benchmark's
-/// weights are random). Checked before a run, so a relocated binary fails before it benchmarks.
-pub fn tokenizer_path() -> Result<std::path::PathBuf> {
-    let path = crate::shipped_weights_dir().join("demo/moto_gpt_pretrained/tokenizer.json");
+/// The T5 tokenizer [`gpt`] reads: the one shipped with the demo models in `weights` (the
+/// benchmark's weights are random). Checked before a run, so a relocated binary fails before
+/// it benchmarks.
+pub fn tokenizer_path(weights: &std::path::Path) -> Result<std::path::PathBuf> {
+    let path = weights.join("demo/moto_gpt_pretrained/tokenizer.json");
     if !path.exists() {
         return Err(Error::file(&path, "the GPT benchmark reads the shipped T5 tokenizer; point MOTO_WEIGHTS at the weights/ folder of the source tree"));
     }
@@ -350,11 +350,13 @@ pub fn tokenizer_path() -> Result<std::path::PathBuf> {
 
 /// `moto bench gpt` / `moto bench policy`: T5, MAE, one GPT pass, a policy step (MLMP 1) and a
 /// greedy 2-step latent decode with and without the KV cache, at the released sizes with random
-/// weights (a 12-token instruction), stored as f16 with `f16` where the adapter can.
+/// weights (a 12-token instruction), stored as f16 with `f16` where the adapter can; the T5
+/// tokenizer is the one shipped in `weights` ([`tokenizer_path`]).
 pub fn gpt(
     gpu: &Arc<Gpu>,
     runs: usize,
     f16: bool,
+    weights: &std::path::Path,
     mut on_row: impl FnMut(&Row),
 ) -> Result<Vec<Row>> {
     use crate::config::{presets, Converted, Model, Sources, FORMAT_VERSION};
@@ -364,7 +366,7 @@ pub fn gpt(
     use crate::pipelines::policy::{Policy, PolicyOptions};
     reset_peak_rss();
     let dtype = stage_dtype(gpu, f16);
-    let tok_path = tokenizer_path()?;
+    let tok_path = tokenizer_path(weights)?;
     let mk = |act_pred: bool, chunk: usize| -> Result<MotoGpt> {
         let conv = Converted {
             format_version: FORMAT_VERSION,

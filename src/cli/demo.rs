@@ -44,7 +44,7 @@ pub struct DemoArgs<'a> {
 }
 
 pub fn demo(gpu: &Arc<Gpu>, a: &DemoArgs) -> Result<()> {
-    let root = moto::shipped_weights_dir();
+    let root = super::options::weights_dir();
     let models = a
         .model_dir
         .map(Path::to_path_buf)

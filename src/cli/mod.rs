@@ -2,6 +2,7 @@
 
 pub mod demo;
 pub mod gpt;
+pub mod options;
 pub mod tokenizer;
 
 use moto::checkpoint::{write_safetensors, HostDType, HostTensor, TensorMap};

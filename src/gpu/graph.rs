@@ -111,15 +111,6 @@ enum Slot {
     Pending(usize),
 }
 
-/// Threads that build new pipelines: `MOTO_PIPELINE_THREADS`, else one per core.
-fn pipeline_threads() -> usize {
-    std::env::var("MOTO_PIPELINE_THREADS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-        .max(1)
-}
-
 /// A kernel specialization first seen by this graph.
 struct PendingKernel {
     key: Key,
@@ -422,7 +413,7 @@ impl Graph {
                 .map(|p| self.gpu.pipeline(&p.kernel, &p.consts, &p.subst))
                 .collect()
         } else {
-            let threads = pipeline_threads().min(pending.len());
+            let threads = self.gpu.pipeline_threads.min(pending.len());
             let gpu = &self.gpu;
             let mut order: Vec<usize> = (0..pending.len()).collect();
             order.sort_by_key(|&i| std::cmp::Reverse(pending[i].kernel.source.len()));
@@ -448,7 +439,7 @@ impl Graph {
                     .map(|w| w.join().unwrap_or_default())
                     .collect()
             });
-            if std::env::var_os("MOTO_LOG_PIPELINES").is_some() {
+            if gpu.log_pipelines {
                 eprintln!(
                     "[moto] built {} pipelines on {threads} threads in {:.0} ms",
                     pending.len(),

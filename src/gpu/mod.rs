@@ -3,16 +3,14 @@
 
 mod adapter;
 mod bind;
-pub mod cpu_threads;
-pub mod cpu_vectors;
 mod graph;
 mod inputs;
+pub mod lavapipe;
 mod pipeline;
 mod scratch;
 mod staging;
 mod subgroup_probe;
 mod tensor;
-pub mod tuning;
 
 pub use adapter::{describe_adapter, list_adapters, AdapterSpec};
 pub use graph::{Binding, Graph, KernelTime, Outputs, ReadHandle};
@@ -26,19 +24,30 @@ use pipeline::PipelineCache;
 use std::sync::{Arc, Mutex};
 use tensor::BufferPool;
 
-/// How to open the GPU. `adapter` is a spec like `vulkan`, `cpu`, `nvidia`, `vulkan:llvmpipe`
-/// (see [`AdapterSpec`]); `None` reads `MOTO_ADAPTER`, then prefers discrete > integrated > CPU.
+/// How to open the GPU. Every choice is explicit: the library reads no environment variable
+/// (the CLI maps the few a user needs into these fields, see `cli/options.rs`).
 #[derive(Clone, Debug, Default)]
 pub struct GpuOptions {
+    /// A spec like `vulkan`, `cpu`, `nvidia`, `vulkan:llvmpipe`, `discrete:#1` (see
+    /// [`AdapterSpec`]); `None` prefers discrete > integrated > CPU.
     pub adapter: Option<String>,
-    /// Turn optional features off (they are also switched off by `MOTO_NO_F16`, `MOTO_NO_SUBGROUP`,
-    /// `MOTO_NO_TIMESTAMP` set to anything but `0`).
+    /// Turn optional features off.
     pub no_f16: bool,
     pub no_subgroup: bool,
     pub no_timestamp: bool,
-    /// Kernel choices to force; `None` reads them from the environment (`MOTO_MM_*`,
-    /// `MOTO_ATTN_*`, `MOTO_KERNELS_FOR`).
-    pub overrides: Option<KernelOverrides>,
+    /// Keep matmul weights in f32 even where a folder stores f16 and the adapter has
+    /// SHADER_F16 (the f16 kernels then never run).
+    pub f32_weights: bool,
+    /// Kernel choices forced for A/B comparisons (`moto bench --force`) and tests; the default
+    /// forces nothing.
+    pub kernels: KernelOverrides,
+    /// CPU adapters: leave the driver's compute threads to the scheduler instead of pinning
+    /// them one per CPU (see lavapipe/threads.rs).
+    pub no_pin: bool,
+    /// Threads that build a graph's new pipelines; `None`: one per core.
+    pub pipeline_threads: Option<usize>,
+    /// Print how long building pipelines took, per graph and per pipeline.
+    pub log_pipelines: bool,
 }
 
 /// Optional adapter features in use.
@@ -54,71 +63,65 @@ pub struct Caps {
     pub storage_texture: bool,
     /// Cooperative matrices of 16×16×16, f16 × f16 → f32, at subgroup scope (tensor cores),
     /// with f16 and a fixed subgroup size of 16, 32 or 64: only when asked for with
-    /// `MOTO_MM_COOP=1` (wgpu marks the feature experimental), see matmul_coop.wgsl.
+    /// [`KernelOverrides::mm_coop`] (wgpu marks the feature experimental), see matmul_coop.wgsl.
     pub coop: bool,
 }
 
-/// Kernel choices forced from the environment for comparisons, read once when the device opens
-/// (a second device opened with other settings runs the other side of an A/B in one process).
+/// Kernel choices forced for comparisons, fixed when the device opens (a second device opened
+/// with other choices runs the other side of an A/B in one process). `moto bench --force NAME`
+/// sets them by the names of [`KernelOverrides::NAMES`].
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct KernelOverrides {
-    /// `MOTO_MM_NO_SG2`: one column group per lane in the f32 subgroup matmul.
+    /// One column group per lane in the f32 subgroup matmul.
     pub mm_no_sg2: bool,
-    /// `MOTO_MM_NO_H8`: f16 weights read 4 per load (no 8- or 16-column kernels).
+    /// f16 weights read 4 per load (no 8- or 16-column kernels).
     pub mm_no_h8: bool,
-    /// `MOTO_MM_NO_H16`: f16 weights at 8 columns per lane instead of 16.
+    /// f16 weights at 8 columns per lane instead of 16.
     pub mm_no_h16: bool,
-    /// `MOTO_MM_NO_TEX`: no texture copies of f16 weights (CPU adapters read them from buffers).
+    /// No texture copies of f16 weights (CPU adapters read them from buffers).
     pub mm_no_tex: bool,
-    /// `MOTO_MM_WG64`: 64-invocation workgroups for the subgroup matmuls on CPU adapters too.
+    /// 64-invocation workgroups for the subgroup matmuls on CPU adapters too.
     pub mm_wg64: bool,
-    /// `MOTO_MM_NO_TILED`: GPUs run the subgroup / portable matmuls instead of the tiled one.
+    /// GPUs run the subgroup / portable matmuls instead of the tiled one.
     pub mm_no_tiled: bool,
-    /// `MOTO_MM_NO_SG4`: f32 texture weights at two column groups per lane at most.
+    /// f32 texture weights at two column groups per lane at most.
     pub mm_no_sg4: bool,
-    /// `MOTO_MM_NO_SG8`: f32 texture weights at four column groups per lane at most (and no
-    /// measurement of eight, see ops/tune.rs).
-    pub mm_no_sg8: bool,
-    /// `MOTO_MM_NO_XTEX`: the subgroup matmuls with texture weights load X from its buffer
-    /// instead of a scratch texture copy (see scratch.rs).
+    /// The subgroup matmuls with texture weights load X from its buffer instead of a scratch
+    /// texture copy (see scratch.rs).
     pub mm_no_xtex: bool,
-    /// `MOTO_MM_NO_RTEX`: those kernels read the residual from its buffer instead of a scratch
-    /// texture copy.
+    /// Those kernels read the residual from its buffer instead of a scratch texture copy.
     pub mm_no_rtex: bool,
-    /// `MOTO_MM_PACK_X`: X is copied into that texture by a kernel (pack_x.wgsl) even where the
-    /// queue could copy it.
+    /// X is copied into that texture by a kernel (pack_x.wgsl) even where the queue could.
     pub mm_pack_x: bool,
-    /// `MOTO_MM_NO_TAIL`: no matmul runs the rows past its last whole row tile apart.
+    /// No matmul runs the rows past its last whole row tile apart.
     pub mm_no_tail: bool,
-    /// `MOTO_TUNE=0`: measure no kernel choice and read none from the cache file; every choice
-    /// keeps its default (see tuning.rs).
-    pub tune_off: bool,
-    /// `MOTO_MM_NO_SPLITK`: GPUs run matmuls of 1–16 rows in the tiled kernel too.
+    /// GPUs run matmuls of 1–16 rows in the tiled kernel too.
     pub mm_no_splitk: bool,
-    /// `MOTO_MM_TILED_ROWS=1|2|4`: rows per invocation of GPUs' tiled matmul above 16 rows
-    /// (16, 32 or 64-row tiles) whatever the row count (an A/B of occupancy: at 197 rows, 64-row
-    /// tiles give a 1024-column matmul 64 workgroups, 16-row tiles 208).
+    /// Rows per invocation (1, 2 or 4: 16-, 32- or 64-row tiles) of GPUs' tiled matmul above
+    /// 16 rows, whatever the row count (an A/B of occupancy against tile reuse).
     pub mm_tiled_rows: Option<u32>,
-    /// `MOTO_MM_COOP`: open the device with cooperative matrices where the adapter has 16×16×16
-    /// f16 → f32 ones, and run matmuls of more than 16 rows on them (X rounded to f16).
+    /// Open the device with cooperative matrices where the adapter has 16×16×16 f16 → f32
+    /// ones, and run matmuls of more than 16 rows on them (X rounded to f16).
     pub mm_coop: bool,
-    /// `MOTO_ATTN_QPL=1|2|4`: queries per lane of the subgroup attention.
+    /// Queries per lane (1, 2 or 4) of the subgroup attention.
     pub attn_qpl: Option<u32>,
-    /// `MOTO_ATTN_KT=1|2|4|8`: keys per tile of the subgroup attention.
+    /// Keys per tile (1, 2, 4 or 8) of the subgroup attention.
     pub attn_kt: Option<u32>,
-    /// `MOTO_ATTN_NO_TEX`: the subgroup attention reads K and V from their buffers on CPU
-    /// adapters too, instead of a scratch texture copy.
+    /// The subgroup attention reads K and V from their buffers on CPU adapters too, instead
+    /// of a scratch texture copy.
     pub attn_no_tex: bool,
-    /// `MOTO_NORM_NO_TEX`: the register-row norm reads its rows from their buffer on CPU
-    /// adapters too, instead of a scratch texture copy.
+    /// The register-row norm reads its rows from their buffer on CPU adapters too, instead
+    /// of a scratch texture copy.
     pub norm_no_tex: bool,
-    /// `MOTO_KERNELS_FOR=cpu|gpu`: choose kernels as for that kind of adapter (tile sizes,
-    /// textures, workgroup shapes), whatever the adapter is. Tests run a GPU's choices on
-    /// lavapipe this way, so the paths a real GPU takes are checked against the fixtures.
+    /// A new bind group for every dispatch (the A/B of the bind-group cache, see bind.rs).
+    pub no_bind_cache: bool,
+    /// Choose kernels as for that kind of adapter (tile sizes, textures, workgroup shapes),
+    /// whatever the adapter is. Tests run a GPU's choices on lavapipe this way, so the paths a
+    /// real GPU takes are checked against the fixtures.
     pub kernels_for: Option<wgpu::DeviceType>,
 }
 
-/// The device type named by `MOTO_KERNELS_FOR`: `cpu`, or `gpu` (a discrete GPU).
+/// The device type named by `cpu` or `gpu` (a discrete GPU), for [`KernelOverrides::kernels_for`].
 pub fn parse_kernels_for(s: &str) -> Option<wgpu::DeviceType> {
     match s.trim().to_ascii_lowercase().as_str() {
         "cpu" => Some(wgpu::DeviceType::Cpu),
@@ -128,43 +131,120 @@ pub fn parse_kernels_for(s: &str) -> Option<wgpu::DeviceType> {
 }
 
 impl KernelOverrides {
-    pub fn from_env() -> Self {
-        let on = |k: &str| std::env::var(k).is_ok_and(|v| v != "0" && !v.is_empty());
-        KernelOverrides {
-            mm_no_sg2: on("MOTO_MM_NO_SG2"),
-            mm_no_h8: on("MOTO_MM_NO_H8"),
-            mm_no_h16: on("MOTO_MM_NO_H16"),
-            mm_no_tex: on("MOTO_MM_NO_TEX"),
-            mm_wg64: on("MOTO_MM_WG64"),
-            mm_no_tiled: on("MOTO_MM_NO_TILED"),
-            mm_no_sg4: on("MOTO_MM_NO_SG4"),
-            mm_no_sg8: on("MOTO_MM_NO_SG8"),
-            mm_no_xtex: on("MOTO_MM_NO_XTEX"),
-            mm_no_rtex: on("MOTO_MM_NO_RTEX"),
-            mm_pack_x: on("MOTO_MM_PACK_X"),
-            mm_no_tail: on("MOTO_MM_NO_TAIL"),
-            tune_off: std::env::var("MOTO_TUNE").is_ok_and(|v| v == "0"),
-            mm_no_splitk: on("MOTO_MM_NO_SPLITK"),
-            mm_coop: on("MOTO_MM_COOP"),
-            mm_tiled_rows: std::env::var("MOTO_MM_TILED_ROWS")
-                .ok()
+    /// The names [`KernelOverrides::set`] takes, with what each forces.
+    pub const NAMES: &'static [(&'static str, &'static str)] = &[
+        (
+            "mm-no-sg2",
+            "one column group per lane in the f32 subgroup matmul",
+        ),
+        ("mm-no-h8", "f16 weights read 4 per load"),
+        ("mm-no-h16", "f16 weights at 8 columns per lane, not 16"),
+        ("mm-no-tex", "no texture copies of weights"),
+        (
+            "mm-wg64",
+            "64-invocation subgroup matmul workgroups on CPU adapters",
+        ),
+        ("mm-no-tiled", "no tiled matmul on GPUs"),
+        (
+            "mm-no-sg4",
+            "f32 texture weights at two column groups per lane at most",
+        ),
+        (
+            "mm-no-xtex",
+            "X read from its buffer, not a scratch texture",
+        ),
+        (
+            "mm-no-rtex",
+            "the residual read from its buffer, not a scratch texture",
+        ),
+        (
+            "mm-pack-x",
+            "X packed into its texture by a kernel, not a queue copy",
+        ),
+        ("mm-no-tail", "no tail rows run apart"),
+        ("mm-no-splitk", "no split-K matmul at 1-16 rows on GPUs"),
+        (
+            "mm-tiled-rows=1|2|4",
+            "rows per invocation of the tiled matmul",
+        ),
+        (
+            "mm-coop",
+            "cooperative-matrix (tensor-core) matmul where offered",
+        ),
+        (
+            "attn-qpl=1|2|4",
+            "queries per lane of the subgroup attention",
+        ),
+        ("attn-kt=1|2|4|8", "keys per tile of the subgroup attention"),
+        ("attn-no-tex", "attention K and V read from their buffers"),
+        ("norm-no-tex", "norm rows read from their buffer"),
+        ("no-bind-cache", "a new bind group for every dispatch"),
+        (
+            "kernels-for=cpu|gpu",
+            "kernels chosen as for that kind of adapter",
+        ),
+    ];
+
+    /// Sets the choice `spec` names (`mm-no-tiled`, `mm-tiled-rows=2`, ...; see [`Self::NAMES`]).
+    pub fn set(&mut self, spec: &str) -> Result<()> {
+        let (name, value) = match spec.split_once('=') {
+            Some((n, v)) => (n.trim(), Some(v.trim())),
+            None => (spec.trim(), None),
+        };
+        let bad = || {
+            let names: Vec<&str> = Self::NAMES.iter().map(|(n, _)| *n).collect();
+            Error::input(format!(
+                "unknown kernel choice `{spec}`; one of: {}",
+                names.join(", ")
+            ))
+        };
+        let number = |allowed: &[u32]| -> Result<Option<u32>> {
+            value
                 .and_then(|v| v.parse().ok())
-                .filter(|n| [1, 2, 4].contains(n)),
-            attn_qpl: std::env::var("MOTO_ATTN_QPL")
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .filter(|n| [1, 2, 4].contains(n)),
-            attn_kt: std::env::var("MOTO_ATTN_KT")
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .filter(|n| [1, 2, 4, 8].contains(n)),
-            attn_no_tex: on("MOTO_ATTN_NO_TEX"),
-            norm_no_tex: on("MOTO_NORM_NO_TEX"),
-            kernels_for: std::env::var("MOTO_KERNELS_FOR")
-                .ok()
-                .as_deref()
-                .and_then(parse_kernels_for),
+                .filter(|n| allowed.contains(n))
+                .map(Some)
+                .ok_or_else(bad)
+        };
+        let flag = match name {
+            "mm-no-sg2" => &mut self.mm_no_sg2,
+            "mm-no-h8" => &mut self.mm_no_h8,
+            "mm-no-h16" => &mut self.mm_no_h16,
+            "mm-no-tex" => &mut self.mm_no_tex,
+            "mm-wg64" => &mut self.mm_wg64,
+            "mm-no-tiled" => &mut self.mm_no_tiled,
+            "mm-no-sg4" => &mut self.mm_no_sg4,
+            "mm-no-xtex" => &mut self.mm_no_xtex,
+            "mm-no-rtex" => &mut self.mm_no_rtex,
+            "mm-pack-x" => &mut self.mm_pack_x,
+            "mm-no-tail" => &mut self.mm_no_tail,
+            "mm-no-splitk" => &mut self.mm_no_splitk,
+            "mm-coop" => &mut self.mm_coop,
+            "attn-no-tex" => &mut self.attn_no_tex,
+            "norm-no-tex" => &mut self.norm_no_tex,
+            "no-bind-cache" => &mut self.no_bind_cache,
+            "mm-tiled-rows" => {
+                self.mm_tiled_rows = number(&[1, 2, 4])?;
+                return Ok(());
+            }
+            "attn-qpl" => {
+                self.attn_qpl = number(&[1, 2, 4])?;
+                return Ok(());
+            }
+            "attn-kt" => {
+                self.attn_kt = number(&[1, 2, 4, 8])?;
+                return Ok(());
+            }
+            "kernels-for" => {
+                self.kernels_for = Some(value.and_then(parse_kernels_for).ok_or_else(bad)?);
+                return Ok(());
+            }
+            _ => return Err(bad()),
+        };
+        if value.is_some() {
+            return Err(bad());
         }
+        *flag = true;
+        Ok(())
     }
 }
 
@@ -181,8 +261,13 @@ pub struct Gpu {
     /// a dispatch saw another size than it reports (see subgroup_probe.rs).
     pub subgroup_refused: Option<String>,
     pub overrides: KernelOverrides,
-    /// On CPU adapters, the driver's compute threads pinned one per CPU (see cpu_threads.rs).
-    pub pinned: cpu_threads::Pinned,
+    /// Matmul weights stay f32 whatever a folder stores ([`GpuOptions::f32_weights`]).
+    pub f32_weights: bool,
+    /// See [`GpuOptions::pipeline_threads`] and [`GpuOptions::log_pipelines`].
+    pub(crate) pipeline_threads: usize,
+    pub(crate) log_pipelines: bool,
+    /// On CPU adapters, the driver's compute threads pinned one per CPU (see lavapipe/threads.rs).
+    pub pinned: lavapipe::threads::Pinned,
     pub(crate) pipelines: PipelineCache,
     pub(crate) pool: Arc<BufferPool>,
     /// Per-call input and readback buffers kept across calls, and the graphs being recorded
@@ -192,8 +277,6 @@ pub struct Gpu {
     pub(crate) binds: Arc<bind::BindCache>,
     /// Mapped memory the writes of the next submission are staged in (see staging.rs).
     pub(crate) staging: Mutex<staging::Staging>,
-    /// Kernel choices measured on this adapter (see tuning.rs).
-    pub(crate) tuning: tuning::Tuning,
     /// Textures matmuls copy X into on CPU adapters (see scratch.rs).
     pub(crate) scratch: scratch::ScratchTextures,
     /// Dummy buffer bound where a kernel's optional input is absent.
@@ -230,7 +313,7 @@ pub struct BindGroupStats {
     pub created: u64,
     pub reused: u64,
     pub cached: usize,
-    /// Whether groups are kept for reuse at all (`MOTO_NO_BIND_CACHE` turns it off).
+    /// Whether groups are kept for reuse at all (`no_bind_cache` turns it off).
     pub caching: bool,
 }
 
@@ -240,47 +323,32 @@ pub fn coop_16_f16_f32(p: &wgpu::CooperativeMatrixProperties) -> bool {
     (p.m_size, p.n_size, p.k_size) == (16, 16, 16) && p.ab_type == T::F16 && p.cr_type == T::F32
 }
 
-fn env_off(name: &str) -> bool {
-    std::env::var(name)
-        .map(|v| v != "0" && !v.is_empty())
-        .unwrap_or(false)
-}
-
 impl Gpu {
-    /// Opens the adapter chosen by `opts` (or `MOTO_ADAPTER`, or the best one present).
+    /// Opens the adapter chosen by `opts` (or the best one present).
     pub fn new(opts: &GpuOptions) -> Result<Arc<Gpu>> {
         // One device opening at a time: it tells its driver's threads by the ones new since
-        // its snapshot (see cpu_threads.rs).
-        let _opening = cpu_threads::opening();
+        // its snapshot (see lavapipe/threads.rs).
+        let _opening = lavapipe::threads::opening();
         pollster::block_on(Self::new_async(opts))
     }
 
     async fn new_async(opts: &GpuOptions) -> Result<Arc<Gpu>> {
-        // Threads before the driver starts its own (see cpu_threads.rs).
-        let threads_before = cpu_threads::snapshot();
-        let spec_text = opts
-            .adapter
-            .clone()
-            .or_else(|| std::env::var("MOTO_ADAPTER").ok());
-        let spec = AdapterSpec::parse(spec_text.as_deref().unwrap_or(""))?;
+        // Threads before the driver starts its own (see lavapipe/threads.rs).
+        let threads_before = lavapipe::threads::snapshot();
+        let spec = AdapterSpec::parse(opts.adapter.as_deref().unwrap_or(""))?;
         let adapter = adapter::pick(&spec).await?;
         let info = adapter.get_info();
         let offered = adapter.features();
         let mut features = wgpu::Features::empty();
-        let f16 =
-            offered.contains(wgpu::Features::SHADER_F16) && !opts.no_f16 && !env_off("MOTO_NO_F16");
+        let f16 = offered.contains(wgpu::Features::SHADER_F16) && !opts.no_f16;
         if f16 {
             features |= wgpu::Features::SHADER_F16;
         }
-        let sg_on = offered.contains(wgpu::Features::SUBGROUP)
-            && !opts.no_subgroup
-            && !env_off("MOTO_NO_SUBGROUP");
+        let sg_on = offered.contains(wgpu::Features::SUBGROUP) && !opts.no_subgroup;
         if sg_on {
             features |= wgpu::Features::SUBGROUP;
         }
-        let ts = offered.contains(wgpu::Features::TIMESTAMP_QUERY)
-            && !opts.no_timestamp
-            && !env_off("MOTO_NO_TIMESTAMP");
+        let ts = offered.contains(wgpu::Features::TIMESTAMP_QUERY) && !opts.no_timestamp;
         if ts {
             features |= wgpu::Features::TIMESTAMP_QUERY;
         }
@@ -293,7 +361,7 @@ impl Gpu {
         if storage_texture {
             features |= wgpu::Features::TEXTURE_ADAPTER_SPECIFIC_FORMAT_FEATURES;
         }
-        let overrides = opts.overrides.unwrap_or_else(KernelOverrides::from_env);
+        let overrides = opts.kernels;
         // Ask for everything the adapter offers: MAE-L and GPT tensors need more than the
         // WebGPU defaults (256 MiB buffers, 128 MiB bindings, 256 invocations).
         let limits = adapter.limits();
@@ -318,7 +386,7 @@ impl Gpu {
             });
         let experimental = if coop {
             features |= wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
-            // SAFETY: wgpu's token for experimental features; only asked for with MOTO_MM_COOP=1,
+            // SAFETY: wgpu's token for experimental features; only asked for with `mm_coop`,
             // and only matmul_coop.wgsl uses the feature.
             unsafe { wgpu::ExperimentalFeatures::enabled() }
         } else {
@@ -369,10 +437,15 @@ impl Gpu {
                 *lost.lock().unwrap_or_else(|p| p.into_inner()) = Some(why);
             });
         }
-        let pinned = if info.device_type == wgpu::DeviceType::Cpu {
-            cpu_threads::pin_new_workers(&threads_before)
+        let pinned = if opts.no_pin {
+            lavapipe::threads::Pinned {
+                skipped: Some("asked for with no_pin"),
+                ..Default::default()
+            }
+        } else if info.device_type == wgpu::DeviceType::Cpu {
+            lavapipe::threads::pin_new_workers(&threads_before)
         } else {
-            cpu_threads::Pinned {
+            lavapipe::threads::Pinned {
                 skipped: Some("not a CPU adapter"),
                 ..Default::default()
             }
@@ -398,13 +471,18 @@ impl Gpu {
             coop_offered,
             subgroup_refused,
             overrides,
+            f32_weights: opts.f32_weights,
+            pipeline_threads: opts
+                .pipeline_threads
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+                .max(1),
+            log_pipelines: opts.log_pipelines,
             pinned,
             pipelines: PipelineCache::default(),
             pool: Arc::new(BufferPool::default()),
             inputs: Default::default(),
-            binds: Arc::new(bind::BindCache::new(env_off("MOTO_NO_BIND_CACHE"))),
+            binds: Arc::new(bind::BindCache::new(overrides.no_bind_cache)),
             staging: Default::default(),
-            tuning: Default::default(),
             scratch: Default::default(),
             dummy,
             error,
@@ -567,5 +645,36 @@ impl Gpu {
     /// still held: a dropped model's weights no longer count.
     pub fn held_bytes(&self) -> u64 {
         self.held.load(std::sync::atomic::Ordering::Relaxed)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::KernelOverrides;
+
+    #[test]
+    fn every_listed_kernel_choice_parses_and_changes_something() {
+        for (name, _) in KernelOverrides::NAMES {
+            let spec = match name.split_once('=') {
+                Some((n, values)) => format!("{n}={}", values.split('|').next().unwrap()),
+                None => name.to_string(),
+            };
+            let mut k = KernelOverrides::default();
+            k.set(&spec).unwrap_or_else(|e| panic!("{spec}: {e}"));
+            assert_ne!(k, KernelOverrides::default(), "{spec} set nothing");
+        }
+        let mut k = KernelOverrides::default();
+        k.set("mm-tiled-rows=2").unwrap();
+        assert_eq!(k.mm_tiled_rows, Some(2));
+        for bad in [
+            "mm-tiled-rows=3",
+            "mm-no-tiled=1",
+            "attn-kt",
+            "nothing",
+            "kernels-for=tpu",
+        ] {
+            let e = KernelOverrides::default().set(bad).unwrap_err().to_string();
+            assert!(e.contains("mm-no-tiled"), "{bad}: {e}");
+        }
     }
 }

@@ -181,7 +181,7 @@ impl Gpu {
             return Ok(b.clone());
         }
         let src = specialize_source(k.source, subst);
-        let log = std::env::var_os("MOTO_LOG_PIPELINES").is_some();
+        let log = self.log_pipelines;
         let (t0, bytes) = (std::time::Instant::now(), src.len());
         let module = self
             .device

@@ -161,17 +161,6 @@ impl MotoGpt {
                 )))
             }
         };
-        // Kernel choices measured on this adapter, once per host (ops/tune.rs): before the
-        // first forward, which never stops to measure.
-        crate::ops::tune::prepare(
-            gpu,
-            cfg.gpt
-                .n_inner
-                .max(3 * cfg.gpt.n_embd)
-                .max(cfg.mae.vit.widest_matmul())
-                .max(cfg.t5.d_ff),
-            cfg.mae.num_patches() + 1,
-        );
         let w = Weights::for_model(tensors, conv, gpu);
         let hsz = cfg.hidden_size;
         let eps = cfg.gpt.eps;

@@ -91,18 +91,6 @@ impl LatentMotionTokenizer {
                 )))
             }
         };
-        // Kernel choices measured on this adapter, once per host (ops/tune.rs): before the
-        // first forward, which never stops to measure.
-        let queries = (cfg.mae.num_patches() + 1).max(cfg.m_former.seq_len());
-        crate::ops::tune::prepare(
-            gpu,
-            [&cfg.mae.vit, &cfg.m_former.vit, &cfg.decoder.vit]
-                .iter()
-                .map(|v| v.widest_matmul())
-                .max()
-                .unwrap_or(0),
-            queries,
-        );
         let w = Weights::for_model(tensors, conv, gpu);
         Ok(LatentMotionTokenizer {
             image_encoder: Mae::load(gpu, &w, &conv.mae_prefix, &cfg.mae)?,

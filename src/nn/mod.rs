@@ -22,12 +22,11 @@ impl Weights {
     }
 
     /// Weights of a converted folder: f16 matmul weights when the folder stores f16, the adapter
-    /// has SHADER_F16 and `MOTO_FORCE_F32` is not set; f32 otherwise.
+    /// has SHADER_F16 and was not opened with `f32_weights`; f32 otherwise.
     pub fn for_model(map: TensorMap, conv: &crate::config::Converted, gpu: &Gpu) -> Self {
-        let force_f32 = std::env::var("MOTO_FORCE_F32").is_ok_and(|v| v != "0" && !v.is_empty());
         Weights {
             map,
-            f16: conv.dtype == "f16" && gpu.caps.f16 && !force_f32,
+            f16: conv.dtype == "f16" && gpu.caps.f16 && !gpu.f32_weights,
         }
     }
     pub fn get(&self, name: &str) -> Result<&HostTensor> {

@@ -12,7 +12,6 @@ pub mod patch;
 pub mod reference;
 pub mod resize;
 pub mod softmax;
-pub mod tune;
 pub mod vq;
 
 pub use matmul::{matmul, Act, Epilogue, PackedWeight, WeightLayout};
@@ -72,7 +71,6 @@ pub fn all_shader_sources() -> Vec<(&'static str, String)> {
         ("matmul_sg.wgsl (4 column groups, weight texture)", matmul::subgroup4_texture_source(8, 5, 8)),
         ("matmul_sg.wgsl (4 column groups, subgroup 32, weight texture)", matmul::subgroup4_texture_source(32, 1, 32)),
         ("matmul_sg.wgsl (4 column groups, weight and X textures)", matmul::x_texture_variant(&matmul::subgroup4_texture_source(8, 5, 8))),
-        ("matmul_sg.wgsl (8 column groups, weight and X textures)", matmul::x_texture_variant(&matmul::subgroup8_texture_source(8, 3, 8))),
         ("matmul_sg_h16.wgsl (weight and X textures)", matmul::x_texture_variant(&matmul::subgroup_h16_source(8, 5, 8, true))),
         ("matmul_sg.wgsl (4 column groups, weight, X and residual textures, epilogue per accumulator)", matmul::direct_epilogue_variant(&matmul::x_texture_variant(&matmul::subgroup4_texture_source(8, 1, 8)))),
         ("matmul_sg_h8.wgsl (weight, X and residual textures, epilogue per accumulator)", matmul::direct_epilogue_variant(&matmul::x_texture_variant(&matmul::subgroup_h8_texture_source(8, 2, 8)))),

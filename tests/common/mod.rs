@@ -14,14 +14,8 @@ use std::sync::{Arc, OnceLock};
 pub fn gpu() -> Arc<Gpu> {
     static GPU: OnceLock<Arc<Gpu>> = OnceLock::new();
     GPU.get_or_init(|| {
-        // No kernel choice measured (ops/tune.rs): tests running side by side would time each
-        // other and leave that in the user's cache. tests/kernels.rs measures on devices of its own.
-        let ov = moto::gpu::KernelOverrides {
-            tune_off: true,
-            ..moto::gpu::KernelOverrides::from_env()
-        };
         let g = Gpu::new(&GpuOptions {
-            overrides: Some(ov),
+            kernels: forced_from_env(),
             ..Default::default()
         })
         .unwrap_or_else(|e| panic!("tests need a GPU adapter (lavapipe in CI): {e}"));
@@ -32,23 +26,28 @@ pub fn gpu() -> Arc<Gpu> {
     .clone()
 }
 
-/// Whether `gpu` makes the default kernel choices (no override from the environment; tuning
-/// off or on).
-pub fn default_choices(gpu: &Gpu) -> bool {
-    moto::gpu::KernelOverrides {
-        tune_off: false,
-        ..gpu.overrides
-    } == Default::default()
+/// Kernel choices the whole test run forces: `MOTO_TEST_FORCE`, a comma-separated list of
+/// `moto bench --force` names (`MOTO_TEST_FORCE=kernels-for=gpu,mm-no-tail`), so a run of the
+/// suite can check the fixtures through other choices than the adapter's own.
+pub fn forced_from_env() -> moto::gpu::KernelOverrides {
+    let mut k = moto::gpu::KernelOverrides::default();
+    if let Ok(list) = std::env::var("MOTO_TEST_FORCE") {
+        for name in list.split(',').filter(|n| !n.trim().is_empty()) {
+            k.set(name)
+                .unwrap_or_else(|e| panic!("MOTO_TEST_FORCE: {e}"));
+        }
+    }
+    k
 }
 
-/// A device of its own making the default kernel choices, whatever the environment asks for, and
-/// measuring them (ops/tune.rs) where a test asks it to.
+/// Whether `gpu` makes the default kernel choices (nothing forced).
+pub fn default_choices(gpu: &Gpu) -> bool {
+    gpu.overrides == Default::default()
+}
+
+/// A device of its own making the default kernel choices, whatever the run forces.
 pub fn own_default_gpu() -> Arc<Gpu> {
-    Gpu::new(&GpuOptions {
-        overrides: Some(moto::gpu::KernelOverrides::default()),
-        ..Default::default()
-    })
-    .unwrap()
+    Gpu::new(&GpuOptions::default()).unwrap()
 }
 
 /// Kernel overrides making the choices of an adapter of `kind`.
@@ -65,7 +64,7 @@ pub fn gpu_choices() -> Arc<Gpu> {
     static G: OnceLock<Arc<Gpu>> = OnceLock::new();
     G.get_or_init(|| {
         let g = Gpu::new(&GpuOptions {
-            overrides: Some(for_kind(wgpu::DeviceType::DiscreteGpu)),
+            kernels: for_kind(wgpu::DeviceType::DiscreteGpu),
             ..Default::default()
         })
         .expect("tests need a GPU adapter");

@@ -338,7 +338,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     .iter()
     .all(|w| w % 4 == 0);
     let vec_ok = d.is_multiple_of(4) && d <= 256 && aligned;
-    // Queries per lane and keys per tile by shape and device, unless the environment fixes them.
+    // Queries per lane and keys per tile by shape and device, unless forced (KernelOverrides).
     let (o, device) = (g.gpu.overrides, g.gpu.kernel_device());
     let kv_tex = kv_texture_shape(&g.gpu, a);
     let keys = o
@@ -350,9 +350,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
                 a.nq,
                 g.gpu.caps.subgroup.unwrap_or(1),
                 device,
-                kv_tex
-                    .is_some()
-                    .then(|| super::tune::attn_texture_qpl(&g.gpu)),
+                kv_tex.is_some().then_some(TEXTURE_MAX_QUERIES_PER_LANE),
             )
         }),
         keys,
@@ -513,7 +511,7 @@ fn dispatch_kv<'a>(
 /// kernel reads K and V from: a copy of the tensor holding them, one texel row per tensor row
 /// (see attention_tex_rows.wgsl for why). None where K and V are not rows of one tensor with a
 /// whole number of rows per sequence, where the texture would pass the adapter's limits, or
-/// with `MOTO_ATTN_NO_TEX`: K and V are then read from their buffers.
+/// with `attn_no_tex`: K and V are then read from their buffers.
 fn kv_texture_shape(gpu: &Gpu, a: &Attention) -> Option<(usize, usize)> {
     let (k, v, ld) = (a.k, a.v, a.k.ld);
     let same = k.t.buffer() == v.t.buffer() && k.t.offset == v.t.offset && v.ld == ld;

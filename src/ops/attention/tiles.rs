@@ -2,18 +2,13 @@
 //! keys per tile, workgroup size, and when decoding serves several sequences together.
 
 /// Queries per lane of the subgroup kernel for `nq` queries on a `device` with subgroups of
-/// `sg` lanes, K and V read from buffers or (`texture`) from a texture. On CPU adapters
-/// (lavapipe) each broadcast K/V chunk costs about as much as the FMAs of one query it feeds,
-/// so a subgroup's cost grows as 1 + QPL while it covers sg·QPL queries (subgroups past the
-/// last query return at once): the choice minimises ⌈nq / sg·QPL⌉·(1 + QPL). At sg 8 that
-/// gives 2 for 9–16 queries and 4 from 17 on; measured against 1 query per lane (12 heads, d
-/// 64): 1.09x at 16 queries (QPL 2), 1.24x at 50, 1.46x at 100 and 1.61x at 197 (QPL 4). From
-/// a texture, K/V rows are cheaper and the lane's registers the limit (a query holds 2·D4 vec4):
-/// at most `texture_max` queries per lane, 2 or 4 as measured on the host (ops/tune.rs: on a Zen
-/// 3 EPYC host 2 ran faster than 4 at every count from 16 to 403 queries, 403: 15.9 against
-/// 17.5 ms; on a Zen 5 one 4 ran 1.09–1.23x faster from 41 to 403). GPUs keep one query per
-/// lane: its 2·D4 vec4 registers are already many. `MOTO_ATTN_QPL=1|2|4` overrides the choice
-/// (for A/B runs; read at device open).
+/// `sg` lanes, K and V read from buffers or (`texture_max` given) from a texture. On CPU
+/// adapters each broadcast K/V chunk costs about as much as the FMAs of one query it feeds, so
+/// a subgroup's cost grows as 1 + QPL while it covers sg·QPL queries (subgroups past the last
+/// query return at once): the choice minimises ⌈nq / sg·QPL⌉·(1 + QPL). From a texture, K/V
+/// rows are cheaper and the lane's registers the limit (a query holds 2·D4 vec4): at most
+/// `texture_max` queries per lane. GPUs keep one query per lane: its 2·D4 vec4 registers are
+/// already many.
 pub fn queries_per_lane(
     nq: usize,
     sg: u32,
@@ -38,13 +33,11 @@ pub fn workgroup_size(nq: usize, sg: u32, qpl: u32) -> u32 {
     (subgroups * sg).min(64.max(sg))
 }
 
-/// Keys per tile of the subgroup and decoding kernels for `nk` keys on a `device`, K and V read from buffers
-/// or (`texture`) from a texture. On CPU adapters, from buffers, a tile of KEYS_PER_TILE_CPU
-/// keys saves per query one exp and D4 multiplies of the accumulators for every key but one.
-/// From a texture a tile of one key runs faster (its rows are cheap to load, and fewer of them
-/// stay live: 12 heads × 403 and × 237, d 64, settings alternating in one process on lavapipe,
-/// best of 7: 18.3 against 22.4 ms and 7.0 against 9.4). GPUs keep one key per tile (their
-/// registers are fewer). `MOTO_ATTN_KT=1|2|4|8` overrides the choice.
+/// Keys per tile of the subgroup and decoding kernels for `nk` keys on a `device`, K and V
+/// read from buffers or (`texture`) from a texture. On CPU adapters, from buffers, a tile of
+/// KEYS_PER_TILE_CPU keys saves per query one exp and D4 multiplies of the accumulators for
+/// every key but one. From a texture a tile of one key runs faster: its rows are cheap to
+/// load, and fewer of them stay live. GPUs keep one key per tile (their registers are fewer).
 pub fn keys_per_tile(nk: usize, device: wgpu::DeviceType, texture: bool) -> u32 {
     if device != wgpu::DeviceType::Cpu || texture {
         return 1;
@@ -59,14 +52,16 @@ pub fn keys_per_tile(nk: usize, device: wgpu::DeviceType, texture: bool) -> u32 
 
 const KEYS_PER_TILE_CPU: u32 = 4;
 
+/// Most queries per lane of the subgroup attention where K and V come from a texture (CPU
+/// adapters): 4 queries' registers spill on some hosts and not on others, 2 on none.
+pub const TEXTURE_MAX_QUERIES_PER_LANE: u32 = 2;
+
 /// Most sequences one decoding workgroup serves together (their state is kept per lane).
 pub const DECODE_MAX_TOGETHER: usize = 8;
 
 /// Whether the decoding kernel serves all `batch` sequences in one workgroup: where they share
 /// a key prefix, on CPU adapters, where each key row then costs one load for all instead of
-/// one per sequence (beam-5 step of the released GPT on lavapipe, two builds alternately: its
-/// decoding attention 115–139 → 67–72 ms of GPU time). GPUs keep one workgroup per sequence
-/// (more workgroups to spread).
+/// one per sequence. GPUs keep one workgroup per sequence (more workgroups to spread).
 pub fn decode_together(batch: usize, shared_keys: usize, device: wgpu::DeviceType) -> bool {
     device == wgpu::DeviceType::Cpu && shared_keys > 0 && (2..=DECODE_MAX_TOGETHER).contains(&batch)
 }
@@ -74,6 +69,5 @@ pub fn decode_together(batch: usize, shared_keys: usize, device: wgpu::DeviceTyp
 /// Up to this many queries per sequence and head, [`AttnKernel::Auto`] runs the decoding kernel.
 /// On lavapipe both kernels cost about the same per key row loaded (the loads dominate), and the
 /// decoding kernel loads each row once per query where the subgroup kernel loads it once for
-/// SG·QPL queries: measured 1.36x faster at one query (12 heads, 240 or 480 keys, 5 beams), 1.3x
-/// slower at two.
+/// SG·QPL queries: it wins at one query and loses from two.
 pub(super) const DECODE_MAX_QUERIES: usize = 1;

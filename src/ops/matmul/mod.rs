@@ -104,9 +104,6 @@ pub enum Variant {
     /// Subgroup kernel with four column groups per lane (matmul_sg4), whatever the shape: f32
     /// texture weights only (CPU adapters).
     Subgroup4,
-    /// Subgroup kernel with eight column groups per lane (matmul_sg8), whatever the shape: f32
-    /// texture weights only (CPU adapters, where tune.rs measured it faster).
-    Subgroup8,
     /// Workgroup-memory tiles of 16·TR rows × 64 columns (matmul_tiled), TR = 1, 2 or 4 rows
     /// per invocation: what GPUs run (buffer weights only).
     Tiled(u32),
@@ -114,7 +111,7 @@ pub enum Variant {
     /// (matmul_splitk): what GPUs run at 1–16 rows (buffer weights only).
     SplitK(u32),
     /// 64 × 64 tiles on 16×16×16 f16 cooperative matrices with f32 accumulation
-    /// (matmul_coop): adapters with `Caps::coop` (MOTO_MM_COOP=1) at more than 16 rows.
+    /// (matmul_coop): adapters with `Caps::coop` (mm_coop) at more than 16 rows.
     Coop,
     /// matmul_coop with its cooperative-matrix operations emulated ([`coop_emulated_source`]):
     /// checks the rest of that kernel on adapters without them (needs f16 and a fixed subgroup
@@ -192,13 +189,13 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
     // Checked once here for every kernel path below (buffer or texture weights).
     match variant {
         Variant::Portable(tm) if !(1..=8).contains(&tm) => return Err(Error::shape(format!("portable matmul row tile must be 1 to 8, got {tm}"))),
-        Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 | Variant::Subgroup8 if sg.is_none() => return Err(Error::Gpu("subgroup matmul needs a fixed subgroup size".into())),
-        Variant::Subgroup4 | Variant::Subgroup8 if a.w.f16 || a.w.buffer().is_some() => return Err(Error::shape("four or eight column groups per lane read f32 weights from a texture")),
+        Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 if sg.is_none() => return Err(Error::Gpu("subgroup matmul needs a fixed subgroup size".into())),
+        Variant::Subgroup4 if a.w.f16 || a.w.buffer().is_some() => return Err(Error::shape("four column groups per lane read f32 weights from a texture")),
         Variant::Tiled(tr) if ![1, 2, 4].contains(&tr) => return Err(Error::shape(format!("tiled matmul rows per invocation must be 1, 2 or 4, got {tr}"))),
         Variant::Tiled(_) if a.w.buffer().is_none() => return Err(Error::shape("the tiled matmul reads weights from a buffer, not a texture")),
         Variant::SplitK(tm) if !(1..=16).contains(&tm) => return Err(Error::shape(format!("split-K matmul rows per workgroup must be 1 to 16, got {tm}"))),
         Variant::SplitK(_) if a.w.buffer().is_none() => return Err(Error::shape("the split-K matmul reads weights from a buffer, not a texture")),
-        Variant::Coop if !g.gpu.caps.coop => return Err(Error::Gpu("the cooperative-matrix matmul needs 16x16x16 f16 cooperative matrices, asked for with MOTO_MM_COOP=1 (see `moto info`)".into())),
+        Variant::Coop if !g.gpu.caps.coop => return Err(Error::Gpu("the cooperative-matrix matmul needs 16x16x16 f16 cooperative matrices, asked for with `mm_coop` (`moto bench --force mm-coop`; see `moto info`)".into())),
         Variant::CoopEmulated if !g.gpu.caps.f16 || sg.is_none_or(|s| ![8, 16, 32, 64].contains(&s)) => return Err(Error::Gpu("the emulated cooperative-matrix matmul needs SHADER_F16 and a fixed subgroup size of 8 to 64".into())),
         Variant::Coop | Variant::CoopEmulated if a.w.buffer().is_none() => return Err(Error::shape("the cooperative-matrix matmul reads weights from a buffer, not a texture")),
         _ => {}
@@ -282,7 +279,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             let ov = g.gpu.overrides;
             let wg = subgroup_workgroup(&g.gpu, sg);
             let two = variant == Variant::Subgroup2
-                || (wide_ok && !ov.mm_no_sg2 && column_groups(np4, wg as usize, 2, None) == 2);
+                || (wide_ok && !ov.mm_no_sg2 && column_groups(np4, wg as usize, 2) == 2);
             if wide_ok && h8_fits(a.w, np4, a.sb / 4) && !ov.mm_no_h8 {
                 if np4.is_multiple_of(4) && !ov.mm_no_h16 {
                     // 16 columns per lane: a workgroup of one subgroup covers 4·sg vec4 columns;
@@ -469,7 +466,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                 [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32],
             )
         }
-        Variant::Auto | Variant::Subgroup4 | Variant::Subgroup8 => {
+        Variant::Auto | Variant::Subgroup4 => {
             unreachable!("resolved and checked above")
         }
     }
@@ -634,42 +631,29 @@ fn record_texture_f32(
 ) -> Result<()> {
     let np4 = pad4(a.w.n) / 4;
     match (variant, g.gpu.caps.subgroup) {
-        (
-            Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4 | Variant::Subgroup8,
-            Some(sg),
-        ) => {
+        (Variant::Subgroup | Variant::Subgroup2 | Variant::Subgroup4, Some(sg)) => {
             let wg = subgroup_workgroup(&g.gpu, sg);
             let ov = g.gpu.overrides;
             let xtex = x_texture_fits(g, a);
             let cap = max_tile_rows(g.gpu.kernel_device());
             let column_groups = match variant {
-                Variant::Subgroup8 => 8,
                 Variant::Subgroup4 => 4,
                 Variant::Subgroup2 => 2,
                 _ if ov.mm_no_sg2 => 1,
-                _ => {
-                    // Eight groups where the one-time measurement on this adapter found them
-                    // cheaper, measured with X loaded as here.
-                    let cost8 = (!ov.mm_no_sg8 && xtex != ov.mm_no_xtex)
-                        .then(|| super::tune::sg8_cost(&g.gpu))
-                        .flatten();
-                    texture_column_groups(
-                        a.m,
-                        np4,
-                        sg,
-                        wg,
-                        if ov.mm_no_sg4 { 2 } else { 8 },
-                        cost8,
-                        xtex,
-                        cap,
-                    )
-                }
+                _ => texture_column_groups(
+                    a.m,
+                    np4,
+                    sg,
+                    wg,
+                    if ov.mm_no_sg4 { 2 } else { 4 },
+                    xtex,
+                    cap,
+                ),
             };
             // By column groups: kernel, source key and source; the row tile by where X comes
             // from (texture_rows_cap).
             type Make = fn(u32, u32, u32) -> String;
             let (name, key, make): (&'static str, &'static str, Make) = match column_groups {
-                8 => ("matmul_sg8", "sg8t", subgroup8_texture_source),
                 4 => ("matmul_sg4", "sg4t", subgroup4_texture_source),
                 2 => ("matmul_sg2", "sg2t", |sg, rpl, wg| {
                     f32_texture_variant(&subgroup2_source(sg, rpl, wg, false))
@@ -757,7 +741,7 @@ fn record_texture_tile(
 /// second dispatch. With every tail in matmul_tex, against one dispatch with the last tile padded (one process, alternating, median of 16
 /// per-round ratios, AMD EPYC host): 1.026x at 197×1024×4096 and 1.036x at 197×4096×1024
 /// (16-row tiles plus 5 rows), 1.016x at 196×768×3072 (plus 4), 1.020x at 403×768×768
-/// (plus 3). One problem only; `MOTO_MM_NO_TAIL=1` turns it off.
+/// (plus 3). One problem only; `mm_no_tail` turns it off.
 fn tail_rows(g: &Graph, a: &MatmulArgs, tm: usize) -> Option<usize> {
     let tail = a.m % tm;
     (a.batch <= 1

@@ -17,7 +17,7 @@ pub const PACK_X: KernelDesc = KernelDesc {
 /// (c, row) = R[row, 4c .. 4c + 3], zero past N, for a kernel that reads X from a texture (`xt`
 /// there) and applies its epilogue directly ([`direct_epilogue_variant`]). A queue copy where
 /// the rows are whole texels 256 bytes apart, else pack_x.wgsl. None without a residual, for
-/// batched problems, past the texture limits or with `MOTO_MM_NO_RTEX`.
+/// batched problems, past the texture limits or with `mm_no_rtex`.
 pub(super) fn pack_residual(
     g: &mut Graph,
     a: &MatmulArgs,
@@ -38,7 +38,7 @@ pub(super) fn pack_residual(
 }
 
 /// Whether rows of `cols` f32 `ld` apart go into a texture by queue copies (whole texels,
-/// rows of 256-byte multiples; not with `MOTO_MM_PACK_X`), the row offsets then multiples of 4.
+/// rows of 256-byte multiples; not with `mm_pack_x`), the row offsets then multiples of 4.
 pub(crate) fn queue_copies(g: &Graph, cols: usize, ld: usize) -> bool {
     cols.is_multiple_of(4)
         && ld >= cols
@@ -49,7 +49,7 @@ pub(crate) fn queue_copies(g: &Graph, cols: usize, ld: usize) -> bool {
 /// Copies `rows` rows of `cols` values of `src` (row stride `ld`, from the tensor's offset) into
 /// the scratch texture `t`, texel (c, row) = values 4c .. 4c + 3, zero past `cols`: by the queue
 /// where the rows are whole texels 256 bytes apart (a memcpy on lavapipe; the compute pass is
-/// split there), else by pack_x.wgsl (`MOTO_MM_PACK_X=1`: always).
+/// split there), else by pack_x.wgsl (`mm_pack_x`: always).
 pub(crate) fn fill_scratch(
     g: &mut Graph,
     src: &Tensor,
@@ -93,7 +93,7 @@ pub(crate) fn fill_scratch(
 /// The texture bound as `rt` where the epilogue is applied directly
 /// ([`direct_epilogue_variant`]): X from the texture `xt` and the residual, if any, from `rt`
 /// (else `xt`, which the kernel then does not read). None (the epilogue loop) with a residual
-/// that is not in a texture, or with `MOTO_MM_NO_RTEX`.
+/// that is not in a texture, or with `mm_no_rtex`.
 pub(super) fn direct_epilogue_texture<'a>(
     g: &Graph,
     a: &MatmulArgs,
@@ -114,9 +114,9 @@ pub(super) fn x_texture_fits(g: &Graph, a: &MatmulArgs) -> bool {
 
 /// Copies X into a scratch texture for a subgroup kernel that reads its weight from a
 /// texture, where one holds it (one problem, M rows and K/4 texels within the texture limit,
-/// not turned off with `MOTO_MM_NO_XTEX`): see gpu/scratch.rs for why. Rows of whole texels
+/// not turned off with `mm_no_xtex`): see gpu/scratch.rs for why. Rows of whole texels
 /// 256-byte aligned are copied by the queue (a memcpy on lavapipe; the compute pass is split
-/// there), other X by pack_x.wgsl, which pads K with zeros (`MOTO_MM_PACK_X=1`: always). With
+/// there), other X by pack_x.wgsl, which pads K with zeros (`mm_pack_x`: always). With
 /// the copy, single matmuls ran 1.07–1.14x faster than with pack_x.wgsl at 240×1024×1024,
 /// 197×4096×1024 and f16 197×1024×1024 (AMD EPYC host). In the released policy step the two
 /// were a wash on the GPU side (best 3505 against 3523 ms) and the copies, which split the

@@ -192,16 +192,6 @@ pub fn subgroup4_texture_source(sg: u32, rpl: u32, wg: u32) -> String {
     ))
 }
 
-/// Source of the subgroup kernel with eight column groups per lane (matmul_sg.wgsl; dispatched
-/// as "matmul_sg8") reading f32 weights from a texture: half the X broadcasts per FMA of four
-/// groups, at a smaller row tile ([`SG8_MAX_ROWS`](super::SG8_MAX_ROWS)).
-pub fn subgroup8_texture_source(sg: u32, rpl: u32, wg: u32) -> String {
-    f32_texture_variant(&format!(
-        "{COMMON}\n{}",
-        subgroup_groups_source(sg, rpl, wg, 8)
-    ))
-}
-
 /// Accumulator, B value and output column names of column group g in the subgroup kernels.
 const ACC: [&str; 8] = [
     "acc", "acc2", "acc3", "acc4", "acc5", "acc6", "acc7", "acc8",

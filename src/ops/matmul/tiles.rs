@@ -53,24 +53,20 @@ pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
 /// Column groups per lane (1, 2 or 4, at most `max`) of the f32 subgroup kernels for N/4 =
 /// `np4` vec4 columns, a workgroup covering `unit` vec4 columns per group. Each doubling halves
 /// the X broadcasts per FMA, but a workgroup then covers twice the columns, so N pads further
-/// (with 64-wide workgroups two groups would pad N = 768 by a third). Relative cost per padded
-/// column on lavapipe: two groups 0.82 of one (about 1.2x); four 0.74 with texture weights
-/// (one process, same outputs to the bit: 1.06–1.15x over two at eight shapes from 16×768×3072
-/// to 197×4096×1024, 1.30x at 2048³, 0.96–1.08x at 237×768×2304). Ties keep fewer groups.
-/// Eight groups (f32 texture weights, matmul_sg8) are a candidate at `cost8`, their cost per
-/// padded column as measured on the adapter in use (tune.rs).
-pub fn column_groups(np4: usize, unit: usize, max: u32, cost8: Option<f64>) -> u32 {
-    cheapest_groups(SG4_COST, cost8, max, |g| {
+/// (with 64-wide workgroups two groups would pad N = 768 by a third). The costs per padded
+/// column ([`SG2_COST`], [`SG4_COST`]) were measured on lavapipe (docs/KERNELS.md); ties keep
+/// fewer groups.
+pub fn column_groups(np4: usize, unit: usize, max: u32) -> u32 {
+    cheapest_groups(SG4_COST, max, |g| {
         (np4.div_ceil(g as usize * unit) * g as usize * unit) as f64
     })
 }
 
-/// The column groups per lane (1, 2, 4, or 8 where `cost8` is given; at most `max`) of least
-/// `cells(groups)` × cost per cell (1, [`SG2_COST`], `sg4`, `cost8`); ties keep fewer groups.
-fn cheapest_groups(sg4: f64, cost8: Option<f64>, max: u32, cells: impl Fn(u32) -> f64) -> u32 {
+/// The column groups per lane (1, 2 or 4; at most `max`) of least `cells(groups)` × cost per
+/// cell (1, [`SG2_COST`], `sg4`); ties keep fewer groups.
+fn cheapest_groups(sg4: f64, max: u32, cells: impl Fn(u32) -> f64) -> u32 {
     [(1, 1.0), (2, SG2_COST), (4, sg4)]
         .into_iter()
-        .chain(cost8.map(|c| (8, c)))
         .filter(|&(g, _)| g <= max)
         .min_by(|a, b| (cells(a.0) * a.1).total_cmp(&(cells(b.0) * b.1)))
         .map_or(1, |(g, _)| g)
@@ -82,27 +78,19 @@ fn cheapest_groups(sg4: f64, cost8: Option<f64>, max: u32, cells: impl Fn(u32) -
 pub const SG2_COST: f64 = 0.82;
 
 /// Cost per padded column of four column groups per lane, relative to one (see
-/// [`column_groups`]), where X is loaded from its buffer; tune.rs measures eight against it.
+/// [`column_groups`]), where X is loaded from its buffer.
 pub const SG4_COST: f64 = 0.74;
 
 /// [`SG4_COST`] of the texture-weight kernels where X comes from the scratch texture, at
 /// [`X_TEXTURE_ROWS_PER_LANE`] (see there).
 pub const SG4_COST_X_TEXTURE: f64 = 0.90;
 
-/// Largest rows per lane of the f32 texture-weight subgroup kernels at one, two, four and
-/// eight column groups (and of matmul_sg_h16, four groups of f16 columns) where X comes from
-/// the scratch texture (gpu/scratch.rs). With X loads that cheap, a lane's accumulators
-/// decide, not how often a B texel is reused. On lavapipe (AMD EPYC host; one process, each
-/// tile in turn, best of four rounds) at six shapes from 197×1024×1024 to 2048³, two groups at
-/// 2 rows per lane ran 45.3–54.7 GFLOP/s and the tiles these replace (four groups at 5 rows,
-/// 40-row tiles) 38.0–40.5; one group at 4 rows 35.6–49.1, two at 3 rows 39.9–46.2, four at 1
-/// row 27.4–48.3, four at 2 rows 29.7–44.2, eight at 1 row 33.9–36.6. Per padded row and
-/// column, in another such run, two groups at 2 rows cost 0.79–0.90 of one group at 4 and four
-/// at 1 row 0.87–1.04. f16 weights at 16 columns per lane: 1 row 53.5–55.0, 5 rows 39.8–44.5.
-/// Loading X from its buffer, the older tiles stay ahead (four groups at 5 rows 25.3 GFLOP/s
-/// at 197×1024×4096 against 20.5 for two groups at 2): there [`H16_MAX_ROWS`] and
-/// [`SG8_MAX_ROWS`] hold. See BENCHMARKS.md, twenty-first set.
-pub const X_TEXTURE_ROWS_PER_LANE: [u32; 4] = [4, 2, 1, 1];
+/// Largest rows per lane of the f32 texture-weight subgroup kernels at one, two and four
+/// column groups (and of matmul_sg_h16, four groups of f16 columns) where X comes from the
+/// scratch texture (gpu/scratch.rs). With X loads that cheap, a lane's accumulators decide,
+/// not how often a B texel is reused. Loading X from its buffer, larger tiles amortise the X
+/// loads: there [`H16_MAX_ROWS`] holds (docs/KERNELS.md).
+pub const X_TEXTURE_ROWS_PER_LANE: [u32; 3] = [4, 2, 1];
 
 /// Cost per padded column of four column groups of the f32 texture-weight kernels, by where X
 /// is loaded from.
@@ -114,15 +102,14 @@ pub fn sg4_cost(x_texture: bool) -> f64 {
     }
 }
 
-/// Largest row tile (rows) of the f32 texture-weight subgroup kernel at `groups` (1, 2, 4 or
-/// 8) column groups per lane, subgroup size `sg`, X from the scratch texture or its buffer,
+/// Largest row tile (rows) of the f32 texture-weight subgroup kernel at `groups` (1, 2 or 4)
+/// column groups per lane, subgroup size `sg`, X from the scratch texture or its buffer,
 /// within `cap` rows.
 pub fn texture_rows_cap(groups: u32, sg: u32, x_texture: bool, cap: u32) -> u32 {
     let rows = if x_texture {
-        sg * X_TEXTURE_ROWS_PER_LANE[groups.trailing_zeros().min(3) as usize]
+        sg * X_TEXTURE_ROWS_PER_LANE[groups.trailing_zeros().min(2) as usize]
     } else {
         match groups {
-            8 => SG8_MAX_ROWS,
             4 => H16_MAX_ROWS,
             _ => cap,
         }
@@ -148,22 +135,19 @@ fn padded_cells(
 }
 
 /// Column groups per lane of an automatic f32 texture-weight subgroup matmul of `m` rows and
-/// N/4 = `np4` vec4 columns, workgroups of `wg` invocations, at most `max_groups` groups, eight
-/// a candidate at their measured cost `cost8` (tune.rs): the count of least cost per padded
-/// row·column × padded rows × padded columns, each at its row tile ([`texture_rows_cap`]);
-/// ties keep fewer groups.
-#[allow(clippy::too_many_arguments)]
+/// N/4 = `np4` vec4 columns, workgroups of `wg` invocations, at most `max_groups` groups: the
+/// count of least cost per padded row·column × padded rows × padded columns, each at its row
+/// tile ([`texture_rows_cap`]); ties keep fewer groups.
 pub fn texture_column_groups(
     m: usize,
     np4: usize,
     sg: u32,
     wg: u32,
     max_groups: u32,
-    cost8: Option<f64>,
     x_texture: bool,
     cap: u32,
 ) -> u32 {
-    cheapest_groups(sg4_cost(x_texture), cost8, max_groups, |g| {
+    cheapest_groups(sg4_cost(x_texture), max_groups, |g| {
         padded_cells(m, np4, sg, wg, g, x_texture, cap)
     })
 }
@@ -214,11 +198,15 @@ pub fn f16_texture_column_groups(m: usize, np4: usize, sg: u32, x_texture: bool,
 /// nothing: 0.98 in that step.)
 pub const SUBGROUP_MIN_ROWS: usize = 3;
 
-/// Largest row tile of matmul_sg8: 8 column groups of 24 rows are 192 vec4 accumulators per
-/// lane. On lavapipe on an AMD EPYC host (one process, each setting in turn), 24-row tiles ran
-/// 29.0–33.5 GFLOP/s at five shapes from 197×1024×1024 to 403×768×768, 32-row tiles 29.8–33.0,
-/// 16-row tiles 20.4–32.0, and matmul_sg4 at 40 rows 22.9–27.9.
-pub const SG8_MAX_ROWS: u32 = 24;
+/// Whether f32 matmuls on this adapter read texture weights in the subgroup kernels, where
+/// two and four column groups per lane are a choice ([`texture_column_groups`]): CPU adapters
+/// with a fixed subgroup size and read-only storage textures.
+pub fn column_groups_apply(gpu: &Gpu) -> bool {
+    gpu.kernel_device() == wgpu::DeviceType::Cpu
+        && gpu.caps.subgroup.is_some()
+        && super::weight_texture_wanted(gpu, 1024, 1024, false)
+        && !gpu.overrides.mm_no_sg4
+}
 
 /// Workgroup size of the subgroup matmuls: one subgroup on CPU adapters, where a workgroup runs
 /// on one thread with its subgroups one after another, so a smaller workgroup only cuts the
@@ -262,22 +250,14 @@ mod tests {
     #[test]
     fn column_groups_weigh_padding() {
         // One-subgroup workgroups (8 vec4 columns): N = 768 takes 4, N = 30 one, N = 150 two.
-        assert_eq!(column_groups(192, 8, 4, None), 4);
-        assert_eq!(column_groups(8, 8, 4, None), 1);
-        assert_eq!(column_groups(38, 8, 4, None), 2);
+        assert_eq!(column_groups(192, 8, 4), 4);
+        assert_eq!(column_groups(8, 8, 4), 1);
+        assert_eq!(column_groups(38, 8, 4), 2);
         // 64-wide workgroups: N = 768 would pad by a third at two groups; N = 1024 does not.
-        assert_eq!(column_groups(192, 64, 2, None), 1);
-        assert_eq!(column_groups(256, 64, 2, None), 2);
-        assert_eq!(column_groups(192, 8, 2, None), 2);
-        assert_eq!(column_groups(192, 8, 1, None), 1);
-        // Eight groups: only where measured cheaper, and where N pads no worse than it gains
-        // (N = 768 pads to none at 64 vec4 columns per workgroup; N = 800 to 896 columns at
-        // four groups, 1024 at eight).
-        assert_eq!(column_groups(192, 8, 8, Some(0.6)), 8);
-        assert_eq!(column_groups(192, 8, 8, Some(0.8)), 4);
-        assert_eq!(column_groups(192, 8, 4, Some(0.6)), 4);
-        assert_eq!(column_groups(200, 8, 8, Some(0.7)), 4);
-        assert_eq!(column_groups(200, 8, 8, Some(0.6)), 8);
+        assert_eq!(column_groups(192, 64, 2), 1);
+        assert_eq!(column_groups(256, 64, 2), 2);
+        assert_eq!(column_groups(192, 8, 2), 2);
+        assert_eq!(column_groups(192, 8, 1), 1);
     }
 
     #[test]
@@ -298,8 +278,8 @@ mod tests {
 
     #[test]
     fn texture_tiles_follow_where_x_is_loaded_from() {
-        let tiles = |m, np4, x_texture, cost8| {
-            let g = texture_column_groups(m, np4, 8, 8, 8, cost8, x_texture, 64);
+        let tiles = |m, np4, x_texture| {
+            let g = texture_column_groups(m, np4, 8, 8, 4, x_texture, 64);
             (
                 g,
                 rows_per_lane(m, 8, texture_rows_cap(g, 8, x_texture, 64)),
@@ -307,30 +287,22 @@ mod tests {
         };
         // X from the scratch texture: two groups at 2 rows per lane (16-row tiles) at the
         // models' shapes (MAE 197×·×1024, T5 16×·×768, the GPT 237×·×3072).
-        assert_eq!(tiles(197, 256, true, None), (2, 2));
-        assert_eq!(tiles(16, 192, true, None), (2, 2));
-        assert_eq!(tiles(237, 768, true, None), (2, 2));
+        assert_eq!(tiles(197, 256, true), (2, 2));
+        assert_eq!(tiles(16, 192, true), (2, 2));
+        assert_eq!(tiles(237, 768, true), (2, 2));
         // N = 120 (30 vec4 columns) pads to 32 at one group of 8, at two to 32 as well.
-        assert_eq!(tiles(197, 30, true, None), (2, 2));
+        assert_eq!(tiles(197, 30, true), (2, 2));
         // N = 36 (9 vec4): one group pads to 16 columns, two to 16, four to 32.
-        assert_eq!(tiles(64, 9, true, None), (2, 2));
-        // Eight groups (1 row per lane) only where measured cheaper than two per padded cell.
-        assert_eq!(tiles(197, 256, true, Some(0.80)).0, 8);
-        assert_eq!(tiles(197, 256, true, Some(0.90)).0, 2);
-        // X from its buffer: the earlier tiles, four groups at 5 rows per lane (40-row tiles).
-        assert_eq!(tiles(197, 256, false, None), (4, 5));
-        assert_eq!(tiles(240, 256, false, Some(0.6)), (8, 3));
-        // Row padding counts: at 197 rows eight groups' 24-row tiles pad to 216, four's 40-row
-        // ones to 200 (0.70 · 216 > 0.74 · 200); at 240 neither pads.
-        assert_eq!(tiles(197, 256, false, Some(0.70)).0, 4);
-        assert_eq!(tiles(240, 256, false, Some(0.70)).0, 8);
+        assert_eq!(tiles(64, 9, true), (2, 2));
+        // X from its buffer: four groups at 5 rows per lane (40-row tiles).
+        assert_eq!(tiles(197, 256, false), (4, 5));
         assert_eq!(
-            [1, 2, 4, 8].map(|g| texture_rows_cap(g, 8, true, 64)),
-            [32, 16, 8, 8]
+            [1, 2, 4].map(|g| texture_rows_cap(g, 8, true, 64)),
+            [32, 16, 8]
         );
         assert_eq!(
-            [1, 2, 4, 8].map(|g| texture_rows_cap(g, 8, false, 64)),
-            [64, 64, 40, 24]
+            [1, 2, 4].map(|g| texture_rows_cap(g, 8, false, 64)),
+            [64, 64, 40]
         );
     }
 }

@@ -123,7 +123,7 @@ impl TexLayout {
 /// storage textures rather than sampled ones (lavapipe's sampled fetch computes each lane's mip
 /// level and loads its row pitch, ~150 instructions per fetch), the kernels ran 1.2–2.4x faster
 /// at 1–16 rows and 1.0–1.2x at 197 rows.
-/// `MOTO_MM_NO_TEX=1` keeps every weight in a buffer (`MOTO_MM_NO_H8` / `MOTO_MM_NO_H16` the
+/// `mm_no_tex` keeps every weight in a buffer (`mm_no_h8` / `mm_no_h16` the
 /// f16 ones).
 pub fn weight_texture_wanted(gpu: &Gpu, k: usize, n: usize, f16: bool) -> bool {
     let ov = gpu.overrides;

@@ -1,19 +1,15 @@
 //! lavapipe's compute threads, one per CPU. llvmpipe runs a dispatch's workgroups on a pool of
 //! `LP_NUM_THREADS` threads (one per CPU by default) that sleep between dispatches. Linux wakes
 //! a sleeping thread on the CPU of the thread that wakes it, so on a 2-vCPU VM both workers
-//! woke on one CPU for most dispatches and a matmul ran at one thread's speed: 240×1024×1024
-//! took 5.71 ms (80-run medians over 11 s; one thread alone 6.0), and 2.97 ms from the moment
-//! the two workers were pinned to CPUs 0 and 1 (BENCHMARKS.md, twenty-ninth set). So where a
-//! [`Gpu`](super::Gpu) opens a CPU adapter, the compute threads its driver started are pinned
-//! round-robin to the CPUs this process may run on. `MOTO_NO_PIN=1` leaves them to the
-//! scheduler. Linux only; elsewhere nothing is pinned.
+//! woke on one CPU for most dispatches and a matmul ran at one thread's speed (BENCHMARKS.md,
+//! "lavapipe threads"). So where a [`Gpu`](crate::Gpu) opens a CPU adapter, the compute threads
+//! its driver started are pinned round-robin to the CPUs this process may run on;
+//! [`GpuOptions::no_pin`](crate::GpuOptions::no_pin) leaves them to the scheduler. Linux only;
+//! elsewhere nothing is pinned.
 
 use std::collections::BTreeSet;
 
-/// The variable that turns pinning off.
-pub const NO_PIN: &str = "MOTO_NO_PIN";
-
-/// Held by [`Gpu::new`](super::Gpu::new) while it opens a device, from its snapshot of the
+/// Held by [`Gpu::new`](crate::Gpu::new) while it opens a device, from its snapshot of the
 /// threads to the pinning: where two devices open at once in one process (the tests open them
 /// side by side), the threads new since the snapshot would be both drivers', and the workers
 /// picked out of them could be the other device's or a thread that names itself later (a
@@ -149,20 +145,18 @@ impl std::fmt::Display for Pinned {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self.skipped {
             Some(why) => write!(f, "left to the scheduler ({why})"),
-            None => write!(f, "{} compute threads pinned one per CPU over {} CPUs ({NO_PIN}=1 leaves them to the scheduler)", self.threads.len(), self.cpus),
+            None => write!(
+                f,
+                "{} compute threads pinned one per CPU over {} CPUs",
+                self.threads.len(),
+                self.cpus
+            ),
         }
     }
 }
 
-/// Pins llvmpipe's compute threads started since `before` (see the module docs), unless
-/// `MOTO_NO_PIN` is set.
+/// Pins llvmpipe's compute threads started since `before` (see the module docs).
 pub fn pin_new_workers(before: &Snapshot) -> Pinned {
-    if std::env::var(NO_PIN).is_ok_and(|v| v != "0" && !v.is_empty()) {
-        return Pinned {
-            skipped: Some("MOTO_NO_PIN"),
-            ..Pinned::default()
-        };
-    }
     let new: Vec<(u32, String)> = started_since(before)
         .into_iter()
         .map(|t| (t, name(t)))

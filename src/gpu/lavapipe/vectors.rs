@@ -1,10 +1,10 @@
 //! llvmpipe's vector width. lavapipe compiles every kernel for `LP_NATIVE_VECTOR_WIDTH` bits,
 //! which it reads once per process, when the driver loads: 256 by default on AVX hosts
 //! (subgroups of 8 lanes), 512 where asked (subgroups of 16). On a core that runs 512-bit
-//! arithmetic at full rate (AMD Zen 5), 512 bits ran the released model stages 1.2–1.7x faster
-//! (BENCHMARKS.md, twenty-eighth set); on one that splits it into two 256-bit halves (Zen 4) it
-//! ran slower (sixteenth set). [`prefer_native_width`] asks for 512 bits where a short probe
-//! finds them twice as fast, unless the variable is set already.
+//! arithmetic at full rate (AMD Zen 5) 512 bits run the model stages faster, on one that
+//! splits it into two 256-bit halves (Zen 4) slower (BENCHMARKS.md, "lavapipe vector width").
+//! [`choose_width`] asks for 512 bits where a short probe finds them twice as fast, unless the
+//! variable is set already; the caller (the CLI, first thing in `main`) sets it.
 
 /// The variable llvmpipe reads.
 pub const VAR: &str = "LP_NATIVE_VECTOR_WIDTH";
@@ -13,7 +13,7 @@ pub const VAR: &str = "LP_NATIVE_VECTOR_WIDTH";
 /// 512-bit FMAs natively gives about 2, one that splits them about 1.
 const WIDE_MIN_RATIO: f64 = 1.5;
 
-/// What [`prefer_native_width`] did.
+/// What [`choose_width`] decided.
 #[derive(Clone, Debug, PartialEq)]
 pub enum WidthChoice {
     /// The variable was set before (by the user): left as it is.
@@ -36,20 +36,20 @@ impl std::fmt::Display for WidthChoice {
     }
 }
 
-/// Sets `LP_NATIVE_VECTOR_WIDTH=512` where it is unset and this CPU runs 512-bit FMAs at
-/// least `WIDE_MIN_RATIO` times as fast as 256-bit ones (a probe of 1–2 ms).
-/// It only acts before lavapipe loads, so call it first thing in `main`, before any other
-/// thread exists (it changes the environment) and before any [`Gpu`](crate::Gpu) or
-/// adapter list; the `moto` binary and the benchmarks do. GPUs ignore the variable.
-pub fn prefer_native_width() -> WidthChoice {
-    let choice = decide(
-        std::env::var_os(VAR).map(|v| v.to_string_lossy().into_owned()),
-        wide_fma_ratio,
-    );
-    if matches!(choice, WidthChoice::Wide { .. }) {
-        std::env::set_var(VAR, "512");
+/// What to do about `LP_NATIVE_VECTOR_WIDTH`, whose value is `current`: [`WidthChoice::Wide`]
+/// where it is unset and this CPU runs 512-bit FMAs at least `WIDE_MIN_RATIO` times as fast as
+/// 256-bit ones (a probe of 1–2 ms). The caller sets the variable to
+/// [`WidthChoice::value_to_set`] before lavapipe loads, that is before any thread exists and
+/// before any [`Gpu`](crate::Gpu) or adapter list. GPUs ignore the variable.
+pub fn choose_width(current: Option<String>) -> WidthChoice {
+    decide(current, wide_fma_ratio)
+}
+
+impl WidthChoice {
+    /// The value the caller of [`choose_width`] sets the variable to, if any.
+    pub fn value_to_set(&self) -> Option<&'static str> {
+        matches!(self, WidthChoice::Wide { .. }).then_some("512")
     }
-    choice
 }
 
 /// The choice for a variable already `set` (or not) and the probe `ratio`, run only if needed.
