@@ -32,7 +32,7 @@ var<workgroup> pick_v: array<f32, MAX_K>;
 var<workgroup> pick_i: array<u32, MAX_K>;
 var<workgroup> found: u32;
 
-const NEG_INF: f32 = -3.4028235e38; // stands for -inf: WGSL may assume no infinities
+const NEG_INF: f32 = -3.4028234663852886e38; // stands for -inf: WGSL may assume no infinities
 const NONE: u32 = 0xffffffffu;
 
 // (v, i) sorts before (w, j): larger score first, lower index on ties.
@@ -57,7 +57,7 @@ fn filter_row(r: u32) {
     let o = r * p.c;
     if (p.top_k > 0u && p.top_k < p.c) {
         // Keep v iff fewer than top_k values are strictly larger (v >= the k-th largest).
-        var kth = 3.4028235e38;
+        var kth = 3.4028234663852886e38;
         for (var i = 0u; i < p.c; i++) {
             let v = cand[o + i];
             var gt = 0u;
@@ -74,7 +74,7 @@ fn filter_row(r: u32) {
         // Sorted descending, a value is removed when the probability mass strictly before it
         // exceeds top_p (the official mask shifted right: the first value always stays). The
         // kept set is a prefix of the order: find its last element, then cut after it.
-        var last_v = 3.4028235e38;
+        var last_v = 3.4028234663852886e38;
         var last_i = 0u;
         for (var i = 0u; i < p.c; i++) {
             let v = cand[o + i];

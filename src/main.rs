@@ -62,6 +62,13 @@ enum Cmd {
     },
     /// Print the adapter in use, every adapter present, limits and optional features.
     Info,
+    /// Write every WGSL kernel source the engine generates, one file each, with a manifest
+    /// (for validating them with a WebGPU compiler: tools/tint).
+    Kernels {
+        /// Output folder.
+        #[arg(long)]
+        dump: PathBuf,
+    },
     /// Convert an official Moto checkpoint (+ the HF MAE and T5 folders) into a moto folder.
     Convert {
         /// Official checkpoint folder (config.yaml + pytorch_model.bin).
@@ -482,6 +489,7 @@ fn info(cli: &Cli) -> moto::Result<()> {
 fn run(cli: &Cli) -> moto::Result<()> {
     match &cli.cmd {
         Cmd::Info => info(cli),
+        Cmd::Kernels { dump } => cli::kernels::dump(dump),
         Cmd::Demo {
             out,
             model_dir,

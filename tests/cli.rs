@@ -980,3 +980,43 @@ fn serve_checks_its_options_before_loading_the_model() {
         );
     }
 }
+
+/// `moto kernels --dump` writes every source the engine generates, as it builds it, and a
+/// WebGPU compiler's copy with the `enable` directives naga does without.
+#[test]
+fn kernels_dump_writes_every_generated_source() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("kernels");
+    let (ok, out, err) = moto(&["kernels", "--dump", dir.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let sources = moto::ops::all_shader_sources();
+    assert!(out.contains(&format!("{} kernels", sources.len())), "{out}");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+    let entries = manifest.as_array().unwrap();
+    assert_eq!(entries.len(), sources.len());
+    for (e, (name, src)) in entries.iter().zip(&sources) {
+        assert_eq!(e["name"], *name);
+        let file = std::fs::read_to_string(dir.join(e["file"].as_str().unwrap())).unwrap();
+        assert_eq!(&file, src, "{name}");
+        let web = std::fs::read_to_string(dir.join(e["webgpu_file"].as_str().unwrap())).unwrap();
+        if src.contains("subgroupBroadcast") || src.contains("subgroupAdd") {
+            let head: Vec<&str> = web
+                .lines()
+                .take_while(|l| l.starts_with("enable "))
+                .collect();
+            assert!(head.contains(&"enable subgroups;"), "{name}: {head:?}");
+        }
+        assert!(!e["entries"].as_array().unwrap().is_empty(), "{name}");
+        assert_eq!(
+            e["exempt"].is_null(),
+            !src.contains("wgpu_cooperative_matrix"),
+            "{name}"
+        );
+    }
+    // Into a path that is a file: an error, nothing written.
+    let file = tmp.path().join("a-file");
+    std::fs::write(&file, "x").unwrap();
+    let (ok, _, err) = moto(&["kernels", "--dump", file.to_str().unwrap()]);
+    assert!(!ok && err.contains("a-file"), "{err}");
+}

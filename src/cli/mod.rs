@@ -2,6 +2,7 @@
 
 pub mod demo;
 pub mod gpt;
+pub mod kernels;
 pub mod options;
 pub mod tokenizer;
 

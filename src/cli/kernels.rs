@@ -1,0 +1,126 @@
+//! `moto kernels --dump DIR`: every WGSL source the engine can generate, one file each, with a
+//! manifest a WebGPU implementation (Tint, through `tools/tint`) validates them from.
+
+use moto::error::{Error, Result};
+use std::path::Path;
+
+/// One dumped kernel, as `manifest.json` lists it.
+#[derive(serde::Serialize)]
+struct Entry {
+    /// What the kernel is (the name `ops::all_shader_sources` gives it).
+    name: String,
+    /// The file beside the manifest: the source as the engine builds it (naga's target).
+    file: String,
+    /// The same source as a WebGPU compiler takes it: `enable` directives first.
+    webgpu_file: String,
+    /// Compute entry points.
+    entries: Vec<String>,
+    /// Override constants the pipelines set.
+    overrides: Vec<String>,
+    /// Why a WebGPU compiler cannot take it, where it cannot (wgpu-only extensions).
+    exempt: Option<&'static str>,
+}
+
+/// A file name from a kernel's description.
+fn slug(i: usize, name: &str) -> String {
+    let s: String = name
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+        .collect();
+    let s = s
+        .split('-')
+        .filter(|p| !p.is_empty())
+        .collect::<Vec<_>>()
+        .join("-");
+    format!("{i:03}-{}", s.trim_end_matches("-wgsl"))
+}
+
+/// `src` with the `enable` directives a WebGPU compiler needs: naga 30 takes f16 and subgroup
+/// operations without them (and rejects `enable subgroups;`), Tint requires them.
+fn webgpu_source(src: &str, module: &naga::Module) -> String {
+    let uses_f16 = module.types.iter().any(|(_, t)| {
+        matches!(
+            t.inner,
+            naga::TypeInner::Scalar(naga::Scalar {
+                kind: naga::ScalarKind::Float,
+                width: 2
+            }) | naga::TypeInner::Vector {
+                scalar: naga::Scalar {
+                    kind: naga::ScalarKind::Float,
+                    width: 2
+                },
+                ..
+            }
+        )
+    });
+    let uses_subgroups = src.contains("subgroup");
+    let mut head = String::new();
+    if uses_f16 && !src.contains("enable f16;") {
+        head.push_str("enable f16;\n");
+    }
+    if uses_subgroups {
+        head.push_str("enable subgroups;\n");
+    }
+    // Directives must open the module: move the source's own first.
+    let (directives, body): (Vec<&str>, Vec<&str>) = src
+        .lines()
+        .partition(|l| l.trim_start().starts_with("enable "));
+    format!(
+        "{}{head}{}\n",
+        directives
+            .iter()
+            .map(|l| format!("{l}\n"))
+            .collect::<String>(),
+        body.join("\n")
+    )
+}
+
+pub fn dump(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::Io {
+        path: dir.to_path_buf(),
+        source: e,
+    })?;
+    let mut manifest = Vec::new();
+    for (i, (name, src)) in moto::ops::all_shader_sources().iter().enumerate() {
+        let module = naga::front::wgsl::parse_str(src)
+            .map_err(|e| Error::Gpu(format!("{name}: {}", e.emit_to_string(src))))?;
+        let base = slug(i, name);
+        let (file, webgpu_file) = (format!("{base}.wgsl"), format!("{base}.webgpu.wgsl"));
+        let write = |f: &str, text: &str| {
+            let p = dir.join(f);
+            std::fs::write(&p, text).map_err(|e| Error::Io {
+                path: p.clone(),
+                source: e,
+            })
+        };
+        write(&file, src)?;
+        write(&webgpu_file, &webgpu_source(src, &module))?;
+        manifest.push(Entry {
+            name: name.to_string(),
+            file,
+            webgpu_file,
+            entries: module
+                .entry_points
+                .iter()
+                .filter(|e| e.stage == naga::ShaderStage::Compute)
+                .map(|e| e.name.clone())
+                .collect(),
+            overrides: module
+                .overrides
+                .iter()
+                .filter_map(|(_, o)| o.name.clone())
+                .collect(),
+            exempt: src
+                .contains("enable wgpu_cooperative_matrix")
+                .then_some("cooperative matrices are a wgpu extension (wgpu_cooperative_matrix)"),
+        });
+    }
+    let p = dir.join("manifest.json");
+    let json = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::Gpu(e.to_string()))?;
+    std::fs::write(&p, json).map_err(|e| Error::Io {
+        path: p.clone(),
+        source: e,
+    })?;
+    println!("{} kernels written to {}", manifest.len(), dir.display());
+    Ok(())
+}
