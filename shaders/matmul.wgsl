@@ -5,7 +5,7 @@
 // loop at @FMA and @STORE (constant indices keep `acc` out of indexed memory; with f16 weights
 // lavapipe ran the rolled loop 1.03–1.39x slower at 1–8 rows).
 
-const TM: u32 = 8u; // rows per invocation (the host substitutes 1 to 8)
+const TM: u32 = /*@TM*/; // rows per invocation, 1 to 8
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wg: vec3<u32>) {

@@ -1,5 +1,9 @@
-// Shared by matmul.wgsl and matmul_sg.wgsl (prepended by the host): parameters, bindings and
-// the X / B loads and the fused epilogue.
+// Shared by every matmul kernel (prepended by the host, src/ops/matmul/source.rs): parameters,
+// bindings and the X / B loads and the fused epilogue. The host fills the weight's element type
+// (@B_ELEM: vec4<f32>, f16 pairs vec2<u32> or f16 words vec4<u32>), the texture bindings after
+// binding 7 and the params binding (@TEXTURES, @PARAMS_BINDING), the B loads (@LOAD_B,
+// @LOAD_BK) and where X and the residual are read from (@LOAD_X, @RES_AT: a buffer, or a
+// scratch texture, matmul_xt.wgsl and matmul_rt.wgsl).
 // Y (M,N) = act(X (M,K) · B (K,N) + bias) + R, batched. B is packed at load as (Kp, Np) row-major
 // vec4 rows, Kp/Np = K/N rounded up to 4, zero padded.
 
@@ -15,13 +19,14 @@ struct Params {
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> x4: array<vec4<f32>>; // same buffer as x (vec4 loads)
-@group(0) @binding(2) var<storage, read> b: array<vec4<f32>>; // B_DECL (f16 weights: array<vec2<u32>>)
+@group(0) @binding(2) var<storage, read> b: array</*@B_ELEM*/>;
 @group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read> res: array<f32>;
 @group(0) @binding(5) var<storage, read_write> y: array<f32>;
 @group(0) @binding(6) var<storage, read> res4: array<vec4<f32>>; // same buffer as res
 @group(0) @binding(7) var<storage, read_write> y4: array<vec4<f32>>; // same buffer as y
-@group(0) @binding(8) var<uniform> p: Params;
+//@TEXTURES
+@group(0) @binding(/*@PARAMS_BINDING*/) var<uniform> p: Params;
 
 override XVEC: bool = false; // X rows start 16-byte aligned and K % 4 == 0
 // N % 4 == 0 and Y and residual rows start 16-byte aligned: one vec4 store per output vec4
@@ -40,7 +45,10 @@ fn epilogue_act(v: f32) -> f32 {
 }
 
 fn load_x(base: u32, row_in: u32, k4: u32) -> vec4<f32> {
-    let row = min(row_in, p.m - 1u); // rows past M compute values that are never stored
+    return /*@LOAD_X*/(base, min(row_in, p.m - 1u), k4); // rows past M compute values never stored
+}
+
+fn load_x_buffer(base: u32, row: u32, k4: u32) -> vec4<f32> {
     let o = base + row * p.ldx;
     if (XVEC) { return x4[o / 4u + k4]; }
     let k = k4 * 4u;
@@ -52,15 +60,15 @@ fn load_x(base: u32, row_in: u32, k4: u32) -> vec4<f32> {
     return v;
 }
 
-// One vec4 of B (4 columns of one row); the f16 variant unpacks two u32 words.
+// One vec4 of B (4 columns of one row); f16 weights unpack two u32 words.
 fn load_b(i: u32) -> vec4<f32> {
-    return b[i]; // B_LOAD
+    return /*@LOAD_B*/;
 }
 
-// B's vec4 column c of k row 4·k4 + j, at word i of the buffer. For f32 weights held as a
-// texture (CPU adapters) the host binds it as `bt` and swaps the body (BK_LOAD).
+// B's vec4 column c of k row 4·k4 + j, at word i of the buffer, or for f32 weights held as a
+// texture (CPU adapters) its texel.
 fn load_bk(i: u32, c: u32, k4: u32, j: u32) -> vec4<f32> {
-    return load_b(i); // BK_LOAD
+    return /*@LOAD_BK*/;
 }
 
 // The epilogue in parts. store() runs them for one vec4 of Y. The unrolled kernels (the host's
@@ -106,6 +114,10 @@ fn act4(v: vec4<f32>) -> vec4<f32> {
 
 // The residual at (row, vec4 column col4); past M or N it reads values put() never stores.
 fn res_at(batch: u32, row: u32, col4: u32) -> vec4<f32> {
+    return /*@RES_AT*/(batch, row, col4);
+}
+
+fn res_at_buffer(batch: u32, row: u32, col4: u32) -> vec4<f32> {
     let ro = p.r_off + batch * p.sr + min(row, p.m - 1u) * p.ldr;
     let c = min(col4, p.np4 - 1u);
     if (YVEC) { return res4[ro / 4u + c]; }

@@ -11,7 +11,7 @@
 // so each subgroup stores one fragment at a time to its own 16 × 16 staging block and its lanes
 // then apply bias, activation and residual to whole vec4s with the bounds checks of `store`.
 
-const SG: u32 = 32u;            // subgroup size (host substitutes the adapter's fixed size)
+const SG: u32 = /*@SG*/;         // the adapter's fixed subgroup size
 const WG: u32 = 4u * SG;        // 4 subgroups
 const SK4: u32 = 8u;            // k4 steps (of 4 k) per stage: 32 k
 const XPT: u32 = 512u / WG;     // X tile vec4 (64 rows × 8) per invocation

@@ -9,11 +9,11 @@
 // adapter's subgroup size (it must be fixed: min == max) at the @ACC, @BLOAD, @LOAD, @FMA and
 // @STORE markers; constant indices everywhere keep the accumulators out of indexed memory.
 
-const SG: u32 = 8u;  // subgroup size (host substitutes)
-const RPL: u32 = 4u; // rows loaded per lane (host substitutes)
+const SG: u32 = /*@SG*/;   // subgroup size
+const RPL: u32 = /*@RPL*/; // rows loaded per lane
 const TM: u32 = SG * RPL;
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(/*@WG*/)
 fn main(@builtin(workgroup_id) wg: vec3<u32>,
         @builtin(subgroup_invocation_id) lane: u32,
         @builtin(subgroup_id) sgid: u32,

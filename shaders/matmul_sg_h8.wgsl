@@ -9,14 +9,14 @@
 
 // Weight word (8 halves) of lane pair qc in k row 4·k4 + j; bo = that pair's word in row 4·k4.
 fn wload(bo: u32, np8: u32, qc: u32, k4: u32, j: u32) -> vec4<u32> {
-    return b[bo + j * np8]; // W_LOAD
+    return /*@W_LOAD*/;
 }
 
-const SG: u32 = 8u;  // subgroup size (host substitutes)
-const RPL: u32 = 4u; // rows loaded per lane (host substitutes)
+const SG: u32 = /*@SG*/;   // subgroup size
+const RPL: u32 = /*@RPL*/; // rows loaded per lane
 const TM: u32 = SG * RPL;
 
-@compute @workgroup_size(64) // WG (host substitutes: a multiple of SG)
+@compute @workgroup_size(/*@WG*/) // a multiple of SG
 fn main(@builtin(workgroup_id) wg: vec3<u32>,
         @builtin(subgroup_invocation_id) lane: u32,
         @builtin(subgroup_id) sgid: u32,

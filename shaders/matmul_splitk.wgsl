@@ -7,10 +7,10 @@
 // (12 at N = 768); here it is N/32 workgroups of invocations that each run K/KS. Adjacent
 // invocations read adjacent vec4 columns of one k row: CW = 8 makes 128-byte runs.
 
-const TM: u32 = 8u;  // rows per workgroup (host substitutes 1 to 16)
+const TM: u32 = /*@TM*/;  // rows per workgroup, 1 to 16
 const CW: u32 = 8u;  // vec4 columns per workgroup
 const KS: u32 = 32u; // k slices (CW · KS = 256 invocations)
-const RR: u32 = 4u;  // rows reduced together: min(TM, 4) (host substitutes), 16 KiB at 4
+const RR: u32 = /*@RR*/;  // rows reduced together: min(TM, 4), 16 KiB at 4
 
 var<workgroup> part: array<vec4<f32>, 256u * RR>; // RR rows' partial sums, [row][s][c]
 

@@ -10,8 +10,8 @@
 // unpack helpers; it generates the weight fetch (@BLOAD), the chunk (@CHUNK), the per-step row
 // bodies (@FMA) and the stores (@STORE).
 
-const TM: u32 = 8u; // rows per invocation (the host substitutes 1 to 8)
-const SG: u32 = 8u; // subgroup size; 0: no subgroups (the host substitutes)
+const TM: u32 = /*@TM*/; // rows per invocation, 1 to 8
+const SG: u32 = /*@SG*/; // subgroup size; 0: no subgroups
 
 // Vec4 columns 2t (b) and 2t + 1 (e) of k rows 4·k4 .. 4·k4 + 3.
 struct Bk { b0: vec4<f32>, b1: vec4<f32>, b2: vec4<f32>, b3: vec4<f32>, e0: vec4<f32>, e1: vec4<f32>, e2: vec4<f32>, e3: vec4<f32> }
@@ -20,7 +20,7 @@ fn bload(t: u32, k4: u32) -> Bk {
     //@BLOAD
 }
 
-@compute @workgroup_size(8) // WG (host substitutes)
+@compute @workgroup_size(/*@WG*/)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wg: vec3<u32>
         /*@LANE*/) {
     let t = min(gid.x, (p.np4 + 1u) / 2u - 1u); // vec4 columns 2t, 2t + 1

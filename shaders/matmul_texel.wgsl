@@ -1,15 +1,14 @@
-// Texture weights (CPU adapters), spliced into matmul_common.wgsl by the host in place of the
-// params binding: the texture `bt` at binding 8 (a read-only storage texture: lavapipe's sampled
-// fetch computes every lane's mip level first), the params at 9, and the texel fetch for the
+// Texture weights (CPU adapters), put at matmul_common.wgsl's @TEXTURES by the host: the
+// texture `bt` at binding 8 (a read-only storage texture: lavapipe's sampled fetch computes
+// every lane's mip level first), and the texel fetch for the
 // blocked layout (matmul::TexLayout): blocks of 64 columns (16 texels f32, 8 f16), each stored
 // as Kp/4 texture rows of its 4 k rows side by side and a padding row, 2^tex_shift blocks per
 // texture row.
 
 @group(0) @binding(8) var bt: texture_storage_2d<rgba32uint, read>;
-@group(0) @binding(9) var<uniform> p: Params;
 
-const TB_SHIFT: u32 = 4u; // log2 of the texels per block: 4 (f32) or 3 (f16); the host substitutes
-const BLOCK_PAD: u32 = 1u; // padding rows after each block's Kp/4 (matmul::TexLayout); the host substitutes
+const TB_SHIFT: u32 = /*@TB_SHIFT*/; // log2 of the texels per block: 4 (f32) or 3 (f16)
+const BLOCK_PAD: u32 = /*@BLOCK_PAD*/; // padding rows after each block's Kp/4 (matmul::TexLayout)
 
 // Texel column t of k row 4·k4 + j.
 fn wtexel(t: u32, k4: u32, j: u32) -> vec4<u32> {

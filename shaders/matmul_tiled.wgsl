@@ -6,7 +6,7 @@
 // 4–16× more of them than the subgroup kernels, whose long per-lane row tiles suit CPU
 // adapters (one thread there runs a whole workgroup, its accumulators in cache).
 
-const TR: u32 = 4u;              // rows per invocation (host substitutes 1, 2 or 4)
+const TR: u32 = /*@TR*/;          // rows per invocation: 1, 2 or 4
 const BM: u32 = 16u * TR;        // tile rows: invocation (tx, ty) owns rows ty + 16·r
 const SK4: u32 = 8u;             // k4 steps (of 4 k) per stage
 const XN: u32 = BM * SK4;        // X tile: vec4 of 4 k, [row][k4]

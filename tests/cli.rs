@@ -989,7 +989,7 @@ fn kernels_dump_writes_every_generated_source() {
     let dir = tmp.path().join("kernels");
     let (ok, out, err) = moto(&["kernels", "--dump", dir.to_str().unwrap()]);
     assert!(ok, "{err}");
-    let sources = moto::ops::all_shader_sources();
+    let sources = moto::ops::all_shader_sources().unwrap();
     assert!(out.contains(&format!("{} kernels", sources.len())), "{out}");
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
@@ -1010,7 +1010,8 @@ fn kernels_dump_writes_every_generated_source() {
         assert!(!e["entries"].as_array().unwrap().is_empty(), "{name}");
         assert_eq!(
             e["exempt"].is_null(),
-            !src.contains("wgpu_cooperative_matrix"),
+            !src.lines()
+                .any(|l| l.trim() == "enable wgpu_cooperative_matrix;"),
             "{name}"
         );
     }

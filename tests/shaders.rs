@@ -4,7 +4,7 @@ use std::collections::BTreeSet;
 
 #[test]
 fn every_shader_parses_and_validates() {
-    let sources = moto::ops::all_shader_sources();
+    let sources = moto::ops::all_shader_sources().unwrap();
     let mut seen = BTreeSet::new();
     for (name, src) in &sources {
         seen.insert(name.split(' ').next().unwrap_or(name).to_string());
@@ -47,6 +47,18 @@ fn every_shader_parses_and_validates() {
         "matmul_texel.wgsl is validated in a texture variant"
     );
     seen.insert("matmul_texel.wgsl".into());
+    // matmul_xt.wgsl and matmul_rt.wgsl are put into the texture-weight kernels that read X
+    // and the residual from scratch textures.
+    for (file, decl) in [
+        ("matmul_xt.wgsl", "var xt: texture_storage_2d"),
+        ("matmul_rt.wgsl", "var rt: texture_storage_2d"),
+    ] {
+        assert!(
+            sources.iter().any(|(_, s)| s.contains(decl)),
+            "{file} is validated in a kernel"
+        );
+        seen.insert(file.into());
+    }
     seen.insert("attention_common.wgsl".into());
     seen.insert("attention_vec4_rows.wgsl".into());
     assert!(sources.iter().any(|(n, s)| n.starts_with("attention_sg") && s.contains("var kt: texture_storage_2d")), "attention_tex_rows.wgsl is validated in the subgroup attention");
@@ -80,7 +92,7 @@ fn every_shader_parses_and_validates() {
 #[test]
 fn coop_matmul_compiles_to_valid_spirv() {
     for (sg, f16) in [(32, false), (32, true), (64, false), (16, true)] {
-        let src = moto::ops::matmul::coop_source(sg, f16);
+        let src = moto::ops::matmul::coop_source(sg, f16).unwrap();
         let module = naga::front::wgsl::parse_str(&src)
             .unwrap_or_else(|e| panic!("{}", e.emit_to_string(&src)));
         let info = naga::valid::Validator::new(

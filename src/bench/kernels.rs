@@ -37,8 +37,8 @@ pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
     let mut peak = 0f64;
     for (chains, depth) in PEAK_SHAPES {
         let source = crate::ops::generated("peak", &[chains as u64, depth as u64], || {
-            peak_source(chains, depth)
-        });
+            Ok(peak_source(chains, depth))
+        })?;
         let k = KernelDesc {
             name: "peak",
             source,

@@ -81,7 +81,7 @@ pub fn dump(dir: &Path) -> Result<()> {
         source: e,
     })?;
     let mut manifest = Vec::new();
-    for (i, (name, src)) in moto::ops::all_shader_sources().iter().enumerate() {
+    for (i, (name, src)) in moto::ops::all_shader_sources()?.iter().enumerate() {
         let module = naga::front::wgsl::parse_str(src)
             .map_err(|e| Error::Gpu(format!("{name}: {}", e.emit_to_string(src))))?;
         let base = slug(i, name);
@@ -111,7 +111,8 @@ pub fn dump(dir: &Path) -> Result<()> {
                 .filter_map(|(_, o)| o.name.clone())
                 .collect(),
             exempt: src
-                .contains("enable wgpu_cooperative_matrix")
+                .lines()
+                .any(|l| l.trim() == "enable wgpu_cooperative_matrix;")
                 .then_some("cooperative matrices are a wgpu extension (wgpu_cooperative_matrix)"),
         });
     }

@@ -107,7 +107,7 @@ pub fn gather_window_into(
     let kd = if e == 4 {
         KernelDesc {
             name: "embed",
-            source: generated("embed4", &[], source4),
+            source: generated("embed4", &[], || Ok(source4()))?,
             entry: "main",
             bindings: BINDINGS,
         }

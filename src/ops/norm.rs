@@ -229,8 +229,8 @@ pub fn record(
                 let source = super::generated(
                     "norm_sg_rows",
                     &[nr as u64, nsg as u64, sg as u64, tex as u64],
-                    || source_sg_rows(nr, nsg, sg, tex),
-                );
+                    || Ok(source_sg_rows(nr, nsg, sg, tex)),
+                )?;
                 let kd = KernelDesc {
                     name: "norm_sg_rows",
                     source,

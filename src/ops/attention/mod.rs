@@ -414,8 +414,8 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             let kd = KernelDesc {
                 name: "attention_sg",
                 source: generated("attention_sg", &key, || {
-                    source_sg(sg, (d / 4) as u32, qpl, kt, wg, rows)
-                }),
+                    Ok(source_sg(sg, (d / 4) as u32, qpl, kt, wg, rows))
+                })?,
                 entry: "main",
                 bindings: BINDINGS,
             };
@@ -452,8 +452,8 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             let kd = KernelDesc {
                 name: "attention_dec",
                 source: generated("attention_dec", &key, || {
-                    source_dec(sg, (d / 4) as u32, keys, nb, kv.is_some())
-                }),
+                    Ok(source_dec(sg, (d / 4) as u32, keys, nb, kv.is_some()))
+                })?,
                 entry: "main",
                 bindings: BINDINGS,
             };
@@ -461,7 +461,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         }
         AttnKernel::Vec4 if vec_ok => KernelDesc {
             name: "attention4",
-            source: generated("attention4", &[d as u64], || source4((d / 4) as u32)),
+            source: generated("attention4", &[d as u64], || Ok(source4((d / 4) as u32)))?,
             entry: "main",
             bindings: BINDINGS,
         },
@@ -472,7 +472,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         }
         _ => KernelDesc {
             name: "attention",
-            source: generated("attention", &[maxd as u64], || source(maxd)),
+            source: generated("attention", &[maxd as u64], || Ok(source(maxd)))?,
             entry: "main",
             bindings: BINDINGS,
         },

@@ -297,8 +297,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                     let kd = KernelDesc {
                         name: "matmul_sg_h16",
                         source: generated("h16", &[sg as u64, rpl as u64], || {
-                            subgroup_h16_source(sg, rpl, sg, false)
-                        }),
+                            subgroup_h16_source(sg, rpl, sg)
+                        })?,
                         entry: "main",
                         bindings: BINDINGS,
                     };
@@ -315,7 +315,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                     name: "matmul_sg_h8",
                     source: generated("h8", &[sg as u64, rpl as u64, wg as u64], || {
                         subgroup_h8_source(sg, rpl, wg)
-                    }),
+                    })?,
                     entry: "main",
                     bindings: BINDINGS,
                 };
@@ -338,8 +338,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                     source: generated(
                         "sg2",
                         &[sg as u64, rpl as u64, wg as u64, a.w.f16 as u64],
-                        || subgroup2_source(sg, rpl, wg, a.w.f16),
-                    ),
+                        || subgroup_source(2, sg, rpl, wg, a.w.f16),
+                    )?,
                     entry: "main",
                     bindings: BINDINGS,
                 };
@@ -361,8 +361,8 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                 source: generated(
                     "sg",
                     &[sg as u64, rpl as u64, wg as u64, a.w.f16 as u64],
-                    || subgroup_source(sg, rpl, wg, a.w.f16),
-                ),
+                    || subgroup_source(1, sg, rpl, wg, a.w.f16),
+                )?,
                 entry: "main",
                 bindings: BINDINGS,
             };
@@ -380,7 +380,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                 name: "matmul_tiled",
                 source: generated("tiled", &[tr as u64, a.w.f16 as u64], || {
                     tiled_source(tr, a.w.f16)
-                }),
+                })?,
                 entry: "main",
                 bindings: BINDINGS,
             };
@@ -402,7 +402,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                 name: "matmul_splitk",
                 source: generated("splitk", &[tm as u64, a.w.f16 as u64], || {
                     splitk_source(tm, a.w.f16)
-                }),
+                })?,
                 entry: "main",
                 bindings: BINDINGS,
             };
@@ -423,14 +423,14 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             let (name, source) = if variant == Variant::Coop {
                 (
                     "matmul_coop",
-                    generated("coop", &[sg as u64, f16 as u64], || coop_source(sg, f16)),
+                    generated("coop", &[sg as u64, f16 as u64], || coop_source(sg, f16))?,
                 )
             } else {
                 (
                     "matmul_coop_emulated",
                     generated("coop-emu", &[sg as u64, f16 as u64], || {
                         coop_emulated_source(sg, f16)
-                    }),
+                    })?,
                 )
             };
             let kd = KernelDesc {
@@ -453,7 +453,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                 name: "matmul",
                 source: generated("portable", &[tm as u64, a.w.f16 as u64], || {
                     portable_source(tm, a.w.f16)
-                }),
+                })?,
                 entry: "main",
                 bindings: BINDINGS,
             };
@@ -525,7 +525,7 @@ fn record_texture(
                     consts,
                     words,
                     ("matmul_sg_h8", "h8t"),
-                    || subgroup_h8_texture_source(sg, rpl, sg),
+                    |reads| subgroup_h8_texture_source(sg, rpl, sg, reads),
                 )
             } else {
                 record_texture_tile(
@@ -536,7 +536,7 @@ fn record_texture(
                     consts,
                     words,
                     ("matmul_sg_h16", "h16t"),
-                    || subgroup_h16_source(sg, rpl, sg, true),
+                    |reads| subgroup_h16_texture_source(sg, rpl, sg, reads),
                 )
             }
         }
@@ -544,29 +544,30 @@ fn record_texture(
     }
 }
 
-/// `kd` with its generated source (cached under `key`, made by `make`), bound to `tb`; with a
-/// scratch texture `xt`, the source that loads X from it ([`x_texture_variant`]) and `xt`
-/// bound after the weight; with `rt` too, the epilogue applied directly, the residual read
-/// from `rt` ([`direct_epilogue_variant`]), bound after `xt`.
+/// `kd` with its generated source (cached under `key`, made by `make` for where X and the
+/// residual are read from), bound to `tb`; with a scratch texture `xt`, the source that loads
+/// X from it and `xt` bound after the weight; with `rt` too, the epilogue applied directly,
+/// the residual read from `rt`, bound after `xt`.
 fn with_x_texture<'a>(
     mut kd: KernelDesc,
     mut tb: Vec<Binding<'a>>,
     xt: Option<&'a crate::gpu::TextureWeights>,
     rt: Option<&'a crate::gpu::TextureWeights>,
     key: (&'static str, &[u64]),
-    make: impl FnOnce() -> String,
-) -> (KernelDesc, Vec<Binding<'a>>) {
+    make: impl FnOnce(ScratchReads) -> Result<String>,
+) -> Result<(KernelDesc, Vec<Binding<'a>>)> {
     // A fixed-size key: this runs for every recorded matmul.
     let n = key.1.len();
     let mut args = [0u64; 5];
     args[..n].copy_from_slice(key.1);
     let rt = rt.filter(|_| xt.is_some());
     args[n] = xt.is_some() as u64 + rt.is_some() as u64;
-    kd.source = generated(key.0, &args[..=n], || match (xt, rt) {
-        (Some(_), Some(_)) => direct_epilogue_variant(&x_texture_variant(&make())),
-        (Some(_), None) => x_texture_variant(&make()),
-        _ => make(),
-    });
+    kd.source = generated(key.0, &args[..=n], || {
+        make(ScratchReads {
+            x: xt.is_some(),
+            residual: rt.is_some(),
+        })
+    })?;
     if let Some(t) = xt {
         kd.bindings = BINDINGS_XTEX;
         tb.push(Binding::Tex(&t.view));
@@ -575,7 +576,7 @@ fn with_x_texture<'a>(
         kd.bindings = BINDINGS_XRTEX;
         tb.push(Binding::Tex(&t.view));
     }
-    (kd, tb)
+    Ok((kd, tb))
 }
 
 /// The small-M kernel (matmul_tex.wgsl) for a texture weight, f16 or f32, `tm` rows per
@@ -601,7 +602,7 @@ fn record_tex_small(
             "tex",
             &[tm as u64, wg as u64, sg as u64, f16 as u64],
             || portable_tex_source(tm, wg, sg, f16),
-        ),
+        )?,
         entry: "main",
         bindings: BINDINGS_TEX,
     };
@@ -652,15 +653,10 @@ fn record_texture_f32(
             };
             // By column groups: kernel, source key and source; the row tile by where X comes
             // from (texture_rows_cap).
-            type Make = fn(u32, u32, u32) -> String;
-            let (name, key, make): (&'static str, &'static str, Make) = match column_groups {
-                4 => ("matmul_sg4", "sg4t", subgroup4_texture_source),
-                2 => ("matmul_sg2", "sg2t", |sg, rpl, wg| {
-                    f32_texture_variant(&subgroup2_source(sg, rpl, wg, false))
-                }),
-                _ => ("matmul_sg", "sgt", |sg, rpl, wg| {
-                    f32_texture_variant(&subgroup_source(sg, rpl, wg, false))
-                }),
+            let (name, key) = match column_groups {
+                4 => ("matmul_sg4", "sg4t"),
+                2 => ("matmul_sg2", "sg2t"),
+                _ => ("matmul_sg", "sgt"),
             };
             let rpl = rows_per_lane(a.m, sg, texture_rows_cap(column_groups, sg, xtex, cap));
             let tile = TextureTile {
@@ -669,9 +665,16 @@ fn record_texture_f32(
                 wg,
                 groups: column_groups,
             };
-            record_texture_tile(g, a, tile, tb.to_vec(), consts, words, (name, key), || {
-                make(sg, rpl, wg)
-            })
+            record_texture_tile(
+                g,
+                a,
+                tile,
+                tb.to_vec(),
+                consts,
+                words,
+                (name, key),
+                |reads| subgroup_texture_source(column_groups as usize, sg, rpl, wg, reads),
+            )
         }
         _ => unreachable!("variant resolved and checked by record"),
     }
@@ -699,7 +702,7 @@ fn record_texture_tile(
     consts: &[(&'static str, f64)],
     words: &[u32],
     (name, key): (&'static str, &'static str),
-    make: impl FnOnce() -> String,
+    make: impl FnOnce(ScratchReads) -> Result<String>,
 ) -> Result<()> {
     let TextureTile {
         sg,
@@ -726,7 +729,7 @@ fn record_texture_tile(
         rt,
         (key, &[sg as u64, rpl as u64, wg as u64]),
         make,
-    );
+    )?;
     let grid = [
         groups(pad4(a.w.n) / 4, column_groups as usize * wg as usize),
         groups(a.m, (sg * rpl) as usize),
