@@ -10,7 +10,7 @@
 // and a T5 relative-position bias table[bucket(j − i), h]. Blocked keys get probability exactly
 // zero, as the official −1e4 replacement/addition does after float32 underflow.
 
-const MAXD: u32 = 64u; // largest head dim (host substitutes)
+const MAXD: u32 = /*@MAXD*/; // largest head dim
 
 
 @group(0) @binding(0) var<storage, read> q: array<f32>;

@@ -3,7 +3,7 @@
 // output accumulator live in D4 vec4 registers (D4 is substituted by the host, so every loop
 // over it unrolls).
 
-const D4: u32 = 16u; // head dim / 4 (host substitutes)
+const D4: u32 = /*@D4*/; // head dim / 4
 
 
 @compute @workgroup_size(64)

@@ -10,11 +10,11 @@
 // prepends the row loads: from buffers (attention_vec4_rows.wgsl) or, on CPU adapters, from a
 // texture copy of the KV cache's rows so far (attention_tex_rows.wgsl).
 
-const SG: u32 = 8u;  // subgroup size = workgroup size (host substitutes)
-const D4: u32 = 16u; // head dim / 4 (host substitutes)
-const KR: u32 = 2u;  // vec4 chunks each lane owns = ceil(D4 / SG) (host substitutes)
-const KT: u32 = 1u;  // keys per tile (host substitutes)
-const NB: u32 = 1u;  // sequences per workgroup: 1, or all of them (host substitutes)
+const SG: u32 = /*@SG*/; // subgroup size = workgroup size
+const D4: u32 = /*@D4*/; // head dim / 4
+const KR: u32 = /*@KR*/; // vec4 chunks each lane owns = ceil(D4 / SG)
+const KT: u32 = /*@KT*/; // keys per tile
+const NB: u32 = /*@NB*/; // sequences per workgroup: 1, or all of them
 
 @compute @workgroup_size(SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {

@@ -10,12 +10,12 @@
 // once per key. The host generates the unrolled bodies at the @ markers for the adapter's
 // fixed subgroup size.
 
-const SG: u32 = 8u;  // subgroup size (host substitutes)
-const D4: u32 = 16u; // head dim / 4 (host substitutes)
-const KR: u32 = 2u;  // vec4 chunks each lane loads per row = ceil(D4 / SG) (host substitutes)
-const QPL: u32 = 1u; // queries per lane (host substitutes)
-const WG: u32 = 64u; // invocations per workgroup: 64, or one subgroup for a few queries (host substitutes)
-const KT: u32 = 1u;  // keys per tile (host substitutes)
+const SG: u32 = /*@SG*/;   // subgroup size
+const D4: u32 = /*@D4*/;   // head dim / 4
+const KR: u32 = /*@KR*/;   // vec4 chunks each lane loads per row = ceil(D4 / SG)
+const QPL: u32 = /*@QPL*/; // queries per lane
+const WG: u32 = /*@WG*/;   // invocations per workgroup: 64, or one subgroup for a few queries
+const KT: u32 = /*@KT*/;   // keys per tile
 
 
 @compute @workgroup_size(WG)

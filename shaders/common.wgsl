@@ -6,7 +6,7 @@
 // relative accuracy. exp(−z²) is split as fdlibm's erff splits it, z² taken of z cut to 12
 // bits (exact in f32). llvmpipe runs a vector's lanes through every branch any of them takes,
 // and a matmul's outputs spread over all four ranges of fdlibm's erff (the kernel this
-// replaced): its GELU epilogue then cost 24–35% of the matmul (BENCHMARKS.md, twenty-ninth set).
+// replaced), so every branch cost every output.
 fn gelu_erf(x: f32) -> f32 {
     let z = min(abs(x) * 0.70710678118654752, 10.0); // erfc(10) = 2e-45: past it, 0
     let t = 1.0 / (1.0 + 0.5 * z);

@@ -1,17 +1,17 @@
 // Embedding gather: out[i, :] = table[ids[i], :], or a window of d columns of every row (rows
 // of length table_ld / out_ld; the offsets include the window start). Ids are checked on the
 // host before dispatch; the clamp only keeps a bad id from reading outside the table. The host
-// also builds a vec4 variant (table and out as array<vec4<f32>>, every size and offset in vec4)
-// for 16-byte aligned windows: lavapipe pays per workgroup, and a beam step's KV-cache reorder
-// is dozens of these gathers.
+// fills @TABLE_ELEM and @OUT_ELEM with f32, or with vec4<f32> (every size and offset then in
+// vec4) for 16-byte aligned windows: lavapipe pays per workgroup, and a beam step's KV-cache
+// reorder is dozens of these gathers.
 
 const PER: u32 = 4u; // elements per invocation
 
 struct Params { n: u32, d: u32, vocab: u32, table_off: u32, ids_off: u32, out_off: u32, out_ld: u32, table_ld: u32 }
 
-@group(0) @binding(0) var<storage, read> table: array<f32>;
+@group(0) @binding(0) var<storage, read> table: array</*@TABLE_ELEM*/>;
 @group(0) @binding(1) var<storage, read> ids: array<u32>;
-@group(0) @binding(2) var<storage, read_write> out: array<f32>;
+@group(0) @binding(2) var<storage, read_write> out: array</*@OUT_ELEM*/>;
 @group(0) @binding(3) var<uniform> p: Params;
 
 @compute @workgroup_size(64)

@@ -2,8 +2,8 @@
 // B is packed at load as (Kp, Np) row-major vec4 rows, Kp/Np = K/N rounded up to 4, zero padded,
 // so PyTorch Linear (N,K) and HF Conv1D (K,N) weights share one kernel. Each invocation owns
 // TM rows x 4 columns: TM vec4 loads of X and 4 of B feed 16·TM FMAs. The host unrolls the row
-// loop at @FMA and @STORE (constant indices keep `acc` out of indexed memory; with f16 weights
-// lavapipe ran the rolled loop 1.03–1.39x slower at 1–8 rows).
+// loop at FMA and STORE (constant indices keep `acc` out of indexed memory, where lavapipe
+// runs a rolled loop slower).
 
 const TM: u32 = /*@TM*/; // rows per invocation, 1 to 8
 

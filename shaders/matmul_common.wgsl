@@ -74,8 +74,8 @@ fn load_bk(i: u32, c: u32, k4: u32, j: u32) -> vec4<f32> {
 // The epilogue in parts. store() runs them for one vec4 of Y. The unrolled kernels (the host's
 // `unrolled_epilogue`) add the bias and put() every accumulator, then finish() Y row by row in a
 // loop: lavapipe inlines each call before it drops dead code, so the activation and the
-// residual branch inlined per accumulator made a 40-row matmul_sg4 build for 5–7 s and compile
-// for ~20 s more.
+// residual branch inlined per accumulator made the big tiles build and compile for many
+// seconds.
 fn store(batch: u32, row: u32, col4: u32, v_in: vec4<f32>) {
     var v = v_in;
     if (p.has_bias != 0u) { v += bias_at(col4); }
@@ -134,8 +134,7 @@ fn put(batch: u32, row: u32, col4: u32, o: vec4<f32>) {
         } else {
             // Past N the components go to the row's last column, from w down to x, so the
             // right value lands last and no store needs its own branch (lavapipe builds one
-            // per accumulator in the unrolled kernels: 241 against 173 ms for a 40-row
-            // matmul_sg4, BENCHMARKS.md twentieth set).
+            // per accumulator in the unrolled kernels).
             let c = yo + 4u * col4;
             let l = yo + p.n - 1u;
             y[min(c + 3u, l)] = o.w;

@@ -4,6 +4,8 @@
 // The host prepends norm_f32.wgsl or norm_vec4.wgsl (the element type), norm_common.wgsl
 // (parameters, bindings, the passes over a row) and workgroup_sum.wgsl.
 
+@group(0) @binding(4) var<uniform> p: Params;
+
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
     let row = wg.x + wg.y * 65535u;

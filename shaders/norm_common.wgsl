@@ -13,7 +13,7 @@ struct Params {
 @group(0) @binding(1) var<storage, read> gamma: array<E>;
 @group(0) @binding(2) var<storage, read> beta: array<E>;
 @group(0) @binding(3) var<storage, read_write> y: array<E>;
-@group(0) @binding(4) var<uniform> p: Params;
+// The params binding follows in each kernel (after any texture binding).
 
 override RMS: bool = false;
 

@@ -6,6 +6,8 @@
 // variant that holds the row in registers instead of the three passes (ops/norm.rs,
 // `source_sg_rows`).
 
+@group(0) @binding(4) var<uniform> p: Params;
+
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wg: vec3<u32>,
         @builtin(subgroup_invocation_id) lane: u32,

@@ -1,13 +1,13 @@
 // Arithmetic peak probe for benchmarks: independent vec4 FMA chains in registers, no memory
 // traffic but one store so the compiler keeps the work. FLOPs = 2·4·CHAINS·DEPTH·iters per
 // invocation. Each chain takes DEPTH nested FMAs per write (the host generates the unrolled
-// body at @BODY for a few (CHAINS, DEPTH) and reports the fastest): llvmpipe turns every write
+// body at BODY for a few (CHAINS, DEPTH) and reports the fastest): llvmpipe turns every write
 // of a loop variable into a masked store that costs about as much as an FMA, and how many
 // chains its compiler keeps in registers, or packs two to a wider vector, differs by host. The
-// factors differ per lane and component, so nothing is uniform or folded (with one constant
-// factor for all, 8 chains of 8 read 147 against 268–284 GFLOP/s on a Zen 5 host).
+// factors differ per lane and component, so nothing is uniform or folded (one constant factor
+// for all read about half the rate).
 
-const CHAINS: u32 = 8u; // (host substitutes)
+const CHAINS: u32 = /*@CHAINS*/;
 
 struct Params { iters: u32, _p0: u32, _p1: u32, _p2: u32 }
 
@@ -22,7 +22,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let m = vec4<f32>(0.999999 - seed * 1e-3, 0.999998, 0.999997 + seed, 0.999996);
     let k = vec4<f32>(seed, 1e-6, 2e-6, 3e-6 * seed);
     for (var i = 0u; i < p.iters; i++) {
-        a[0] = fma(fma(fma(fma(fma(fma(fma(fma(a[0], m, k), m, k), m, k), m, k), m, k), m, k), m, k), m, k); //@BODY
+        //@BODY
     }
     var s = vec4<f32>(0.0);
     for (var c = 0u; c < CHAINS; c++) { s += a[c]; }

@@ -19,14 +19,12 @@ fn every_shader_parses_and_validates() {
     }
     // No kernel file may escape validation: the *common.wgsl files, workgroup_sum.wgsl, attention_vec4_rows.wgsl and
     // attention_tex_rows.wgsl are prepended to others and matmul_texel.wgsl is spliced into the texture-weight matmuls;
-    // peak.wgsl is the benchmark probe and validated here too, as the file and at each shape
-    // the host generates (CHAINS chains of DEPTH FMAs each in the loop).
-    let peak = include_str!("../shaders/peak.wgsl");
-    for (src, fmas) in std::iter::once((peak.to_string(), 8)).chain(
-        moto::bench::PEAK_SHAPES
-            .iter()
-            .map(|&(c, d)| (moto::bench::peak_source(c, d), c * d)),
-    ) {
+    // peak.wgsl is the benchmark probe and validated here too, at each shape the host
+    // generates (CHAINS chains of DEPTH FMAs each in the loop).
+    for (src, fmas) in moto::bench::PEAK_SHAPES
+        .iter()
+        .map(|&(c, d)| (moto::bench::peak_source(c, d).unwrap(), c * d))
+    {
         let m = naga::front::wgsl::parse_str(&src)
             .unwrap_or_else(|e| panic!("peak.wgsl: {}", e.emit_to_string(&src)));
         naga::valid::Validator::new(

@@ -4,7 +4,7 @@
 use super::*;
 
 /// Source of the FMA probe (peak.wgsl) with `chains` vec4 chains of `depth` nested FMAs each.
-pub fn peak_source(chains: usize, depth: usize) -> String {
+pub fn peak_source(chains: usize, depth: usize) -> Result<String> {
     const SRC: &str = include_str!("../../shaders/peak.wgsl");
     let body: String = (0..chains)
         .map(|c| {
@@ -12,19 +12,15 @@ pub fn peak_source(chains: usize, depth: usize) -> String {
             format!("a[{c}] = {chain};\n        ")
         })
         .collect();
-    let line = SRC
-        .lines()
-        .find(|l| l.ends_with("//@BODY"))
-        .expect("peak.wgsl marks its body");
-    SRC.replace(line.trim_start(), body.trim_end()).replace(
-        "const CHAINS: u32 = 8u;",
-        &format!("const CHAINS: u32 = {chains}u;"),
+    crate::ops::template::fill(
+        "peak.wgsl",
+        SRC,
+        &[("CHAINS", &format!("{chains}u")), ("BODY", body.trim_end())],
     )
 }
 
-/// Chains × depth of the probe shapes; [`peak_gflops`] reports the fastest. On llvmpipe (Zen 5
-/// host, 2 cores) 8 × 8 read 268–284 GFLOP/s, 16 × 8 291–293, 32 × 4 375–377, at 256- and
-/// 512-bit vectors alike.
+/// Chains × depth of the probe shapes; [`peak_gflops`] reports the fastest: which shape a
+/// compiler keeps in registers differs by host.
 pub const PEAK_SHAPES: [(usize, usize); 3] = [(8, 8), (16, 8), (32, 4)];
 
 /// GFLOP/s of the FMA probe: the adapter's arithmetic ceiling for f32, the fastest of the
@@ -37,7 +33,7 @@ pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
     let mut peak = 0f64;
     for (chains, depth) in PEAK_SHAPES {
         let source = crate::ops::generated("peak", &[chains as u64, depth as u64], || {
-            Ok(peak_source(chains, depth))
+            peak_source(chains, depth)
         })?;
         let k = KernelDesc {
             name: "peak",
@@ -49,7 +45,7 @@ pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
         let mut best = f64::INFINITY;
         for _ in 0..5 {
             best = best.min(time_graph(gpu, 1, 1, |g| {
-                g.dispatch(&k, &[], &[], &[Binding::T(&out)], &p, [256, 1, 1])
+                g.dispatch(&k, &[], &[Binding::T(&out)], &p, [256, 1, 1])
             })?);
         }
         let flops = 2.0 * 4.0 * (chains * depth) as f64 * iters as f64 * threads as f64; // 2 FLOPs · vec4

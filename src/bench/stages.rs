@@ -17,15 +17,14 @@ struct RefMatmul {
     x: Tensor,
     /// Distinct weights of [`REF_WEIGHT_BYTES`] in all, used in turn: a stage reads each of its
     /// weights once per call, from memory, so a reference that reuses one weight from the
-    /// host's caches would time a speed no stage can reach (16×768×3072 on lavapipe: 64.8
-    /// GFLOP/s with one weight, 56.0 cycling through 200 MB; BENCHMARKS.md twenty-first set).
+    /// host's caches would time a speed no stage can reach.
     w: Vec<PackedWeight>,
     /// ms of one matmul, measured once (sets how many make a submission of a given length).
     est_ms: f64,
 }
 
 /// Bytes of distinct weights a reference matmul cycles through: more than a host's last-level
-/// cache (32 MiB on the EPYC hosts measured), as a model's weights are.
+/// cache, as a model's weights are.
 const REF_WEIGHT_BYTES: usize = 64 << 20;
 
 /// A stage timed against its reference matmul: median ms of the stage's runs, and the median
@@ -98,8 +97,7 @@ impl MainMatmul {
     /// Times `stage` (`flops` per call) `runs` times after a warm-up call. Each run sits between
     /// two timed submissions of the matmul at `shape`, each about a quarter of the stage's time
     /// (100 ms to 2 s): the host's speed swings within seconds, and a ratio is only as good as
-    /// the two sides' sharing the same moments (one 100 ms matmul after each run read a GPT pass
-    /// at 72–98% of the matmul on the same build, BENCHMARKS.md twentieth set).
+    /// the two sides' sharing the same moments.
     pub fn paired(
         &mut self,
         gpu: &Arc<Gpu>,

@@ -1,12 +1,13 @@
 //! Bind groups kept across submissions, and the uniform arena their parameters live in.
 //!
 //! A forward run again binds the same buffers: weights, and activations the pool hands out in
-//! the same order. Creating its bind groups again cost about 40% of the host time of a
-//! submission on lavapipe (7 µs of 17 per dispatch), time a fast GPU spends waiting. So each
+//! the same order. Creating its bind groups again was a large share of the host time of a
+//! submission on lavapipe, time a fast GPU spends waiting. So each
 //! bind group is cached by its layout and resources, and the kernel parameters, which change
 //! from call to call, sit in one persistent uniform arena bound with a dynamic offset.
 //!
-//! `MOTO_NO_BIND_CACHE=1` makes every bind group anew, for an A/B.
+//! `KernelOverrides::no_bind_cache` (`moto bench --force no-bind-cache`) makes every bind
+//! group anew, for an A/B.
 //!
 //! The arena is rewritten by every submission: its lock is held from the parameter upload to
 //! the queue submit, so the writes of two graphs never interleave (a staged write lands in

@@ -116,7 +116,6 @@ struct PendingKernel {
     key: Key,
     kernel: KernelDesc,
     consts: Vec<(&'static str, f64)>,
-    subst: Vec<(String, String)>,
 }
 
 /// Time of one recorded dispatch, from timestamp queries (or host timing without them).
@@ -192,7 +191,7 @@ impl Graph {
         self.dispatches.len()
     }
 
-    /// Records one dispatch of `kernel` (specialized by `consts` / `subst`) over `groups`
+    /// Records one dispatch of `kernel` (specialized by the override constants `consts`) over `groups`
     /// workgroups, with `bindings` in binding order and `params` as the uniform block.
     /// Errors are kept and returned by `submit`, so model code can record without `?` noise.
     #[allow(clippy::too_many_arguments)]
@@ -200,12 +199,11 @@ impl Graph {
         &mut self,
         kernel: &KernelDesc,
         consts: &[(&'static str, f64)],
-        subst: &[(String, String)],
         bindings: &[Binding],
         params: &[u8],
         groups: [u32; 3],
     ) -> Result<()> {
-        let r = self.try_dispatch(kernel, consts, subst, bindings, params, groups);
+        let r = self.try_dispatch(kernel, consts, bindings, params, groups);
         self.keep_error(r)
     }
 
@@ -223,7 +221,6 @@ impl Graph {
         &mut self,
         kernel: &KernelDesc,
         consts: &[(&'static str, f64)],
-        subst: &[(String, String)],
         bindings: &[Binding],
         params: &[u8],
         groups: [u32; 3],
@@ -244,10 +241,10 @@ impl Graph {
                 limit: max as u64,
             });
         }
-        let built = match self.gpu.cached_pipeline(kernel, consts, subst) {
+        let built = match self.gpu.cached_pipeline(kernel, consts) {
             Some(b) => Slot::Ready(b),
             None => {
-                let key = Key::of(kernel, consts, subst);
+                let key = Key::of(kernel, consts);
                 Slot::Pending(match self.pending.iter().position(|p| p.key == key) {
                     Some(i) => i,
                     None => {
@@ -255,7 +252,6 @@ impl Graph {
                             key,
                             kernel: *kernel,
                             consts: consts.to_vec(),
-                            subst: subst.to_vec(),
                         });
                         self.pending.len() - 1
                     }
@@ -402,15 +398,14 @@ impl Graph {
     /// Builds the pending kernels, on up to one thread per core (wgpu devices are shareable;
     /// naga translation and the driver's compile run in parallel), and resolves every dispatch.
     /// The threads take the kernels from one queue, longest source first: lavapipe's build
-    /// time grows faster than the source (in the released policy's first step, 0.7–1.1 s for a
-    /// 22 KB matmul, 2.7–4.7 s for a 39 KB one), and the contiguous shares of before left one
-    /// thread with both of the MAE's big kernels.
+    /// time grows faster than the source, and contiguous shares could leave one thread with
+    /// both of the MAE's big kernels.
     fn resolve(&mut self) -> Result<Vec<Arc<Built>>> {
         let pending = std::mem::take(&mut self.pending);
         let built: Vec<Result<Arc<Built>>> = if pending.len() <= 1 {
             pending
                 .iter()
-                .map(|p| self.gpu.pipeline(&p.kernel, &p.consts, &p.subst))
+                .map(|p| self.gpu.pipeline(&p.kernel, &p.consts))
                 .collect()
         } else {
             let threads = self.gpu.pipeline_threads.min(pending.len());
@@ -428,7 +423,7 @@ impl Graph {
                                 order.get(next.fetch_add(1, std::sync::atomic::Ordering::Relaxed))
                             {
                                 let p = &pending[i];
-                                mine.push((i, gpu.pipeline(&p.kernel, &p.consts, &p.subst)));
+                                mine.push((i, gpu.pipeline(&p.kernel, &p.consts)));
                             }
                             mine
                         })

@@ -1,7 +1,7 @@
 //! Compute pipelines, built once per (kernel, entry point, specialization) and cached.
-//! Shader sources are embedded at compile time; a specialization is a set of WGSL `override`
-//! constants plus optional source substitutions (e.g. the subgroup size, which must be a
-//! compile-time constant for `subgroupBroadcast`).
+//! A source is an embedded kernel or one generated once per kernel choice from its template
+//! (ops/template.rs); a specialization is a set of WGSL `override` constants. What a pipeline
+//! compiles is its source as it stands: nothing edits it here.
 
 use super::Gpu;
 use crate::error::{Error, Result};
@@ -46,21 +46,15 @@ pub(crate) struct Key {
     src: usize,
     entry: &'static str,
     consts: Vec<(&'static str, u64)>,
-    subst: Vec<(String, String)>,
 }
 
 impl Key {
-    pub(crate) fn of(
-        k: &KernelDesc,
-        consts: &[(&'static str, f64)],
-        subst: &[(String, String)],
-    ) -> Key {
+    pub(crate) fn of(k: &KernelDesc, consts: &[(&'static str, f64)]) -> Key {
         Key {
             name: k.name,
             src: k.source.as_ptr() as usize,
             entry: k.entry,
             consts: consts.iter().map(|(n, v)| (*n, v.to_bits())).collect(),
-            subst: subst.to_vec(),
         }
     }
 }
@@ -72,11 +66,9 @@ fn hash_key<H: Hasher>(
     src: usize,
     entry: &str,
     consts: impl ExactSizeIterator<Item = (&'static str, u64)>,
-    subst: &[(String, String)],
 ) {
     (name, src, entry, consts.len()).hash(h);
     consts.for_each(|c| c.hash(h));
-    subst.hash(h);
 }
 
 impl Hash for Key {
@@ -87,7 +79,6 @@ impl Hash for Key {
             self.src,
             self.entry,
             self.consts.iter().copied(),
-            &self.subst,
         );
     }
 }
@@ -97,7 +88,6 @@ impl Hash for Key {
 struct KeyRef<'a> {
     k: &'a KernelDesc,
     consts: &'a [(&'static str, f64)],
-    subst: &'a [(String, String)],
 }
 
 impl Hash for KeyRef<'_> {
@@ -108,7 +98,6 @@ impl Hash for KeyRef<'_> {
             self.k.source.as_ptr() as usize,
             self.k.entry,
             self.consts.iter().map(|(n, v)| (*n, v.to_bits())),
-            self.subst,
         );
     }
 }
@@ -124,7 +113,6 @@ impl Equivalent<Key> for KeyRef<'_> {
                 .iter()
                 .zip(self.consts)
                 .all(|(a, b)| a.0 == b.0 && a.1 == b.1.to_bits())
-            && key.subst == self.subst
     }
 }
 
@@ -138,39 +126,28 @@ pub(crate) struct PipelineCache {
     map: Mutex<HashMap<Key, Arc<Built>>>,
 }
 
-/// Applies source substitutions: each `(from, to)` replaces every occurrence of `from`.
-pub fn specialize_source(source: &str, subst: &[(String, String)]) -> String {
-    let mut s = source.to_string();
-    for (from, to) in subst {
-        s = s.replace(from.as_str(), to);
-    }
-    s
-}
-
 impl Gpu {
     /// The pipeline for `k` if it was built already.
     pub(crate) fn cached_pipeline(
         &self,
         k: &KernelDesc,
         consts: &[(&'static str, f64)],
-        subst: &[(String, String)],
     ) -> Option<Arc<Built>> {
         self.pipelines
             .map
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .get(&KeyRef { k, consts, subst })
+            .get(&KeyRef { k, consts })
             .cloned()
     }
 
-    /// The pipeline for `k` with override constants `consts` and source substitutions `subst`.
+    /// The pipeline for `k` with override constants `consts`.
     pub(crate) fn pipeline(
         &self,
         k: &KernelDesc,
         consts: &[(&'static str, f64)],
-        subst: &[(String, String)],
     ) -> Result<Arc<Built>> {
-        let key = Key::of(k, consts, subst);
+        let key = Key::of(k, consts);
         if let Some(b) = self
             .pipelines
             .map
@@ -180,7 +157,7 @@ impl Gpu {
         {
             return Ok(b.clone());
         }
-        let src = specialize_source(k.source, subst);
+        let src = k.source;
         let log = self.log_pipelines;
         let (t0, bytes) = (std::time::Instant::now(), src.len());
         let module = self
@@ -299,14 +276,12 @@ mod tests {
             entry: "main",
             bindings: &[],
         };
-        let subst = vec![("A".to_string(), "B".to_string())];
         let hasher = hashbrown::DefaultHashBuilder::default();
         for consts in [vec![], vec![("TM", 4.0), ("HAS_BIAS", 1.0)]] {
-            let owned = Key::of(&k, &consts, &subst);
+            let owned = Key::of(&k, &consts);
             let borrowed = KeyRef {
                 k: &k,
                 consts: &consts,
-                subst: &subst,
             };
             assert_eq!(hasher.hash_one(&owned), hasher.hash_one(&borrowed));
             assert!(borrowed.equivalent(&owned));
@@ -314,7 +289,6 @@ mod tests {
             assert!(!KeyRef {
                 k: &k,
                 consts: &other,
-                subst: &subst
             }
             .equivalent(&owned));
         }

@@ -3,12 +3,10 @@
 //!
 //! lavapipe loads a storage buffer one lane and one 4-byte word at a time, each load a
 //! bounds-checked branch that goes through the stack, while it fetches a texel as one 16-byte
-//! load per lane. The subgroup matmuls load an X row per lane every 4 k steps. With X read from
-//! a texture instead, copy included, they ran 1.24x (eight column groups) and 1.41x (four)
-//! faster at 240×1024×1024, and f16 weights 1.43x at 197×1024×1024, on lavapipe on an AMD EPYC
-//! host, with X copied by pack_x.wgsl. Where X's rows are whole texels 256 bytes apart (the
-//! models' matmuls) the queue copies it instead, which ran 1.07–1.14x faster again in single
-//! matmuls.
+//! load per lane. The subgroup matmuls load an X row per lane every 4 k steps, so reading X
+//! from a texture, copy included, runs them faster on lavapipe. Where X's rows are whole texels
+//! 256 bytes apart (the models' matmuls) the queue copies it, which is cheaper again than
+//! pack_x.wgsl.
 //!
 //! One texture per use ([`Scratch`]) and width (K/4 texels for X) is kept and reused by every
 //! kernel of that width: the copy into it and the kernel that reads it are recorded back to
@@ -29,9 +27,7 @@ const ROWS: usize = 64;
 /// multiple of 4 KiB (K = 1024, 3072, 4096: lavapipe lays a texture's rows out linearly), with
 /// one 64-byte cache line more. The subgroup matmuls load a row of X per lane at the same
 /// column, so rows 4 KiB apart fall in one L1 set and evict each other; one line more gives
-/// each row a set of its own. Matmuls on lavapipe (f32, AMD EPYC host, alternating in one
-/// process, median of 6): 197×1024×1024 1.08–1.12x, 197×1024×4096 1.08–1.12x, 197×4096×1024
-/// 1.10–1.13x, 197×3072×768 1.13x; 768-wide rows (3 KiB) padded alike were 0.98–1.03x.
+/// each row a set of its own. 768-wide rows (3 KiB) gain nothing from the same padding.
 fn padded_width(width: usize) -> Option<usize> {
     (width > 0 && (16 * width).is_multiple_of(4096)).then_some(width + 4)
 }

@@ -8,8 +8,8 @@ use wgpu::util::DeviceExt;
 const SOURCE: &str = include_str!("../../shaders/subgroup_probe.wgsl");
 
 /// The check's kernel for `wg`-invocation workgroups.
-pub fn source(wg: u32) -> String {
-    SOURCE.replace("WG)", &format!("{wg})"))
+pub fn source(wg: u32) -> crate::Result<String> {
+    crate::ops::template::fill("subgroup_probe.wgsl", SOURCE, &[("WG", &wg.to_string())])
 }
 
 /// u32 values each invocation writes (see the shader).
@@ -31,10 +31,11 @@ pub async fn check(device: &wgpu::Device, queue: &wgpu::Queue, size: u32) -> Res
 }
 
 async fn run(device: &wgpu::Device, queue: &wgpu::Queue, wg: u32) -> Result<Vec<u32>, String> {
+    let src = source(wg).map_err(|e| e.to_string())?;
     let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
     let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
         label: Some("subgroup_probe"),
-        source: wgpu::ShaderSource::Wgsl(source(wg).into()),
+        source: wgpu::ShaderSource::Wgsl(src.into()),
     });
     let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
         label: Some("subgroup_probe"),

@@ -396,9 +396,8 @@ impl Gpu {
     /// Counts `bytes` of weights uploaded; once [`Gpu::set_upload_flush`]'s bytes (256 MiB by
     /// default) are waiting for a submission, submits them without waiting and frees the
     /// staging memory of uploads the queue has finished. So the driver copies the weights in
-    /// while the model loads, not all at its first forward. The released policy on lavapipe (2 cores): first step 12.1–14.1 s instead of
-    /// 19.5–25.0 s, peak host RSS 4867–4888 MiB instead of 5109–6332, load time within its
-    /// noise (8.7–20.6 s either way); waiting for each flush cost 6.4 s more in all (one run).
+    /// while the model loads, not all at its first forward, and the staging memory peaks lower.
+    /// Waiting for each flush would make the load slower.
     fn count_upload(&self, bytes: u64) -> Result<Held> {
         use std::sync::atomic::Ordering::Relaxed;
         self.held.fetch_add(bytes, Relaxed);

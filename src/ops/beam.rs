@@ -138,7 +138,6 @@ pub fn select(
     g.dispatch(
         &KERNEL,
         &[("SAMPLE", sample as u32 as f64)],
-        &[],
         &binds,
         &params(&words),
         [1, 1, 1],

@@ -48,7 +48,6 @@ pub fn axpby(g: &mut Graph, alpha: f32, a: &Tensor, beta: f32, b: &Tensor) -> Re
     g.dispatch(
         &AXPBY,
         &[],
-        &[],
         &[Binding::T(a), Binding::T(b), Binding::T(&y)],
         &params(&words),
         flat_groups(n),
@@ -103,7 +102,6 @@ pub fn copy_box(g: &mut Graph, src: &Tensor, dst: &Tensor, b: &CopyBox) -> Resul
     w.push(u32_of(dst.offset + b.dst_off, "offset")?);
     g.dispatch(
         &COPY,
-        &[],
         &[],
         &[Binding::T(src), Binding::T(dst)],
         &params(&w),

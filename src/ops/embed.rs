@@ -4,28 +4,19 @@ use super::{generated, groups, params, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
-pub const SOURCE: &str = include_str!("../../shaders/embed.wgsl");
+const TEMPLATE: &str = include_str!("../../shaders/embed.wgsl");
 /// Elements each invocation copies (PER in embed.wgsl).
 const PER: usize = 4;
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::ReadWrite];
-const KERNEL: KernelDesc = KernelDesc {
-    name: "embed",
-    source: SOURCE,
-    entry: "main",
-    bindings: BINDINGS,
-};
 
-/// embed.wgsl over vec4 elements (16-byte aligned windows).
-pub fn source4() -> String {
-    SOURCE
-        .replace(
-            "var<storage, read> table: array<f32>;",
-            "var<storage, read> table: array<vec4<f32>>;",
-        )
-        .replace(
-            "var<storage, read_write> out: array<f32>;",
-            "var<storage, read_write> out: array<vec4<f32>>;",
-        )
+/// embed.wgsl over f32 elements, or (`vec4`) over vec4 elements (16-byte aligned windows).
+pub fn source(vec4: bool) -> Result<String> {
+    let elem = if vec4 { "vec4<f32>" } else { "f32" };
+    super::template::fill(
+        "embed.wgsl",
+        TEMPLATE,
+        &[("TABLE_ELEM", elem), ("OUT_ELEM", elem)],
+    )
 }
 
 /// Checks host ids against the table size before anything is dispatched.
@@ -104,19 +95,14 @@ pub fn gather_window_into(
         (d / e) as u32,
     ];
     let binds = [Binding::T(table), Binding::T(ids), Binding::T(out)];
-    let kd = if e == 4 {
-        KernelDesc {
-            name: "embed",
-            source: generated("embed4", &[], || Ok(source4()))?,
-            entry: "main",
-            bindings: BINDINGS,
-        }
-    } else {
-        KERNEL
+    let kd = KernelDesc {
+        name: "embed",
+        source: generated("embed", &[e as u64], || source(e == 4))?,
+        entry: "main",
+        bindings: BINDINGS,
     };
     g.dispatch(
         &kd,
-        &[],
         &[],
         &binds,
         &params(&words),

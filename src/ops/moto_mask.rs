@@ -47,7 +47,6 @@ pub fn moto_mask(g: &mut Graph, spec: &MaskSpec, lang_keep: &Tensor) -> Result<T
     g.dispatch(
         &KERNEL,
         &[],
-        &[],
         &[Binding::T(lang_keep), Binding::T(&out)],
         &params(&words),
         flat_groups(spec.n * spec.n),

@@ -1,5 +1,6 @@
 //! LayerNorm (ViT eps 1e-12, GPT eps 1e-5) and T5 RMSNorm (eps 1e-6) over the last dim.
 
+use super::template::fill;
 use super::{params, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
@@ -35,10 +36,10 @@ const MAX_CHUNKS_PER_LANE: usize = 64;
 /// either early return compiled it right.
 /// With `tex`, the rows are read from the scratch texture `xt` (binding 4, the params at 5)
 /// that [`record`] copies them into: lavapipe fetches a texel in one 16-byte load per lane.
-pub fn source_sg_rows(nr: u32, nsg: u32, sg: u32, tex: bool) -> String {
+pub fn source_sg_rows(nr: u32, nsg: u32, sg: u32, tex: bool) -> Result<String> {
     let wg = nsg * sg;
     // γ and β once per subgroup, for its p.rps rows; a subgroup past the last row loads nothing
-    // (lavapipe, a 1-row LayerNorm 768 wide in 64-invocation workgroups: 117 → 44–59 µs).
+    // (a 1-row LayerNorm in 64-invocation workgroups is mostly such subgroups).
     let mut b = String::from("if (unit * p.rps >= p.rows) { return; } // uniform per subgroup\n    let df = f32(p.d);\n    ");
     for r in 0..nr {
         b += &format!("let i{r} = lane + {r}u * sg; let g{r} = gamma[p.g_off + min(i{r}, p.n - 1u)]; var bt{r} = E(0.0); if (!RMS) {{ bt{r} = beta[p.b_off + min(i{r}, p.n - 1u)]; }}\n    ");
@@ -63,25 +64,33 @@ pub fn source_sg_rows(nr: u32, nsg: u32, sg: u32, tex: bool) -> String {
         b += &format!("if (i{r} < p.n) {{ var v = c{r} * inv * g{r}; if (!RMS) {{ v += bt{r}; }} y[yo + i{r}] = v; }}\n    ");
     }
     b += "}";
-    let src = SOURCE_SG_VEC4;
-    let start = src
-        .find("    let row = (wg.x")
-        .expect("norm_sg.wgsl finds its row");
-    let end = src
-        .find("write_row(xo, yo, mean, inv, lane, sg);")
-        .expect("norm_sg.wgsl writes the row")
-        + "write_row(xo, yo, mean, inv, lane, sg);".len();
-    let mut head = src[..start].replace("@workgroup_size(64)", &format!("@workgroup_size({wg})"));
-    if tex {
-        head = head.replace(PARAMS_BINDING, "@group(0) @binding(4) var xt: texture_storage_2d<rgba32uint, read>;\n@group(0) @binding(5) var<uniform> p: Params;");
-    }
-    format!(
-        "{head}    let unit = (wg.x + wg.y * 65535u) * {nsg}u + sgid;\n    {}{}",
-        b,
-        &src[end..]
-    )
+    let kernel = fill(
+        "norm_sg_rows.wgsl",
+        SG_ROWS,
+        &[
+            (
+                "TEXTURE",
+                if tex {
+                    "@group(0) @binding(4) var xt: texture_storage_2d<rgba32uint, read>;"
+                } else {
+                    ""
+                },
+            ),
+            ("PARAMS_BINDING", if tex { "5" } else { "4" }),
+            ("WG", &wg.to_string()),
+            ("NSG", &nsg.to_string()),
+            ("BODY", &b),
+        ],
+    )?;
+    Ok(format!("{VEC4_COMMON}{kernel}"))
 }
-const PARAMS_BINDING: &str = "@group(0) @binding(4) var<uniform> p: Params;";
+/// norm_vec4.wgsl and norm_common.wgsl, which the register-row kernel follows.
+const VEC4_COMMON: &str = concat!(
+    include_str!("../../shaders/norm_vec4.wgsl"),
+    include_str!("../../shaders/norm_common.wgsl")
+);
+const SG_ROWS: &str = include_str!("../../shaders/norm_sg_rows.wgsl");
+
 const BINDINGS: &[BindKind] = &[
     BindKind::Read,
     BindKind::Read,
@@ -137,9 +146,8 @@ pub(crate) fn row_groups(rows: usize) -> [u32; 3] {
 /// Rows each subgroup of the register-row kernel normalizes, for `rows` rows in workgroups of
 /// `nsg` subgroups on a `device`: on CPU adapters up to MAX_ROWS_PER_SUBGROUP, loading γ and
 /// β once for all of them (lavapipe: a norm's cost is its loads, and γ and β are two of every
-/// three), while at least two workgroups remain (one per core). Alternating in one process
-/// (LayerNorm, d 768 or 1024, 197–403 rows) 4 rows ran 1.8–1.9x faster than 1, and 8 rows
-/// 1.9–2.2x. GPUs keep one row per subgroup (more subgroups to spread).
+/// three), while at least two workgroups remain (one per core). GPUs keep one row per subgroup
+/// (more subgroups to spread).
 pub fn rows_per_subgroup(rows: usize, nsg: u32, device: wgpu::DeviceType) -> u32 {
     if device != wgpu::DeviceType::Cpu {
         return 1;
@@ -151,11 +159,8 @@ pub fn rows_per_subgroup(rows: usize, nsg: u32, device: wgpu::DeviceType) -> u32
 /// subgroups of `sg` lanes, on a `device`: 64-invocation workgroups at [`rows_per_subgroup`]
 /// on GPUs. CPU adapters run a workgroup on one thread, its subgroups one after another, so
 /// there each workgroup is one subgroup, normalizing up to 8 rows with γ and β loaded once
-/// while at least two workgroups remain (lavapipe, rows read from a texture, 50 per
-/// submission, against 8-subgroup workgroups: 16×768 171–177 → 73–90 µs, 197×1024 589–592 →
-/// 466–552 µs, 5×768 92–112 → 76–90 µs, 237×768 and 1×768 alike; before, with the rows read
-/// from their buffer, 1 row 44–59 → 37–44 µs and 5 rows 111–119 → 73–76 µs at 400 per
-/// submission).
+/// while at least two workgroups remain (on lavapipe faster than 8-subgroup workgroups at
+/// every row count the models use).
 pub fn row_tile(rows: usize, sg: u32, device: wgpu::DeviceType) -> (u32, u32) {
     if device == wgpu::DeviceType::Cpu {
         return (1, rows_per_subgroup(rows, 1, device));
@@ -221,15 +226,14 @@ pub fn record(
                 let (nsg, rps) = row_tile(rows, sg, g.gpu.kernel_device());
                 let grid = row_groups(rows.div_ceil((nsg * rps) as usize));
                 words[10] = rps;
-                // Row held in registers: x read once instead of three times (lavapipe on an AMD
-                // EPYC host, best of 24 submissions of 20: 1.39–1.41x at 197×1024, 1.25x at 403×768).
+                // Row held in registers: x read once instead of three times.
                 let nr = nr as u32;
                 let xt = rows_texture(g, x, rows, d)?;
                 let tex = xt.is_some();
                 let source = super::generated(
                     "norm_sg_rows",
                     &[nr as u64, nsg as u64, sg as u64, tex as u64],
-                    || Ok(source_sg_rows(nr, nsg, sg, tex)),
+                    || source_sg_rows(nr, nsg, sg, tex),
                 )?;
                 let kd = KernelDesc {
                     name: "norm_sg_rows",
@@ -241,12 +245,11 @@ pub fn record(
                 if let Some(t) = &xt {
                     binds.push(Binding::Tex(&t.view));
                 }
-                g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid)?
+                g.dispatch(&kd, &consts, &binds, &params(&words), grid)?
             } else {
                 g.dispatch(
                     &KERNELS[1][vec4 as usize],
                     &consts,
-                    &[],
                     &binds,
                     &params(&words),
                     grid,
@@ -256,7 +259,6 @@ pub fn record(
         _ => g.dispatch(
             &KERNELS[0][vec4 as usize],
             &consts,
-            &[],
             &binds,
             &params(&words),
             row_groups(rows),
@@ -265,18 +267,17 @@ pub fn record(
     Ok(y)
 }
 
-/// Fewest rows a norm reads from a texture copy on CPU adapters (see [`rows_texture`]): on lavapipe,
-/// 400 (1, 5 rows) or 200 (16) per submission, from a texture against from the buffer: 1×768
-/// 56–63 against 36 µs, 5×768 85–92 against 62–71, 16×768 81–91 against 81; 197×1024 473–478
-/// against 1054–1061 and 237×768 415–424 against 938–944 (50 per submission).
+/// Fewest rows a norm reads from a texture copy on CPU adapters (see [`rows_texture`]): on
+/// lavapipe the copy costs more than it saves up to 16 rows and halves the norm's time at the
+/// models' 197–237 rows.
 const TEXTURE_MIN_ROWS: usize = 17;
 
 /// On CPU adapters, `x`'s `rows` rows of `d` floats (contiguous, vec4-aligned) copied by the
 /// queue into a scratch texture for the register-row kernel to read, where rows are 256-byte
 /// multiples (d % 64 == 0: 768 and 1024) and the texture limit allows. A storage-buffer load on
-/// lavapipe is a bounds-checked loop over the lanes for each word: a 197×1024 vec4 read took
-/// 725 µs from a buffer, 34 µs to copy into a texture and 183 µs to read from it (AMD EPYC
-/// host), and that LayerNorm 1362 → 568 µs. Other widths read their buffer: pack_x.wgsl,
+/// lavapipe is a bounds-checked loop over the lanes for each word, where a texel is one load:
+/// the copy and the texture reads together cost a third of the buffer reads at the models'
+/// shapes. Other widths read their buffer: pack_x.wgsl,
 /// which would fill the texture, reads the buffer the same way. So do fewer rows than
 /// [`TEXTURE_MIN_ROWS`], where the copy costs more than it saves.
 fn rows_texture(

@@ -42,7 +42,6 @@ pub fn im2col(g: &mut Graph, img: &Tensor, patch: usize) -> Result<Tensor> {
     g.dispatch(
         &IM2COL,
         &[],
-        &[],
         &[Binding::T(img), Binding::T(&out)],
         &params(&words),
         flat_groups(out.numel()),
@@ -80,7 +79,6 @@ pub fn pixel_shuffle(
     ];
     g.dispatch(
         &SHUFFLE,
-        &[],
         &[],
         &[Binding::T(y), Binding::T(&out)],
         &params(&words),

@@ -50,7 +50,6 @@ fn record(g: &mut Graph, x: &Tensor, mode: u32) -> Result<Tensor> {
     g.dispatch(
         &KERNEL,
         &[("MODE", mode as f64)],
-        &[],
         &binds,
         &params(&words),
         row_groups(rows),

@@ -60,7 +60,6 @@ pub fn nearest(g: &mut Graph, z: &Tensor, codebook: &Tensor, with_dist: bool) ->
     g.dispatch(
         &KERNEL,
         &[("HAS_DIST", with_dist as u32 as f64)],
-        &[],
         &binds,
         &params(&words),
         [groups(m, 64), 1, 1],

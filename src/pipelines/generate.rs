@@ -510,9 +510,8 @@ pub fn search_step(
     let mut beams = beam::select(&mut g, &l, &zero, &empty, 0, k, pick(0))?;
     if let Mode::Cache { cur, next } = &mut mode {
         // The shared prefix is sequence 0's first p0 rows, contiguous in each layer's tensor:
-        // a queue copy (a memcpy on lavapipe, where a gather kernel took 2.1 ms a layer for the
-        // released GPT's 230 rows, reading its buffer at about 1 GB/s; the beam-5 step ran
-        // 1.07x faster, median of 10 alternating rounds).
+        // a queue copy (a memcpy on lavapipe, where a gather kernel reads its buffer a lane and
+        // a word at a time).
         for (src, dst) in cur.qkv.iter().zip(&next.qkv) {
             g.copy_buffer(src, dst, p0 * src.cols())?;
         }

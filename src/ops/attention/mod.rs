@@ -414,7 +414,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             let kd = KernelDesc {
                 name: "attention_sg",
                 source: generated("attention_sg", &key, || {
-                    Ok(source_sg(sg, (d / 4) as u32, qpl, kt, wg, rows))
+                    source_sg(sg, (d / 4) as u32, qpl, kt, wg, rows)
                 })?,
                 entry: "main",
                 bindings: BINDINGS,
@@ -452,7 +452,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
             let kd = KernelDesc {
                 name: "attention_dec",
                 source: generated("attention_dec", &key, || {
-                    Ok(source_dec(sg, (d / 4) as u32, keys, nb, kv.is_some()))
+                    source_dec(sg, (d / 4) as u32, keys, nb, kv.is_some())
                 })?,
                 entry: "main",
                 bindings: BINDINGS,
@@ -461,7 +461,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         }
         AttnKernel::Vec4 if vec_ok => KernelDesc {
             name: "attention4",
-            source: generated("attention4", &[d as u64], || Ok(source4((d / 4) as u32)))?,
+            source: generated("attention4", &[d as u64], || source4((d / 4) as u32))?,
             entry: "main",
             bindings: BINDINGS,
         },
@@ -472,7 +472,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         }
         _ => KernelDesc {
             name: "attention",
-            source: generated("attention", &[maxd as u64], || Ok(source(maxd)))?,
+            source: generated("attention", &[maxd as u64], || source(maxd))?,
             entry: "main",
             bindings: BINDINGS,
         },
@@ -480,7 +480,6 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
     g.dispatch(
         &kd,
         &consts,
-        &[],
         &binds,
         &params(&words),
         [groups(a.nq, 64), a.heads as u32, a.batch as u32],
@@ -504,7 +503,7 @@ fn dispatch_kv<'a>(
         binds[2] = Binding::Tex(&tex.view);
         words[27..33].copy_from_slice(cols_rows);
     }
-    g.dispatch(&kd, consts, &[], &binds, &params(&words), grid)
+    g.dispatch(&kd, consts, &binds, &params(&words), grid)
 }
 
 /// On CPU adapters, the shape (texels per row, rows) of the scratch texture that the subgroup
@@ -528,9 +527,8 @@ fn kv_texture_shape(gpu: &Gpu, a: &Attention) -> Option<(usize, usize)> {
 
 /// Whether the subgroup kernel can read Q from the texture copy of K and V ([`kv_texture`]):
 /// Q in rows of the same tensor (fused QKV projections), a whole number of rows per sequence.
-/// lavapipe reads a buffer a lane and a word at a time (see attention_tex_rows.wgsl): with Q
-/// from the texture the kernel ran 1.07x (403 queries, 12 heads of 64), 1.15x (196 and 197
-/// queries, 12 and 16 heads) and 1.22x (237, causal) faster (median of 8, alternating).
+/// lavapipe reads a buffer a lane and a word at a time (see attention_tex_rows.wgsl), so Q
+/// from the texture is faster at every query count the models use.
 fn q_in_kv_rows(a: &Attention) -> bool {
     let (q, k, ld) = (a.q, a.k, a.k.ld);
     let same_rows = q.t.buffer() == k.t.buffer()
@@ -543,10 +541,8 @@ fn q_in_kv_rows(a: &Attention) -> bool {
 /// The texture shape the decoding kernel reads K and V from (see [`kv_texture_shape`]), or None
 /// for its buffers. Sequences decoded `together` (beams) read one shared prefix and a few rows
 /// of their own: a texture only where those rows can be copied apart ([`kv_rows_apart`]), as a
-/// copy of every sequence's rows costs more than it saves (a beam-5 step ran 0.90x with one).
-/// From the texture, against buffers, on lavapipe, the released GPT, alternating in one
-/// process: greedy KV steps median 1.13–1.14x faster; a beam-5 step 1.25x (10 rounds, 1.02–1.68),
-/// its decoding attention 159 → 53–66 ms of GPU time.
+/// copy of every sequence's rows costs more than it saves. From the texture, greedy and beam
+/// KV steps of the released GPT run faster on lavapipe than from buffers.
 fn decode_texture(
     g: &Graph,
     a: &Attention,
@@ -670,7 +666,7 @@ mod tests {
 
     #[test]
     fn generated_sources_carry_their_constants() {
-        let sg = super::source_sg(16, 5, 4, 2, 32, super::Rows::Buffers);
+        let sg = super::source_sg(16, 5, 4, 2, 32, super::Rows::Buffers).unwrap();
         for c in [
             "const SG: u32 = 16u;",
             "const D4: u32 = 5u;",
@@ -681,7 +677,7 @@ mod tests {
         ] {
             assert!(sg.contains(c), "{c}");
         }
-        let dec = super::source_dec(32, 16, 4, 5, false);
+        let dec = super::source_dec(32, 16, 4, 5, false).unwrap();
         for c in [
             "const SG: u32 = 32u;",
             "const KT: u32 = 4u;",
@@ -690,7 +686,9 @@ mod tests {
             assert!(dec.contains(c), "{c}");
         }
         assert!(
-            !sg.contains("//@") && !dec.contains("//@"),
+            !["//@", "/*@"]
+                .iter()
+                .any(|m| sg.contains(m) || dec.contains(m)),
             "every marker is filled"
         );
     }

@@ -1,5 +1,9 @@
 //! WGSL sources of the attention kernels: the portable, vec4, subgroup and decoding variants,
-//! generated for the adapter's subgroup size, head dim and tile shape.
+//! generated for the adapter's subgroup size, head dim and tile shape from their templates
+//! (ops/template.rs).
+
+use crate::error::Result;
+use crate::ops::template::fill;
 
 const ATTN_COMMON: &str = include_str!("../../../shaders/attention_common.wgsl");
 const SOURCE: &str = include_str!("../../../shaders/attention.wgsl");
@@ -34,26 +38,27 @@ fn load_row(which: char, u: u32, kr: u32, sg: u32, tex: bool) -> String {
     s
 }
 
-/// `src` with each `const NAME: u32 = …;` of `consts` set to its value and each marker of
-/// `bodies` replaced by its generated code (the subgroup kernels' host-generated parts).
-fn specialize(mut src: String, consts: &[(&str, u32)], bodies: &[(&str, &str)]) -> String {
-    for (name, v) in consts {
-        let head = format!("const {name}: u32 = ");
-        if let Some(start) = src.find(&head).map(|at| at + head.len()) {
-            let end = start + src[start..].find(';').unwrap_or(0);
-            src.replace_range(start..end, &format!("{v}u"));
-        }
-    }
-    bodies
+/// `template` (the file `name`) with each constant of `consts` set to its value and each
+/// marker of `bodies` filled with its generated code.
+fn specialize(
+    name: &str,
+    template: &str,
+    consts: &[(&str, u32)],
+    bodies: &[(&str, &str)],
+) -> Result<String> {
+    let values: Vec<(&str, String)> = consts.iter().map(|(n, v)| (*n, format!("{v}u"))).collect();
+    let parts: Vec<(&str, &str)> = values
         .iter()
-        .fold(src, |s, (marker, body)| s.replace(marker, body))
+        .map(|(n, v)| (*n, v.as_str()))
+        .chain(bodies.iter().copied())
+        .collect();
+    fill(name, template, &parts)
 }
 
 /// Online softmax over a tile of `kt` scores `s{t}_{u}` (kept where `ok{t}_{u}`) of query slot
 /// `t`: one new running max `mx{t}`, the factor `corr{t}` that rescales what came before, the
 /// keys' weights `e{t}_{u}` and the running sum `l{t}`. A tile of one key takes one exp, not
-/// two: of the factor and the weight, one is 1 and the other exp(−|s − mx|) (1.02x on lavapipe
-/// at 12 heads × 403 and × 197, alternating in one process).
+/// two: of the factor and the weight, one is 1 and the other exp(−|s − mx|).
 fn tile_softmax(t: &str, kt: u32) -> String {
     if kt == 1 {
         return format!(
@@ -87,7 +92,7 @@ pub enum Rows {
 /// lane, `kt` keys per tile and workgroups of `wg` invocations, reading `rows` as given
 /// (unrolled bodies; slot t of a lane holds `q{t}`, `acc{t}`, `mx{t}`, `l{t}`; key u of a
 /// tile is `j{u}`, its score `s{t}_{u}`).
-pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, rows: Rows) -> String {
+pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, rows: Rows) -> Result<String> {
     let kr = d4.div_ceil(sg);
     let ts = 0..qpl;
     let tex = rows != Rows::Buffers;
@@ -177,8 +182,9 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, rows: Rows) -> St
     } else {
         SOURCE_VEC4_ROWS
     };
-    specialize(
-        format!("{ATTN_COMMON}\n{rows}\n{SOURCE_SG}"),
+    let kernel = specialize(
+        "attention_sg.wgsl",
+        SOURCE_SG,
         &[
             ("SG", sg),
             ("D4", d4),
@@ -187,8 +193,9 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, rows: Rows) -> St
             ("WG", wg),
             ("KT", kt),
         ],
-        &[("//@INIT", &init), ("//@TILE", &tile), ("//@STORE", &store)],
-    )
+        &[("INIT", &init), ("TILE", &tile), ("STORE", &store)],
+    )?;
+    Ok(format!("{ATTN_COMMON}\n{rows}\n{kernel}"))
 }
 
 /// Source of the decoding kernel (one subgroup per query, the head dim split over the lanes)
@@ -196,7 +203,7 @@ pub fn source_sg(sg: u32, d4: u32, qpl: u32, kt: u32, wg: u32, rows: Rows) -> St
 /// (1, or all of them, which share a key prefix). Sequence t of a workgroup holds the lane's
 /// query chunk r (chunk lane + r·SG) in `q{t}_{r}`, its output in `acc{t}_{r}`; key u of a
 /// tile is `j{u}`, its score `s{t}_{u}`.
-pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32, tex: bool) -> String {
+pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32, tex: bool) -> Result<String> {
     let kr = d4.div_ceil(sg);
     let rs = 0..kr;
     let ts = 0..nb;
@@ -264,33 +271,28 @@ pub fn source_dec(sg: u32, d4: u32, kt: u32, nb: u32, tex: bool) -> String {
     } else {
         SOURCE_VEC4_ROWS
     };
-    specialize(
-        format!("{ATTN_COMMON}\n{rows}\n{SOURCE_DEC}"),
+    let kernel = specialize(
+        "attention_dec.wgsl",
+        SOURCE_DEC,
         &[("SG", sg), ("D4", d4), ("KR", kr), ("KT", kt), ("NB", nb)],
         &[
-            ("//@INIT", &init),
-            ("//@SHARED", &shared),
-            ("//@OWN", &own),
-            ("//@STORE", &store),
+            ("INIT", &init),
+            ("SHARED", &shared),
+            ("OWN", &own),
+            ("STORE", &store),
         ],
-    )
+    )?;
+    Ok(format!("{ATTN_COMMON}\n{rows}\n{kernel}"))
 }
 
 /// Source with the private head-dim arrays sized `maxd`.
-pub fn source(maxd: u32) -> String {
-    format!(
-        "{ATTN_COMMON}\n{}",
-        SOURCE.replace(
-            "const MAXD: u32 = 64u;",
-            &format!("const MAXD: u32 = {maxd}u;")
-        )
-    )
+pub fn source(maxd: u32) -> Result<String> {
+    let kernel = specialize("attention.wgsl", SOURCE, &[("MAXD", maxd)], &[])?;
+    Ok(format!("{ATTN_COMMON}\n{kernel}"))
 }
 
 /// Source of the vec4 kernel for head dim 4·d4.
-pub fn source4(d4: u32) -> String {
-    format!(
-        "{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{}",
-        SOURCE4.replace("const D4: u32 = 16u;", &format!("const D4: u32 = {d4}u;"))
-    )
+pub fn source4(d4: u32) -> Result<String> {
+    let kernel = specialize("attention4.wgsl", SOURCE4, &[("D4", d4)], &[])?;
+    Ok(format!("{ATTN_COMMON}\n{SOURCE_VEC4_ROWS}\n{kernel}"))
 }

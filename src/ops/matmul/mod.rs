@@ -181,7 +181,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                 Variant::Subgroup
             }
             // One row tile of exactly M rows: every padded row costs its X loads and FMAs
-            // (M = 5 beams, buffer weights: TM 5 ran 1.25–1.4x faster than TM 8 on lavapipe).
+            // (M = 5 beams, buffer weights).
             _ => Variant::Portable(a.m.clamp(1, 8) as u32),
         },
         v => v,
@@ -302,7 +302,7 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                         entry: "main",
                         bindings: BINDINGS,
                     };
-                    return g.dispatch(&kd, &consts, &[], &binds, &params(&words), grid);
+                    return g.dispatch(&kd, &consts, &binds, &params(&words), grid);
                 }
                 // One workgroup covers 2·wg vec4 columns; at 64 invocations 128 where two groups
                 // pay off, else 64 (N = 768 would pad by a third).
@@ -322,7 +322,6 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                 return g.dispatch(
                     &kd,
                     &consts,
-                    &[],
                     &binds,
                     &params(&words),
                     [
@@ -346,7 +345,6 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
                 return g.dispatch(
                     &kd,
                     &consts,
-                    &[],
                     &binds,
                     &params(&words),
                     [
@@ -369,7 +367,6 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             g.dispatch(
                 &kd,
                 &consts,
-                &[],
                 &binds,
                 &params(&words),
                 [groups(np4, wg as usize), groups(a.m, tm), a.batch as u32],
@@ -387,7 +384,6 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             g.dispatch(
                 &kd,
                 &consts,
-                &[],
                 &binds,
                 &params(&words),
                 [
@@ -409,7 +405,6 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             g.dispatch(
                 &kd,
                 &consts,
-                &[],
                 &binds,
                 &params(&words),
                 [groups(np4, 8), groups(a.m, tm as usize), a.batch as u32],
@@ -442,7 +437,6 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             g.dispatch(
                 &kd,
                 &consts,
-                &[],
                 &binds,
                 &params(&words),
                 [groups(np4, 16), groups(a.m, 64), a.batch as u32],
@@ -460,7 +454,6 @@ pub fn record(g: &mut Graph, a: &MatmulArgs) -> Result<()> {
             g.dispatch(
                 &kd,
                 &consts,
-                &[],
                 &binds,
                 &params(&words),
                 [groups(np4, 64), groups(a.m, tm as usize), a.batch as u32],
@@ -609,7 +602,6 @@ fn record_tex_small(
     g.dispatch(
         &kd,
         consts,
-        &[],
         tb,
         &params(words),
         [
@@ -735,16 +727,13 @@ fn record_texture_tile(
         groups(a.m, (sg * rpl) as usize),
         a.batch as u32,
     ];
-    g.dispatch(&kd, consts, &[], &tb, &params(words), grid)
+    g.dispatch(&kd, consts, &tb, &params(words), grid)
 }
 
 /// Rows of `a` past its last whole row tile of `tm` rows to run apart (as any matmul of so few
 /// rows: in matmul_tex, or from [`SUBGROUP_MIN_ROWS`] rows in one row tile of the subgroup kernel): where
 /// they would fill at most half of that tile, so the padding would cost more than the tail's
-/// second dispatch. With every tail in matmul_tex, against one dispatch with the last tile padded (one process, alternating, median of 16
-/// per-round ratios, AMD EPYC host): 1.026x at 197×1024×4096 and 1.036x at 197×4096×1024
-/// (16-row tiles plus 5 rows), 1.016x at 196×768×3072 (plus 4), 1.020x at 403×768×768
-/// (plus 3). One problem only; `mm_no_tail` turns it off.
+/// second dispatch. One problem only; `mm_no_tail` turns it off.
 fn tail_rows(g: &Graph, a: &MatmulArgs, tm: usize) -> Option<usize> {
     let tail = a.m % tm;
     (a.batch <= 1

@@ -83,7 +83,6 @@ pub(crate) fn fill_scratch(
     g.dispatch(
         &PACK_X,
         &[("XVEC", xvec)],
-        &[],
         &[Binding::T(src), Binding::T(src), Binding::Tex(&t.view)],
         &params(&words),
         [groups(width, 64), rows as u32, 1],
@@ -116,11 +115,9 @@ pub(super) fn x_texture_fits(g: &Graph, a: &MatmulArgs) -> bool {
 /// texture, where one holds it (one problem, M rows and K/4 texels within the texture limit,
 /// not turned off with `mm_no_xtex`): see gpu/scratch.rs for why. Rows of whole texels
 /// 256-byte aligned are copied by the queue (a memcpy on lavapipe; the compute pass is split
-/// there), other X by pack_x.wgsl, which pads K with zeros (`mm_pack_x`: always). With
-/// the copy, single matmuls ran 1.07–1.14x faster than with pack_x.wgsl at 240×1024×1024,
-/// 197×4096×1024 and f16 197×1024×1024 (AMD EPYC host). In the released policy step the two
-/// were a wash on the GPU side (best 3505 against 3523 ms) and the copies, which split the
-/// compute pass, cost about 0.7 ms of host time (BENCHMARKS.md, eighteenth set).
+/// there), other X by pack_x.wgsl, which pads K with zeros (`mm_pack_x`: always). The copy
+/// is the faster of the two in single matmuls; it splits the compute pass, which costs some
+/// host time.
 pub(super) fn pack_x(
     g: &mut Graph,
     a: &MatmulArgs,

@@ -32,11 +32,10 @@ pub fn max_tile_rows(device: wgpu::DeviceType) -> u32 {
 }
 
 /// Rows loaded per lane (row tile TM = sg·rpl) of the subgroup kernel for M rows: a larger
-/// tile amortises the B loads over more rows (cost per row ≈ 1 + 8/TM, fitted on lavapipe:
-/// TM 64 runs about 1.13x faster per row than TM 32), padding M up to a multiple of TM wastes
-/// rows. M = 197 → TM 40 (200 rows) instead of 32 (224) or 64 (256); M = 16 (T5 tokens) → TM 16
-/// (at 9–16 rows 1.2–1.8x faster than a 32-row tile). Where the f32 and f16 texture-weight
-/// kernels load X from the scratch texture, `max_rows` is far lower ([`X_TEXTURE_ROWS_PER_LANE`]).
+/// tile amortises the B loads over more rows (cost per row ≈ 1 + 8/TM, fitted on lavapipe),
+/// padding M up to a multiple of TM wastes rows. M = 197 → TM 40 (200 rows) instead of 32 (224)
+/// or 64 (256); M = 16 (T5 tokens) → TM 16. Where the f32 and f16 texture-weight kernels load X
+/// from the scratch texture, `max_rows` is far lower ([`X_TEXTURE_ROWS_PER_LANE`]).
 pub fn rows_per_lane(m: usize, sg: u32, max_rows: u32) -> u32 {
     let hi = (max_rows / sg).max(1);
     (1..=hi)
@@ -155,21 +154,17 @@ pub fn texture_column_groups(
 /// Cost per padded row and column of matmul_sg_h8 (8 f16 columns per lane, 16-row tiles)
 /// relative to matmul_sg_h16 (16 columns, 8-row tiles), both reading X from the scratch
 /// texture: per 4 k steps and 512 FMAs a lane of the first fetches 2 X texels and 4 weight
-/// texels and unpacks 16 words, of the second 1, 8 and 32. On lavapipe (AMD EPYC host, one
-/// process, the two alternating, every output bit equal; X's rows 4 KiB apart padded, see
-/// gpu/scratch.rs), the median per-round ratio of h8 to h16 GFLOP/s over 6 rounds was
-/// 1.06–1.10 at 197×1024×1024, 197×4096×1024, 197×1024×4096, 233×768×3072, 403×768×768,
-/// 16×768×3072 and 2048³, and MAE-L (f16) ran 1.09x faster with h8 at its 197 rows. (Before
-/// that padding, h16 held even at K = 1024 and 2048, where h8's 16 X rows per subgroup share
-/// one cache set and h16's 8 do not.) h8 pads more rows at a few row counts (17: 32 rows
-/// against 24), where this cost keeps h16.
+/// texels and unpacks 16 words, of the second 1, 8 and 32, so h8 is the cheaper per padded
+/// cell on lavapipe once X's rows are padded apart (gpu/scratch.rs: else h8's 16 X rows per
+/// subgroup share one cache set). h8 pads more rows at a few row counts (17: 32 rows against
+/// 24), where this cost keeps h16.
 pub const H8_COST_X_TEXTURE: f64 = 0.93;
 
 /// Column groups per lane of an automatic f16 texture-weight subgroup matmul of `m` rows and
 /// N/4 = `np4` vec4 columns (a multiple of 4): 2 (matmul_sg_h8) or 4 (matmul_sg_h16), by padded
 /// rows × padded columns × [`H8_COST_X_TEXTURE`] where X comes from the scratch texture; 4
-/// where it is loaded from its buffer (there the 40-row matmul_sg_h16 ran 1.03–1.14x faster
-/// than matmul_sg_h8, see [`H16_MAX_ROWS`]).
+/// where it is loaded from its buffer (there the 40-row matmul_sg_h16 runs faster than
+/// matmul_sg_h8, see [`H16_MAX_ROWS`]).
 pub fn f16_texture_column_groups(m: usize, np4: usize, sg: u32, x_texture: bool, cap: u32) -> u32 {
     if !x_texture {
         return 4;
@@ -187,15 +182,8 @@ pub fn f16_texture_column_groups(m: usize, np4: usize, sg: u32, x_texture: bool,
 /// Fewest rows of an automatic texture-weight matmul on subgroups of up to 8 lanes (CPU
 /// adapters) that run in one row tile of the subgroup kernel rather than in matmul_tex, whose
 /// time grows with every row it runs; the rows past a long matmul's last row tile (see
-/// `tail_rows`) alike. On lavapipe (AMD EPYC host; 768×3072 and 3072×768 with a bias, weights
-/// read from memory; one process, the two alternating, median of 8 per-round ratios),
-/// matmul_tex over the subgroup kernel: 2 rows 0.90, 0.92 (f32) and 0.86, 0.87 (f16); 3 rows
-/// 1.10, 1.10 and 1.13, 1.07; 4 rows 1.33, 1.33 and 1.43, 1.43; 8 rows (best of 3) 1.95–2.37
-/// and 2.11–2.52. The beam-5 KV step (5 rows a
-/// matmul), alternating, median of 8 per-round ratios: 1.11 (f32) and 1.15 (f16), its 5-row
-/// matmuls' GPU time 348 → about 200 ms and 356 → 189 ms. (Before the texture layout's
-/// padding row and 8-texel f16 blocks the whole matmuls of 4–8 rows, read from memory, gained
-/// nothing: 0.98 in that step.)
+/// `tail_rows`) alike. On lavapipe matmul_tex wins at 1–2 rows and loses from 3, by more the
+/// more rows it runs; the beam-5 KV step (5 rows a matmul) gains from the subgroup kernel.
 pub const SUBGROUP_MIN_ROWS: usize = 3;
 
 /// Whether f32 matmuls on this adapter read texture weights in the subgroup kernels, where
@@ -222,10 +210,8 @@ pub(super) fn subgroup_workgroup(gpu: &Gpu, sg: u32) -> u32 {
 
 /// Largest row tile of the 16-columns-per-lane kernels (matmul_sg_h16, and matmul_sg4 for f32
 /// weights): 4 column groups of 40 rows are 160 vec4 accumulators per lane. On lavapipe
-/// (interleaved A/B, same outputs to the bit) matmul_sg_h16 at 40 rows ran 1.03–1.14x faster
-/// than matmul_sg_h8 at 197, 237 and 2048 rows, while its own 48- and 64-row tiles ran
-/// 0.86–0.98x and 32 rows 0.90–1.03x; matmul_sg4 at 32 and 48 rows ran 0.90–1.05x of 40, at 64
-/// rows 0.68–1.03x.
+/// (interleaved A/B, same outputs to the bit) 40 rows beat 32, 48 and 64 for both kernels: past
+/// it the accumulators spill.
 pub const H16_MAX_ROWS: u32 = 40;
 
 #[cfg(test)]

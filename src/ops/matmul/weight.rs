@@ -58,11 +58,9 @@ pub(super) fn tex_block(f16: bool) -> usize {
 /// pitch (several KiB): lavapipe's textures are linear, and at 16 rows with the weights read
 /// once (T5, decoding) the cache prefetchers did not follow that stride. Nor did they follow
 /// half a block: f16 blocks of 16 texels, of which the 1-row kernel's workgroup reads 8, read
-/// 5.6–6.3 GB/s from memory where 8-texel blocks read 11.0–11.5 (1x768x3072, weights cycled).
-/// Each block has one texture row of padding after its Kp/4: blocks K·64 (f16) or K·128 (f32)
-/// bytes apart sit a multiple of 4 KiB apart whenever K % 32 == 0, and matmul_sg_h16 reading
-/// two such blocks at once ran 0.76–0.82x as fast (40–197 rows, weights cycled or in cache)
-/// as with the padding row. 2^`shift` blocks sit side by side per texture row where the rows
+/// at half the bandwidth of 8-texel blocks. Each block has one texture row of padding after
+/// its Kp/4: blocks K·64 (f16) or K·128 (f32) bytes apart sit a multiple of 4 KiB apart
+/// whenever K % 32 == 0, where two blocks read at once share cache sets and evict each other. 2^`shift` blocks sit side by side per texture row where the rows
 /// per block would pass the adapter's height limit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct TexLayout {
@@ -115,14 +113,9 @@ impl TexLayout {
 /// Whether a weight of K x N is held as a texture: on CPU adapters with read-only storage
 /// textures, where lavapipe fetches a texel as one 16-byte load per lane while a buffer load
 /// runs a bounds-checked loop over the lanes for each 4-byte word. f16 weights need
-/// Np % 16 == 0 (the 16-column kernel's width). Same outputs to the bit; in interleaved runs
-/// (row-major sampled textures against buffers) f16 weights ran 1.03–1.12x faster at 197–237
-/// rows and 2048³, 1.1–1.7x at 1–8 rows; f32 weights 1.02–1.19x at 16–2048 rows and 1.1–1.8x at
-/// 1–8 rows. The blocked [`TexLayout`] then ran 1.3–2.2x faster at 16 rows with the weights read
-/// once (T5 shapes, 6–12 weights in turn) and 1.0–1.2x at 197–237 rows (f16). Bound as read-only
-/// storage textures rather than sampled ones (lavapipe's sampled fetch computes each lane's mip
-/// level and loads its row pitch, ~150 instructions per fetch), the kernels ran 1.2–2.4x faster
-/// at 1–16 rows and 1.0–1.2x at 197 rows.
+/// Np % 16 == 0 (the 16-column kernel's width). Same outputs to the bit, faster at every row
+/// count, most at 1–16 rows. They are bound as read-only storage textures rather than sampled
+/// ones: lavapipe's sampled fetch computes each lane's mip level and loads its row pitch.
 /// `mm_no_tex` keeps every weight in a buffer (`mm_no_h8` / `mm_no_h16` the
 /// f16 ones).
 pub fn weight_texture_wanted(gpu: &Gpu, k: usize, n: usize, f16: bool) -> bool {
