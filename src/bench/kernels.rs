@@ -200,15 +200,10 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
         on_row(&r);
         rows.push(r);
     }
-    // The f32 texture kernels of two and four column groups side by side, where they are a
-    // choice (their padding model picks between them per shape).
-    if crate::ops::matmul::column_groups_apply(gpu) {
-        for &(m, k, n) in &[(197, 1024, 1024), (233, 768, 3072)] {
-            for (v, label) in [
-                (Variant::Subgroup2, "matmul (sg2)"),
-                (Variant::Subgroup4, "matmul (sg4)"),
-            ] {
-                let r = matmul_row_as(gpu, (m, k, n), peak, runs, false, v, label)?;
+    // The default kernel choice against every other the device runs, interleaved.
+    for &shape in super::variants::VARIANT_SHAPES {
+        for f16 in [false, true] {
+            for r in super::variants::variant_rows(gpu, shape, f16, peak)? {
                 on_row(&r);
                 rows.push(r);
             }

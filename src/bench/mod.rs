@@ -4,6 +4,7 @@
 
 mod kernels;
 mod stages;
+mod variants;
 
 pub use kernels::*;
 pub use stages::*;
@@ -65,6 +66,10 @@ pub struct Row {
     /// against the official full recompute).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub speedup: Option<f64>,
+    /// The default kernel's time over this one's, median of interleaved rounds (variant rows,
+    /// see variants.rs): above 1, this kernel ran faster than the default.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vs_default: Option<f64>,
     /// GPU memory held (weights and inputs + activation pool) and peak host RSS since the
     /// table began, MiB.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -292,6 +297,9 @@ pub fn format_row(r: &Row) -> String {
     }
     if let (Some(v), Some(shape)) = (r.vs_matmul, &r.main_matmul) {
         extra.push_str(&format!(" {:4.0}% of matmul {shape}", v * 100.0));
+    }
+    if let Some(v) = r.vs_default {
+        extra.push_str(&format!(" {v:.2}x the default's speed"));
     }
     if let Some(w) = r.weights.as_ref().filter(|w| *w != "f32") {
         extra.push_str(&format!(" {w} weights"));
