@@ -62,7 +62,7 @@ fn load_x_buffer(base: u32, row: u32, k4: u32) -> vec4<f32> {
 
 // One vec4 of B (4 columns of one row); f16 weights unpack two u32 words.
 fn load_b(i: u32) -> vec4<f32> {
-    return /*@LOAD_B*/;
+    //@LOAD_B
 }
 
 // B's vec4 column c of k row 4·k4 + j, at word i of the buffer, or for f32 weights held as a

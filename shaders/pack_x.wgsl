@@ -2,7 +2,7 @@
 // scratch texture xt, texel (k4, row) = X[row, 4·k4 .. 4·k4 + 3] as f32 bits, zero past K: the
 // subgroup matmuls on CPU adapters then load X rows as texels (see gpu/scratch.rs).
 
-struct Params { m: u32, k: u32, kp4: u32, ldx: u32, x_off: u32 }
+struct Params { m: u32, k: u32, kp4: u32, ldx: u32, x_off: u32, _p0: u32, _p1: u32, _p2: u32 }
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> x4: array<vec4<f32>>; // same buffer as x (vec4 loads)

@@ -68,6 +68,10 @@ enum Cmd {
         /// Output folder.
         #[arg(long)]
         dump: PathBuf,
+        /// Only the matmul kernels the plans choose on a GPU (32- and 64-lane subgroups) or on
+        /// lavapipe (8 and 16 lanes); default both.
+        #[arg(long = "for", value_parser = ["gpu", "cpu"])]
+        target: Option<String>,
     },
     /// Convert an official Moto checkpoint (+ the HF MAE and T5 folders) into a moto folder.
     Convert {
@@ -489,7 +493,7 @@ fn info(cli: &Cli) -> moto::Result<()> {
 fn run(cli: &Cli) -> moto::Result<()> {
     match &cli.cmd {
         Cmd::Info => info(cli),
-        Cmd::Kernels { dump } => cli::kernels::dump(dump),
+        Cmd::Kernels { dump, target } => cli::kernels::dump(dump, target.as_deref()),
         Cmd::Demo {
             out,
             model_dir,

@@ -990,11 +990,19 @@ fn kernels_dump_writes_every_generated_source() {
     let (ok, out, err) = moto(&["kernels", "--dump", dir.to_str().unwrap()]);
     assert!(ok, "{err}");
     let sources = moto::ops::all_shader_sources().unwrap();
-    assert!(out.contains(&format!("{} kernels", sources.len())), "{out}");
-    let manifest: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
-    let entries = manifest.as_array().unwrap();
-    assert_eq!(entries.len(), sources.len());
+    let read = |dir: &Path| -> Vec<serde_json::Value> {
+        serde_json::from_slice::<serde_json::Value>(
+            &std::fs::read(dir.join("manifest.json")).unwrap(),
+        )
+        .unwrap()
+        .as_array()
+        .unwrap()
+        .clone()
+    };
+    let entries = read(&dir);
+    assert!(out.contains(&format!("{} kernels", entries.len())), "{out}");
+    // The listed sources first, then the matmul kernels the plans add for both kinds of device.
+    assert!(entries.len() > sources.len(), "{} entries", entries.len());
     for (e, (name, src)) in entries.iter().zip(&sources) {
         assert_eq!(e["name"], *name);
         let file = std::fs::read_to_string(dir.join(e["file"].as_str().unwrap())).unwrap();
@@ -1015,6 +1023,25 @@ fn kernels_dump_writes_every_generated_source() {
             "{name}"
         );
     }
+    let planned = |entries: &[serde_json::Value], label: &str| {
+        entries
+            .iter()
+            .filter(|e| e["name"].as_str().unwrap().contains(label))
+            .count()
+    };
+    assert!(planned(&entries, "(gpu, 32 lanes)") > 0 && planned(&entries, "(cpu, 8 lanes)") > 0);
+    // --for gpu: the GPU plans' kernels only, among them 32-lane subgroup ones.
+    let gpu_dir = tmp.path().join("gpu");
+    let (ok, _, err) = moto(&[
+        "kernels",
+        "--dump",
+        gpu_dir.to_str().unwrap(),
+        "--for",
+        "gpu",
+    ]);
+    assert!(ok, "{err}");
+    let gpu = read(&gpu_dir);
+    assert!(planned(&gpu, "(gpu, 32 lanes)") > 0 && planned(&gpu, "(cpu,") == 0);
     // Into a path that is a file: an error, nothing written.
     let file = tmp.path().join("a-file");
     std::fs::write(&file, "x").unwrap();

@@ -151,3 +151,35 @@ fn coop_matmul_compiles_to_valid_spirv() {
         }
     }
 }
+
+/// Each typed uniform block matches its WGSL struct field for field in every source that
+/// declares it (ops/uniform.rs).
+#[test]
+fn typed_parameters_match_their_wgsl_structs() {
+    use moto::ops::uniform::{check_wgsl, Uniform};
+    use moto::ops::*;
+    fn check<U: Uniform>(sources: &[(&str, String)], prefix: &str, name: &str) -> usize {
+        let mut n = 0;
+        for (file, src) in sources.iter().filter(|(f, _)| f.starts_with(prefix)) {
+            check_wgsl::<U>(src, name).unwrap_or_else(|e| panic!("{file}: {e}"));
+            n += 1;
+        }
+        assert!(n > 0, "no source {prefix}");
+        n
+    }
+    let s = all_shader_sources().unwrap();
+    let matmuls = check::<matmul::MatmulParams>(&s, "matmul", "Params");
+    assert!(matmuls >= 30, "{matmuls} matmul sources");
+    check::<matmul::PackXParams>(&s, "pack_x.wgsl", "Params");
+    check::<attention::AttentionParams>(&s, "attention", "Params");
+    check::<norm::NormParams>(&s, "norm", "Params");
+    check::<softmax::SoftmaxParams>(&s, "softmax.wgsl", "Params");
+    check::<beam::BeamParams>(&s, "beam.wgsl", "Params");
+    check::<embed::EmbedParams>(&s, "embed.wgsl", "Params");
+    check::<elementwise::AxpbyParams>(&s, "elementwise.wgsl", "AxpbyParams");
+    check::<elementwise::CopyParams>(&s, "copy.wgsl", "Params");
+    check::<patch::PatchParams>(&s, "patch.wgsl", "Params");
+    check::<vq::VqParams>(&s, "vq.wgsl", "Params");
+    check::<moto_mask::MaskParams>(&s, "moto_mask.wgsl", "Params");
+    check::<moto::bench::PeakParams>(&s, "peak.wgsl", "Params");
+}

@@ -3,6 +3,13 @@
 
 use super::*;
 
+crate::uniform! {
+    /// peak.wgsl's `Params`.
+    pub struct PeakParams {
+        pub iters: u32, pub _p0: u32, pub _p1: u32, pub _p2: u32,
+    }
+}
+
 /// Source of the FMA probe (peak.wgsl) with `chains` vec4 chains of `depth` nested FMAs each.
 pub fn peak_source(chains: usize, depth: usize) -> Result<String> {
     const SRC: &str = include_str!("../../shaders/peak.wgsl");
@@ -29,7 +36,10 @@ pub fn peak_gflops(gpu: &Arc<Gpu>) -> Result<f64> {
     let threads = 64 * 256;
     let iters = 1024u32; // loop trips
     let out = gpu.alloc(&[threads * 4], DType::F32)?;
-    let p = crate::ops::params(&[iters]);
+    let p = crate::ops::uniform::Uniform::bytes(&PeakParams {
+        iters,
+        ..Default::default()
+    });
     let mut peak = 0f64;
     for (chains, depth) in PEAK_SHAPES {
         let source = crate::ops::generated("peak", &[chains as u64, depth as u64], || {
@@ -200,6 +210,14 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
         on_row(&r);
         rows.push(r);
     }
+    for r in [
+        layernorm_row(gpu, 197, 1024, runs)?,
+        attention_row(gpu, 16, 197, 64, peak, runs)?,
+        attention_row(gpu, 12, 403, 64, peak, runs)?,
+    ] {
+        on_row(&r);
+        rows.push(r);
+    }
     // The default kernel choice against every other the device runs, interleaved.
     for &shape in super::variants::VARIANT_SHAPES {
         for f16 in [false, true] {
@@ -208,14 +226,6 @@ pub fn kernels(gpu: &Arc<Gpu>, quick: bool, mut on_row: impl FnMut(&Row)) -> Res
                 rows.push(r);
             }
         }
-    }
-    for r in [
-        layernorm_row(gpu, 197, 1024, runs)?,
-        attention_row(gpu, 16, 197, 64, peak, runs)?,
-        attention_row(gpu, 12, 403, 64, peak, runs)?,
-    ] {
-        on_row(&r);
-        rows.push(r);
     }
     Ok(rows)
 }

@@ -1,5 +1,7 @@
-//! `moto kernels --dump DIR`: every WGSL source the engine can generate, one file each, with a
-//! manifest a WebGPU implementation (Tint, through `tools/tint`) validates them from.
+//! `moto kernels --dump DIR [--for gpu|cpu]`: every WGSL source the engine can generate, one
+//! file each, with a manifest a WebGPU implementation (Tint, through `tools/tint`) validates
+//! them from: the matmul kernels the plans return for the models' problems on a GPU (32- and
+//! 64-lane subgroups) and on lavapipe (8 and 16 lanes), and every other kernel's sources.
 
 use moto::error::{Error, Result};
 use std::path::Path;
@@ -32,7 +34,8 @@ fn slug(i: usize, name: &str) -> String {
         .filter(|p| !p.is_empty())
         .collect::<Vec<_>>()
         .join("-");
-    format!("{i:03}-{}", s.trim_end_matches("-wgsl"))
+    let s: String = s.trim_end_matches("-wgsl").chars().take(80).collect();
+    format!("{i:03}-{}", s.trim_end_matches('-'))
 }
 
 /// `src` with the `enable` directives a WebGPU compiler needs: naga 30 takes f16 and subgroup
@@ -75,13 +78,41 @@ fn webgpu_source(src: &str, module: &naga::Module) -> String {
     )
 }
 
-pub fn dump(dir: &Path) -> Result<()> {
+/// The kernels to dump for `target` (`gpu`, `cpu`, or both): every listed source, then each
+/// matmul spec the plans return on those devices, without repeats.
+fn kernels(target: Option<&str>) -> Result<Vec<(String, String)>> {
+    use moto::gpu::{DeviceProfile, KernelOverrides};
+    let devices: Vec<(&str, DeviceProfile)> = [
+        ("gpu, 32 lanes", DeviceProfile::discrete_gpu(32)),
+        ("gpu, 64 lanes", DeviceProfile::discrete_gpu(64)),
+        ("cpu, 8 lanes", DeviceProfile::lavapipe(8)),
+        ("cpu, 16 lanes", DeviceProfile::lavapipe(16)),
+    ]
+    .into_iter()
+    .filter(|(label, _)| target.is_none_or(|t| label.starts_with(t)))
+    .collect();
+    let mut out: Vec<(String, String)> = moto::ops::all_shader_sources()?
+        .into_iter()
+        .map(|(n, s)| (n.to_string(), s))
+        .collect();
+    for (label, dev) in devices {
+        for spec in moto::ops::matmul::model_specs(&dev, &KernelOverrides::default()) {
+            let src = spec.source()?;
+            if !out.iter().any(|(_, s)| *s == src) {
+                out.push((format!("{} ({label}) {spec:?}", spec.name()), src));
+            }
+        }
+    }
+    Ok(out)
+}
+
+pub fn dump(dir: &Path, target: Option<&str>) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::Io {
         path: dir.to_path_buf(),
         source: e,
     })?;
     let mut manifest = Vec::new();
-    for (i, (name, src)) in moto::ops::all_shader_sources()?.iter().enumerate() {
+    for (i, (name, src)) in kernels(target)?.iter().enumerate() {
         let module = naga::front::wgsl::parse_str(src)
             .map_err(|e| Error::Gpu(format!("{name}: {}", e.emit_to_string(src))))?;
         let base = slug(i, name);

@@ -1,11 +1,21 @@
 //! Candidate selection for beam search and sampling on the GPU (one workgroup per position),
 //! so a whole latent step records into one submission and only the final ids come back.
 
-use super::{params, u32_of};
+use super::u32_of;
+use super::uniform::Uniform;
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
 pub const SOURCE: &str = include_str!("../../shaders/beam.wgsl");
+
+crate::uniform! {
+    /// beam.wgsl's `Params`.
+    pub struct BeamParams {
+        pub rows: u32, pub c: u32, pub k: u32, pub pos: u32,
+        pub hist_len: u32, pub top_k: u32, pub seed_lo: u32, pub seed_hi: u32,
+        pub stream: u32, pub inv_temp: f32, pub top_p: f32, pub _p0: u32,
+    }
+}
 const KERNEL: KernelDesc = KernelDesc {
     name: "beam",
     source: SOURCE,
@@ -112,19 +122,20 @@ pub fn select(
         tok: g.gpu.alloc(&[k], DType::U32)?,
         parent: g.gpu.alloc(&[k], DType::U32)?,
     };
-    let words = [
-        u32_of(rows, "beams")?,
-        u32_of(c, "codebook")?,
-        k as u32,
-        pos as u32,
-        u32_of(hist_len, "history")?,
-        top_k as u32,
-        seed as u32,
-        (seed >> 32) as u32,
+    let words = BeamParams {
+        rows: u32_of(rows, "beams")?,
+        c: u32_of(c, "codebook")?,
+        k: k as u32,
+        pos: pos as u32,
+        hist_len: u32_of(hist_len, "history")?,
+        top_k: top_k as u32,
+        seed_lo: seed as u32,
+        seed_hi: (seed >> 32) as u32,
         stream,
-        f32::to_bits(inv_temp),
-        f32::to_bits(top_p),
-    ];
+        inv_temp,
+        top_p,
+        ..Default::default()
+    };
     let binds = [
         Binding::T(logits),
         Binding::T(scores),
@@ -139,7 +150,7 @@ pub fn select(
         &KERNEL,
         &[("SAMPLE", sample as u32 as f64)],
         &binds,
-        &params(&words),
+        &words.bytes(),
         [1, 1, 1],
     )?;
     Ok(out)

@@ -1,6 +1,7 @@
 //! Elementwise add / scale / broadcast-add and the strided copy behind slice, concat, permute.
 
-use super::{params, u32_of};
+use super::u32_of;
+use super::uniform::Uniform;
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
@@ -19,6 +20,24 @@ const COPY: KernelDesc = KernelDesc {
     bindings: &[BindKind::Read, BindKind::ReadWrite],
 };
 
+crate::uniform! {
+    /// elementwise.wgsl's `AxpbyParams`.
+    pub struct AxpbyParams {
+        pub n: u32, pub nb: u32, pub a_off: u32, pub b_off: u32,
+        pub y_off: u32, pub alpha: f32, pub beta: f32, pub _p0: u32,
+    }
+}
+
+crate::uniform! {
+    /// copy.wgsl's `Params`: the box's sizes, source and destination strides, offsets.
+    pub struct CopyParams {
+        pub n0: u32, pub n1: u32, pub n2: u32, pub n3: u32,
+        pub ss0: u32, pub ss1: u32, pub ss2: u32, pub ss3: u32,
+        pub os0: u32, pub os1: u32, pub os2: u32, pub os3: u32,
+        pub s_off: u32, pub o_off: u32, pub _p0: u32, pub _p1: u32,
+    }
+}
+
 /// 1-D workgroups of 256 for n elements, spilling into y beyond the per-dimension limit.
 pub(crate) fn flat_groups(n: usize) -> [u32; 3] {
     let wg = n.div_ceil(256);
@@ -36,20 +55,20 @@ pub fn axpby(g: &mut Graph, alpha: f32, a: &Tensor, beta: f32, b: &Tensor) -> Re
         )));
     }
     let y = g.gpu.alloc(&a.shape, DType::F32)?;
-    let words = [
-        u32_of(n, "n")?,
-        nb as u32,
-        a.offset as u32,
-        b.offset as u32,
-        0,
-        alpha.to_bits(),
-        beta.to_bits(),
-    ];
+    let words = AxpbyParams {
+        n: u32_of(n, "n")?,
+        nb: nb as u32,
+        a_off: a.offset as u32,
+        b_off: b.offset as u32,
+        alpha,
+        beta,
+        ..Default::default()
+    };
     g.dispatch(
         &AXPBY,
         &[],
         &[Binding::T(a), Binding::T(b), Binding::T(&y)],
-        &params(&words),
+        &words.bytes(),
         flat_groups(n),
     )?;
     Ok(y)
@@ -94,17 +113,31 @@ pub fn copy_box(g: &mut Graph, src: &Tensor, dst: &Tensor, b: &CopyBox) -> Resul
             src.shape, dst.shape
         )));
     }
-    let mut w = Vec::with_capacity(14);
-    w.extend(b.n.iter().map(|&v| v as u32));
-    w.extend(b.src_strides.iter().map(|&v| v as u32));
-    w.extend(b.dst_strides.iter().map(|&v| v as u32));
-    w.push(u32_of(src.offset + b.src_off, "offset")?);
-    w.push(u32_of(dst.offset + b.dst_off, "offset")?);
+    let u = |v: &[usize; 4]| v.map(|x| x as u32);
+    let ([n0, n1, n2, n3], [ss0, ss1, ss2, ss3], [os0, os1, os2, os3]) =
+        (u(&b.n), u(&b.src_strides), u(&b.dst_strides));
+    let w = CopyParams {
+        n0,
+        n1,
+        n2,
+        n3,
+        ss0,
+        ss1,
+        ss2,
+        ss3,
+        os0,
+        os1,
+        os2,
+        os3,
+        s_off: u32_of(src.offset + b.src_off, "offset")?,
+        o_off: u32_of(dst.offset + b.dst_off, "offset")?,
+        ..Default::default()
+    };
     g.dispatch(
         &COPY,
         &[],
         &[Binding::T(src), Binding::T(dst)],
-        &params(&w),
+        &w.bytes(),
         flat_groups(total),
     )
 }

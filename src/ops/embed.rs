@@ -1,10 +1,19 @@
 //! Embedding gather: ids → rows of a table.
 
-use super::{generated, groups, params, u32_of};
+use super::uniform::Uniform;
+use super::{generated, groups, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
 const TEMPLATE: &str = include_str!("../../shaders/embed.wgsl");
+
+crate::uniform! {
+    /// embed.wgsl's `Params`.
+    pub struct EmbedParams {
+        pub n: u32, pub d: u32, pub vocab: u32, pub table_off: u32,
+        pub ids_off: u32, pub out_off: u32, pub out_ld: u32, pub table_ld: u32,
+    }
+}
 /// Elements each invocation copies (PER in embed.wgsl).
 const PER: usize = 4;
 const BINDINGS: &[BindKind] = &[BindKind::Read, BindKind::Read, BindKind::ReadWrite];
@@ -84,16 +93,16 @@ pub fn gather_window_into(
     } else {
         1
     };
-    let words = [
-        u32_of(n, "ids")?,
-        u32_of(cols.len() / e, "columns")?,
-        vocab as u32,
-        u32_of((table.offset + cols.start) / e, "offset")?,
-        ids.offset as u32,
-        (cols.start / e) as u32,
-        (d / e) as u32,
-        (d / e) as u32,
-    ];
+    let words = EmbedParams {
+        n: u32_of(n, "ids")?,
+        d: u32_of(cols.len() / e, "columns")?,
+        vocab: vocab as u32,
+        table_off: u32_of((table.offset + cols.start) / e, "offset")?,
+        ids_off: ids.offset as u32,
+        out_off: (cols.start / e) as u32,
+        out_ld: (d / e) as u32,
+        table_ld: (d / e) as u32,
+    };
     let binds = [Binding::T(table), Binding::T(ids), Binding::T(out)];
     let kd = KernelDesc {
         name: "embed",
@@ -105,7 +114,7 @@ pub fn gather_window_into(
         &kd,
         &[],
         &binds,
-        &params(&words),
+        &words.bytes(),
         [
             groups(cols.len() / e, 64 * PER),
             n.min(65535) as u32,

@@ -13,6 +13,7 @@ pub mod reference;
 pub mod resize;
 pub mod softmax;
 pub(crate) mod template;
+pub mod uniform;
 pub mod vq;
 
 pub use matmul::{matmul, Act, Epilogue, PackedWeight, WeightLayout};
@@ -140,13 +141,6 @@ pub fn all_shader_sources() -> crate::Result<Vec<(&'static str, String)>> {
     list.into_iter()
         .map(|(name, src)| Ok((name, src?)))
         .collect()
-}
-
-/// Packs `u32` parameters into a uniform block (16-byte multiple).
-pub(crate) fn params(words: &[u32]) -> Vec<u8> {
-    let mut v: Vec<u32> = words.to_vec();
-    v.resize(words.len().div_ceil(4) * 4, 0);
-    bytemuck::cast_slice(&v).to_vec()
 }
 
 /// Workgroups needed to cover `n` items at `per` items each.

@@ -2,9 +2,17 @@
 //! uploaded per call.
 
 use super::elementwise::flat_groups;
-use super::params;
+use super::uniform::Uniform;
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
+
+crate::uniform! {
+    /// moto_mask.wgsl's `Params`.
+    pub struct MaskParams {
+        pub n: u32, pub l: u32, pub n_cond: u32, pub n_tok: u32,
+        pub n_lat: u32, pub finetuned: u32, pub keep_latent: u32, pub lang_off: u32,
+    }
+}
 
 pub const SOURCE: &str = include_str!("../../shaders/moto_mask.wgsl");
 const KERNEL: KernelDesc = KernelDesc {
@@ -34,21 +42,21 @@ pub fn moto_mask(g: &mut Graph, spec: &MaskSpec, lang_keep: &Tensor) -> Result<T
         return Err(Error::shape(format!("moto mask: bad layout {spec:?}")));
     }
     let out = g.gpu.alloc(&[spec.n, spec.n], DType::U32)?;
-    let words = [
-        spec.n as u32,
-        spec.lang as u32,
-        spec.n_cond as u32,
-        spec.n_tok as u32,
-        spec.n_lat as u32,
-        spec.finetuned as u32,
-        spec.keep_latent as u32,
-        lang_keep.offset as u32,
-    ];
+    let words = MaskParams {
+        n: spec.n as u32,
+        l: spec.lang as u32,
+        n_cond: spec.n_cond as u32,
+        n_tok: spec.n_tok as u32,
+        n_lat: spec.n_lat as u32,
+        finetuned: spec.finetuned as u32,
+        keep_latent: spec.keep_latent as u32,
+        lang_off: lang_keep.offset as u32,
+    };
     g.dispatch(
         &KERNEL,
         &[],
         &[Binding::T(lang_keep), Binding::T(&out)],
-        &params(&words),
+        &words.bytes(),
         flat_groups(spec.n * spec.n),
     )?;
     Ok(out)

@@ -1,7 +1,8 @@
 //! LayerNorm (ViT eps 1e-12, GPT eps 1e-5) and T5 RMSNorm (eps 1e-6) over the last dim.
 
 use super::template::fill;
-use super::{params, u32_of};
+use super::u32_of;
+use super::uniform::Uniform;
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
@@ -16,6 +17,15 @@ pub const SOURCE: &str = norm_source!("norm_f32.wgsl", "workgroup_sum.wgsl", "no
 pub const SOURCE_SG: &str = norm_source!("norm_f32.wgsl", "norm_sg.wgsl");
 pub const SOURCE_VEC4: &str = norm_source!("norm_vec4.wgsl", "workgroup_sum.wgsl", "norm.wgsl");
 pub const SOURCE_SG_VEC4: &str = norm_source!("norm_vec4.wgsl", "norm_sg.wgsl");
+
+crate::uniform! {
+    /// norm_common.wgsl's `Params`: offsets, strides and `n` in elements of E, `d` in floats.
+    pub struct NormParams {
+        pub rows: u32, pub d: u32, pub x_off: u32, pub y_off: u32,
+        pub ldx: u32, pub ldy: u32, pub eps: f32, pub g_off: u32,
+        pub b_off: u32, pub n: u32, pub rps: u32, pub _p2: u32,
+    }
+}
 
 /// Most vec4 chunks per lane the register-row kernel holds (a row of 2048 floats at 8 lanes).
 const MAX_CHUNKS_PER_LANE: usize = 64;
@@ -196,19 +206,20 @@ pub fn record(
             .iter()
             .all(|v| v % 4 == 0);
     let e = if vec4 { 4 } else { 1 };
-    let mut words = [
-        u32_of(rows, "rows")?,
-        u32_of(d, "d")?,
-        (x.offset / e) as u32,
-        0,
-        (d / e) as u32,
-        (d / e) as u32,
-        eps.to_bits(),
-        (gamma.offset / e) as u32,
-        beta.map_or(0, |b| b.offset / e) as u32,
-        (d / e) as u32,
-        1, // rows per subgroup: set for the register-row kernel
-    ];
+    let mut words = NormParams {
+        rows: u32_of(rows, "rows")?,
+        d: u32_of(d, "d")?,
+        x_off: (x.offset / e) as u32,
+        y_off: 0,
+        ldx: (d / e) as u32,
+        ldy: (d / e) as u32,
+        eps,
+        g_off: (gamma.offset / e) as u32,
+        b_off: beta.map_or(0, |b| b.offset / e) as u32,
+        n: (d / e) as u32,
+        rps: 1, // rows per subgroup: set for the register-row kernel
+        _p2: 0,
+    };
     let binds = [
         Binding::T(x),
         Binding::T(gamma),
@@ -225,7 +236,7 @@ pub fn record(
             if kernel == NormKernel::Auto && vec4 && nr <= MAX_CHUNKS_PER_LANE {
                 let (nsg, rps) = row_tile(rows, sg, g.gpu.kernel_device());
                 let grid = row_groups(rows.div_ceil((nsg * rps) as usize));
-                words[10] = rps;
+                words.rps = rps;
                 // Row held in registers: x read once instead of three times.
                 let nr = nr as u32;
                 let xt = rows_texture(g, x, rows, d)?;
@@ -245,13 +256,13 @@ pub fn record(
                 if let Some(t) = &xt {
                     binds.push(Binding::Tex(&t.view));
                 }
-                g.dispatch(&kd, &consts, &binds, &params(&words), grid)?
+                g.dispatch(&kd, &consts, &binds, &words.bytes(), grid)?
             } else {
                 g.dispatch(
                     &KERNELS[1][vec4 as usize],
                     &consts,
                     &binds,
-                    &params(&words),
+                    &words.bytes(),
                     grid,
                 )?
             }
@@ -260,7 +271,7 @@ pub fn record(
             &KERNELS[0][vec4 as usize],
             &consts,
             &binds,
-            &params(&words),
+            &words.bytes(),
             row_groups(rows),
         )?,
     }

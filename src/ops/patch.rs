@@ -1,9 +1,17 @@
 //! Patch embedding (P×P stride-P Conv2d as im2col + matmul) and pixel shuffle.
 
 use super::elementwise::flat_groups;
-use super::params;
+use super::uniform::Uniform;
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
+
+crate::uniform! {
+    /// patch.wgsl's `Params`, shared by im2col and the pixel shuffle.
+    pub struct PatchParams {
+        pub b: u32, pub c: u32, pub gh: u32, pub gw: u32,
+        pub ps: u32, pub src_off: u32, pub dst_off: u32, pub _p0: u32,
+    }
+}
 
 pub const SOURCE: &str = include_str!("../../shaders/patch.wgsl");
 const BINDS: &[BindKind] = &[BindKind::Read, BindKind::ReadWrite];
@@ -30,20 +38,20 @@ pub fn im2col(g: &mut Graph, img: &Tensor, patch: usize) -> Result<Tensor> {
     }
     let (b, c, gh, gw) = (s[0], s[1], s[2] / patch, s[3] / patch);
     let out = g.gpu.alloc(&[b * gh * gw, c * patch * patch], DType::F32)?;
-    let words = [
-        b as u32,
-        c as u32,
-        gh as u32,
-        gw as u32,
-        patch as u32,
-        img.offset as u32,
-        0,
-    ];
+    let words = PatchParams {
+        b: b as u32,
+        c: c as u32,
+        gh: gh as u32,
+        gw: gw as u32,
+        ps: patch as u32,
+        src_off: img.offset as u32,
+        ..Default::default()
+    };
     g.dispatch(
         &IM2COL,
         &[],
         &[Binding::T(img), Binding::T(&out)],
-        &params(&words),
+        &words.bytes(),
         flat_groups(out.numel()),
     )?;
     Ok(out)
@@ -68,20 +76,20 @@ pub fn pixel_shuffle(
     let out = g
         .gpu
         .alloc(&[batch, channels, gh * r, gw * r], DType::F32)?;
-    let words = [
-        batch as u32,
-        channels as u32,
-        gh as u32,
-        gw as u32,
-        r as u32,
-        y.offset as u32,
-        0,
-    ];
+    let words = PatchParams {
+        b: batch as u32,
+        c: channels as u32,
+        gh: gh as u32,
+        gw: gw as u32,
+        ps: r as u32,
+        src_off: y.offset as u32,
+        ..Default::default()
+    };
     g.dispatch(
         &SHUFFLE,
         &[],
         &[Binding::T(y), Binding::T(&out)],
-        &params(&words),
+        &words.bytes(),
         flat_groups(out.numel()),
     )?;
     Ok(out)

@@ -1,7 +1,8 @@
 //! Row softmax, log-softmax and argmax (of the softmax probabilities, first index on ties).
 
 use super::norm::row_groups;
-use super::{params, u32_of};
+use super::u32_of;
+use super::uniform::Uniform;
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
@@ -15,6 +16,14 @@ const KERNEL: KernelDesc = KernelDesc {
     entry: "main",
     bindings: &[BindKind::Read, BindKind::ReadWrite, BindKind::ReadWrite],
 };
+
+crate::uniform! {
+    /// softmax.wgsl's `Params`.
+    pub struct SoftmaxParams {
+        pub rows: u32, pub n: u32, pub x_off: u32, pub y_off: u32,
+        pub ldx: u32, pub ldy: u32, pub ids_off: u32, pub _p0: u32,
+    }
+}
 
 fn record(g: &mut Graph, x: &Tensor, mode: u32) -> Result<Tensor> {
     if x.dtype != DType::F32 || x.cols() == 0 {
@@ -33,15 +42,14 @@ fn record(g: &mut Graph, x: &Tensor, mode: u32) -> Result<Tensor> {
     } else {
         g.gpu.alloc(&x.shape, DType::F32)?
     };
-    let words = [
-        u32_of(rows, "rows")?,
-        u32_of(n, "n")?,
-        x.offset as u32,
-        0,
-        n as u32,
-        n as u32,
-        0,
-    ];
+    let words = SoftmaxParams {
+        rows: u32_of(rows, "rows")?,
+        n: u32_of(n, "n")?,
+        x_off: x.offset as u32,
+        ldx: n as u32,
+        ldy: n as u32,
+        ..Default::default()
+    };
     let binds = if mode == 2 {
         [Binding::T(x), Binding::None, Binding::T(&out)]
     } else {
@@ -51,7 +59,7 @@ fn record(g: &mut Graph, x: &Tensor, mode: u32) -> Result<Tensor> {
         &KERNEL,
         &[("MODE", mode as f64)],
         &binds,
-        &params(&words),
+        &words.bytes(),
         row_groups(rows),
     )?;
     Ok(out)

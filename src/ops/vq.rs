@@ -1,6 +1,7 @@
 //! VQ nearest-code lookup: ids, optional distances, chosen codebook rows.
 
-use super::{groups, params, u32_of};
+use super::uniform::Uniform;
+use super::{groups, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Graph, KernelDesc, Tensor};
 
@@ -17,6 +18,14 @@ const KERNEL: KernelDesc = KernelDesc {
         BindKind::ReadWrite,
     ],
 };
+
+crate::uniform! {
+    /// vq.wgsl's `Params`.
+    pub struct VqParams {
+        pub m: u32, pub d: u32, pub c: u32, pub z_off: u32,
+        pub e_off: u32, pub _p0: u32, pub _p1: u32, pub _p2: u32,
+    }
+}
 
 pub struct VqOut {
     /// (M) u32 code ids.
@@ -43,13 +52,14 @@ pub fn nearest(g: &mut Graph, z: &Tensor, codebook: &Tensor, with_dist: bool) ->
     } else {
         None
     };
-    let words = [
-        u32_of(m, "M")?,
-        d as u32,
-        c as u32,
-        z.offset as u32,
-        codebook.offset as u32,
-    ];
+    let words = VqParams {
+        m: u32_of(m, "M")?,
+        d: d as u32,
+        c: c as u32,
+        z_off: z.offset as u32,
+        e_off: codebook.offset as u32,
+        ..Default::default()
+    };
     let binds = [
         Binding::T(z),
         Binding::T(codebook),
@@ -61,7 +71,7 @@ pub fn nearest(g: &mut Graph, z: &Tensor, codebook: &Tensor, with_dist: bool) ->
         &KERNEL,
         &[("HAS_DIST", with_dist as u32 as f64)],
         &binds,
-        &params(&words),
+        &words.bytes(),
         [groups(m, 64), 1, 1],
     )?;
     Ok(VqOut { ids, dist, codes })

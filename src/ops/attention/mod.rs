@@ -7,7 +7,8 @@ mod tiles;
 pub use source::*;
 pub use tiles::*;
 
-use super::{generated, groups, params, u32_of};
+use super::uniform::Uniform;
+use super::{generated, groups, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::{BindKind, Binding, DType, Gpu, Graph, KernelDesc, Tensor};
 
@@ -30,6 +31,23 @@ const BINDINGS_TEX: &[BindKind] = &[
     BindKind::Read,
     BindKind::ReadWrite,
 ];
+crate::uniform! {
+    /// attention_common.wgsl's `Params`: Q, K, V and O views (element offset, row stride,
+    /// batch stride), the mask, key padding and T5 bias, the shared-prefix length, and where K,
+    /// V and Q sit in a texture copy (texel column and row; attention_tex_rows.wgsl).
+    pub struct AttentionParams {
+        pub nq: u32, pub nk: u32, pub d: u32, pub heads: u32,
+        pub q_off: u32, pub q_ld: u32, pub q_bs: u32, pub k_off: u32,
+        pub k_ld: u32, pub k_bs: u32, pub v_off: u32, pub v_ld: u32,
+        pub v_bs: u32, pub o_off: u32, pub o_ld: u32, pub o_bs: u32,
+        pub scale: f32, pub causal_off: i32, pub m_off: u32, pub m_ld: u32,
+        pub m_bs: u32, pub pad_off: u32, pub pad_bs: u32, pub rel_nb: u32,
+        pub rel_lut_off: u32, pub rel_center: i32, pub kv_shared: u32,
+        pub kt_col: u32, pub kt_row: u32, pub vt_col: u32, pub vt_row: u32, pub qt_col: u32, pub qt_row: u32,
+        pub _p1: u32, pub _p2: u32, pub _p3: u32,
+    }
+}
+
 /// Rows of Q, K, V or O inside a tensor: element `off` (relative to the tensor's own offset),
 /// row stride `ld`, batch stride `bs`; head h reads channels h·d..h·d+d.
 #[derive(Clone, Copy, Debug)]
@@ -266,45 +284,39 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         Some(Mask::Additive { t, ld, bs }) => (1, Some(t), ld, bs),
         Some(Mask::Keep { t, ld, bs }) => (2, Some(t), ld, bs),
     };
-    let words: Vec<u32> = vec![
-        u32_of(a.nq, "Nq")?,
-        u32_of(a.nk, "Nk")?,
-        d as u32,
-        a.heads as u32,
-        u32_of(a.q.t.offset + a.q.off, "offset")?,
-        a.q.ld as u32,
-        a.q.bs as u32,
-        u32_of(a.k.t.offset + a.k.off, "offset")?,
-        a.k.ld as u32,
-        a.k.bs as u32,
-        u32_of(a.v.t.offset + a.v.off, "offset")?,
-        a.v.ld as u32,
-        a.v.bs as u32,
-        u32_of(ov.t.offset + ov.off, "offset")?,
-        ov.ld as u32,
-        ov.bs as u32,
-        a.scale.to_bits(),
-        a.causal.unwrap_or(0) as u32,
-        mt.map_or(0, |t| t.offset as u32),
-        m_ld as u32,
-        m_bs as u32,
-        a.key_keep.map_or(0, |(t, _)| t.offset as u32),
-        a.key_keep.map_or(0, |(_, bs)| bs as u32),
-        a.rel.map_or(0, |r| r.buckets as u32),
-        a.rel
+    let words = AttentionParams {
+        nq: u32_of(a.nq, "Nq")?,
+        nk: u32_of(a.nk, "Nk")?,
+        d: d as u32,
+        heads: a.heads as u32,
+        q_off: u32_of(a.q.t.offset + a.q.off, "offset")?,
+        q_ld: a.q.ld as u32,
+        q_bs: a.q.bs as u32,
+        k_off: u32_of(a.k.t.offset + a.k.off, "offset")?,
+        k_ld: a.k.ld as u32,
+        k_bs: a.k.bs as u32,
+        v_off: u32_of(a.v.t.offset + a.v.off, "offset")?,
+        v_ld: a.v.ld as u32,
+        v_bs: a.v.bs as u32,
+        o_off: u32_of(ov.t.offset + ov.off, "offset")?,
+        o_ld: ov.ld as u32,
+        o_bs: ov.bs as u32,
+        scale: a.scale,
+        causal_off: a.causal.unwrap_or(0),
+        m_off: mt.map_or(0, |t| t.offset as u32),
+        m_ld: m_ld as u32,
+        m_bs: m_bs as u32,
+        pad_off: a.key_keep.map_or(0, |(t, _)| t.offset as u32),
+        pad_bs: a.key_keep.map_or(0, |(_, bs)| bs as u32),
+        rel_nb: a.rel.map_or(0, |r| r.buckets as u32),
+        rel_lut_off: a
+            .rel
             .map_or(0, |r| (r.t.offset + r.buckets * r.heads) as u32),
-        a.rel.map_or(0, |r| r.center as u32),
-        u32_of(a.shared_keys, "shared keys")?,
-        0, // kt_col, kt_row, vt_col, vt_row, qt_col, qt_row: set where K, V (and Q) are read from a texture
-        0,
-        0,
-        0,
-        0,
-        0,
-        0, // padding to a multiple of 16 bytes
-        0,
-        0,
-    ];
+        rel_center: a.rel.map_or(0, |r| r.center as i32),
+        kv_shared: u32_of(a.shared_keys, "shared keys")?,
+        // Set where K, V (and Q) are read from a texture (dispatch_kv).
+        ..Default::default()
+    };
     if let Some(r) = a.rel {
         if r.heads != a.heads
             || a.nq > r.center + 1
@@ -331,12 +343,13 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         Binding::T(ov.t),
     ];
     // vec4 path when the head dim and every row start are 16-byte aligned.
+    let w = &words;
     let aligned = [
-        words[4], words[5], words[6], words[7], words[8], words[9], words[10], words[11],
-        words[12], words[13], words[14], words[15],
+        w.q_off, w.q_ld, w.q_bs, w.k_off, w.k_ld, w.k_bs, w.v_off, w.v_ld, w.v_bs, w.o_off, w.o_ld,
+        w.o_bs,
     ]
     .iter()
-    .all(|w| w % 4 == 0);
+    .all(|v| v % 4 == 0);
     let vec_ok = d.is_multiple_of(4) && d <= 256 && aligned;
     // Queries per lane and keys per tile by shape and device, unless forced (KernelOverrides).
     let (o, device) = (g.gpu.overrides, g.gpu.kernel_device());
@@ -481,7 +494,7 @@ pub fn attention_into(g: &mut Graph, a: &Attention, ov: View) -> Result<()> {
         &kd,
         &consts,
         &binds,
-        &params(&words),
+        &words.bytes(),
         [groups(a.nq, 64), a.heads as u32, a.batch as u32],
     )
 }
@@ -493,17 +506,19 @@ fn dispatch_kv<'a>(
     mut kd: KernelDesc,
     kv: Option<&'a (std::sync::Arc<crate::gpu::TextureWeights>, [u32; 6])>,
     mut binds: [Binding<'a>; 7],
-    mut words: Vec<u32>,
+    mut words: AttentionParams,
     consts: &[(&'static str, f64)],
     grid: [u32; 3],
 ) -> Result<()> {
-    if let Some((tex, cols_rows)) = kv {
+    if let Some((tex, [kt_col, kt_row, vt_col, vt_row, qt_col, qt_row])) = kv {
         kd.bindings = BINDINGS_TEX;
         binds[1] = Binding::Tex(&tex.view);
         binds[2] = Binding::Tex(&tex.view);
-        words[27..33].copy_from_slice(cols_rows);
+        (words.kt_col, words.kt_row, words.vt_col, words.vt_row) =
+            (*kt_col, *kt_row, *vt_col, *vt_row);
+        (words.qt_col, words.qt_row) = (*qt_col, *qt_row);
     }
-    g.dispatch(&kd, consts, &binds, &params(&words), grid)
+    g.dispatch(&kd, consts, &binds, &words.bytes(), grid)
 }
 
 /// On CPU adapters, the shape (texels per row, rows) of the scratch texture that the subgroup

@@ -4,7 +4,8 @@
 use super::{pad4, MatmulArgs};
 use crate::error::Result;
 use crate::gpu::{BindKind, Binding, Graph, KernelDesc, Tensor};
-use crate::ops::{groups, params, u32_of};
+use crate::ops::uniform::Uniform;
+use crate::ops::{groups, u32_of};
 
 pub const PACK_X: KernelDesc = KernelDesc {
     name: "pack_x",
@@ -13,28 +14,29 @@ pub const PACK_X: KernelDesc = KernelDesc {
     bindings: &[BindKind::Read, BindKind::Read, BindKind::TextureWriteU32],
 };
 
-/// Copies a matmul's residual (M rows of N values) into a scratch texture of its own, texel
-/// (c, row) = R[row, 4c .. 4c + 3], zero past N, for a kernel that reads X from a texture (`xt`
-/// there) and applies its epilogue directly ([`direct_epilogue_variant`]). A queue copy where
-/// the rows are whole texels 256 bytes apart, else pack_x.wgsl. None without a residual, for
-/// batched problems, past the texture limits or with `mm_no_rtex`.
+crate::uniform! {
+    /// pack_x.wgsl's `Params`.
+    pub struct PackXParams {
+        pub m: u32, pub k: u32, pub kp4: u32, pub ldx: u32,
+        pub x_off: u32, pub _p0: u32, pub _p1: u32, pub _p2: u32,
+    }
+}
+
+/// Copies a matmul's residual `r` (M rows of N values) into a scratch texture of its own,
+/// texel (c, row) = R[row, 4c .. 4c + 3], zero past N, for a kernel that reads X from a
+/// texture and applies its epilogue to its accumulators (the plan's `ScratchReads`). A queue
+/// copy where the rows are whole texels 256 bytes apart, else pack_x.wgsl.
 pub(super) fn pack_residual(
     g: &mut Graph,
     a: &MatmulArgs,
-    xt: bool,
-) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
-    let Some(r) = a.epi.residual else {
-        return Ok(None);
-    };
+    r: &Tensor,
+) -> Result<std::sync::Arc<crate::gpu::TextureWeights>> {
     let np4 = pad4(a.w.n) / 4;
-    if !xt || g.gpu.overrides.mm_no_rtex || a.batch > 1 || !g.gpu.texture_fits(np4, a.m) {
-        return Ok(None);
-    }
     let t = g
         .gpu
         .scratch_texture_for(crate::gpu::Scratch::Residual, np4, a.m)?;
     fill_scratch(g, r, a.m, a.w.n, a.ldr, &t)?;
-    Ok(Some(t))
+    Ok(t)
 }
 
 /// Whether rows of `cols` f32 `ld` apart go into a texture by queue copies (whole texels,
@@ -71,49 +73,28 @@ pub(crate) fn fill_scratch(
             0,
         );
     }
-    let words = [
-        u32_of(rows, "rows")?,
-        u32_of(cols, "columns")?,
-        width as u32,
-        u32_of(ld, "row stride")?,
-        u32_of(src.offset, "offset")?,
-    ];
+    let words = PackXParams {
+        m: u32_of(rows, "rows")?,
+        k: u32_of(cols, "columns")?,
+        kp4: width as u32,
+        ldx: u32_of(ld, "row stride")?,
+        x_off: u32_of(src.offset, "offset")?,
+        ..Default::default()
+    };
     let xvec = (cols.is_multiple_of(4) && ld.is_multiple_of(4) && src.offset.is_multiple_of(4))
         as u32 as f64;
     g.dispatch(
         &PACK_X,
         &[("XVEC", xvec)],
         &[Binding::T(src), Binding::T(src), Binding::Tex(&t.view)],
-        &params(&words),
+        &words.bytes(),
         [groups(width, 64), rows as u32, 1],
     )
 }
 
-/// The texture bound as `rt` where the epilogue is applied directly
-/// ([`direct_epilogue_variant`]): X from the texture `xt` and the residual, if any, from `rt`
-/// (else `xt`, which the kernel then does not read). None (the epilogue loop) with a residual
-/// that is not in a texture, or with `mm_no_rtex`.
-pub(super) fn direct_epilogue_texture<'a>(
-    g: &Graph,
-    a: &MatmulArgs,
-    xt: Option<&'a crate::gpu::TextureWeights>,
-    rt: Option<&'a crate::gpu::TextureWeights>,
-) -> Option<&'a crate::gpu::TextureWeights> {
-    let xt = xt.filter(|_| !g.gpu.overrides.mm_no_rtex)?;
-    match (a.epi.residual, rt) {
-        (None, _) => Some(xt),
-        (Some(_), rt) => rt,
-    }
-}
-
-/// Whether [`pack_x`] copies X into a scratch texture for `a`.
-pub(super) fn x_texture_fits(g: &Graph, a: &MatmulArgs) -> bool {
-    !g.gpu.overrides.mm_no_xtex && a.batch <= 1 && g.gpu.texture_fits(pad4(a.w.k) / 4, a.m)
-}
-
 /// Copies X into a scratch texture for a subgroup kernel that reads its weight from a
-/// texture, where one holds it (one problem, M rows and K/4 texels within the texture limit,
-/// not turned off with `mm_no_xtex`): see gpu/scratch.rs for why. Rows of whole texels
+/// texture, where the plan reads X from one (one problem, M rows and K/4 texels within the
+/// texture limit, not turned off with `mm_no_xtex`): see gpu/scratch.rs for why. Rows of whole texels
 /// 256-byte aligned are copied by the queue (a memcpy on lavapipe; the compute pass is split
 /// there), other X by pack_x.wgsl, which pads K with zeros (`mm_pack_x`: always). The copy
 /// is the faster of the two in single matmuls; it splits the compute pass, which costs some
@@ -121,11 +102,8 @@ pub(super) fn x_texture_fits(g: &Graph, a: &MatmulArgs) -> bool {
 pub(super) fn pack_x(
     g: &mut Graph,
     a: &MatmulArgs,
-) -> Result<Option<std::sync::Arc<crate::gpu::TextureWeights>>> {
-    if !x_texture_fits(g, a) {
-        return Ok(None);
-    }
+) -> Result<std::sync::Arc<crate::gpu::TextureWeights>> {
     let t = g.gpu.scratch_texture(pad4(a.w.k) / 4, a.m)?;
     fill_scratch(g, a.x, a.m, a.w.k, a.ldx, &t)?;
-    Ok(Some(t))
+    Ok(t)
 }

@@ -94,13 +94,13 @@ fn texel(f16: bool) -> Result<String> {
 /// matmul_common.wgsl filled for `io`.
 fn matmul_common(io: Io) -> Result<String> {
     let (elem, load_b) = match io.weights {
-        Weights::F32 => ("vec4<f32>", "b[i]"),
+        Weights::F32 => ("vec4<f32>", "return b[i];"),
         Weights::F16Pairs => (
             "vec2<u32>",
-            "vec4<f32>(unpack2x16float(b[i].x), unpack2x16float(b[i].y))",
+            "let w = b[i]; return vec4<f32>(unpack2x16float(w.x), unpack2x16float(w.y));",
         ),
         // The kernels of f16 words load B themselves.
-        Weights::F16Words => ("vec4<u32>", "vec4<f32>(f32(i))"),
+        Weights::F16Words => ("vec4<u32>", "return vec4<f32>(f32(i));"),
     };
     let f32_texture = io.texture && io.weights == Weights::F32;
     let mut textures = String::new();

@@ -136,7 +136,11 @@ fn padded_cells(
 /// Column groups per lane of an automatic f32 texture-weight subgroup matmul of `m` rows and
 /// N/4 = `np4` vec4 columns, workgroups of `wg` invocations, at most `max_groups` groups: the
 /// count of least cost per padded row·column × padded rows × padded columns, each at its row
-/// tile ([`texture_rows_cap`]); ties keep fewer groups.
+/// tile ([`texture_rows_cap`]); ties keep fewer groups. Four groups cost more where X comes
+/// from the scratch texture because their row tile is capped at one row per lane while two
+/// groups take two; at most one subgroup's rows (`m` ≤ `sg`) every count runs one row per
+/// lane, and four cost what they cost with X from its buffer (`moto bench kernels` showed
+/// them the faster at 5 rows there).
 pub fn texture_column_groups(
     m: usize,
     np4: usize,
@@ -146,7 +150,7 @@ pub fn texture_column_groups(
     x_texture: bool,
     cap: u32,
 ) -> u32 {
-    cheapest_groups(sg4_cost(x_texture), max_groups, |g| {
+    cheapest_groups(sg4_cost(x_texture && m > sg as usize), max_groups, |g| {
         padded_cells(m, np4, sg, wg, g, x_texture, cap)
     })
 }
@@ -194,18 +198,6 @@ pub fn column_groups_apply(gpu: &Gpu) -> bool {
         && gpu.caps.subgroup.is_some()
         && super::weight_texture_wanted(gpu, 1024, 1024, false)
         && !gpu.overrides.mm_no_sg4
-}
-
-/// Workgroup size of the subgroup matmuls: one subgroup on CPU adapters, where a workgroup runs
-/// on one thread with its subgroups one after another, so a smaller workgroup only cuts the
-/// columns finer (more workgroups to share out between threads, less padding of N); 64
-/// invocations on GPUs.
-pub(super) fn subgroup_workgroup(gpu: &Gpu, sg: u32) -> u32 {
-    if gpu.kernel_device() == wgpu::DeviceType::Cpu && !gpu.overrides.mm_wg64 {
-        sg
-    } else {
-        64.max(sg)
-    }
 }
 
 /// Largest row tile of the 16-columns-per-lane kernels (matmul_sg_h16, and matmul_sg4 for f32
@@ -280,6 +272,10 @@ mod tests {
         assert_eq!(tiles(197, 30, true), (2, 2));
         // N = 36 (9 vec4): one group pads to 16 columns, two to 16, four to 32.
         assert_eq!(tiles(64, 9, true), (2, 2));
+        // One subgroup's rows (beams, 3–8 decoding rows): one row per lane at every count,
+        // four groups.
+        assert_eq!(tiles(5, 768, true), (4, 1));
+        assert_eq!(tiles(8, 192, true), (4, 1));
         // X from its buffer: four groups at 5 rows per lane (40-row tiles).
         assert_eq!(tiles(197, 256, false), (4, 5));
         assert_eq!(
