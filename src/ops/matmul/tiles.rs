@@ -1,8 +1,6 @@
 //! Tile choices of the subgroup kernels: row tiles, column groups per lane and workgroup
 //! sizes, by adapter type and shape (costs measured on lavapipe; see BENCHMARKS.md).
 
-use crate::gpu::Gpu;
-
 /// Rows per invocation of the tiled kernel for M rows: the smallest tile (16·TR rows) that
 /// holds M, up to 64 rows.
 pub fn tiled_rows(m: usize) -> u32 {
@@ -189,16 +187,6 @@ pub fn f16_texture_column_groups(m: usize, np4: usize, sg: u32, x_texture: bool,
 /// `tail_rows`) alike. On lavapipe matmul_tex wins at 1–2 rows and loses from 3, by more the
 /// more rows it runs; the beam-5 KV step (5 rows a matmul) gains from the subgroup kernel.
 pub const SUBGROUP_MIN_ROWS: usize = 3;
-
-/// Whether f32 matmuls on this adapter read texture weights in the subgroup kernels, where
-/// two and four column groups per lane are a choice ([`texture_column_groups`]): CPU adapters
-/// with a fixed subgroup size and read-only storage textures.
-pub fn column_groups_apply(gpu: &Gpu) -> bool {
-    gpu.kernel_device() == wgpu::DeviceType::Cpu
-        && gpu.caps.subgroup.is_some()
-        && super::weight_texture_wanted(gpu, 1024, 1024, false)
-        && !gpu.overrides.mm_no_sg4
-}
 
 /// Largest row tile of the 16-columns-per-lane kernels (matmul_sg_h16, and matmul_sg4 for f32
 /// weights): 4 column groups of 40 rows are 160 vec4 accumulators per lane. On lavapipe
