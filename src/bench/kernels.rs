@@ -75,6 +75,26 @@ pub const MATMUL_SHAPES: &[(usize, usize, usize)] = &[
     (2048, 2048, 2048),
 ];
 
+/// Random X (M, K) and a packed K × N weight with a bias (f32 or `f16`), as the benchmarks time.
+pub(super) fn matmul_operands(
+    gpu: &Arc<Gpu>,
+    (m, k, n): (usize, usize, usize),
+    f16: bool,
+) -> Result<(Tensor, PackedWeight)> {
+    let x = gpu.upload_f32("x", &random_vec(m * k, 1), &[m, k])?;
+    let w = PackedWeight::new_as(
+        gpu,
+        "w",
+        &random_vec(k * n, 2),
+        k,
+        n,
+        WeightLayout::OutIn,
+        Some(&random_vec(n, 3)),
+        f16,
+    )?;
+    Ok((x, w))
+}
+
 fn matmul_row(
     gpu: &Arc<Gpu>,
     m: usize,
@@ -109,17 +129,7 @@ fn matmul_row_as(
     variant: Variant,
     label: &str,
 ) -> Result<Row> {
-    let x = gpu.upload_f32("x", &random_vec(m * k, 1), &[m, k])?;
-    let w = PackedWeight::new_as(
-        gpu,
-        "w",
-        &random_vec(k * n, 2),
-        k,
-        n,
-        WeightLayout::OutIn,
-        Some(&random_vec(n, 3)),
-        f16,
-    )?;
+    let (x, w) = matmul_operands(gpu, (m, k, n), f16)?;
     let flops = 2.0 * m as f64 * k as f64 * n as f64;
     let est = flops / 20e9 * 1e3;
     let ms = time_graph(gpu, runs, reps_for(est, 300.0), |g| {

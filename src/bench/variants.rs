@@ -7,7 +7,7 @@
 //! the rounds' spread.
 
 use super::*;
-use crate::ops::matmul::{self, Epilogue, PackedWeight, Variant, WeightLayout};
+use crate::ops::matmul::{self, Epilogue, Variant};
 
 /// The shapes compared: the models' main matmul shapes (MAE, GPT FFN, decoding rows).
 pub const VARIANT_SHAPES: &[(usize, usize, usize)] = &[
@@ -63,17 +63,7 @@ pub fn variant_rows(
     f16: bool,
     peak: f64,
 ) -> Result<Vec<Row>> {
-    let x = gpu.upload_f32("x", &random_vec(m * k, 1), &[m, k])?;
-    let w = PackedWeight::new_as(
-        gpu,
-        "w",
-        &random_vec(k * n, 2),
-        k,
-        n,
-        WeightLayout::OutIn,
-        Some(&random_vec(n, 3)),
-        f16,
-    )?;
+    let (x, w) = matmul_operands(gpu, (m, k, n), f16)?;
     let flops = 2.0 * m as f64 * k as f64 * n as f64;
     let reps = reps_for(flops / 20e9 * 1e3, 100.0);
     let time = |v: Variant| {
